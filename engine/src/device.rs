@@ -1,0 +1,155 @@
+//! Adapter selection and device creation.
+//!
+//! The engine asks for the adapter's *real* limits (not the WebGPU defaults) and only the optional
+//! features it knows how to use. Every optional feature has a fallback, and `no_optional_features`
+//! forces the fallbacks so they stay tested on hardware that has the features.
+
+use crate::error::{Error, Result};
+
+/// How to pick an adapter. Unset fields fall back to the usual wgpu environment variables
+/// (`WGPU_BACKEND`, `WGPU_ADAPTER_NAME`, `WGPU_POWER_PREF`).
+#[derive(Debug, Clone, Default)]
+pub struct DeviceOptions {
+    /// Backends to search, e.g. `wgpu::Backends::VULKAN`. `None`: `WGPU_BACKEND` or all backends.
+    pub backends: Option<wgpu::Backends>,
+    /// Case-insensitive substring of the adapter name. `None`: `WGPU_ADAPTER_NAME` if set.
+    pub adapter_name: Option<String>,
+    /// Pick a software (CPU) adapter such as lavapipe, llvmpipe or WARP.
+    pub software: bool,
+    /// Do not enable optional features (f16, subgroups, timestamps): exercises every fallback.
+    pub no_optional_features: bool,
+}
+
+/// Optional features the engine can use when the adapter has them.
+pub const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
+    .union(wgpu::Features::SUBGROUP)
+    .union(wgpu::Features::TIMESTAMP_QUERY)
+    .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
+
+/// An open device with what the engine learned about its adapter.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    /// Features enabled on the device (a subset of the adapter's).
+    pub features: wgpu::Features,
+    /// Features the adapter has, enabled or not (for reporting).
+    pub adapter_features: wgpu::Features,
+    pub limits: wgpu::Limits,
+}
+
+fn instance(backends: Option<wgpu::Backends>) -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    if let Some(b) = backends {
+        desc.backends = b;
+    }
+    wgpu::Instance::new(desc)
+}
+
+/// Every adapter wgpu can see on the selected backends.
+pub fn enumerate(backends: Option<wgpu::Backends>) -> Vec<wgpu::Adapter> {
+    pollster::block_on(instance(backends).enumerate_adapters(wgpu::Backends::all()))
+}
+
+fn type_rank(t: wgpu::DeviceType, software: bool) -> u32 {
+    use wgpu::DeviceType::*;
+    if software {
+        return if t == Cpu { 0 } else { 9 };
+    }
+    match t {
+        DiscreteGpu => 0,
+        IntegratedGpu => 1,
+        VirtualGpu => 2,
+        Other => 3,
+        Cpu => 4,
+    }
+}
+
+/// The adapter the engine would pick for these options, without opening it.
+pub fn select_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
+    let adapters = enumerate(opts.backends);
+    let name = opts
+        .adapter_name
+        .clone()
+        .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok())
+        .map(|s| s.to_lowercase());
+    let seen: Vec<String> = adapters
+        .iter()
+        .map(|a| {
+            let i = a.get_info();
+            format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type)
+        })
+        .collect();
+    let mut candidates: Vec<wgpu::Adapter> = adapters
+        .into_iter()
+        .filter(|a| {
+            let info = a.get_info();
+            let name_ok = name
+                .as_ref()
+                .is_none_or(|n| info.name.to_lowercase().contains(n));
+            let type_ok = !opts.software || info.device_type == wgpu::DeviceType::Cpu;
+            name_ok && type_ok
+        })
+        .collect();
+    candidates.sort_by_key(|a| type_rank(a.get_info().device_type, opts.software));
+    candidates.into_iter().next().ok_or_else(|| {
+        let wanted = match (&name, opts.software) {
+            (Some(n), true) => format!("a software adapter whose name contains `{n}`"),
+            (Some(n), false) => format!("an adapter whose name contains `{n}`"),
+            (None, true) => "a software (CPU) adapter".to_string(),
+            (None, false) => "any adapter".to_string(),
+        };
+        let seen = if seen.is_empty() { "none".to_string() } else { seen.join("; ") };
+        Error::NoAdapter(format!(
+            "wanted {wanted}; adapters found: {seen}. On Debian/Ubuntu install the software Vulkan \
+             driver with `apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1` \
+             and select it with WGPU_BACKEND=vulkan \
+             VK_ICD_FILENAMES=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json"
+        ))
+    })
+}
+
+impl Gpu {
+    /// Select an adapter and open a device with its real limits.
+    pub fn new(opts: &DeviceOptions) -> Result<Gpu> {
+        let adapter = select_adapter(opts)?;
+        let info = adapter.get_info();
+        let adapter_features = adapter.features();
+        let features = if opts.no_optional_features {
+            wgpu::Features::empty()
+        } else {
+            adapter_features & OPTIONAL_FEATURES
+        };
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("worldtokens"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Device(format!("{} ({:?}): {e}", info.name, info.backend)))?;
+        Ok(Gpu {
+            device,
+            queue,
+            info,
+            features,
+            adapter_features,
+            limits,
+        })
+    }
+
+    pub fn has(&self, f: wgpu::Features) -> bool {
+        self.features.contains(f)
+    }
+
+    /// One line naming the adapter, backend and driver, for reports.
+    pub fn describe(&self) -> String {
+        let i = &self.info;
+        format!(
+            "{} ({:?}, {:?}, driver {} {})",
+            i.name, i.backend, i.device_type, i.driver, i.driver_info
+        )
+    }
+}

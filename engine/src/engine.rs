@@ -1,0 +1,329 @@
+//! The engine: an open device, the caches it owns (pipelines by specialization) and the counters
+//! that let tests assert that replaying a graph creates nothing.
+
+use crate::device::{DeviceOptions, Gpu};
+use crate::error::{Error, Result};
+use crate::graph::Recorder;
+use crate::shader::KernelKey;
+use crate::tensor::{DType, Tensor};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+/// Objects created on the device since the engine opened it.
+#[derive(Debug, Default)]
+pub struct Counters {
+    pub pipelines: AtomicU64,
+    pub bind_groups: AtomicU64,
+    pub buffers: AtomicU64,
+    pub shader_modules: AtomicU64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CounterSnapshot {
+    pub pipelines: u64,
+    pub bind_groups: u64,
+    pub buffers: u64,
+    pub shader_modules: u64,
+}
+
+impl Counters {
+    pub fn snapshot(&self) -> CounterSnapshot {
+        CounterSnapshot {
+            pipelines: self.pipelines.load(Ordering::Relaxed),
+            bind_groups: self.bind_groups.load(Ordering::Relaxed),
+            buffers: self.buffers.load(Ordering::Relaxed),
+            shader_modules: self.shader_modules.load(Ordering::Relaxed),
+        }
+    }
+    pub(crate) fn add(c: &AtomicU64) {
+        c.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// What the kernels may use on this device, after `DeviceOptions::no_optional_features`.
+#[derive(Debug, Clone, Copy)]
+pub struct Caps {
+    pub subgroups: bool,
+    pub timestamps: bool,
+    pub timestamps_in_passes: bool,
+}
+
+/// Kernel shape choices per adapter type.
+#[derive(Debug, Clone, Copy)]
+pub struct Tuning {
+    /// Rows of x per workgroup in the tiled GEMM.
+    pub gemm_rows: u32,
+    /// Invocations per workgroup in the tiled GEMM (each computes four columns).
+    pub gemm_wg: u32,
+    /// Invocations per workgroup in the split-K GEMM (M <= 8).
+    pub gemv_wg: u32,
+    /// Invocations per workgroup of row reductions (norms) and attention.
+    pub reduce_wg: u32,
+}
+
+impl Tuning {
+    /// Software rasterizers (lavapipe, llvmpipe, WARP) run a workgroup on one thread with SIMD
+    /// lanes: uniform row loads and few large workgroups win there (docs/BENCHMARKS.md).
+    pub const SOFTWARE: Tuning = Tuning {
+        gemm_rows: 8,
+        gemm_wg: 64,
+        gemv_wg: 64,
+        reduce_wg: 64,
+    };
+    /// Hardware GPUs: more, smaller workgroups to fill the machine.
+    pub const HARDWARE: Tuning = Tuning {
+        gemm_rows: 4,
+        gemm_wg: 64,
+        gemv_wg: 128,
+        reduce_wg: 128,
+    };
+
+    pub fn for_device(t: wgpu::DeviceType) -> Tuning {
+        if t == wgpu::DeviceType::Cpu {
+            Tuning::SOFTWARE
+        } else {
+            Tuning::HARDWARE
+        }
+    }
+}
+
+pub struct Engine {
+    pub gpu: Gpu,
+    pub caps: Caps,
+    pub tuning: Tuning,
+    pub(crate) counters: Arc<Counters>,
+    pipelines: Mutex<HashMap<KernelKey, wgpu::ComputePipeline>>,
+}
+
+impl Engine {
+    pub fn new(opts: &DeviceOptions) -> Result<Engine> {
+        let gpu = Gpu::new(opts)?;
+        let caps = Caps {
+            subgroups: gpu.has(wgpu::Features::SUBGROUP),
+            timestamps: gpu.has(wgpu::Features::TIMESTAMP_QUERY),
+            timestamps_in_passes: gpu.has(
+                wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES,
+            ),
+        };
+        let tuning = Tuning::for_device(gpu.info.device_type);
+        Ok(Engine {
+            gpu,
+            caps,
+            tuning,
+            counters: Arc::new(Counters::default()),
+            pipelines: Mutex::new(HashMap::new()),
+        })
+    }
+
+    pub fn counters(&self) -> CounterSnapshot {
+        self.counters.snapshot()
+    }
+
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.gpu.limits
+    }
+
+    /// Start recording a graph.
+    pub fn recorder(&self) -> Recorder<'_> {
+        Recorder::new(self)
+    }
+
+    /// The compiled pipeline for a specialization, compiling it on first use.
+    pub(crate) fn pipeline(&self, key: &KernelKey) -> Result<wgpu::ComputePipeline> {
+        let mut cache = self
+            .pipelines
+            .lock()
+            .map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
+        if let Some(p) = cache.get(key) {
+            return Ok(p.clone());
+        }
+        let source = key.source()?;
+        let device = &self.gpu.device;
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let desc = wgpu::ShaderModuleDescriptor {
+            label: Some(&key.shader),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        };
+        // Release builds drop the bounds-check clamps; the kernels clamp their own indices.
+        let module = if cfg!(debug_assertions) {
+            device.create_shader_module(desc)
+        } else {
+            // SAFETY: every kernel clamps or guards its indices against the bound sizes, and
+            // debug builds (all tests) run the same shaders with runtime checks on.
+            unsafe {
+                device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+            }
+        };
+        Counters::add(&self.counters.shader_modules);
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(&key.shader),
+            layout: None,
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: wgpu::PipelineCompilationOptions::default(),
+            cache: None,
+        });
+        if let Some(err) = pollster::block_on(scope.pop()) {
+            return Err(Error::Shader {
+                kernel: key.to_string(),
+                message: err.to_string(),
+            });
+        }
+        Counters::add(&self.counters.pipelines);
+        cache.insert(key.clone(), pipeline.clone());
+        Ok(pipeline)
+    }
+
+    fn buffer(&self, name: &str, bytes: usize) -> Result<wgpu::Buffer> {
+        // Round up to 16 bytes: kernels read weights as vec4.
+        let size = (bytes.max(16) as u64).div_ceil(16) * 16;
+        if size > self.gpu.limits.max_buffer_size {
+            return Err(Error::Limit(format!(
+                "tensor `{name}` needs {size} bytes but this adapter's max_buffer_size is {}",
+                self.gpu.limits.max_buffer_size
+            )));
+        }
+        Counters::add(&self.counters.buffers);
+        Ok(self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(name),
+            size,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        }))
+    }
+
+    fn tensor_in(
+        &self,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        row_stride: usize,
+    ) -> Result<Tensor> {
+        let rows: usize = shape[..shape.len().saturating_sub(1)].iter().product();
+        let bytes = rows * row_stride * dtype.bytes();
+        Ok(Tensor {
+            buffer: self.buffer(name, bytes)?,
+            name: name.into(),
+            shape: shape.to_vec(),
+            dtype,
+            offset: 0,
+            row_stride,
+        })
+    }
+
+    /// A zero-filled f32 activation tensor.
+    pub fn zeros(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let cols = shape.last().copied().unwrap_or(1);
+        self.tensor_in(name, shape, DType::F32, cols)
+    }
+
+    /// An f32 tensor holding `data`.
+    pub fn upload(&self, name: &str, shape: &[usize], data: &[f32]) -> Result<Tensor> {
+        let t = self.zeros(name, shape)?;
+        self.write(&t, data)?;
+        Ok(t)
+    }
+
+    /// A u32 tensor (indices, key ranges, masks).
+    pub fn upload_u32(&self, name: &str, data: &[u32]) -> Result<Tensor> {
+        let t = self.tensor_in(name, &[data.len()], DType::U32, data.len())?;
+        self.gpu
+            .queue
+            .write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
+        Ok(t)
+    }
+
+    /// A weight matrix (rows × cols, row-major, e.g. PyTorch (out, in)) stored in `dtype`, each row
+    /// zero-padded to a multiple of 8 elements so kernels read it in aligned 8-element chunks.
+    pub fn upload_weight(
+        &self,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        data: &[f32],
+    ) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        if data.len() != n {
+            return Err(Error::Shape(format!(
+                "weight `{name}`: {} values for shape {shape:?}",
+                data.len()
+            )));
+        }
+        if dtype == DType::U32 {
+            return Err(Error::Shape(format!(
+                "weight `{name}`: u32 is not a weight dtype"
+            )));
+        }
+        let cols = shape.last().copied().unwrap_or(1);
+        let stride = cols.div_ceil(8) * 8;
+        let rows = n / cols.max(1);
+        let mut padded = vec![0f32; rows * stride];
+        for r in 0..rows {
+            padded[r * stride..r * stride + cols].copy_from_slice(&data[r * cols..(r + 1) * cols]);
+        }
+        let t = self.tensor_in(name, shape, dtype, stride)?;
+        self.gpu
+            .queue
+            .write_buffer(&t.buffer, 0, &dtype.encode(&padded));
+        Ok(t)
+    }
+
+    /// Overwrite an f32 tensor (or view) with `data` (rows × cols values).
+    pub fn write(&self, t: &Tensor, data: &[f32]) -> Result<()> {
+        t.expect_dtype(DType::F32, "write")?;
+        if data.len() != t.len() {
+            return Err(Error::Shape(format!(
+                "writing {} values into `{}` of shape {:?} ({} values)",
+                data.len(),
+                t.name,
+                t.shape,
+                t.len()
+            )));
+        }
+        if t.is_contiguous() {
+            self.gpu.queue.write_buffer(
+                &t.buffer,
+                (t.offset * 4) as u64,
+                bytemuck::cast_slice(data),
+            );
+        } else {
+            for (r, row) in data.chunks(t.cols().max(1)).enumerate() {
+                let at = (t.offset + r * t.row_stride) * 4;
+                self.gpu
+                    .queue
+                    .write_buffer(&t.buffer, at as u64, bytemuck::cast_slice(row));
+            }
+        }
+        Ok(())
+    }
+
+    /// Read an f32 tensor (or view) back, waiting for all submitted work. For tests and tools; a
+    /// graph reads its outputs through persistent staging buffers instead.
+    pub fn read(&self, t: &Tensor) -> Result<Vec<f32>> {
+        t.expect_dtype(DType::F32, "read")?;
+        if t.is_empty() {
+            return Ok(Vec::new());
+        }
+        let start = (t.offset * 4) as u64;
+        let size = (t.extent() * 4) as u64;
+        let staging = crate::graph::staging_buffer(&self.gpu.device, &self.counters, &t.name, size);
+        let mut enc = self.gpu.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(&t.buffer, start, &staging, 0, size);
+        self.gpu.queue.submit([enc.finish()]);
+        let raw = crate::graph::map_read(&self.gpu.device, &staging, size)?;
+        let all: &[f32] = bytemuck::cast_slice(&raw);
+        let mut out = Vec::with_capacity(t.len());
+        for r in 0..t.rows() {
+            out.extend_from_slice(&all[r * t.row_stride..r * t.row_stride + t.cols()]);
+        }
+        Ok(out)
+    }
+
+    /// Fill an f32 tensor with NaN, so a kernel that skips an element is caught by the tests.
+    pub fn poison(&self, t: &Tensor) -> Result<()> {
+        self.write(t, &vec![f32::NAN; t.len()])
+    }
+}

@@ -1,0 +1,142 @@
+//! Element-wise kernels over 2-D strided views.
+
+use super::{check, f32_only, rows_grid, u32_of, Activation};
+use crate::error::Result;
+use crate::graph::Recorder;
+use crate::shader::KernelKey;
+use crate::tensor::Tensor;
+
+const WG: u32 = 64;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    cols: u32,
+    a_off: u32,
+    a_stride: u32,
+    b_off: u32,
+    b_stride: u32,
+    y_off: u32,
+    y_stride: u32,
+    alpha: f32,
+    pad: [u32; 3],
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Op {
+    Copy = 0,
+    Add = 1,
+    Axpy = 2,
+    Scale = 3,
+    SwiGlu = 4,
+    Act = 5,
+    Mul = 6,
+}
+
+fn key(op: Op, act: Activation) -> KernelKey {
+    let act = if op == Op::Act { act.id() } else { 0 };
+    KernelKey::new(
+        "elementwise.wgsl",
+        &[("WG", WG), ("OP", op as u32), ("ACT", act)],
+    )
+}
+
+pub(super) fn keys() -> Vec<KernelKey> {
+    let mut v: Vec<KernelKey> = [Op::Copy, Op::Add, Op::Axpy, Op::Scale, Op::SwiGlu, Op::Mul]
+        .iter()
+        .map(|&o| key(o, Activation::None))
+        .collect();
+    v.extend(Activation::ALL.iter().map(|&a| key(Op::Act, a)));
+    v
+}
+
+fn record(
+    rec: &mut Recorder,
+    op: Op,
+    act: Activation,
+    alpha: f32,
+    a: &Tensor,
+    b: Option<&Tensor>,
+    y: &Tensor,
+) -> Result<()> {
+    f32_only(&[(a, "input"), (y, "output")], "element-wise")?;
+    let (rows, cols) = (y.rows(), y.cols());
+    let same = |t: &Tensor| t.rows() == rows && t.cols() == cols;
+    check(same(a), || {
+        format!(
+            "element-wise: `{}` is {:?} but output `{}` is {:?}",
+            a.name(),
+            a.shape(),
+            y.name(),
+            y.shape()
+        )
+    })?;
+    let (av, yv) = (rec.view(a)?, rec.view(y)?);
+    let mut params = Params {
+        rows: u32_of(rows, "rows")?,
+        cols: u32_of(cols, "cols")?,
+        a_off: av.off,
+        a_stride: av.stride,
+        b_off: 0,
+        b_stride: 0,
+        y_off: yv.off,
+        y_stride: yv.stride,
+        alpha,
+        pad: [0; 3],
+    };
+    let mut bindings = vec![(1, av), (3, yv)];
+    if let Some(b) = b {
+        f32_only(&[(b, "second input")], "element-wise")?;
+        check(same(b), || {
+            format!(
+                "element-wise: `{}` is {:?} but output `{}` is {:?}",
+                b.name(),
+                b.shape(),
+                y.name(),
+                y.shape()
+            )
+        })?;
+        let bv = rec.view(b)?;
+        params.b_off = bv.off;
+        params.b_stride = bv.stride;
+        bindings.push((2, bv));
+    }
+    let (gy, gz) = rows_grid(params.rows);
+    let gx = u32_of(cols.div_ceil(WG as usize), "workgroups")?;
+    let label = format!("elementwise {}", y.name());
+    rec.dispatch(key(op, act), &label, &params, bindings, [gx, gy, gz])
+}
+
+/// `y = a`
+pub fn copy(rec: &mut Recorder, a: &Tensor, y: &Tensor) -> Result<()> {
+    record(rec, Op::Copy, Activation::None, 0.0, a, None, y)
+}
+/// `y = a + b`
+pub fn add(rec: &mut Recorder, a: &Tensor, b: &Tensor, y: &Tensor) -> Result<()> {
+    record(rec, Op::Add, Activation::None, 0.0, a, Some(b), y)
+}
+/// `y = a · b`
+pub fn mul(rec: &mut Recorder, a: &Tensor, b: &Tensor, y: &Tensor) -> Result<()> {
+    record(rec, Op::Mul, Activation::None, 0.0, a, Some(b), y)
+}
+/// `y += alpha · a` (residual add with alpha = 1)
+pub fn axpy(rec: &mut Recorder, alpha: f32, a: &Tensor, y: &Tensor) -> Result<()> {
+    record(rec, Op::Axpy, Activation::None, alpha, a, None, y)
+}
+/// `y = alpha · a`
+pub fn scale(rec: &mut Recorder, alpha: f32, a: &Tensor, y: &Tensor) -> Result<()> {
+    record(rec, Op::Scale, Activation::None, alpha, a, None, y)
+}
+/// `y = silu(gate) · up` (the SwiGLU MLP's gate)
+pub fn swiglu(rec: &mut Recorder, gate: &Tensor, up: &Tensor, y: &Tensor) -> Result<()> {
+    record(rec, Op::SwiGlu, Activation::None, 0.0, gate, Some(up), y)
+}
+/// `y = act(a)`
+pub fn activation(rec: &mut Recorder, act: Activation, a: &Tensor, y: &Tensor) -> Result<()> {
+    record(rec, Op::Act, act, 0.0, a, None, y)
+}
+/// One forward-Euler step of the flow: `x += dt · v`.
+pub fn euler_step(rec: &mut Recorder, dt: f32, v: &Tensor, x: &Tensor) -> Result<()> {
+    axpy(rec, dt, v, x)
+}

@@ -1,0 +1,185 @@
+//! `y = act(x·Wᵀ + b)` or `y += act(x·Wᵀ + b)`, W in PyTorch (out, in) layout.
+
+use super::{check, f32_only, u32_of, Activation};
+use crate::engine::Tuning;
+use crate::error::Result;
+use crate::graph::Recorder;
+use crate::shader::KernelKey;
+use crate::tensor::{DType, Tensor};
+
+/// What happens to `x·Wᵀ + b` before it is stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Epilogue {
+    pub act: Activation,
+    /// Add into y (a residual connection) instead of overwriting it.
+    pub accumulate: bool,
+}
+
+impl Epilogue {
+    pub const NONE: Epilogue = Epilogue {
+        act: Activation::None,
+        accumulate: false,
+    };
+    pub const RESIDUAL: Epilogue = Epilogue {
+        act: Activation::None,
+        accumulate: true,
+    };
+    pub fn act(act: Activation) -> Epilogue {
+        Epilogue {
+            act,
+            accumulate: false,
+        }
+    }
+}
+
+/// Rows up to which the split-K path is used.
+pub const SMALL_M: usize = 8;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    x_off: u32,
+    x_stride: u32,
+    w_off: u32,
+    w_stride: u32,
+    y_off: u32,
+    y_stride: u32,
+    b_off: u32,
+    pad: [u32; 2],
+}
+
+fn key(
+    t: &Tuning,
+    small: bool,
+    wdt: u32,
+    bias: bool,
+    act: Activation,
+    accumulate: bool,
+) -> KernelKey {
+    let (wg, rows) = if small {
+        (t.gemv_wg, 0)
+    } else {
+        (t.gemm_wg, t.gemm_rows)
+    };
+    KernelKey::new(
+        "gemm.wgsl",
+        &[
+            ("WG", wg),
+            ("ROWS", rows),
+            ("SMALL", small as u32),
+            ("WDT", wdt),
+            ("BIAS", bias as u32),
+            ("ACT", act.id()),
+            ("ACCUM", accumulate as u32),
+            ("W_BINDING", 2),
+        ],
+    )
+}
+
+pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
+    let mut v = Vec::new();
+    for small in [false, true] {
+        for wdt in 0..3 {
+            for bias in [false, true] {
+                for act in Activation::ALL {
+                    for acc in [false, true] {
+                        v.push(key(t, small, wdt, bias, act, acc));
+                    }
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Record `y = act(x·Wᵀ + b)` (or `y +=` with `accumulate`). x: (M, K) f32 view, W: (N, K) weight
+/// in f32/f16/bf16 made by `Engine::upload_weight`, b: (N) f32, y: (M, N) f32 view.
+pub fn linear(
+    rec: &mut Recorder,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    ep: Epilogue,
+) -> Result<()> {
+    f32_only(&[(x, "input"), (y, "output")], "linear")?;
+    let (m, k) = (x.rows(), x.cols());
+    let n = w.rows();
+    check(w.cols() == k, || {
+        format!(
+            "linear: input `{}` has {k} columns but weight `{}` is {:?} (out, in)",
+            x.name(),
+            w.name(),
+            w.shape()
+        )
+    })?;
+    check(y.rows() == m && y.cols() == n, || {
+        format!(
+            "linear: output `{}` is {:?}, expected ({m}, {n})",
+            y.name(),
+            y.shape()
+        )
+    })?;
+    check(w.row_stride() % 8 == 0 && w.offset() % 8 == 0, || {
+        format!(
+            "linear: weight `{}` rows are not 8-aligned; upload it with Engine::upload_weight",
+            w.name()
+        )
+    })?;
+    if let Some(b) = bias {
+        b.expect_dtype(DType::F32, "linear bias")?;
+        check(b.len() == n, || {
+            format!(
+                "linear: bias `{}` has {} values, expected {n}",
+                b.name(),
+                b.len()
+            )
+        })?;
+    }
+    let small = m <= SMALL_M;
+    let t = rec.engine().tuning;
+    let key = key(
+        &t,
+        small,
+        w.dtype().wdt()?,
+        bias.is_some(),
+        ep.act,
+        ep.accumulate,
+    );
+    let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
+    let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
+    let mut b_off = 0;
+    if let Some(b) = bias {
+        let bv = rec.view(b)?;
+        b_off = bv.off;
+        bindings.push((4, bv));
+    }
+    let params = Params {
+        m: u32_of(m, "rows")?,
+        n: u32_of(n, "out features")?,
+        k: u32_of(k, "in features")?,
+        x_off: xv.off,
+        x_stride: xv.stride,
+        w_off: wv.off,
+        w_stride: wv.stride,
+        y_off: yv.off,
+        y_stride: yv.stride,
+        b_off,
+        pad: [0; 2],
+    };
+    let grid = if small {
+        [u32_of(n.div_ceil(4), "linear workgroups")?, 1, 1]
+    } else {
+        let cols = 4 * t.gemm_wg as usize;
+        [
+            u32_of(n.div_ceil(cols), "linear workgroups")?,
+            u32_of(m.div_ceil(t.gemm_rows as usize), "linear row blocks")?,
+            1,
+        ]
+    };
+    let label = format!("linear {}", w.name());
+    rec.dispatch(key, &label, &params, bindings, grid)
+}

@@ -1,0 +1,234 @@
+//! LayerNorm, RMSNorm (per row or per head) and the AdaLN modulation `norm(x)·(1 + scale) + shift`.
+
+use super::{check, f32_only, rows_grid, u32_of};
+use crate::engine::{Caps, Tuning};
+use crate::error::{Error, Result};
+use crate::graph::Recorder;
+use crate::shader::KernelKey;
+use crate::tensor::Tensor;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NormKind {
+    Layer,
+    Rms,
+}
+
+/// AdaLN modulation. `scale` and `shift` are (G, cols) views of one buffer (typically the two
+/// halves of one projection's output); G = 1 broadcasts to every row, otherwise each block of
+/// `rows / G` consecutive rows uses its own row.
+#[derive(Clone, Copy, Debug)]
+pub struct Modulation<'a> {
+    pub scale: &'a Tensor,
+    pub shift: &'a Tensor,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct Norm<'a> {
+    pub kind: NormKind,
+    pub eps: f32,
+    pub weight: Option<&'a Tensor>,
+    pub bias: Option<&'a Tensor>,
+    pub modulation: Option<Modulation<'a>>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    cols: u32,
+    x_off: u32,
+    x_stride: u32,
+    y_off: u32,
+    y_stride: u32,
+    w_off: u32,
+    b_off: u32,
+    scale_off: u32,
+    shift_off: u32,
+    mod_stride: u32,
+    mod_group: u32,
+    eps: f32,
+    pad: [u32; 3],
+}
+
+fn key(
+    t: &Tuning,
+    c: &Caps,
+    kind: NormKind,
+    affine: bool,
+    bias: bool,
+    modulate: bool,
+) -> KernelKey {
+    KernelKey::new(
+        "norm.wgsl",
+        &[
+            ("WG", t.reduce_wg),
+            ("RMS", (kind == NormKind::Rms) as u32),
+            ("AFFINE", affine as u32),
+            ("BIAS", bias as u32),
+            ("MODULATE", modulate as u32),
+            ("SUBGROUPS", c.subgroups as u32),
+        ],
+    )
+}
+
+pub(super) fn keys(t: &Tuning, c: &Caps) -> Vec<KernelKey> {
+    let mut v = Vec::new();
+    for kind in [NormKind::Layer, NormKind::Rms] {
+        for affine in [false, true] {
+            for bias in [false, true] {
+                for modulate in [false, true] {
+                    v.push(key(t, c, kind, affine, bias, modulate));
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Record `y = norm(x)` over the last dimension of x (rows × cols views; x and y must differ).
+pub fn norm(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor) -> Result<()> {
+    f32_only(&[(x, "input"), (y, "output")], "norm")?;
+    let (rows, cols) = (x.rows(), x.cols());
+    check(y.rows() == rows && y.cols() == cols, || {
+        format!(
+            "norm: output `{}` is {:?}, input `{}` is {:?}",
+            y.name(),
+            y.shape(),
+            x.name(),
+            x.shape()
+        )
+    })?;
+    for (p, what) in [(n.weight, "weight"), (n.bias, "bias")] {
+        if let Some(p) = p {
+            f32_only(&[(p, what)], "norm")?;
+            check(p.len() == cols, || {
+                format!(
+                    "norm {what} `{}` has {} values, expected {cols}",
+                    p.name(),
+                    p.len()
+                )
+            })?;
+        }
+    }
+    check(!(n.kind == NormKind::Rms && n.bias.is_some()), || {
+        "RMSNorm has no bias".to_string()
+    })?;
+    let (xv, yv) = (rec.view(x)?, rec.view(y)?);
+    let mut bindings = vec![(1, xv.clone()), (2, yv.clone())];
+    let mut params = Params {
+        rows: u32_of(rows, "norm rows")?,
+        cols: u32_of(cols, "norm width")?,
+        x_off: xv.off,
+        x_stride: xv.stride,
+        y_off: yv.off,
+        y_stride: yv.stride,
+        w_off: 0,
+        b_off: 0,
+        scale_off: 0,
+        shift_off: 0,
+        mod_stride: 0,
+        mod_group: 1,
+        eps: n.eps,
+        pad: [0; 3],
+    };
+    if let Some(w) = n.weight {
+        let v = rec.view(w)?;
+        params.w_off = v.off;
+        bindings.push((3, v));
+    }
+    if let Some(b) = n.bias {
+        let v = rec.view(b)?;
+        params.b_off = v.off;
+        bindings.push((4, v));
+    }
+    if let Some(m) = n.modulation {
+        f32_only(&[(m.scale, "scale"), (m.shift, "shift")], "modulation")?;
+        let g = m.scale.rows();
+        check(
+            m.scale.cols() == cols && m.shift.cols() == cols && m.shift.rows() == g,
+            || {
+                format!(
+                    "modulation `{}` {:?} / `{}` {:?} must both be (G, {cols})",
+                    m.scale.name(),
+                    m.scale.shape(),
+                    m.shift.name(),
+                    m.shift.shape()
+                )
+            },
+        )?;
+        check(g >= 1 && rows % g == 0, || {
+            format!("modulation has {g} rows, which does not divide {rows} rows")
+        })?;
+        let (sv, hv) = (rec.view(m.scale)?, rec.view(m.shift)?);
+        if sv.buffer != hv.buffer || sv.window != hv.window || sv.stride != hv.stride {
+            return Err(Error::Shape(format!(
+                "modulation scale `{}` and shift `{}` must be views of one tensor",
+                m.scale.name(),
+                m.shift.name()
+            )));
+        }
+        params.scale_off = sv.off;
+        params.shift_off = hv.off;
+        params.mod_stride = if g == 1 { 0 } else { sv.stride };
+        params.mod_group = u32_of(rows / g, "modulation group")?;
+        bindings.push((5, sv));
+    }
+    let t = rec.engine().tuning;
+    let c = rec.engine().caps;
+    let key = key(
+        &t,
+        &c,
+        n.kind,
+        n.weight.is_some(),
+        n.bias.is_some(),
+        n.modulation.is_some(),
+    );
+    let (gx, gy) = rows_grid(params.rows);
+    let label = format!("norm {}", x.name());
+    rec.dispatch(key, &label, &params, bindings, [gx, gy, 1])
+}
+
+/// LayerNorm with optional affine weight and bias.
+pub fn layer_norm(
+    rec: &mut Recorder,
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f32,
+    y: &Tensor,
+) -> Result<()> {
+    norm(
+        rec,
+        &Norm {
+            kind: NormKind::Layer,
+            eps,
+            weight,
+            bias,
+            modulation: None,
+        },
+        x,
+        y,
+    )
+}
+
+/// RMSNorm with optional weight. For per-head norms (q_norm/k_norm) pass (S·H, D) views.
+pub fn rms_norm(
+    rec: &mut Recorder,
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    eps: f32,
+    y: &Tensor,
+) -> Result<()> {
+    norm(
+        rec,
+        &Norm {
+            kind: NormKind::Rms,
+            eps,
+            weight,
+            bias: None,
+            modulation: None,
+        },
+        x,
+        y,
+    )
+}

@@ -1,0 +1,19 @@
+//! worldtokens-engine: the GPU runtime (adapter selection, tensors, cached pipelines, recorded
+//! graphs replayed in one submit, GPU timing) and the library of WGSL kernels the policy runs on.
+
+pub mod device;
+pub mod engine;
+pub mod error;
+pub mod graph;
+pub mod kernels;
+pub mod reference;
+pub mod shader;
+pub mod tensor;
+
+pub use device::{DeviceOptions, Gpu};
+pub use engine::{Caps, CounterSnapshot, Engine, Tuning};
+pub use error::{Error, Result};
+pub use graph::{Graph, Recorder, RunReport, View};
+pub use shader::KernelKey;
+pub use tensor::{DType, Tensor};
+pub use wgpu;

@@ -1,0 +1,225 @@
+//! Plain CPU references in f64, the independent check every kernel is tested against (and what
+//! `worldtokens` self-checks can compare an adapter with). Row-major slices, rows × cols.
+
+use crate::kernels::Activation;
+
+/// erf to ~1e-16 (series for small |x|, continued fraction for the tail).
+pub fn erf(x: f64) -> f64 {
+    let a = x.abs();
+    let r = if a < 2.5 {
+        // Maclaurin series: erf(x) = 2/√π Σ (−1)ⁿ x^(2n+1) / (n! (2n+1))
+        let mut term = a;
+        let mut sum = a;
+        let mut n = 0.0;
+        loop {
+            n += 1.0;
+            term *= -a * a / n;
+            let add = term / (2.0 * n + 1.0);
+            sum += add;
+            if add.abs() < 1e-17 * sum.abs() {
+                break;
+            }
+        }
+        sum * 2.0 / std::f64::consts::PI.sqrt()
+    } else {
+        // erfc continued fraction (Lentz), converges quickly for a >= 2.5.
+        let tiny = 1e-300;
+        let mut f = a;
+        let mut c = a;
+        let mut d = 0.0;
+        for k in 1..200 {
+            let an = k as f64 / 2.0;
+            d = a + an * d;
+            d = if d.abs() < tiny { tiny } else { d };
+            c = a + an / c;
+            c = if c.abs() < tiny { tiny } else { c };
+            d = 1.0 / d;
+            let delta = c * d;
+            f *= delta;
+            if (delta - 1.0).abs() < 1e-16 {
+                break;
+            }
+        }
+        1.0 - (-a * a).exp() / (f * std::f64::consts::PI.sqrt())
+    };
+    if x < 0.0 {
+        -r
+    } else {
+        r
+    }
+}
+
+/// `act(x·Wᵀ + b)`: x (m, k), w (n, k).
+pub fn linear(
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    m: usize,
+    k: usize,
+    n: usize,
+    act: Activation,
+) -> Vec<f64> {
+    let mut y = vec![0.0; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let mut s = b.map_or(0.0, |b| b[c] as f64);
+            for i in 0..k {
+                s += x[r * k + i] as f64 * w[c * k + i] as f64;
+            }
+            y[r * n + c] = act.apply(s);
+        }
+    }
+    y
+}
+
+/// LayerNorm (`rms = false`) or RMSNorm over rows of `cols`, with optional weight and bias and an
+/// optional per-row-group modulation (scale, shift) of `groups` rows.
+#[allow(clippy::too_many_arguments)]
+pub fn norm(
+    x: &[f32],
+    cols: usize,
+    rms: bool,
+    eps: f32,
+    w: Option<&[f32]>,
+    b: Option<&[f32]>,
+    modulation: Option<(&[f32], &[f32], usize)>,
+) -> Vec<f64> {
+    let rows = x.len() / cols;
+    let mut y = vec![0.0; x.len()];
+    for r in 0..rows {
+        let row = &x[r * cols..(r + 1) * cols];
+        let mean = if rms {
+            0.0
+        } else {
+            row.iter().map(|&v| v as f64).sum::<f64>() / cols as f64
+        };
+        let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / cols as f64;
+        let inv = 1.0 / (var + eps as f64).sqrt();
+        for c in 0..cols {
+            let mut v = (row[c] as f64 - mean) * inv;
+            if let Some(w) = w {
+                v *= w[c] as f64;
+            }
+            if let Some(b) = b {
+                v += b[c] as f64;
+            }
+            if let Some((scale, shift, groups)) = modulation {
+                let g = if groups == 1 { 0 } else { r / (rows / groups) };
+                v = v * (1.0 + scale[g * cols + c] as f64) + shift[g * cols + c] as f64;
+            }
+            y[r * cols + c] = v;
+        }
+    }
+    y
+}
+
+/// Rotate-half RoPE of x (rows, heads·d) with per-row angle tables cos/sin (rows, d/2).
+pub fn rope(x: &[f32], rows: usize, heads: usize, d: usize, cos: &[f32], sin: &[f32]) -> Vec<f64> {
+    let half = d / 2;
+    let mut y: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+    for r in 0..rows {
+        for h in 0..heads {
+            for i in 0..half {
+                let base = r * heads * d + h * d + i;
+                let (a, b) = (x[base] as f64, x[base + half] as f64);
+                let (c, s) = (cos[r * half + i] as f64, sin[r * half + i] as f64);
+                y[base] = a * c - b * s;
+                y[base + half] = b * c + a * s;
+            }
+        }
+    }
+    y
+}
+
+/// softmax(q·kᵀ·scale)·v per head with `visible(query, key)` deciding the mask. q (sq, h·d),
+/// k and v (skv, hkv·d). Rows with no visible key are zero.
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    sq: usize,
+    skv: usize,
+    heads: usize,
+    kv_heads: usize,
+    d: usize,
+    scale: f32,
+    visible: impl Fn(usize, usize) -> bool,
+) -> Vec<f64> {
+    let mut o = vec![0.0; sq * heads * d];
+    let group = heads / kv_heads;
+    for h in 0..heads {
+        let kh = h / group;
+        for i in 0..sq {
+            let keys: Vec<usize> = (0..skv).filter(|&j| visible(i, j)).collect();
+            if keys.is_empty() {
+                continue;
+            }
+            let s: Vec<f64> = keys
+                .iter()
+                .map(|&j| {
+                    (0..d)
+                        .map(|c| {
+                            q[i * heads * d + h * d + c] as f64
+                                * k[j * kv_heads * d + kh * d + c] as f64
+                        })
+                        .sum::<f64>()
+                        * scale as f64
+                })
+                .collect();
+            let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+            let z: f64 = e.iter().sum();
+            for c in 0..d {
+                o[i * heads * d + h * d + c] = keys
+                    .iter()
+                    .zip(&e)
+                    .map(|(&j, p)| p * v[j * kv_heads * d + kh * d + c] as f64)
+                    .sum::<f64>()
+                    / z;
+            }
+        }
+    }
+    o
+}
+
+/// Sinusoidal features, formed like the PyTorch references: the angle is the f32 product of the
+/// position and the f32 frequency table; sin/cos in f64 of that angle.
+pub fn sinusoid(t: &[f32], freq: &[f32], cos_first: bool) -> Vec<f64> {
+    let half = freq.len();
+    let mut y = vec![0.0; t.len() * 2 * half];
+    for (r, &tr) in t.iter().enumerate() {
+        for (j, &fj) in freq.iter().enumerate() {
+            let f = (tr * fj) as f64;
+            let (a, b) = if cos_first {
+                (f.cos(), f.sin())
+            } else {
+                (f.sin(), f.cos())
+            };
+            y[r * 2 * half + j] = a;
+            y[r * 2 * half + half + j] = b;
+        }
+    }
+    y
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn erf_matches_known_values() {
+        for (x, e) in [
+            (0.0, 0.0),
+            (0.5, 0.5204998778130465),
+            (1.0, 0.8427007929497149),
+            (2.0, 0.9953222650189527),
+            (3.0, 0.9999779095030014),
+            (-1.5, -0.9661051464753108),
+        ] {
+            assert!(
+                (super::erf(x) - e).abs() < 1e-14,
+                "erf({x}) = {} vs {e}",
+                super::erf(x)
+            );
+        }
+    }
+}

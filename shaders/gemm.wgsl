@@ -1,0 +1,151 @@
+// y = act(x·Wᵀ + b) (or y += …), W in PyTorch (out, in) layout, stored as f32/f16/bf16, f32 accumulation.
+//
+// Tiled path for M > 8. Each workgroup owns ROWS rows of x and WG·4 output columns; each invocation a
+// vec4 of columns. The x reads are the same address across the workgroup (uniform), which software
+// rasterizers turn into one broadcast load; each W row is streamed once per ROWS rows.
+//
+// Defines: WG, ROWS, WDT (weight dtype), BIAS, ACT, ACCUM (add into y instead of overwriting),
+// SMALL (split-K path for M <= 8, see gemm_small below), W_BINDING (= 2).
+
+#include "common.wgsl"
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    x_off: u32,
+    x_stride: u32,
+    w_off: u32,
+    w_stride: u32,
+    y_off: u32,
+    y_stride: u32,
+    b_off: u32,
+    pad0: u32,
+    pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+#include "weights.wgsl"
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+#if BIAS
+@group(0) @binding(4) var<storage, read> bias: array<f32>;
+#endif
+
+// Eight consecutive x values of `row` starting at column 8·c. The last chunk of a row whose length is
+// not a multiple of 8 is zero-filled past k (W rows are zero-padded, but x may hold anything there).
+fn load_x8(row: u32, c: u32) -> mat2x4<f32> {
+    let base = p.x_off + row * p.x_stride + c * 8u;
+    if (c * 8u + 8u <= p.k) {
+        return mat2x4<f32>(
+            vec4<f32>(x[base], x[base + 1u], x[base + 2u], x[base + 3u]),
+            vec4<f32>(x[base + 4u], x[base + 5u], x[base + 6u], x[base + 7u]));
+    }
+    var v: array<f32, 8>;
+    let last = arrayLength(&x) - 1u;
+    for (var j = 0u; j < 8u; j++) {
+        v[j] = select(0.0, x[min(base + j, last)], c * 8u + j < p.k);
+    }
+    return mat2x4<f32>(vec4<f32>(v[0], v[1], v[2], v[3]), vec4<f32>(v[4], v[5], v[6], v[7]));
+}
+
+fn dot8(a: mat2x4<f32>, b: mat2x4<f32>) -> f32 {
+    return dot(a[0], b[0]) + dot(a[1], b[1]);
+}
+
+fn store(row: u32, col: u32, acc: f32) {
+    if (row >= p.m || col >= p.n) {
+        return;
+    }
+    var v = acc;
+#if BIAS
+    v += bias[p.b_off + col];
+#endif
+    v = activate(v);
+    let i = p.y_off + row * p.y_stride + col;
+#if ACCUM
+    y[i] += v;
+#else
+    y[i] = v;
+#endif
+}
+
+// Element offsets of the four W rows this invocation reads (clamped: columns past n are computed
+// from the last row and never stored).
+fn w_rows(n0: u32) -> vec4<u32> {
+    let last = p.n - 1u;
+    return vec4<u32>(
+        p.w_off + min(n0, last) * p.w_stride,
+        p.w_off + min(n0 + 1u, last) * p.w_stride,
+        p.w_off + min(n0 + 2u, last) * p.w_stride,
+        p.w_off + min(n0 + 3u, last) * p.w_stride);
+}
+
+#if SMALL == 0
+@compute @workgroup_size(WG)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let n0 = (wid.x * WG + lid) * 4u;
+    let m0 = wid.y * ROWS;
+    let wr = w_rows(n0);
+    let chunks = (p.k + 7u) / 8u;
+    var acc: array<vec4<f32>, ROWS>;
+    for (var c = 0u; c < chunks; c++) {
+        let e = c * 8u;
+        let b0 = load_w8(wr.x + e);
+        let b1 = load_w8(wr.y + e);
+        let b2 = load_w8(wr.z + e);
+        let b3 = load_w8(wr.w + e);
+        for (var r = 0u; r < ROWS; r++) {
+            let a = load_x8(min(m0 + r, p.m - 1u), c);
+            acc[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
+        }
+    }
+    for (var r = 0u; r < ROWS; r++) {
+        for (var j = 0u; j < 4u; j++) {
+            store(m0 + r, n0 + j, acc[r][j]);
+        }
+    }
+}
+#else
+// Split-K path for M <= 8 (GEMV and the action expert's short sequences): each workgroup owns four
+// output columns for all rows; its invocations stride over K (contiguous W reads across the
+// workgroup) and a shared-memory tree adds up the partial sums.
+const MAX_M: u32 = 8u;
+var<workgroup> part: array<vec4<f32>, WG * MAX_M>;
+
+@compute @workgroup_size(WG)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let n0 = wid.x * 4u;
+    let wr = w_rows(n0);
+    let chunks = (p.k + 7u) / 8u;
+    var acc: array<vec4<f32>, MAX_M>;
+    for (var c = lid; c < chunks; c += WG) {
+        let e = c * 8u;
+        let b0 = load_w8(wr.x + e);
+        let b1 = load_w8(wr.y + e);
+        let b2 = load_w8(wr.z + e);
+        let b3 = load_w8(wr.w + e);
+        for (var r = 0u; r < p.m; r++) {
+            let a = load_x8(r, c);
+            acc[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
+        }
+    }
+    for (var r = 0u; r < MAX_M; r++) {
+        part[r * WG + lid] = acc[r];
+    }
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (lid < s) {
+            for (var r = 0u; r < MAX_M; r++) {
+                part[r * WG + lid] += part[r * WG + lid + s];
+            }
+        }
+        workgroupBarrier();
+    }
+    if (lid < p.m * 4u) {
+        let r = lid / 4u;
+        let j = lid % 4u;
+        store(r, n0 + j, part[r * WG][j]);
+    }
+}
+#endif

@@ -1,0 +1,95 @@
+// Row normalization, one workgroup per row:
+//   RMS == 0: LayerNorm   y = (x - mean) / sqrt(var + eps) [· w] [+ b]
+//   RMS == 1: RMSNorm     y = x / sqrt(mean(x²) + eps) [· w]        (per row, or per head by viewing
+//                                                                  (S, H·D) as (S·H, D))
+//   MODULATE: AdaLN       y = norm(x) · (1 + scale) + shift, scale/shift rows from `md`
+// Statistics are two-pass in f32 (mean first, then centred squares) for accuracy on large means.
+// Defines: WG, RMS, AFFINE, BIAS, MODULATE, SUBGROUPS.
+
+#include "reduce.wgsl"
+
+struct Params {
+    rows: u32,
+    cols: u32,
+    x_off: u32,
+    x_stride: u32,
+    y_off: u32,
+    y_stride: u32,
+    w_off: u32,
+    b_off: u32,
+    scale_off: u32,
+    shift_off: u32,
+    // Row stride of the modulation vectors; 0 broadcasts one (scale, shift) pair to every row.
+    mod_stride: u32,
+    // Rows sharing one modulation row (e.g. all tokens of a sequence); ignored when mod_stride = 0.
+    mod_group: u32,
+    eps: f32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+#if AFFINE
+@group(0) @binding(3) var<storage, read> nw: array<f32>;
+#endif
+#if BIAS
+@group(0) @binding(4) var<storage, read> nb: array<f32>;
+#endif
+#if MODULATE
+@group(0) @binding(5) var<storage, read> md: array<f32>;
+#endif
+
+@compute @workgroup_size(WG)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32
+#if SUBGROUPS
+    , @builtin(subgroup_id) sg_id: u32, @builtin(num_subgroups) sg_count: u32,
+    @builtin(subgroup_invocation_id) sg_lane: u32
+#endif
+) {
+#if SUBGROUPS
+    let lane = Lane(lid, sg_id, sg_count, sg_lane);
+#else
+    let lane = Lane(lid);
+#endif
+    let row = wid.x + wid.y * 65535u;
+    if (row >= p.rows) {
+        return;
+    }
+    let xb = p.x_off + row * p.x_stride;
+    let n = f32(p.cols);
+#if RMS == 0
+    var s = 0.0;
+    for (var c = lid; c < p.cols; c += WG) {
+        s += x[xb + c];
+    }
+    let mean = wg_sum(s, lane) / n;
+#else
+    let mean = 0.0;
+#endif
+    var q = 0.0;
+    for (var c = lid; c < p.cols; c += WG) {
+        let d = x[xb + c] - mean;
+        q += d * d;
+    }
+    let inv = inverseSqrt(wg_sum(q, lane) / n + p.eps);
+    let yb = p.y_off + row * p.y_stride;
+#if MODULATE
+    let mrow = select(0u, (row / max(p.mod_group, 1u)) * p.mod_stride, p.mod_stride != 0u);
+#endif
+    for (var c = lid; c < p.cols; c += WG) {
+        var v = (x[xb + c] - mean) * inv;
+#if AFFINE
+        v *= nw[p.w_off + c];
+#endif
+#if BIAS
+        v += nb[p.b_off + c];
+#endif
+#if MODULATE
+        v = v * (1.0 + md[p.scale_off + mrow + c]) + md[p.shift_off + mrow + c];
+#endif
+        y[yb + c] = v;
+    }
+}

@@ -1,0 +1,1 @@
+pub use worldtokens_engine as engine;

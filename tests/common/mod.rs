@@ -1,0 +1,101 @@
+//! Shared test support: one engine per configuration (the adapter's optional features on, and all
+//! forced off so every fallback runs), seeded random data, and tolerance checks.
+#![allow(dead_code)]
+
+use std::sync::OnceLock;
+use worldtokens::engine::{DeviceOptions, Engine};
+
+pub struct Config {
+    pub name: &'static str,
+    pub engine: Engine,
+}
+
+/// The adapter the tests run on: `WORLDTOKENS_TEST_ADAPTER` (a name substring) if set, otherwise
+/// the software adapter when one exists (CI: lavapipe), otherwise the default adapter.
+fn options(no_optional_features: bool) -> DeviceOptions {
+    let name = std::env::var("WORLDTOKENS_TEST_ADAPTER").ok();
+    let software = name.is_none() && std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
+    DeviceOptions {
+        adapter_name: name,
+        software,
+        no_optional_features,
+        ..Default::default()
+    }
+}
+
+/// Both configurations. Panics (failing the test) with install instructions when no adapter exists.
+pub fn configs() -> &'static [Config] {
+    static CONFIGS: OnceLock<Vec<Config>> = OnceLock::new();
+    CONFIGS.get_or_init(|| {
+        let open = |name, off| match Engine::new(&options(off)) {
+            Ok(engine) => Config { name, engine },
+            Err(e) => panic!("GPU tests need an adapter: {e}"),
+        };
+        vec![open("features", false), open("fallback", true)]
+    })
+}
+
+/// Run `f` once per configuration, naming the configuration and adapter if it panics.
+pub fn each(f: impl Fn(&Engine)) {
+    for c in configs() {
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&c.engine)));
+        if let Err(e) = r {
+            eprintln!(
+                "failed in configuration `{}` on {}",
+                c.name,
+                c.engine.gpu.describe()
+            );
+            std::panic::resume_unwind(e);
+        }
+    }
+}
+
+/// splitmix64: small, seeded, reproducible.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(seed)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e3779b97f4a7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [-1, 1).
+    pub fn uniform(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    }
+    pub fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| self.uniform() * scale).collect()
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+}
+
+/// Assert |got − want| ≤ bound(i) everywhere (NaN fails), reporting the worst element.
+pub fn assert_close(what: &str, got: &[f32], want: &[f64], bound: impl Fn(usize) -> f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = (0usize, 0.0f64, 0.0f64);
+    for i in 0..got.len() {
+        let err = (got[i] as f64 - want[i]).abs();
+        let b = bound(i);
+        if !(err <= b) {
+            panic!(
+                "{what}: element {i}: got {} want {} (|err| {err:e} > bound {b:e})",
+                got[i], want[i]
+            );
+        }
+        if err / b > worst.1 {
+            worst = (i, err / b, err);
+        }
+    }
+}
+
+/// Absolute-or-relative bound: |err| ≤ atol + rtol·|want|.
+pub fn assert_allclose(what: &str, got: &[f32], want: &[f64], atol: f64, rtol: f64) {
+    assert_close(what, got, want, |i| atol + rtol * want[i].abs());
+}
