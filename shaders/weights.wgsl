@@ -16,15 +16,25 @@ fn load_w1(e: u32) -> f32 {
 #else
 @group(0) @binding(W_BINDING) var<storage, read> w: array<vec4<u32>>;
 
+// IEEE half to f32 in integer arithmetic: exact for every value (subnormals, ±inf, NaN), and it
+// needs no capability (unpack2x16float needs naga's SHADER_FLOAT16_IN_FLOAT32, which not every
+// downlevel backend has).
+fn half_to_f32(h: u32) -> f32 {
+    let em = h & 0x7fffu;
+    var v = bitcast<f32>((em << 13u) + 0x38000000u);            // normal: rebias the exponent
+    v = select(v, f32(em) * 5.9604644775390625e-8, em < 0x400u);  // subnormal: m · 2^-24
+    v = select(v, bitcast<f32>((em << 13u) + 0x70000000u), em >= 0x7c00u); // inf / NaN
+    return bitcast<f32>(bitcast<u32>(v) | ((h & 0x8000u) << 16u));
+}
+
 // Two 16-bit values packed in one u32, the lower half first. WDT: 1 = f16, 2 = bf16.
 fn unpack2(u: u32) -> vec2<f32> {
 #if WDT == 1
-    return unpack2x16float(u);
+    return vec2<f32>(half_to_f32(u & 0xffffu), half_to_f32(u >> 16u));
 #else
     return vec2<f32>(bitcast<f32>(u << 16u), bitcast<f32>(u & 0xffff0000u));
 #endif
 }
-
 
 fn load_w8(e: u32) -> mat2x4<f32> {
     let q = w[e / 8u];

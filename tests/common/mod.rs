@@ -23,30 +23,44 @@ fn options(no_optional_features: bool) -> DeviceOptions {
     }
 }
 
-/// Both configurations. Panics (failing the test) with install instructions when no adapter exists.
-pub fn configs() -> &'static [Config] {
-    static CONFIGS: OnceLock<Vec<Config>> = OnceLock::new();
-    CONFIGS.get_or_init(|| {
-        let open = |name, off| match Engine::new(&options(off)) {
-            Ok(engine) => Config { name, engine },
-            Err(e) => panic!("GPU tests need an adapter: {e}"),
-        };
-        vec![open("features", false), open("fallback", true)]
-    })
+/// Opens one configuration. Panics (failing the test) with install instructions when no adapter exists.
+fn open(name: &'static str, no_optional_features: bool) -> Config {
+    match Engine::new(&options(no_optional_features)) {
+        Ok(engine) => Config { name, engine },
+        Err(e) => panic!("GPU tests need an adapter: {e}"),
+    }
 }
 
-/// Run `f` once per configuration, naming the configuration and adapter if it panics.
+/// Both configurations, shared by every test of the binary.
+pub fn configs() -> &'static [Config] {
+    static CONFIGS: OnceLock<Vec<Config>> = OnceLock::new();
+    CONFIGS.get_or_init(|| vec![open("features", false), open("fallback", true)])
+}
+
+fn run_in(c: &Config, f: &impl Fn(&Engine)) {
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&c.engine)));
+    if let Err(e) = r {
+        eprintln!(
+            "failed in configuration `{}` on {}",
+            c.name,
+            c.engine.gpu.describe()
+        );
+        std::panic::resume_unwind(e);
+    }
+}
+
+/// Run `f` once per configuration on the shared engines.
 pub fn each(f: impl Fn(&Engine)) {
     for c in configs() {
-        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&c.engine)));
-        if let Err(e) = r {
-            eprintln!(
-                "failed in configuration `{}` on {}",
-                c.name,
-                c.engine.gpu.describe()
-            );
-            std::panic::resume_unwind(e);
-        }
+        run_in(c, &f);
+    }
+}
+
+/// Run `f` once per configuration on engines of its own, for tests that count created objects
+/// (tests of one binary run in parallel and would otherwise see each other's objects).
+pub fn each_private(f: impl Fn(&Engine)) {
+    for (name, off) in [("features", false), ("fallback", true)] {
+        run_in(&open(name, off), &f);
     }
 }
 

@@ -1,0 +1,218 @@
+//! Recorded graphs: built once, replayed many times with identical results, one submit per run,
+//! and nothing created on replay.
+
+mod common;
+
+use common::{assert_allclose, each, each_private, Rng};
+use worldtokens::engine::kernels::{self, Activation, Attention, Epilogue, Mask};
+use worldtokens::engine::{reference, DType};
+
+#[test]
+fn replay_is_identical_and_creates_nothing() {
+    each_private(|e| {
+        let mut rng = Rng::new(11);
+        let (s, d, heads, f) = (19, 48, 3, 72);
+        let hd = d / heads;
+        let x0 = rng.vec(s * d, 1.0);
+        let wqkv = rng.vec(3 * d * d, 0.2);
+        let wo = rng.vec(d * d, 0.2);
+        let w1 = rng.vec(f * d, 0.2);
+        let b1 = rng.vec(f, 0.1);
+        let w2 = rng.vec(d * f, 0.2);
+
+        let x = e.upload("x", &[s, d], &x0).unwrap();
+        let h = e.zeros("h", &[s, d]).unwrap();
+        let qkv = e.zeros("qkv", &[s, 3 * d]).unwrap();
+        let att = e.zeros("att", &[s, d]).unwrap();
+        let mid = e.zeros("mid", &[s, f]).unwrap();
+        let wqkv_t = e
+            .upload_weight("wqkv", &[3 * d, d], DType::F32, &wqkv)
+            .unwrap();
+        let wo_t = e.upload_weight("wo", &[d, d], DType::F32, &wo).unwrap();
+        let w1_t = e.upload_weight("w1", &[f, d], DType::F32, &w1).unwrap();
+        let b1_t = e.upload("b1", &[f], &b1).unwrap();
+        let w2_t = e.upload_weight("w2", &[d, f], DType::F32, &w2).unwrap();
+
+        let mut rec = e.recorder();
+        rec.region("attention");
+        kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
+        kernels::linear(&mut rec, &h, &wqkv_t, None, &qkv, Epilogue::NONE).unwrap();
+        let spec = Attention {
+            heads,
+            kv_heads: heads,
+            head_dim: hd,
+            scale: 1.0 / (hd as f32).sqrt(),
+            mask: Mask::default(),
+        };
+        let (q, k, v) = (
+            qkv.slice_cols(0, d).unwrap(),
+            qkv.slice_cols(d, d).unwrap(),
+            qkv.slice_cols(2 * d, d).unwrap(),
+        );
+        kernels::attention(&mut rec, &spec, &q, &k, &v, &att).unwrap();
+        kernels::linear(&mut rec, &att, &wo_t, None, &x, Epilogue::RESIDUAL).unwrap();
+        rec.region("mlp");
+        kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
+        kernels::linear(
+            &mut rec,
+            &h,
+            &w1_t,
+            Some(&b1_t),
+            &mid,
+            Epilogue::act(Activation::GeluErf),
+        )
+        .unwrap();
+        kernels::linear(&mut rec, &mid, &w2_t, None, &x, Epilogue::RESIDUAL).unwrap();
+        let out = rec.output(&x).unwrap();
+        let graph = rec.finish().unwrap();
+        assert_eq!(graph.len(), 7);
+
+        // CPU reference of the same block.
+        let cpu = |x0: &[f32]| -> Vec<f64> {
+            let f32s = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+            let h = f32s(reference::norm(x0, d, false, 1e-5, None, None, None));
+            let qkv = f32s(reference::linear(
+                &h,
+                &wqkv,
+                None,
+                s,
+                d,
+                3 * d,
+                Activation::None,
+            ));
+            let cols = |c0: usize| {
+                (0..s)
+                    .flat_map(|r| qkv[r * 3 * d + c0..r * 3 * d + c0 + d].to_vec())
+                    .collect::<Vec<f32>>()
+            };
+            let att = f32s(reference::attention(
+                &cols(0),
+                &cols(d),
+                &cols(2 * d),
+                s,
+                s,
+                heads,
+                heads,
+                hd,
+                spec.scale,
+                |_, _| true,
+            ));
+            let proj = reference::linear(&att, &wo, None, s, d, d, Activation::None);
+            let x1: Vec<f32> = x0
+                .iter()
+                .zip(&proj)
+                .map(|(a, b)| (*a as f64 + b) as f32)
+                .collect();
+            let h = f32s(reference::norm(&x1, d, false, 1e-5, None, None, None));
+            let mid = f32s(reference::linear(
+                &h,
+                &w1,
+                Some(&b1),
+                s,
+                d,
+                f,
+                Activation::GeluErf,
+            ));
+            let y = reference::linear(&mid, &w2, None, s, f, d, Activation::None);
+            x1.iter().zip(&y).map(|(a, b)| *a as f64 + b).collect()
+        };
+
+        let before = e.counters();
+        let mut first: Option<Vec<f32>> = None;
+        for run in 0..4 {
+            e.write(&x, &x0).unwrap(); // the graph updates x in place: reset the input each step
+            let report = graph.run().unwrap();
+            let got = report.outputs[out].clone();
+            match &first {
+                None => {
+                    assert_allclose("block output", &got, &cpu(&x0), 1e-4, 1e-4);
+                    first = Some(got);
+                }
+                Some(f) => assert_eq!(&got, f, "replay {run} differs from the first run"),
+            }
+            if e.caps.timestamps {
+                let names: Vec<&str> = report.gpu_ms.iter().map(|(n, _)| n.as_str()).collect();
+                assert_eq!(names, ["attention", "mlp"]);
+                assert!(report
+                    .gpu_ms
+                    .iter()
+                    .all(|(_, ms)| ms.is_finite() && *ms >= 0.0));
+            } else {
+                assert!(report.gpu_ms.is_empty());
+            }
+        }
+        assert_eq!(
+            e.counters(),
+            before,
+            "replaying the graph created GPU objects"
+        );
+
+        // New input, same graph: the result follows the input.
+        let x1 = rng.vec(s * d, 1.0);
+        e.write(&x, &x1).unwrap();
+        let got = graph.run().unwrap().outputs[out].clone();
+        assert_allclose("block output, second input", &got, &cpu(&x1), 1e-4, 1e-4);
+        assert_eq!(e.counters(), before);
+    });
+}
+
+#[test]
+fn pipelines_are_cached_across_graphs() {
+    each_private(|e| {
+        let x = e.upload("x", &[5, 16], &[0.5; 80]).unwrap();
+        let w = e
+            .upload_weight("w", &[9, 16], DType::BF16, &[0.25; 144])
+            .unwrap();
+        let y = e.zeros("y", &[5, 9]).unwrap();
+        let build = || {
+            let mut rec = e.recorder();
+            kernels::linear(&mut rec, &x, &w, None, &y, Epilogue::NONE).unwrap();
+            rec.finish().unwrap()
+        };
+        let g1 = build();
+        let after_first = e.counters();
+        let g2 = build();
+        let after_second = e.counters();
+        assert_eq!(
+            after_first.pipelines, after_second.pipelines,
+            "the second graph recompiled a pipeline"
+        );
+        assert_eq!(after_first.shader_modules, after_second.shader_modules);
+        assert_eq!(after_second.bind_groups, after_first.bind_groups + 1);
+        g1.run().unwrap();
+        g2.run().unwrap();
+        assert_eq!(e.read(&y).unwrap(), vec![0.5 * 0.25 * 16.0; 45]);
+    });
+}
+
+#[test]
+fn oversized_binding_names_the_tensor() {
+    each(|e| {
+        let limit = e.limits().max_storage_buffer_binding_size as usize;
+        let max_buffer = e.limits().max_buffer_size as usize;
+        if limit >= max_buffer || limit / 4 + 1024 > 600 << 20 {
+            return; // nothing larger than one binding can exist here (or it would be too big to test)
+        }
+        let cols = 1024;
+        let rows = limit / 4 / cols + 1;
+        let big = e
+            .zeros("model.language_model.embed_tokens.weight", &[rows, cols])
+            .unwrap();
+        let y = e.zeros("y", &[rows, cols]).unwrap();
+        let mut rec = e.recorder();
+        let err = kernels::copy(&mut rec, &big, &y).unwrap_err().to_string();
+        assert!(
+            err.contains("model.language_model.embed_tokens.weight")
+                && err.contains("max_storage_buffer_binding_size"),
+            "{err}"
+        );
+        // A window of the same buffer that fits is fine: rows at the end are bound at an offset.
+        let tail = big.slice_rows(rows - 3, 3).unwrap();
+        let out = e.zeros("tail", &[3, cols]).unwrap();
+        e.poison(&out).unwrap();
+        let mut rec = e.recorder();
+        kernels::copy(&mut rec, &tail, &out).unwrap();
+        rec.finish().unwrap().run().unwrap();
+        assert_eq!(e.read(&out).unwrap(), vec![0.0; 3 * cols]);
+    });
+}
