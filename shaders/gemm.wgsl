@@ -5,7 +5,8 @@
 // rasterizers turn into one broadcast load; each W row is streamed once per ROWS rows.
 //
 // Defines: WG, ROWS, WDT (weight dtype), BIAS, ACT, ACCUM (add into y instead of overwriting),
-// SMALL (split-K path for M <= 8, see gemm_small below), W_BINDING (= 2).
+// SMALL (split-K path for M <= 8, below), XVEC (x offset and row stride are multiples of 4, so x is
+// read as vec4: on lavapipe this alone is 1.6× faster than scalar reads), W_BINDING (= 2).
 
 #include "common.wgsl"
 
@@ -25,28 +26,61 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+#if XVEC
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+
+fn x_at(i: u32) -> f32 {
+    return x[i / 4u][i % 4u];
+}
+
+fn x_len() -> u32 {
+    return arrayLength(&x) * 4u;
+}
+
+fn load_x8_full(i: u32) -> mat2x4<f32> {
+    let q = i / 4u;
+    return mat2x4<f32>(x[q], x[q + 1u]);
+}
+#else
 @group(0) @binding(1) var<storage, read> x: array<f32>;
+
+fn x_at(i: u32) -> f32 {
+    return x[i];
+}
+
+fn x_len() -> u32 {
+    return arrayLength(&x);
+}
+
+fn load_x8_full(i: u32) -> mat2x4<f32> {
+    return mat2x4<f32>(vec4<f32>(x[i], x[i + 1u], x[i + 2u], x[i + 3u]),
+                       vec4<f32>(x[i + 4u], x[i + 5u], x[i + 6u], x[i + 7u]));
+}
+#endif
 #include "weights.wgsl"
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 #if BIAS
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 #endif
 
-// Eight consecutive x values of `row` starting at column 8·c. The last chunk of a row whose length is
-// not a multiple of 8 is zero-filled past k (W rows are zero-padded, but x may hold anything there).
-fn load_x8(row: u32, c: u32) -> mat2x4<f32> {
+// Eight x values of `row` from column 8·c. The last chunk of a row whose length is not a multiple
+// of 8 is zero-filled past k (W rows are zero-padded, but x may hold anything there, even NaN).
+fn load_x8(row: u32, c: u32, tail: bool) -> mat2x4<f32> {
     let base = p.x_off + row * p.x_stride + c * 8u;
-    if (c * 8u + 8u <= p.k) {
-        return mat2x4<f32>(
-            vec4<f32>(x[base], x[base + 1u], x[base + 2u], x[base + 3u]),
-            vec4<f32>(x[base + 4u], x[base + 5u], x[base + 6u], x[base + 7u]));
+    if (!tail) {
+        return load_x8_full(base);
     }
-    var v: array<f32, 8>;
-    let last = arrayLength(&x) - 1u;
-    for (var j = 0u; j < 8u; j++) {
-        v[j] = select(0.0, x[min(base + j, last)], c * 8u + j < p.k);
-    }
-    return mat2x4<f32>(vec4<f32>(v[0], v[1], v[2], v[3]), vec4<f32>(v[4], v[5], v[6], v[7]));
+    let last = x_len() - 1u;
+    let k0 = c * 8u;
+    let v0 = vec4<f32>(select(0.0, x_at(min(base, last)), k0 < p.k),
+                       select(0.0, x_at(min(base + 1u, last)), k0 + 1u < p.k),
+                       select(0.0, x_at(min(base + 2u, last)), k0 + 2u < p.k),
+                       select(0.0, x_at(min(base + 3u, last)), k0 + 3u < p.k));
+    let v1 = vec4<f32>(select(0.0, x_at(min(base + 4u, last)), k0 + 4u < p.k),
+                       select(0.0, x_at(min(base + 5u, last)), k0 + 5u < p.k),
+                       select(0.0, x_at(min(base + 6u, last)), k0 + 6u < p.k),
+                       select(0.0, x_at(min(base + 7u, last)), k0 + 7u < p.k));
+    return mat2x4<f32>(v0, v1);
 }
 
 fn dot8(a: mat2x4<f32>, b: mat2x4<f32>) -> f32 {
@@ -82,23 +116,32 @@ fn w_rows(n0: u32) -> vec4<u32> {
 }
 
 #if SMALL == 0
+// One 8-wide chunk of K for all ROWS rows. `tail` is a constant at each call site, so the main loop
+// carries no per-chunk branch.
+fn chunk(acc: ptr<function, array<vec4<f32>, ROWS>>, m0: u32, wr: vec4<u32>, c: u32, tail: bool) {
+    let e = c * 8u;
+    let b0 = load_w8(wr.x + e);
+    let b1 = load_w8(wr.y + e);
+    let b2 = load_w8(wr.z + e);
+    let b3 = load_w8(wr.w + e);
+    for (var r = 0u; r < ROWS; r++) {
+        let a = load_x8(min(m0 + r, p.m - 1u), c, tail);
+        (*acc)[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
+    }
+}
+
 @compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let n0 = (wid.x * WG + lid) * 4u;
     let m0 = wid.y * ROWS;
     let wr = w_rows(n0);
-    let chunks = (p.k + 7u) / 8u;
+    let full = p.k / 8u;
     var acc: array<vec4<f32>, ROWS>;
-    for (var c = 0u; c < chunks; c++) {
-        let e = c * 8u;
-        let b0 = load_w8(wr.x + e);
-        let b1 = load_w8(wr.y + e);
-        let b2 = load_w8(wr.z + e);
-        let b3 = load_w8(wr.w + e);
-        for (var r = 0u; r < ROWS; r++) {
-            let a = load_x8(min(m0 + r, p.m - 1u), c);
-            acc[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
-        }
+    for (var c = 0u; c < full; c++) {
+        chunk(&acc, m0, wr, c, false);
+    }
+    if (full * 8u < p.k) {
+        chunk(&acc, m0, wr, full, true);
     }
     for (var r = 0u; r < ROWS; r++) {
         for (var j = 0u; j < 4u; j++) {
@@ -118,6 +161,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let n0 = wid.x * 4u;
     let wr = w_rows(n0);
     let chunks = (p.k + 7u) / 8u;
+    let full = p.k / 8u;
     var acc: array<vec4<f32>, MAX_M>;
     for (var c = lid; c < chunks; c += WG) {
         let e = c * 8u;
@@ -126,7 +170,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         let b2 = load_w8(wr.z + e);
         let b3 = load_w8(wr.w + e);
         for (var r = 0u; r < p.m; r++) {
-            let a = load_x8(r, c);
+            let a = load_x8(r, c, c >= full);
             acc[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
         }
     }

@@ -25,9 +25,7 @@ fn replay_is_identical_and_creates_nothing() {
         let qkv = e.zeros("qkv", &[s, 3 * d]).unwrap();
         let att = e.zeros("att", &[s, d]).unwrap();
         let mid = e.zeros("mid", &[s, f]).unwrap();
-        let wqkv_t = e
-            .upload_weight("wqkv", &[3 * d, d], DType::F32, &wqkv)
-            .unwrap();
+        let wqkv_t = e.upload_weight("wqkv", &[3 * d, d], DType::F32, &wqkv).unwrap();
         let wo_t = e.upload_weight("wo", &[d, d], DType::F32, &wo).unwrap();
         let w1_t = e.upload_weight("w1", &[f, d], DType::F32, &w1).unwrap();
         let b1_t = e.upload("b1", &[f], &b1).unwrap();
@@ -37,31 +35,15 @@ fn replay_is_identical_and_creates_nothing() {
         rec.region("attention");
         kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
         kernels::linear(&mut rec, &h, &wqkv_t, None, &qkv, Epilogue::NONE).unwrap();
-        let spec = Attention {
-            heads,
-            kv_heads: heads,
-            head_dim: hd,
-            scale: 1.0 / (hd as f32).sqrt(),
-            mask: Mask::default(),
-        };
-        let (q, k, v) = (
-            qkv.slice_cols(0, d).unwrap(),
-            qkv.slice_cols(d, d).unwrap(),
-            qkv.slice_cols(2 * d, d).unwrap(),
-        );
+        let spec =
+            Attention { heads, kv_heads: heads, head_dim: hd, scale: 1.0 / (hd as f32).sqrt(), mask: Mask::default() };
+        let (q, k, v) =
+            (qkv.slice_cols(0, d).unwrap(), qkv.slice_cols(d, d).unwrap(), qkv.slice_cols(2 * d, d).unwrap());
         kernels::attention(&mut rec, &spec, &q, &k, &v, &att).unwrap();
         kernels::linear(&mut rec, &att, &wo_t, None, &x, Epilogue::RESIDUAL).unwrap();
         rec.region("mlp");
         kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
-        kernels::linear(
-            &mut rec,
-            &h,
-            &w1_t,
-            Some(&b1_t),
-            &mid,
-            Epilogue::act(Activation::GeluErf),
-        )
-        .unwrap();
+        kernels::linear(&mut rec, &h, &w1_t, Some(&b1_t), &mid, Epilogue::act(Activation::GeluErf)).unwrap();
         kernels::linear(&mut rec, &mid, &w2_t, None, &x, Epilogue::RESIDUAL).unwrap();
         let out = rec.output(&x).unwrap();
         let graph = rec.finish().unwrap();
@@ -71,20 +53,9 @@ fn replay_is_identical_and_creates_nothing() {
         let cpu = |x0: &[f32]| -> Vec<f64> {
             let f32s = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
             let h = f32s(reference::norm(x0, d, false, 1e-5, None, None, None));
-            let qkv = f32s(reference::linear(
-                &h,
-                &wqkv,
-                None,
-                s,
-                d,
-                3 * d,
-                Activation::None,
-            ));
-            let cols = |c0: usize| {
-                (0..s)
-                    .flat_map(|r| qkv[r * 3 * d + c0..r * 3 * d + c0 + d].to_vec())
-                    .collect::<Vec<f32>>()
-            };
+            let qkv = f32s(reference::linear(&h, &wqkv, None, s, d, 3 * d, Activation::None));
+            let cols =
+                |c0: usize| (0..s).flat_map(|r| qkv[r * 3 * d + c0..r * 3 * d + c0 + d].to_vec()).collect::<Vec<f32>>();
             let att = f32s(reference::attention(
                 &cols(0),
                 &cols(d),
@@ -98,21 +69,9 @@ fn replay_is_identical_and_creates_nothing() {
                 |_, _| true,
             ));
             let proj = reference::linear(&att, &wo, None, s, d, d, Activation::None);
-            let x1: Vec<f32> = x0
-                .iter()
-                .zip(&proj)
-                .map(|(a, b)| (*a as f64 + b) as f32)
-                .collect();
+            let x1: Vec<f32> = x0.iter().zip(&proj).map(|(a, b)| (*a as f64 + b) as f32).collect();
             let h = f32s(reference::norm(&x1, d, false, 1e-5, None, None, None));
-            let mid = f32s(reference::linear(
-                &h,
-                &w1,
-                Some(&b1),
-                s,
-                d,
-                f,
-                Activation::GeluErf,
-            ));
+            let mid = f32s(reference::linear(&h, &w1, Some(&b1), s, d, f, Activation::GeluErf));
             let y = reference::linear(&mid, &w2, None, s, f, d, Activation::None);
             x1.iter().zip(&y).map(|(a, b)| *a as f64 + b).collect()
         };
@@ -133,19 +92,12 @@ fn replay_is_identical_and_creates_nothing() {
             if e.caps.timestamps {
                 let names: Vec<&str> = report.gpu_ms.iter().map(|(n, _)| n.as_str()).collect();
                 assert_eq!(names, ["attention", "mlp"]);
-                assert!(report
-                    .gpu_ms
-                    .iter()
-                    .all(|(_, ms)| ms.is_finite() && *ms >= 0.0));
+                assert!(report.gpu_ms.iter().all(|(_, ms)| ms.is_finite() && *ms >= 0.0));
             } else {
                 assert!(report.gpu_ms.is_empty());
             }
         }
-        assert_eq!(
-            e.counters(),
-            before,
-            "replaying the graph created GPU objects"
-        );
+        assert_eq!(e.counters(), before, "replaying the graph created GPU objects");
 
         // New input, same graph: the result follows the input.
         let x1 = rng.vec(s * d, 1.0);
@@ -160,9 +112,7 @@ fn replay_is_identical_and_creates_nothing() {
 fn pipelines_are_cached_across_graphs() {
     each_private(|e| {
         let x = e.upload("x", &[5, 16], &[0.5; 80]).unwrap();
-        let w = e
-            .upload_weight("w", &[9, 16], DType::BF16, &[0.25; 144])
-            .unwrap();
+        let w = e.upload_weight("w", &[9, 16], DType::BF16, &[0.25; 144]).unwrap();
         let y = e.zeros("y", &[5, 9]).unwrap();
         let build = || {
             let mut rec = e.recorder();
@@ -173,10 +123,7 @@ fn pipelines_are_cached_across_graphs() {
         let after_first = e.counters();
         let g2 = build();
         let after_second = e.counters();
-        assert_eq!(
-            after_first.pipelines, after_second.pipelines,
-            "the second graph recompiled a pipeline"
-        );
+        assert_eq!(after_first.pipelines, after_second.pipelines, "the second graph recompiled a pipeline");
         assert_eq!(after_first.shader_modules, after_second.shader_modules);
         assert_eq!(after_second.bind_groups, after_first.bind_groups + 1);
         g1.run().unwrap();
@@ -195,15 +142,12 @@ fn oversized_binding_names_the_tensor() {
         }
         let cols = 1024;
         let rows = limit / 4 / cols + 1;
-        let big = e
-            .zeros("model.language_model.embed_tokens.weight", &[rows, cols])
-            .unwrap();
+        let big = e.zeros("model.language_model.embed_tokens.weight", &[rows, cols]).unwrap();
         let y = e.zeros("y", &[rows, cols]).unwrap();
         let mut rec = e.recorder();
         let err = kernels::copy(&mut rec, &big, &y).unwrap_err().to_string();
         assert!(
-            err.contains("model.language_model.embed_tokens.weight")
-                && err.contains("max_storage_buffer_binding_size"),
+            err.contains("model.language_model.embed_tokens.weight") && err.contains("max_storage_buffer_binding_size"),
             "{err}"
         );
         // A window of the same buffer that fits is fine: rows at the end are bound at an offset.

@@ -8,9 +8,7 @@
 mod common;
 
 use common::{assert_allclose, assert_close, each, Rng};
-use worldtokens::engine::kernels::{
-    self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid,
-};
+use worldtokens::engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
 use worldtokens::engine::{reference, DType, Engine, Recorder, Tensor};
 
 fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
@@ -32,15 +30,7 @@ fn strided(e: &Engine, name: &str, rows: usize, cols: usize, pad: usize, data: &
 #[test]
 fn linear_matches_reference() {
     // (M, K, N): single row, GEMV, tile remainders, K not a multiple of 8, large K.
-    let shapes = [
-        (1, 7, 5),
-        (3, 33, 17),
-        (8, 64, 9),
-        (9, 100, 300),
-        (37, 129, 67),
-        (70, 1030, 261),
-        (20, 4100, 12),
-    ];
+    let shapes = [(1, 7, 5), (3, 33, 17), (8, 64, 9), (9, 100, 300), (37, 129, 67), (70, 1030, 261), (20, 4100, 12)];
     let epilogues = [
         (false, Epilogue::NONE),
         (true, Epilogue::act(Activation::GeluTanh)),
@@ -55,44 +45,31 @@ fn linear_matches_reference() {
             for dtype in [DType::F32, DType::F16, DType::BF16] {
                 let (with_bias, ep) = epilogues[(si + dtype as usize) % epilogues.len()];
                 let x = rng.vec(m * k, 1.0);
-                let w: Vec<f32> = rng
-                    .vec(n * k, 0.5)
-                    .into_iter()
-                    .map(|v| dtype.round(v))
-                    .collect();
+                let w: Vec<f32> = rng.vec(n * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
                 let b = rng.vec(n, 0.5);
                 let y0 = rng.vec(m * n, 1.0);
-                let xt = strided(e, "x", m, k, 3, &x);
+                // Pad 4 keeps x vec4-aligned when K is a multiple of 4 (XVEC path), pad 3 never is.
+                let xt = strided(e, "x", m, k, if si % 2 == 0 { 4 } else { 3 }, &x);
                 let wt = e.upload_weight("w", &[n, k], dtype, &w).unwrap();
                 let bt = e.upload("b", &[n], &b).unwrap();
                 let yt = strided(e, "y", m, n, 1, &y0);
                 if !ep.accumulate {
                     e.poison(&yt).unwrap();
                 }
-                run(e, |r| {
-                    kernels::linear(r, &xt, &wt, with_bias.then_some(&bt), &yt, ep).unwrap()
-                });
+                run(e, |r| kernels::linear(r, &xt, &wt, with_bias.then_some(&bt), &yt, ep).unwrap());
                 let got = e.read(&yt).unwrap();
-                let mut want =
-                    reference::linear(&x, &w, with_bias.then_some(&b[..]), m, k, n, ep.act);
+                let mut want = reference::linear(&x, &w, with_bias.then_some(&b[..]), m, k, n, ep.act);
                 if ep.accumulate {
                     want.iter_mut().zip(&y0).for_each(|(w, y)| *w += *y as f64);
                 }
                 let mag: Vec<f64> = (0..m * n)
                     .map(|i| {
                         let (r, c) = (i / n, i % n);
-                        (0..k)
-                            .map(|j| (x[r * k + j] * w[c * k + j]).abs() as f64)
-                            .sum::<f64>()
+                        (0..k).map(|j| (x[r * k + j] * w[c * k + j]).abs() as f64).sum::<f64>()
                     })
                     .collect();
-                let what = format!(
-                    "linear M={m} K={k} N={n} {} bias={with_bias} {ep:?}",
-                    dtype.name()
-                );
-                assert_close(&what, &got, &want, |i| {
-                    1e-5 * mag[i] + 1e-5 * want[i].abs() + 1e-6
-                });
+                let what = format!("linear M={m} K={k} N={n} {} bias={with_bias} {ep:?}", dtype.name());
+                assert_close(&what, &got, &want, |i| 1e-5 * mag[i] + 1e-5 * want[i].abs() + 1e-6);
             }
         }
     });
@@ -103,18 +80,11 @@ fn norms_match_reference() {
     each(|e| {
         let mut rng = Rng::new(2);
         for &(rows, cols) in &[(1, 1), (3, 7), (5, 100), (2, 1000), (4, 2051)] {
-            let x: Vec<f32> = rng
-                .vec(rows * cols, 2.0)
-                .into_iter()
-                .map(|v| v + 3.0)
-                .collect();
+            let x: Vec<f32> = rng.vec(rows * cols, 2.0).into_iter().map(|v| v + 3.0).collect();
             let w = rng.vec(cols, 1.0);
             let b = rng.vec(cols, 1.0);
             let xt = strided(e, "x", rows, cols, 2, &x);
-            let (wt, bt) = (
-                e.upload("w", &[cols], &w).unwrap(),
-                e.upload("b", &[cols], &b).unwrap(),
-            );
+            let (wt, bt) = (e.upload("w", &[cols], &w).unwrap(), e.upload("b", &[cols], &b).unwrap());
             let cases: [(NormKind, bool, bool, f32); 4] = [
                 (NormKind::Layer, true, true, 1e-6),
                 (NormKind::Layer, false, false, 1e-5),
@@ -124,13 +94,7 @@ fn norms_match_reference() {
             for (kind, affine, bias, eps) in cases {
                 let y = strided(e, "y", rows, cols, 1, &vec![0.0; rows * cols]);
                 e.poison(&y).unwrap();
-                let n = Norm {
-                    kind,
-                    eps,
-                    weight: affine.then_some(&wt),
-                    bias: bias.then_some(&bt),
-                    modulation: None,
-                };
+                let n = Norm { kind, eps, weight: affine.then_some(&wt), bias: bias.then_some(&bt), modulation: None };
                 run(e, |r| kernels::norm(r, &n, &xt, &y).unwrap());
                 let want = reference::norm(
                     &x,
@@ -166,14 +130,8 @@ fn per_head_rms_norm() {
         e.poison(&yt).unwrap();
         let wt = e.upload("q_norm", &[d], &w).unwrap();
         run(e, |r| {
-            kernels::rms_norm(
-                r,
-                &xt.reshape(&[s * h, d]).unwrap(),
-                Some(&wt),
-                1e-6,
-                &yt.reshape(&[s * h, d]).unwrap(),
-            )
-            .unwrap()
+            kernels::rms_norm(r, &xt.reshape(&[s * h, d]).unwrap(), Some(&wt), 1e-6, &yt.reshape(&[s * h, d]).unwrap())
+                .unwrap()
         });
         let want = reference::norm(&x, d, true, 1e-6, Some(&w), None, None);
         assert_allclose("per-head RMSNorm", &e.read(&yt).unwrap(), &want, 1e-5, 1e-5);
@@ -191,10 +149,7 @@ fn adaln_modulation() {
             // One projection output per group: [scale | shift] (the DiT's norm1.linear order).
             let m = rng.vec(groups * 2 * cols, 1.0);
             let mt = e.upload("emb", &[groups, 2 * cols], &m).unwrap();
-            let (scale, shift) = (
-                mt.slice_cols(0, cols).unwrap(),
-                mt.slice_cols(cols, cols).unwrap(),
-            );
+            let (scale, shift) = (mt.slice_cols(0, cols).unwrap(), mt.slice_cols(cols, cols).unwrap());
             let y = e.zeros("y", &[rows, cols]).unwrap();
             e.poison(&y).unwrap();
             let n = Norm {
@@ -202,26 +157,13 @@ fn adaln_modulation() {
                 eps: 1e-5,
                 weight: None,
                 bias: None,
-                modulation: Some(Modulation {
-                    scale: &scale,
-                    shift: &shift,
-                }),
+                modulation: Some(Modulation { scale: &scale, shift: &shift }),
             };
             run(e, |r| kernels::norm(r, &n, &xt, &y).unwrap());
-            let sc: Vec<f32> = (0..groups)
-                .flat_map(|g| m[g * 2 * cols..g * 2 * cols + cols].to_vec())
-                .collect();
-            let sh: Vec<f32> = (0..groups)
-                .flat_map(|g| m[g * 2 * cols + cols..(g + 1) * 2 * cols].to_vec())
-                .collect();
+            let sc: Vec<f32> = (0..groups).flat_map(|g| m[g * 2 * cols..g * 2 * cols + cols].to_vec()).collect();
+            let sh: Vec<f32> = (0..groups).flat_map(|g| m[g * 2 * cols + cols..(g + 1) * 2 * cols].to_vec()).collect();
             let want = reference::norm(&x, cols, false, 1e-5, None, None, Some((&sc, &sh, groups)));
-            assert_allclose(
-                &format!("AdaLN groups={groups}"),
-                &e.read(&y).unwrap(),
-                &want,
-                1e-5,
-                1e-5,
-            );
+            assert_allclose(&format!("AdaLN groups={groups}"), &e.read(&y).unwrap(), &want, 1e-5, 1e-5);
         }
     });
 }
@@ -238,34 +180,20 @@ fn rope_matches_reference() {
             let angles = rng.vec(rows * half, 20.0);
             let cos: Vec<f32> = angles.iter().map(|a| a.cos()).collect();
             let sin: Vec<f32> = angles.iter().map(|a| a.sin()).collect();
-            let (ct, st) = (
-                e.upload("cos", &[rows, half], &cos).unwrap(),
-                e.upload("sin", &[rows, half], &sin).unwrap(),
-            );
+            let (ct, st) =
+                (e.upload("cos", &[rows, half], &cos).unwrap(), e.upload("sin", &[rows, half], &sin).unwrap());
             let k = qkvt.slice_cols(heads * d, heads * d).unwrap();
             run(e, |r| kernels::rope(r, &k, heads, d, &ct, &st).unwrap());
             let k_in: Vec<f32> = (0..rows)
-                .flat_map(|r| {
-                    qkv[r * 3 * heads * d + heads * d..r * 3 * heads * d + 2 * heads * d].to_vec()
-                })
+                .flat_map(|r| qkv[r * 3 * heads * d + heads * d..r * 3 * heads * d + 2 * heads * d].to_vec())
                 .collect();
             let want = reference::rope(&k_in, rows, heads, d, &cos, &sin);
-            assert_allclose(
-                &format!("rope ({rows}, {heads}×{d})"),
-                &e.read(&k).unwrap(),
-                &want,
-                1e-5,
-                1e-5,
-            );
+            assert_allclose(&format!("rope ({rows}, {heads}×{d})"), &e.read(&k).unwrap(), &want, 1e-5, 1e-5);
             // q and v columns untouched.
             let whole = e.read(&qkvt).unwrap();
             for r in 0..rows {
                 let row = r * 3 * heads * d;
-                assert_eq!(
-                    whole[row..row + heads * d],
-                    qkv[row..row + heads * d],
-                    "q columns changed"
-                );
+                assert_eq!(whole[row..row + heads * d], qkv[row..row + heads * d], "q columns changed");
                 assert_eq!(
                     whole[row + 2 * heads * d..row + 3 * heads * d],
                     qkv[row + 2 * heads * d..row + 3 * heads * d],
@@ -301,12 +229,12 @@ fn attention_matches_reference() {
     };
     let cases = vec![
         c(1, 1, 1, 1, 8, false, None, false),
-        c(7, 7, 2, 1, 16, true, None, false),    // causal GQA
-        c(70, 70, 4, 2, 128, true, None, false), // text model: GQA 2:1, head_dim 128, > one chunk
+        c(7, 7, 2, 1, 16, true, None, false),                  // causal GQA
+        c(70, 70, 4, 2, 128, true, None, false),               // text model: GQA 2:1, head_dim 128, > one chunk
         c(50, 50, 3, 3, 64, false, Some(vec![20, 30]), false), // vision: two images, bidirectional per image
-        c(9, 130, 2, 2, 256, false, None, true), // cross-attention over a padded context, head_dim 256
-        c(41, 33, 12, 12, 64, false, None, false), // DiT cross-attention shape class
-        c(5, 67, 1, 1, 100, false, None, true),  // head_dim not a multiple of the workgroup
+        c(9, 130, 2, 2, 256, false, None, true),               // cross-attention over a padded context, head_dim 256
+        c(41, 33, 12, 12, 64, false, None, false),             // DiT cross-attention shape class
+        c(5, 67, 1, 1, 100, false, None, true),                // head_dim not a multiple of the workgroup
     ];
     each(|e| {
         let mut rng = Rng::new(6);
@@ -339,48 +267,24 @@ fn attention_matches_reference() {
                     .collect();
                 e.upload_u32("ranges", &r).unwrap()
             });
-            let keep: Vec<u32> = (0..a.skv)
-                .map(|j| {
-                    if a.key_pad && (j % 7 == 3 || j >= a.skv - 4) {
-                        0
-                    } else {
-                        1
-                    }
-                })
-                .collect();
+            let keep: Vec<u32> =
+                (0..a.skv).map(|j| if a.key_pad && (j % 7 == 3 || j >= a.skv - 4) { 0 } else { 1 }).collect();
             let mask = a.key_pad.then(|| e.upload_u32("key mask", &keep).unwrap());
             let spec = Attention {
                 heads: a.heads,
                 kv_heads: a.kv_heads,
                 head_dim: a.d,
                 scale: 1.0 / (a.d as f32).sqrt(),
-                mask: Mask {
-                    causal: a.causal.then_some(0),
-                    ranges: ranges.as_ref(),
-                    key_mask: mask.as_ref(),
-                },
+                mask: Mask { causal: a.causal.then_some(0), ranges: ranges.as_ref(), key_mask: mask.as_ref() },
             };
-            run(e, |r| {
-                kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap()
+            run(e, |r| kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap());
+            let want = reference::attention(&q, &k, &v, a.sq, a.skv, a.heads, a.kv_heads, a.d, spec.scale, |i, j| {
+                let seg_ok = a.segments.is_none() || {
+                    let (lo, hi) = seg_of(i);
+                    j >= lo && j < hi
+                };
+                seg_ok && (!a.causal || j <= i) && keep[j] != 0
             });
-            let want = reference::attention(
-                &q,
-                &k,
-                &v,
-                a.sq,
-                a.skv,
-                a.heads,
-                a.kv_heads,
-                a.d,
-                spec.scale,
-                |i, j| {
-                    let seg_ok = a.segments.is_none() || {
-                        let (lo, hi) = seg_of(i);
-                        j >= lo && j < hi
-                    };
-                    seg_ok && (!a.causal || j <= i) && keep[j] != 0
-                },
-            );
             let what = format!(
                 "attention sq={} skv={} h={}/{} d={} causal={} seg={:?} pad={}",
                 a.sq, a.skv, a.heads, a.kv_heads, a.d, a.causal, a.segments, a.key_pad
@@ -393,10 +297,7 @@ fn attention_matches_reference() {
 #[test]
 fn attention_row_without_keys_is_zero() {
     each(|e| {
-        let (q, k) = (
-            e.upload("q", &[2, 8], &[1.0; 16]).unwrap(),
-            e.upload("k", &[3, 8], &[1.0; 24]).unwrap(),
-        );
+        let (q, k) = (e.upload("q", &[2, 8], &[1.0; 16]).unwrap(), e.upload("k", &[3, 8], &[1.0; 24]).unwrap());
         let o = e.zeros("o", &[2, 8]).unwrap();
         e.poison(&o).unwrap();
         let mask = e.upload_u32("mask", &[0, 0, 0]).unwrap();
@@ -405,10 +306,7 @@ fn attention_row_without_keys_is_zero() {
             kv_heads: 1,
             head_dim: 8,
             scale: 1.0,
-            mask: Mask {
-                key_mask: Some(&mask),
-                ..Default::default()
-            },
+            mask: Mask { key_mask: Some(&mask), ..Default::default() },
         };
         run(e, |r| kernels::attention(r, &spec, &q, &k, &k, &o).unwrap());
         assert_eq!(e.read(&o).unwrap(), vec![0.0; 16]);
@@ -424,45 +322,20 @@ fn elementwise_ops_match_reference() {
             let (a, b, y0) = (rng.vec(n, 3.0), rng.vec(n, 3.0), rng.vec(n, 1.0));
             let at = strided(e, "a", rows, cols, 2, &a);
             let bt = strided(e, "b", rows, cols, 1, &b);
-            type Op =
-                fn(&mut Recorder, &Tensor, &Tensor, &Tensor) -> worldtokens::engine::Result<()>;
+            type Op = fn(&mut Recorder, &Tensor, &Tensor, &Tensor) -> worldtokens::engine::Result<()>;
             let silu = |x: f64| x / (1.0 + (-x).exp());
             let ops: Vec<(&str, Op, Box<dyn Fn(usize) -> f64>)> = vec![
-                (
-                    "copy",
-                    |r, a, _, y| kernels::copy(r, a, y),
-                    Box::new(|i| a[i] as f64),
-                ),
-                (
-                    "add",
-                    |r, a, b, y| kernels::add(r, a, b, y),
-                    Box::new(|i| a[i] as f64 + b[i] as f64),
-                ),
-                (
-                    "mul",
-                    |r, a, b, y| kernels::mul(r, a, b, y),
-                    Box::new(|i| a[i] as f64 * b[i] as f64),
-                ),
-                (
-                    "axpy",
-                    |r, a, _, y| kernels::axpy(r, 0.25, a, y),
-                    Box::new(|i| y0[i] as f64 + 0.25 * a[i] as f64),
-                ),
+                ("copy", |r, a, _, y| kernels::copy(r, a, y), Box::new(|i| a[i] as f64)),
+                ("add", |r, a, b, y| kernels::add(r, a, b, y), Box::new(|i| a[i] as f64 + b[i] as f64)),
+                ("mul", |r, a, b, y| kernels::mul(r, a, b, y), Box::new(|i| a[i] as f64 * b[i] as f64)),
+                ("axpy", |r, a, _, y| kernels::axpy(r, 0.25, a, y), Box::new(|i| y0[i] as f64 + 0.25 * a[i] as f64)),
                 (
                     "euler",
                     |r, a, _, y| kernels::euler_step(r, 0.125, a, y),
                     Box::new(|i| y0[i] as f64 + 0.125 * a[i] as f64),
                 ),
-                (
-                    "scale",
-                    |r, a, _, y| kernels::scale(r, -1.5, a, y),
-                    Box::new(|i| -1.5 * a[i] as f64),
-                ),
-                (
-                    "swiglu",
-                    |r, a, b, y| kernels::swiglu(r, a, b, y),
-                    Box::new(|i| silu(a[i] as f64) * b[i] as f64),
-                ),
+                ("scale", |r, a, _, y| kernels::scale(r, -1.5, a, y), Box::new(|i| -1.5 * a[i] as f64)),
+                ("swiglu", |r, a, b, y| kernels::swiglu(r, a, b, y), Box::new(|i| silu(a[i] as f64) * b[i] as f64)),
                 (
                     "gelu_erf",
                     |r, a, _, y| kernels::activation(r, Activation::GeluErf, a, y),
@@ -486,13 +359,7 @@ fn elementwise_ops_match_reference() {
                 }
                 run(e, |r| op(r, &at, &bt, &yt).unwrap());
                 let want: Vec<f64> = (0..n).map(&want_fn).collect();
-                assert_allclose(
-                    &format!("{name} ({rows}, {cols})"),
-                    &e.read(&yt).unwrap(),
-                    &want,
-                    1e-5,
-                    1e-5,
-                );
+                assert_allclose(&format!("{name} ({rows}, {cols})"), &e.read(&yt).unwrap(), &want, 1e-5, 1e-5);
             }
         }
     });
@@ -504,14 +371,8 @@ fn gather_and_scatter_rows() {
         let mut rng = Rng::new(8);
         let (rows, cols) = (13, 37);
         for dtype in [DType::F32, DType::F16, DType::BF16] {
-            let table: Vec<f32> = rng
-                .vec(rows * cols, 2.0)
-                .into_iter()
-                .map(|v| dtype.round(v))
-                .collect();
-            let tt = e
-                .upload_weight("embed", &[rows, cols], dtype, &table)
-                .unwrap();
+            let table: Vec<f32> = rng.vec(rows * cols, 2.0).into_iter().map(|v| dtype.round(v)).collect();
+            let tt = e.upload_weight("embed", &[rows, cols], dtype, &table).unwrap();
             let idx = [12u32, 0, 5, 5, 99, 7];
             let it = e.upload_u32("ids", &idx).unwrap();
             let y0 = rng.vec(idx.len() * cols, 1.0);
@@ -521,21 +382,9 @@ fn gather_and_scatter_rows() {
                 .iter()
                 .enumerate()
                 .flat_map(|(i, &j)| (0..cols).map(move |c| (i, j as usize, c)))
-                .map(|(i, j, c)| {
-                    if j < rows {
-                        table[j * cols + c] as f64
-                    } else {
-                        y0[i * cols + c] as f64
-                    }
-                })
+                .map(|(i, j, c)| if j < rows { table[j * cols + c] as f64 } else { y0[i * cols + c] as f64 })
                 .collect();
-            assert_allclose(
-                &format!("gather {}", dtype.name()),
-                &e.read(&yt).unwrap(),
-                &want,
-                0.0,
-                0.0,
-            );
+            assert_allclose(&format!("gather {}", dtype.name()), &e.read(&yt).unwrap(), &want, 0.0, 0.0);
         }
         // Scatter into prompt slots, then accumulate (DeepStack) into the same slots.
         let (s, n) = (20, 6);
@@ -557,18 +406,11 @@ fn gather_and_scatter_rows() {
         for (i, &j) in slots.iter().enumerate() {
             if (j as usize) < s {
                 for c in 0..cols {
-                    want[j as usize * cols + c] =
-                        src[i * cols + c] as f64 + add[i * cols + c] as f64;
+                    want[j as usize * cols + c] = src[i * cols + c] as f64 + add[i * cols + c] as f64;
                 }
             }
         }
-        assert_allclose(
-            "scatter + accumulate",
-            &e.read(&yt).unwrap(),
-            &want,
-            1e-6,
-            1e-6,
-        );
+        assert_allclose("scatter + accumulate", &e.read(&yt).unwrap(), &want, 1e-6, 1e-6);
     });
 }
 
@@ -579,33 +421,11 @@ fn sinusoidal_features() {
         let tt = e.upload("buckets", &[t.len()], &t).unwrap();
         // diffusers Timesteps(256, flip_sin_to_cos, shift 1) and the GR00T action encoder (width 768).
         for s in [
-            Sinusoid {
-                half: 128,
-                denom: 127.0,
-                base: 10000.0,
-                cos_first: true,
-            },
-            Sinusoid {
-                half: 384,
-                denom: 384.0,
-                base: 10000.0,
-                cos_first: false,
-            },
-            Sinusoid {
-                half: 3,
-                denom: 3.0,
-                base: 10000.0,
-                cos_first: false,
-            },
+            Sinusoid { half: 128, denom: 127.0, base: 10000.0, cos_first: true },
+            Sinusoid { half: 384, denom: 384.0, base: 10000.0, cos_first: false },
+            Sinusoid { half: 3, denom: 3.0, base: 10000.0, cos_first: false },
         ] {
-            let y = strided(
-                e,
-                "features",
-                t.len(),
-                2 * s.half,
-                4,
-                &vec![0.0; t.len() * 2 * s.half],
-            );
+            let y = strided(e, "features", t.len(), 2 * s.half, 4, &vec![0.0; t.len() * 2 * s.half]);
             e.poison(&y).unwrap();
             run(e, |r| kernels::sinusoidal(r, &s, &tt, &y).unwrap());
             let freq = s.frequencies();
@@ -614,11 +434,7 @@ fn sinusoidal_features() {
             for (j, &fj) in freq.iter().enumerate() {
                 let exponent = -(s.base as f64).ln() * j as f64 / s.denom as f64;
                 let bound = (exponent.abs() + 1.0) * 2.0 * f32::EPSILON as f64 * exponent.exp();
-                assert!(
-                    (fj as f64 - exponent.exp()).abs() <= bound,
-                    "freq[{j}] = {fj} vs {}",
-                    exponent.exp()
-                );
+                assert!((fj as f64 - exponent.exp()).abs() <= bound, "freq[{j}] = {fj} vs {}", exponent.exp());
             }
             let want = reference::sinusoid(&t, &freq, s.cos_first);
             assert_allclose(&format!("{s:?}"), &e.read(&y).unwrap(), &want, 2e-6, 0.0);
@@ -638,10 +454,7 @@ fn patch_merge_is_a_view() {
         let y = e.zeros("merged", &[n / 4, 4 * c]).unwrap();
         run(e, |r| kernels::copy(r, &merged, &y).unwrap());
         assert_eq!(e.read(&y).unwrap(), x);
-        assert!(
-            t.slice_cols(0, 3).unwrap().reshape(&[3, 12]).is_err(),
-            "a strided view must not reshape"
-        );
+        assert!(t.slice_cols(0, 3).unwrap().reshape(&[3, 12]).is_err(), "a strided view must not reshape");
     });
 }
 
@@ -649,23 +462,11 @@ fn patch_merge_is_a_view() {
 fn shape_errors_name_the_tensors() {
     let e = &common::configs()[0].engine;
     let x = e.zeros("activations", &[4, 16]).unwrap();
-    let w = e
-        .upload_weight("blocks.0.fc1.weight", &[8, 12], DType::BF16, &[0.0; 96])
-        .unwrap();
+    let w = e.upload_weight("blocks.0.fc1.weight", &[8, 12], DType::BF16, &[0.0; 96]).unwrap();
     let y = e.zeros("out", &[4, 8]).unwrap();
     let mut rec = e.recorder();
-    let err = kernels::linear(&mut rec, &x, &w, None, &y, Epilogue::NONE)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("activations")
-            && err.contains("blocks.0.fc1.weight")
-            && err.contains("[8, 12]"),
-        "{err}"
-    );
-    let err = e
-        .upload_weight("w", &[3, 3], DType::F32, &[0.0; 8])
-        .unwrap_err()
-        .to_string();
+    let err = kernels::linear(&mut rec, &x, &w, None, &y, Epilogue::NONE).unwrap_err().to_string();
+    assert!(err.contains("activations") && err.contains("blocks.0.fc1.weight") && err.contains("[8, 12]"), "{err}");
+    let err = e.upload_weight("w", &[3, 3], DType::F32, &[0.0; 8]).unwrap_err().to_string();
     assert!(err.contains("8 values for shape [3, 3]"), "{err}");
 }

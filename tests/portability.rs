@@ -13,23 +13,11 @@ use worldtokens::engine::{Caps, Tuning};
 #[test]
 fn every_specialization_translates_to_every_backend() {
     let caps = [
-        Caps {
-            subgroups: true,
-            timestamps: true,
-            timestamps_in_passes: true,
-        },
-        Caps {
-            subgroups: false,
-            timestamps: false,
-            timestamps_in_passes: false,
-        },
+        Caps { subgroups: true, timestamps: true, timestamps_in_passes: true },
+        Caps { subgroups: false, timestamps: false, timestamps_in_passes: false },
     ];
     let keys = all_specializations(&[Tuning::SOFTWARE, Tuning::HARDWARE], &caps);
-    assert!(
-        keys.len() > 100,
-        "only {} specializations enumerated",
-        keys.len()
-    );
+    assert!(keys.len() > 100, "only {} specializations enumerated", keys.len());
     let mut failures = Vec::new();
     for key in &keys {
         let subgroups = key.get("SUBGROUPS") == Some(1);
@@ -41,11 +29,8 @@ fn every_specialization_translates_to_every_backend() {
                 continue;
             }
         };
-        let capabilities = if subgroups {
-            Capabilities::SUBGROUP | Capabilities::SUBGROUP_BARRIER
-        } else {
-            Capabilities::empty()
-        };
+        let capabilities =
+            if subgroups { Capabilities::SUBGROUP | Capabilities::SUBGROUP_BARRIER } else { Capabilities::empty() };
         let info = match Validator::new(ValidationFlags::all(), capabilities).validate(&module) {
             Ok(i) => i,
             Err(e) => {
@@ -53,32 +38,20 @@ fn every_specialization_translates_to_every_backend() {
                 continue;
             }
         };
-        if let Err(e) =
-            naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None)
-        {
+        if let Err(e) = naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None) {
             failures.push(format!("{key}: SPIR-V: {e}"));
         }
-        let msl_opts = naga::back::msl::Options {
-            lang_version: (2, 1),
-            ..Default::default()
-        };
-        if let Err(e) = naga::back::msl::write_string(
-            &module,
-            &info,
-            &msl_opts,
-            &naga::back::msl::PipelineOptions::default(),
-        ) {
+        let msl_opts = naga::back::msl::Options { lang_version: (2, 1), ..Default::default() };
+        if let Err(e) =
+            naga::back::msl::write_string(&module, &info, &msl_opts, &naga::back::msl::PipelineOptions::default())
+        {
             failures.push(format!("{key}: MSL: {e}"));
         }
-        let hlsl_opts = naga::back::hlsl::Options {
-            shader_model: naga::back::hlsl::ShaderModel::V6_0,
-            ..Default::default()
-        };
+        let hlsl_opts =
+            naga::back::hlsl::Options { shader_model: naga::back::hlsl::ShaderModel::V6_0, ..Default::default() };
         let mut hlsl = String::new();
         let hlsl_pipe = naga::back::hlsl::PipelineOptions::default();
-        if let Err(e) = naga::back::hlsl::Writer::new(&mut hlsl, &hlsl_opts, &hlsl_pipe)
-            .write(&module, &info, None)
-        {
+        if let Err(e) = naga::back::hlsl::Writer::new(&mut hlsl, &hlsl_opts, &hlsl_pipe).write(&module, &info, None) {
             failures.push(format!("{key}: HLSL: {e}"));
         }
         if !subgroups {
@@ -89,15 +62,8 @@ fn every_specialization_translates_to_every_backend() {
                 multiview: None,
             };
             let opts = naga::back::glsl::Options::default();
-            let r = naga::back::glsl::Writer::new(
-                &mut glsl,
-                &module,
-                &info,
-                &opts,
-                &pipe,
-                Default::default(),
-            )
-            .and_then(|mut w| w.write().map(|_| ()));
+            let r = naga::back::glsl::Writer::new(&mut glsl, &module, &info, &opts, &pipe, Default::default())
+                .and_then(|mut w| w.write().map(|_| ()));
             if let Err(e) = r {
                 failures.push(format!("{key}: GLSL: {e}"));
             }

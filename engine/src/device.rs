@@ -68,11 +68,7 @@ fn type_rank(t: wgpu::DeviceType, software: bool) -> u32 {
 /// The adapter the engine would pick for these options, without opening it.
 pub fn select_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
     let adapters = enumerate(opts.backends);
-    let name = opts
-        .adapter_name
-        .clone()
-        .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok())
-        .map(|s| s.to_lowercase());
+    let name = opts.adapter_name.clone().or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok()).map(|s| s.to_lowercase());
     let seen: Vec<String> = adapters
         .iter()
         .map(|a| {
@@ -84,9 +80,7 @@ pub fn select_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
         .into_iter()
         .filter(|a| {
             let info = a.get_info();
-            let name_ok = name
-                .as_ref()
-                .is_none_or(|n| info.name.to_lowercase().contains(n));
+            let name_ok = name.as_ref().is_none_or(|n| info.name.to_lowercase().contains(n));
             let type_ok = !opts.software || info.device_type == wgpu::DeviceType::Cpu;
             name_ok && type_ok
         })
@@ -115,11 +109,8 @@ impl Gpu {
         let adapter = select_adapter(opts)?;
         let info = adapter.get_info();
         let adapter_features = adapter.features();
-        let features = if opts.no_optional_features {
-            wgpu::Features::empty()
-        } else {
-            adapter_features & OPTIONAL_FEATURES
-        };
+        let features =
+            if opts.no_optional_features { wgpu::Features::empty() } else { adapter_features & OPTIONAL_FEATURES };
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("worldtokens"),
@@ -130,14 +121,7 @@ impl Gpu {
             trace: wgpu::Trace::Off,
         }))
         .map_err(|e| Error::Device(format!("{} ({:?}): {e}", info.name, info.backend)))?;
-        Ok(Gpu {
-            device,
-            queue,
-            info,
-            features,
-            adapter_features,
-            limits,
-        })
+        Ok(Gpu { device, queue, info, features, adapter_features, limits })
     }
 
     pub fn has(&self, f: wgpu::Features) -> bool {
@@ -147,9 +131,6 @@ impl Gpu {
     /// One line naming the adapter, backend and driver, for reports.
     pub fn describe(&self) -> String {
         let i = &self.info;
-        format!(
-            "{} ({:?}, {:?}, driver {} {})",
-            i.name, i.backend, i.device_type, i.driver, i.driver_info
-        )
+        format!("{} ({:?}, {:?}, driver {} {})", i.name, i.backend, i.device_type, i.driver, i.driver_info)
     }
 }

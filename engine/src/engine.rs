@@ -65,19 +65,9 @@ pub struct Tuning {
 impl Tuning {
     /// Software rasterizers (lavapipe, llvmpipe, WARP) run a workgroup on one thread with SIMD
     /// lanes: uniform row loads and few large workgroups win there (docs/BENCHMARKS.md).
-    pub const SOFTWARE: Tuning = Tuning {
-        gemm_rows: 8,
-        gemm_wg: 64,
-        gemv_wg: 64,
-        reduce_wg: 64,
-    };
+    pub const SOFTWARE: Tuning = Tuning { gemm_rows: 8, gemm_wg: 64, gemv_wg: 64, reduce_wg: 64 };
     /// Hardware GPUs: more, smaller workgroups to fill the machine.
-    pub const HARDWARE: Tuning = Tuning {
-        gemm_rows: 4,
-        gemm_wg: 64,
-        gemv_wg: 128,
-        reduce_wg: 128,
-    };
+    pub const HARDWARE: Tuning = Tuning { gemm_rows: 4, gemm_wg: 64, gemv_wg: 128, reduce_wg: 128 };
 
     pub fn for_device(t: wgpu::DeviceType) -> Tuning {
         if t == wgpu::DeviceType::Cpu {
@@ -102,18 +92,11 @@ impl Engine {
         let caps = Caps {
             subgroups: gpu.has(wgpu::Features::SUBGROUP),
             timestamps: gpu.has(wgpu::Features::TIMESTAMP_QUERY),
-            timestamps_in_passes: gpu.has(
-                wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES,
-            ),
+            timestamps_in_passes: gpu
+                .has(wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),
         };
         let tuning = Tuning::for_device(gpu.info.device_type);
-        Ok(Engine {
-            gpu,
-            caps,
-            tuning,
-            counters: Arc::new(Counters::default()),
-            pipelines: Mutex::new(HashMap::new()),
-        })
+        Ok(Engine { gpu, caps, tuning, counters: Arc::new(Counters::default()), pipelines: Mutex::new(HashMap::new()) })
     }
 
     pub fn counters(&self) -> CounterSnapshot {
@@ -131,29 +114,22 @@ impl Engine {
 
     /// The compiled pipeline for a specialization, compiling it on first use.
     pub(crate) fn pipeline(&self, key: &KernelKey) -> Result<wgpu::ComputePipeline> {
-        let mut cache = self
-            .pipelines
-            .lock()
-            .map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
+        let mut cache = self.pipelines.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
         if let Some(p) = cache.get(key) {
             return Ok(p.clone());
         }
         let source = key.source()?;
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let desc = wgpu::ShaderModuleDescriptor {
-            label: Some(&key.shader),
-            source: wgpu::ShaderSource::Wgsl(source.into()),
-        };
+        let desc =
+            wgpu::ShaderModuleDescriptor { label: Some(&key.shader), source: wgpu::ShaderSource::Wgsl(source.into()) };
         // Release builds drop the bounds-check clamps; the kernels clamp their own indices.
         let module = if cfg!(debug_assertions) {
             device.create_shader_module(desc)
         } else {
             // SAFETY: every kernel clamps or guards its indices against the bound sizes, and
             // debug builds (all tests) run the same shaders with runtime checks on.
-            unsafe {
-                device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
-            }
+            unsafe { device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
         };
         Counters::add(&self.counters.shader_modules);
         let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -165,10 +141,7 @@ impl Engine {
             cache: None,
         });
         if let Some(err) = pollster::block_on(scope.pop()) {
-            return Err(Error::Shader {
-                kernel: key.to_string(),
-                message: err.to_string(),
-            });
+            return Err(Error::Shader { kernel: key.to_string(), message: err.to_string() });
         }
         Counters::add(&self.counters.pipelines);
         cache.insert(key.clone(), pipeline.clone());
@@ -188,20 +161,12 @@ impl Engine {
         Ok(self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(name),
             size,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_DST
-                | wgpu::BufferUsages::COPY_SRC,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
             mapped_at_creation: false,
         }))
     }
 
-    fn tensor_in(
-        &self,
-        name: &str,
-        shape: &[usize],
-        dtype: DType,
-        row_stride: usize,
-    ) -> Result<Tensor> {
+    fn tensor_in(&self, name: &str, shape: &[usize], dtype: DType, row_stride: usize) -> Result<Tensor> {
         let rows: usize = shape[..shape.len().saturating_sub(1)].iter().product();
         let bytes = rows * row_stride * dtype.bytes();
         Ok(Tensor {
@@ -230,32 +195,19 @@ impl Engine {
     /// A u32 tensor (indices, key ranges, masks).
     pub fn upload_u32(&self, name: &str, data: &[u32]) -> Result<Tensor> {
         let t = self.tensor_in(name, &[data.len()], DType::U32, data.len())?;
-        self.gpu
-            .queue
-            .write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
+        self.gpu.queue.write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
         Ok(t)
     }
 
     /// A weight matrix (rows × cols, row-major, e.g. PyTorch (out, in)) stored in `dtype`, each row
     /// zero-padded to a multiple of 8 elements so kernels read it in aligned 8-element chunks.
-    pub fn upload_weight(
-        &self,
-        name: &str,
-        shape: &[usize],
-        dtype: DType,
-        data: &[f32],
-    ) -> Result<Tensor> {
+    pub fn upload_weight(&self, name: &str, shape: &[usize], dtype: DType, data: &[f32]) -> Result<Tensor> {
         let n: usize = shape.iter().product();
         if data.len() != n {
-            return Err(Error::Shape(format!(
-                "weight `{name}`: {} values for shape {shape:?}",
-                data.len()
-            )));
+            return Err(Error::Shape(format!("weight `{name}`: {} values for shape {shape:?}", data.len())));
         }
         if dtype == DType::U32 {
-            return Err(Error::Shape(format!(
-                "weight `{name}`: u32 is not a weight dtype"
-            )));
+            return Err(Error::Shape(format!("weight `{name}`: u32 is not a weight dtype")));
         }
         let cols = shape.last().copied().unwrap_or(1);
         let stride = cols.div_ceil(8) * 8;
@@ -265,9 +217,7 @@ impl Engine {
             padded[r * stride..r * stride + cols].copy_from_slice(&data[r * cols..(r + 1) * cols]);
         }
         let t = self.tensor_in(name, shape, dtype, stride)?;
-        self.gpu
-            .queue
-            .write_buffer(&t.buffer, 0, &dtype.encode(&padded));
+        self.gpu.queue.write_buffer(&t.buffer, 0, &dtype.encode(&padded));
         Ok(t)
     }
 
@@ -284,17 +234,11 @@ impl Engine {
             )));
         }
         if t.is_contiguous() {
-            self.gpu.queue.write_buffer(
-                &t.buffer,
-                (t.offset * 4) as u64,
-                bytemuck::cast_slice(data),
-            );
+            self.gpu.queue.write_buffer(&t.buffer, (t.offset * 4) as u64, bytemuck::cast_slice(data));
         } else {
             for (r, row) in data.chunks(t.cols().max(1)).enumerate() {
                 let at = (t.offset + r * t.row_stride) * 4;
-                self.gpu
-                    .queue
-                    .write_buffer(&t.buffer, at as u64, bytemuck::cast_slice(row));
+                self.gpu.queue.write_buffer(&t.buffer, at as u64, bytemuck::cast_slice(row));
             }
         }
         Ok(())

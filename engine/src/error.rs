@@ -9,11 +9,7 @@ pub enum Error {
     /// The adapter refused to create a device.
     Device(String),
     /// A tensor is larger than one storage binding may be on this adapter.
-    BindingTooLarge {
-        tensor: String,
-        bytes: u64,
-        limit: u64,
-    },
+    BindingTooLarge { tensor: String, bytes: u64, limit: u64 },
     /// Shapes, dtypes or layouts that do not fit the operation.
     Shape(String),
     /// A shader failed to preprocess or compile (a bug in the engine, reported with the kernel key).

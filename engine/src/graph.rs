@@ -41,12 +41,7 @@ pub struct Recorder<'e> {
 
 impl<'e> Recorder<'e> {
     pub(crate) fn new(engine: &'e Engine) -> Recorder<'e> {
-        Recorder {
-            engine,
-            steps: Vec::new(),
-            regions: Vec::new(),
-            outputs: Vec::new(),
-        }
+        Recorder { engine, steps: Vec::new(), regions: Vec::new(), outputs: Vec::new() }
     }
 
     pub fn engine(&self) -> &'e Engine {
@@ -91,17 +86,11 @@ impl<'e> Recorder<'e> {
             (w0, size.min(w0 + max - max % 16))
         };
         if end.min(size) > w1 || end - w0 > max {
-            return Err(Error::BindingTooLarge {
-                tensor: t.name.to_string(),
-                bytes: end - w0,
-                limit: max,
-            });
+            return Err(Error::BindingTooLarge { tensor: t.name.to_string(), bytes: end - w0, limit: max });
         }
         let off = (start - w0) / eb;
         let to_u32 = |v: u64, what: &str| {
-            u32::try_from(v).map_err(|_| {
-                Error::Limit(format!("tensor `{}`: {what} {v} exceeds 32 bits", t.name))
-            })
+            u32::try_from(v).map_err(|_| Error::Limit(format!("tensor `{}`: {what} {v} exceeds 32 bits", t.name)))
         };
         Ok(View {
             buffer: t.buffer.clone(),
@@ -190,18 +179,10 @@ impl<'e> Recorder<'e> {
                 entries: &entries,
             });
             if let Some(err) = pollster::block_on(scope.pop()) {
-                return Err(Error::Gpu(format!(
-                    "binding `{}` ({}): {err}",
-                    s.label, s.key
-                )));
+                return Err(Error::Gpu(format!("binding `{}` ({}): {err}", s.label, s.key)));
             }
             Counters::add(&counters.bind_groups);
-            steps.push(BuiltStep {
-                pipeline,
-                bind_group,
-                grid: s.grid,
-                label: s.label.clone(),
-            });
+            steps.push(BuiltStep { pipeline, bind_group, grid: s.grid, label: s.label.clone() });
         }
 
         let mut regions = self.regions;
@@ -224,12 +205,7 @@ impl<'e> Recorder<'e> {
             });
             let staging = staging_buffer(device, counters, "timestamp readback", bytes);
             Counters::add(&counters.buffers);
-            Some(Timer {
-                query_set,
-                resolve,
-                staging,
-                in_pass: engine.caps.timestamps_in_passes,
-            })
+            Some(Timer { query_set, resolve, staging, in_pass: engine.caps.timestamps_in_passes })
         } else {
             None
         };
@@ -238,10 +214,7 @@ impl<'e> Recorder<'e> {
             .iter()
             .map(|t| {
                 let size = (t.extent() * 4) as u64;
-                Output {
-                    tensor: t.clone(),
-                    staging: staging_buffer(device, counters, &t.name, size.div_ceil(4) * 4),
-                }
+                Output { tensor: t.clone(), staging: staging_buffer(device, counters, &t.name, size.div_ceil(4) * 4) }
             })
             .collect();
         Ok(Graph {
@@ -320,10 +293,8 @@ impl Graph {
         let timer = self.timer.as_ref();
         let one_pass = timer.is_none_or(|t| t.in_pass);
         if one_pass {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("graph"),
-                timestamp_writes: None,
-            });
+            let mut pass =
+                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("graph"), timestamp_writes: None });
             for r in 0..self.regions.len() {
                 if let Some(t) = timer {
                     pass.write_timestamp(&t.query_set, 2 * r as u32);
@@ -356,12 +327,7 @@ impl Graph {
             }
         }
         if let Some(t) = timer {
-            enc.resolve_query_set(
-                &t.query_set,
-                0..2 * self.regions.len() as u32,
-                &t.resolve,
-                0,
-            );
+            enc.resolve_query_set(&t.query_set, 0..2 * self.regions.len() as u32, &t.resolve, 0);
             enc.copy_buffer_to_buffer(&t.resolve, 0, &t.staging, 0, t.staging.size());
         }
         for o in &self.outputs {
@@ -374,11 +340,7 @@ impl Graph {
     /// Replay the graph once: one encoder, one submit, then read back the outputs (and timestamps).
     pub fn run(&self) -> Result<RunReport> {
         let t0 = Instant::now();
-        let mut enc = self
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("graph"),
-            });
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("graph") });
         self.encode(&mut enc);
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         self.queue.submit([enc.finish()]);
@@ -411,20 +373,11 @@ impl Graph {
                 gpu_ms.push((name.clone(), dt));
             }
         }
-        Ok(RunReport {
-            wall_ms: t0.elapsed().as_secs_f64() * 1e3,
-            gpu_ms,
-            outputs,
-        })
+        Ok(RunReport { wall_ms: t0.elapsed().as_secs_f64() * 1e3, gpu_ms, outputs })
     }
 }
 
-pub(crate) fn staging_buffer(
-    device: &wgpu::Device,
-    counters: &Counters,
-    name: &str,
-    size: u64,
-) -> wgpu::Buffer {
+pub(crate) fn staging_buffer(device: &wgpu::Device, counters: &Counters, name: &str, size: u64) -> wgpu::Buffer {
     Counters::add(&counters.buffers);
     device.create_buffer(&wgpu::BufferDescriptor {
         label: Some(name),
@@ -440,16 +393,12 @@ pub(crate) fn map_read(device: &wgpu::Device, buffer: &wgpu::Buffer, size: u64) 
     buffer.map_async(wgpu::MapMode::Read, 0..size, move |r| {
         let _ = tx.send(r);
     });
-    device
-        .poll(wgpu::PollType::wait_indefinitely())
-        .map_err(|e| Error::Gpu(format!("waiting for readback: {e}")))?;
+    device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("waiting for readback: {e}")))?;
     rx.recv()
         .map_err(|_| Error::Gpu("readback callback never ran".into()))?
         .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
-    let data = buffer
-        .get_mapped_range(0..size)
-        .map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e:?}")))?
-        .to_vec();
+    let data =
+        buffer.get_mapped_range(0..size).map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e:?}")))?.to_vec();
     buffer.unmap();
     Ok(data)
 }

@@ -50,15 +50,7 @@ pub fn erf(x: f64) -> f64 {
 }
 
 /// `act(x·Wᵀ + b)`: x (m, k), w (n, k).
-pub fn linear(
-    x: &[f32],
-    w: &[f32],
-    b: Option<&[f32]>,
-    m: usize,
-    k: usize,
-    n: usize,
-    act: Activation,
-) -> Vec<f64> {
+pub fn linear(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize, act: Activation) -> Vec<f64> {
     let mut y = vec![0.0; m * n];
     for r in 0..m {
         for c in 0..n {
@@ -88,11 +80,7 @@ pub fn norm(
     let mut y = vec![0.0; x.len()];
     for r in 0..rows {
         let row = &x[r * cols..(r + 1) * cols];
-        let mean = if rms {
-            0.0
-        } else {
-            row.iter().map(|&v| v as f64).sum::<f64>() / cols as f64
-        };
+        let mean = if rms { 0.0 } else { row.iter().map(|&v| v as f64).sum::<f64>() / cols as f64 };
         let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / cols as f64;
         let inv = 1.0 / (var + eps as f64).sqrt();
         for c in 0..cols {
@@ -159,10 +147,7 @@ pub fn attention(
                 .iter()
                 .map(|&j| {
                     (0..d)
-                        .map(|c| {
-                            q[i * heads * d + h * d + c] as f64
-                                * k[j * kv_heads * d + kh * d + c] as f64
-                        })
+                        .map(|c| q[i * heads * d + h * d + c] as f64 * k[j * kv_heads * d + kh * d + c] as f64)
                         .sum::<f64>()
                         * scale as f64
                 })
@@ -171,12 +156,8 @@ pub fn attention(
             let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
             let z: f64 = e.iter().sum();
             for c in 0..d {
-                o[i * heads * d + h * d + c] = keys
-                    .iter()
-                    .zip(&e)
-                    .map(|(&j, p)| p * v[j * kv_heads * d + kh * d + c] as f64)
-                    .sum::<f64>()
-                    / z;
+                o[i * heads * d + h * d + c] =
+                    keys.iter().zip(&e).map(|(&j, p)| p * v[j * kv_heads * d + kh * d + c] as f64).sum::<f64>() / z;
             }
         }
     }
@@ -191,11 +172,7 @@ pub fn sinusoid(t: &[f32], freq: &[f32], cos_first: bool) -> Vec<f64> {
     for (r, &tr) in t.iter().enumerate() {
         for (j, &fj) in freq.iter().enumerate() {
             let f = (tr * fj) as f64;
-            let (a, b) = if cos_first {
-                (f.cos(), f.sin())
-            } else {
-                (f.sin(), f.cos())
-            };
+            let (a, b) = if cos_first { (f.cos(), f.sin()) } else { (f.sin(), f.cos()) };
             y[r * 2 * half + j] = a;
             y[r * 2 * half + half + j] = b;
         }
@@ -215,11 +192,7 @@ mod tests {
             (3.0, 0.9999779095030014),
             (-1.5, -0.9661051464753108),
         ] {
-            assert!(
-                (super::erf(x) - e).abs() < 1e-14,
-                "erf({x}) = {} vs {e}",
-                super::erf(x)
-            );
+            assert!((super::erf(x) - e).abs() < 1e-14, "erf({x}) = {} vs {e}", super::erf(x));
         }
     }
 }

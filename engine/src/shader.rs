@@ -16,14 +16,8 @@ pub const SOURCES: &[(&str, &str)] = &[
     ("gemm.wgsl", include_str!("../../shaders/gemm.wgsl")),
     ("norm.wgsl", include_str!("../../shaders/norm.wgsl")),
     ("rope.wgsl", include_str!("../../shaders/rope.wgsl")),
-    (
-        "attention.wgsl",
-        include_str!("../../shaders/attention.wgsl"),
-    ),
-    (
-        "elementwise.wgsl",
-        include_str!("../../shaders/elementwise.wgsl"),
-    ),
+    ("attention.wgsl", include_str!("../../shaders/attention.wgsl")),
+    ("elementwise.wgsl", include_str!("../../shaders/elementwise.wgsl")),
     ("rows.wgsl", include_str!("../../shaders/rows.wgsl")),
     ("sinusoid.wgsl", include_str!("../../shaders/sinusoid.wgsl")),
 ];
@@ -45,38 +39,24 @@ impl KernelKey {
     }
 
     pub fn get(&self, name: &str) -> Option<u32> {
-        self.defines
-            .iter()
-            .find(|(n, _)| *n == name)
-            .map(|(_, v)| *v)
+        self.defines.iter().find(|(n, _)| *n == name).map(|(_, v)| *v)
     }
 
     /// The specialized WGSL text.
     pub fn source(&self) -> Result<String> {
-        preprocess(self.shader, &self.defines).map_err(|message| Error::Shader {
-            kernel: self.to_string(),
-            message,
-        })
+        preprocess(self.shader, &self.defines).map_err(|message| Error::Shader { kernel: self.to_string(), message })
     }
 }
 
 impl fmt::Display for KernelKey {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let d: Vec<String> = self
-            .defines
-            .iter()
-            .map(|(n, v)| format!("{n}={v}"))
-            .collect();
+        let d: Vec<String> = self.defines.iter().map(|(n, v)| format!("{n}={v}")).collect();
         write!(f, "{}[{}]", self.shader, d.join(","))
     }
 }
 
 fn source_of(name: &str) -> Result<&'static str, String> {
-    SOURCES
-        .iter()
-        .find(|(n, _)| *n == name)
-        .map(|(_, s)| *s)
-        .ok_or_else(|| format!("unknown shader file `{name}`"))
+    SOURCES.iter().find(|(n, _)| *n == name).map(|(_, s)| *s).ok_or_else(|| format!("unknown shader file `{name}`"))
 }
 
 /// Expand `shader` with `defines`. Errors name the file and line.
@@ -86,12 +66,7 @@ pub fn preprocess(shader: &str, defines: &[(&str, u32)]) -> Result<String, Strin
     Ok(out)
 }
 
-fn expand(
-    file: &str,
-    defines: &[(&str, u32)],
-    out: &mut String,
-    depth: usize,
-) -> Result<(), String> {
+fn expand(file: &str, defines: &[(&str, u32)], out: &mut String, depth: usize) -> Result<(), String> {
     if depth > 8 {
         return Err(format!("include nesting too deep at `{file}`"));
     }
@@ -105,30 +80,23 @@ fn expand(
         if let Some(rest) = t.strip_prefix("#include") {
             if active(&stack) {
                 let name = rest.trim().trim_matches('"');
-                expand(name, defines, out, depth + 1)
-                    .map_err(|e| format!("{e} (included from {})", at()))?;
+                expand(name, defines, out, depth + 1).map_err(|e| format!("{e} (included from {})", at()))?;
             }
         } else if let Some(expr) = t.strip_prefix("#if ") {
             let parent = active(&stack);
             let v = parent && eval(expr, defines).map_err(|e| format!("{}: {e}", at()))?;
             stack.push((v, v, parent));
         } else if let Some(expr) = t.strip_prefix("#elif ") {
-            let top = stack
-                .last_mut()
-                .ok_or_else(|| format!("{}: #elif without #if", at()))?;
+            let top = stack.last_mut().ok_or_else(|| format!("{}: #elif without #if", at()))?;
             let v = top.2 && !top.1 && eval(expr, defines).map_err(|e| format!("{}: {e}", at()))?;
             top.0 = v;
             top.1 |= v;
         } else if t.starts_with("#else") {
-            let top = stack
-                .last_mut()
-                .ok_or_else(|| format!("{}: #else without #if", at()))?;
+            let top = stack.last_mut().ok_or_else(|| format!("{}: #else without #if", at()))?;
             top.0 = top.2 && !top.1;
             top.1 = true;
         } else if t.starts_with("#endif") {
-            stack
-                .pop()
-                .ok_or_else(|| format!("{}: #endif without #if", at()))?;
+            stack.pop().ok_or_else(|| format!("{}: #endif without #if", at()))?;
         } else if t.starts_with('#') {
             return Err(format!("{}: unknown directive `{t}`", at()));
         } else if active(&stack) {
@@ -168,11 +136,7 @@ fn eval(expr: &str, defines: &[(&str, u32)]) -> Result<bool, String> {
         }
         return Ok(true);
     }
-    let num = |s: &str| {
-        s.trim()
-            .parse::<u32>()
-            .map_err(|_| format!("expected an integer, found `{}`", s.trim()))
-    };
+    let num = |s: &str| s.trim().parse::<u32>().map_err(|_| format!("expected an integer, found `{}`", s.trim()));
     if let Some((a, b)) = expr.split_once("==") {
         return Ok(lookup(a.trim(), defines)? == num(b)?);
     }

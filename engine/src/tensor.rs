@@ -49,9 +49,7 @@ impl DType {
             "f32" | "float32" => Ok(DType::F32),
             "f16" | "float16" => Ok(DType::F16),
             "bf16" | "bfloat16" => Ok(DType::BF16),
-            _ => Err(Error::Shape(format!(
-                "unknown dtype `{s}`; use f32, f16 or bf16"
-            ))),
+            _ => Err(Error::Shape(format!("unknown dtype `{s}`; use f32, f16 or bf16"))),
         }
     }
 
@@ -59,18 +57,9 @@ impl DType {
     pub fn encode(self, values: &[f32]) -> Vec<u8> {
         match self {
             DType::F32 => bytemuck::cast_slice(values).to_vec(),
-            DType::F16 => values
-                .iter()
-                .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
-                .collect(),
-            DType::BF16 => values
-                .iter()
-                .flat_map(|v| half::bf16::from_f32(*v).to_le_bytes())
-                .collect(),
-            DType::U32 => values
-                .iter()
-                .flat_map(|v| (*v as u32).to_le_bytes())
-                .collect(),
+            DType::F16 => values.iter().flat_map(|v| half::f16::from_f32(*v).to_le_bytes()).collect(),
+            DType::BF16 => values.iter().flat_map(|v| half::bf16::from_f32(*v).to_le_bytes()).collect(),
+            DType::U32 => values.iter().flat_map(|v| (*v as u32).to_le_bytes()).collect(),
         }
     }
 
@@ -110,9 +99,7 @@ impl Tensor {
         self.shape.last().copied().unwrap_or(1)
     }
     pub fn rows(&self) -> usize {
-        self.shape[..self.shape.len().saturating_sub(1)]
-            .iter()
-            .product()
+        self.shape[..self.shape.len().saturating_sub(1)].iter().product()
     }
     pub fn len(&self) -> usize {
         self.shape.iter().product()

@@ -15,12 +15,7 @@ pub struct Config {
 fn options(no_optional_features: bool) -> DeviceOptions {
     let name = std::env::var("WORLDTOKENS_TEST_ADAPTER").ok();
     let software = name.is_none() && std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
-    DeviceOptions {
-        adapter_name: name,
-        software,
-        no_optional_features,
-        ..Default::default()
-    }
+    DeviceOptions { adapter_name: name, software, no_optional_features, ..Default::default() }
 }
 
 /// Opens one configuration. Panics (failing the test) with install instructions when no adapter exists.
@@ -40,11 +35,7 @@ pub fn configs() -> &'static [Config] {
 fn run_in(c: &Config, f: &impl Fn(&Engine)) {
     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&c.engine)));
     if let Err(e) = r {
-        eprintln!(
-            "failed in configuration `{}` on {}",
-            c.name,
-            c.engine.gpu.describe()
-        );
+        eprintln!("failed in configuration `{}` on {}", c.name, c.engine.gpu.describe());
         std::panic::resume_unwind(e);
     }
 }
@@ -98,10 +89,7 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f64], bound: impl Fn(usize)
         let err = (got[i] as f64 - want[i]).abs();
         let b = bound(i);
         if !(err <= b) {
-            panic!(
-                "{what}: element {i}: got {} want {} (|err| {err:e} > bound {b:e})",
-                got[i], want[i]
-            );
+            panic!("{what}: element {i}: got {} want {} (|err| {err:e} > bound {b:e})", got[i], want[i]);
         }
         if err / b > worst.1 {
             worst = (i, err / b, err);

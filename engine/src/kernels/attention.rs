@@ -80,51 +80,33 @@ pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
 
 /// Record `o = softmax(q·kᵀ·scale + mask)·v` per head. q: (Sq, heads·D), k and v: (Skv, kv_heads·D),
 /// o: (Sq, heads·D); any may be column views of fused projections.
-pub fn attention(
-    rec: &mut Recorder,
-    a: &Attention,
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    o: &Tensor,
-) -> Result<()> {
+pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
     f32_only(&[(q, "q"), (k, "k"), (v, "v"), (o, "output")], "attention")?;
     let (sq, skv, d) = (q.rows(), k.rows(), a.head_dim);
-    check(d > 0 && d <= MAX_HEAD_DIM, || {
-        format!("attention: head_dim {d} not in 1..={MAX_HEAD_DIM}")
-    })?;
+    check(d > 0 && d <= MAX_HEAD_DIM, || format!("attention: head_dim {d} not in 1..={MAX_HEAD_DIM}"))?;
     check(a.kv_heads > 0 && a.heads % a.kv_heads == 0, || {
+        format!("attention: {} query heads is not a multiple of {} KV heads", a.heads, a.kv_heads)
+    })?;
+    check(q.cols() == a.heads * d && o.cols() == a.heads * d && o.rows() == sq, || {
         format!(
-            "attention: {} query heads is not a multiple of {} KV heads",
-            a.heads, a.kv_heads
+            "attention: q `{}` {:?} / output `{}` {:?} must be ({sq}, {}·{d})",
+            q.name(),
+            q.shape(),
+            o.name(),
+            o.shape(),
+            a.heads
         )
     })?;
-    check(
-        q.cols() == a.heads * d && o.cols() == a.heads * d && o.rows() == sq,
-        || {
-            format!(
-                "attention: q `{}` {:?} / output `{}` {:?} must be ({sq}, {}·{d})",
-                q.name(),
-                q.shape(),
-                o.name(),
-                o.shape(),
-                a.heads
-            )
-        },
-    )?;
-    check(
-        k.cols() == a.kv_heads * d && v.cols() == a.kv_heads * d && v.rows() == skv,
-        || {
-            format!(
-                "attention: k `{}` {:?} / v `{}` {:?} must be (S_kv, {}·{d})",
-                k.name(),
-                k.shape(),
-                v.name(),
-                v.shape(),
-                a.kv_heads
-            )
-        },
-    )?;
+    check(k.cols() == a.kv_heads * d && v.cols() == a.kv_heads * d && v.rows() == skv, || {
+        format!(
+            "attention: k `{}` {:?} / v `{}` {:?} must be (S_kv, {}·{d})",
+            k.name(),
+            k.shape(),
+            v.name(),
+            v.shape(),
+            a.kv_heads
+        )
+    })?;
     check(skv > 0, || "attention: no keys".into())?;
     let views = [rec.view(q)?, rec.view(k)?, rec.view(v)?, rec.view(o)?];
     let params = Params {
@@ -145,48 +127,25 @@ pub fn attention(
         scale: a.scale,
         pad: 0,
     };
-    let mut bindings: Vec<_> = views
-        .into_iter()
-        .enumerate()
-        .map(|(i, v)| (i as u32 + 1, v))
-        .collect();
+    let mut bindings: Vec<_> = views.into_iter().enumerate().map(|(i, v)| (i as u32 + 1, v)).collect();
     if let Some(r) = a.mask.ranges {
         r.expect_dtype(DType::U32, "attention ranges")?;
         check(r.len() == 2 * sq, || {
-            format!(
-                "attention: ranges `{}` has {} values, expected 2·{sq}",
-                r.name(),
-                r.len()
-            )
+            format!("attention: ranges `{}` has {} values, expected 2·{sq}", r.name(), r.len())
         })?;
         let rv = rec.view(r)?;
-        check(rv.off == 0, || {
-            "attention: ranges must start their buffer".into()
-        })?;
+        check(rv.off == 0, || "attention: ranges must start their buffer".into())?;
         bindings.push((5, rv));
     }
     if let Some(m) = a.mask.key_mask {
         m.expect_dtype(DType::U32, "attention key mask")?;
-        check(m.len() == skv, || {
-            format!(
-                "attention: key mask `{}` has {} values, expected {skv}",
-                m.name(),
-                m.len()
-            )
-        })?;
+        check(m.len() == skv, || format!("attention: key mask `{}` has {} values, expected {skv}", m.name(), m.len()))?;
         let mv = rec.view(m)?;
-        check(mv.off == 0, || {
-            "attention: key mask must start its buffer".into()
-        })?;
+        check(mv.off == 0, || "attention: key mask must start its buffer".into())?;
         bindings.push((6, mv));
     }
     let t = rec.engine().tuning;
-    let key = key(
-        &t,
-        a.mask.causal.is_some(),
-        a.mask.ranges.is_some(),
-        a.mask.key_mask.is_some(),
-    );
+    let key = key(&t, a.mask.causal.is_some(), a.mask.ranges.is_some(), a.mask.key_mask.is_some());
     let label = format!("attention {}", q.name());
     rec.dispatch(key, &label, &params, bindings, [params.sq, params.heads, 1])
 }

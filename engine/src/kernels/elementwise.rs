@@ -36,10 +36,7 @@ enum Op {
 
 fn key(op: Op, act: Activation) -> KernelKey {
     let act = if op == Op::Act { act.id() } else { 0 };
-    KernelKey::new(
-        "elementwise.wgsl",
-        &[("WG", WG), ("OP", op as u32), ("ACT", act)],
-    )
+    KernelKey::new("elementwise.wgsl", &[("WG", WG), ("OP", op as u32), ("ACT", act)])
 }
 
 pub(super) fn keys() -> Vec<KernelKey> {
@@ -64,13 +61,7 @@ fn record(
     let (rows, cols) = (y.rows(), y.cols());
     let same = |t: &Tensor| t.rows() == rows && t.cols() == cols;
     check(same(a), || {
-        format!(
-            "element-wise: `{}` is {:?} but output `{}` is {:?}",
-            a.name(),
-            a.shape(),
-            y.name(),
-            y.shape()
-        )
+        format!("element-wise: `{}` is {:?} but output `{}` is {:?}", a.name(), a.shape(), y.name(), y.shape())
     })?;
     let (av, yv) = (rec.view(a)?, rec.view(y)?);
     let mut params = Params {
@@ -89,13 +80,7 @@ fn record(
     if let Some(b) = b {
         f32_only(&[(b, "second input")], "element-wise")?;
         check(same(b), || {
-            format!(
-                "element-wise: `{}` is {:?} but output `{}` is {:?}",
-                b.name(),
-                b.shape(),
-                y.name(),
-                y.shape()
-            )
+            format!("element-wise: `{}` is {:?} but output `{}` is {:?}", b.name(), b.shape(), y.name(), y.shape())
         })?;
         let bv = rec.view(b)?;
         params.b_off = bv.off;

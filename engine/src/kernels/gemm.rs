@@ -16,19 +16,10 @@ pub struct Epilogue {
 }
 
 impl Epilogue {
-    pub const NONE: Epilogue = Epilogue {
-        act: Activation::None,
-        accumulate: false,
-    };
-    pub const RESIDUAL: Epilogue = Epilogue {
-        act: Activation::None,
-        accumulate: true,
-    };
+    pub const NONE: Epilogue = Epilogue { act: Activation::None, accumulate: false };
+    pub const RESIDUAL: Epilogue = Epilogue { act: Activation::None, accumulate: true };
     pub fn act(act: Activation) -> Epilogue {
-        Epilogue {
-            act,
-            accumulate: false,
-        }
+        Epilogue { act, accumulate: false }
     }
 }
 
@@ -51,25 +42,16 @@ struct Params {
     pad: [u32; 2],
 }
 
-fn key(
-    t: &Tuning,
-    small: bool,
-    wdt: u32,
-    bias: bool,
-    act: Activation,
-    accumulate: bool,
-) -> KernelKey {
-    let (wg, rows) = if small {
-        (t.gemv_wg, 0)
-    } else {
-        (t.gemm_wg, t.gemm_rows)
-    };
+#[allow(clippy::too_many_arguments)]
+fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, act: Activation, accumulate: bool) -> KernelKey {
+    let (wg, rows) = if small { (t.gemv_wg, 0) } else { (t.gemm_wg, t.gemm_rows) };
     KernelKey::new(
         "gemm.wgsl",
         &[
             ("WG", wg),
             ("ROWS", rows),
             ("SMALL", small as u32),
+            ("XVEC", xvec as u32),
             ("WDT", wdt),
             ("BIAS", bias as u32),
             ("ACT", act.id()),
@@ -86,7 +68,9 @@ pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
             for bias in [false, true] {
                 for act in Activation::ALL {
                     for acc in [false, true] {
-                        v.push(key(t, small, wdt, bias, act, acc));
+                        for xvec in [false, true] {
+                            v.push(key(t, small, xvec, wdt, bias, act, acc));
+                        }
                     }
                 }
             }
@@ -109,47 +93,23 @@ pub fn linear(
     let (m, k) = (x.rows(), x.cols());
     let n = w.rows();
     check(w.cols() == k, || {
-        format!(
-            "linear: input `{}` has {k} columns but weight `{}` is {:?} (out, in)",
-            x.name(),
-            w.name(),
-            w.shape()
-        )
+        format!("linear: input `{}` has {k} columns but weight `{}` is {:?} (out, in)", x.name(), w.name(), w.shape())
     })?;
     check(y.rows() == m && y.cols() == n, || {
-        format!(
-            "linear: output `{}` is {:?}, expected ({m}, {n})",
-            y.name(),
-            y.shape()
-        )
+        format!("linear: output `{}` is {:?}, expected ({m}, {n})", y.name(), y.shape())
     })?;
     check(w.row_stride() % 8 == 0 && w.offset() % 8 == 0, || {
-        format!(
-            "linear: weight `{}` rows are not 8-aligned; upload it with Engine::upload_weight",
-            w.name()
-        )
+        format!("linear: weight `{}` rows are not 8-aligned; upload it with Engine::upload_weight", w.name())
     })?;
     if let Some(b) = bias {
         b.expect_dtype(DType::F32, "linear bias")?;
-        check(b.len() == n, || {
-            format!(
-                "linear: bias `{}` has {} values, expected {n}",
-                b.name(),
-                b.len()
-            )
-        })?;
+        check(b.len() == n, || format!("linear: bias `{}` has {} values, expected {n}", b.name(), b.len()))?;
     }
     let small = m <= SMALL_M;
     let t = rec.engine().tuning;
-    let key = key(
-        &t,
-        small,
-        w.dtype().wdt()?,
-        bias.is_some(),
-        ep.act,
-        ep.accumulate,
-    );
     let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
+    let xvec = xv.off % 4 == 0 && xv.stride % 4 == 0;
+    let key = key(&t, small, xvec, w.dtype().wdt()?, bias.is_some(), ep.act, ep.accumulate);
     let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
     let mut b_off = 0;
     if let Some(b) = bias {

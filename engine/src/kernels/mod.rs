@@ -34,13 +34,8 @@ pub enum Activation {
 }
 
 impl Activation {
-    pub const ALL: [Activation; 5] = [
-        Activation::None,
-        Activation::GeluTanh,
-        Activation::GeluErf,
-        Activation::Silu,
-        Activation::Relu,
-    ];
+    pub const ALL: [Activation; 5] =
+        [Activation::None, Activation::GeluTanh, Activation::GeluErf, Activation::Silu, Activation::Relu];
 
     pub(crate) fn id(self) -> u32 {
         self as u32
@@ -51,13 +46,9 @@ impl Activation {
         match self {
             Activation::None => x,
             Activation::GeluTanh => {
-                0.5 * x
-                    * (1.0
-                        + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).tanh())
+                0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).tanh())
             }
-            Activation::GeluErf => {
-                0.5 * x * (1.0 + crate::reference::erf(x / std::f64::consts::SQRT_2))
-            }
+            Activation::GeluErf => 0.5 * x * (1.0 + crate::reference::erf(x / std::f64::consts::SQRT_2)),
             Activation::Silu => x / (1.0 + (-x).exp()),
             Activation::Relu => x.max(0.0),
         }
@@ -80,11 +71,7 @@ pub(crate) fn f32_only(ts: &[(&Tensor, &str)], op: &str) -> Result<()> {
 }
 
 pub(crate) fn u32_of(v: usize, what: &str) -> Result<u32> {
-    u32::try_from(v).map_err(|_| {
-        Error::Limit(format!(
-            "{what} = {v} does not fit the kernels' 32-bit indices"
-        ))
-    })
+    u32::try_from(v).map_err(|_| Error::Limit(format!("{what} = {v} does not fit the kernels' 32-bit indices")))
 }
 
 /// Split a row count over grid y (and z past the per-dimension limit); kernels recombine it as

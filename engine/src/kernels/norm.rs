@@ -50,14 +50,7 @@ struct Params {
     pad: [u32; 3],
 }
 
-fn key(
-    t: &Tuning,
-    c: &Caps,
-    kind: NormKind,
-    affine: bool,
-    bias: bool,
-    modulate: bool,
-) -> KernelKey {
+fn key(t: &Tuning, c: &Caps, kind: NormKind, affine: bool, bias: bool, modulate: bool) -> KernelKey {
     KernelKey::new(
         "norm.wgsl",
         &[
@@ -90,29 +83,15 @@ pub fn norm(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor) -> Result<()> 
     f32_only(&[(x, "input"), (y, "output")], "norm")?;
     let (rows, cols) = (x.rows(), x.cols());
     check(y.rows() == rows && y.cols() == cols, || {
-        format!(
-            "norm: output `{}` is {:?}, input `{}` is {:?}",
-            y.name(),
-            y.shape(),
-            x.name(),
-            x.shape()
-        )
+        format!("norm: output `{}` is {:?}, input `{}` is {:?}", y.name(), y.shape(), x.name(), x.shape())
     })?;
     for (p, what) in [(n.weight, "weight"), (n.bias, "bias")] {
         if let Some(p) = p {
             f32_only(&[(p, what)], "norm")?;
-            check(p.len() == cols, || {
-                format!(
-                    "norm {what} `{}` has {} values, expected {cols}",
-                    p.name(),
-                    p.len()
-                )
-            })?;
+            check(p.len() == cols, || format!("norm {what} `{}` has {} values, expected {cols}", p.name(), p.len()))?;
         }
     }
-    check(!(n.kind == NormKind::Rms && n.bias.is_some()), || {
-        "RMSNorm has no bias".to_string()
-    })?;
+    check(!(n.kind == NormKind::Rms && n.bias.is_some()), || "RMSNorm has no bias".to_string())?;
     let (xv, yv) = (rec.view(x)?, rec.view(y)?);
     let mut bindings = vec![(1, xv.clone()), (2, yv.clone())];
     let mut params = Params {
@@ -144,21 +123,16 @@ pub fn norm(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor) -> Result<()> 
     if let Some(m) = n.modulation {
         f32_only(&[(m.scale, "scale"), (m.shift, "shift")], "modulation")?;
         let g = m.scale.rows();
-        check(
-            m.scale.cols() == cols && m.shift.cols() == cols && m.shift.rows() == g,
-            || {
-                format!(
-                    "modulation `{}` {:?} / `{}` {:?} must both be (G, {cols})",
-                    m.scale.name(),
-                    m.scale.shape(),
-                    m.shift.name(),
-                    m.shift.shape()
-                )
-            },
-        )?;
-        check(g >= 1 && rows % g == 0, || {
-            format!("modulation has {g} rows, which does not divide {rows} rows")
+        check(m.scale.cols() == cols && m.shift.cols() == cols && m.shift.rows() == g, || {
+            format!(
+                "modulation `{}` {:?} / `{}` {:?} must both be (G, {cols})",
+                m.scale.name(),
+                m.scale.shape(),
+                m.shift.name(),
+                m.shift.shape()
+            )
         })?;
+        check(g >= 1 && rows % g == 0, || format!("modulation has {g} rows, which does not divide {rows} rows"))?;
         let (sv, hv) = (rec.view(m.scale)?, rec.view(m.shift)?);
         if sv.buffer != hv.buffer || sv.window != hv.window || sv.stride != hv.stride {
             return Err(Error::Shape(format!(
@@ -175,14 +149,7 @@ pub fn norm(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor) -> Result<()> 
     }
     let t = rec.engine().tuning;
     let c = rec.engine().caps;
-    let key = key(
-        &t,
-        &c,
-        n.kind,
-        n.weight.is_some(),
-        n.bias.is_some(),
-        n.modulation.is_some(),
-    );
+    let key = key(&t, &c, n.kind, n.weight.is_some(), n.bias.is_some(), n.modulation.is_some());
     let (gx, gy) = rows_grid(params.rows);
     let label = format!("norm {}", x.name());
     rec.dispatch(key, &label, &params, bindings, [gx, gy, 1])
@@ -197,38 +164,10 @@ pub fn layer_norm(
     eps: f32,
     y: &Tensor,
 ) -> Result<()> {
-    norm(
-        rec,
-        &Norm {
-            kind: NormKind::Layer,
-            eps,
-            weight,
-            bias,
-            modulation: None,
-        },
-        x,
-        y,
-    )
+    norm(rec, &Norm { kind: NormKind::Layer, eps, weight, bias, modulation: None }, x, y)
 }
 
 /// RMSNorm with optional weight. For per-head norms (q_norm/k_norm) pass (S·H, D) views.
-pub fn rms_norm(
-    rec: &mut Recorder,
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    eps: f32,
-    y: &Tensor,
-) -> Result<()> {
-    norm(
-        rec,
-        &Norm {
-            kind: NormKind::Rms,
-            eps,
-            weight,
-            bias: None,
-            modulation: None,
-        },
-        x,
-        y,
-    )
+pub fn rms_norm(rec: &mut Recorder, x: &Tensor, weight: Option<&Tensor>, eps: f32, y: &Tensor) -> Result<()> {
+    norm(rec, &Norm { kind: NormKind::Rms, eps, weight, bias: None, modulation: None }, x, y)
 }

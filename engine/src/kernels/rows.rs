@@ -24,21 +24,12 @@ struct RowParams {
 fn row_key(scatter: bool, accumulate: bool, wdt: u32) -> KernelKey {
     KernelKey::new(
         "rows.wgsl",
-        &[
-            ("WG", WG),
-            ("SCATTER", scatter as u32),
-            ("ACCUM", accumulate as u32),
-            ("WDT", wdt),
-            ("W_BINDING", 1),
-        ],
+        &[("WG", WG), ("SCATTER", scatter as u32), ("ACCUM", accumulate as u32), ("WDT", wdt), ("W_BINDING", 1)],
     )
 }
 
 fn sin_key(cos_first: bool) -> KernelKey {
-    KernelKey::new(
-        "sinusoid.wgsl",
-        &[("WG", WG), ("COS_FIRST", cos_first as u32)],
-    )
+    KernelKey::new("sinusoid.wgsl", &[("WG", WG), ("COS_FIRST", cos_first as u32)])
 }
 
 pub(super) fn keys() -> Vec<KernelKey> {
@@ -52,13 +43,7 @@ pub(super) fn keys() -> Vec<KernelKey> {
 
 fn indices(idx: &Tensor, n: usize, op: &str) -> Result<()> {
     idx.expect_dtype(DType::U32, &format!("{op} indices"))?;
-    check(idx.len() == n, || {
-        format!(
-            "{op}: `{}` has {} indices, expected {n}",
-            idx.name(),
-            idx.len()
-        )
-    })
+    check(idx.len() == n, || format!("{op}: `{}` has {} indices, expected {n}", idx.name(), idx.len()))
 }
 
 /// `y[i] = table[idx[i]]`. The table may be f32, f16 or bf16 (made by `Engine::upload_weight`);
@@ -67,27 +52,13 @@ pub fn gather_rows(rec: &mut Recorder, table: &Tensor, idx: &Tensor, y: &Tensor)
     f32_only(&[(y, "output")], "gather")?;
     indices(idx, y.rows(), "gather")?;
     check(table.cols() == y.cols(), || {
-        format!(
-            "gather: table `{}` {:?} vs output `{}` {:?}",
-            table.name(),
-            table.shape(),
-            y.name(),
-            y.shape()
-        )
+        format!("gather: table `{}` {:?} vs output `{}` {:?}", table.name(), table.shape(), y.name(), y.shape())
     })?;
-    check(
-        table.dtype() == DType::F32 || (table.row_stride() % 8 == 0 && table.offset() % 8 == 0),
-        || {
-            format!(
-                "gather: table `{}` rows are not 8-aligned; upload it with Engine::upload_weight",
-                table.name()
-            )
-        },
-    )?;
+    check(table.dtype() == DType::F32 || (table.row_stride() % 8 == 0 && table.offset() % 8 == 0), || {
+        format!("gather: table `{}` rows are not 8-aligned; upload it with Engine::upload_weight", table.name())
+    })?;
     let (tv, iv, yv) = (rec.view(table)?, rec.view(idx)?, rec.view(y)?);
-    check(iv.off == 0, || {
-        "gather: indices must start their buffer".into()
-    })?;
+    check(iv.off == 0, || "gather: indices must start their buffer".into())?;
     let p = RowParams {
         n: u32_of(y.rows(), "rows")?,
         cols: u32_of(y.cols(), "cols")?,
@@ -101,38 +72,18 @@ pub fn gather_rows(rec: &mut Recorder, table: &Tensor, idx: &Tensor, y: &Tensor)
     let (gy, gz) = rows_grid(p.n);
     let gx = u32_of(y.cols().div_ceil(WG as usize), "workgroups")?;
     let label = format!("gather {}", table.name());
-    rec.dispatch(
-        row_key(false, false, table.dtype().wdt()?),
-        &label,
-        &p,
-        vec![(1, tv), (2, iv), (3, yv)],
-        [gx, gy, gz],
-    )
+    rec.dispatch(row_key(false, false, table.dtype().wdt()?), &label, &p, vec![(1, tv), (2, iv), (3, yv)], [gx, gy, gz])
 }
 
 /// `y[idx[i]] = src[i]`, or `+=` with `accumulate` (DeepStack injection). Indices past y are skipped.
-pub fn scatter_rows(
-    rec: &mut Recorder,
-    src: &Tensor,
-    idx: &Tensor,
-    y: &Tensor,
-    accumulate: bool,
-) -> Result<()> {
+pub fn scatter_rows(rec: &mut Recorder, src: &Tensor, idx: &Tensor, y: &Tensor, accumulate: bool) -> Result<()> {
     f32_only(&[(src, "input"), (y, "output")], "scatter")?;
     indices(idx, src.rows(), "scatter")?;
     check(src.cols() == y.cols(), || {
-        format!(
-            "scatter: `{}` {:?} vs output `{}` {:?}",
-            src.name(),
-            src.shape(),
-            y.name(),
-            y.shape()
-        )
+        format!("scatter: `{}` {:?} vs output `{}` {:?}", src.name(), src.shape(), y.name(), y.shape())
     })?;
     let (sv, iv, yv) = (rec.view(src)?, rec.view(idx)?, rec.view(y)?);
-    check(iv.off == 0, || {
-        "scatter: indices must start their buffer".into()
-    })?;
+    check(iv.off == 0, || "scatter: indices must start their buffer".into())?;
     let p = RowParams {
         n: u32_of(src.rows(), "rows")?,
         cols: u32_of(src.cols(), "cols")?,
@@ -146,13 +97,7 @@ pub fn scatter_rows(
     let (gy, gz) = rows_grid(p.n);
     let gx = u32_of(src.cols().div_ceil(WG as usize), "workgroups")?;
     let label = format!("scatter {}", y.name());
-    rec.dispatch(
-        row_key(true, accumulate, 0),
-        &label,
-        &p,
-        vec![(1, sv), (2, iv), (3, yv)],
-        [gx, gy, gz],
-    )
+    rec.dispatch(row_key(true, accumulate, 0), &label, &p, vec![(1, sv), (2, iv), (3, yv)], [gx, gy, gz])
 }
 
 /// Sinusoidal features `f_j = t·base^(−j/denom)`, j < half, written as [cos f, sin f] or
@@ -171,9 +116,7 @@ impl Sinusoid {
     /// (`-math.log(base) * arange(half) / denom`) and a correctly rounded exp.
     pub fn frequencies(&self) -> Vec<f32> {
         let ln = -(self.base as f64).ln() as f32;
-        (0..self.half)
-            .map(|j| ((ln * j as f32 / self.denom) as f64).exp() as f32)
-            .collect()
+        (0..self.half).map(|j| ((ln * j as f32 / self.denom) as f64).exp() as f32).collect()
     }
 }
 
@@ -203,11 +146,7 @@ pub fn sinusoidal(rec: &mut Recorder, s: &Sinusoid, t: &Tensor, y: &Tensor) -> R
             2 * s.half
         )
     })?;
-    let freq = rec.engine().upload(
-        &format!("{} frequencies", y.name()),
-        &[s.half],
-        &s.frequencies(),
-    )?;
+    let freq = rec.engine().upload(&format!("{} frequencies", y.name()), &[s.half], &s.frequencies())?;
     let (tv, yv, fv) = (rec.view(t)?, rec.view(y)?, rec.view(&freq)?);
     let p = SinParams {
         rows: u32_of(y.rows(), "rows")?,
@@ -220,11 +159,5 @@ pub fn sinusoidal(rec: &mut Recorder, s: &Sinusoid, t: &Tensor, y: &Tensor) -> R
     };
     let gx = u32_of(s.half.div_ceil(WG as usize), "workgroups")?;
     let label = format!("sinusoidal {}", y.name());
-    rec.dispatch(
-        sin_key(s.cos_first),
-        &label,
-        &p,
-        vec![(1, tv), (2, yv), (3, fv)],
-        [gx, p.rows, 1],
-    )
+    rec.dispatch(sin_key(s.cos_first), &label, &p, vec![(1, tv), (2, yv), (3, fv)], [gx, p.rows, 1])
 }
