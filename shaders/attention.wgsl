@@ -1,15 +1,22 @@
-// Multi-head attention with an online (flash-style) softmax in f32, one workgroup per
-// (query row, head). Keys are visited in chunks of WG: each invocation scores one key of the chunk,
-// the chunk maximum rescales the running sum and the output accumulators, and each invocation owns
-// output dimensions d ≡ lid (mod WG). Nothing of size S_kv is ever materialized.
+// Multi-head attention with an online (flash-style) softmax in f32.
 //
-// Masking: the query row attends to keys [lo, hi) where
+// One workgroup per (block of WG query rows, head); one invocation per query row, holding its q row
+// and output accumulator privately. The workgroup walks the union of its rows' key ranges (given per
+// block by the host) in tiles of BK keys: every invocation reads the same K and V rows at the same
+// time (one broadcast load on software rasterizers, an L1 broadcast on GPUs), scores the tile against
+// its own row, rescales its accumulator once per tile by the change of its running maximum, and
+// accumulates p·V. No barriers, no workgroup memory, no S_kv-sized buffers.
+//
+// Masking: query row i attends to keys [lo, hi) where
 //   lo, hi = 0, S_kv                          by default (bidirectional / cross-attention),
-//   lo, hi = ranges[2·row], ranges[2·row+1]   with RANGES (segments: one image per segment),
-//   hi = min(hi, row + causal_shift + 1)       with CAUSAL,
-// and with KEYMASK only keys whose mask[j] != 0 (key padding). A row with no key outputs zeros.
-// GQA: query head h reads KV head h / (heads / kv_heads).
-// Defines: WG, MAX_D (multiple of WG, >= head_dim), CAUSAL, RANGES, KEYMASK.
+//   lo, hi = ranges[2i], ranges[2i+1]         with RANGES (segments: one image per segment),
+//   hi = min(hi, i + causal_shift + 1)        with CAUSAL,
+// and with KEYMASK only keys whose keymask[j] != 0 (key padding). A row with no key outputs zeros.
+// With RANGES, ranges[2·sq + 2b], ranges[2·sq + 2b + 1] is the union for query block b.
+// GQA: query head h reads KV head h / (heads / kv_heads). head_dim is a multiple of 4: rows are
+// processed as vec4, which also keeps the loop count per invocation low (llvmpipe stops every loop
+// of an invocation after 65535 iterations in total; the launcher refuses shapes beyond that).
+// Defines: WG, MAX_D (>= head_dim, multiple of 4), BK (keys per tile), CAUSAL, RANGES, KEYMASK.
 
 struct Params {
     sq: u32,
@@ -42,98 +49,98 @@ struct Params {
 @group(0) @binding(6) var<storage, read> keymask: array<u32>;
 #endif
 
-const PER: u32 = MAX_D / WG;
-const NEG_INF: f32 = -3.0e38;
+const NEG: f32 = -3.0e38; // finite "minus infinity": no inf arithmetic on any backend
+const D4: u32 = MAX_D / 4u;
 
-var<workgroup> qs: array<f32, MAX_D>;
-var<workgroup> ps: array<f32, WG>;
-var<workgroup> red: array<f32, WG>;
+fn k4(i: u32) -> vec4<f32> {
+    return vec4<f32>(k[i], k[i + 1u], k[i + 2u], k[i + 3u]);
+}
+
+fn v4(i: u32) -> vec4<f32> {
+    return vec4<f32>(v[i], v[i + 1u], v[i + 2u], v[i + 3u]);
+}
 
 @compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let row = wid.x;
+    let row = wid.x * WG + lid;
     let h = wid.y;
+    let live_row = row < p.sq;
+    let r = min(row, p.sq - 1u);
     let kvh = h / (p.heads / p.kv_heads);
-    let qb = p.q_off + row * p.q_stride + h * p.d;
-    for (var d = lid; d < p.d; d += WG) {
-        qs[d] = q[qb + d] * p.scale;
-    }
+    let d = p.d;
+
+    // This row's key range and the block's union (the loop bounds, the same for the workgroup).
     var lo = 0u;
     var hi = p.skv;
+    var span_lo = 0u;
+    var span_hi = p.skv;
 #if RANGES
-    lo = ranges[2u * row];
-    hi = min(ranges[2u * row + 1u], p.skv);
+    lo = ranges[2u * r];
+    hi = min(ranges[2u * r + 1u], p.skv);
+    span_lo = ranges[2u * p.sq + 2u * wid.x];
+    span_hi = min(ranges[2u * p.sq + 2u * wid.x + 1u], p.skv);
 #endif
 #if CAUSAL
-    hi = min(hi, row + p.causal_shift + 1u);
+    hi = min(hi, r + p.causal_shift + 1u);
+    span_hi = min(span_hi, min(wid.x * WG + WG, p.sq) - 1u + p.causal_shift + 1u);
 #endif
-    workgroupBarrier();
 
-    let kb = p.k_off + kvh * p.d;
-    let vb = p.v_off + kvh * p.d;
-    var m = NEG_INF;       // running maximum (finite sentinel: no inf arithmetic on any backend)
-    var l = 0.0;           // this invocation's share of the running denominator
-    var acc: array<f32, PER>;
-    for (var base = lo; base < hi; base += WG) {
-        let j = base + lid;
-        var s = NEG_INF;
-        var live = j < hi;
+    let d4 = d / 4u;
+    var qr: array<vec4<f32>, D4>;
+    var acc: array<vec4<f32>, D4>;
+    let qb = p.q_off + r * p.q_stride + h * d;
+    for (var c = 0u; c < d4; c++) {
+        let i = qb + 4u * c;
+        qr[c] = vec4<f32>(q[i], q[i + 1u], q[i + 2u], q[i + 3u]) * p.scale;
+        acc[c] = vec4<f32>(0.0);
+    }
+    var m = NEG;
+    var l = 0.0;
+    var sc: array<f32, BK>;
+    let kb = p.k_off + kvh * d;
+    let vb = p.v_off + kvh * d;
+    for (var base = span_lo; base < span_hi; base += BK) {
+        let n = min(BK, span_hi - base);
+        var mx = m;
+        for (var t = 0u; t < n; t++) {
+            let j = base + t;
+            var visible = j >= lo && j < hi;
 #if KEYMASK
-        live = live && keymask[min(j, p.skv - 1u)] != 0u;
+            visible = visible && keymask[j] != 0u;
 #endif
-        if (live) {
             let kr = kb + j * p.k_stride;
-            var dot = 0.0;
-            for (var d = 0u; d < p.d; d++) {
-                dot += qs[d] * k[kr + d];
+            var dot4 = vec4<f32>(0.0);
+            for (var c = 0u; c < d4; c++) {
+                dot4 += qr[c] * k4(kr + 4u * c);
             }
-            s = dot;
+            let dot = dot4.x + dot4.y + dot4.z + dot4.w;
+            sc[t] = select(NEG, dot, visible);
+            mx = max(mx, sc[t]);
         }
-        // Chunk maximum through a shared-memory tree.
-        red[lid] = s;
-        workgroupBarrier();
-        for (var w = WG / 2u; w > 0u; w >>= 1u) {
-            if (lid < w) {
-                red[lid] = max(red[lid], red[lid + w]);
+        let alpha = exp(m - mx);
+        l *= alpha;
+        for (var c = 0u; c < d4; c++) {
+            acc[c] *= alpha;
+        }
+        for (var t = 0u; t < n; t++) {
+            let pt = select(0.0, exp(sc[t] - mx), sc[t] > NEG);
+            l += pt;
+            let vr = vb + (base + t) * p.v_stride;
+            for (var c = 0u; c < d4; c++) {
+                acc[c] += pt * v4(vr + 4u * c);
             }
-            workgroupBarrier();
         }
-        let m_new = max(m, red[0]);
-        let alpha = exp(m - m_new);
-        let pj = select(0.0, exp(s - m_new), live);
-        ps[lid] = pj;
-        l = l * alpha + pj;
-        m = m_new;
-        workgroupBarrier();
-        let n = min(WG, hi - base);
-        for (var i = 0u; i < PER; i++) {
-            let d = lid + i * WG;
-            var a = acc[i] * alpha;
-            if (d < p.d) {
-                for (var t = 0u; t < n; t++) {
-                    a += ps[t] * v[vb + (base + t) * p.v_stride + d];
-                }
-            }
-            acc[i] = a;
-        }
-        workgroupBarrier();
+        m = mx;
     }
-    // Total denominator.
-    red[lid] = l;
-    workgroupBarrier();
-    for (var w = WG / 2u; w > 0u; w >>= 1u) {
-        if (lid < w) {
-            red[lid] += red[lid + w];
-        }
-        workgroupBarrier();
-    }
-    let total = red[0];
-    let inv = select(0.0, 1.0 / total, total > 0.0);
-    let ob = p.o_off + row * p.o_stride + h * p.d;
-    for (var i = 0u; i < PER; i++) {
-        let d = lid + i * WG;
-        if (d < p.d) {
-            o[ob + d] = acc[i] * inv;
+    if (live_row) {
+        let inv = select(0.0, 1.0 / l, l > 0.0);
+        let ob = p.o_off + row * p.o_stride + h * d;
+        for (var c = 0u; c < d4; c++) {
+            let a = acc[c] * inv;
+            o[ob + 4u * c] = a.x;
+            o[ob + 4u * c + 1u] = a.y;
+            o[ob + 4u * c + 2u] = a.z;
+            o[ob + 4u * c + 3u] = a.w;
         }
     }
 }

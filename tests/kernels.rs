@@ -229,12 +229,15 @@ fn attention_matches_reference() {
     };
     let cases = vec![
         c(1, 1, 1, 1, 8, false, None, false),
-        c(7, 7, 2, 1, 16, true, None, false),                  // causal GQA
-        c(70, 70, 4, 2, 128, true, None, false),               // text model: GQA 2:1, head_dim 128, > one chunk
+        c(1, 600, 1, 1, 64, false, None, false),  // many key tiles
+        c(130, 130, 2, 2, 32, true, None, false), // causal across query blocks
+        c(150, 150, 2, 1, 16, false, Some(vec![70, 3, 77]), false), // segments straddling query blocks
+        c(7, 7, 2, 1, 16, true, None, false),     // causal GQA
+        c(70, 70, 4, 2, 128, true, None, false),  // text model: GQA 2:1, head_dim 128, > one chunk
         c(50, 50, 3, 3, 64, false, Some(vec![20, 30]), false), // vision: two images, bidirectional per image
-        c(9, 130, 2, 2, 256, false, None, true),               // cross-attention over a padded context, head_dim 256
-        c(41, 33, 12, 12, 64, false, None, false),             // DiT cross-attention shape class
-        c(5, 67, 1, 1, 100, false, None, true),                // head_dim not a multiple of the workgroup
+        c(9, 130, 2, 2, 256, false, None, true),  // cross-attention over a padded context, head_dim 256
+        c(41, 33, 12, 12, 64, false, None, false), // DiT cross-attention shape class
+        c(5, 67, 1, 1, 100, false, None, true),   // head_dim not a multiple of the workgroup
     ];
     each(|e| {
         let mut rng = Rng::new(6);
@@ -258,15 +261,7 @@ fn attention_matches_reference() {
                 }
                 (lo, lo)
             };
-            let ranges = a.segments.as_ref().map(|_| {
-                let r: Vec<u32> = (0..a.sq)
-                    .flat_map(|i| {
-                        let (lo, hi) = seg_of(i);
-                        [lo as u32, hi as u32]
-                    })
-                    .collect();
-                e.upload_u32("ranges", &r).unwrap()
-            });
+            let ranges = a.segments.as_ref().map(|s| Mask::segments(s));
             let keep: Vec<u32> =
                 (0..a.skv).map(|j| if a.key_pad && (j % 7 == 3 || j >= a.skv - 4) { 0 } else { 1 }).collect();
             let mask = a.key_pad.then(|| e.upload_u32("key mask", &keep).unwrap());
@@ -275,7 +270,7 @@ fn attention_matches_reference() {
                 kv_heads: a.kv_heads,
                 head_dim: a.d,
                 scale: 1.0 / (a.d as f32).sqrt(),
-                mask: Mask { causal: a.causal.then_some(0), ranges: ranges.as_ref(), key_mask: mask.as_ref() },
+                mask: Mask { causal: a.causal.then_some(0), ranges: ranges.as_deref(), key_mask: mask.as_ref() },
             };
             run(e, |r| kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap());
             let want = reference::attention(&q, &k, &v, a.sq, a.skv, a.heads, a.kv_heads, a.d, spec.scale, |i, j| {
@@ -292,6 +287,19 @@ fn attention_matches_reference() {
             assert_allclose(&what, &e.read(&ot).unwrap(), &want, 2e-5, 1e-4);
         }
     });
+}
+
+#[test]
+fn attention_refuses_what_llvmpipe_would_cut_short() {
+    let e = &common::configs()[0].engine;
+    if !e.gpu.info.driver.contains("llvmpipe") {
+        return; // the limit is llvmpipe's own
+    }
+    let (q, k) = (e.zeros("q", &[1, 256]).unwrap(), e.zeros("k", &[1200, 256]).unwrap());
+    let o = e.zeros("o", &[1, 256]).unwrap();
+    let spec = Attention { heads: 1, kv_heads: 1, head_dim: 256, scale: 1.0, mask: Mask::default() };
+    let err = kernels::attention(&mut e.recorder(), &spec, &q, &k, &k, &o).unwrap_err().to_string();
+    assert!(err.contains("llvmpipe") && err.contains("1200 keys"), "{err}");
 }
 
 #[test]

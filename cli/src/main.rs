@@ -1,1 +1,100 @@
-fn main() {}
+//! `worldtokens`: the command-line tool of the worldtokens engine.
+
+mod devices;
+mod json;
+mod kernels;
+
+use clap::{Args, Parser, Subcommand};
+use std::process::ExitCode;
+use worldtokens_engine::wgpu;
+use worldtokens_engine::DeviceOptions;
+
+#[derive(Parser)]
+#[command(
+    name = "worldtokens",
+    version,
+    about = "World Tokens robot policies on any GPU backend (Vulkan, Metal, DX12, GL) through WebGPU",
+    long_about = "World Tokens robot policies on any GPU backend (Vulkan, Metal, DX12, GL) through WebGPU, \
+                  with hand-written WGSL kernels.\n\n\
+                  Pick the adapter with --backend / --adapter / --software, or the usual wgpu variables \
+                  WGPU_BACKEND and WGPU_ADAPTER_NAME.",
+    after_help = "Examples:\n  \
+                  worldtokens devices                      list adapters and the one the engine picks\n  \
+                  worldtokens kernels                      GEMM GFLOPS and dispatch overhead at the policy's shapes\n  \
+                  worldtokens --software kernels --json    the same on the software adapter, as JSON\n  \
+                  worldtokens --backend metal devices      only Metal adapters"
+)]
+struct Cli {
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args)]
+struct DeviceArgs {
+    /// Backend to use: vulkan, metal, dx12 or gl (default: WGPU_BACKEND, else all)
+    #[arg(long, global = true, value_parser = parse_backend)]
+    backend: Option<wgpu::Backends>,
+    /// Use the adapter whose name contains this text (default: WGPU_ADAPTER_NAME)
+    #[arg(long, global = true)]
+    adapter: Option<String>,
+    /// Use a software adapter (lavapipe, llvmpipe, WARP)
+    #[arg(long, global = true)]
+    software: bool,
+    /// Leave optional features (f16, subgroups, timestamps) off, to check the fallbacks
+    #[arg(long, global = true)]
+    no_optional_features: bool,
+}
+
+impl DeviceArgs {
+    fn options(&self) -> DeviceOptions {
+        DeviceOptions {
+            backends: self.backend,
+            adapter_name: self.adapter.clone(),
+            software: self.software,
+            no_optional_features: self.no_optional_features,
+        }
+    }
+}
+
+fn parse_backend(s: &str) -> Result<wgpu::Backends, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "vulkan" | "vk" => Ok(wgpu::Backends::VULKAN),
+        "metal" | "mtl" => Ok(wgpu::Backends::METAL),
+        "dx12" | "d3d12" => Ok(wgpu::Backends::DX12),
+        "gl" | "gles" | "opengl" => Ok(wgpu::Backends::GL),
+        _ => Err(format!("unknown backend `{s}`; use vulkan, metal, dx12 or gl")),
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List every adapter wgpu finds, its features and limits, and the one the engine would pick
+    #[command(after_help = "Example:\n  worldtokens devices --json | jq '.adapters[].name'")]
+    Devices {
+        /// Print one JSON object instead of text
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure the engine's kernels at the policy's shapes on the selected adapter: GEMM GFLOPS
+    /// per weight dtype, attention time and the per-dispatch cost of a replayed graph
+    #[command(after_help = "Examples:\n  worldtokens kernels\n  worldtokens kernels --dtype f32 --iters 5\n  \
+                            worldtokens --software kernels --json")]
+    Kernels(kernels::KernelsArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Devices { json } => devices::run(&cli.device.options(), *json),
+        Command::Kernels(args) => kernels::run(&cli.device.options(), args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

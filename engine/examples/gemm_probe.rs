@@ -1,9 +1,8 @@
 //! Time one GEMM shape under a chosen tuning, to tune kernel shapes for a new adapter:
 //!   cargo run --release -p worldtokens-engine --example gemm_probe -- M K N [dtype] [rows] [wg]
-//! Prints the median of 5 runs and the GFLOPS.
+//! Prints the median of 5 runs (GPU timestamps where available) and the GFLOPS.
 
-use worldtokens_engine::kernels::{self, Epilogue};
-use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_engine::{probe, DType, DeviceOptions, Engine};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let a: Vec<String> = std::env::args().skip(1).collect();

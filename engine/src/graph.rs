@@ -8,6 +8,7 @@ use crate::engine::{Counters, Engine};
 use crate::error::{Error, Result};
 use crate::shader::KernelKey;
 use crate::tensor::Tensor;
+use std::collections::HashMap;
 use std::time::Instant;
 
 /// One storage binding: a window of a buffer no larger than the adapter's binding limit, and the
@@ -135,7 +136,18 @@ impl<'e> Recorder<'e> {
         let device = &engine.gpu.device;
         let counters = &engine.counters;
         let slot = engine.limits().min_uniform_buffer_offset_alignment.max(256) as u64;
-        let arena_size = (self.steps.len() as u64).max(1) * slot;
+        // Identical parameters share an arena slot, and identical (kernel, slot, bindings) share a
+        // bind group, so a graph that repeats a dispatch re-binds nothing between the repeats.
+        let mut slots: HashMap<&[u8], u64> = HashMap::new();
+        let step_slot: Vec<u64> = self
+            .steps
+            .iter()
+            .map(|s| {
+                let next = slots.len() as u64;
+                *slots.entry(&s.params[..]).or_insert(next)
+            })
+            .collect();
+        let arena_size = (slots.len() as u64).max(1) * slot;
         let arena = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("graph parameters"),
             size: arena_size,
@@ -144,45 +156,58 @@ impl<'e> Recorder<'e> {
         });
         Counters::add(&counters.buffers);
         let mut bytes = vec![0u8; arena_size as usize];
-        for (i, s) in self.steps.iter().enumerate() {
-            let at = i * slot as usize;
-            bytes[at..at + s.params.len()].copy_from_slice(&s.params);
+        for (params, &i) in &slots {
+            let at = (i * slot) as usize;
+            bytes[at..at + params.len()].copy_from_slice(params);
         }
         engine.gpu.queue.write_buffer(&arena, 0, &bytes);
 
+        type GroupKey<'s> = (&'s KernelKey, u64, Vec<(u32, wgpu::Buffer, (u64, u64))>);
+        let mut groups: HashMap<GroupKey, usize> = HashMap::new();
+        let mut bind_groups: Vec<wgpu::BindGroup> = Vec::new();
         let mut steps = Vec::with_capacity(self.steps.len());
-        for (i, s) in self.steps.iter().enumerate() {
+        for (s, &si) in self.steps.iter().zip(&step_slot) {
             let pipeline = engine.pipeline(&s.key)?;
-            let layout = pipeline.get_bind_group_layout(0);
-            let mut entries = vec![wgpu::BindGroupEntry {
-                binding: 0,
-                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: &arena,
-                    offset: i as u64 * slot,
-                    size: wgpu::BufferSize::new(s.params.len() as u64),
-                }),
-            }];
-            for (b, v) in &s.bindings {
-                entries.push(wgpu::BindGroupEntry {
-                    binding: *b,
-                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: &v.buffer,
-                        offset: v.window.0,
-                        size: wgpu::BufferSize::new(v.window.1),
-                    }),
-                });
-            }
-            let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(&s.label),
-                layout: &layout,
-                entries: &entries,
-            });
-            if let Some(err) = pollster::block_on(scope.pop()) {
-                return Err(Error::Gpu(format!("binding `{}` ({}): {err}", s.label, s.key)));
-            }
-            Counters::add(&counters.bind_groups);
-            steps.push(BuiltStep { pipeline, bind_group, grid: s.grid, label: s.label.clone() });
+            let gkey: GroupKey =
+                (&s.key, si, s.bindings.iter().map(|(b, v)| (*b, v.buffer.clone(), v.window)).collect());
+            let group = match groups.get(&gkey) {
+                Some(&g) => g,
+                None => {
+                    let layout = pipeline.get_bind_group_layout(0);
+                    let mut entries = vec![wgpu::BindGroupEntry {
+                        binding: 0,
+                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                            buffer: &arena,
+                            offset: si * slot,
+                            size: wgpu::BufferSize::new(s.params.len() as u64),
+                        }),
+                    }];
+                    for (b, v) in &s.bindings {
+                        entries.push(wgpu::BindGroupEntry {
+                            binding: *b,
+                            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                                buffer: &v.buffer,
+                                offset: v.window.0,
+                                size: wgpu::BufferSize::new(v.window.1),
+                            }),
+                        });
+                    }
+                    let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+                    let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                        label: Some(&s.label),
+                        layout: &layout,
+                        entries: &entries,
+                    });
+                    if let Some(err) = pollster::block_on(scope.pop()) {
+                        return Err(Error::Gpu(format!("binding `{}` ({}): {err}", s.label, s.key)));
+                    }
+                    Counters::add(&counters.bind_groups);
+                    bind_groups.push(bind_group);
+                    groups.insert(gkey, bind_groups.len() - 1);
+                    bind_groups.len() - 1
+                }
+            };
+            steps.push(BuiltStep { pipeline, group, grid: s.grid, label: s.label.clone() });
         }
 
         let mut regions = self.regions;
@@ -221,6 +246,7 @@ impl<'e> Recorder<'e> {
             device: device.clone(),
             queue: engine.gpu.queue.clone(),
             steps,
+            bind_groups,
             regions,
             timer,
             outputs,
@@ -231,7 +257,8 @@ impl<'e> Recorder<'e> {
 
 struct BuiltStep {
     pipeline: wgpu::ComputePipeline,
-    bind_group: wgpu::BindGroup,
+    /// Index into `Graph::bind_groups`.
+    group: usize,
     grid: [u32; 3],
     label: String,
 }
@@ -253,6 +280,9 @@ struct Output {
 pub struct RunReport {
     /// CPU wall-clock from encoding to the end of readback, in milliseconds.
     pub wall_ms: f64,
+    /// CPU time spent recording and finishing the command buffer (the engine's and wgpu's share of
+    /// a replay, before the driver runs anything).
+    pub encode_ms: f64,
     /// GPU time per region in milliseconds (empty where the adapter has no timestamps).
     pub gpu_ms: Vec<(String, f64)>,
     /// The tensors marked with `Recorder::output`, in order, rows × cols values each.
@@ -264,6 +294,7 @@ pub struct Graph {
     device: wgpu::Device,
     queue: wgpu::Queue,
     steps: Vec<BuiltStep>,
+    bind_groups: Vec<wgpu::BindGroup>,
     regions: Vec<(String, usize)>,
     timer: Option<Timer>,
     outputs: Vec<Output>,
@@ -288,6 +319,21 @@ impl Graph {
         self.regions.get(r + 1).map_or(self.steps.len(), |n| n.1)
     }
 
+    /// Record region `r`'s dispatches, setting pipeline and bind group only when they change.
+    fn dispatch(&self, pass: &mut wgpu::ComputePass, r: usize) {
+        let mut last: Option<(&wgpu::ComputePipeline, usize)> = None;
+        for s in &self.steps[self.regions[r].1..self.region_end(r)] {
+            if last.is_none_or(|(p, _)| p != &s.pipeline) {
+                pass.set_pipeline(&s.pipeline);
+            }
+            if last.is_none_or(|(_, g)| g != s.group) {
+                pass.set_bind_group(0, &self.bind_groups[s.group], &[]);
+            }
+            last = Some((&s.pipeline, s.group));
+            pass.dispatch_workgroups(s.grid[0], s.grid[1], s.grid[2]);
+        }
+    }
+
     /// Encode every dispatch into `enc`.
     fn encode(&self, enc: &mut wgpu::CommandEncoder) {
         let timer = self.timer.as_ref();
@@ -299,11 +345,7 @@ impl Graph {
                 if let Some(t) = timer {
                     pass.write_timestamp(&t.query_set, 2 * r as u32);
                 }
-                for s in &self.steps[self.regions[r].1..self.region_end(r)] {
-                    pass.set_pipeline(&s.pipeline);
-                    pass.set_bind_group(0, &s.bind_group, &[]);
-                    pass.dispatch_workgroups(s.grid[0], s.grid[1], s.grid[2]);
-                }
+                self.dispatch(&mut pass, r);
                 if let Some(t) = timer {
                     pass.write_timestamp(&t.query_set, 2 * r as u32 + 1);
                 }
@@ -319,11 +361,7 @@ impl Graph {
                         end_of_pass_write_index: Some(2 * r as u32 + 1),
                     }),
                 });
-                for s in &self.steps[self.regions[r].1..self.region_end(r)] {
-                    pass.set_pipeline(&s.pipeline);
-                    pass.set_bind_group(0, &s.bind_group, &[]);
-                    pass.dispatch_workgroups(s.grid[0], s.grid[1], s.grid[2]);
-                }
+                self.dispatch(&mut pass, r);
             }
         }
         if let Some(t) = timer {
@@ -342,8 +380,10 @@ impl Graph {
         let t0 = Instant::now();
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("graph") });
         self.encode(&mut enc);
+        let commands = enc.finish();
+        let encode_ms = t0.elapsed().as_secs_f64() * 1e3;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        self.queue.submit([enc.finish()]);
+        self.queue.submit([commands]);
         if let Some(err) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu(err.to_string()));
         }
@@ -373,7 +413,7 @@ impl Graph {
                 gpu_ms.push((name.clone(), dt));
             }
         }
-        Ok(RunReport { wall_ms: t0.elapsed().as_secs_f64() * 1e3, gpu_ms, outputs })
+        Ok(RunReport { wall_ms: t0.elapsed().as_secs_f64() * 1e3, encode_ms, gpu_ms, outputs })
     }
 }
 

@@ -6,6 +6,7 @@ pub mod engine;
 pub mod error;
 pub mod graph;
 pub mod kernels;
+pub mod probe;
 pub mod reference;
 pub mod shader;
 pub mod tensor;

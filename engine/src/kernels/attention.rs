@@ -1,7 +1,6 @@
 //! Multi-head attention (self, causal, segmented, cross, grouped-query) with an online softmax.
 
 use super::{check, f32_only, u32_of};
-use crate::engine::Tuning;
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
@@ -15,10 +14,24 @@ pub const MAX_HEAD_DIM: usize = 256;
 pub struct Mask<'a> {
     /// Query row i sees keys up to i + causal_shift (inclusive).
     pub causal: Option<usize>,
-    /// u32 pairs [lo, hi) per query row: segments (one image per segment).
-    pub ranges: Option<&'a Tensor>,
+    /// Key range [lo, hi) per query row, e.g. from [`Mask::segments`] (one image per segment).
+    pub ranges: Option<&'a [(usize, usize)]>,
     /// u32 per key, 0 = padding: key-padding mask.
     pub key_mask: Option<&'a Tensor>,
+}
+
+impl Mask<'_> {
+    /// Per-row key ranges for consecutive segments of these lengths: each row sees only its own
+    /// segment (bidirectionally).
+    pub fn segments(lengths: &[usize]) -> Vec<(usize, usize)> {
+        let mut out = Vec::new();
+        let mut lo = 0;
+        for &len in lengths {
+            out.extend(std::iter::repeat_n((lo, lo + len), len));
+            lo += len;
+        }
+        out
+    }
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -52,13 +65,26 @@ struct Params {
     pad: u32,
 }
 
-fn key(t: &Tuning, causal: bool, ranges: bool, key_mask: bool) -> KernelKey {
-    let wg = t.reduce_wg;
+/// Query rows per workgroup (one invocation each).
+const WG: u32 = 64;
+/// Loop iterations llvmpipe allows one invocation (Mesa's `LP_MAX_TGSI_LOOP_ITERATIONS`).
+pub const LLVMPIPE_LOOP_LIMIT: usize = 65535;
+/// Keys per tile: the running maximum (and the accumulator rescale) is updated once per tile.
+const BK: u32 = 16;
+/// head_dim buckets: private arrays are sized by the bucket, not by the largest head_dim.
+const D_BUCKETS: [u32; 3] = [64, 128, 256];
+
+fn bucket(head_dim: usize) -> u32 {
+    D_BUCKETS.into_iter().find(|&b| head_dim as u32 <= b).unwrap_or(MAX_HEAD_DIM as u32)
+}
+
+fn key(max_d: u32, causal: bool, ranges: bool, key_mask: bool) -> KernelKey {
     KernelKey::new(
         "attention.wgsl",
         &[
-            ("WG", wg),
-            ("MAX_D", (MAX_HEAD_DIM as u32).div_ceil(wg) * wg),
+            ("WG", WG),
+            ("MAX_D", max_d),
+            ("BK", BK),
             ("CAUSAL", causal as u32),
             ("RANGES", ranges as u32),
             ("KEYMASK", key_mask as u32),
@@ -66,12 +92,14 @@ fn key(t: &Tuning, causal: bool, ranges: bool, key_mask: bool) -> KernelKey {
     )
 }
 
-pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
+pub(super) fn keys() -> Vec<KernelKey> {
     let mut v = Vec::new();
-    for c in [false, true] {
-        for r in [false, true] {
-            for m in [false, true] {
-                v.push(key(t, c, r, m));
+    for d in D_BUCKETS {
+        for c in [false, true] {
+            for r in [false, true] {
+                for m in [false, true] {
+                    v.push(key(d, c, r, m));
+                }
             }
         }
     }
@@ -83,7 +111,9 @@ pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
 pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
     f32_only(&[(q, "q"), (k, "k"), (v, "v"), (o, "output")], "attention")?;
     let (sq, skv, d) = (q.rows(), k.rows(), a.head_dim);
-    check(d > 0 && d <= MAX_HEAD_DIM, || format!("attention: head_dim {d} not in 1..={MAX_HEAD_DIM}"))?;
+    check(d > 0 && d <= MAX_HEAD_DIM && d % 4 == 0, || {
+        format!("attention: head_dim {d} must be a multiple of 4 in 4..={MAX_HEAD_DIM}")
+    })?;
     check(a.kv_heads > 0 && a.heads % a.kv_heads == 0, || {
         format!("attention: {} query heads is not a multiple of {} KV heads", a.heads, a.kv_heads)
     })?;
@@ -108,6 +138,21 @@ pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &
         )
     })?;
     check(skv > 0, || "attention: no keys".into())?;
+    // llvmpipe (Mesa's software rasterizer) ends every loop of an invocation once the invocation
+    // has run 65535 loop iterations in total, silently; refuse shapes that would get there rather
+    // than return wrong numbers.
+    let engine = rec.engine();
+    if engine.gpu.info.device_type == wgpu::DeviceType::Cpu && engine.gpu.info.driver.contains("llvmpipe") {
+        let keys_per_row = a.mask.ranges.map_or(skv, |r| r.iter().map(|x| x.1 - x.0).max().unwrap_or(0));
+        let iterations = keys_per_row * (d / 2 + 2) + d;
+        check(iterations < LLVMPIPE_LOOP_LIMIT, || {
+            format!(
+                "attention over {keys_per_row} keys with head_dim {d} needs {iterations} loop iterations per \
+                 invocation, beyond llvmpipe's limit of {LLVMPIPE_LOOP_LIMIT}; use fewer keys per row on this \
+                 software adapter (a hardware adapter has no such limit)"
+            )
+        })?;
+    }
     let views = [rec.view(q)?, rec.view(k)?, rec.view(v)?, rec.view(o)?];
     let params = Params {
         sq: u32_of(sq, "query rows")?,
@@ -129,13 +174,19 @@ pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &
     };
     let mut bindings: Vec<_> = views.into_iter().enumerate().map(|(i, v)| (i as u32 + 1, v)).collect();
     if let Some(r) = a.mask.ranges {
-        r.expect_dtype(DType::U32, "attention ranges")?;
-        check(r.len() == 2 * sq, || {
-            format!("attention: ranges `{}` has {} values, expected 2·{sq}", r.name(), r.len())
+        check(r.len() == sq, || format!("attention: {} key ranges for {sq} query rows", r.len()))?;
+        check(r.iter().all(|&(lo, hi)| lo <= hi && hi <= skv), || {
+            format!("attention: a key range exceeds {skv} keys")
         })?;
-        let rv = rec.view(r)?;
-        check(rv.off == 0, || "attention: ranges must start their buffer".into())?;
-        bindings.push((5, rv));
+        // Per row, then the union per block of WG rows (the loop bounds of that workgroup).
+        let mut words: Vec<u32> = r.iter().flat_map(|&(lo, hi)| [lo as u32, hi as u32]).collect();
+        for block in r.chunks(WG as usize) {
+            let lo = block.iter().map(|x| x.0).min().unwrap_or(0);
+            let hi = block.iter().map(|x| x.1).max().unwrap_or(0);
+            words.extend([lo as u32, hi as u32]);
+        }
+        let t = rec.engine().upload_u32(&format!("{} key ranges", q.name()), &words)?;
+        bindings.push((5, rec.view(&t)?));
     }
     if let Some(m) = a.mask.key_mask {
         m.expect_dtype(DType::U32, "attention key mask")?;
@@ -144,8 +195,7 @@ pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &
         check(mv.off == 0, || "attention: key mask must start its buffer".into())?;
         bindings.push((6, mv));
     }
-    let t = rec.engine().tuning;
-    let key = key(&t, a.mask.causal.is_some(), a.mask.ranges.is_some(), a.mask.key_mask.is_some());
+    let key = key(bucket(d), a.mask.causal.is_some(), a.mask.ranges.is_some(), a.mask.key_mask.is_some());
     let label = format!("attention {}", q.name());
-    rec.dispatch(key, &label, &params, bindings, [params.sq, params.heads, 1])
+    rec.dispatch(key, &label, &params, bindings, [params.sq.div_ceil(WG), params.heads, 1])
 }

@@ -20,6 +20,17 @@ use crate::error::{Error, Result};
 use crate::shader::KernelKey;
 use crate::tensor::{DType, Tensor};
 
+/// The GEMMs that dominate each part of the policy at its deployed geometry (two 224×224 views,
+/// a ~20-token instruction): (label, M, K, N). Benchmarks and `worldtokens kernels` time these.
+pub const POLICY_GEMM_SHAPES: &[(&str, usize, usize, usize)] = &[
+    ("vision qkv", 512, 1024, 3072),
+    ("vision fc1", 512, 1024, 4096),
+    ("text q/o", 170, 2048, 2048),
+    ("text gate/up", 170, 2048, 6144),
+    ("adapter", 256, 2048, 2048),
+    ("head ffn", 41, 768, 3072),
+];
+
 /// Fused activation of a GEMM epilogue or an element-wise kernel.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Activation {
@@ -92,7 +103,7 @@ pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> 
         for c in caps {
             keys.extend(gemm::keys(t));
             keys.extend(norm::keys(t, c));
-            keys.extend(attention::keys(t));
+            keys.extend(attention::keys());
             keys.extend(rope::keys());
             keys.extend(elementwise::keys());
             keys.extend(rows::keys());

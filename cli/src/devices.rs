@@ -1,0 +1,72 @@
+//! `worldtokens devices`: what wgpu finds and what the engine would use.
+
+use crate::json::Value;
+use worldtokens_engine::device::{enumerate, select_adapter};
+use worldtokens_engine::{wgpu, DeviceOptions};
+
+const FEATURES: &[(&str, wgpu::Features)] = &[
+    ("shader-f16", wgpu::Features::SHADER_F16),
+    ("subgroups", wgpu::Features::SUBGROUP),
+    ("timestamp-query", wgpu::Features::TIMESTAMP_QUERY),
+    ("timestamps-inside-passes", wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),
+    ("cooperative-matrix", wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX),
+    ("pipeline-cache", wgpu::Features::PIPELINE_CACHE),
+];
+
+fn limits(l: &wgpu::Limits) -> Vec<(&'static str, u64)> {
+    vec![
+        ("max_storage_buffer_binding_size", l.max_storage_buffer_binding_size as u64),
+        ("max_buffer_size", l.max_buffer_size),
+        ("max_storage_buffers_per_shader_stage", l.max_storage_buffers_per_shader_stage as u64),
+        ("max_compute_workgroup_storage_size", l.max_compute_workgroup_storage_size as u64),
+        ("max_compute_invocations_per_workgroup", l.max_compute_invocations_per_workgroup as u64),
+        ("max_compute_workgroups_per_dimension", l.max_compute_workgroups_per_dimension as u64),
+        ("min_storage_buffer_offset_alignment", l.min_storage_buffer_offset_alignment as u64),
+    ]
+}
+
+pub fn run(opts: &DeviceOptions, json: bool) -> Result<(), String> {
+    let adapters = enumerate(opts.backends);
+    let picked = select_adapter(opts).map(|a| a.get_info());
+    let is_picked = |i: &wgpu::AdapterInfo| picked.as_ref().is_ok_and(|p| p.name == i.name && p.backend == i.backend);
+    if json {
+        let list = adapters
+            .iter()
+            .map(|a| {
+                let i = a.get_info();
+                let f = a.features();
+                Value::obj(vec![
+                    ("name", Value::str(&i.name)),
+                    ("backend", Value::str(format!("{:?}", i.backend).to_lowercase())),
+                    ("device_type", Value::str(format!("{:?}", i.device_type))),
+                    ("driver", Value::str(format!("{} {}", i.driver, i.driver_info).trim())),
+                    ("picked", Value::Bool(is_picked(&i))),
+                    ("features", Value::obj(FEATURES.iter().map(|(n, x)| (*n, Value::Bool(f.contains(*x)))).collect())),
+                    ("limits", Value::obj(limits(&a.limits()).into_iter().map(|(n, v)| (n, Value::Int(v))).collect())),
+                ])
+            })
+            .collect();
+        let out = Value::obj(vec![
+            ("adapters", Value::Arr(list)),
+            ("picked", picked.as_ref().map_or(Value::Str(String::new()), |p| Value::str(&p.name))),
+        ]);
+        println!("{}", out.render());
+    } else {
+        if adapters.is_empty() {
+            println!("no adapters found");
+        }
+        for a in &adapters {
+            let i = a.get_info();
+            let mark = if is_picked(&i) { "  <- picked" } else { "" };
+            println!("{} ({:?}, {:?}){mark}", i.name, i.backend, i.device_type);
+            println!("  driver: {} {}", i.driver, i.driver_info);
+            let f = a.features();
+            let have: Vec<&str> = FEATURES.iter().filter(|(_, x)| f.contains(*x)).map(|(n, _)| *n).collect();
+            println!("  features: {}", if have.is_empty() { "none of interest".to_string() } else { have.join(", ") });
+            for (n, v) in limits(&a.limits()) {
+                println!("  {n}: {v}");
+            }
+        }
+    }
+    picked.map(|_| ()).map_err(|e| e.to_string())
+}

@@ -1,0 +1,87 @@
+//! `worldtokens kernels`: kernel throughput at the policy's shapes on the selected adapter.
+
+use crate::json::Value;
+use clap::Args;
+use worldtokens_engine::kernels::POLICY_GEMM_SHAPES;
+use worldtokens_engine::{probe, DType, DeviceOptions, Engine};
+
+#[derive(Args)]
+pub struct KernelsArgs {
+    /// Weight dtype(s) for the GEMMs, comma-separated: bf16, f16, f32
+    #[arg(long, default_value = "bf16")]
+    dtype: String,
+    /// Timed runs per measurement (the median is reported)
+    #[arg(long, default_value_t = 3)]
+    iters: usize,
+    /// Print one JSON object instead of text
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
+    let dtypes: Vec<DType> =
+        args.dtype.split(',').map(DType::parse).collect::<Result<_, _>>().map_err(|e| e.to_string())?;
+    let e = Engine::new(opts).map_err(|e| e.to_string())?;
+    let say = |s: String| if !args.json { println!("{s}") } else { eprintln!("{s}") };
+    say(format!("adapter: {}", e.gpu.describe()));
+    say(format!(
+        "tuning: {:?}; timing: {}",
+        e.tuning,
+        if e.caps.timestamps { "GPU timestamps" } else { "CPU wall-clock" }
+    ));
+    let mut gemms = Vec::new();
+    for &(label, m, k, n) in POLICY_GEMM_SHAPES {
+        for &dtype in &dtypes {
+            let g = probe::gemm_graph(&e, m, k, n, dtype).map_err(|e| e.to_string())?;
+            let (ms, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
+            let gflops = 2.0 * (m * k * n) as f64 / (ms * 1e6);
+            say(format!(
+                "gemm {label:<13} {m:>4}x{k:<5}x{n:<5} {:<4} {ms:>9.2} ms  {gflops:>7.2} GFLOPS ({source})",
+                dtype.name()
+            ));
+            gemms.push(Value::obj(vec![
+                ("label", Value::str(label)),
+                ("m", Value::Int(m as u64)),
+                ("k", Value::Int(k as u64)),
+                ("n", Value::Int(n as u64)),
+                ("dtype", Value::str(dtype.name())),
+                ("median_ms", Value::Num(ms)),
+                ("gflops", Value::Num(gflops)),
+                ("timing", Value::str(source)),
+            ]));
+        }
+    }
+    let mut attn = Vec::new();
+    for case in probe::POLICY_ATTENTION {
+        let g = probe::attention_graph(&e, case).map_err(|e| e.to_string())?;
+        let (ms, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
+        say(format!("attention {:<24} {ms:>9.2} ms ({source})", case.0));
+        attn.push(Value::obj(vec![
+            ("label", Value::str(case.0)),
+            ("median_ms", Value::Num(ms)),
+            ("timing", Value::str(source)),
+        ]));
+    }
+    let n = 2000;
+    let g = probe::dispatch_graph(&e, n).map_err(|e| e.to_string())?;
+    let (wall, _) = probe::median_wall_ms(&g, args.iters).map_err(|e| e.to_string())?;
+    let (gpu, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
+    let encode = g.run().map_err(|e| e.to_string())?.encode_ms;
+    let (per_wall, per_gpu, per_encode) = (wall * 1e3 / n as f64, gpu * 1e3 / n as f64, encode * 1e3 / n as f64);
+    say(format!(
+        "replayed graph: {per_wall:.1} µs per dispatch wall-clock, {per_gpu:.1} µs on the GPU ({source}), \
+         {per_encode:.2} µs encoding; {n} tiny dispatches, one submit"
+    ));
+    if args.json {
+        let out = Value::obj(vec![
+            ("adapter", Value::str(e.gpu.describe())),
+            ("gemm", Value::Arr(gemms)),
+            ("attention", Value::Arr(attn)),
+            ("dispatch_overhead_us", Value::Num(per_wall)),
+            ("dispatch_gpu_us", Value::Num(per_gpu)),
+            ("dispatch_encode_us", Value::Num(per_encode)),
+        ]);
+        println!("{}", out.render());
+    }
+    Ok(())
+}
