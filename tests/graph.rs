@@ -133,6 +133,24 @@ fn pipelines_are_cached_across_graphs() {
 }
 
 #[test]
+fn repeated_dispatches_share_bind_groups_and_parameters() {
+    each_private(|e| {
+        let a = e.upload("a", &[3, 5], &[1.0; 15]).unwrap();
+        let y = e.zeros("y", &[3, 5]).unwrap();
+        let before = e.counters();
+        let mut rec = e.recorder();
+        for _ in 0..10 {
+            kernels::axpy(&mut rec, 0.5, &a, &y).unwrap();
+        }
+        kernels::axpy(&mut rec, 0.25, &a, &y).unwrap(); // other parameters: a second bind group
+        let g = rec.finish().unwrap();
+        assert_eq!(e.counters().bind_groups - before.bind_groups, 2);
+        g.run().unwrap();
+        assert_eq!(e.read(&y).unwrap(), vec![5.25; 15], "each repeat must still run");
+    });
+}
+
+#[test]
 fn oversized_binding_names_the_tensor() {
     each(|e| {
         let limit = e.limits().max_storage_buffer_binding_size as usize;

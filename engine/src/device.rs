@@ -85,7 +85,13 @@ pub fn select_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
             name_ok && type_ok
         })
         .collect();
-    candidates.sort_by_key(|a| type_rank(a.get_info().device_type, opts.software));
+    // Prefer the native APIs over GL for the same kind of device (llvmpipe appears as both
+    // lavapipe on Vulkan and llvmpipe on GL).
+    let backend_rank = |b: wgpu::Backend| u32::from(b == wgpu::Backend::Gl);
+    candidates.sort_by_key(|a| {
+        let i = a.get_info();
+        (type_rank(i.device_type, opts.software), backend_rank(i.backend))
+    });
     candidates.into_iter().next().ok_or_else(|| {
         let wanted = match (&name, opts.software) {
             (Some(n), true) => format!("a software adapter whose name contains `{n}`"),
