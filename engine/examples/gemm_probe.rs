@@ -12,21 +12,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut e = Engine::new(&DeviceOptions::default())?;
     e.tuning.gemm_rows = num(4, e.tuning.gemm_rows as usize) as u32;
     e.tuning.gemm_wg = num(5, e.tuning.gemm_wg as usize) as u32;
-    let x = e.upload("x", &[m, k], &vec![0.01; m * k])?;
-    let w = e.upload_weight("w", &[n, k], dtype, &vec![0.02; n * k])?;
-    let y = e.zeros("y", &[m, n])?;
-    let mut rec = e.recorder();
-    kernels::linear(&mut rec, &x, &w, None, &y, Epilogue::NONE)?;
-    let g = rec.finish()?;
-    g.run()?;
-    let mut t: Vec<f64> = (0..5).map(|_| g.run().map(|r| r.wall_ms)).collect::<Result<_, _>>()?;
-    t.sort_by(f64::total_cmp);
-    let gflops = 2.0 * (m * k * n) as f64 / (t[2] * 1e6);
+    let g = probe::gemm_graph(&e, m, k, n, dtype)?;
+    let (ms, source) = probe::median_ms(&g, 5)?;
+    let gflops = 2.0 * (m * k * n) as f64 / (ms * 1e6);
     println!(
-        "{m}x{k}x{n} {} {:?}: median {:.1} ms, {gflops:.2} GFLOPS on {}",
+        "{m}x{k}x{n} {} {:?}: median {ms:.1} ms ({source}), {gflops:.2} GFLOPS on {}",
         dtype.name(),
         e.tuning,
-        t[2],
         e.gpu.describe()
     );
     Ok(())

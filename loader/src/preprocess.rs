@@ -1,0 +1,357 @@
+//! Qwen3-VL image preprocessing, as `Qwen2VLImageProcessorFast` does it (policy-reference.md §4.1):
+//! RGB8 → smart resize to multiples of patch·merge → antialiased bicubic (PIL's a = −0.5 kernel, in
+//! PIL's fixed-point arithmetic) → (u8 − 127.5) / 127.5 → frame duplicated in time → patches in
+//! merge-block order.
+
+use crate::error::{LoadError, Result};
+
+/// An RGB image, 8 bits per channel, rows top to bottom, pixels interleaved.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rgb8 {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl Rgb8 {
+    pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Rgb8> {
+        if width == 0 || height == 0 {
+            return Err(LoadError::Image(format!("image of zero size ({width}×{height})")));
+        }
+        if data.len() != width * height * 3 {
+            return Err(LoadError::Image(format!(
+                "raw RGB8 image of {width}×{height} needs {} bytes, got {}",
+                width * height * 3,
+                data.len()
+            )));
+        }
+        Ok(Rgb8 { width, height, data })
+    }
+
+    /// Decode PNG or JPEG bytes. Grayscale and RGBA images are converted to RGB (alpha dropped, as
+    /// PIL's `convert("RGB")` does); anything else is refused.
+    pub fn decode(bytes: &[u8]) -> Result<Rgb8> {
+        let img = image::load_from_memory(bytes)
+            .map_err(|e| LoadError::Image(format!("cannot decode (PNG and JPEG are supported): {e}")))?;
+        use image::ColorType as C;
+        match img.color() {
+            C::Rgb8 | C::Rgba8 | C::L8 | C::La8 => {}
+            other => {
+                return Err(LoadError::Image(format!(
+                    "unsupported pixel format {other:?}; convert the image to 8-bit RGB first"
+                )))
+            }
+        }
+        let rgb = img.to_rgb8();
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        Rgb8::new(w, h, rgb.into_raw())
+    }
+
+    /// Read and decode an image file.
+    pub fn open(path: &std::path::Path) -> Result<Rgb8> {
+        let bytes =
+            std::fs::read(path).map_err(|e| LoadError::Image(format!("cannot read {}: {e}", path.display())))?;
+        Rgb8::decode(&bytes).map_err(|e| match e {
+            LoadError::Image(m) => LoadError::Image(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+}
+
+/// The processor settings that matter for the policy (from `preprocessor_config.json`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PreprocessConfig {
+    pub patch_size: usize,
+    pub temporal_patch_size: usize,
+    pub merge_size: usize,
+    /// `size.shortest_edge`: the minimum pixel count.
+    pub min_pixels: usize,
+    /// `size.longest_edge`: the maximum pixel count.
+    pub max_pixels: usize,
+    pub image_mean: [f32; 3],
+    pub image_std: [f32; 3],
+}
+
+impl Default for PreprocessConfig {
+    /// Qwen3-VL's `preprocessor_config.json`.
+    fn default() -> Self {
+        PreprocessConfig {
+            patch_size: 16,
+            temporal_patch_size: 2,
+            merge_size: 2,
+            min_pixels: 65536,
+            max_pixels: 16777216,
+            image_mean: [0.5; 3],
+            image_std: [0.5; 3],
+        }
+    }
+}
+
+/// Python's `round` (half to even) for non-negative values.
+fn round_half_even(x: f64) -> f64 {
+    let r = x.round();
+    if (x - x.trunc() - 0.5).abs() < f64::EPSILON * x.abs().max(1.0) && r % 2.0 != 0.0 {
+        r - 1.0
+    } else {
+        r
+    }
+}
+
+/// Target (height, width): multiples of `factor` with the pixel count in [min_pixels, max_pixels]
+/// and the aspect ratio kept (transformers `smart_resize`).
+pub fn smart_resize(
+    height: usize,
+    width: usize,
+    factor: usize,
+    min_pixels: usize,
+    max_pixels: usize,
+) -> Result<(usize, usize)> {
+    if height == 0 || width == 0 {
+        return Err(LoadError::Image(format!("image of zero size ({width}×{height})")));
+    }
+    let (h, w, f) = (height as f64, width as f64, factor as f64);
+    if h.max(w) / h.min(w) > 200.0 {
+        return Err(LoadError::Image(format!("aspect ratio of {width}×{height} is over 200; crop the image")));
+    }
+    let mut hb = (round_half_even(h / f) * f).max(f);
+    let mut wb = (round_half_even(w / f) * f).max(f);
+    if hb * wb > max_pixels as f64 {
+        let beta = (h * w / max_pixels as f64).sqrt();
+        hb = f.max((h / beta / f).floor() * f);
+        wb = f.max((w / beta / f).floor() * f);
+    } else if hb * wb < min_pixels as f64 {
+        let beta = (min_pixels as f64 / (h * w)).sqrt();
+        hb = (h * beta / f).ceil() * f;
+        wb = (w * beta / f).ceil() * f;
+    }
+    Ok((hb as usize, wb as usize))
+}
+
+/// PIL's bicubic kernel (a = −0.5).
+fn bicubic(x: f64) -> f64 {
+    let a = -0.5;
+    let x = x.abs();
+    if x < 1.0 {
+        ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
+    } else if x < 2.0 {
+        (((x - 5.0) * x + 8.0) * x - 4.0) * a
+    } else {
+        0.0
+    }
+}
+
+const PRECISION_BITS: u32 = 32 - 8 - 2;
+
+/// Per output pixel: first input index and fixed-point weights (PIL `precompute_coeffs` followed by
+/// `normalize_coeffs_8bpc`).
+fn coefficients(in_size: usize, out_size: usize) -> Vec<(usize, Vec<i32>)> {
+    let scale = in_size as f64 / out_size as f64;
+    let filterscale = scale.max(1.0);
+    let support = 2.0 * filterscale;
+    (0..out_size)
+        .map(|xx| {
+            let center = (xx as f64 + 0.5) * scale;
+            let ss = 1.0 / filterscale;
+            let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+            let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize - xmin;
+            let mut k: Vec<f64> = (0..xmax).map(|x| bicubic((x as f64 + xmin as f64 - center + 0.5) * ss)).collect();
+            let ww: f64 = k.iter().sum();
+            if ww != 0.0 {
+                k.iter_mut().for_each(|v| *v /= ww);
+            }
+            let fixed = k
+                .iter()
+                .map(|&v| {
+                    let s = v * (1u32 << PRECISION_BITS) as f64;
+                    if v < 0.0 {
+                        (-0.5 + s) as i32
+                    } else {
+                        (0.5 + s) as i32
+                    }
+                })
+                .collect();
+            (xmin, fixed)
+        })
+        .collect()
+}
+
+fn clip8(v: i64) -> u8 {
+    (v >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// Resize with PIL's antialiased bicubic (`Image.resize(size, Image.BICUBIC)`), bit-exact to PIL
+/// 8-bit arithmetic: a horizontal pass into an 8-bit intermediate, then a vertical pass.
+pub fn resize_bicubic(img: &Rgb8, width: usize, height: usize) -> Rgb8 {
+    if width == img.width && height == img.height {
+        return img.clone();
+    }
+    let round = 1i64 << (PRECISION_BITS - 1);
+    // Horizontal pass (PIL skips a pass whose size does not change).
+    let tmp = if width != img.width {
+        let cx = coefficients(img.width, width);
+        let mut out = vec![0u8; width * img.height * 3];
+        for y in 0..img.height {
+            let row = &img.data[y * img.width * 3..(y + 1) * img.width * 3];
+            for (x, (x0, k)) in cx.iter().enumerate() {
+                for c in 0..3 {
+                    let mut s = round;
+                    for (i, &w) in k.iter().enumerate() {
+                        s += row[(x0 + i) * 3 + c] as i64 * w as i64;
+                    }
+                    out[(y * width + x) * 3 + c] = clip8(s);
+                }
+            }
+        }
+        Rgb8 { width, height: img.height, data: out }
+    } else {
+        img.clone()
+    };
+    if height == tmp.height {
+        return tmp;
+    }
+    let cy = coefficients(tmp.height, height);
+    let mut out = vec![0u8; width * height * 3];
+    for (y, (y0, k)) in cy.iter().enumerate() {
+        for x in 0..width {
+            for c in 0..3 {
+                let mut s = round;
+                for (i, &w) in k.iter().enumerate() {
+                    s += tmp.data[((y0 + i) * width + x) * 3 + c] as i64 * w as i64;
+                }
+                out[(y * width + x) * 3 + c] = clip8(s);
+            }
+        }
+    }
+    Rgb8 { width, height, data: out }
+}
+
+/// One view as the vision tower consumes it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Patches {
+    /// (t·h·w, C·T·P·P) f32, rows in merge-block order.
+    pub values: Vec<f32>,
+    /// (t, h, w) in patches.
+    pub grid_thw: [usize; 3],
+    /// The resized image the patches were cut from.
+    pub resized: Rgb8,
+}
+
+impl Patches {
+    pub fn rows(&self) -> usize {
+        self.grid_thw.iter().product()
+    }
+}
+
+impl PreprocessConfig {
+    /// Width of one patch row: C · T · P · P (1536 for Qwen3-VL).
+    pub fn patch_dim(&self) -> usize {
+        3 * self.temporal_patch_size * self.patch_size * self.patch_size
+    }
+
+    /// Resize, normalize and patchify one still image.
+    pub fn patches(&self, img: &Rgb8) -> Result<Patches> {
+        let factor = self.patch_size * self.merge_size;
+        let (h, w) = smart_resize(img.height, img.width, factor, self.min_pixels, self.max_pixels)?;
+        let resized = resize_bicubic(img, w, h);
+        let (p, t, m) = (self.patch_size, self.temporal_patch_size, self.merge_size);
+        let (gh, gw) = (h / p, w / p);
+        let dim = self.patch_dim();
+        let mut values = Vec::with_capacity(gh * gw * dim);
+        // Normalization exactly as the fast processor: (v/255 − mean)/std fused into one affine
+        // map computed in f32, which for mean = std = 0.5 is (v − 127.5) / 127.5.
+        let norm = |c: usize, v: u8| -> f32 {
+            let scale = 255.0f32 * self.image_std[c];
+            let shift = 255.0f32 * self.image_mean[c];
+            (v as f32 - shift) / scale
+        };
+        for br in 0..gh / m {
+            for bc in 0..gw / m {
+                for ir in 0..m {
+                    for ic in 0..m {
+                        let (pr, pc) = (br * m + ir, bc * m + ic);
+                        for c in 0..3 {
+                            for _frame in 0..t {
+                                for y in 0..p {
+                                    let row = (pr * p + y) * w;
+                                    for x in 0..p {
+                                        values.push(norm(c, resized.data[(row + pc * p + x) * 3 + c]));
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(Patches { values, grid_thw: [1, gh, gw], resized })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn smart_resize_table() {
+        // policy-reference.md §4.1, verified against transformers.
+        let f = |h, w| smart_resize(h, w, 32, 65536, 16777216).unwrap();
+        assert_eq!(f(224, 224), (256, 256));
+        assert_eq!(f(256, 256), (256, 256));
+        assert_eq!(f(128, 128), (256, 256));
+        assert_eq!(f(200, 300), (224, 320));
+        assert_eq!(f(480, 640), (480, 640));
+        assert!(smart_resize(0, 5, 32, 1, 10).is_err());
+        assert!(smart_resize(1, 500, 32, 1, 1 << 30).unwrap_err().to_string().contains("aspect ratio"));
+    }
+
+    #[test]
+    fn python_round_is_half_to_even() {
+        assert_eq!(round_half_even(0.5), 0.0);
+        assert_eq!(round_half_even(1.5), 2.0);
+        assert_eq!(round_half_even(2.5), 2.0);
+        assert_eq!(round_half_even(7.0), 7.0);
+        assert_eq!(round_half_even(7.4), 7.0);
+    }
+
+    #[test]
+    fn patches_are_in_merge_block_order() {
+        // A 64×64 image whose pixel value encodes its patch (row, col): after the (identity) resize
+        // each row of the output must hold one patch, listed block by block.
+        let cfg = PreprocessConfig { min_pixels: 64 * 64, ..Default::default() };
+        let mut data = vec![0u8; 64 * 64 * 3];
+        for y in 0..64 {
+            for x in 0..64 {
+                let v = ((y / 16) * 4 + x / 16) as u8 * 10;
+                data[(y * 64 + x) * 3..(y * 64 + x) * 3 + 3].copy_from_slice(&[v, v, v]);
+            }
+        }
+        let p = cfg.patches(&Rgb8::new(64, 64, data).unwrap()).unwrap();
+        assert_eq!(p.grid_thw, [1, 4, 4]);
+        let dim = cfg.patch_dim();
+        let patch_of_row: Vec<usize> =
+            (0..16).map(|r| ((p.values[r * dim] * 127.5 + 127.5).round() as usize) / 10).collect();
+        // Block (0,0): patches (0,0) (0,1) (1,0) (1,1) → ids 0 1 4 5; block (0,1): 2 3 6 7; …
+        assert_eq!(patch_of_row, [0, 1, 4, 5, 2, 3, 6, 7, 8, 9, 12, 13, 10, 11, 14, 15]);
+        // Both temporal frames are the same image.
+        let half = dim / 6; // one (frame, channel) plane of 16×16
+        assert_eq!(p.values[0..half], p.values[half..2 * half]);
+    }
+
+    #[test]
+    fn normalization_is_the_fast_processors() {
+        let cfg = PreprocessConfig::default();
+        let img = Rgb8::new(32, 32, (0..32 * 32 * 3).map(|i| (i % 256) as u8).collect()).unwrap();
+        let p = cfg.patches(&img).unwrap();
+        let v = 200u8;
+        let want = (v as f32 - 127.5) / 127.5;
+        assert!(p.values.iter().any(|&x| x == want));
+        assert!(p.values.iter().all(|&x| (-1.0..=1.0).contains(&x)));
+    }
+
+    #[test]
+    fn bad_images_are_refused() {
+        assert!(Rgb8::new(0, 3, vec![]).unwrap_err().to_string().contains("zero size"));
+        assert!(Rgb8::new(2, 2, vec![0; 11]).unwrap_err().to_string().contains("needs 12 bytes"));
+        assert!(Rgb8::decode(b"not an image").unwrap_err().to_string().contains("cannot decode"));
+    }
+}
