@@ -188,7 +188,7 @@ mod tests {
 
     #[test]
     fn undefined_name_is_an_error() {
-        let e = preprocess("elementwise.wgsl", &[("WG", 64)]).unwrap_err();
+        let e = preprocess("elementwise.wgsl", &[("WG", 64), ("ACT", 0)]).unwrap_err();
         assert!(e.contains("`OP` is not defined"), "{e}");
     }
 }

@@ -1,6 +1,6 @@
 //! Qwen3-VL image preprocessing, as `Qwen2VLImageProcessorFast` does it (policy-reference.md §4.1):
-//! RGB8 → smart resize to multiples of patch·merge → antialiased bicubic (PIL's a = −0.5 kernel, in
-//! PIL's fixed-point arithmetic) → (u8 − 127.5) / 127.5 → frame duplicated in time → patches in
+//! RGB8 → smart resize to multiples of patch·merge → antialiased bicubic (a = −0.5, in PyTorch's
+//! uint8 integer arithmetic, which the fast processor runs) → (u8 − 127.5) / 127.5 → frame duplicated in time → patches in
 //! merge-block order.
 
 use crate::error::{LoadError, Result};
@@ -127,7 +127,7 @@ pub fn smart_resize(
     Ok((hb as usize, wb as usize))
 }
 
-/// PIL's bicubic kernel (a = −0.5).
+/// The Keys cubic kernel with a = −0.5 (PIL's and PyTorch's antialiased bicubic).
 fn bicubic(x: f64) -> f64 {
     let a = -0.5;
     let x = x.abs();
@@ -140,89 +140,98 @@ fn bicubic(x: f64) -> f64 {
     }
 }
 
-const PRECISION_BITS: u32 = 32 - 8 - 2;
+/// Which library's integer arithmetic an antialiased bicubic resize reproduces bit for bit. Both
+/// use the same normalized weights; they differ in how the weights become integers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Resampler {
+    /// Pillow `Image.resize(.., BICUBIC)`: 22-bit fixed-point weights. Used for the policy's
+    /// `image_size` resize, which training pipelines do with PIL.
+    Pil,
+    /// PyTorch's uint8 antialiased bicubic (what torchvision and `Qwen2VLImageProcessorFast` run on
+    /// x86 with AVX2): int16 weights with the largest precision that keeps the largest weight below
+    /// 2^15, chosen per pass.
+    Torch,
+}
 
-/// Per output pixel: first input index and fixed-point weights (PIL `precompute_coeffs` followed by
-/// `normalize_coeffs_8bpc`).
-fn coefficients(in_size: usize, out_size: usize) -> Vec<(usize, Vec<i32>)> {
+/// Per output pixel along one axis: first input index and normalized f64 weights.
+fn weights(in_size: usize, out_size: usize) -> Vec<(usize, Vec<f64>)> {
     let scale = in_size as f64 / out_size as f64;
     let filterscale = scale.max(1.0);
     let support = 2.0 * filterscale;
+    let max_taps = support.ceil() as usize * 2 + 1;
     (0..out_size)
         .map(|xx| {
             let center = (xx as f64 + 0.5) * scale;
             let ss = 1.0 / filterscale;
             let xmin = ((center - support + 0.5) as i64).max(0) as usize;
-            let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize - xmin;
+            let xmax = (((center + support + 0.5) as i64).min(in_size as i64) as usize - xmin).min(max_taps);
             let mut k: Vec<f64> = (0..xmax).map(|x| bicubic((x as f64 + xmin as f64 - center + 0.5) * ss)).collect();
             let ww: f64 = k.iter().sum();
             if ww != 0.0 {
                 k.iter_mut().for_each(|v| *v /= ww);
             }
-            let fixed = k
-                .iter()
-                .map(|&v| {
-                    let s = v * (1u32 << PRECISION_BITS) as f64;
-                    if v < 0.0 {
-                        (-0.5 + s) as i32
-                    } else {
-                        (0.5 + s) as i32
-                    }
-                })
-                .collect();
-            (xmin, fixed)
+            (xmin, k)
         })
         .collect()
 }
 
-fn clip8(v: i64) -> u8 {
-    (v >> PRECISION_BITS).clamp(0, 255) as u8
+/// Integer weights and their precision in bits, as `Resampler` says.
+fn quantize(w: Vec<(usize, Vec<f64>)>, r: Resampler) -> (Vec<(usize, Vec<i32>)>, u32) {
+    let bits = match r {
+        Resampler::Pil => 32 - 8 - 2,
+        Resampler::Torch => {
+            let max = w.iter().flat_map(|(_, k)| k.iter().copied()).fold(0.0, f64::max);
+            let mut bits = 0;
+            while bits < 22 && ((0.5 + max * (1u64 << (bits + 1)) as f64) as i64) < (1 << 15) {
+                bits += 1;
+            }
+            bits
+        }
+    };
+    let one = (1u64 << bits) as f64;
+    let q = w
+        .into_iter()
+        .map(|(x0, k)| {
+            let k = k.iter().map(|&v| if v < 0.0 { (-0.5 + v * one) as i32 } else { (0.5 + v * one) as i32 }).collect();
+            (x0, k)
+        })
+        .collect();
+    (q, bits)
 }
 
-/// Resize with PIL's antialiased bicubic (`Image.resize(size, Image.BICUBIC)`), bit-exact to PIL
-/// 8-bit arithmetic: a horizontal pass into an 8-bit intermediate, then a vertical pass.
-pub fn resize_bicubic(img: &Rgb8, width: usize, height: usize) -> Rgb8 {
-    if width == img.width && height == img.height {
-        return img.clone();
-    }
-    let round = 1i64 << (PRECISION_BITS - 1);
-    // Horizontal pass (PIL skips a pass whose size does not change).
-    let tmp = if width != img.width {
-        let cx = coefficients(img.width, width);
-        let mut out = vec![0u8; width * img.height * 3];
-        for y in 0..img.height {
-            let row = &img.data[y * img.width * 3..(y + 1) * img.width * 3];
-            for (x, (x0, k)) in cx.iter().enumerate() {
-                for c in 0..3 {
-                    let mut s = round;
-                    for (i, &w) in k.iter().enumerate() {
-                        s += row[(x0 + i) * 3 + c] as i64 * w as i64;
-                    }
-                    out[(y * width + x) * 3 + c] = clip8(s);
-                }
-            }
-        }
-        Rgb8 { width, height: img.height, data: out }
-    } else {
-        img.clone()
-    };
-    if height == tmp.height {
-        return tmp;
-    }
-    let cy = coefficients(tmp.height, height);
-    let mut out = vec![0u8; width * height * 3];
-    for (y, (y0, k)) in cy.iter().enumerate() {
-        for x in 0..width {
+/// One separable pass along x (`horizontal`) or y, into an 8-bit result.
+fn pass(img: &Rgb8, out_w: usize, out_h: usize, horizontal: bool, r: Resampler) -> Rgb8 {
+    let (in_len, out_len) = if horizontal { (img.width, out_w) } else { (img.height, out_h) };
+    let (coef, bits) = quantize(weights(in_len, out_len), r);
+    let round = 1i64 << (bits - 1);
+    let mut out = vec![0u8; out_w * out_h * 3];
+    for y in 0..out_h {
+        for x in 0..out_w {
+            let (i0, k) = &coef[if horizontal { x } else { y }];
             for c in 0..3 {
                 let mut s = round;
                 for (i, &w) in k.iter().enumerate() {
-                    s += tmp.data[((y0 + i) * width + x) * 3 + c] as i64 * w as i64;
+                    let (sx, sy) = if horizontal { (i0 + i, y) } else { (x, i0 + i) };
+                    s += img.data[(sy * img.width + sx) * 3 + c] as i64 * w as i64;
                 }
-                out[(y * width + x) * 3 + c] = clip8(s);
+                out[(y * out_w + x) * 3 + c] = (s >> bits).clamp(0, 255) as u8;
             }
         }
     }
-    Rgb8 { width, height, data: out }
+    Rgb8 { width: out_w, height: out_h, data: out }
+}
+
+/// Antialiased bicubic resize, bit-exact to `r`'s 8-bit arithmetic: a horizontal pass into an
+/// 8-bit intermediate, then a vertical pass; a pass whose size does not change is skipped.
+pub fn resize_bicubic(img: &Rgb8, width: usize, height: usize, r: Resampler) -> Rgb8 {
+    let mut cur = img.clone();
+    if width != cur.width {
+        cur = pass(&cur, width, cur.height, true, r);
+    }
+    if height != cur.height {
+        cur = pass(&cur, width, height, false, r);
+    }
+    cur
 }
 
 /// One view as the vision tower consumes it.
@@ -252,7 +261,7 @@ impl PreprocessConfig {
     pub fn patches(&self, img: &Rgb8) -> Result<Patches> {
         let factor = self.patch_size * self.merge_size;
         let (h, w) = smart_resize(img.height, img.width, factor, self.min_pixels, self.max_pixels)?;
-        let resized = resize_bicubic(img, w, h);
+        let resized = resize_bicubic(img, w, h, Resampler::Torch);
         let (p, t, m) = (self.patch_size, self.temporal_patch_size, self.merge_size);
         let (gh, gw) = (h / p, w / p);
         let dim = self.patch_dim();
