@@ -6,8 +6,10 @@ use std::fmt;
 pub enum LoadError {
     /// An image that cannot be used: undecodable, empty, too large, or an unsupported layout.
     Image(String),
-    /// A configuration value the engine does not support.
+    /// A configuration value the engine does not support, or a malformed config file.
     Config(String),
+    /// A checkpoint file that cannot be read, or a tensor that is missing or misshapen.
+    Checkpoint(String),
 }
 
 pub type Result<T, E = LoadError> = std::result::Result<T, E>;
@@ -17,6 +19,7 @@ impl fmt::Display for LoadError {
         match self {
             LoadError::Image(m) => write!(f, "image: {m}"),
             LoadError::Config(m) => write!(f, "config: {m}"),
+            LoadError::Checkpoint(m) => write!(f, "checkpoint: {m}"),
         }
     }
 }

@@ -1,0 +1,222 @@
+//! Memory-mapped safetensors checkpoints: a single file, a folder with `model.safetensors`, or a
+//! sharded folder with `model.safetensors.index.json`. Nothing is read until a tensor is asked
+//! for, and a tensor's bytes are a slice of the mapping.
+
+use crate::error::{LoadError, Result};
+use safetensors::Dtype;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// A tensor's element type in the file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FileDtype {
+    F32,
+    F16,
+    BF16,
+    I64,
+    Other,
+}
+
+impl FileDtype {
+    fn of(d: Dtype) -> FileDtype {
+        match d {
+            Dtype::F32 => FileDtype::F32,
+            Dtype::F16 => FileDtype::F16,
+            Dtype::BF16 => FileDtype::BF16,
+            Dtype::I64 => FileDtype::I64,
+            _ => FileDtype::Other,
+        }
+    }
+}
+
+/// One tensor of a checkpoint, borrowed from the mapping.
+#[derive(Clone, Copy, Debug)]
+pub struct TensorData<'a> {
+    pub name: &'a str,
+    pub dtype: FileDtype,
+    pub shape: &'a [usize],
+    pub bytes: &'a [u8],
+}
+
+impl TensorData<'_> {
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The values as f32 (f32, f16 and bf16 files).
+    pub fn to_f32(&self) -> Result<Vec<f32>> {
+        let b = self.bytes;
+        Ok(match self.dtype {
+            FileDtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            FileDtype::F16 => b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            FileDtype::BF16 => b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            FileDtype::I64 | FileDtype::Other => {
+                return Err(LoadError::Checkpoint(format!(
+                    "tensor `{}` is {:?}, not a floating-point tensor",
+                    self.name, self.dtype
+                )))
+            }
+        })
+    }
+}
+
+struct Entry {
+    file: usize,
+    dtype: FileDtype,
+    shape: Vec<usize>,
+    /// Byte range in the file.
+    range: (usize, usize),
+}
+
+struct Mapped {
+    path: PathBuf,
+    map: memmap2::Mmap,
+}
+
+/// The tensors of one or more safetensors files.
+pub struct Checkpoint {
+    files: Vec<Mapped>,
+    tensors: HashMap<String, Entry>,
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> LoadError {
+    LoadError::Checkpoint(format!("{}: {e}", path.display()))
+}
+
+impl Checkpoint {
+    /// Open `path`: a `.safetensors` file, or a folder holding `model.safetensors.index.json`
+    /// (sharded) or `model.safetensors`.
+    pub fn open(path: &Path) -> Result<Checkpoint> {
+        if path.is_file() {
+            return Checkpoint::open_files(&[path.to_path_buf()]);
+        }
+        let index = path.join("model.safetensors.index.json");
+        if index.is_file() {
+            let text = std::fs::read_to_string(&index).map_err(|e| io(&index, e))?;
+            let json: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| io(&index, format!("not valid JSON: {e}")))?;
+            let map = json
+                .get("weight_map")
+                .and_then(|m| m.as_object())
+                .ok_or_else(|| io(&index, "has no `weight_map` object"))?;
+            let mut shards: Vec<String> = map.values().filter_map(|v| v.as_str().map(str::to_string)).collect();
+            shards.sort();
+            shards.dedup();
+            let files: Vec<PathBuf> = shards.iter().map(|s| path.join(s)).collect();
+            return Checkpoint::open_files(&files);
+        }
+        let single = path.join("model.safetensors");
+        if single.is_file() {
+            return Checkpoint::open_files(&[single]);
+        }
+        Err(LoadError::Checkpoint(format!(
+            "{}: no model.safetensors or model.safetensors.index.json found",
+            path.display()
+        )))
+    }
+
+    /// Open these safetensors files as one checkpoint; a tensor name in two files is an error.
+    pub fn open_files(paths: &[PathBuf]) -> Result<Checkpoint> {
+        let mut files = Vec::new();
+        let mut tensors = HashMap::new();
+        for path in paths {
+            let file = std::fs::File::open(path).map_err(|e| io(path, e))?;
+            // SAFETY: the mapping is read-only; a checkpoint modified while in use is the user's
+            // error and at worst yields wrong values, as with any reader of a changing file.
+            let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| io(path, e))?;
+            let (header, meta) = safetensors::SafeTensors::read_metadata(&map)
+                .map_err(|e| io(path, format!("not a valid safetensors file ({e:?})")))?;
+            let base = 8 + header;
+            for (name, info) in meta.tensors() {
+                let (a, b) = info.data_offsets;
+                let entry = Entry {
+                    file: files.len(),
+                    dtype: FileDtype::of(info.dtype),
+                    shape: info.shape.clone(),
+                    range: (base + a, base + b),
+                };
+                if tensors.insert(name.clone(), entry).is_some() {
+                    return Err(io(path, format!("tensor `{name}` is also in another shard")));
+                }
+            }
+            files.push(Mapped { path: path.clone(), map });
+        }
+        Ok(Checkpoint { files, tensors })
+    }
+
+    /// Every tensor name, sorted.
+    pub fn names(&self) -> Vec<&str> {
+        let mut v: Vec<&str> = self.tensors.keys().map(String::as_str).collect();
+        v.sort_unstable();
+        v
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+
+    /// The file a tensor lives in.
+    pub fn file_of(&self, name: &str) -> Option<&Path> {
+        self.tensors.get(name).map(|e| self.files[e.file].path.as_path())
+    }
+
+    /// A tensor, if present.
+    pub fn get(&self, name: &str) -> Option<TensorData<'_>> {
+        let (key, e) = self.tensors.get_key_value(name)?;
+        Some(TensorData {
+            name: key,
+            dtype: e.dtype,
+            shape: &e.shape,
+            bytes: &self.files[e.file].map[e.range.0..e.range.1],
+        })
+    }
+
+    /// A tensor that must exist with this shape; the error names the key and both shapes.
+    pub fn expect(&self, name: &str, shape: &[usize]) -> Result<TensorData<'_>> {
+        let t = self
+            .get(name)
+            .ok_or_else(|| LoadError::Checkpoint(format!("missing tensor `{name}` (expected shape {shape:?})")))?;
+        if t.shape != shape {
+            return Err(LoadError::Checkpoint(format!("tensor `{name}` has shape {:?}, expected {shape:?}", t.shape)));
+        }
+        Ok(t)
+    }
+
+    /// Prefix-scoped access (`vb.pp("blocks.0")` in candle's terms).
+    pub fn scope<'c>(&'c self, prefix: &str) -> Scope<'c> {
+        Scope { ckpt: self, prefix: prefix.to_string() }
+    }
+}
+
+/// A view of a checkpoint under a key prefix.
+#[derive(Clone)]
+pub struct Scope<'c> {
+    ckpt: &'c Checkpoint,
+    prefix: String,
+}
+
+impl<'c> Scope<'c> {
+    pub fn key(&self, name: &str) -> String {
+        if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        }
+    }
+
+    pub fn pp(&self, sub: impl std::fmt::Display) -> Scope<'c> {
+        Scope { ckpt: self.ckpt, prefix: self.key(&sub.to_string()) }
+    }
+
+    pub fn expect(&self, name: &str, shape: &[usize]) -> Result<TensorData<'c>> {
+        self.ckpt.expect(&self.key(name), shape)
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.ckpt.contains(&self.key(name))
+    }
+}
