@@ -1,1 +1,9 @@
+//! worldtokens-models: the policy's networks described as engine graphs. Each model loads its
+//! weights through a prefix-scoped checkpoint view and records its computation into a `Recorder`;
+//! the engine owns compilation, caching and scheduling.
 
+pub mod error;
+pub mod qwen3vl;
+mod weights;
+
+pub use error::{ModelError, Result};

@@ -1,0 +1,73 @@
+//! The vision tower against transformers 4.57.0 on tiny random Qwen3-VL checkpoints
+//! (tests/fixtures/generate_qwen3vl.py): image embeddings and every DeepStack feature.
+//! Error measure: max |engine − reference| / max |reference| per tensor. Bounds: f32 weights 1e-4
+//! (measured: see the printed values); bf16 weights 1e-2, measured 5.2e-3 (the weights themselves are rounded, so
+//! this measures storage precision, not kernel error).
+
+use std::path::PathBuf;
+use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_loader::{Checkpoint, Qwen3VlConfig};
+use worldtokens_models::qwen3vl::Vision;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/qwen3vl").join(name)
+}
+
+fn f32s(t: &safetensors::tensor::TensorView) -> Vec<f32> {
+    t.data().chunks(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+fn i64s(t: &safetensors::tensor::TensorView) -> Vec<i64> {
+    t.data().chunks(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(0f64, |m, v| m.max(v.abs() as f64));
+    let err = got
+        .iter()
+        .zip(want)
+        .fold(0f64, |m, (a, b)| m.max(if a.is_nan() { f64::INFINITY } else { (a - b).abs() as f64 }));
+    err / scale
+}
+
+fn engine() -> Engine {
+    let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
+    Engine::new(&DeviceOptions { software, ..Default::default() })
+        .unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"))
+}
+
+#[test]
+fn vision_tower_matches_transformers() {
+    let e = engine();
+    for name in ["tiny-a", "tiny-b"] {
+        let dir = fixture(name);
+        let cfg = Qwen3VlConfig::open(&dir).unwrap();
+        let ck = Checkpoint::open(&dir).unwrap();
+        let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
+        let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let grids: Vec<[usize; 3]> = i64s(&want.tensor("image_grid_thw").unwrap())
+            .chunks(3)
+            .map(|g| [g[0] as usize, g[1] as usize, g[2] as usize])
+            .collect();
+        let pixels = f32s(&want.tensor("pixel_values").unwrap());
+        for (dtype, bound) in [(DType::F32, 1e-4), (DType::BF16, 1e-2)] {
+            let vision = Vision::load(&e, &ck, &cfg.vision, dtype).unwrap();
+            let mut rec = e.recorder();
+            let io = vision.record(&mut rec, &grids).unwrap();
+            let outs: Vec<usize> =
+                std::iter::once(&io.image_embeds).chain(&io.deepstack).map(|t| rec.output(t).unwrap()).collect();
+            let graph = rec.finish().unwrap();
+            e.write(&io.pixel_values, &pixels).unwrap();
+            let report = graph.run().unwrap();
+            let names: Vec<String> = std::iter::once("vision.image_embeds".to_string())
+                .chain((0..io.deepstack.len()).map(|j| format!("vision.deepstack.{j}")))
+                .collect();
+            for (o, key) in outs.iter().zip(&names) {
+                let r = rel_err(&report.outputs[*o], &f32s(&want.tensor(key).unwrap()));
+                eprintln!("{name} {} {key}: relative error {r:.2e}", dtype.name());
+                assert!(r <= bound, "{name} {} {key}: relative error {r:e} > {bound:e}", dtype.name());
+            }
+        }
+    }
+}
