@@ -1,5 +1,9 @@
-//! Qwen3-VL (policy-reference.md §1–§3): the vision tower so far.
+//! Qwen3-VL (policy-reference.md §1–§3): the vision tower, the language model and the prompt's
+//! 3-D positions.
 
+pub mod positions;
+pub mod text;
 pub mod vision;
 
+pub use text::{Text, TextIo, VisionFeatures};
 pub use vision::{Vision, VisionIo};

@@ -1,0 +1,90 @@
+//! The whole Qwen3-VL forward (vision tower → image scatter → language model with DeepStack and
+//! MRoPE) against transformers 4.57.0 on tiny random checkpoints, stage by stage: position ids
+//! exactly, then the residual stream after every layer, the pre-final-norm output (what starVLA's
+//! Qwen-GR00T reads) and the normed output. Error measure: max |engine − reference| /
+//! max |reference| per tensor. Bounds: f32 weights 1e-4; bf16 weights 2e-2 (storage precision).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_loader::{Checkpoint, Qwen3VlConfig};
+use worldtokens_models::qwen3vl::{positions, Text, Vision, VisionFeatures};
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/qwen3vl").join(name)
+}
+
+fn f32s(t: &safetensors::tensor::TensorView) -> Vec<f32> {
+    t.data().chunks(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+fn i64s(t: &safetensors::tensor::TensorView) -> Vec<i64> {
+    t.data().chunks(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(0f64, |m, v| m.max(v.abs() as f64));
+    let err = got
+        .iter()
+        .zip(want)
+        .fold(0f64, |m, (a, b)| m.max(if a.is_nan() { f64::INFINITY } else { (a - b).abs() as f64 }));
+    err / scale
+}
+
+#[test]
+fn qwen3vl_forward_matches_transformers() {
+    let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
+    let e = Engine::new(&DeviceOptions { software, ..Default::default() })
+        .unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"));
+    for name in ["tiny-a", "tiny-b"] {
+        let dir = fixture(name);
+        let cfg = Qwen3VlConfig::open(&dir).unwrap();
+        let ck = Arc::new(Checkpoint::open(&dir).unwrap());
+        let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
+        let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let grids: Vec<[usize; 3]> = i64s(&want.tensor("image_grid_thw").unwrap())
+            .chunks(3)
+            .map(|g| [g[0] as usize, g[1] as usize, g[2] as usize])
+            .collect();
+        let ids: Vec<u32> = i64s(&want.tensor("input_ids").unwrap()).iter().map(|&v| v as u32).collect();
+        let pos = positions::position_ids(&ids, cfg.image_token_id, &grids, cfg.vision.spatial_merge_size).unwrap();
+        let want_pos = i64s(&want.tensor("position_ids").unwrap());
+        assert_eq!(pos.concat(), want_pos, "{name}: position ids");
+        let image_slots: Vec<usize> =
+            ids.iter().enumerate().filter(|(_, &t)| t == cfg.image_token_id).map(|(i, _)| i).collect();
+
+        for (dtype, bound) in [(DType::F32, 1e-4), (DType::BF16, 2e-2)] {
+            let vision = Vision::load(&e, &ck, &cfg.vision, dtype).unwrap();
+            let text = Text::load(&e, ck.clone(), &cfg.text, dtype).unwrap();
+            let mut rec = e.recorder();
+            let vio = vision.record(&mut rec, &grids).unwrap();
+            let feats =
+                VisionFeatures { image_embeds: &vio.image_embeds, deepstack: &vio.deepstack, positions: &image_slots };
+            let tio = text.record(&mut rec, ids.len(), Some(feats), true).unwrap();
+            let outs: Vec<usize> = tio.layers.iter().map(|t| rec.output(t).unwrap()).collect();
+            let normed = rec.output(&tio.hidden_normed).unwrap();
+            let prenorm = rec.output(&tio.hidden_prenorm).unwrap();
+            let graph = rec.finish().unwrap();
+
+            e.write(&vio.pixel_values, &f32s(&want.tensor("pixel_values").unwrap())).unwrap();
+            e.write(&tio.embeds, &text.embed(&ids).unwrap()).unwrap();
+            let (cos, sin) = positions::mrope_tables(&pos, &cfg.text);
+            e.write(&tio.rope_cos, &cos).unwrap();
+            e.write(&tio.rope_sin, &sin).unwrap();
+            let report = graph.run().unwrap();
+
+            let layers = cfg.text.num_hidden_layers;
+            for (k, o) in outs.iter().enumerate() {
+                let r = rel_err(&report.outputs[*o], &f32s(&want.tensor(&format!("hidden.{k}")).unwrap()));
+                eprintln!("{name} {} hidden.{k}: relative error {r:.2e}", dtype.name());
+                assert!(r <= bound, "{name} {} hidden.{k}: {r:e} > {bound:e}", dtype.name());
+            }
+            let r = rel_err(&report.outputs[prenorm], &f32s(&want.tensor(&format!("hidden.{layers}")).unwrap()));
+            assert!(r <= bound, "{name} {} prenorm: {r:e}", dtype.name());
+            let r = rel_err(&report.outputs[normed], &f32s(&want.tensor("hidden_normed").unwrap()));
+            eprintln!("{name} {} hidden_normed: relative error {r:.2e}", dtype.name());
+            assert!(r <= bound, "{name} {} normed: {r:e} > {bound:e}", dtype.name());
+        }
+    }
+}
