@@ -10,6 +10,8 @@ pub enum LoadError {
     Config(String),
     /// A checkpoint file that cannot be read, or a tensor that is missing or misshapen.
     Checkpoint(String),
+    /// A missing or unusable tokenizer.
+    Tokenizer(String),
 }
 
 pub type Result<T, E = LoadError> = std::result::Result<T, E>;
@@ -20,6 +22,7 @@ impl fmt::Display for LoadError {
             LoadError::Image(m) => write!(f, "image: {m}"),
             LoadError::Config(m) => write!(f, "config: {m}"),
             LoadError::Checkpoint(m) => write!(f, "checkpoint: {m}"),
+            LoadError::Tokenizer(m) => write!(f, "tokenizer: {m}"),
         }
     }
 }

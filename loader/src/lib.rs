@@ -1,14 +1,16 @@
 //! worldtokens-loader: everything between files on disk and the engine's tensors. So far:
 //! memory-mapped safetensors checkpoints (single and sharded), the Qwen3-VL `config.json` and
-//! `preprocessor_config.json`, and the image preprocessing (decode, smart resize, PIL- and
+//! `preprocessor_config.json`, the tokenizer, and the image preprocessing (decode, smart resize, PIL- and
 //! PyTorch-exact antialiased bicubic, normalization, patchify in merge-block order).
 
 pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod preprocess;
+pub mod tokenizer;
 
 pub use checkpoint::{Checkpoint, FileDtype, Scope, TensorData};
 pub use config::{Qwen3VlConfig, TextConfig, VisionConfig};
 pub use error::{LoadError, Result};
 pub use preprocess::{resize_bicubic, smart_resize, Patches, PreprocessConfig, Resampler, Rgb8};
+pub use tokenizer::Tokenizer;

@@ -7,8 +7,8 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 use worldtokens_engine::{DType, DeviceOptions, Engine};
-use worldtokens_loader::{Checkpoint, Qwen3VlConfig};
-use worldtokens_models::qwen3vl::{positions, Text, Vision, VisionFeatures};
+use worldtokens_loader::{Checkpoint, Qwen3VlConfig, Tokenizer};
+use worldtokens_models::qwen3vl::{positions, prompt, Text, Vision, VisionFeatures};
 
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/qwen3vl").join(name)
@@ -48,6 +48,10 @@ fn qwen3vl_forward_matches_transformers() {
             .map(|g| [g[0] as usize, g[1] as usize, g[2] as usize])
             .collect();
         let ids: Vec<u32> = i64s(&want.tensor("input_ids").unwrap()).iter().map(|&v| v as u32).collect();
+        // The prompt built by the engine from the instruction equals the reference's ids.
+        let tok = Tokenizer::open(&dir).unwrap();
+        let prompt = prompt::build(&tok, &cfg, &grids, "put the black bowl on the plate").unwrap();
+        assert_eq!(prompt.input_ids, ids, "{name}: prompt ids");
         let pos = positions::position_ids(&ids, cfg.image_token_id, &grids, cfg.vision.spatial_merge_size).unwrap();
         let want_pos = i64s(&want.tensor("position_ids").unwrap());
         assert_eq!(pos.concat(), want_pos, "{name}: position ids");

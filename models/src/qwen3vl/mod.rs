@@ -2,8 +2,10 @@
 //! 3-D positions.
 
 pub mod positions;
+pub mod prompt;
 pub mod text;
 pub mod vision;
 
+pub use prompt::Prompt;
 pub use text::{Text, TextIo, VisionFeatures};
 pub use vision::{Vision, VisionIo};

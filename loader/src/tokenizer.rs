@@ -1,0 +1,41 @@
+//! The checkpoint's `tokenizer.json`, through Hugging Face's own `tokenizers` crate (pure-Rust
+//! regex backend). Special tokens written in the text (`<|im_start|>`, `<|image_pad|>`, …) are
+//! recognized; nothing is added around the text.
+
+use crate::error::{LoadError, Result};
+use std::path::Path;
+
+pub struct Tokenizer {
+    inner: tokenizers::Tokenizer,
+}
+
+impl Tokenizer {
+    /// Load `tokenizer.json` from a checkpoint folder (or the file itself).
+    pub fn open(path: &Path) -> Result<Tokenizer> {
+        let file = if path.is_dir() { path.join("tokenizer.json") } else { path.to_path_buf() };
+        if !file.is_file() {
+            return Err(LoadError::Tokenizer(format!(
+                "{} not found; a checkpoint needs its tokenizer.json (the Qwen tokenizer)",
+                file.display()
+            )));
+        }
+        let inner = tokenizers::Tokenizer::from_file(&file)
+            .map_err(|e| LoadError::Tokenizer(format!("{}: not a valid tokenizer.json ({e})", file.display())))?;
+        Ok(Tokenizer { inner })
+    }
+
+    /// Token ids of `text`, special tokens included where they are written.
+    pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
+        let enc = self.inner.encode(text, false).map_err(|e| LoadError::Tokenizer(format!("cannot tokenize: {e}")))?;
+        Ok(enc.get_ids().to_vec())
+    }
+
+    /// The id of a token (e.g. a special token), if the vocabulary has it.
+    pub fn token_id(&self, token: &str) -> Option<u32> {
+        self.inner.token_to_id(token)
+    }
+
+    pub fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+}
