@@ -1,6 +1,7 @@
 //! `worldtokens`: the command-line tool of the worldtokens engine.
 
 mod devices;
+mod encode;
 mod json;
 mod kernels;
 
@@ -22,7 +23,8 @@ use worldtokens_engine::DeviceOptions;
                   worldtokens devices                      list adapters and the one the engine picks\n  \
                   worldtokens kernels                      GEMM GFLOPS and dispatch overhead at the policy's shapes\n  \
                   worldtokens --software kernels --json    the same on the software adapter, as JSON\n  \
-                  worldtokens --backend metal devices      only Metal adapters"
+                  worldtokens --backend metal devices      only Metal adapters\n  \
+                  worldtokens encode --model DIR --image a.png --instruction \"pick up the cup\""
 )]
 struct Cli {
     #[command(flatten)]
@@ -82,6 +84,12 @@ enum Command {
     #[command(after_help = "Examples:\n  worldtokens kernels\n  worldtokens kernels --dtype f32 --iters 5\n  \
                             worldtokens --software kernels --json")]
     Kernels(kernels::KernelsArgs),
+    /// Run the vision-language model (Qwen3-VL) of a Hugging Face checkpoint on camera views and an
+    /// instruction: preprocessing, prompt, vision tower and language model in one submit
+    #[command(
+        after_help = "Example:\n  worldtokens encode --model ./Qwen3-VL-2B-Instruct --image agentview.png --image wrist.png \\\n                                --instruction \"put the bowl on the plate\" --dump features.safetensors"
+    )]
+    Encode(encode::EncodeArgs),
 }
 
 fn main() -> ExitCode {
@@ -89,6 +97,7 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Devices { json } => devices::run(&cli.device.options(), *json),
         Command::Kernels(args) => kernels::run(&cli.device.options(), args),
+        Command::Encode(args) => encode::run(&cli.device.options(), args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -109,6 +109,12 @@ fn unsupported(what: String) -> LoadError {
 impl Qwen3VlConfig {
     /// Read `config.json` from a checkpoint folder (or the file itself).
     pub fn open(path: &Path) -> Result<Qwen3VlConfig> {
+        if !path.exists() {
+            return Err(LoadError::Config(format!(
+                "{} does not exist; pass a Hugging Face Qwen3-VL folder (config.json, model.safetensors, tokenizer.json)",
+                path.display()
+            )));
+        }
         let file = if path.is_dir() { path.join("config.json") } else { path.to_path_buf() };
         let text = std::fs::read_to_string(&file)
             .map_err(|e| LoadError::Config(format!("cannot read {}: {e}", file.display())))?;
@@ -245,6 +251,8 @@ struct RawPreprocessor {
     do_resize: Option<bool>,
     do_rescale: Option<bool>,
     do_normalize: Option<bool>,
+    resample: Option<u32>,
+    rescale_factor: Option<f64>,
 }
 
 impl PreprocessConfig {
@@ -273,6 +281,15 @@ impl PreprocessConfig {
             if flag == Some(false) {
                 return Err(LoadError::Config(format!("{name} = false is not supported")));
             }
+        }
+        if raw.resample.is_some_and(|r| r != 3) {
+            return Err(LoadError::Config(format!(
+                "resample = {} is not supported (only 3, bicubic, as Qwen3-VL uses)",
+                raw.resample.unwrap_or_default()
+            )));
+        }
+        if raw.rescale_factor.is_some_and(|f| (f * 255.0 - 1.0).abs() > 1e-9) {
+            return Err(LoadError::Config("rescale_factor other than 1/255 is not supported".into()));
         }
         let d = PreprocessConfig::default();
         let size = raw.size.as_ref();

@@ -74,4 +74,13 @@ fn preprocessor_config() {
     let c = PreprocessConfig::parse(older).unwrap();
     assert_eq!((c.min_pixels, c.max_pixels, c.patch_size), (3136, 1003520, 14));
     assert!(PreprocessConfig::parse(r#"{"do_normalize": false}"#).unwrap_err().to_string().contains("do_normalize"));
+    assert!(PreprocessConfig::parse(r#"{"resample": 2}"#).unwrap_err().to_string().contains("resample = 2"));
+    // As transformers saves it (nulls included).
+    let saved = std::fs::read_to_string(format!(
+        "{}/../tests/fixtures/qwen3vl/tiny-a/preprocessor_config.json",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap();
+    let c = PreprocessConfig::parse(&saved).unwrap();
+    assert_eq!((c.min_pixels, c.max_pixels), (4096, 16384));
 }
