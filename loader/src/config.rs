@@ -107,6 +107,41 @@ fn unsupported(what: String) -> LoadError {
 }
 
 impl Qwen3VlConfig {
+    /// The deployed geometry: Qwen3-VL-2B-Instruct (policy-reference.md §1).
+    pub fn qwen3_vl_2b() -> Qwen3VlConfig {
+        Qwen3VlConfig {
+            text: TextConfig {
+                hidden_size: 2048,
+                intermediate_size: 6144,
+                num_hidden_layers: 28,
+                num_attention_heads: 16,
+                num_key_value_heads: 8,
+                head_dim: 128,
+                vocab_size: 151936,
+                rms_norm_eps: 1e-6,
+                rope_theta: 5_000_000.0,
+                mrope_section: [24, 20, 20],
+            },
+            vision: VisionConfig {
+                depth: 24,
+                hidden_size: 1024,
+                intermediate_size: 4096,
+                num_heads: 16,
+                out_hidden_size: 2048,
+                num_position_embeddings: 2304,
+                patch_size: 16,
+                spatial_merge_size: 2,
+                temporal_patch_size: 2,
+                deepstack_visual_indexes: vec![5, 11, 17],
+            },
+            image_token_id: 151655,
+            video_token_id: 151656,
+            vision_start_token_id: 151652,
+            vision_end_token_id: 151653,
+            tie_word_embeddings: true,
+        }
+    }
+
     /// Read `config.json` from a checkpoint folder (or the file itself).
     pub fn open(path: &Path) -> Result<Qwen3VlConfig> {
         if !path.exists() {

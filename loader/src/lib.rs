@@ -8,6 +8,7 @@ pub mod config;
 pub mod error;
 pub mod preprocess;
 pub mod tokenizer;
+pub mod writer;
 
 pub use checkpoint::{Checkpoint, FileDtype, Scope, TensorData};
 pub use config::{Qwen3VlConfig, TextConfig, VisionConfig};

@@ -38,6 +38,7 @@ fn the_2b_geometry() {
       "vision_config": {"depth": 24, "hidden_size": 1024, "intermediate_size": 4096, "num_heads": 16,
         "out_hidden_size": 2048, "num_position_embeddings": 2304, "deepstack_visual_indexes": [5, 11, 17]}}"#;
     let c = Qwen3VlConfig::parse(json).unwrap();
+    assert_eq!(c, Qwen3VlConfig::qwen3_vl_2b(), "the built-in 2B geometry is the parsed 2B config");
     assert_eq!(c.image_token_id, 151655);
     assert_eq!((c.vision.patch_size, c.vision.spatial_merge_size, c.vision.temporal_patch_size), (16, 2, 2));
     assert!(c.tie_word_embeddings);

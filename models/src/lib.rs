@@ -4,6 +4,7 @@
 
 pub mod error;
 pub mod qwen3vl;
+pub mod synth;
 mod weights;
 
 pub use error::{ModelError, Result};

@@ -1,6 +1,7 @@
 //! Qwen3-VL (policy-reference.md §1–§3): the vision tower, the language model and the prompt's
 //! 3-D positions.
 
+pub mod manifest;
 pub mod positions;
 pub mod prompt;
 pub mod text;

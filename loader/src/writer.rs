@@ -1,0 +1,136 @@
+//! Writing safetensors files tensor by tensor, so multi-GB checkpoints (synthesized or converted)
+//! never need to sit in memory at once. The header is computed up front from the shapes; data is
+//! streamed in the same order. Files are written to `<path>.partial` and renamed when complete.
+
+use crate::error::{LoadError, Result};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StoreDtype {
+    F32,
+    F16,
+    BF16,
+}
+
+impl StoreDtype {
+    fn name(self) -> &'static str {
+        match self {
+            StoreDtype::F32 => "F32",
+            StoreDtype::F16 => "F16",
+            StoreDtype::BF16 => "BF16",
+        }
+    }
+    fn bytes(self) -> usize {
+        match self {
+            StoreDtype::F32 => 4,
+            StoreDtype::F16 | StoreDtype::BF16 => 2,
+        }
+    }
+}
+
+/// A tensor to be written: name, shape, dtype.
+#[derive(Clone, Debug)]
+pub struct Spec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub dtype: StoreDtype,
+}
+
+pub struct Writer {
+    specs: Vec<Spec>,
+    next: usize,
+    out: std::io::BufWriter<std::fs::File>,
+    tmp: PathBuf,
+    path: PathBuf,
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> LoadError {
+    LoadError::Checkpoint(format!("{}: {e}", path.display()))
+}
+
+impl Writer {
+    /// Start a file holding `specs` in this order.
+    pub fn create(path: &Path, specs: Vec<Spec>, metadata: &[(&str, &str)]) -> Result<Writer> {
+        let mut header = String::from("{");
+        let esc = |s: &str| s.replace('\\', "\\\\").replace('"', "\\\"");
+        if !metadata.is_empty() {
+            let m: Vec<String> = metadata.iter().map(|(k, v)| format!("\"{}\":\"{}\"", esc(k), esc(v))).collect();
+            header.push_str(&format!("\"__metadata__\":{{{}}},", m.join(",")));
+        }
+        let mut offset = 0usize;
+        let entries: Vec<String> = specs
+            .iter()
+            .map(|s| {
+                let len = s.shape.iter().product::<usize>() * s.dtype.bytes();
+                let shape: Vec<String> = s.shape.iter().map(|d| d.to_string()).collect();
+                let e = format!(
+                    "\"{}\":{{\"dtype\":\"{}\",\"shape\":[{}],\"data_offsets\":[{},{}]}}",
+                    esc(&s.name),
+                    s.dtype.name(),
+                    shape.join(","),
+                    offset,
+                    offset + len
+                );
+                offset += len;
+                e
+            })
+            .collect();
+        header.push_str(&entries.join(","));
+        header.push('}');
+        while header.len() % 8 != 0 {
+            header.push(' ');
+        }
+        let tmp = path.with_extension("safetensors.partial");
+        let file = std::fs::File::create(&tmp).map_err(|e| io(&tmp, e))?;
+        let mut out = std::io::BufWriter::with_capacity(1 << 22, file);
+        out.write_all(&(header.len() as u64).to_le_bytes()).map_err(|e| io(&tmp, e))?;
+        out.write_all(header.as_bytes()).map_err(|e| io(&tmp, e))?;
+        Ok(Writer { specs, next: 0, out, tmp, path: path.to_path_buf() })
+    }
+
+    /// The next tensor's spec, if any remain.
+    pub fn peek(&self) -> Option<&Spec> {
+        self.specs.get(self.next)
+    }
+
+    /// Write the next tensor from f32 values (converted to its dtype, round to nearest even).
+    pub fn write_next(&mut self, values: &[f32]) -> Result<()> {
+        let spec = self.specs.get(self.next).ok_or_else(|| io(&self.tmp, "more tensors written than declared"))?;
+        let n: usize = spec.shape.iter().product();
+        if values.len() != n {
+            return Err(io(&self.tmp, format!("tensor `{}` needs {n} values, got {}", spec.name, values.len())));
+        }
+        let mut buf = Vec::with_capacity(n * spec.dtype.bytes());
+        match spec.dtype {
+            StoreDtype::F32 => values.iter().for_each(|v| buf.extend_from_slice(&v.to_le_bytes())),
+            StoreDtype::F16 => {
+                values.iter().for_each(|v| buf.extend_from_slice(&half::f16::from_f32(*v).to_le_bytes()))
+            }
+            StoreDtype::BF16 => {
+                values.iter().for_each(|v| buf.extend_from_slice(&half::bf16::from_f32(*v).to_le_bytes()))
+            }
+        }
+        self.out.write_all(&buf).map_err(|e| io(&self.tmp, e))?;
+        self.next += 1;
+        Ok(())
+    }
+
+    /// Finish: every declared tensor must have been written; then the file appears at its path.
+    pub fn finish(mut self) -> Result<()> {
+        if self.next != self.specs.len() {
+            let _ = std::fs::remove_file(&self.tmp);
+            return Err(io(&self.path, format!("only {} of {} tensors written", self.next, self.specs.len())));
+        }
+        self.out.flush().map_err(|e| io(&self.tmp, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| io(&self.path, e))
+    }
+}
+
+impl Drop for Writer {
+    fn drop(&mut self) {
+        if self.next != self.specs.len() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}

@@ -1,0 +1,55 @@
+//! Random-weight checkpoints in the real layout and key names, for benchmarks and tests where
+//! real weights cannot be downloaded. Values are seeded and of a healthy scale (norm weights near
+//! 1, matrices uniform with variance 1/fan_in), so activations stay finite through deep stacks.
+//! They are random: nothing computed from them means anything.
+
+use crate::error::Result;
+use std::path::Path;
+use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
+
+/// splitmix64 → uniform f32 in [-1, 1).
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9e3779b97f4a7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+        z ^= z >> 31;
+        (z >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    }
+}
+
+/// Write a safetensors file with every tensor of `manifest` filled with seeded random values.
+pub fn random_checkpoint(path: &Path, manifest: &[(String, Vec<usize>)], dtype: StoreDtype, seed: u64) -> Result<()> {
+    let specs: Vec<Spec> = manifest.iter().map(|(n, s)| Spec { name: n.clone(), shape: s.clone(), dtype }).collect();
+    let mut w = Writer::create(path, specs, &[("format", "pt"), ("worldtokens", "random weights (synthetic)")])?;
+    let mut rng = Rng(seed);
+    for (name, shape) in manifest {
+        let n: usize = shape.iter().product();
+        let values: Vec<f32> = if shape.len() == 1 {
+            let base = if name.ends_with("norm.weight")
+                || name.contains("norm1.")
+                || name.contains("norm2.")
+                || name.contains("layernorm")
+            {
+                if name.ends_with(".bias") {
+                    0.0
+                } else {
+                    1.0
+                }
+            } else {
+                0.0
+            };
+            (0..n).map(|_| base + 0.02 * rng.next()).collect()
+        } else {
+            let fan_in: usize = shape[1..].iter().product();
+            let a = (3.0 / fan_in as f32).sqrt();
+            (0..n).map(|_| a * rng.next()).collect()
+        };
+        w.write_next(&values)?;
+    }
+    w.finish()?;
+    Ok(())
+}
