@@ -6,5 +6,6 @@ pub mod error;
 pub mod qwen3vl;
 pub mod synth;
 mod weights;
+pub mod world_adapter;
 
 pub use error::{ModelError, Result};

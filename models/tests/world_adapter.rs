@@ -1,0 +1,72 @@
+//! The World Adapter against the PyTorch reference written from world-adapter.md
+//! (tests/fixtures/reference_policy.py): two configurations, one with a padded context. Error:
+//! max |engine − reference| / max |reference|; bounds f32 1e-4, bf16 2e-2.
+
+use std::path::PathBuf;
+use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_loader::Checkpoint;
+use worldtokens_models::world_adapter::{WorldAdapter, WorldAdapterConfig};
+
+fn f32s(t: &safetensors::tensor::TensorView) -> Vec<f32> {
+    t.data().chunks(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+#[test]
+fn world_adapter_matches_reference() {
+    let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
+    let e = Engine::new(&DeviceOptions { software, ..Default::default() }).unwrap();
+    let cases = [
+        (
+            "adapter-a",
+            WorldAdapterConfig {
+                num_queries: 12,
+                num_layers: 2,
+                hidden_size: 48,
+                num_heads: 4,
+                ffn_size: 56,
+                norm_eps: 1e-5,
+                context_size: 80,
+            },
+        ),
+        (
+            "adapter-b",
+            WorldAdapterConfig {
+                num_queries: 7,
+                num_layers: 3,
+                hidden_size: 64,
+                num_heads: 4,
+                ffn_size: 64,
+                norm_eps: 1e-6,
+                context_size: 64,
+            },
+        ),
+    ];
+    for (name, cfg) in cases {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/policy").join(name);
+        let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
+        let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
+        let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let h = f32s(&want.tensor("context").unwrap());
+        let mask: Vec<u32> = want
+            .tensor("key_mask")
+            .unwrap()
+            .data()
+            .chunks(8)
+            .map(|b| i64::from_le_bytes(b.try_into().unwrap()) as u32)
+            .collect();
+        let w_ref = f32s(&want.tensor("world_tokens").unwrap());
+        for (dtype, bound) in [(DType::F32, 1e-4), (DType::BF16, 2e-2)] {
+            let adapter = WorldAdapter::load(&e, &ck, &cfg, dtype).unwrap();
+            let ctx = e.upload("context", &[mask.len(), cfg.context_size], &h).unwrap();
+            let km = e.upload_u32("key mask", &mask).unwrap();
+            let mut rec = e.recorder();
+            let io = adapter.record(&mut rec, &ctx, Some(&km)).unwrap();
+            let o = rec.output(&io.world_tokens).unwrap();
+            let got = rec.finish().unwrap().run().unwrap().outputs[o].clone();
+            let scale = w_ref.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = got.iter().zip(&w_ref).fold(0f32, |m, (a, b)| m.max((a - b).abs())) / scale;
+            eprintln!("{name} {}: relative error {err:.2e}", dtype.name());
+            assert!(err as f64 <= bound, "{name} {}: {err:e} > {bound:e}", dtype.name());
+        }
+    }
+}
