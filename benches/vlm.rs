@@ -51,7 +51,7 @@ fn main() {
     let mut rec = e.recorder();
     let vio = vision.record(&mut rec, &grids).unwrap();
     let feats = VisionFeatures { image_embeds: &vio.image_embeds, deepstack: &vio.deepstack, positions: &slots };
-    let tio = text.record(&mut rec, ids.len(), Some(feats), false).unwrap();
+    let tio = text.record(&mut rec, ids.len(), Some(feats), false, None).unwrap();
     rec.output(&tio.hidden_prenorm).unwrap();
     let graph = rec.finish().unwrap();
     let build_s = t.elapsed().as_secs_f64();

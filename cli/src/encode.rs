@@ -80,7 +80,7 @@ pub fn run(opts: &DeviceOptions, a: &EncodeArgs) -> Result<(), String> {
         positions: &prompt.image_positions,
     };
     let s = prompt.input_ids.len();
-    let tio = text.record(&mut rec, s, Some(feats), false).map_err(|e| err(&e))?;
+    let tio = text.record(&mut rec, s, Some(feats), false, None).map_err(|e| err(&e))?;
     let (o_pre, o_norm) =
         (rec.output(&tio.hidden_prenorm).map_err(|e| err(&e))?, rec.output(&tio.hidden_normed).map_err(|e| err(&e))?);
     let graph = rec.finish().map_err(|e| err(&e))?;

@@ -5,6 +5,9 @@
 
 use crate::error::{LoadError, Result};
 
+/// The largest image side accepted (camera views are far smaller; this bounds memory on bad input).
+pub const MAX_SIDE: u32 = 16384;
+
 /// An RGB image, 8 bits per channel, rows top to bottom, pixels interleaved.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rgb8 {
@@ -31,8 +34,20 @@ impl Rgb8 {
     /// Decode PNG or JPEG bytes. Grayscale and RGBA images are converted to RGB (alpha dropped, as
     /// PIL's `convert("RGB")` does); anything else is refused.
     pub fn decode(bytes: &[u8]) -> Result<Rgb8> {
-        let img = image::load_from_memory(bytes)
-            .map_err(|e| LoadError::Image(format!("cannot decode (PNG and JPEG are supported): {e}")))?;
+        let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| LoadError::Image(format!("cannot read: {e}")))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_SIDE);
+        limits.max_image_height = Some(MAX_SIDE);
+        limits.max_alloc = Some(1 << 30);
+        reader.limits(limits);
+        let img = reader.decode().map_err(|e| match e {
+            image::ImageError::Limits(_) => LoadError::Image(format!(
+                "image too large (at most {MAX_SIDE} pixels a side and 1 GiB decoded); downscale it first"
+            )),
+            e => LoadError::Image(format!("cannot decode (PNG and JPEG are supported): {e}")),
+        })?;
         use image::ColorType as C;
         match img.color() {
             C::Rgb8 | C::Rgba8 | C::L8 | C::La8 => {}
@@ -299,6 +314,7 @@ impl PreprocessConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use image::ImageEncoder;
 
     #[test]
     fn smart_resize_table() {
@@ -355,6 +371,17 @@ mod tests {
         let want = (v as f32 - 127.5) / 127.5;
         assert!(p.values.iter().any(|&x| x == want));
         assert!(p.values.iter().all(|&x| (-1.0..=1.0).contains(&x)));
+    }
+
+    #[test]
+    fn oversized_images_are_refused_before_decoding() {
+        // A valid PNG header claiming 20000 × 1 pixels.
+        let mut png = Vec::new();
+        image::codecs::png::PngEncoder::new(&mut png)
+            .write_image(&vec![0u8; 20000 * 3], 20000, 1, image::ExtendedColorType::Rgb8)
+            .unwrap();
+        let e = Rgb8::decode(&png).unwrap_err().to_string();
+        assert!(e.contains("too large"), "{e}");
     }
 
     #[test]

@@ -65,7 +65,7 @@ fn qwen3vl_forward_matches_transformers() {
             let vio = vision.record(&mut rec, &grids).unwrap();
             let feats =
                 VisionFeatures { image_embeds: &vio.image_embeds, deepstack: &vio.deepstack, positions: &image_slots };
-            let tio = text.record(&mut rec, ids.len(), Some(feats), true).unwrap();
+            let tio = text.record(&mut rec, ids.len(), Some(feats), true, None).unwrap();
             let outs: Vec<usize> = tio.layers.iter().map(|t| rec.output(t).unwrap()).collect();
             let normed = rec.output(&tio.hidden_normed).unwrap();
             let prenorm = rec.output(&tio.hidden_prenorm).unwrap();
@@ -89,6 +89,22 @@ fn qwen3vl_forward_matches_transformers() {
             let r = rel_err(&report.outputs[normed], &f32s(&want.tensor("hidden_normed").unwrap()));
             eprintln!("{name} {} hidden_normed: relative error {r:.2e}", dtype.name());
             assert!(r <= bound, "{name} {} normed: {r:e} > {bound:e}", dtype.name());
+
+            // Truncated after layer 0: the output is hidden_states[1] (DeepStack included).
+            let mut rec = e.recorder();
+            let vio = vision.record(&mut rec, &grids).unwrap();
+            let feats =
+                VisionFeatures { image_embeds: &vio.image_embeds, deepstack: &vio.deepstack, positions: &image_slots };
+            let tio = text.record(&mut rec, ids.len(), Some(feats), false, Some(0)).unwrap();
+            let o = rec.output(&tio.hidden_prenorm).unwrap();
+            let graph = rec.finish().unwrap();
+            e.write(&vio.pixel_values, &f32s(&want.tensor("pixel_values").unwrap())).unwrap();
+            e.write(&tio.embeds, &text.embed(&ids).unwrap()).unwrap();
+            e.write(&tio.rope_cos, &cos).unwrap();
+            e.write(&tio.rope_sin, &sin).unwrap();
+            let r = rel_err(&graph.run().unwrap().outputs[o], &f32s(&want.tensor("hidden.1").unwrap()));
+            assert!(r <= bound, "{name} {} truncated after layer 0: {r:e}", dtype.name());
+            assert!(text.record(&mut e.recorder(), ids.len(), None, false, Some(layers)).is_err());
         }
     }
 }

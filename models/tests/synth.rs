@@ -30,7 +30,7 @@ fn synthesized_checkpoint_loads_and_runs() {
     let vio = vision.record(&mut rec, &grids).unwrap();
     let positions: Vec<usize> = (1..5).collect();
     let feats = VisionFeatures { image_embeds: &vio.image_embeds, deepstack: &vio.deepstack, positions: &positions };
-    let tio = text.record(&mut rec, 8, Some(feats), false).unwrap();
+    let tio = text.record(&mut rec, 8, Some(feats), false, None).unwrap();
     let out = rec.output(&tio.hidden_normed).unwrap();
     let g = rec.finish().unwrap();
     e.write(&vio.pixel_values, &vec![0.25; vio.pixel_values.len()]).unwrap();

@@ -116,13 +116,25 @@ impl Text {
     }
 
     /// Record the prefill of `seq_len` tokens. With `capture_layers`, every layer's output is kept.
+    ///
+    /// With `last_layer = Some(n)` the model is truncated after decoder layer n (0-based), so
+    /// `hidden_prenorm` is that layer's output (GR00T-style middle-layer features) and
+    /// `hidden_normed` its final-RMSNorm.
     pub fn record(
         &self,
         rec: &mut Recorder,
         seq_len: usize,
         vision: Option<VisionFeatures>,
         capture_layers: bool,
+        last_layer: Option<usize>,
     ) -> Result<TextIo> {
+        let layers_run = match last_layer {
+            Some(n) if n >= self.layers.len() => {
+                return Err(ModelError::Input(format!("layer {n} requested but the model has {} layers", self.layers.len())))
+            }
+            Some(n) => n + 1,
+            None => self.layers.len(),
+        };
         let e = rec.engine();
         let c = &self.cfg;
         let (s, d, hd) = (seq_len, c.hidden_size, c.head_dim);
@@ -183,7 +195,7 @@ impl Text {
             kernels::scatter_rows(rec, vf.image_embeds, slots, &x, false)?;
         }
         capture(rec, "text.hidden.0".into())?;
-        for (l, ly) in self.layers.iter().enumerate() {
+        for (l, ly) in self.layers.iter().enumerate().take(layers_run) {
             kernels::rms_norm(rec, &x, Some(&ly.input_norm), eps, &h)?;
             kernels::linear(rec, &h, &ly.q.weight, None, &q, Epilogue::NONE)?;
             kernels::linear(rec, &h, &ly.k.weight, None, &k, Epilogue::NONE)?;
