@@ -2,14 +2,16 @@
 //! lm_head was dropped), with their shapes; and the 2B manifest has the parameter count of the real
 //! checkpoint (policy-reference.md §1: 2,127,532,032 unique parameters, the tied head included once).
 
-use std::path::PathBuf;
+mod common;
+
+use common::fixture;
 use worldtokens_loader::{Checkpoint, Qwen3VlConfig};
 use worldtokens_models::qwen3vl::manifest::manifest;
 
 #[test]
 fn manifest_matches_save_pretrained() {
     for name in ["tiny-a", "tiny-b"] {
-        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/qwen3vl").join(name);
+        let dir = fixture(&format!("qwen3vl/{name}"));
         let cfg = Qwen3VlConfig::open(&dir).unwrap();
         let ck = Checkpoint::open(&dir).unwrap();
         let mut want: Vec<(String, Vec<usize>)> =

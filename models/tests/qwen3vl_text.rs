@@ -4,41 +4,19 @@
 //! Qwen-GR00T reads) and the normed output. Error measure: max |engine − reference| /
 //! max |reference| per tensor. Bounds: f32 weights 1e-4; bf16 weights 2e-2 (storage precision).
 
-use std::path::PathBuf;
+mod common;
+
+use common::{engine, f32s, fixture, i64s, rel_err};
 use std::sync::Arc;
-use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_engine::DType;
 use worldtokens_loader::{Checkpoint, Qwen3VlConfig, Tokenizer};
 use worldtokens_models::qwen3vl::{positions, prompt, Text, Vision, VisionFeatures};
 
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/qwen3vl").join(name)
-}
-
-fn f32s(t: &safetensors::tensor::TensorView) -> Vec<f32> {
-    t.data().chunks(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
-}
-
-fn i64s(t: &safetensors::tensor::TensorView) -> Vec<i64> {
-    t.data().chunks(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()
-}
-
-fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(0f64, |m, v| m.max(v.abs() as f64));
-    let err = got
-        .iter()
-        .zip(want)
-        .fold(0f64, |m, (a, b)| m.max(if a.is_nan() { f64::INFINITY } else { (a - b).abs() as f64 }));
-    err / scale
-}
-
 #[test]
 fn qwen3vl_forward_matches_transformers() {
-    let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
-    let e = Engine::new(&DeviceOptions { software, ..Default::default() })
-        .unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"));
+    let e = engine();
     for name in ["tiny-a", "tiny-b"] {
-        let dir = fixture(name);
+        let dir = fixture(&format!("qwen3vl/{name}"));
         let cfg = Qwen3VlConfig::open(&dir).unwrap();
         let ck = Arc::new(Checkpoint::open(&dir).unwrap());
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();

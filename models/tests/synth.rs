@@ -1,9 +1,11 @@
 //! A synthesized random checkpoint is a valid checkpoint in the real layout: it loads with the real
 //! loader, every manifest tensor is present with its shape and dtype, and a forward stays finite.
 
-use std::path::PathBuf;
+mod common;
+
+use common::{engine, fixture};
 use std::sync::Arc;
-use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_engine::DType;
 use worldtokens_loader::writer::StoreDtype;
 use worldtokens_loader::{Checkpoint, FileDtype, Qwen3VlConfig};
 use worldtokens_models::qwen3vl::{manifest::manifest, Text, Vision, VisionFeatures};
@@ -11,8 +13,7 @@ use worldtokens_models::synth::random_checkpoint;
 
 #[test]
 fn synthesized_checkpoint_loads_and_runs() {
-    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/qwen3vl/tiny-b");
-    let cfg = Qwen3VlConfig::open(&fixture).unwrap();
+    let cfg = Qwen3VlConfig::open(&fixture("qwen3vl/tiny-b")).unwrap();
     let path = std::env::temp_dir().join(format!("wt-synth-{}.safetensors", std::process::id()));
     let m = manifest(&cfg);
     random_checkpoint(&path, &m, StoreDtype::BF16, 7).unwrap();
@@ -21,8 +22,7 @@ fn synthesized_checkpoint_loads_and_runs() {
         let t = ck.expect(k, s).unwrap();
         assert_eq!(t.dtype, FileDtype::BF16, "{k}");
     }
-    let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
-    let e = Engine::new(&DeviceOptions { software, ..Default::default() }).unwrap();
+    let e = engine();
     let vision = Vision::load(&e, &ck, &cfg.vision, DType::BF16).unwrap();
     let text = Text::load(&e, ck.clone(), &cfg.text, DType::BF16).unwrap();
     let grids = [[1, 4, 4]];

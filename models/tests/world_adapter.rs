@@ -2,19 +2,16 @@
 //! (tests/fixtures/reference_policy.py): two configurations, one with a padded context. Error:
 //! max |engine − reference| / max |reference|; bounds f32 1e-4, bf16 2e-2.
 
-use std::path::PathBuf;
-use worldtokens_engine::{DType, DeviceOptions, Engine};
+mod common;
+
+use common::{engine, f32s, fixture, rel_err};
+use worldtokens_engine::DType;
 use worldtokens_loader::Checkpoint;
 use worldtokens_models::world_adapter::{WorldAdapter, WorldAdapterConfig};
 
-fn f32s(t: &safetensors::tensor::TensorView) -> Vec<f32> {
-    t.data().chunks(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
-}
-
 #[test]
 fn world_adapter_matches_reference() {
-    let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
-    let e = Engine::new(&DeviceOptions { software, ..Default::default() }).unwrap();
+    let e = engine();
     let cases = [
         (
             "adapter-a",
@@ -42,7 +39,7 @@ fn world_adapter_matches_reference() {
         ),
     ];
     for (name, cfg) in cases {
-        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/policy").join(name);
+        let dir = fixture(&format!("policy/{name}"));
         let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
         let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -63,10 +60,9 @@ fn world_adapter_matches_reference() {
             let io = adapter.record(&mut rec, &ctx, Some(&km)).unwrap();
             let o = rec.output(&io.world_tokens).unwrap();
             let got = rec.finish().unwrap().run().unwrap().outputs[o].clone();
-            let scale = w_ref.iter().fold(0f32, |m, v| m.max(v.abs()));
-            let err = got.iter().zip(&w_ref).fold(0f32, |m, (a, b)| m.max((a - b).abs())) / scale;
+            let err = rel_err(&got, &w_ref);
             eprintln!("{name} {}: relative error {err:.2e}", dtype.name());
-            assert!(err as f64 <= bound, "{name} {}: {err:e} > {bound:e}", dtype.name());
+            assert!(err <= bound, "{name} {}: {err:e} > {bound:e}", dtype.name());
         }
     }
 }

@@ -72,15 +72,14 @@ pub fn mrope_tables(pos: &[Vec<i64>; 3], cfg: &TextConfig) -> (Vec<f32>, Vec<f32
     let half = cfg.head_dim / 2;
     let theta = cfg.rope_theta as f32;
     let inv: Vec<f32> = (0..half).map(|j| 1.0 / theta.powf((2 * j) as f32 / cfg.head_dim as f32)).collect();
-    let (mut cos, mut sin) = (Vec::with_capacity(pos[0].len() * half), Vec::with_capacity(pos[0].len() * half));
-    for s in 0..pos[0].len() {
-        for (j, &f) in inv.iter().enumerate() {
-            let a = (pos[mrope_axis(j, cfg.mrope_section)][s] as f32 * f) as f64;
-            cos.push(a.cos() as f32);
-            sin.push(a.sin() as f32);
-        }
-    }
-    (cos, sin)
+    let angles = (0..pos[0].len())
+        .flat_map(|s| inv.iter().enumerate().map(move |(j, &f)| pos[mrope_axis(j, cfg.mrope_section)][s] as f32 * f));
+    cos_sin(angles)
+}
+
+/// cos and sin tables of f32 angles (each evaluated in f64 of the f32 angle, then rounded).
+pub(crate) fn cos_sin(angles: impl Iterator<Item = f32>) -> (Vec<f32>, Vec<f32>) {
+    angles.map(|a| ((a as f64).cos() as f32, (a as f64).sin() as f32)).unzip()
 }
 
 #[cfg(test)]

@@ -130,7 +130,10 @@ impl Text {
     ) -> Result<TextIo> {
         let layers_run = match last_layer {
             Some(n) if n >= self.layers.len() => {
-                return Err(ModelError::Input(format!("layer {n} requested but the model has {} layers", self.layers.len())))
+                return Err(ModelError::Input(format!(
+                    "layer {n} requested but the model has {} layers",
+                    self.layers.len()
+                )))
             }
             Some(n) => n + 1,
             None => self.layers.len(),

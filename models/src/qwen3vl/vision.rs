@@ -273,21 +273,15 @@ fn linspace(start: f32, end: f32, steps: usize) -> Vec<f32> {
 fn rope_tables(grids: &[[usize; 3]], head_dim: usize, m: usize) -> (Vec<f32>, Vec<f32>) {
     let dim = head_dim / 2;
     let inv: Vec<f32> = (0..dim / 2).map(|i| 1.0 / 10000f32.powf((2 * i) as f32 / dim as f32)).collect();
-    let (mut cos, mut sin) = (Vec::new(), Vec::new());
-    for g in grids {
-        for _ in 0..g[0] {
-            for (row, col) in merge_order(g[1], g[2], m) {
-                for pos in [row, col] {
-                    for &f in &inv {
-                        let a = (pos as f32 * f) as f64;
-                        cos.push(a.cos() as f32);
-                        sin.push(a.sin() as f32);
-                    }
-                }
-            }
-        }
-    }
-    (cos, sin)
+    let angles = grids.iter().flat_map(|g| {
+        let inv = &inv;
+        (0..g[0]).flat_map(move |_| {
+            merge_order(g[1], g[2], m).flat_map(move |(row, col)| {
+                [row, col].into_iter().flat_map(move |pos| inv.iter().map(move |&f| pos as f32 * f))
+            })
+        })
+    });
+    super::positions::cos_sin(angles)
 }
 
 #[cfg(test)]

@@ -1,0 +1,36 @@
+//! Shared by the model tests: fixture paths, tensor decoding, the error measure, the engine.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use worldtokens_engine::{DeviceOptions, Engine};
+
+/// A folder under tests/fixtures/.
+pub fn fixture(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
+}
+
+pub fn f32s(t: &safetensors::tensor::TensorView) -> Vec<f32> {
+    t.data().chunks(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+pub fn i64s(t: &safetensors::tensor::TensorView) -> Vec<i64> {
+    t.data().chunks(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+/// max |got − want| / max |want| (NaN counts as infinitely wrong).
+pub fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(0f64, |m, v| m.max(v.abs() as f64));
+    let err = got
+        .iter()
+        .zip(want)
+        .fold(0f64, |m, (a, b)| m.max(if a.is_nan() { f64::INFINITY } else { (a - b).abs() as f64 }));
+    err / scale
+}
+
+/// The software adapter (CI: lavapipe), or the default one with WORLDTOKENS_TEST_HARDWARE set.
+pub fn engine() -> Engine {
+    let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
+    Engine::new(&DeviceOptions { software, ..Default::default() })
+        .unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"))
+}
