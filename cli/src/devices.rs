@@ -15,7 +15,7 @@ const FEATURES: &[(&str, wgpu::Features)] = &[
 
 fn limits(l: &wgpu::Limits) -> Vec<(&'static str, u64)> {
     vec![
-        ("max_storage_buffer_binding_size", l.max_storage_buffer_binding_size as u64),
+        ("max_storage_buffer_binding_size", l.max_storage_buffer_binding_size),
         ("max_buffer_size", l.max_buffer_size),
         ("max_storage_buffers_per_shader_stage", l.max_storage_buffers_per_shader_stage as u64),
         ("max_compute_workgroup_storage_size", l.max_compute_workgroup_storage_size as u64),

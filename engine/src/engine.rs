@@ -122,7 +122,7 @@ impl Engine {
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let desc =
-            wgpu::ShaderModuleDescriptor { label: Some(&key.shader), source: wgpu::ShaderSource::Wgsl(source.into()) };
+            wgpu::ShaderModuleDescriptor { label: Some(key.shader), source: wgpu::ShaderSource::Wgsl(source.into()) };
         // Release builds drop the bounds-check clamps; the kernels clamp their own indices.
         let module = if cfg!(debug_assertions) {
             device.create_shader_module(desc)
@@ -133,7 +133,7 @@ impl Engine {
         };
         Counters::add(&self.counters.shader_modules);
         let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(&key.shader),
+            label: Some(key.shader),
             layout: None,
             module: &module,
             entry_point: Some("main"),

@@ -74,7 +74,7 @@ impl<'e> Recorder<'e> {
     /// aligned window around the tensor; an error naming the tensor when even that is too large.
     pub fn view(&self, t: &Tensor) -> Result<View> {
         let limits = self.engine.limits();
-        let max = limits.max_storage_buffer_binding_size as u64;
+        let max = limits.max_storage_buffer_binding_size;
         let align = limits.min_storage_buffer_offset_alignment as u64;
         let eb = t.dtype.bytes() as u64;
         let size = t.buffer.size();

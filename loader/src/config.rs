@@ -185,7 +185,7 @@ impl Qwen3VlConfig {
         }
         let heads = t.num_attention_heads;
         let kv = t.num_key_value_heads.unwrap_or(heads);
-        if heads == 0 || kv == 0 || heads % kv != 0 {
+        if heads == 0 || kv == 0 || !heads.is_multiple_of(kv) {
             return Err(LoadError::Config(format!("{heads} attention heads is not a multiple of {kv} KV heads")));
         }
         let head_dim = t.head_dim.unwrap_or(t.hidden_size / heads);
@@ -216,7 +216,7 @@ impl Qwen3VlConfig {
                 v.num_position_embeddings
             )));
         }
-        if v.num_heads == 0 || v.hidden_size % v.num_heads != 0 {
+        if v.num_heads == 0 || !v.hidden_size.is_multiple_of(v.num_heads) {
             return Err(LoadError::Config(format!(
                 "vision hidden_size {} is not a multiple of {} heads",
                 v.hidden_size, v.num_heads

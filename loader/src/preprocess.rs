@@ -369,7 +369,7 @@ mod tests {
         let p = cfg.patches(&img).unwrap();
         let v = 200u8;
         let want = (v as f32 - 127.5) / 127.5;
-        assert!(p.values.iter().any(|&x| x == want));
+        assert!(p.values.contains(&want));
         assert!(p.values.iter().all(|&x| (-1.0..=1.0).contains(&x)));
     }
 

@@ -114,7 +114,7 @@ pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &
     check(d > 0 && d <= MAX_HEAD_DIM && d % 4 == 0, || {
         format!("attention: head_dim {d} must be a multiple of 4 in 4..={MAX_HEAD_DIM}")
     })?;
-    check(a.kv_heads > 0 && a.heads % a.kv_heads == 0, || {
+    check(a.kv_heads > 0 && a.heads.is_multiple_of(a.kv_heads), || {
         format!("attention: {} query heads is not a multiple of {} KV heads", a.heads, a.kv_heads)
     })?;
     check(q.cols() == a.heads * d && o.cols() == a.heads * d && o.rows() == sq, || {

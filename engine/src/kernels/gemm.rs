@@ -98,7 +98,7 @@ pub fn linear(
     check(y.rows() == m && y.cols() == n, || {
         format!("linear: output `{}` is {:?}, expected ({m}, {n})", y.name(), y.shape())
     })?;
-    check(w.row_stride() % 8 == 0 && w.offset() % 8 == 0, || {
+    check(w.row_stride().is_multiple_of(8) && w.offset().is_multiple_of(8), || {
         format!("linear: weight `{}` rows are not 8-aligned; upload it with Engine::upload_weight", w.name())
     })?;
     if let Some(b) = bias {

@@ -35,7 +35,7 @@ pub(super) fn keys() -> Vec<KernelKey> {
 pub fn rope(rec: &mut Recorder, x: &Tensor, heads: usize, head_dim: usize, cos: &Tensor, sin: &Tensor) -> Result<()> {
     f32_only(&[(x, "input"), (cos, "cos"), (sin, "sin")], "rope")?;
     let rows = x.rows();
-    check(head_dim % 2 == 0 && x.cols() == heads * head_dim, || {
+    check(head_dim.is_multiple_of(2) && x.cols() == heads * head_dim, || {
         format!("rope: `{}` has {} columns, expected {heads} heads × {head_dim} (even)", x.name(), x.cols())
     })?;
     let half = head_dim / 2;

@@ -54,9 +54,10 @@ pub fn gather_rows(rec: &mut Recorder, table: &Tensor, idx: &Tensor, y: &Tensor)
     check(table.cols() == y.cols(), || {
         format!("gather: table `{}` {:?} vs output `{}` {:?}", table.name(), table.shape(), y.name(), y.shape())
     })?;
-    check(table.dtype() == DType::F32 || (table.row_stride() % 8 == 0 && table.offset() % 8 == 0), || {
-        format!("gather: table `{}` rows are not 8-aligned; upload it with Engine::upload_weight", table.name())
-    })?;
+    check(
+        table.dtype() == DType::F32 || (table.row_stride().is_multiple_of(8) && table.offset().is_multiple_of(8)),
+        || format!("gather: table `{}` rows are not 8-aligned; upload it with Engine::upload_weight", table.name()),
+    )?;
     let (tv, iv, yv) = (rec.view(table)?, rec.view(idx)?, rec.view(y)?);
     check(iv.off == 0, || "gather: indices must start their buffer".into())?;
     let p = RowParams {

@@ -111,7 +111,7 @@ impl Vision {
         let c = &self.cfg;
         let m = c.spatial_merge_size;
         for g in grids {
-            if g.iter().any(|&v| v == 0) || g[1] % m != 0 || g[2] % m != 0 {
+            if g.contains(&0) || g[1] % m != 0 || g[2] % m != 0 {
                 return Err(ModelError::Input(format!(
                     "image grid {g:?} must be non-empty and a multiple of {m} in h and w"
                 )));
