@@ -2,6 +2,7 @@
 //! weights through a prefix-scoped checkpoint view and records its computation into a `Recorder`;
 //! the engine owns compilation, caching and scheduling.
 
+pub mod action_expert;
 pub mod error;
 pub mod qwen3vl;
 pub mod synth;

@@ -1,0 +1,340 @@
+//! The GR00T-style DiT flow-matching action expert (policy-reference.md §5B–§6) and its Euler loop,
+//! compiled for a fixed number of steps with the conditioning cached:
+//! * once, at compile: the timestep embedding of every step's bucket, every AdaLN modulation
+//!   vector (per step and block, and the output one) and the action encoder's sinusoid features;
+//! * once per control step: the state token and the K/V projections of the encoder tokens (the
+//!   world tokens W) for every cross-attention block, reused by all flow steps;
+//! * per flow step: action encoder, the DiT blocks, output AdaLN, decoder, `x += dt · v`.
+
+use crate::error::{ModelError, Result};
+use crate::weights::Linear;
+use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
+use worldtokens_engine::{DType, Engine, Recorder, Tensor};
+use worldtokens_loader::Checkpoint;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActionExpertConfig {
+    pub hidden_size: usize,
+    pub num_heads: usize,
+    pub num_layers: usize,
+    pub output_dim: usize,
+    pub mlp_hidden_size: usize,
+    pub action_dim: usize,
+    pub state_dim: usize,
+    pub action_horizon: usize,
+    pub num_future_tokens: usize,
+    pub max_seq_len: usize,
+    /// Even blocks cross-attend, odd blocks self-attend; false = the legacy all-cross DiT.
+    pub interleave_self_attention: bool,
+    /// Width of the encoder tokens (the world tokens, or the VLM features for the baseline).
+    pub encoder_dim: usize,
+}
+
+struct Block {
+    modulation: Linear,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    ff1: Linear,
+    ff2: Linear,
+    cross: bool,
+}
+
+pub struct ActionExpert {
+    pub cfg: ActionExpertConfig,
+    t_lin1: Linear,
+    t_lin2: Linear,
+    blocks: Vec<Block>,
+    proj_out_1: Linear,
+    proj_out_2: Linear,
+    a1: Linear,
+    a2: Linear,
+    a3: Linear,
+    state: Option<(Linear, Linear)>,
+    d1: Linear,
+    d2: Linear,
+    future: Tensor,
+    position: Tensor,
+}
+
+/// The compiled control step's inputs and outputs.
+pub struct FlowIo {
+    /// (H, A) initial noise, written before each run.
+    pub noise: Tensor,
+    /// (1, state_dim) when the policy uses a state.
+    pub state: Option<Tensor>,
+    /// (H, A) normalized actions after the last step.
+    pub actions: Tensor,
+    /// (H, A) velocity of each flow step.
+    pub velocities: Vec<Tensor>,
+}
+
+impl ActionExpert {
+    /// Load `action_model.*`; which blocks cross-attend follows the config and is checked against
+    /// the `to_k` shapes where they tell the variants apart.
+    pub fn load(e: &Engine, ck: &Checkpoint, cfg: &ActionExpertConfig, dtype: DType) -> Result<ActionExpert> {
+        let (d, enc) = (cfg.hidden_size, cfg.encoder_dim);
+        if cfg.num_heads == 0 || d % cfg.num_heads != 0 {
+            return Err(ModelError::Input(format!("DiT width {d} is not a multiple of {} heads", cfg.num_heads)));
+        }
+        let s = ck.scope("action_model");
+        let m = s.pp("model");
+        let lin = |sc: worldtokens_loader::Scope, o: usize, i: usize| Linear::load(e, &sc, o, &[i], true, dtype);
+        let t = m.pp("timestep_encoder.timestep_embedder");
+        let blocks = (0..cfg.num_layers)
+            .map(|i| {
+                let b = m.pp(format!("transformer_blocks.{i}"));
+                let cross = !cfg.interleave_self_attention || i % 2 == 0;
+                let kv_in = if cross { enc } else { d };
+                if let Some(k) = ck.get(&b.key("attn1.to_k.weight")) {
+                    if k.shape != [d, kv_in] {
+                        return Err(ModelError::Input(format!(
+                            "transformer_blocks.{i}.attn1.to_k is {:?} but a {} block needs ({d}, {kv_in}); \
+                             set interleave_self_attention to match the checkpoint",
+                            k.shape,
+                            if cross { "cross-attention" } else { "self-attention" }
+                        )));
+                    }
+                }
+                Ok(Block {
+                    modulation: lin(b.pp("norm1.linear"), 2 * d, d)?,
+                    q: lin(b.pp("attn1.to_q"), d, d)?,
+                    k: lin(b.pp("attn1.to_k"), d, kv_in)?,
+                    v: lin(b.pp("attn1.to_v"), d, kv_in)?,
+                    out: lin(b.pp("attn1.to_out.0"), d, d)?,
+                    ff1: lin(b.pp("ff.net.0.proj"), 4 * d, d)?,
+                    ff2: lin(b.pp("ff.net.2"), d, 4 * d)?,
+                    cross,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let table = |name: &str, rows: usize| -> Result<Tensor> {
+            let t = s.expect(name, &[rows, d])?;
+            Ok(e.upload(&s.key(name), &[rows, d], &t.to_f32()?)?)
+        };
+        let state = if cfg.state_dim > 0 {
+            Some((
+                lin(s.pp("state_encoder.layer1"), cfg.mlp_hidden_size, cfg.state_dim)?,
+                lin(s.pp("state_encoder.layer2"), d, cfg.mlp_hidden_size)?,
+            ))
+        } else {
+            None
+        };
+        Ok(ActionExpert {
+            cfg: cfg.clone(),
+            t_lin1: lin(t.pp("linear_1"), d, 256)?,
+            t_lin2: lin(t.pp("linear_2"), d, d)?,
+            blocks,
+            proj_out_1: lin(m.pp("proj_out_1"), 2 * d, d)?,
+            proj_out_2: lin(m.pp("proj_out_2"), cfg.output_dim, d)?,
+            a1: lin(s.pp("action_encoder.layer1"), d, cfg.action_dim)?,
+            a2: lin(s.pp("action_encoder.layer2"), d, 2 * d)?,
+            a3: lin(s.pp("action_encoder.layer3"), d, d)?,
+            state,
+            d1: lin(s.pp("action_decoder.layer1"), cfg.mlp_hidden_size, cfg.output_dim)?,
+            d2: lin(s.pp("action_decoder.layer2"), cfg.action_dim, cfg.mlp_hidden_size)?,
+            future: table("future_tokens.weight", cfg.num_future_tokens)?,
+            position: table("position_embedding.weight", cfg.max_seq_len)?,
+        })
+    }
+
+    /// Compile `steps` Euler steps reading `encoder` (S_enc, encoder_dim). Runs the conditioning
+    /// graph (timestep embeddings, modulation vectors, sinusoid features) once, now.
+    pub fn record(&self, rec: &mut Recorder, encoder: &Tensor, steps: usize, with_state: bool) -> Result<FlowIo> {
+        let e = rec.engine();
+        let c = &self.cfg;
+        let (d, h, a) = (c.hidden_size, c.action_horizon, c.action_dim);
+        if steps == 0 {
+            return Err(ModelError::Input("the flow needs at least one step".into()));
+        }
+        if with_state && self.state.is_none() {
+            return Err(ModelError::Input(
+                "a state was given but the policy has no state encoder (state_dim = 0)".into(),
+            ));
+        }
+        if encoder.cols() != c.encoder_dim {
+            return Err(ModelError::Input(format!(
+                "the action expert reads {}-wide encoder tokens, got {:?}",
+                c.encoder_dim,
+                encoder.shape()
+            )));
+        }
+        if h > c.max_seq_len {
+            return Err(ModelError::Input(format!(
+                "action horizon {h} exceeds the position table ({})",
+                c.max_seq_len
+            )));
+        }
+        let s0 = with_state as usize;
+        let t_len = s0 + c.num_future_tokens + h;
+        let first_action = s0 + c.num_future_tokens;
+
+        // Conditioning, computed once: per step temb → silu → every modulation vector, and the
+        // action encoder's sinusoid rows.
+        let buckets: Vec<f32> = (0..steps).map(|k| ((k as f64 / steps as f64) * 1000.0) as u32 as f32).collect();
+        let mut pre = e.recorder();
+        let bt = e.upload("flow.buckets", &[steps], &buckets)?;
+        let tp = e.zeros("flow.timestep_features", &[steps, 256])?;
+        kernels::sinusoidal(&mut pre, &Sinusoid { half: 128, denom: 127.0, base: 10000.0, cos_first: true }, &bt, &tp)?;
+        let t1 = e.zeros("flow.temb_hidden", &[steps, d])?;
+        let temb = e.zeros("flow.temb", &[steps, d])?;
+        kernels::linear(
+            &mut pre,
+            &tp,
+            &self.t_lin1.weight,
+            self.t_lin1.bias.as_ref(),
+            &t1,
+            Epilogue::act(Activation::Silu),
+        )?;
+        kernels::linear(&mut pre, &t1, &self.t_lin2.weight, self.t_lin2.bias.as_ref(), &temb, Epilogue::NONE)?;
+        let st = e.zeros("flow.silu_temb", &[steps, d])?;
+        kernels::activation(&mut pre, Activation::Silu, &temb, &st)?;
+        let mods: Vec<Tensor> = self
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                let m = e.zeros(&format!("flow.modulation.{i}"), &[steps, 2 * d])?;
+                kernels::linear(&mut pre, &st, &b.modulation.weight, b.modulation.bias.as_ref(), &m, Epilogue::NONE)?;
+                Ok(m)
+            })
+            .collect::<Result<_>>()?;
+        let out_mod = e.zeros("flow.output_modulation", &[steps, 2 * d])?;
+        kernels::linear(
+            &mut pre,
+            &st,
+            &self.proj_out_1.weight,
+            self.proj_out_1.bias.as_ref(),
+            &out_mod,
+            Epilogue::NONE,
+        )?;
+        let step_rows: Vec<f32> = buckets.iter().flat_map(|&b| std::iter::repeat_n(b, h)).collect();
+        let br = e.upload("flow.bucket_rows", &[steps * h], &step_rows)?;
+        let tau = e.zeros("flow.action_time_features", &[steps * h, d])?;
+        kernels::sinusoidal(
+            &mut pre,
+            &Sinusoid { half: d / 2, denom: (d / 2) as f32, base: 10000.0, cos_first: false },
+            &br,
+            &tau,
+        )?;
+        pre.finish()?.run()?;
+
+        // Per control step: inputs, the state token, the template rows and the encoder K/V.
+        let noise = e.zeros("flow.noise", &[h, a])?;
+        let x = e.zeros("flow.x", &[h, a])?;
+        let state = if with_state { Some(e.zeros("flow.state", &[1, c.state_dim])?) } else { None };
+        let template = e.zeros("flow.template", &[t_len, d])?;
+        let seq = e.zeros("flow.sequence", &[t_len, d])?;
+        let n = e.zeros("flow.normed", &[t_len, d])?;
+        let q = e.zeros("flow.q", &[t_len, d])?;
+        let (ks, vs) = (e.zeros("flow.k", &[t_len, d])?, e.zeros("flow.v", &[t_len, d])?);
+        let att = e.zeros("flow.attention", &[t_len, d])?;
+        let ff = e.zeros("flow.ffn", &[t_len, 4 * d])?;
+        let cat = e.zeros("flow.action_features", &[h, 2 * d])?;
+        let ah = e.zeros("flow.action_hidden", &[h, d])?;
+        let yo = e.zeros("flow.output_normed", &[h, d])?;
+        let y = e.zeros("flow.output", &[h, c.output_dim])?;
+        let dh = e.zeros("flow.decoder_hidden", &[h, c.mlp_hidden_size])?;
+        let actions = e.zeros("flow.actions", &[h, a])?;
+        let velocities: Vec<Tensor> =
+            (0..steps).map(|k| e.zeros(&format!("flow.velocity.{k}"), &[h, a])).collect::<Result<_, _>>()?;
+        let s_enc = encoder.rows();
+        let enc_kv: Vec<Option<(Tensor, Tensor)>> = self
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                if !b.cross {
+                    return Ok(None);
+                }
+                Ok(Some((
+                    e.zeros(&format!("flow.encoder_k.{i}"), &[s_enc, d])?,
+                    e.zeros(&format!("flow.encoder_v.{i}"), &[s_enc, d])?,
+                )))
+            })
+            .collect::<Result<_>>()?;
+        let hd = d / c.num_heads;
+        let spec = Attention {
+            heads: c.num_heads,
+            kv_heads: c.num_heads,
+            head_dim: hd,
+            scale: 1.0 / (hd as f32).sqrt(),
+            mask: Mask::default(),
+        };
+        let lin = |rec: &mut Recorder, l: &Linear, x: &Tensor, y: &Tensor, ep: Epilogue| {
+            kernels::linear(rec, x, &l.weight, l.bias.as_ref(), y, ep)
+        };
+
+        rec.region("head");
+        kernels::copy(rec, &noise, &x)?;
+        if let (Some(st_in), Some((l1, l2))) = (&state, &self.state) {
+            let sh = e.zeros("flow.state_hidden", &[1, c.mlp_hidden_size])?;
+            lin(rec, l1, st_in, &sh, Epilogue::act(Activation::Relu))?;
+            lin(rec, l2, &sh, &template.slice_rows(0, 1)?, Epilogue::NONE)?;
+        }
+        kernels::copy(rec, &self.future, &template.slice_rows(s0, c.num_future_tokens)?)?;
+        for (b, kv) in self.blocks.iter().zip(&enc_kv) {
+            if let Some((k, v)) = kv {
+                lin(rec, &b.k, encoder, k, Epilogue::NONE)?;
+                lin(rec, &b.v, encoder, v, Epilogue::NONE)?;
+            }
+        }
+        let actions_rows = seq.slice_rows(first_action, h)?;
+        let dt = 1.0 / steps as f32;
+        for k in 0..steps {
+            // Action encoder: [layer1(x), τ_k] → swish(layer2) → layer3, + position rows 0..H.
+            lin(rec, &self.a1, &x, &cat.slice_cols(0, d)?, Epilogue::NONE)?;
+            kernels::copy(rec, &tau.slice_rows(k * h, h)?, &cat.slice_cols(d, d)?)?;
+            lin(rec, &self.a2, &cat, &ah, Epilogue::act(Activation::Silu))?;
+            if first_action > 0 {
+                kernels::copy(rec, &template.slice_rows(0, first_action)?, &seq.slice_rows(0, first_action)?)?;
+            }
+            lin(rec, &self.a3, &ah, &actions_rows, Epilogue::NONE)?;
+            kernels::axpy(rec, 1.0, &self.position.slice_rows(0, h)?, &actions_rows)?;
+            for (i, (b, kv)) in self.blocks.iter().zip(&enc_kv).enumerate() {
+                let m = mods[i].slice_rows(k, 1)?;
+                let (scale, shift) = (m.slice_cols(0, d)?, m.slice_cols(d, d)?);
+                let ada = Norm {
+                    kind: NormKind::Layer,
+                    eps: 1e-5,
+                    weight: None,
+                    bias: None,
+                    modulation: Some(Modulation { scale: &scale, shift: &shift }),
+                };
+                kernels::norm(rec, &ada, &seq, &n)?;
+                lin(rec, &b.q, &n, &q, Epilogue::NONE)?;
+                match kv {
+                    Some((ke, ve)) => kernels::attention(rec, &spec, &q, ke, ve, &att)?,
+                    None => {
+                        lin(rec, &b.k, &n, &ks, Epilogue::NONE)?;
+                        lin(rec, &b.v, &n, &vs, Epilogue::NONE)?;
+                        kernels::attention(rec, &spec, &q, &ks, &vs, &att)?;
+                    }
+                }
+                lin(rec, &b.out, &att, &seq, Epilogue::RESIDUAL)?;
+                kernels::layer_norm(rec, &seq, None, None, 1e-5, &n)?;
+                lin(rec, &b.ff1, &n, &ff, Epilogue::act(Activation::GeluTanh))?;
+                lin(rec, &b.ff2, &ff, &seq, Epilogue::RESIDUAL)?;
+            }
+            // Output AdaLN (shift first), projection and decoder, on the action rows only: the
+            // velocity is the last H rows and everything after the blocks is row-wise.
+            let om = out_mod.slice_rows(k, 1)?;
+            let (shift, scale) = (om.slice_cols(0, d)?, om.slice_cols(d, d)?);
+            let ada = Norm {
+                kind: NormKind::Layer,
+                eps: 1e-6,
+                weight: None,
+                bias: None,
+                modulation: Some(Modulation { scale: &scale, shift: &shift }),
+            };
+            kernels::norm(rec, &ada, &actions_rows, &yo)?;
+            lin(rec, &self.proj_out_2, &yo, &y, Epilogue::NONE)?;
+            lin(rec, &self.d1, &y, &dh, Epilogue::act(Activation::Relu))?;
+            lin(rec, &self.d2, &dh, &velocities[k], Epilogue::NONE)?;
+            kernels::euler_step(rec, dt, &velocities[k], &x)?;
+        }
+        kernels::copy(rec, &x, &actions)?;
+        Ok(FlowIo { noise, state, actions, velocities })
+    }
+}

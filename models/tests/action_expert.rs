@@ -1,0 +1,112 @@
+//! The DiT action expert and its Euler loop against the PyTorch reference written from
+//! policy-reference.md §5B–§6 (tests/fixtures/reference_policy.py): the interleaved variant with a
+//! state token over 4 steps, and the legacy all-cross variant without state over 3 steps; every
+//! step's velocity and the final actions. Error: max |engine − reference| / max |reference|;
+//! bounds f32 1e-4, bf16 3e-2. Replaying the compiled step creates nothing.
+
+mod common;
+
+use common::{engine, f32s, fixture, rel_err};
+use worldtokens_engine::DType;
+use worldtokens_loader::Checkpoint;
+use worldtokens_models::action_expert::{ActionExpert, ActionExpertConfig};
+
+#[test]
+fn action_expert_matches_reference() {
+    let e = engine();
+    let base = ActionExpertConfig {
+        hidden_size: 48,
+        num_heads: 4,
+        num_layers: 4,
+        output_dim: 40,
+        mlp_hidden_size: 56,
+        action_dim: 7,
+        state_dim: 5,
+        action_horizon: 8,
+        num_future_tokens: 6,
+        max_seq_len: 32,
+        interleave_self_attention: true,
+        encoder_dim: 48,
+    };
+    let legacy = ActionExpertConfig {
+        hidden_size: 32,
+        num_heads: 2,
+        num_layers: 3,
+        output_dim: 24,
+        mlp_hidden_size: 40,
+        state_dim: 0,
+        num_future_tokens: 4,
+        max_seq_len: 16,
+        interleave_self_attention: false,
+        encoder_dim: 80,
+        ..base.clone()
+    };
+    for (name, cfg, steps) in [("head-a", base, 4), ("head-b", legacy, 3)] {
+        let dir = fixture(&format!("policy/{name}"));
+        let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
+        let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
+        let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let enc = f32s(&want.tensor("encoder").unwrap());
+        let state = want.tensor("state").ok().map(|t| f32s(&t));
+        for (dtype, bound) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+            let head = ActionExpert::load(&e, &ck, &cfg, dtype).unwrap();
+            let et = e.upload("encoder", &[enc.len() / cfg.encoder_dim, cfg.encoder_dim], &enc).unwrap();
+            let mut rec = e.recorder();
+            let io = head.record(&mut rec, &et, steps, state.is_some()).unwrap();
+            let outs: Vec<usize> = io.velocities.iter().chain([&io.actions]).map(|t| rec.output(t).unwrap()).collect();
+            let graph = rec.finish().unwrap();
+            e.write(&io.noise, &f32s(&want.tensor("noise").unwrap())).unwrap();
+            if let (Some(t), Some(s)) = (&io.state, &state) {
+                e.write(t, s).unwrap();
+            }
+            let before = e.counters();
+            let mut first: Option<Vec<Vec<f32>>> = None;
+            for _ in 0..2 {
+                let r = graph.run().unwrap();
+                for (k, o) in outs.iter().enumerate() {
+                    let key = if k < steps { format!("velocity.{k}") } else { "actions".to_string() };
+                    let err = rel_err(&r.outputs[*o], &f32s(&want.tensor(&key).unwrap()));
+                    assert!(err <= bound, "{name} {} {key}: relative error {err:e} > {bound:e}", dtype.name());
+                    if first.is_none() {
+                        eprintln!("{name} {} {key}: relative error {err:.2e}", dtype.name());
+                    }
+                }
+                match &first {
+                    None => first = Some(r.outputs.clone()),
+                    Some(f) => assert_eq!(f, &r.outputs, "a replay of the control step differs"),
+                }
+            }
+            assert_eq!(e.counters(), before, "the control step created GPU objects");
+        }
+    }
+}
+
+#[test]
+fn mismatched_variant_and_state_are_refused() {
+    let e = engine();
+    let dir = fixture("policy/head-a");
+    let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
+    let cfg = ActionExpertConfig {
+        hidden_size: 48,
+        num_heads: 4,
+        num_layers: 4,
+        output_dim: 40,
+        mlp_hidden_size: 56,
+        action_dim: 7,
+        state_dim: 5,
+        action_horizon: 8,
+        num_future_tokens: 6,
+        max_seq_len: 32,
+        interleave_self_attention: true,
+        encoder_dim: 64, // the fixture's cross blocks read 48-wide tokens
+    };
+    let err = ActionExpert::load(&e, &ck, &cfg, DType::F32).err().unwrap().to_string();
+    assert!(err.contains("to_k") && err.contains("(48, 64)"), "{err}");
+    let cfg = ActionExpertConfig { encoder_dim: 48, state_dim: 0, ..cfg };
+    let err = ActionExpert::load(&e, &ck, &cfg, DType::F32).map(|_| ()).err();
+    assert!(err.is_none(), "a policy may ignore its state encoder");
+    let head = ActionExpert::load(&e, &ck, &cfg, DType::F32).unwrap();
+    let enc = e.zeros("encoder", &[3, 48]).unwrap();
+    let err = head.record(&mut e.recorder(), &enc, 4, true).err().unwrap().to_string();
+    assert!(err.contains("no state encoder"), "{err}");
+}
