@@ -6,6 +6,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+pub mod policy;
 pub mod preprocess;
 pub mod tokenizer;
 pub mod writer;
@@ -13,5 +14,6 @@ pub mod writer;
 pub use checkpoint::{Checkpoint, FileDtype, Scope, TensorData};
 pub use config::{Qwen3VlConfig, TextConfig, VisionConfig};
 pub use error::{LoadError, Result};
+pub use policy::{ActionStatistics, Architecture, NormMode, PolicyConfig, VlmFeatures};
 pub use preprocess::{resize_bicubic, smart_resize, Patches, PreprocessConfig, Resampler, Rgb8};
 pub use tokenizer::Tokenizer;
