@@ -10,25 +10,8 @@ use crate::error::{ModelError, Result};
 use crate::weights::Linear;
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
+use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct ActionExpertConfig {
-    pub hidden_size: usize,
-    pub num_heads: usize,
-    pub num_layers: usize,
-    pub output_dim: usize,
-    pub mlp_hidden_size: usize,
-    pub action_dim: usize,
-    pub state_dim: usize,
-    pub action_horizon: usize,
-    pub num_future_tokens: usize,
-    pub max_seq_len: usize,
-    /// Even blocks cross-attend, odd blocks self-attend; false = the legacy all-cross DiT.
-    pub interleave_self_attention: bool,
-    /// Width of the encoder tokens (the world tokens, or the VLM features for the baseline).
-    pub encoder_dim: usize,
-}
 
 struct Block {
     modulation: Linear,
@@ -42,7 +25,11 @@ struct Block {
 }
 
 pub struct ActionExpert {
-    pub cfg: ActionExpertConfig,
+    /// Sizes from `policy_config.json`; even blocks cross-attend and odd ones self-attend unless
+    /// `interleave_self_attention` is false (the legacy all-cross DiT).
+    pub cfg: HeadSizes,
+    /// Width of the encoder tokens (the world tokens, or the VLM features for the baseline).
+    pub encoder_dim: usize,
     t_lin1: Linear,
     t_lin2: Linear,
     blocks: Vec<Block>,
@@ -73,8 +60,17 @@ pub struct FlowIo {
 impl ActionExpert {
     /// Load `action_model.*`; which blocks cross-attend follows the config and is checked against
     /// the `to_k` shapes where they tell the variants apart.
-    pub fn load(e: &Engine, ck: &Checkpoint, cfg: &ActionExpertConfig, dtype: DType) -> Result<ActionExpert> {
-        let (d, enc) = (cfg.hidden_size, cfg.encoder_dim);
+    pub fn load(
+        e: &Engine,
+        ck: &Checkpoint,
+        cfg: &HeadSizes,
+        encoder_dim: usize,
+        dtype: DType,
+    ) -> Result<ActionExpert> {
+        let (d, enc) = (cfg.hidden_size, encoder_dim);
+        if cfg.ffn_size != 4 * d {
+            return Err(ModelError::Input(format!("the DiT FFN is 4 × its width ({}), not {}", 4 * d, cfg.ffn_size)));
+        }
         if cfg.num_heads == 0 || d % cfg.num_heads != 0 {
             return Err(ModelError::Input(format!("DiT width {d} is not a multiple of {} heads", cfg.num_heads)));
         }
@@ -123,6 +119,7 @@ impl ActionExpert {
         };
         Ok(ActionExpert {
             cfg: cfg.clone(),
+            encoder_dim,
             t_lin1: lin(t.pp("linear_1"), d, 256)?,
             t_lin2: lin(t.pp("linear_2"), d, d)?,
             blocks,
@@ -153,10 +150,10 @@ impl ActionExpert {
                 "a state was given but the policy has no state encoder (state_dim = 0)".into(),
             ));
         }
-        if encoder.cols() != c.encoder_dim {
+        if encoder.cols() != self.encoder_dim {
             return Err(ModelError::Input(format!(
                 "the action expert reads {}-wide encoder tokens, got {:?}",
-                c.encoder_dim,
+                self.encoder_dim,
                 encoder.shape()
             )));
         }

@@ -6,35 +6,8 @@ use crate::error::{ModelError, Result};
 use crate::weights::{LayerNorm, Linear};
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
+use worldtokens_loader::policy::AdapterSizes;
 use worldtokens_loader::Checkpoint;
-
-/// Sizes from `policy_config.json` (`world_adapter`), plus the width of the VLM features it reads.
-#[derive(Clone, Debug, PartialEq)]
-pub struct WorldAdapterConfig {
-    pub num_queries: usize,
-    pub num_layers: usize,
-    pub hidden_size: usize,
-    pub num_heads: usize,
-    pub ffn_size: usize,
-    pub norm_eps: f32,
-    /// Width of the VLM features (d_h).
-    pub context_size: usize,
-}
-
-impl WorldAdapterConfig {
-    /// The paper's adapter on Qwen3-VL-2B: 256 queries, 12 blocks, width 2048, 8 heads, FFN 2048.
-    pub fn paper() -> WorldAdapterConfig {
-        WorldAdapterConfig {
-            num_queries: 256,
-            num_layers: 12,
-            hidden_size: 2048,
-            num_heads: 8,
-            ffn_size: 2048,
-            norm_eps: 1e-5,
-            context_size: 2048,
-        }
-    }
-}
 
 struct Mha {
     q: Linear,
@@ -66,7 +39,10 @@ struct Block {
 }
 
 pub struct WorldAdapter {
-    pub cfg: WorldAdapterConfig,
+    /// Sizes from `policy_config.json`.
+    pub cfg: AdapterSizes,
+    /// Width of the VLM features it reads (d_h).
+    pub context_size: usize,
     queries: Tensor,
     blocks: Vec<Block>,
     norm_out: LayerNorm,
@@ -80,8 +56,15 @@ pub struct AdapterIo {
 
 impl WorldAdapter {
     /// Load `world_adapter.*` (matrices in `dtype`, norms, biases and queries in f32).
-    pub fn load(e: &Engine, ck: &Checkpoint, cfg: &WorldAdapterConfig, dtype: DType) -> Result<WorldAdapter> {
-        let (d, dh) = (cfg.hidden_size, cfg.context_size);
+    /// `context_size` is the width of the VLM features (d_h).
+    pub fn load(
+        e: &Engine,
+        ck: &Checkpoint,
+        cfg: &AdapterSizes,
+        context_size: usize,
+        dtype: DType,
+    ) -> Result<WorldAdapter> {
+        let (d, dh) = (cfg.hidden_size, context_size);
         if cfg.num_heads == 0 || d % cfg.num_heads != 0 {
             return Err(ModelError::Input(format!(
                 "world adapter width {d} is not a multiple of {} heads",
@@ -106,7 +89,13 @@ impl WorldAdapter {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(WorldAdapter { cfg: cfg.clone(), queries, blocks, norm_out: LayerNorm::load(e, &s.pp("norm_out"), d)? })
+        Ok(WorldAdapter {
+            cfg: cfg.clone(),
+            context_size,
+            queries,
+            blocks,
+            norm_out: LayerNorm::load(e, &s.pp("norm_out"), d)?,
+        })
     }
 
     /// Record the adapter reading `context` (S, d_h); `key_mask` (u32 per context row, 0 = padding)
@@ -115,10 +104,10 @@ impl WorldAdapter {
         let e = rec.engine();
         let c = &self.cfg;
         let (k, d, s) = (c.num_queries, c.hidden_size, context.rows());
-        if context.cols() != c.context_size {
+        if context.cols() != self.context_size {
             return Err(ModelError::Input(format!(
                 "the adapter reads {}-wide features but `{}` is {:?}",
-                c.context_size,
+                self.context_size,
                 context.name(),
                 context.shape()
             )));
@@ -127,7 +116,7 @@ impl WorldAdapter {
         let eps = c.norm_eps;
         let q = e.zeros("adapter.queries", &[k, d])?;
         let xn = e.zeros("adapter.normed", &[k, d])?;
-        let ctx = e.zeros("adapter.context_normed", &[s, c.context_size])?;
+        let ctx = e.zeros("adapter.context_normed", &[s, self.context_size])?;
         let (qp, att) = (e.zeros("adapter.q", &[k, d])?, e.zeros("adapter.attention", &[k, d])?);
         let (kc, vc) = (e.zeros("adapter.cross_k", &[s, d])?, e.zeros("adapter.cross_v", &[s, d])?);
         let (ks, vs) = (e.zeros("adapter.self_k", &[k, d])?, e.zeros("adapter.self_v", &[k, d])?);

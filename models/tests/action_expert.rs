@@ -8,40 +8,50 @@ mod common;
 
 use common::{engine, f32s, fixture, rel_err};
 use worldtokens_engine::DType;
+use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
-use worldtokens_models::action_expert::{ActionExpert, ActionExpertConfig};
+use worldtokens_models::action_expert::ActionExpert;
+
+/// The head-a fixture's sizes (interleaved, with a state).
+fn head_a() -> HeadSizes {
+    HeadSizes {
+        hidden_size: 48,
+        num_heads: 4,
+        num_layers: 4,
+        ffn_size: 192,
+        output_dim: 40,
+        mlp_hidden_size: 56,
+        interleave_self_attention: true,
+        num_future_tokens: 6,
+        max_seq_len: 32,
+        action_dim: 7,
+        state_dim: 5,
+        action_horizon: 8,
+        num_timestep_buckets: 1000,
+        num_inference_steps: 4,
+    }
+}
 
 #[test]
 fn action_expert_matches_reference() {
     let e = engine();
-    let base = ActionExpertConfig {
-        hidden_size: 48,
-        num_heads: 4,
-        num_layers: 4,
-        output_dim: 40,
-        mlp_hidden_size: 56,
-        action_dim: 7,
-        state_dim: 5,
-        action_horizon: 8,
-        num_future_tokens: 6,
-        max_seq_len: 32,
-        interleave_self_attention: true,
-        encoder_dim: 48,
-    };
-    let legacy = ActionExpertConfig {
+    let base = head_a();
+    let legacy = HeadSizes {
         hidden_size: 32,
         num_heads: 2,
         num_layers: 3,
+        ffn_size: 128,
         output_dim: 24,
         mlp_hidden_size: 40,
         state_dim: 0,
         num_future_tokens: 4,
         max_seq_len: 16,
         interleave_self_attention: false,
-        encoder_dim: 80,
-        ..base.clone()
+        num_inference_steps: 3,
+        ..head_a()
     };
-    for (name, cfg, steps) in [("head-a", base, 4), ("head-b", legacy, 3)] {
+    for (name, cfg, encoder_dim) in [("head-a", base, 48), ("head-b", legacy, 80)] {
+        let steps = cfg.num_inference_steps;
         let dir = fixture(&format!("policy/{name}"));
         let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
@@ -49,8 +59,8 @@ fn action_expert_matches_reference() {
         let enc = f32s(&want.tensor("encoder").unwrap());
         let state = want.tensor("state").ok().map(|t| f32s(&t));
         for (dtype, bound) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
-            let head = ActionExpert::load(&e, &ck, &cfg, dtype).unwrap();
-            let et = e.upload("encoder", &[enc.len() / cfg.encoder_dim, cfg.encoder_dim], &enc).unwrap();
+            let head = ActionExpert::load(&e, &ck, &cfg, encoder_dim, dtype).unwrap();
+            let et = e.upload("encoder", &[enc.len() / encoder_dim, encoder_dim], &enc).unwrap();
             let mut rec = e.recorder();
             let io = head.record(&mut rec, &et, steps, state.is_some()).unwrap();
             let outs: Vec<usize> = io.velocities.iter().chain([&io.actions]).map(|t| rec.output(t).unwrap()).collect();
@@ -86,26 +96,12 @@ fn mismatched_variant_and_state_are_refused() {
     let e = engine();
     let dir = fixture("policy/head-a");
     let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
-    let cfg = ActionExpertConfig {
-        hidden_size: 48,
-        num_heads: 4,
-        num_layers: 4,
-        output_dim: 40,
-        mlp_hidden_size: 56,
-        action_dim: 7,
-        state_dim: 5,
-        action_horizon: 8,
-        num_future_tokens: 6,
-        max_seq_len: 32,
-        interleave_self_attention: true,
-        encoder_dim: 64, // the fixture's cross blocks read 48-wide tokens
-    };
-    let err = ActionExpert::load(&e, &ck, &cfg, DType::F32).err().unwrap().to_string();
+    let cfg = head_a();
+    // The fixture's cross blocks read 48-wide tokens; claim 64.
+    let err = ActionExpert::load(&e, &ck, &cfg, 64, DType::F32).err().unwrap().to_string();
     assert!(err.contains("to_k") && err.contains("(48, 64)"), "{err}");
-    let cfg = ActionExpertConfig { encoder_dim: 48, state_dim: 0, ..cfg };
-    let err = ActionExpert::load(&e, &ck, &cfg, DType::F32).map(|_| ()).err();
-    assert!(err.is_none(), "a policy may ignore its state encoder");
-    let head = ActionExpert::load(&e, &ck, &cfg, DType::F32).unwrap();
+    let cfg = HeadSizes { state_dim: 0, ..cfg };
+    let head = ActionExpert::load(&e, &ck, &cfg, 48, DType::F32).expect("a policy may ignore its state encoder");
     let enc = e.zeros("encoder", &[3, 48]).unwrap();
     let err = head.record(&mut e.recorder(), &enc, 4, true).err().unwrap().to_string();
     assert!(err.contains("no state encoder"), "{err}");

@@ -6,8 +6,9 @@ mod common;
 
 use common::{engine, f32s, fixture, rel_err};
 use worldtokens_engine::DType;
+use worldtokens_loader::policy::AdapterSizes;
 use worldtokens_loader::Checkpoint;
-use worldtokens_models::world_adapter::{WorldAdapter, WorldAdapterConfig};
+use worldtokens_models::world_adapter::WorldAdapter;
 
 #[test]
 fn world_adapter_matches_reference() {
@@ -15,30 +16,23 @@ fn world_adapter_matches_reference() {
     let cases = [
         (
             "adapter-a",
-            WorldAdapterConfig {
+            AdapterSizes {
                 num_queries: 12,
                 num_layers: 2,
                 hidden_size: 48,
                 num_heads: 4,
                 ffn_size: 56,
                 norm_eps: 1e-5,
-                context_size: 80,
             },
+            80,
         ),
         (
             "adapter-b",
-            WorldAdapterConfig {
-                num_queries: 7,
-                num_layers: 3,
-                hidden_size: 64,
-                num_heads: 4,
-                ffn_size: 64,
-                norm_eps: 1e-6,
-                context_size: 64,
-            },
+            AdapterSizes { num_queries: 7, num_layers: 3, hidden_size: 64, num_heads: 4, ffn_size: 64, norm_eps: 1e-6 },
+            64,
         ),
     ];
-    for (name, cfg) in cases {
+    for (name, cfg, context_size) in cases {
         let dir = fixture(&format!("policy/{name}"));
         let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
@@ -53,8 +47,8 @@ fn world_adapter_matches_reference() {
             .collect();
         let w_ref = f32s(&want.tensor("world_tokens").unwrap());
         for (dtype, bound) in [(DType::F32, 1e-4), (DType::BF16, 2e-2)] {
-            let adapter = WorldAdapter::load(&e, &ck, &cfg, dtype).unwrap();
-            let ctx = e.upload("context", &[mask.len(), cfg.context_size], &h).unwrap();
+            let adapter = WorldAdapter::load(&e, &ck, &cfg, context_size, dtype).unwrap();
+            let ctx = e.upload("context", &[mask.len(), context_size], &h).unwrap();
             let km = e.upload_u32("key mask", &mask).unwrap();
             let mut rec = e.recorder();
             let io = adapter.record(&mut rec, &ctx, Some(&km)).unwrap();
