@@ -244,6 +244,21 @@ impl Engine {
         Ok(())
     }
 
+    /// Overwrite a u32 tensor (indices, masks) with `data`.
+    pub fn write_u32(&self, t: &Tensor, data: &[u32]) -> Result<()> {
+        t.expect_dtype(DType::U32, "write_u32")?;
+        if data.len() != t.len() || !t.is_contiguous() {
+            return Err(Error::Shape(format!(
+                "writing {} indices into `{}` of shape {:?}",
+                data.len(),
+                t.name,
+                t.shape
+            )));
+        }
+        self.gpu.queue.write_buffer(&t.buffer, (t.offset * 4) as u64, bytemuck::cast_slice(data));
+        Ok(())
+    }
+
     /// Read an f32 tensor (or view) back, waiting for all submitted work. For tests and tools; a
     /// graph reads its outputs through persistent staging buffers instead.
     pub fn read(&self, t: &Tensor) -> Result<Vec<f32>> {

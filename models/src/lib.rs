@@ -4,6 +4,7 @@
 
 pub mod action_expert;
 pub mod error;
+pub mod policy;
 pub mod qwen3vl;
 pub mod synth;
 mod weights;

@@ -1,0 +1,137 @@
+//! The Policy API on a package assembled from the fixtures (tiny-a's Qwen3-VL, adapter-a, head-a):
+//! compiled once with room for 16 instruction tokens (so the prompt is right-padded), `act` gives
+//! the chained references' actions (the padding changes nothing), un-normalizes with the dataset
+//! statistics, refuses bad observations clearly and stays usable after an error, and a control
+//! step creates no GPU object.
+
+mod common;
+
+use common::{engine, f32s, fixture, rel_err};
+use std::path::PathBuf;
+use worldtokens_engine::DType;
+use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
+use worldtokens_loader::{Checkpoint, Rgb8};
+use worldtokens_models::policy::{Observation, Policy};
+
+fn package(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("wt-policy-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let vlm = fixture("qwen3vl/tiny-a");
+    for f in ["config.json", "model.safetensors", "tokenizer.json", "preprocessor_config.json"] {
+        std::fs::copy(vlm.join(f), dir.join(f)).unwrap();
+    }
+    // policy.safetensors = the adapter's and the head's tensors in one file.
+    let parts = [
+        Checkpoint::open(&fixture("policy/adapter-a/policy.safetensors")).unwrap(),
+        Checkpoint::open(&fixture("policy/head-a/policy.safetensors")).unwrap(),
+    ];
+    let mut specs = Vec::new();
+    for ck in &parts {
+        for n in ck.names() {
+            specs.push(Spec { name: n.to_string(), shape: ck.get(n).unwrap().shape.to_vec(), dtype: StoreDtype::F32 });
+        }
+    }
+    let mut w = Writer::create(&dir.join("policy.safetensors"), specs, &[]).unwrap();
+    for ck in &parts {
+        for n in ck.names() {
+            w.write_next(&ck.get(n).unwrap().to_f32().unwrap()).unwrap();
+        }
+    }
+    w.finish().unwrap();
+    std::fs::write(
+        dir.join("policy_config.json"),
+        r#"{"architecture": "world_tokens", "vlm_features": "last_prenorm",
+            "world_adapter": {"num_queries": 12, "num_layers": 2, "hidden_size": 48, "num_heads": 4, "ffn_size": 56, "norm_eps": 1e-5},
+            "action_head": {"hidden_size": 48, "num_heads": 4, "num_layers": 4, "output_dim": 40, "mlp_hidden_size": 56,
+                            "interleave_self_attention": true, "num_future_tokens": 6, "max_seq_len": 32, "action_dim": 7,
+                            "state_dim": 5, "action_horizon": 8, "num_inference_steps": 4},
+            "cameras": ["agentview", "wrist"], "prompt": "{instruction}"}"#,
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("dataset_statistics.json"),
+        r#"{"tiny": {"action": {"min": [-1, -1, -1, -2, -2, -2, 0], "max": [1, 1, 1, 2, 2, 2, 1],
+                                "mask": [true, true, true, true, true, true, false]}}}"#,
+    )
+    .unwrap();
+    dir
+}
+
+#[test]
+fn act_matches_the_references_and_handles_bad_input() {
+    let e = engine();
+    let dir = package("act");
+    let policy = Policy::load(&e, &dir, DType::F32).unwrap();
+    let vlm = fixture("qwen3vl/tiny-a");
+    let views = [Rgb8::open(&vlm.join("view0.png")).unwrap(), Rgb8::open(&vlm.join("view1.png")).unwrap()];
+    let sizes: Vec<(usize, usize)> = views.iter().map(|v| (v.width, v.height)).collect();
+    let mut compiled = policy.compile(&e, &sizes, 16, true, 42).unwrap();
+    let want_bytes = std::fs::read(fixture("policy/end-to-end/expected.safetensors")).unwrap();
+    let want = safetensors::SafeTensors::deserialize(&want_bytes).unwrap();
+    let (noise, state) = (f32s(&want.tensor("noise").unwrap()), f32s(&want.tensor("state").unwrap()));
+    let obs = Observation {
+        images: &views,
+        instruction: "put the black bowl on the plate",
+        state: Some(&state),
+        noise: Some(&noise),
+    };
+
+    let before = e.counters();
+    let chunk = compiled.act(&e, &obs).unwrap();
+    assert_eq!(e.counters(), before, "a control step created GPU objects");
+    let err = rel_err(&chunk.normalized, &f32s(&want.tensor("actions").unwrap()));
+    assert!(err <= 1e-4, "normalized actions: relative error {err:e}");
+    eprintln!("act: relative error {err:.2e}, {:.1} ms", chunk.total_ms);
+    for (i, (a, n)) in chunk.actions.iter().zip(&chunk.normalized).enumerate() {
+        let want = if i % 7 < 3 {
+            *n
+        } else if i % 7 < 6 {
+            2.0 * n
+        } else {
+            *n
+        };
+        assert!((a - want).abs() <= 1e-6, "un-normalized action {i}: {a} vs {want}");
+    }
+
+    // Bad observations: clear errors, and the compiled policy keeps working.
+    let one = [views[0].clone()];
+    let nan_state = [f32::NAN; 5];
+    let long = "pick ".repeat(40);
+    let bad: Vec<(Observation, &str)> = vec![
+        (Observation { images: &one, ..obs }, "compiled for 2 cameras"),
+        (Observation { state: Some(&state[..3]), ..obs }, "state has 3 values"),
+        (Observation { state: Some(&nan_state), ..obs }, "NaN"),
+        (Observation { state: None, ..obs }, "compiled with a state"),
+        (Observation { instruction: &long, ..obs }, "compiled for at most 16"),
+        (Observation { noise: Some(&noise[..5]), ..obs }, "noise has 5 values"),
+    ];
+    for (o, says) in bad {
+        let msg = compiled.act(&e, &o).unwrap_err().to_string();
+        assert!(msg.contains(says), "{says}: {msg}");
+    }
+    let swapped = [views[1].clone(), views[0].clone()];
+    let msg = compiled.act(&e, &Observation { images: &swapped, ..obs }).unwrap_err().to_string();
+    assert!(msg.contains("compiled for 96×64"), "{msg}");
+    let again = compiled.act(&e, &obs).unwrap();
+    assert_eq!(again.normalized, chunk.normalized, "the policy must stay usable, and deterministic, after errors");
+    // Seeded noise: reproducible for a seed.
+    let drawn = Observation { noise: None, ..obs };
+    let a = compiled.act(&e, &drawn).unwrap();
+    let mut other = policy.compile(&e, &sizes, 16, true, 42).unwrap();
+    let b = other.act(&e, &drawn).unwrap();
+    assert_eq!(a.normalized, b.normalized, "the same seed draws the same noise");
+    assert!(a.normalized.iter().all(|v| v.is_finite()));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn architecture_must_match_the_weights() {
+    let e = engine();
+    let dir = package("arch");
+    // A package that claims world_tokens but ships only the head.
+    std::fs::copy(fixture("policy/head-a/policy.safetensors"), dir.join("policy.safetensors")).unwrap();
+    let msg = Policy::load(&e, &dir, DType::F32).err().unwrap().to_string();
+    assert!(msg.contains("no world_adapter"), "{msg}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
