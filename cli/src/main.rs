@@ -1,5 +1,6 @@
 //! `worldtokens`: the command-line tool of the worldtokens engine.
 
+mod act;
 mod devices;
 mod encode;
 mod json;
@@ -90,6 +91,13 @@ enum Command {
         after_help = "Example:\n  worldtokens encode --model ./Qwen3-VL-2B-Instruct --image agentview.png --image wrist.png \\\n                                --instruction \"put the bowl on the plate\" --dump features.safetensors"
     )]
     Encode(encode::EncodeArgs),
+    /// One control step of a World Tokens policy package: camera views, instruction and state in,
+    /// the action chunk out
+    #[command(
+        after_help = "Example:\n  worldtokens act --model ./my-policy --image agentview.png --image wrist.png \\\n    \
+                            --instruction \"put the bowl on the plate\" --json"
+    )]
+    Act(act::ActArgs),
 }
 
 fn main() -> ExitCode {
@@ -98,6 +106,7 @@ fn main() -> ExitCode {
         Command::Devices { json } => devices::run(&cli.device.options(), *json),
         Command::Kernels(args) => kernels::run(&cli.device.options(), args),
         Command::Encode(args) => encode::run(&cli.device.options(), args),
+        Command::Act(args) => act::run(&cli.device.options(), args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

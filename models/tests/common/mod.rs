@@ -1,6 +1,8 @@
 //! Shared by the model tests: fixture paths, tensor decoding, the error measure, the engine.
 #![allow(dead_code)]
 
+pub mod package;
+
 use std::path::PathBuf;
 use worldtokens_engine::{DeviceOptions, Engine};
 

@@ -1,0 +1,57 @@
+//! A tiny policy package assembled from the fixtures (tiny-a's Qwen3-VL, adapter-a, head-a, a
+//! policy_config.json and dataset_statistics.json) in a fresh temporary folder. Shared by the model
+//! tests and the CLI tests (included by path).
+
+use std::path::{Path, PathBuf};
+use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
+use worldtokens_loader::Checkpoint;
+
+fn fixture(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
+}
+
+/// Assemble the package under a temporary folder named after `tag`.
+pub fn package(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("wt-policy-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let vlm = fixture("qwen3vl/tiny-a");
+    for f in ["config.json", "model.safetensors", "tokenizer.json", "preprocessor_config.json"] {
+        std::fs::copy(vlm.join(f), dir.join(f)).unwrap();
+    }
+    // policy.safetensors = the adapter's and the head's tensors in one file.
+    let parts = [
+        Checkpoint::open(&fixture("policy/adapter-a/policy.safetensors")).unwrap(),
+        Checkpoint::open(&fixture("policy/head-a/policy.safetensors")).unwrap(),
+    ];
+    let mut specs = Vec::new();
+    for ck in &parts {
+        for n in ck.names() {
+            specs.push(Spec { name: n.to_string(), shape: ck.get(n).unwrap().shape.to_vec(), dtype: StoreDtype::F32 });
+        }
+    }
+    let mut w = Writer::create(&dir.join("policy.safetensors"), specs, &[]).unwrap();
+    for ck in &parts {
+        for n in ck.names() {
+            w.write_next(&ck.get(n).unwrap().to_f32().unwrap()).unwrap();
+        }
+    }
+    w.finish().unwrap();
+    std::fs::write(
+        dir.join("policy_config.json"),
+        r#"{"architecture": "world_tokens", "vlm_features": "last_prenorm",
+            "world_adapter": {"num_queries": 12, "num_layers": 2, "hidden_size": 48, "num_heads": 4, "ffn_size": 56, "norm_eps": 1e-5},
+            "action_head": {"hidden_size": 48, "num_heads": 4, "num_layers": 4, "output_dim": 40, "mlp_hidden_size": 56,
+                            "interleave_self_attention": true, "num_future_tokens": 6, "max_seq_len": 32, "action_dim": 7,
+                            "state_dim": 5, "action_horizon": 8, "num_inference_steps": 4},
+            "cameras": ["agentview", "wrist"], "prompt": "{instruction}"}"#,
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("dataset_statistics.json"),
+        r#"{"tiny": {"action": {"min": [-1, -1, -1, -2, -2, -2, 0], "max": [1, 1, 1, 2, 2, 2, 1],
+                                "mask": [true, true, true, true, true, true, false]}}}"#,
+    )
+    .unwrap();
+    dir
+}
