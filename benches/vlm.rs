@@ -9,10 +9,10 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 use worldtokens::engine::{DType, DeviceOptions, Engine};
-use worldtokens_loader::writer::StoreDtype;
-use worldtokens_loader::{Checkpoint, Qwen3VlConfig};
-use worldtokens_models::qwen3vl::{manifest::manifest, positions, Text, Vision, VisionFeatures};
-use worldtokens_models::synth::random_checkpoint;
+use worldtokens::loader::writer::StoreDtype;
+use worldtokens::loader::{Checkpoint, Qwen3VlConfig};
+use worldtokens::models::qwen3vl::{manifest::manifest, positions, Text, Vision, VisionFeatures};
+use worldtokens::models::synth::random_checkpoint;
 
 fn main() {
     let cfg = Qwen3VlConfig::qwen3_vl_2b();
