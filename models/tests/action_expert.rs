@@ -6,31 +6,11 @@
 
 mod common;
 
-use common::{engine, f32s, fixture, rel_err};
+use common::{engine, f32s, fixture, head_a, rel_err};
 use worldtokens_engine::DType;
 use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
 use worldtokens_models::action_expert::ActionExpert;
-
-/// The head-a fixture's sizes (interleaved, with a state).
-fn head_a() -> HeadSizes {
-    HeadSizes {
-        hidden_size: 48,
-        num_heads: 4,
-        num_layers: 4,
-        ffn_size: 192,
-        output_dim: 40,
-        mlp_hidden_size: 56,
-        interleave_self_attention: true,
-        num_future_tokens: 6,
-        max_seq_len: 32,
-        action_dim: 7,
-        state_dim: 5,
-        action_horizon: 8,
-        num_timestep_buckets: 1000,
-        num_inference_steps: 4,
-    }
-}
 
 #[test]
 fn action_expert_matches_reference() {

@@ -7,10 +7,10 @@
 
 mod common;
 
-use common::{engine, f32s, fixture, rel_err};
+use common::{engine, f32s, fixture, head_a, rel_err};
 use std::sync::Arc;
 use worldtokens_engine::DType;
-use worldtokens_loader::policy::{AdapterSizes, HeadSizes};
+use worldtokens_loader::policy::AdapterSizes;
 use worldtokens_loader::{Checkpoint, PreprocessConfig, Qwen3VlConfig, Rgb8, Tokenizer};
 use worldtokens_models::action_expert::ActionExpert;
 use worldtokens_models::qwen3vl::{positions, prompt, Text, Vision, VisionFeatures};
@@ -37,22 +37,7 @@ fn images_and_instruction_to_actions() {
     let head_ck = Checkpoint::open(&fixture("policy/head-a/policy.safetensors")).unwrap();
     let sizes =
         AdapterSizes { num_queries: 12, num_layers: 2, hidden_size: 48, num_heads: 4, ffn_size: 56, norm_eps: 1e-5 };
-    let head_sizes = HeadSizes {
-        hidden_size: 48,
-        num_heads: 4,
-        num_layers: 4,
-        ffn_size: 192,
-        output_dim: 40,
-        mlp_hidden_size: 56,
-        interleave_self_attention: true,
-        num_future_tokens: 6,
-        max_seq_len: 32,
-        action_dim: 7,
-        state_dim: 5,
-        action_horizon: 8,
-        num_timestep_buckets: 1000,
-        num_inference_steps: 4,
-    };
+    let head_sizes = head_a();
     let vision = Vision::load(&e, &ck, &cfg.vision, DType::F32).unwrap();
     let text = Text::load(&e, ck.clone(), &cfg.text, DType::F32).unwrap();
     let adapter = WorldAdapter::load(&e, &adapter_ck, &sizes, cfg.text.hidden_size, DType::F32).unwrap();

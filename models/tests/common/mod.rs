@@ -5,6 +5,7 @@ pub mod package;
 
 use std::path::PathBuf;
 use worldtokens_engine::{DeviceOptions, Engine};
+use worldtokens_loader::policy::HeadSizes;
 
 /// A folder under tests/fixtures/.
 pub fn fixture(rel: &str) -> PathBuf {
@@ -35,4 +36,24 @@ pub fn engine() -> Engine {
     let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
     Engine::new(&DeviceOptions { software, ..Default::default() })
         .unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"))
+}
+
+/// The head-a fixture's sizes (interleaved, with a state).
+pub fn head_a() -> HeadSizes {
+    HeadSizes {
+        hidden_size: 48,
+        num_heads: 4,
+        num_layers: 4,
+        ffn_size: 192,
+        output_dim: 40,
+        mlp_hidden_size: 56,
+        interleave_self_attention: true,
+        num_future_tokens: 6,
+        max_seq_len: 32,
+        action_dim: 7,
+        state_dim: 5,
+        action_horizon: 8,
+        num_timestep_buckets: 1000,
+        num_inference_steps: 4,
+    }
 }
