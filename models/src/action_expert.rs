@@ -8,7 +8,7 @@
 
 use crate::error::{ModelError, Result};
 use crate::weights::Linear;
-use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
+use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Sinusoid};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
@@ -292,14 +292,7 @@ impl ActionExpert {
             for (i, (b, kv)) in self.blocks.iter().zip(&enc_kv).enumerate() {
                 let m = mods[i].slice_rows(k, 1)?;
                 let (scale, shift) = (m.slice_cols(0, d)?, m.slice_cols(d, d)?);
-                let ada = Norm {
-                    kind: NormKind::Layer,
-                    eps: 1e-5,
-                    weight: None,
-                    bias: None,
-                    modulation: Some(Modulation { scale: &scale, shift: &shift }),
-                };
-                kernels::norm(rec, &ada, &seq, &n)?;
+                kernels::adaln(rec, &seq, &scale, &shift, 1e-5, &n)?;
                 lin(rec, &b.q, &n, &q, Epilogue::NONE)?;
                 match kv {
                     Some((ke, ve)) => kernels::attention(rec, &spec, &q, ke, ve, &att)?,
@@ -318,14 +311,7 @@ impl ActionExpert {
             // velocity is the last H rows and everything after the blocks is row-wise.
             let om = out_mod.slice_rows(k, 1)?;
             let (shift, scale) = (om.slice_cols(0, d)?, om.slice_cols(d, d)?);
-            let ada = Norm {
-                kind: NormKind::Layer,
-                eps: 1e-6,
-                weight: None,
-                bias: None,
-                modulation: Some(Modulation { scale: &scale, shift: &shift }),
-            };
-            kernels::norm(rec, &ada, &actions_rows, &yo)?;
+            kernels::adaln(rec, &actions_rows, &scale, &shift, 1e-6, &yo)?;
             lin(rec, &self.proj_out_2, &yo, &y, Epilogue::NONE)?;
             lin(rec, &self.d1, &y, &dh, Epilogue::act(Activation::Relu))?;
             lin(rec, &self.d2, &dh, &velocities[k], Epilogue::NONE)?;

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{engine, f32s, fixture, i64s, rel_err};
+use common::{engine, f32s, fixture, grids, i64s, rel_err};
 use std::sync::Arc;
 use worldtokens_engine::DType;
 use worldtokens_loader::{Checkpoint, Qwen3VlConfig, Tokenizer};
@@ -21,10 +21,7 @@ fn qwen3vl_forward_matches_transformers() {
         let ck = Arc::new(Checkpoint::open(&dir).unwrap());
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
         let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let grids: Vec<[usize; 3]> = i64s(&want.tensor("image_grid_thw").unwrap())
-            .chunks(3)
-            .map(|g| [g[0] as usize, g[1] as usize, g[2] as usize])
-            .collect();
+        let grids = grids(&want);
         let ids: Vec<u32> = i64s(&want.tensor("input_ids").unwrap()).iter().map(|&v| v as u32).collect();
         // The prompt built by the engine from the instruction equals the reference's ids.
         let tok = Tokenizer::open(&dir).unwrap();

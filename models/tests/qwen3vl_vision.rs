@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{engine, f32s, fixture, i64s, rel_err};
+use common::{engine, f32s, fixture, grids, rel_err};
 use worldtokens_engine::DType;
 use worldtokens_loader::{Checkpoint, Qwen3VlConfig};
 use worldtokens_models::qwen3vl::Vision;
@@ -20,10 +20,7 @@ fn vision_tower_matches_transformers() {
         let ck = Checkpoint::open(&dir).unwrap();
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
         let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let grids: Vec<[usize; 3]> = i64s(&want.tensor("image_grid_thw").unwrap())
-            .chunks(3)
-            .map(|g| [g[0] as usize, g[1] as usize, g[2] as usize])
-            .collect();
+        let grids = grids(&want);
         let pixels = f32s(&want.tensor("pixel_values").unwrap());
         for (dtype, bound) in [(DType::F32, 1e-4), (DType::BF16, 1e-2)] {
             let vision = Vision::load(&e, &ck, &cfg.vision, dtype).unwrap();

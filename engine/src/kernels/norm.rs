@@ -171,3 +171,9 @@ pub fn layer_norm(
 pub fn rms_norm(rec: &mut Recorder, x: &Tensor, weight: Option<&Tensor>, eps: f32, y: &Tensor) -> Result<()> {
     norm(rec, &Norm { kind: NormKind::Rms, eps, weight, bias: None, modulation: None }, x, y)
 }
+
+/// AdaLN: `LayerNorm(x) · (1 + scale) + shift` with no affine weights (the DiT's modulated norms).
+pub fn adaln(rec: &mut Recorder, x: &Tensor, scale: &Tensor, shift: &Tensor, eps: f32, y: &Tensor) -> Result<()> {
+    let modulation = Some(Modulation { scale, shift });
+    norm(rec, &Norm { kind: NormKind::Layer, eps, weight: None, bias: None, modulation }, x, y)
+}

@@ -20,6 +20,14 @@ pub fn i64s(t: &safetensors::tensor::TensorView) -> Vec<i64> {
     t.data().chunks(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()
 }
 
+/// The (t, h, w) image grids stored as `image_grid_thw` in a fixture.
+pub fn grids(want: &safetensors::SafeTensors) -> Vec<[usize; 3]> {
+    i64s(&want.tensor("image_grid_thw").unwrap())
+        .chunks(3)
+        .map(|g| [g[0] as usize, g[1] as usize, g[2] as usize])
+        .collect()
+}
+
 /// max |got − want| / max |want| (NaN counts as infinitely wrong).
 pub fn rel_err(got: &[f32], want: &[f32]) -> f64 {
     assert_eq!(got.len(), want.len());
