@@ -1,23 +1,26 @@
 //! `worldtokens act`: one control step of a World Tokens policy package on camera views, an
 //! instruction and optionally a state; prints the action chunk.
 
+use crate::encode::{dump, Data};
 use crate::json::Value;
 use clap::Args;
 use std::path::PathBuf;
 use worldtokens_engine::{DType, DeviceOptions, Engine};
-use worldtokens_loader::Rgb8;
-use worldtokens_models::policy::{Observation, Policy};
+use worldtokens_loader::{Package, Rgb8};
+use worldtokens_models::policy::{CompileOptions, Observation, Policy};
 
 #[derive(Args)]
 pub struct ActArgs {
-    /// Policy package folder (Qwen3-VL files + policy_config.json + policy.safetensors)
+    /// A policy package folder or a converted file (default: the built-in `small` random-weight
+    /// policy, synthesized into the cache on first use)
     #[arg(long)]
-    model: PathBuf,
-    /// A camera view (PNG or JPEG), one per camera in the package's camera order
-    #[arg(long = "image", required = true)]
+    model: Option<PathBuf>,
+    /// A camera view (PNG or JPEG), one per camera in the package's camera order (default with the
+    /// built-in policy: two bundled sample photos)
+    #[arg(long = "image")]
     images: Vec<PathBuf>,
     /// The instruction
-    #[arg(long)]
+    #[arg(long, default_value = crate::builtin::INSTRUCTION)]
     instruction: String,
     /// Robot state, comma-separated (e.g. "-0.1,0.2,…")
     #[arg(long, allow_hyphen_values = true)]
@@ -28,12 +31,17 @@ pub struct ActArgs {
     /// Seed of the initial noise when --noise is not given
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Storage dtype of the weight matrices on the GPU: bf16, f16 or f32
-    #[arg(long, default_value = "bf16")]
-    dtype: String,
+    /// Storage dtype of the weight matrices on the GPU: bf16, f16 or f32 (default: the converted
+    /// file's, else bf16)
+    #[arg(long)]
+    dtype: Option<String>,
     /// Longest instruction (in tokens) the compiled step accepts
     #[arg(long, default_value_t = 64)]
     max_instruction_tokens: usize,
+    /// Write the intermediate results to this safetensors file: vision.pixel_values, vlm.input_ids,
+    /// vlm.features, adapter.world_tokens (world_tokens only), actions.normalized, actions
+    #[arg(long)]
+    dump: Option<PathBuf>,
     /// Print {"actions": [[…]…], "timing_ms": {…}} instead of text
     #[arg(long)]
     json: bool,
@@ -52,7 +60,6 @@ fn read_noise(path: &PathBuf) -> Result<Vec<f32>, String> {
 
 pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
     let err = |e: &dyn std::fmt::Display| e.to_string();
-    let dtype = DType::parse(&a.dtype).map_err(|e| err(&e))?;
     let state: Option<Vec<f32>> = match &a.state {
         Some(s) => Some(
             s.split(',')
@@ -62,15 +69,68 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         None => None,
     };
     let noise = a.noise.as_ref().map(read_noise).transpose()?;
-    let images: Vec<Rgb8> = a.images.iter().map(|p| Rgb8::open(p).map_err(|e| err(&e))).collect::<Result<_, _>>()?;
+    let (path, images, builtin) = match &a.model {
+        Some(m) => {
+            if a.images.is_empty() {
+                return Err("give one --image per camera of the policy (see `worldtokens inspect MODEL`)".into());
+            }
+            let images: Vec<Rgb8> =
+                a.images.iter().map(|p| Rgb8::open(p).map_err(|e| err(&e))).collect::<Result<_, _>>()?;
+            (m.clone(), images, false)
+        }
+        None => {
+            let images = if a.images.is_empty() {
+                crate::builtin::sample_views()
+            } else {
+                a.images.iter().map(|p| Rgb8::open(p).map_err(|e| err(&e))).collect::<Result<_, _>>()?
+            };
+            (crate::builtin::preset_package("small")?, images, true)
+        }
+    };
+    if let Some(d) = &a.dump {
+        if d.exists() {
+            return Err(format!("--dump {} already exists; act never overwrites", d.display()));
+        }
+    }
     let e = Engine::new(opts).map_err(|e| err(&e))?;
-    let policy = Policy::load(&e, &a.model, dtype).map_err(|e| err(&e))?;
+    let package = Package::open(&path).map_err(|e| err(&e))?;
+    let dtype = match (&a.dtype, &package.stored_dtype) {
+        (Some(d), _) | (None, Some(d)) => DType::parse(d).map_err(|e| err(&e))?,
+        (None, None) => DType::BF16,
+    };
+    let policy = Policy::from_package(&e, package, dtype).map_err(|e| err(&e))?;
     let sizes: Vec<(usize, usize)> = images.iter().map(|i| (i.width, i.height)).collect();
-    let mut compiled =
-        policy.compile(&e, &sizes, a.max_instruction_tokens, state.is_some(), a.seed).map_err(|e| err(&e))?;
+    let copts = CompileOptions {
+        max_instruction_tokens: a.max_instruction_tokens,
+        with_state: state.is_some(),
+        seed: a.seed,
+        capture: a.dump.is_some(),
+        ..CompileOptions::new(&sizes)
+    };
+    let mut compiled = policy.compile(&e, &copts).map_err(|e| err(&e))?;
     let obs =
         Observation { images: &images, instruction: &a.instruction, state: state.as_deref(), noise: noise.as_deref() };
     let chunk = compiled.act(&e, &obs).map_err(|e| err(&e))?;
+    if let (Some(path), Some(c)) = (&a.dump, &chunk.capture) {
+        let ids: Vec<i64> = c.input_ids.iter().map(|&i| i as i64).collect();
+        let hw = vec![chunk.horizon, chunk.action_dim];
+        let mut tensors = vec![
+            ("vision.pixel_values", Data::F32(&c.pixel_values), c.pixel_shape.to_vec()),
+            ("vlm.input_ids", Data::I64(&ids), vec![ids.len()]),
+            ("vlm.features", Data::F32(&c.features), c.feature_shape.to_vec()),
+            ("actions.normalized", Data::F32(&chunk.normalized), hw.clone()),
+            ("actions", Data::F32(&chunk.actions), hw),
+        ];
+        if let Some((w, shape)) = &c.world_tokens {
+            tensors.push(("adapter.world_tokens", Data::F32(w), shape.to_vec()));
+        }
+        dump(path, &tensors)?;
+    }
+    if builtin && !a.json {
+        println!(
+            "policy: the built-in `small` preset (RANDOM weights: the actions mean nothing) with bundled sample views"
+        );
+    }
     let rows: Vec<&[f32]> = chunk.actions.chunks(chunk.action_dim).collect();
     if a.json {
         let actions =

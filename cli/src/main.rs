@@ -1,10 +1,16 @@
 //! `worldtokens`: the command-line tool of the worldtokens engine.
 
 mod act;
+mod bench;
+mod builtin;
+mod convert;
 mod devices;
 mod encode;
+mod inspect;
 mod json;
 mod kernels;
+mod progress;
+mod synth;
 
 use clap::{Args, Parser, Subcommand};
 use std::process::ExitCode;
@@ -25,7 +31,10 @@ use worldtokens_engine::DeviceOptions;
                   worldtokens kernels                      GEMM GFLOPS and dispatch overhead at the policy's shapes\n  \
                   worldtokens --software kernels --json    the same on the software adapter, as JSON\n  \
                   worldtokens --backend metal devices      only Metal adapters\n  \
-                  worldtokens encode --model DIR --image a.png --instruction \"pick up the cup\""
+                  worldtokens encode --model DIR --image a.png --instruction \"pick up the cup\"\n  \
+                  worldtokens act                          one control step of the built-in policy (random weights)\n  \
+                  worldtokens bench                        latency of the built-in policy by the paper's protocol\n  \
+                  worldtokens synth --preset tiny --out tiny && worldtokens convert tiny --out tiny.wt.safetensors"
 )]
 struct Cli {
     #[command(flatten)]
@@ -98,6 +107,32 @@ enum Command {
                             --instruction \"put the bowl on the plate\" --json"
     )]
     Act(act::ActArgs),
+    /// Per-chunk latency by the paper's protocol: cold start, then median / p10 / p90 / max of the
+    /// steady state, the VLM / adapter / head split from GPU timestamps, actions per second
+    #[command(
+        after_help = "Examples:\n  worldtokens bench                                  the built-in small policy (random weights)\n  \
+                      worldtokens bench --preset full --iters 3 --warmup 1   the paper's geometry (synthesized once)\n  \
+                      worldtokens bench --model policy.wt.safetensors --json\n  \
+                      worldtokens bench --no-cache-conditioning            the cost of recomputing the conditioning"
+    )]
+    Bench(bench::BenchArgs),
+    /// Convert a source package or a starVLA framework checkpoint (.safetensors or PyTorch .pt) to
+    /// the engine's self-contained format: one memory-mappable file, matrices in the storage dtype
+    #[command(after_help = "Examples:\n  worldtokens convert ./my-policy --out my-policy.wt.safetensors\n  \
+                      worldtokens convert run/checkpoints/steps_30000_pytorch_model.pt --configs run/ --out policy.wt.safetensors\n  \
+                      worldtokens convert policy.wt.safetensors --dtype f32 --out policy-f32.wt.safetensors")]
+    Convert(convert::ConvertArgs),
+    /// What a policy package or converted file holds: architecture, sizes, parameters and GPU bytes
+    /// per part, DiT variant, cameras, normalization
+    #[command(
+        after_help = "Examples:\n  worldtokens inspect ./my-policy\n  worldtokens inspect policy.wt.safetensors --tensors"
+    )]
+    Inspect(inspect::InspectArgs),
+    /// Write a random-weight policy package in the real layout and key names (presets: full = the
+    /// paper's geometry, small, tiny), to benchmark and test without downloading weights
+    #[command(after_help = "Examples:\n  worldtokens synth --preset tiny --out ./tiny-policy\n  \
+                            worldtokens synth --preset full --out ./full-policy --seed 1")]
+    Synth(synth::SynthArgs),
 }
 
 fn main() -> ExitCode {
@@ -107,6 +142,10 @@ fn main() -> ExitCode {
         Command::Kernels(args) => kernels::run(&cli.device.options(), args),
         Command::Encode(args) => encode::run(&cli.device.options(), args),
         Command::Act(args) => act::run(&cli.device.options(), args),
+        Command::Bench(args) => bench::run(&cli.device.options(), args),
+        Command::Convert(args) => convert::run(args),
+        Command::Inspect(args) => inspect::run(args),
+        Command::Synth(args) => synth::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -221,6 +221,37 @@ impl Engine {
         Ok(t)
     }
 
+    /// A weight whose bytes are already in `dtype` (little-endian, row-major, as safetensors stores
+    /// them): copied to the GPU as they are, with no conversion. Rows are padded to 8 columns only
+    /// when the width needs it, so the usual case is one straight copy from the memory map.
+    pub fn upload_weight_bytes(&self, name: &str, shape: &[usize], dtype: DType, bytes: &[u8]) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        if dtype == DType::U32 {
+            return Err(Error::Shape(format!("weight `{name}`: u32 is not a weight dtype")));
+        }
+        if bytes.len() != n * dtype.bytes() {
+            return Err(Error::Shape(format!(
+                "weight `{name}`: {} bytes for shape {shape:?} in {dtype:?} ({} expected)",
+                bytes.len(),
+                n * dtype.bytes()
+            )));
+        }
+        let cols = shape.last().copied().unwrap_or(1);
+        let stride = cols.div_ceil(8) * 8;
+        let t = self.tensor_in(name, shape, dtype, stride)?;
+        if stride == cols {
+            self.gpu.queue.write_buffer(&t.buffer, 0, bytes);
+        } else {
+            let (rb, sb) = (cols * dtype.bytes(), stride * dtype.bytes());
+            let mut padded = vec![0u8; (n / cols.max(1)) * sb];
+            for (dst, src) in padded.chunks_exact_mut(sb).zip(bytes.chunks_exact(rb.max(1))) {
+                dst[..rb].copy_from_slice(src);
+            }
+            self.gpu.queue.write_buffer(&t.buffer, 0, &padded);
+        }
+        Ok(t)
+    }
+
     /// Overwrite an f32 tensor (or view) with `data` (rows × cols values).
     pub fn write(&self, t: &Tensor, data: &[f32]) -> Result<()> {
         t.expect_dtype(DType::F32, "write")?;

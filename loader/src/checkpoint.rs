@@ -75,6 +75,8 @@ struct Entry {
 struct Mapped {
     path: PathBuf,
     map: memmap2::Mmap,
+    /// The header's `__metadata__` strings.
+    metadata: HashMap<String, String>,
 }
 
 /// The tensors of one or more safetensors files.
@@ -143,7 +145,8 @@ impl Checkpoint {
                     return Err(io(path, format!("tensor `{name}` is also in another shard")));
                 }
             }
-            files.push(Mapped { path: path.clone(), map });
+            let metadata = meta.metadata().clone().unwrap_or_default();
+            files.push(Mapped { path: path.clone(), map, metadata });
         }
         Ok(Checkpoint { files, tensors })
     }
@@ -157,6 +160,29 @@ impl Checkpoint {
 
     pub fn contains(&self, name: &str) -> bool {
         self.tensors.contains_key(name)
+    }
+
+    /// A `__metadata__` string of the (first) file that has it.
+    pub fn metadata(&self, key: &str) -> Option<&str> {
+        self.files.iter().find_map(|f| f.metadata.get(key).map(String::as_str))
+    }
+
+    /// Every `__metadata__` key, sorted.
+    pub fn metadata_keys(&self) -> Vec<String> {
+        let mut v: Vec<String> = self.files.iter().flat_map(|f| f.metadata.keys().cloned()).collect();
+        v.sort();
+        v.dedup();
+        v
+    }
+
+    /// Total bytes of tensor data.
+    pub fn data_bytes(&self) -> usize {
+        self.tensors.values().map(|e| e.range.1 - e.range.0).sum()
+    }
+
+    /// The files behind this checkpoint.
+    pub fn paths(&self) -> Vec<&Path> {
+        self.files.iter().map(|f| f.path.as_path()).collect()
     }
 
     /// The file a tensor lives in.

@@ -159,6 +159,52 @@ impl Qwen3VlConfig {
         })
     }
 
+    /// The Hugging Face `config.json` for this configuration (transformers 4.57 spelling), as
+    /// `save_pretrained` writes it; `parse` reads it back unchanged.
+    pub fn to_json(&self) -> String {
+        let (t, v) = (&self.text, &self.vision);
+        let value = serde_json::json!({
+            "architectures": ["Qwen3VLForConditionalGeneration"],
+            "model_type": "qwen3_vl",
+            "image_token_id": self.image_token_id,
+            "video_token_id": self.video_token_id,
+            "vision_start_token_id": self.vision_start_token_id,
+            "vision_end_token_id": self.vision_end_token_id,
+            "tie_word_embeddings": self.tie_word_embeddings,
+            "text_config": {
+                "model_type": "qwen3_vl_text",
+                "hidden_act": "silu",
+                "attention_bias": false,
+                "hidden_size": t.hidden_size,
+                "intermediate_size": t.intermediate_size,
+                "num_hidden_layers": t.num_hidden_layers,
+                "num_attention_heads": t.num_attention_heads,
+                "num_key_value_heads": t.num_key_value_heads,
+                "head_dim": t.head_dim,
+                "vocab_size": t.vocab_size,
+                "rms_norm_eps": t.rms_norm_eps,
+                "rope_theta": t.rope_theta,
+                "rope_scaling": {"rope_type": "default", "mrope_interleaved": true, "mrope_section": t.mrope_section},
+            },
+            "vision_config": {
+                "model_type": "qwen3_vl",
+                "hidden_act": "gelu_pytorch_tanh",
+                "in_channels": 3,
+                "depth": v.depth,
+                "hidden_size": v.hidden_size,
+                "intermediate_size": v.intermediate_size,
+                "num_heads": v.num_heads,
+                "out_hidden_size": v.out_hidden_size,
+                "num_position_embeddings": v.num_position_embeddings,
+                "patch_size": v.patch_size,
+                "spatial_merge_size": v.spatial_merge_size,
+                "temporal_patch_size": v.temporal_patch_size,
+                "deepstack_visual_indexes": v.deepstack_visual_indexes,
+            },
+        });
+        serde_json::to_string_pretty(&value).expect("a JSON value always serializes")
+    }
+
     pub fn parse(json: &str) -> Result<Qwen3VlConfig> {
         let raw: RawConfig =
             serde_json::from_str(json).map_err(|e| LoadError::Config(format!("not a Qwen3-VL config: {e}")))?;

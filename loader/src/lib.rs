@@ -6,14 +6,18 @@
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+pub mod package;
 pub mod policy;
 pub mod preprocess;
+pub mod pt;
 pub mod tokenizer;
 pub mod writer;
 
 pub use checkpoint::{Checkpoint, FileDtype, Scope, TensorData};
 pub use config::{Qwen3VlConfig, TextConfig, VisionConfig};
 pub use error::{LoadError, Result};
+pub use package::{Package, PackageFormat};
 pub use policy::{ActionStatistics, Architecture, NormMode, PolicyConfig, VlmFeatures};
 pub use preprocess::{resize_bicubic, smart_resize, Patches, PreprocessConfig, Resampler, Rgb8};
+pub use pt::{PtArchive, PtDtype, PtTensor};
 pub use tokenizer::Tokenizer;

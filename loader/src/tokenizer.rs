@@ -24,6 +24,13 @@ impl Tokenizer {
         Ok(Tokenizer { inner })
     }
 
+    /// A tokenizer from the text of a `tokenizer.json` (e.g. embedded in a converted policy).
+    pub fn parse(json: &str) -> Result<Tokenizer> {
+        let inner: tokenizers::Tokenizer =
+            json.parse().map_err(|e| LoadError::Tokenizer(format!("not a valid tokenizer.json ({e})")))?;
+        Ok(Tokenizer { inner })
+    }
+
     /// Token ids of `text`, special tokens included where they are written.
     pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
         let enc = self.inner.encode(text, false).map_err(|e| LoadError::Tokenizer(format!("cannot tokenize: {e}")))?;

@@ -14,14 +14,14 @@ pub enum StoreDtype {
 }
 
 impl StoreDtype {
-    fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             StoreDtype::F32 => "F32",
             StoreDtype::F16 => "F16",
             StoreDtype::BF16 => "BF16",
         }
     }
-    fn bytes(self) -> usize {
+    pub fn bytes(self) -> usize {
         match self {
             StoreDtype::F32 => 4,
             StoreDtype::F16 | StoreDtype::BF16 => 2,
@@ -53,7 +53,12 @@ impl Writer {
     /// Start a file holding `specs` in this order.
     pub fn create(path: &Path, specs: Vec<Spec>, metadata: &[(&str, &str)]) -> Result<Writer> {
         let mut header = String::from("{");
-        let esc = |s: &str| s.replace('\\', "\\\\").replace('"', "\\\"");
+        // Keys and values through serde_json, so quotes, newlines and control characters in
+        // embedded files (tokenizer.json, configs) stay valid JSON.
+        let esc = |s: &str| {
+            let quoted = serde_json::to_string(s).expect("a string always serializes");
+            quoted[1..quoted.len() - 1].to_string()
+        };
         if !metadata.is_empty() {
             let m: Vec<String> = metadata.iter().map(|(k, v)| format!("\"{}\":\"{}\"", esc(k), esc(v))).collect();
             header.push_str(&format!("\"__metadata__\":{{{}}},", m.join(",")));
@@ -81,7 +86,9 @@ impl Writer {
         while header.len() % 8 != 0 {
             header.push(' ');
         }
-        let tmp = path.with_extension("safetensors.partial");
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".partial");
+        let tmp = PathBuf::from(tmp);
         let file = std::fs::File::create(&tmp).map_err(|e| io(&tmp, e))?;
         let mut out = std::io::BufWriter::with_capacity(1 << 22, file);
         out.write_all(&(header.len() as u64).to_le_bytes()).map_err(|e| io(&tmp, e))?;
@@ -112,6 +119,18 @@ impl Writer {
             }
         }
         self.out.write_all(&buf).map_err(|e| io(&self.tmp, e))?;
+        self.next += 1;
+        Ok(())
+    }
+
+    /// Write the next tensor from bytes already in its dtype (little-endian, row-major).
+    pub fn write_next_bytes(&mut self, bytes: &[u8]) -> Result<()> {
+        let spec = self.specs.get(self.next).ok_or_else(|| io(&self.tmp, "more tensors written than declared"))?;
+        let len = spec.shape.iter().product::<usize>() * spec.dtype.bytes();
+        if bytes.len() != len {
+            return Err(io(&self.tmp, format!("tensor `{}` needs {len} bytes, got {}", spec.name, bytes.len())));
+        }
+        self.out.write_all(bytes).map_err(|e| io(&self.tmp, e))?;
         self.next += 1;
         Ok(())
     }

@@ -45,6 +45,30 @@ pub struct ActionExpert {
     position: Tensor,
 }
 
+/// How to compile the flow loop.
+#[derive(Clone, Copy)]
+pub struct FlowOptions<'a> {
+    /// Euler steps (the policy's `num_inference_steps`, 4 by default).
+    pub steps: usize,
+    /// Whether a state token is fed (the policy must have a state encoder).
+    pub with_state: bool,
+    /// Compute the timestep embeddings and modulation vectors once at compile and the encoder K/V
+    /// once per control step (the deployed way); `false` recomputes them in every flow step.
+    pub cache_conditioning: bool,
+    /// u32 per encoder row, 0 = padding, masked out of the cross-attention keys.
+    pub encoder_mask: Option<&'a Tensor>,
+}
+
+#[derive(Clone)]
+struct Conditioning {
+    /// Per block (rows = buckets, 2·D): scale | shift.
+    mods: Vec<Tensor>,
+    /// (rows, 2·D): shift | scale.
+    out_mod: Tensor,
+    /// (rows·H, D): the action encoder's sinusoid features.
+    tau: Tensor,
+}
+
 /// The compiled control step's inputs and outputs.
 pub struct FlowIo {
     /// (H, A) initial noise, written before each run.
@@ -136,12 +160,49 @@ impl ActionExpert {
         })
     }
 
-    /// Compile `steps` Euler steps reading `encoder` (S_enc, encoder_dim). Runs the conditioning
-    /// graph (timestep embeddings, modulation vectors, sinusoid features) once, now.
-    pub fn record(&self, rec: &mut Recorder, encoder: &Tensor, steps: usize, with_state: bool) -> Result<FlowIo> {
+    /// Record the conditioning for these buckets into `rec`: per bucket temb → silu → every
+    /// block's modulation vector and the output one, and the action encoder's sinusoid rows.
+    fn conditioning(&self, rec: &mut Recorder, name: &str, buckets: &[f32]) -> Result<Conditioning> {
+        let e = rec.engine();
+        let (d, h, n) = (self.cfg.hidden_size, self.cfg.action_horizon, buckets.len());
+        let bt = e.upload(&format!("{name}.buckets"), &[n], buckets)?;
+        let tp = e.zeros(&format!("{name}.timestep_features"), &[n, 256])?;
+        kernels::sinusoidal(rec, &Sinusoid { half: 128, denom: 127.0, base: 10000.0, cos_first: true }, &bt, &tp)?;
+        let t1 = e.zeros(&format!("{name}.temb_hidden"), &[n, d])?;
+        let temb = e.zeros(&format!("{name}.temb"), &[n, d])?;
+        let l1 = &self.t_lin1;
+        kernels::linear(rec, &tp, &l1.weight, l1.bias.as_ref(), &t1, Epilogue::act(Activation::Silu))?;
+        kernels::linear(rec, &t1, &self.t_lin2.weight, self.t_lin2.bias.as_ref(), &temb, Epilogue::NONE)?;
+        let st = e.zeros(&format!("{name}.silu_temb"), &[n, d])?;
+        kernels::activation(rec, Activation::Silu, &temb, &st)?;
+        let mods: Vec<Tensor> = self
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                let m = e.zeros(&format!("{name}.modulation.{i}"), &[n, 2 * d])?;
+                kernels::linear(rec, &st, &b.modulation.weight, b.modulation.bias.as_ref(), &m, Epilogue::NONE)?;
+                Ok(m)
+            })
+            .collect::<Result<_>>()?;
+        let out_mod = e.zeros(&format!("{name}.output_modulation"), &[n, 2 * d])?;
+        let p1 = &self.proj_out_1;
+        kernels::linear(rec, &st, &p1.weight, p1.bias.as_ref(), &out_mod, Epilogue::NONE)?;
+        let step_rows: Vec<f32> = buckets.iter().flat_map(|&b| std::iter::repeat_n(b, h)).collect();
+        let br = e.upload(&format!("{name}.bucket_rows"), &[n * h], &step_rows)?;
+        let tau = e.zeros(&format!("{name}.action_time_features"), &[n * h, d])?;
+        let sin = Sinusoid { half: d / 2, denom: (d / 2) as f32, base: 10000.0, cos_first: false };
+        kernels::sinusoidal(rec, &sin, &br, &tau)?;
+        Ok(Conditioning { mods, out_mod, tau })
+    }
+
+    /// Compile the Euler loop reading `encoder` (S_enc, encoder_dim). With cached conditioning the
+    /// conditioning graph runs once, now; without, it is recorded into every flow step (the
+    /// uncached baseline the benchmark compares against).
+    pub fn record(&self, rec: &mut Recorder, encoder: &Tensor, opts: &FlowOptions) -> Result<FlowIo> {
         let e = rec.engine();
         let c = &self.cfg;
-        let (d, h, a) = (c.hidden_size, c.action_horizon, c.action_dim);
+        let (d, h, a, steps, with_state) = (c.hidden_size, c.action_horizon, c.action_dim, opts.steps, opts.with_state);
         if steps == 0 {
             return Err(ModelError::Input("the flow needs at least one step".into()));
         }
@@ -166,56 +227,16 @@ impl ActionExpert {
         let s0 = with_state as usize;
         let t_len = s0 + c.num_future_tokens + h;
         let first_action = s0 + c.num_future_tokens;
-
-        // Conditioning, computed once: per step temb → silu → every modulation vector, and the
-        // action encoder's sinusoid rows.
-        let buckets: Vec<f32> = (0..steps).map(|k| ((k as f64 / steps as f64) * 1000.0) as u32 as f32).collect();
-        let mut pre = e.recorder();
-        let bt = e.upload("flow.buckets", &[steps], &buckets)?;
-        let tp = e.zeros("flow.timestep_features", &[steps, 256])?;
-        kernels::sinusoidal(&mut pre, &Sinusoid { half: 128, denom: 127.0, base: 10000.0, cos_first: true }, &bt, &tp)?;
-        let t1 = e.zeros("flow.temb_hidden", &[steps, d])?;
-        let temb = e.zeros("flow.temb", &[steps, d])?;
-        kernels::linear(
-            &mut pre,
-            &tp,
-            &self.t_lin1.weight,
-            self.t_lin1.bias.as_ref(),
-            &t1,
-            Epilogue::act(Activation::Silu),
-        )?;
-        kernels::linear(&mut pre, &t1, &self.t_lin2.weight, self.t_lin2.bias.as_ref(), &temb, Epilogue::NONE)?;
-        let st = e.zeros("flow.silu_temb", &[steps, d])?;
-        kernels::activation(&mut pre, Activation::Silu, &temb, &st)?;
-        let mods: Vec<Tensor> = self
-            .blocks
-            .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                let m = e.zeros(&format!("flow.modulation.{i}"), &[steps, 2 * d])?;
-                kernels::linear(&mut pre, &st, &b.modulation.weight, b.modulation.bias.as_ref(), &m, Epilogue::NONE)?;
-                Ok(m)
-            })
-            .collect::<Result<_>>()?;
-        let out_mod = e.zeros("flow.output_modulation", &[steps, 2 * d])?;
-        kernels::linear(
-            &mut pre,
-            &st,
-            &self.proj_out_1.weight,
-            self.proj_out_1.bias.as_ref(),
-            &out_mod,
-            Epilogue::NONE,
-        )?;
-        let step_rows: Vec<f32> = buckets.iter().flat_map(|&b| std::iter::repeat_n(b, h)).collect();
-        let br = e.upload("flow.bucket_rows", &[steps * h], &step_rows)?;
-        let tau = e.zeros("flow.action_time_features", &[steps * h, d])?;
-        kernels::sinusoidal(
-            &mut pre,
-            &Sinusoid { half: d / 2, denom: (d / 2) as f32, base: 10000.0, cos_first: false },
-            &br,
-            &tau,
-        )?;
-        pre.finish()?.run()?;
+        let buckets: Vec<f32> =
+            (0..steps).map(|k| ((k as f64 / steps as f64) * c.num_timestep_buckets as f64) as u32 as f32).collect();
+        let cached = if opts.cache_conditioning {
+            let mut pre = e.recorder();
+            let cond = self.conditioning(&mut pre, "flow.cached", &buckets)?;
+            pre.finish()?.run()?;
+            Some(cond)
+        } else {
+            None
+        };
 
         // Per control step: inputs, the state token, the template rows and the encoder K/V.
         let noise = e.zeros("flow.noise", &[h, a])?;
@@ -259,6 +280,8 @@ impl ActionExpert {
             scale: 1.0 / (hd as f32).sqrt(),
             mask: Mask::default(),
         };
+        // Cross-attention skips padded encoder rows (the baseline reads the right-padded prompt).
+        let cross_spec = Attention { mask: Mask { key_mask: opts.encoder_mask, ..Mask::default() }, ..spec };
         let lin = |rec: &mut Recorder, l: &Linear, x: &Tensor, y: &Tensor, ep: Epilogue| {
             kernels::linear(rec, x, &l.weight, l.bias.as_ref(), y, ep)
         };
@@ -271,18 +294,31 @@ impl ActionExpert {
             lin(rec, l2, &sh, &template.slice_rows(0, 1)?, Epilogue::NONE)?;
         }
         kernels::copy(rec, &self.future, &template.slice_rows(s0, c.num_future_tokens)?)?;
-        for (b, kv) in self.blocks.iter().zip(&enc_kv) {
-            if let Some((k, v)) = kv {
-                lin(rec, &b.k, encoder, k, Epilogue::NONE)?;
-                lin(rec, &b.v, encoder, v, Epilogue::NONE)?;
+        let encoder_kv = |rec: &mut Recorder| -> Result<()> {
+            for (b, kv) in self.blocks.iter().zip(&enc_kv) {
+                if let Some((k, v)) = kv {
+                    lin(rec, &b.k, encoder, k, Epilogue::NONE)?;
+                    lin(rec, &b.v, encoder, v, Epilogue::NONE)?;
+                }
             }
+            Ok(())
+        };
+        if cached.is_some() {
+            encoder_kv(rec)?;
         }
         let actions_rows = seq.slice_rows(first_action, h)?;
         let dt = 1.0 / steps as f32;
         for k in 0..steps {
+            let (cond, row) = match &cached {
+                Some(cond) => (cond.clone(), k),
+                None => {
+                    encoder_kv(rec)?;
+                    (self.conditioning(rec, &format!("flow.step{k}"), &buckets[k..k + 1])?, 0)
+                }
+            };
             // Action encoder: [layer1(x), τ_k] → swish(layer2) → layer3, + position rows 0..H.
             lin(rec, &self.a1, &x, &cat.slice_cols(0, d)?, Epilogue::NONE)?;
-            kernels::copy(rec, &tau.slice_rows(k * h, h)?, &cat.slice_cols(d, d)?)?;
+            kernels::copy(rec, &cond.tau.slice_rows(row * h, h)?, &cat.slice_cols(d, d)?)?;
             lin(rec, &self.a2, &cat, &ah, Epilogue::act(Activation::Silu))?;
             if first_action > 0 {
                 kernels::copy(rec, &template.slice_rows(0, first_action)?, &seq.slice_rows(0, first_action)?)?;
@@ -290,12 +326,12 @@ impl ActionExpert {
             lin(rec, &self.a3, &ah, &actions_rows, Epilogue::NONE)?;
             kernels::axpy(rec, 1.0, &self.position.slice_rows(0, h)?, &actions_rows)?;
             for (i, (b, kv)) in self.blocks.iter().zip(&enc_kv).enumerate() {
-                let m = mods[i].slice_rows(k, 1)?;
+                let m = cond.mods[i].slice_rows(row, 1)?;
                 let (scale, shift) = (m.slice_cols(0, d)?, m.slice_cols(d, d)?);
                 kernels::adaln(rec, &seq, &scale, &shift, 1e-5, &n)?;
                 lin(rec, &b.q, &n, &q, Epilogue::NONE)?;
                 match kv {
-                    Some((ke, ve)) => kernels::attention(rec, &spec, &q, ke, ve, &att)?,
+                    Some((ke, ve)) => kernels::attention(rec, &cross_spec, &q, ke, ve, &att)?,
                     None => {
                         lin(rec, &b.k, &n, &ks, Epilogue::NONE)?;
                         lin(rec, &b.v, &n, &vs, Epilogue::NONE)?;
@@ -309,7 +345,7 @@ impl ActionExpert {
             }
             // Output AdaLN (shift first), projection and decoder, on the action rows only: the
             // velocity is the last H rows and everything after the blocks is row-wise.
-            let om = out_mod.slice_rows(k, 1)?;
+            let om = cond.out_mod.slice_rows(row, 1)?;
             let (shift, scale) = (om.slice_cols(0, d)?, om.slice_cols(d, d)?);
             kernels::adaln(rec, &actions_rows, &scale, &shift, 1e-6, &yo)?;
             lin(rec, &self.proj_out_2, &yo, &y, Epilogue::NONE)?;
@@ -320,4 +356,42 @@ impl ActionExpert {
         kernels::copy(rec, &x, &actions)?;
         Ok(FlowIo { noise, state, actions, velocities })
     }
+}
+
+/// (key, shape) of every `action_model.*` tensor for these sizes reading `encoder_dim`-wide
+/// encoder tokens (policy-reference.md §5B.2); the state encoder only when `state_dim > 0`.
+pub fn manifest(cfg: &HeadSizes, encoder_dim: usize) -> Vec<(String, Vec<usize>)> {
+    let (d, mlp) = (cfg.hidden_size, cfg.mlp_hidden_size);
+    let mut m: Vec<(String, Vec<usize>)> = Vec::new();
+    let mut lin = |k: &str, o: usize, i: usize| {
+        m.push((format!("action_model.{k}.weight"), vec![o, i]));
+        m.push((format!("action_model.{k}.bias"), vec![o]));
+    };
+    lin("model.timestep_encoder.timestep_embedder.linear_1", d, 256);
+    lin("model.timestep_encoder.timestep_embedder.linear_2", d, d);
+    for i in 0..cfg.num_layers {
+        let b = format!("model.transformer_blocks.{i}");
+        let kv = if !cfg.interleave_self_attention || i % 2 == 0 { encoder_dim } else { d };
+        lin(&format!("{b}.norm1.linear"), 2 * d, d);
+        lin(&format!("{b}.attn1.to_q"), d, d);
+        lin(&format!("{b}.attn1.to_k"), d, kv);
+        lin(&format!("{b}.attn1.to_v"), d, kv);
+        lin(&format!("{b}.attn1.to_out.0"), d, d);
+        lin(&format!("{b}.ff.net.0.proj"), cfg.ffn_size, d);
+        lin(&format!("{b}.ff.net.2"), d, cfg.ffn_size);
+    }
+    lin("model.proj_out_1", 2 * d, d);
+    lin("model.proj_out_2", cfg.output_dim, d);
+    lin("action_encoder.layer1", d, cfg.action_dim);
+    lin("action_encoder.layer2", d, 2 * d);
+    lin("action_encoder.layer3", d, d);
+    if cfg.state_dim > 0 {
+        lin("state_encoder.layer1", mlp, cfg.state_dim);
+        lin("state_encoder.layer2", d, mlp);
+    }
+    lin("action_decoder.layer1", mlp, cfg.output_dim);
+    lin("action_decoder.layer2", cfg.action_dim, mlp);
+    m.push(("action_model.future_tokens.weight".into(), vec![cfg.num_future_tokens, d]));
+    m.push(("action_model.position_embedding.weight".into(), vec![cfg.max_seq_len, d]));
+    m
 }

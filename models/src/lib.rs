@@ -3,8 +3,10 @@
 //! the engine owns compilation, caching and scheduling.
 
 pub mod action_expert;
+pub mod convert;
 pub mod error;
 pub mod policy;
+pub mod presets;
 pub mod qwen3vl;
 pub mod synth;
 mod weights;

@@ -3,28 +3,27 @@
 //! (Qwen3-VL → World Adapter → DiT flow), and then `act` turns an observation into an action chunk
 //! with one submit: write the inputs, replay, read back only the H × A actions.
 
-use crate::action_expert::{ActionExpert, FlowIo};
+use crate::action_expert::{ActionExpert, FlowIo, FlowOptions};
 use crate::error::{ModelError, Result};
 use crate::qwen3vl::{positions, prompt, Text, TextIo, Vision, VisionFeatures, VisionIo};
 use crate::world_adapter::WorldAdapter;
 use std::path::Path;
-use std::sync::Arc;
 use std::time::Instant;
 use worldtokens_engine::{DType, Engine, Graph, Tensor};
-use worldtokens_loader::policy::{ActionStatistics, Architecture, PolicyConfig, VlmFeatures};
-use worldtokens_loader::{resize_bicubic, Checkpoint, PreprocessConfig, Qwen3VlConfig, Resampler, Rgb8, Tokenizer};
+use worldtokens_loader::policy::{Architecture, PolicyConfig, VlmFeatures};
+use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
 
 /// A loaded policy package.
 pub struct Policy {
-    pub config: PolicyConfig,
-    pub vlm: Qwen3VlConfig,
-    pre: PreprocessConfig,
-    tokenizer: Tokenizer,
+    /// Configs, tokenizer and statistics of the package (source folder or converted file).
+    pub package: Package,
+    /// The storage dtype of the weight matrices on the GPU.
+    pub dtype: DType,
     vision: Vision,
     text: Text,
-    adapter: WorldAdapter,
+    /// `None` for the `qwen_gr00t` baseline.
+    adapter: Option<WorldAdapter>,
     head: ActionExpert,
-    stats: Option<ActionStatistics>,
 }
 
 /// One observation: the camera views in the package's camera order, the instruction, the state.
@@ -48,78 +47,132 @@ pub struct ActionChunk {
     /// CPU time of the whole call, and GPU time per part where the adapter has timestamps.
     pub total_ms: f64,
     pub gpu_ms: Vec<(String, f64)>,
+    /// The intermediate results, when compiled with `capture`.
+    pub capture: Option<Capture>,
+}
+
+/// What the heads were fed, for `act --dump` and stage-by-stage comparisons.
+#[derive(Clone, Debug)]
+pub struct Capture {
+    /// (patches, C·T·P·P) preprocessed views.
+    pub pixel_values: Vec<f32>,
+    pub pixel_shape: [usize; 2],
+    /// The prompt's token ids (without the right padding).
+    pub input_ids: Vec<u32>,
+    /// (prompt tokens, d_h) the VLM features the adapter (or the baseline's head) reads.
+    pub features: Vec<f32>,
+    pub feature_shape: [usize; 2],
+    /// (K, d) world tokens (`world_tokens` architecture only).
+    pub world_tokens: Option<(Vec<f32>, [usize; 2])>,
+}
+
+/// How to compile a control step.
+#[derive(Clone, Debug)]
+pub struct CompileOptions {
+    /// (W, H) of each camera's view, in the package's camera order.
+    pub view_sizes: Vec<(usize, usize)>,
+    /// The longest instruction, in tokens, the step accepts (the prompt is right-padded to it).
+    pub max_instruction_tokens: usize,
+    /// Whether observations carry a state (the policy must have a state encoder).
+    pub with_state: bool,
+    /// Seed of the noise generator used when an observation brings no noise.
+    pub seed: u64,
+    /// Euler steps; `None` = the package's `num_inference_steps`.
+    pub steps: Option<usize>,
+    /// Cache the conditioning (the deployed way); `false` recomputes it every flow step.
+    pub cache_conditioning: bool,
+    /// Also read back the VLM features and world tokens (costs a readback; for dumps and checks).
+    pub capture: bool,
+}
+
+impl CompileOptions {
+    /// Two-camera-style defaults for these view sizes: 64 instruction tokens, no state, seed 0,
+    /// the package's step count, cached conditioning, no capture.
+    pub fn new(view_sizes: &[(usize, usize)]) -> CompileOptions {
+        CompileOptions {
+            view_sizes: view_sizes.to_vec(),
+            max_instruction_tokens: 64,
+            with_state: false,
+            seed: 0,
+            steps: None,
+            cache_conditioning: true,
+            capture: false,
+        }
+    }
 }
 
 impl Policy {
-    /// Load a source package: the Hugging Face Qwen3-VL files, `policy_config.json`,
-    /// `policy.safetensors` and (optionally) `dataset_statistics.json`.
-    pub fn load(e: &Engine, dir: &Path, dtype: DType) -> Result<Policy> {
-        let config = PolicyConfig::open(dir)?;
-        if config.architecture != Architecture::WorldTokens {
-            return Err(ModelError::Input(
-                "architecture `qwen_gr00t` is not supported by the engine yet; use world_tokens".into(),
-            ));
-        }
-        let vlm = Qwen3VlConfig::open(dir)?;
-        let pre = PreprocessConfig::open(dir)?;
-        let tokenizer = Tokenizer::open(dir)?;
-        let ck = Arc::new(Checkpoint::open(dir)?);
-        let heads = Checkpoint::open(&dir.join("policy.safetensors"))?;
+    /// Load a source package folder or a converted file, matrices in `dtype`.
+    pub fn load(e: &Engine, path: &Path, dtype: DType) -> Result<Policy> {
+        Policy::from_package(e, Package::open(path)?, dtype)
+    }
+
+    /// Upload an opened package's weights. The architecture in `policy_config.json` is checked
+    /// against the weights present.
+    pub fn from_package(e: &Engine, package: Package, dtype: DType) -> Result<Policy> {
+        let (config, vlm) = (&package.policy, &package.vlm);
+        let heads = &package.policy_weights;
         let has_adapter = heads.names().iter().any(|n| n.starts_with("world_adapter."));
-        if !has_adapter {
-            return Err(ModelError::Input(
-                "policy_config.json says architecture world_tokens but policy.safetensors has no world_adapter.* weights".into(),
-            ));
+        let file = heads.paths().first().map(|p| p.display().to_string()).unwrap_or_default();
+        match (config.architecture, has_adapter) {
+            (Architecture::WorldTokens, false) => {
+                return Err(ModelError::Input(format!(
+                    "policy_config.json says architecture world_tokens but {file} has no world_adapter.* weights; \
+                     a package without an adapter is the qwen_gr00t baseline"
+                )))
+            }
+            (Architecture::QwenGr00t, true) => {
+                return Err(ModelError::Input(format!(
+                    "policy_config.json says architecture qwen_gr00t but {file} has world_adapter.* weights; \
+                     set \"architecture\": \"world_tokens\""
+                )))
+            }
+            _ => {}
         }
-        let vision = Vision::load(e, &ck, &vlm.vision, dtype)?;
-        let text = Text::load(e, ck.clone(), &vlm.text, dtype)?;
-        let adapter = WorldAdapter::load(e, &heads, &config.world_adapter, vlm.text.hidden_size, dtype)?;
-        let head = ActionExpert::load(e, &heads, &config.action_head, config.world_adapter.hidden_size, dtype)?;
-        let stats_path = dir.join(&config.statistics_file);
-        let stats = if stats_path.is_file() {
-            let text = std::fs::read_to_string(&stats_path)
-                .map_err(|err| ModelError::Input(format!("cannot read {}: {err}", stats_path.display())))?;
-            Some(ActionStatistics::parse(&text, config.statistics_dataset.as_deref(), config.action_head.action_dim)?)
-        } else {
-            None
+        let vision = Vision::load(e, &package.vlm_weights, &vlm.vision, dtype)?;
+        let text = Text::load(e, package.vlm_weights.clone(), &vlm.text, dtype)?;
+        let (adapter, encoder_dim) = match config.architecture {
+            Architecture::WorldTokens => (
+                Some(WorldAdapter::load(e, heads, &config.world_adapter, vlm.text.hidden_size, dtype)?),
+                config.world_adapter.hidden_size,
+            ),
+            Architecture::QwenGr00t => (None, vlm.text.hidden_size),
         };
-        Ok(Policy { config, vlm, pre, tokenizer, vision, text, adapter, head, stats })
+        let head = ActionExpert::load(e, heads, &config.action_head, encoder_dim, dtype)?;
+        Ok(Policy { package, dtype, vision, text, adapter, head })
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        &self.package.policy
     }
 
     /// The view as the processor will see it (after the package's optional `image_size` resize).
     fn view(&self, img: &Rgb8) -> Rgb8 {
-        match self.config.image_size {
+        match self.package.policy.image_size {
             Some([w, h]) if (w, h) != (img.width, img.height) => resize_bicubic(img, w, h, Resampler::Pil),
             _ => img.clone(),
         }
     }
 
-    /// Compile the control step for views of these sizes (W, H, one per camera), instructions of
-    /// at most `max_instruction_tokens` tokens, and with or without a state.
-    pub fn compile<'p>(
-        &'p self,
-        e: &Engine,
-        view_sizes: &[(usize, usize)],
-        max_instruction_tokens: usize,
-        with_state: bool,
-        seed: u64,
-    ) -> Result<CompiledPolicy<'p>> {
-        if view_sizes.len() != self.config.cameras.len() {
+    /// Compile the control step: one graph from pixels and token embeddings to the action chunk.
+    pub fn compile<'p>(&'p self, e: &Engine, opts: &CompileOptions) -> Result<CompiledPolicy<'p>> {
+        let (cfg, vlm, pre) = (&self.package.policy, &self.package.vlm, &self.package.preprocess);
+        if opts.view_sizes.len() != cfg.cameras.len() {
             return Err(ModelError::Input(format!(
                 "the policy has {} cameras ({}) but {} view sizes were given",
-                self.config.cameras.len(),
-                self.config.cameras.join(", "),
-                view_sizes.len()
+                cfg.cameras.len(),
+                cfg.cameras.join(", "),
+                opts.view_sizes.len()
             )));
         }
         let mut grids = Vec::new();
-        for &(w, h) in view_sizes {
+        for &(w, h) in &opts.view_sizes {
             let probe = Rgb8::new(w, h, vec![0; w * h * 3])?;
-            grids.push(self.pre.patches(&self.view(&probe))?.grid_thw);
+            grids.push(pre.patches(&self.view(&probe))?.grid_thw);
         }
         // The prompt with an empty instruction, to size the template; instructions are right-padded.
-        let template = prompt::build(&self.tokenizer, &self.vlm, &grids, &self.config.prompt_for(""))?;
-        let seq_len = template.input_ids.len() + max_instruction_tokens;
+        let template = prompt::build(&self.package.tokenizer, vlm, &grids, &cfg.prompt_for(""))?;
+        let seq_len = template.input_ids.len() + opts.max_instruction_tokens;
         let mut rec = e.recorder();
         let vio = self.vision.record(&mut rec, &grids)?;
         let feats = VisionFeatures {
@@ -127,25 +180,43 @@ impl Policy {
             deepstack: &vio.deepstack,
             positions: &template.image_positions,
         };
-        let last = match self.config.vlm_features {
+        let last = match cfg.vlm_features {
             VlmFeatures::Layer(n) => Some(n),
             _ => None,
         };
         let tio = self.text.record(&mut rec, seq_len, Some(feats), false, last)?;
-        let features = match self.config.vlm_features {
+        let features = match cfg.vlm_features {
             VlmFeatures::LastNormed => tio.hidden_normed.clone(),
             _ => tio.hidden_prenorm.clone(),
         };
         let key_mask = e.upload_u32("policy.key_mask", &vec![1; seq_len])?;
-        let aio = self.adapter.record(&mut rec, &features, Some(&key_mask))?;
-        let fio =
-            self.head.record(&mut rec, &aio.world_tokens, self.config.action_head.num_inference_steps, with_state)?;
+        let (encoder, encoder_mask, world_tokens) = match &self.adapter {
+            Some(adapter) => {
+                let aio = adapter.record(&mut rec, &features, Some(&key_mask))?;
+                (aio.world_tokens.clone(), None, Some(aio.world_tokens))
+            }
+            None => (features.clone(), Some(&key_mask), None),
+        };
+        let flow = FlowOptions {
+            steps: opts.steps.unwrap_or(cfg.action_head.num_inference_steps),
+            with_state: opts.with_state,
+            cache_conditioning: opts.cache_conditioning,
+            encoder_mask,
+        };
+        let fio = self.head.record(&mut rec, &encoder, &flow)?;
         let out = rec.output(&fio.actions)?;
+        let captured = if opts.capture {
+            let f = rec.output(&features)?;
+            let w = world_tokens.as_ref().map(|w| rec.output(w)).transpose()?;
+            Some((f, w, features.shape().to_vec(), world_tokens.as_ref().map(|w| w.shape().to_vec())))
+        } else {
+            None
+        };
         let graph = rec.finish()?;
-        let pad = self.tokenizer.token_id("<|endoftext|>").unwrap_or(0);
+        let pad = self.package.tokenizer.token_id("<|endoftext|>").unwrap_or(0);
         Ok(CompiledPolicy {
             policy: self,
-            view_sizes: view_sizes.to_vec(),
+            view_sizes: opts.view_sizes.clone(),
             grids,
             image_positions: template.image_positions,
             template_len: template.input_ids.len(),
@@ -157,7 +228,8 @@ impl Policy {
             key_mask,
             graph,
             out,
-            rng: seed | 1,
+            captured,
+            rng: opts.seed | 1,
         })
     }
 }
@@ -178,6 +250,8 @@ pub struct CompiledPolicy<'p> {
     key_mask: Tensor,
     graph: Graph,
     out: usize,
+    /// Output slots of the features and world tokens, with their shapes, when capturing.
+    captured: Option<(usize, Option<usize>, Vec<usize>, Option<Vec<usize>>)>,
     rng: u64,
 }
 
@@ -203,7 +277,8 @@ impl CompiledPolicy<'_> {
     pub fn act(&mut self, e: &Engine, obs: &Observation) -> Result<ActionChunk> {
         let t0 = Instant::now();
         let p = self.policy;
-        let hs = &p.config.action_head;
+        let (cfg, vlm, pre, tok) = (&p.package.policy, &p.package.vlm, &p.package.preprocess, &p.package.tokenizer);
+        let hs = &cfg.action_head;
         if obs.images.len() != self.view_sizes.len() {
             return Err(ModelError::Input(format!(
                 "{} images given; the policy was compiled for {} cameras",
@@ -251,9 +326,9 @@ impl CompiledPolicy<'_> {
         };
         let mut pixels = Vec::new();
         for img in obs.images {
-            pixels.extend(p.pre.patches(&p.view(img))?.values);
+            pixels.extend(pre.patches(&p.view(img))?.values);
         }
-        let pr = prompt::build(&p.tokenizer, &p.vlm, &self.grids, &p.config.prompt_for(obs.instruction))?;
+        let pr = prompt::build(tok, vlm, &self.grids, &cfg.prompt_for(obs.instruction))?;
         if pr.input_ids.len() > self.seq_len {
             return Err(ModelError::Input(format!(
                 "the instruction needs {} tokens but the policy was compiled for at most {}; compile with a larger maximum",
@@ -268,7 +343,7 @@ impl CompiledPolicy<'_> {
         let mut ids = pr.input_ids;
         ids.resize(self.seq_len, self.pad);
         let mut pos =
-            positions::position_ids(&ids[..real], p.vlm.image_token_id, &self.grids, p.vlm.vision.spatial_merge_size)?;
+            positions::position_ids(&ids[..real], vlm.image_token_id, &self.grids, vlm.vision.spatial_merge_size)?;
         let next = pos.iter().flat_map(|v| v.iter()).copied().max().unwrap_or(-1) + 1;
         for axis in pos.iter_mut() {
             axis.extend((0..(self.seq_len - real) as i64).map(|k| next + k));
@@ -276,7 +351,7 @@ impl CompiledPolicy<'_> {
         let mask: Vec<u32> = (0..self.seq_len).map(|i| (i < real) as u32).collect();
         e.write(&self.vio.pixel_values, &pixels)?;
         e.write(&self.tio.embeds, &p.text.embed(&ids)?)?;
-        let (cos, sin) = positions::mrope_tables(&pos, &p.vlm.text);
+        let (cos, sin) = positions::mrope_tables(&pos, &vlm.text);
         e.write(&self.tio.rope_cos, &cos)?;
         e.write(&self.tio.rope_sin, &sin)?;
         e.write_u32(&self.key_mask, &mask)?;
@@ -287,9 +362,22 @@ impl CompiledPolicy<'_> {
         let report = self.graph.run()?;
         let normalized = report.outputs[self.out].clone();
         let mut actions = normalized.clone();
-        if let Some(stats) = &p.stats {
-            stats.unnormalize(p.config.normalization_mode, &mut actions);
+        if let Some(stats) = &p.package.statistics {
+            stats.unnormalize(cfg.normalization_mode, &mut actions);
         }
+        let capture = self.captured.as_ref().map(|(f, w, fshape, wshape)| {
+            let d = fshape[1];
+            let patch_dim = pre.patch_dim();
+            Capture {
+                pixel_shape: [pixels.len() / patch_dim, patch_dim],
+                pixel_values: pixels,
+                input_ids: ids[..real].to_vec(),
+                // Only the real prompt rows: the pads are not part of the reference's input.
+                features: report.outputs[*f][..real * d].to_vec(),
+                feature_shape: [real, d],
+                world_tokens: w.zip(wshape.as_ref()).map(|(w, s)| (report.outputs[w].clone(), [s[0], s[1]])),
+            }
+        });
         Ok(ActionChunk {
             actions,
             normalized,
@@ -297,6 +385,7 @@ impl CompiledPolicy<'_> {
             action_dim: hs.action_dim,
             total_ms: t0.elapsed().as_secs_f64() * 1e3,
             gpu_ms: report.gpu_ms,
+            capture,
         })
     }
 }

@@ -22,26 +22,22 @@ impl Rng {
 }
 
 /// Write a safetensors file with every tensor of `manifest` filled with seeded random values.
-pub fn random_checkpoint(path: &Path, manifest: &[(String, Vec<usize>)], dtype: StoreDtype, seed: u64) -> Result<()> {
+/// `written(bytes)` is called after each tensor.
+pub fn random_checkpoint(
+    path: &Path,
+    manifest: &[(String, Vec<usize>)],
+    dtype: StoreDtype,
+    seed: u64,
+    written: &mut dyn FnMut(usize),
+) -> Result<()> {
     let specs: Vec<Spec> = manifest.iter().map(|(n, s)| Spec { name: n.clone(), shape: s.clone(), dtype }).collect();
     let mut w = Writer::create(path, specs, &[("format", "pt"), ("worldtokens", "random weights (synthetic)")])?;
     let mut rng = Rng(seed);
     for (name, shape) in manifest {
         let n: usize = shape.iter().product();
         let values: Vec<f32> = if shape.len() == 1 {
-            let base = if name.ends_with("norm.weight")
-                || name.contains("norm1.")
-                || name.contains("norm2.")
-                || name.contains("layernorm")
-            {
-                if name.ends_with(".bias") {
-                    0.0
-                } else {
-                    1.0
-                }
-            } else {
-                0.0
-            };
+            // Norm weights near 1 (every norm's key has `norm` in it), biases near 0.
+            let base = if name.contains("norm") && name.ends_with(".weight") { 1.0 } else { 0.0 };
             (0..n).map(|_| base + 0.02 * rng.next()).collect()
         } else {
             let fan_in: usize = shape[1..].iter().product();
@@ -49,6 +45,7 @@ pub fn random_checkpoint(path: &Path, manifest: &[(String, Vec<usize>)], dtype: 
             (0..n).map(|_| a * rng.next()).collect()
         };
         w.write_next(&values)?;
+        written(n * dtype.bytes());
     }
     w.finish()?;
     Ok(())

@@ -3,13 +3,23 @@
 
 use crate::error::Result;
 use worldtokens_engine::{DType, Engine, Tensor};
-use worldtokens_loader::Scope;
+use worldtokens_loader::{FileDtype, Scope};
 
 /// A linear layer's weight `(out, in)` (any leading shape is flattened to `in`) in `dtype`.
 pub fn matrix(e: &Engine, s: &Scope, name: &str, shape: &[usize], dtype: DType) -> Result<Tensor> {
     let t = s.expect(name, shape)?;
     let rows = shape[0];
     let cols: usize = shape[1..].iter().product();
+    let stored = match t.dtype {
+        FileDtype::F32 => Some(DType::F32),
+        FileDtype::F16 => Some(DType::F16),
+        FileDtype::BF16 => Some(DType::BF16),
+        _ => None,
+    };
+    if stored == Some(dtype) {
+        // Already in the storage dtype (a converted file, or a bf16 checkpoint run in bf16).
+        return Ok(e.upload_weight_bytes(&s.key(name), &[rows, cols], dtype, t.bytes)?);
+    }
     Ok(e.upload_weight(&s.key(name), &[rows, cols], dtype, &t.to_f32()?)?)
 }
 

@@ -161,3 +161,31 @@ impl WorldAdapter {
         Ok(AdapterIo { world_tokens })
     }
 }
+
+/// (key, shape) of every `world_adapter.*` tensor for these sizes reading `context_size`-wide
+/// VLM features: what loading expects, what synthesis writes, what conversion keeps.
+pub fn manifest(cfg: &AdapterSizes, context_size: usize) -> Vec<(String, Vec<usize>)> {
+    let (d, dh, f) = (cfg.hidden_size, context_size, cfg.ffn_size);
+    let mut m = vec![("world_adapter.queries".to_string(), vec![cfg.num_queries, d])];
+    let mut add = |k: String, s: &[usize]| m.push((k, s.to_vec()));
+    for j in 0..cfg.num_layers {
+        let b = format!("world_adapter.blocks.{j}");
+        for (n, w) in [("norm_query", d), ("norm_context", dh), ("norm_self", d), ("norm_ffn", d)] {
+            add(format!("{b}.{n}.weight"), &[w]);
+            add(format!("{b}.{n}.bias"), &[w]);
+        }
+        for (attn, kv) in [("cross_attn", dh), ("self_attn", d)] {
+            for (p, inp) in [("q_proj", d), ("k_proj", kv), ("v_proj", kv), ("o_proj", d)] {
+                add(format!("{b}.{attn}.{p}.weight"), &[d, inp]);
+                add(format!("{b}.{attn}.{p}.bias"), &[d]);
+            }
+        }
+        add(format!("{b}.ffn.fc1.weight"), &[f, d]);
+        add(format!("{b}.ffn.fc1.bias"), &[f]);
+        add(format!("{b}.ffn.fc2.weight"), &[d, f]);
+        add(format!("{b}.ffn.fc2.bias"), &[d]);
+    }
+    add("world_adapter.norm_out.weight".into(), &[d]);
+    add("world_adapter.norm_out.bias".into(), &[d]);
+    m
+}

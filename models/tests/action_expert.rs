@@ -1,8 +1,9 @@
 //! The DiT action expert and its Euler loop against the PyTorch reference written from
 //! policy-reference.md §5B–§6 (tests/fixtures/reference_policy.py): the interleaved variant with a
 //! state token over 4 steps, and the legacy all-cross variant without state over 3 steps; every
-//! step's velocity and the final actions. Error: max |engine − reference| / max |reference|;
-//! bounds f32 1e-4, bf16 3e-2. Replaying the compiled step creates nothing.
+//! step's velocity and the final actions, and the actions for 1, 2, 5 and 8 steps. Error:
+//! max |engine − reference| / max |reference|; bounds f32 1e-4, bf16 3e-2. Replaying the compiled
+//! step creates nothing, and the cached conditioning gives what recomputing it every step gives.
 
 mod common;
 
@@ -10,7 +11,7 @@ use common::{engine, f32s, fixture, head_a, rel_err};
 use worldtokens_engine::DType;
 use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
-use worldtokens_models::action_expert::ActionExpert;
+use worldtokens_models::action_expert::{ActionExpert, FlowOptions};
 
 #[test]
 fn action_expert_matches_reference() {
@@ -42,7 +43,8 @@ fn action_expert_matches_reference() {
             let head = ActionExpert::load(&e, &ck, &cfg, encoder_dim, dtype).unwrap();
             let et = e.upload("encoder", &[enc.len() / encoder_dim, encoder_dim], &enc).unwrap();
             let mut rec = e.recorder();
-            let io = head.record(&mut rec, &et, steps, state.is_some()).unwrap();
+            let opts = FlowOptions { steps, with_state: state.is_some(), cache_conditioning: true, encoder_mask: None };
+            let io = head.record(&mut rec, &et, &opts).unwrap();
             let outs: Vec<usize> = io.velocities.iter().chain([&io.actions]).map(|t| rec.output(t).unwrap()).collect();
             let graph = rec.finish().unwrap();
             e.write(&io.noise, &f32s(&want.tensor("noise").unwrap())).unwrap();
@@ -67,6 +69,32 @@ fn action_expert_matches_reference() {
                 }
             }
             assert_eq!(e.counters(), before, "the control step created GPU objects");
+            if dtype != DType::F32 {
+                continue;
+            }
+            // Other step counts, each compiled both with the cached conditioning and recomputing it
+            // in every step: both match the reference, and each other to float rounding.
+            for n in [1, 2, 5, 8] {
+                let mut results = Vec::new();
+                for cache in [true, false] {
+                    let mut rec = e.recorder();
+                    let opts = FlowOptions { steps: n, cache_conditioning: cache, ..opts };
+                    let io = head.record(&mut rec, &et, &opts).unwrap();
+                    let out = rec.output(&io.actions).unwrap();
+                    let graph = rec.finish().unwrap();
+                    e.write(&io.noise, &f32s(&want.tensor("noise").unwrap())).unwrap();
+                    if let (Some(t), Some(s)) = (&io.state, &state) {
+                        e.write(t, s).unwrap();
+                    }
+                    let got = graph.run().unwrap().outputs[out].clone();
+                    let err = rel_err(&got, &f32s(&want.tensor(&format!("actions.steps{n}")).unwrap()));
+                    assert!(err <= bound, "{name} {n} steps (cached {cache}): relative error {err:e}");
+                    results.push(got);
+                }
+                let diff = rel_err(&results[1], &results[0]);
+                assert!(diff <= 1e-6, "{name} {n} steps: cached vs uncached conditioning differ by {diff:e}");
+                eprintln!("{name} {n} steps: cached vs uncached {diff:.1e}");
+            }
         }
     }
 }
@@ -83,6 +111,7 @@ fn mismatched_variant_and_state_are_refused() {
     let cfg = HeadSizes { state_dim: 0, ..cfg };
     let head = ActionExpert::load(&e, &ck, &cfg, 48, DType::F32).expect("a policy may ignore its state encoder");
     let enc = e.zeros("encoder", &[3, 48]).unwrap();
-    let err = head.record(&mut e.recorder(), &enc, 4, true).err().unwrap().to_string();
+    let opts = FlowOptions { steps: 4, with_state: true, cache_conditioning: true, encoder_mask: None };
+    let err = head.record(&mut e.recorder(), &enc, &opts).err().unwrap().to_string();
     assert!(err.contains("no state encoder"), "{err}");
 }

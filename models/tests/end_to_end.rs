@@ -12,7 +12,7 @@ use std::sync::Arc;
 use worldtokens_engine::DType;
 use worldtokens_loader::policy::AdapterSizes;
 use worldtokens_loader::{Checkpoint, PreprocessConfig, Qwen3VlConfig, Rgb8, Tokenizer};
-use worldtokens_models::action_expert::ActionExpert;
+use worldtokens_models::action_expert::{ActionExpert, FlowOptions};
 use worldtokens_models::qwen3vl::{positions, prompt, Text, Vision, VisionFeatures};
 use worldtokens_models::world_adapter::WorldAdapter;
 
@@ -52,7 +52,13 @@ fn images_and_instruction_to_actions() {
     };
     let tio = text.record(&mut rec, prompt.input_ids.len(), Some(feats), false, None).unwrap();
     let aio = adapter.record(&mut rec, &tio.hidden_prenorm, None).unwrap();
-    let fio = head.record(&mut rec, &aio.world_tokens, head_sizes.num_inference_steps, true).unwrap();
+    let flow = FlowOptions {
+        steps: head_sizes.num_inference_steps,
+        with_state: true,
+        cache_conditioning: true,
+        encoder_mask: None,
+    };
+    let fio = head.record(&mut rec, &aio.world_tokens, &flow).unwrap();
     let (o_w, o_a) = (rec.output(&aio.world_tokens).unwrap(), rec.output(&fio.actions).unwrap());
     let graph = rec.finish().unwrap();
 

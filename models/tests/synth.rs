@@ -16,7 +16,7 @@ fn synthesized_checkpoint_loads_and_runs() {
     let cfg = Qwen3VlConfig::open(&fixture("qwen3vl/tiny-b")).unwrap();
     let path = std::env::temp_dir().join(format!("wt-synth-{}.safetensors", std::process::id()));
     let m = manifest(&cfg);
-    random_checkpoint(&path, &m, StoreDtype::BF16, 7).unwrap();
+    random_checkpoint(&path, &m, StoreDtype::BF16, 7, &mut |_| {}).unwrap();
     let ck = Arc::new(Checkpoint::open(&path).unwrap());
     for (k, s) in &m {
         let t = ck.expect(k, s).unwrap();

@@ -10,8 +10,7 @@ fn fixture(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
 }
 
-/// Assemble the package under a temporary folder named after `tag`.
-pub fn package(tag: &str) -> PathBuf {
+fn folder(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("wt-policy-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -19,11 +18,13 @@ pub fn package(tag: &str) -> PathBuf {
     for f in ["config.json", "model.safetensors", "tokenizer.json", "preprocessor_config.json"] {
         std::fs::copy(vlm.join(f), dir.join(f)).unwrap();
     }
-    // policy.safetensors = the adapter's and the head's tensors in one file.
-    let parts = [
-        Checkpoint::open(&fixture("policy/adapter-a/policy.safetensors")).unwrap(),
-        Checkpoint::open(&fixture("policy/head-a/policy.safetensors")).unwrap(),
-    ];
+    dir
+}
+
+/// policy.safetensors = these fixtures' tensors in one file.
+fn merge(dir: &Path, parts: &[&str]) {
+    let parts: Vec<Checkpoint> =
+        parts.iter().map(|p| Checkpoint::open(&fixture(&format!("policy/{p}/policy.safetensors"))).unwrap()).collect();
     let mut specs = Vec::new();
     for ck in &parts {
         for n in ck.names() {
@@ -37,6 +38,30 @@ pub fn package(tag: &str) -> PathBuf {
         }
     }
     w.finish().unwrap();
+}
+
+/// The matched baseline (qwen_gr00t): tiny-a's VLM and head-b (legacy all-cross DiT, no state,
+/// 3 steps) reading the VLM features directly; no adapter, no statistics.
+#[allow(dead_code)]
+pub fn baseline_package(tag: &str) -> PathBuf {
+    let dir = folder(tag);
+    merge(&dir, &["head-b"]);
+    std::fs::write(
+        dir.join("policy_config.json"),
+        r#"{"architecture": "qwen_gr00t", "vlm_features": "last_prenorm",
+            "action_head": {"hidden_size": 32, "num_heads": 2, "num_layers": 3, "output_dim": 24, "mlp_hidden_size": 40,
+                            "ffn_size": 128, "interleave_self_attention": false, "num_future_tokens": 4, "max_seq_len": 16,
+                            "action_dim": 7, "state_dim": 0, "action_horizon": 8, "num_inference_steps": 3},
+            "cameras": ["agentview", "wrist"], "prompt": "{instruction}"}"#,
+    )
+    .unwrap();
+    dir
+}
+
+/// Assemble the package under a temporary folder named after `tag`.
+pub fn package(tag: &str) -> PathBuf {
+    let dir = folder(tag);
+    merge(&dir, &["adapter-a", "head-a"]);
     std::fs::write(
         dir.join("policy_config.json"),
         r#"{"architecture": "world_tokens", "vlm_features": "last_prenorm",

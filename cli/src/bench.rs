@@ -1,0 +1,244 @@
+//! `worldtokens bench`: per-chunk latency by the paper's protocol — policy inference only (VLM
+//! encoding of the observation and instruction, world-token recomputation, flow integration),
+//! batch 1, two 224×224 views, an 8-action chunk, 4 Euler steps. Cold start (device, load and
+//! upload, compile, first step) is reported apart from the steady state (median, p10, p90, max over
+//! the timed iterations after warm-up), with the VLM / adapter / head split from GPU timestamps.
+
+use crate::builtin;
+use crate::json::Value;
+use crate::progress::{Progress, Unit};
+use clap::Args;
+use std::path::PathBuf;
+use std::time::Instant;
+use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
+use worldtokens_models::policy::{CompileOptions, Observation, Policy};
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// A policy package folder or converted file (default: the built-in `small` random-weight policy)
+    #[arg(long, conflicts_with = "preset")]
+    model: Option<PathBuf>,
+    /// A random-weight preset (full, small, tiny), synthesized into the cache on first use
+    #[arg(long)]
+    preset: Option<String>,
+    /// Camera views per observation
+    #[arg(long, default_value_t = 2)]
+    views: usize,
+    /// Size of each view fed to the processor, WxH
+    #[arg(long, default_value = "224x224", value_parser = parse_size)]
+    image_size: (usize, usize),
+    /// Euler steps of the flow (default: the policy's, 4 for the presets)
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Timed iterations
+    #[arg(long, default_value_t = 10)]
+    iters: usize,
+    /// Untimed iterations after the first step
+    #[arg(long, default_value_t = 2)]
+    warmup: usize,
+    /// Recompute the timestep embeddings, modulation vectors and encoder K/V in every flow step
+    #[arg(long)]
+    no_cache_conditioning: bool,
+    /// Storage dtype of the weight matrices (default: the converted file's, else bf16)
+    #[arg(long)]
+    dtype: Option<String>,
+    /// Print one JSON object (fields documented in docs/CLI.md)
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("`{s}` is not WxH (e.g. 224x224)"))?;
+    let p = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("`{s}` is not WxH (e.g. 224x224)"));
+    let (w, h) = (p(w)?, p(h)?);
+    if w == 0 || h == 0 {
+        return Err("the image size must be positive".into());
+    }
+    Ok((w, h))
+}
+
+/// The q-quantile of sorted values (nearest rank).
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((q * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1);
+    sorted[i]
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    quantile(v, 0.5)
+}
+
+pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
+    let err = |e: &dyn std::fmt::Display| e.to_string();
+    if a.iters == 0 {
+        return Err("--iters must be at least 1".into());
+    }
+    if a.views == 0 {
+        return Err("--views must be at least 1".into());
+    }
+    let (path, label) = match (&a.model, &a.preset) {
+        (Some(m), _) => (m.clone(), m.display().to_string()),
+        (None, Some(p)) => (builtin::preset_package(p)?, format!("preset {p}")),
+        (None, None) => (builtin::preset_package("small")?, "built-in small preset".to_string()),
+    };
+    let t = Instant::now();
+    let e = Engine::new(opts).map_err(|e| err(&e))?;
+    let device_ms = t.elapsed().as_secs_f64() * 1e3;
+    let t = Instant::now();
+    let mut package = Package::open(&path).map_err(|e| err(&e))?;
+    let dtype = match (&a.dtype, &package.stored_dtype) {
+        (Some(d), _) | (None, Some(d)) => DType::parse(d).map_err(|e| err(&e))?,
+        (None, None) => DType::BF16,
+    };
+    let random = package.files.iter().any(|(_, t)| t.contains("random weights (synthetic"));
+    // The protocol fixes the views: N cameras, each fed at the benchmark's size.
+    if package.policy.cameras.len() != a.views {
+        package.policy.cameras = (0..a.views).map(|i| format!("view{i}")).collect();
+    }
+    package.policy.image_size = Some([a.image_size.0, a.image_size.1]);
+    let policy = Policy::from_package(&e, package, dtype).map_err(|e| err(&e))?;
+    let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    let samples = builtin::sample_views();
+    let images: Vec<Rgb8> = (0..a.views)
+        .map(|i| resize_bicubic(&samples[i % samples.len()], a.image_size.0, a.image_size.1, Resampler::Pil))
+        .collect();
+    let sizes: Vec<(usize, usize)> = images.iter().map(|i| (i.width, i.height)).collect();
+    let head = &policy.config().action_head;
+    let state = vec![0.0f32; head.state_dim];
+    let with_state = head.state_dim > 0;
+    let copts = CompileOptions {
+        max_instruction_tokens: 32,
+        with_state,
+        steps: a.steps,
+        cache_conditioning: !a.no_cache_conditioning,
+        ..CompileOptions::new(&sizes)
+    };
+    let steps = a.steps.unwrap_or(head.num_inference_steps);
+    let (horizon, action_dim) = (head.action_horizon, head.action_dim);
+    let t = Instant::now();
+    let mut compiled = policy.compile(&e, &copts).map_err(|e| err(&e))?;
+    let compile_ms = t.elapsed().as_secs_f64() * 1e3;
+    let obs = Observation {
+        images: &images,
+        instruction: builtin::INSTRUCTION,
+        state: if with_state { Some(&state) } else { None },
+        noise: None,
+    };
+    let first = compiled.act(&e, &obs).map_err(|e| err(&e))?;
+    let first_ms = first.total_ms;
+    let mut bar = Progress::new("bench", a.warmup + a.iters, Unit::Steps);
+    for i in 0..a.warmup {
+        compiled.act(&e, &obs).map_err(|e| err(&e))?;
+        bar.set(i + 1);
+    }
+    let mut totals = Vec::new();
+    let mut regions: Vec<(String, Vec<f64>)> = Vec::new();
+    for i in 0..a.iters {
+        let chunk = compiled.act(&e, &obs).map_err(|e| err(&e))?;
+        totals.push(chunk.total_ms);
+        for (name, ms) in chunk.gpu_ms {
+            match regions.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, v)) => v.push(ms),
+                None => regions.push((name, vec![ms])),
+            }
+        }
+        bar.set(a.warmup + i + 1);
+    }
+    let mut sorted = totals.clone();
+    sorted.sort_by(f64::total_cmp);
+    let med = quantile(&sorted, 0.5);
+    let region = |names: &[&str]| -> Option<f64> {
+        let mut sum = 0.0;
+        for n in names {
+            sum += median(&mut regions.iter().find(|(r, _)| r == n)?.1.clone());
+        }
+        Some(sum)
+    };
+    let split = [("vlm", region(&["vision", "text"])), ("adapter", region(&["adapter"])), ("head", region(&["head"]))];
+    let info = &e.gpu.info;
+    let arch = format!("{:?}", policy.config().architecture);
+    if a.json {
+        let num = Value::Num;
+        let split_json = if regions.is_empty() {
+            Value::Str("unavailable (the adapter has no timestamp queries)".into())
+        } else {
+            Value::obj(split.iter().filter_map(|(n, v)| v.map(|v| (*n, num(v)))).collect())
+        };
+        let v = Value::obj(vec![
+            ("model", Value::str(label)),
+            ("random_weights", Value::Bool(random)),
+            ("architecture", Value::str(arch)),
+            ("adapter", Value::str(info.name.clone())),
+            ("backend", Value::str(format!("{:?}", info.backend))),
+            ("device_type", Value::str(format!("{:?}", info.device_type))),
+            ("driver", Value::str(format!("{} {}", info.driver, info.driver_info).trim().to_string())),
+            ("dtype", Value::str(dtype.name())),
+            ("views", Value::Int(a.views as u64)),
+            ("image_size", Value::Arr(vec![Value::Int(a.image_size.0 as u64), Value::Int(a.image_size.1 as u64)])),
+            ("steps", Value::Int(steps as u64)),
+            ("action_horizon", Value::Int(horizon as u64)),
+            ("action_dim", Value::Int(action_dim as u64)),
+            ("cache_conditioning", Value::Bool(!a.no_cache_conditioning)),
+            ("warmup", Value::Int(a.warmup as u64)),
+            ("iters", Value::Int(a.iters as u64)),
+            (
+                "cold_start_ms",
+                Value::obj(vec![
+                    ("device", num(device_ms)),
+                    ("load", num(load_ms)),
+                    ("compile", num(compile_ms)),
+                    ("first_step", num(first_ms)),
+                    ("total", num(device_ms + load_ms + compile_ms + first_ms)),
+                ]),
+            ),
+            (
+                "step_ms",
+                Value::obj(vec![
+                    ("median", num(med)),
+                    ("p10", num(quantile(&sorted, 0.1))),
+                    ("p90", num(quantile(&sorted, 0.9))),
+                    ("max", num(*sorted.last().expect("iters ≥ 1"))),
+                    ("samples", Value::Arr(totals.iter().map(|&t| num(t)).collect())),
+                ]),
+            ),
+            ("gpu_split_ms", split_json),
+            ("actions_per_second", num(horizon as f64 / (med / 1e3))),
+            ("chunks_per_second", num(1e3 / med)),
+        ]);
+        println!("{}", v.render());
+        return Ok(());
+    }
+    println!("worldtokens bench — {label}{}", if random { " (RANDOM weights)" } else { "" });
+    println!("adapter      {}", e.gpu.describe());
+    println!(
+        "protocol     {} view(s) {}×{}, batch 1, {horizon} actions × {action_dim}, {steps} Euler steps, weights {}, conditioning {}",
+        a.views,
+        a.image_size.0,
+        a.image_size.1,
+        dtype.name(),
+        if a.no_cache_conditioning { "recomputed every step" } else { "cached" }
+    );
+    println!(
+        "cold start   device {device_ms:.0} ms, load + upload {load_ms:.0} ms, compile {compile_ms:.0} ms, first step {first_ms:.0} ms"
+    );
+    println!(
+        "steady state median {med:.1} ms  p10 {:.1}  p90 {:.1}  max {:.1}  ({} iterations after {} warm-up)",
+        quantile(&sorted, 0.1),
+        quantile(&sorted, 0.9),
+        sorted.last().expect("iters ≥ 1"),
+        a.iters,
+        a.warmup
+    );
+    if regions.is_empty() {
+        println!("split        unavailable (the adapter has no timestamp queries)");
+    } else {
+        let parts: Vec<String> = split.iter().filter_map(|(n, v)| v.map(|v| format!("{n} {v:.1} ms"))).collect();
+        println!("split (GPU)  {}", parts.join(", "));
+    }
+    println!("throughput   {:.1} actions/s ({:.2} chunks/s)", horizon as f64 / (med / 1e3), 1e3 / med);
+    Ok(())
+}

@@ -1,0 +1,48 @@
+//! The built-in default policy and sample camera views, so `act` and `bench` run on a fresh
+//! machine with no weights: the `small` random-weight preset, synthesized once into the cache
+//! folder (`WORLDTOKENS_CACHE`, else `$XDG_CACHE_HOME/worldtokens`, else `~/.cache/worldtokens`),
+//! and two photos bundled in the binary (the project's preprocessing fixtures).
+
+use crate::progress::{Progress, Unit};
+use std::path::PathBuf;
+use worldtokens_loader::writer::StoreDtype;
+use worldtokens_loader::Rgb8;
+use worldtokens_models::presets::{preset, synth_package};
+
+const PRIMARY: &[u8] = include_bytes!("../../tests/fixtures/preprocess/astronaut_224.png");
+const WRIST: &[u8] = include_bytes!("../../tests/fixtures/preprocess/coffee_200x300.png");
+/// The instruction `act` uses when none is given.
+pub const INSTRUCTION: &str = "put the black bowl on the plate";
+
+pub fn cache_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("WORLDTOKENS_CACHE") {
+        return PathBuf::from(d);
+    }
+    if let Some(d) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(d).join("worldtokens");
+    }
+    match std::env::var_os("HOME") {
+        Some(h) => PathBuf::from(h).join(".cache").join("worldtokens"),
+        None => std::env::temp_dir().join("worldtokens-cache"),
+    }
+}
+
+/// The package of a preset (random weights, seed 0, bf16), synthesized on first use.
+pub fn preset_package(name: &str) -> Result<PathBuf, String> {
+    let p = preset(name).map_err(|e| e.to_string())?;
+    let dir = cache_dir().join(format!("preset-{name}-seed0-bf16-v1"));
+    if dir.join("policy.safetensors").is_file() {
+        return Ok(dir);
+    }
+    std::fs::create_dir_all(cache_dir()).map_err(|e| format!("cannot create {}: {e}", cache_dir().display()))?;
+    eprintln!("synthesizing the `{name}` preset (random weights) into {} — once", dir.display());
+    let total = worldtokens_models::presets::package_bytes(&p, StoreDtype::BF16);
+    let mut bar = Progress::new("synth", total, Unit::Bytes);
+    synth_package(&p, &dir, 0, StoreDtype::BF16, &mut |d, _| bar.set(d)).map_err(|e| e.to_string())?;
+    Ok(dir)
+}
+
+/// The two bundled camera views (a 224×224 photo and a 200×300 one).
+pub fn sample_views() -> Vec<Rgb8> {
+    [PRIMARY, WRIST].iter().map(|b| Rgb8::decode(b).expect("the bundled sample views are valid PNGs")).collect()
+}

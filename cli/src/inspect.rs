@@ -1,0 +1,201 @@
+//! `worldtokens inspect`: what a policy package or converted file holds, without a GPU.
+
+use crate::json::Value;
+use clap::Args;
+use std::path::PathBuf;
+use worldtokens_loader::policy::{Architecture, NormMode, VlmFeatures};
+use worldtokens_loader::{Checkpoint, FileDtype, Package, PackageFormat};
+
+#[derive(Args)]
+pub struct InspectArgs {
+    /// A source package folder or a converted file
+    path: PathBuf,
+    /// Also list every tensor (name, dtype, shape)
+    #[arg(long)]
+    tensors: bool,
+    /// Print one JSON object instead of text
+    #[arg(long)]
+    json: bool,
+}
+
+/// The parts of a policy by key prefix; the token table and the vision position table stay on
+/// the host (rows are gathered / resampled there), everything else is uploaded.
+const PARTS: [(&str, &str); 4] = [
+    ("vision", "model.visual."),
+    ("language_model", "model.language_model."),
+    ("world_adapter", "world_adapter."),
+    ("action_expert", "action_model."),
+];
+const HOST_ONLY: [&str; 2] = ["model.language_model.embed_tokens.weight", "model.visual.pos_embed.weight"];
+
+fn dtype_name(d: FileDtype) -> &'static str {
+    match d {
+        FileDtype::F32 => "f32",
+        FileDtype::F16 => "f16",
+        FileDtype::BF16 => "bf16",
+        FileDtype::I64 => "i64",
+        FileDtype::Other => "other",
+    }
+}
+
+pub fn run(a: &InspectArgs) -> Result<(), String> {
+    let p = Package::open(&a.path).map_err(|e| e.to_string())?;
+    let cks: Vec<&Checkpoint> = match p.format {
+        PackageFormat::Source => vec![&p.vlm_weights, &p.policy_weights],
+        PackageFormat::Converted => vec![&p.vlm_weights],
+    };
+    // The runtime dtype of the matrices: what the converter stored, else bf16 (the CLI default).
+    let runtime = p.stored_dtype.clone().unwrap_or_else(|| "bf16".into());
+    let rt_bytes = if runtime == "f32" { 4 } else { 2 };
+    let mut parts = Vec::new();
+    let mut dtypes: Vec<(&str, usize)> = Vec::new();
+    let mut listing = Vec::new();
+    for (part, prefix) in PARTS {
+        let (mut params, mut gpu, mut host) = (0usize, 0usize, 0usize);
+        for ck in &cks {
+            for name in ck.names().into_iter().filter(|n| n.starts_with(prefix)) {
+                let t = ck.get(name).expect("listed");
+                let n = t.len();
+                params += n;
+                if HOST_ONLY.contains(&name) {
+                    host += t.bytes.len();
+                } else if t.shape.len() >= 2
+                    && !name.ends_with("queries")
+                    && !name.contains("future_tokens")
+                    && !name.contains("position_embedding")
+                {
+                    let cols = t.shape[1..].iter().product::<usize>();
+                    gpu += t.shape[0] * cols.div_ceil(8) * 8 * rt_bytes;
+                } else {
+                    gpu += n * 4;
+                }
+                let d = dtype_name(t.dtype);
+                match dtypes.iter_mut().find(|(k, _)| *k == d) {
+                    Some((_, c)) => *c += n,
+                    None => dtypes.push((d, n)),
+                }
+                if a.tensors {
+                    listing.push((name.to_string(), d, t.shape.to_vec()));
+                }
+            }
+        }
+        parts.push((part, params, gpu, host));
+    }
+    let cfg = &p.policy;
+    let h = &cfg.action_head;
+    let encoder = match cfg.architecture {
+        Architecture::WorldTokens => cfg.world_adapter.hidden_size,
+        Architecture::QwenGr00t => p.vlm.text.hidden_size,
+    };
+    // Detected from the weights: a self-attention block reads D-wide keys, a cross one encoder-wide.
+    let odd_k = p.policy_weights.get("action_model.model.transformer_blocks.1.attn1.to_k.weight").map(|t| t.shape[1]);
+    let variant = match odd_k {
+        Some(k) if k == encoder && k != h.hidden_size => "legacy all-cross-attention",
+        Some(_) => "interleaved cross/self-attention",
+        None if h.interleave_self_attention => "interleaved cross/self-attention",
+        None => "legacy all-cross-attention",
+    };
+    let arch = match cfg.architecture {
+        Architecture::WorldTokens => "world_tokens",
+        Architecture::QwenGr00t => "qwen_gr00t",
+    };
+    let features = match cfg.vlm_features {
+        VlmFeatures::LastPrenorm => "last_prenorm".to_string(),
+        VlmFeatures::LastNormed => "last_normed".to_string(),
+        VlmFeatures::Layer(n) => format!("layer {n}"),
+    };
+    let norm = match (&p.statistics, cfg.normalization_mode) {
+        (None, _) => "none (no statistics file: actions are returned normalized)".to_string(),
+        (Some(_), NormMode::MinMax) => format!("min_max from {}", cfg.statistics_file),
+        (Some(_), NormMode::Q99) => format!("q99 from {}", cfg.statistics_file),
+    };
+    let random = p.files.iter().any(|(_, t)| t.contains("random weights (synthetic"));
+    let format = match p.format {
+        PackageFormat::Source => "source package",
+        PackageFormat::Converted => "converted (worldtokens-policy/1)",
+    };
+    let (v, t) = (&p.vlm.vision, &p.vlm.text);
+    let total: usize = parts.iter().map(|x| x.1).sum();
+    if a.json {
+        let parts_json = parts
+            .iter()
+            .map(|(n, params, gpu, host)| {
+                (
+                    *n,
+                    Value::obj(vec![
+                        ("parameters", Value::Int(*params as u64)),
+                        ("gpu_bytes", Value::Int(*gpu as u64)),
+                        ("host_bytes", Value::Int(*host as u64)),
+                    ]),
+                )
+            })
+            .collect();
+        let mut fields = vec![
+            ("path", Value::str(a.path.display().to_string())),
+            ("format", Value::str(format)),
+            ("architecture", Value::str(arch)),
+            ("vlm_features", Value::str(features)),
+            ("random_weights", Value::Bool(random)),
+            ("runtime_dtype", Value::str(runtime.clone())),
+            ("file_dtypes", Value::obj(dtypes.iter().map(|(d, n)| (*d, Value::Int(*n as u64))).collect())),
+            ("parameters", Value::Int(total as u64)),
+            ("parts", Value::obj(parts_json)),
+            ("dit_variant", Value::str(variant)),
+            ("cameras", Value::Arr(cfg.cameras.iter().map(|c| Value::str(c.clone())).collect())),
+            ("normalization", Value::str(norm)),
+        ];
+        if a.tensors {
+            let l = listing
+                .iter()
+                .map(|(n, d, s)| {
+                    Value::obj(vec![
+                        ("name", Value::str(n.clone())),
+                        ("dtype", Value::str(*d)),
+                        ("shape", Value::Arr(s.iter().map(|&x| Value::Int(x as u64)).collect())),
+                    ])
+                })
+                .collect();
+            fields.push(("tensors", Value::Arr(l)));
+        }
+        println!("{}", Value::obj(fields).render());
+        return Ok(());
+    }
+    println!("{} — {format}{}", a.path.display(), if random { " (RANDOM weights)" } else { "" });
+    println!(
+        "architecture   {arch} (heads read {})",
+        if arch == "world_tokens" { "the world tokens" } else { "the VLM features" }
+    );
+    println!("vlm            Qwen3-VL: vision {}×{} ({} heads), language model {}×{} ({} / {} heads, vocab {}), features {features}", v.hidden_size, v.depth, v.num_heads, t.hidden_size, t.num_hidden_layers, t.num_attention_heads, t.num_key_value_heads, t.vocab_size);
+    if cfg.architecture == Architecture::WorldTokens {
+        let w = &cfg.world_adapter;
+        println!(
+            "world adapter  {} queries × {}, {} blocks, {} heads, FFN {}",
+            w.num_queries, w.hidden_size, w.num_layers, w.num_heads, w.ffn_size
+        );
+    }
+    println!("action expert  DiT {} × {} blocks, {} heads, {variant}; {} actions × {} dims, state {}, {} future tokens, {} Euler steps", h.hidden_size, h.num_layers, h.num_heads, h.action_horizon, h.action_dim, h.state_dim, h.num_future_tokens, h.num_inference_steps);
+    println!(
+        "cameras        {}{}",
+        cfg.cameras.join(", "),
+        cfg.image_size.map(|[w, h]| format!(" (resized to {w}×{h})")).unwrap_or_default()
+    );
+    println!("normalization  {norm}");
+    let dt: Vec<String> = dtypes.iter().map(|(d, n)| format!("{d} {:.1} M", *n as f64 / 1e6)).collect();
+    println!("file dtypes    {}", dt.join(", "));
+    println!("parameters     {:.1} M in all (GPU bytes with matrices in {runtime}):", total as f64 / 1e6);
+    for (n, params, gpu, host) in &parts {
+        println!(
+            "  {n:<15} {:>9.1} M params  {:>9.1} MB on GPU{}",
+            *params as f64 / 1e6,
+            *gpu as f64 / 1e6,
+            if *host > 0 { format!("  {:.1} MB host-side tables", *host as f64 / 1e6) } else { String::new() }
+        );
+    }
+    if a.tensors {
+        println!("tensors:");
+        for (n, d, s) in &listing {
+            println!("  {n}  {d} {s:?}");
+        }
+    }
+    Ok(())
+}

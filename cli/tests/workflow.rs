@@ -1,0 +1,227 @@
+//! The shell workflow through the real binary on the `tiny` preset: synth → inspect → convert →
+//! inspect → act (source and converted give identical actions for the same noise; --dump) →
+//! bench --json; a starVLA framework checkpoint written by torch.save (.pt) converts to exactly the
+//! tensors of its source-package twin; bad input exits non-zero with a message, never panics and
+//! leaves no partial output behind.
+
+#[path = "../../models/tests/common/package.rs"]
+mod package;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures")
+}
+
+fn worldtokens(cache: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_worldtokens"));
+    if std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err() {
+        c.arg("--software");
+    }
+    c.env("WORLDTOKENS_CACHE", cache);
+    c
+}
+
+fn ok(o: Output, what: &str) -> String {
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{what} failed:\n{out}\n{err}");
+    out.into_owned()
+}
+
+/// A failure with a message and no panic.
+fn fails(o: Output, says: &str) -> String {
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success(), "expected a failure mentioning `{says}`");
+    assert!(!err.contains("panicked"), "panicked: {err}");
+    assert!(err.to_lowercase().contains(&says.to_lowercase()), "expected `{says}` in: {err}");
+    err
+}
+
+fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("wt-cli-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn json(s: &str) -> serde_json::Value {
+    serde_json::from_str(s.trim()).unwrap_or_else(|e| panic!("not JSON ({e}): {s}"))
+}
+
+fn actions(v: &serde_json::Value) -> Vec<f64> {
+    v["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn synth_convert_inspect_act_bench() {
+    let d = tmp("workflow");
+    let w = |args: &[&str]| worldtokens(&d).current_dir(&d).args(args).output().unwrap();
+    let fx = fixtures().join("preprocess");
+    let (v0, v1) = (fx.join("astronaut_224.png"), fx.join("coffee_200x300.png"));
+    let (v0, v1) = (v0.to_str().unwrap(), v1.to_str().unwrap());
+
+    let out = ok(w(&["synth", "--preset", "tiny", "--out", "tiny", "--seed", "3"]), "synth");
+    assert!(out.contains("random weights"), "{out}");
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "tokenizer.json",
+        "policy_config.json",
+        "policy.safetensors",
+        "dataset_statistics.json",
+    ] {
+        assert!(d.join("tiny").join(f).is_file(), "synth wrote no {f}");
+    }
+    let src = json(&ok(w(&["inspect", "tiny", "--json"]), "inspect"));
+    assert_eq!(src["architecture"], "world_tokens");
+    assert_eq!(src["random_weights"], true);
+    assert_eq!(src["dit_variant"], "interleaved cross/self-attention");
+    assert_eq!(src["cameras"], serde_json::json!(["primary", "wrist"]));
+
+    let out = ok(w(&["convert", "tiny", "--out", "tiny.wt.safetensors", "--dtype", "f32"]), "convert");
+    assert!(out.contains("kept") && out.contains("dropped nothing"), "{out}");
+    let conv = json(&ok(w(&["inspect", "tiny.wt.safetensors", "--json", "--tensors"]), "inspect converted"));
+    assert_eq!(conv["parameters"], src["parameters"], "conversion changed the parameter count");
+    assert_eq!(conv["runtime_dtype"], "f32");
+    assert!(conv["tensors"].as_array().unwrap().iter().any(|t| t["name"] == "action_model.future_tokens.weight"));
+
+    // The same noise (the seed) through the source package and the converted file, in f32.
+    let act = |model: &str, extra: &[&str]| {
+        let mut args =
+            vec!["act", "--json", "--model", model, "--image", v0, "--image", v1, "--seed", "5", "--dtype", "f32"];
+        args.extend_from_slice(extra);
+        json(&ok(w(&args), "act"))
+    };
+    let a = act("tiny", &["--state", "0.1,-0.2,0.3,0,0,0,1"]);
+    let b = act("tiny.wt.safetensors", &["--state", "0.1,-0.2,0.3,0,0,0,1", "--dump", "dump.safetensors"]);
+    assert_eq!(actions(&a).len(), 56);
+    assert_eq!(actions(&a), actions(&b), "source and converted packages give different actions");
+    let bytes = std::fs::read(d.join("dump.safetensors")).unwrap();
+    let dump = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut names: Vec<String> = dump.names().into_iter().map(str::to_string).collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "actions",
+            "actions.normalized",
+            "adapter.world_tokens",
+            "vision.pixel_values",
+            "vlm.features",
+            "vlm.input_ids"
+        ]
+    );
+    assert_eq!(dump.tensor("adapter.world_tokens").unwrap().shape(), [16, 64]);
+    assert_eq!(dump.tensor("vision.pixel_values").unwrap().shape(), [2 * 256, 1536], "224² views become 256² (min_pixels)");
+    let dumped: Vec<f64> = dump
+        .tensor("actions")
+        .unwrap()
+        .data()
+        .chunks(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+        .collect();
+    let printed: Vec<f32> = actions(&b).iter().map(|&v| v as f32).collect();
+    assert_eq!(dumped.iter().map(|&v| v as f32).collect::<Vec<_>>(), printed, "--dump and --json disagree");
+
+    let bench =
+        json(&ok(w(&["bench", "--model", "tiny.wt.safetensors", "--json", "--iters", "2", "--warmup", "0"]), "bench"));
+    for k in ["median", "p10", "p90", "max"] {
+        assert!(bench["step_ms"][k].as_f64().unwrap() > 0.0, "{bench}");
+    }
+    for k in ["device", "load", "compile", "first_step"] {
+        assert!(bench["cold_start_ms"][k].as_f64().is_some(), "{bench}");
+    }
+    assert_eq!(bench["steps"], 4);
+    assert_eq!(bench["views"], 2);
+    assert_eq!(bench["image_size"], serde_json::json!([224, 224]));
+    assert_eq!(bench["random_weights"], true);
+    assert!(bench["actions_per_second"].as_f64().unwrap() > 0.0);
+    assert!(bench["adapter"].as_str().is_some() && bench["dtype"] == "f32");
+
+    // Bad input: refused, and nothing half-written is left.
+    fails(w(&["synth", "--preset", "huge", "--out", "x"]), "unknown preset `huge`");
+    fails(w(&["synth", "--preset", "tiny", "--out", "tiny"]), "already exists");
+    fails(w(&["convert", "tiny", "--out", "t16.wt.safetensors", "--dtype", "f8"]), "unknown dtype `f8`");
+    let full = std::fs::read(d.join("tiny.wt.safetensors")).unwrap();
+    std::fs::write(d.join("cut.wt.safetensors"), &full[..full.len() / 2]).unwrap();
+    fails(w(&["inspect", "cut.wt.safetensors"]), "not a valid safetensors file");
+    fails(w(&["act", "--model", "cut.wt.safetensors", "--image", v0, "--image", v1]), "not a valid safetensors file");
+    fails(w(&["convert", "cut.wt.safetensors", "--out", "again.wt.safetensors"]), "not a valid safetensors file");
+    std::fs::remove_file(d.join("tiny/tokenizer.json")).unwrap();
+    fails(w(&["convert", "tiny", "--out", "notok.wt.safetensors"]), "tokenizer.json is missing");
+    fails(w(&["act", "--model", "tiny", "--image", v0, "--image", v1]), "tokenizer.json is missing");
+    fails(w(&["act", "--model", "tiny.wt.safetensors", "--image", v0]), "2 cameras");
+    let left: Vec<String> = std::fs::read_dir(&d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| {
+            n.contains("partial")
+                || n.starts_with("t16")
+                || n.starts_with("again")
+                || n.starts_with("notok")
+                || n == "x"
+        })
+        .collect();
+    assert!(left.is_empty(), "partial output left behind: {left:?}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn framework_checkpoint_converts_like_its_source_package() {
+    let d = tmp("framework");
+    let w = |args: &[&str]| worldtokens(&d).current_dir(&d).args(args).output().unwrap();
+    // The source package twin: the same fixture tensors in the world-adapter.md layout.
+    let pkg = package::package("cli-framework");
+    let out = ok(
+        w(&["convert", pkg.to_str().unwrap(), "--out", "from-source.wt.safetensors", "--dtype", "f32"]),
+        "convert source",
+    );
+    assert!(out.contains("dropped nothing"), "{out}");
+    // The .pt written by torch.save in reference_policy.py; its configs are the package's.
+    let pt = fixtures().join("policy/framework/steps_10_pytorch_model.pt");
+    let args = [
+        "convert",
+        pt.to_str().unwrap(),
+        "--configs",
+        pkg.to_str().unwrap(),
+        "--out",
+        "from-pt.wt.safetensors",
+        "--dtype",
+        "f32",
+    ];
+    let out = ok(w(&args), "convert .pt");
+    assert!(out.contains("lm_head") && out.contains("world_model.decoder.weight"), "the drop report: {out}");
+    let read = |f: &str| std::fs::read(d.join(f)).unwrap();
+    let (a, b) = (read("from-source.wt.safetensors"), read("from-pt.wt.safetensors"));
+    let (a, b) =
+        (safetensors::SafeTensors::deserialize(&a).unwrap(), safetensors::SafeTensors::deserialize(&b).unwrap());
+    let mut names: Vec<String> = a.names().into_iter().map(str::to_string).collect();
+    names.sort();
+    let mut other: Vec<String> = b.names().into_iter().map(str::to_string).collect();
+    other.sort();
+    assert_eq!(names, other);
+    for n in &names {
+        let (x, y) = (a.tensor(n).unwrap(), b.tensor(n).unwrap());
+        assert_eq!((x.dtype(), x.shape()), (y.dtype(), y.shape()), "{n}");
+        assert!(x.data() == y.data(), "tensor {n} differs between the .pt and the source package");
+    }
+    // A pickle that asks to run code is refused before anything is written.
+    let evil = fixtures().join("pt/evil.pt");
+    let args = ["convert", evil.to_str().unwrap(), "--configs", pkg.to_str().unwrap(), "--out", "evil.wt.safetensors"];
+    fails(w(&args), "refusing");
+    assert!(!d.join("evil.wt.safetensors").exists());
+    // A truncated .pt.
+    let bytes = std::fs::read(&pt).unwrap();
+    std::fs::write(d.join("cut.pt"), &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let args = ["convert", "cut.pt", "--configs", pkg.to_str().unwrap(), "--out", "cut.wt.safetensors"];
+    fails(w(&args), "cut.pt");
+    assert!(!d.join("cut.wt.safetensors").exists());
+    std::fs::remove_dir_all(&d).unwrap();
+    std::fs::remove_dir_all(&pkg).unwrap();
+}

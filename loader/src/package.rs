@@ -1,0 +1,199 @@
+//! A policy package, whichever way it is stored:
+//! * a **source package**: a folder in the world-adapter.md layout (the Hugging Face Qwen3-VL
+//!   files, `policy_config.json`, `policy.safetensors`, optional `dataset_statistics.json`);
+//! * a **converted policy**: one safetensors file written by `worldtokens convert`, holding every
+//!   tensor in the storage dtype the kernels read and the package's text files in its header
+//!   metadata (`worldtokens.file.<name>`), so loading is a memory map and nothing else.
+//!
+//! Either way the result is the same [`Package`]: parsed configs, tokenizer, statistics and the
+//! memory-mapped weights, with the VLM and the policy tensors under their source key names.
+
+use crate::error::{LoadError, Result};
+use crate::policy::{ActionStatistics, PolicyConfig};
+use crate::{Checkpoint, PreprocessConfig, Qwen3VlConfig, Tokenizer};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// The metadata key that marks a converted policy, and its value.
+pub const FORMAT_KEY: &str = "worldtokens.format";
+pub const FORMAT: &str = "worldtokens-policy/1";
+/// The metadata key holding the storage dtype of the matrices (`bf16`, `f16`, `f32`).
+pub const DTYPE_KEY: &str = "worldtokens.dtype";
+/// Prefix of the metadata keys holding the package's text files.
+pub const FILE_PREFIX: &str = "worldtokens.file.";
+
+/// The package's text files, by name, as a converter copies them.
+pub const TEXT_FILES: [&str; 5] =
+    ["config.json", "policy_config.json", "tokenizer.json", "preprocessor_config.json", "chat_template.json"];
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PackageFormat {
+    Source,
+    Converted,
+}
+
+pub struct Package {
+    pub path: PathBuf,
+    pub format: PackageFormat,
+    pub policy: PolicyConfig,
+    pub vlm: Qwen3VlConfig,
+    pub preprocess: PreprocessConfig,
+    pub tokenizer: Tokenizer,
+    pub statistics: Option<ActionStatistics>,
+    /// `model.visual.*`, `model.language_model.*`.
+    pub vlm_weights: Arc<Checkpoint>,
+    /// `world_adapter.*`, `action_model.*` (the same mapping as `vlm_weights` when converted).
+    pub policy_weights: Arc<Checkpoint>,
+    /// The matrices' storage dtype recorded by the converter (`None` for a source package).
+    pub stored_dtype: Option<String>,
+    /// The text files as read (name, contents), for converters and `inspect`.
+    pub files: Vec<(String, String)>,
+}
+
+fn config_err(file: &str, e: LoadError) -> LoadError {
+    match e {
+        LoadError::Config(m) => LoadError::Config(format!("{file}: {m}")),
+        other => other,
+    }
+}
+
+impl Package {
+    /// Open a source folder or a converted file.
+    pub fn open(path: &Path) -> Result<Package> {
+        if !path.exists() {
+            return Err(LoadError::Config(format!(
+                "{} does not exist; pass a policy folder (world-adapter.md layout) or a file written by `worldtokens convert`",
+                path.display()
+            )));
+        }
+        if path.is_dir() {
+            return Package::open_source(path);
+        }
+        let ck = Arc::new(Checkpoint::open(path)?);
+        if ck.metadata(FORMAT_KEY) != Some(FORMAT) {
+            return Err(LoadError::Config(format!(
+                "{} is a safetensors file but not a converted worldtokens policy (no `{FORMAT_KEY}` = `{FORMAT}` \
+                 in its metadata); if it is a starVLA framework checkpoint, convert it first: \
+                 worldtokens convert {} --out policy.wt.safetensors",
+                path.display(),
+                path.display()
+            )));
+        }
+        let mut files = Vec::new();
+        for key in ck.metadata_keys() {
+            if let Some(name) = key.strip_prefix(FILE_PREFIX) {
+                files.push((name.to_string(), ck.metadata(&key).unwrap_or_default().to_string()));
+            }
+        }
+        let stored_dtype = ck.metadata(DTYPE_KEY).map(str::to_string);
+        Package::assemble(path, PackageFormat::Converted, files, ck.clone(), ck, stored_dtype)
+    }
+
+    fn open_source(dir: &Path) -> Result<Package> {
+        let files = read_text_files(dir)?;
+        let vlm = Arc::new(Checkpoint::open(dir)?);
+        let policy_file = dir.join("policy.safetensors");
+        if !policy_file.is_file() {
+            return Err(LoadError::Checkpoint(format!(
+                "{} not found: a policy package keeps the adapter and head weights (world_adapter.*, action_model.*) there",
+                policy_file.display()
+            )));
+        }
+        let heads = Arc::new(Checkpoint::open(&policy_file)?);
+        Package::assemble(dir, PackageFormat::Source, files, vlm, heads, None)
+    }
+
+    fn assemble(
+        path: &Path,
+        format: PackageFormat,
+        files: Vec<(String, String)>,
+        vlm_weights: Arc<Checkpoint>,
+        policy_weights: Arc<Checkpoint>,
+        stored_dtype: Option<String>,
+    ) -> Result<Package> {
+        let label = match format {
+            PackageFormat::Source => path.display().to_string(),
+            PackageFormat::Converted => format!("{} (converted)", path.display()),
+        };
+        let Configs { policy, vlm, preprocess, tokenizer, statistics, files } = Configs::parse(&label, files)?;
+        Ok(Package {
+            path: path.to_path_buf(),
+            format,
+            policy,
+            vlm,
+            preprocess,
+            tokenizer,
+            statistics,
+            vlm_weights,
+            policy_weights,
+            stored_dtype,
+            files,
+        })
+    }
+}
+
+/// The package's text files of a folder: the known ones, plus the statistics file the policy
+/// config names. Absent optional files are simply not listed.
+pub fn read_text_files(dir: &Path) -> Result<Vec<(String, String)>> {
+    let read = |file: &Path| {
+        std::fs::read_to_string(file).map_err(|e| LoadError::Config(format!("cannot read {}: {e}", file.display())))
+    };
+    let mut files = Vec::new();
+    for name in TEXT_FILES {
+        let file = dir.join(name);
+        if file.is_file() {
+            files.push((name.to_string(), read(&file)?));
+        }
+    }
+    if let Some((_, text)) = files.iter().find(|(n, _)| n == "policy_config.json") {
+        let cfg = PolicyConfig::parse(text)
+            .map_err(|e| config_err(&dir.join("policy_config.json").display().to_string(), e))?;
+        let stats = dir.join(&cfg.statistics_file);
+        if stats.is_file() {
+            files.push((cfg.statistics_file.clone(), read(&stats)?));
+        }
+    }
+    Ok(files)
+}
+
+/// Everything in a package except the weights, parsed and validated.
+pub struct Configs {
+    pub policy: PolicyConfig,
+    pub vlm: Qwen3VlConfig,
+    pub preprocess: PreprocessConfig,
+    pub tokenizer: Tokenizer,
+    pub statistics: Option<ActionStatistics>,
+    pub files: Vec<(String, String)>,
+}
+
+impl Configs {
+    /// Parse the text files (name, contents); `label` says where they came from in messages.
+    pub fn parse(label: &str, files: Vec<(String, String)>) -> Result<Configs> {
+        let where_ = |name: &str| format!("{label}: {name}");
+        let text = |name: &str| files.iter().find(|(n, _)| n == name).map(|(_, t)| t.as_str());
+        let need = |name: &str, what: &str| {
+            text(name).ok_or_else(|| LoadError::Config(format!("{} is missing: {what}", where_(name))))
+        };
+        let policy = PolicyConfig::parse(need("policy_config.json", "the policy's architecture and sizes")?)
+            .map_err(|e| config_err(&where_("policy_config.json"), e))?;
+        let vlm = Qwen3VlConfig::parse(need("config.json", "the Hugging Face Qwen3-VL config")?)
+            .map_err(|e| config_err(&where_("config.json"), e))?;
+        let preprocess = match text("preprocessor_config.json") {
+            Some(t) => PreprocessConfig::parse(t).map_err(|e| config_err(&where_("preprocessor_config.json"), e))?,
+            None => PreprocessConfig::default(),
+        };
+        let tokenizer =
+            Tokenizer::parse(need("tokenizer.json", "a policy needs the Qwen tokenizer")?).map_err(|e| match e {
+                LoadError::Tokenizer(m) => LoadError::Tokenizer(format!("{}: {m}", where_("tokenizer.json"))),
+                other => other,
+            })?;
+        let statistics = match text(&policy.statistics_file) {
+            Some(t) => Some(
+                ActionStatistics::parse(t, policy.statistics_dataset.as_deref(), policy.action_head.action_dim)
+                    .map_err(|e| config_err(&where_(&policy.statistics_file), e))?,
+            ),
+            None => None,
+        };
+        Ok(Configs { policy, vlm, preprocess, tokenizer, statistics, files })
+    }
+}

@@ -1,0 +1,324 @@
+//! Offline conversion of a policy to the engine's own format (`worldtokens convert`): one
+//! safetensors file with every tensor the engine reads, already in the dtype its kernels read
+//! (weight matrices and the token table in the chosen dtype; norm weights, biases and the learned
+//! query / token tables in f32, which is what they are uploaded as), and the package's text files
+//! in the header metadata. Loading it is a memory map with no per-tensor conversion.
+//!
+//! Sources: a source package folder (world-adapter.md layout), a starVLA-style framework checkpoint
+//! (`qwen_vl_interface.model.*` + `action_model.*` + `world_adapter.*`, as `.safetensors` or as a
+//! PyTorch `.pt` archive, read without Python) with its configs in a folder, or an already
+//! converted file (to change its dtype). Every tensor the configs call for is checked (present,
+//! shape, floating dtype, finite); everything else is dropped and reported.
+
+use crate::error::{ModelError, Result};
+use crate::presets::policy_manifest;
+use crate::qwen3vl::manifest::manifest;
+use std::borrow::Cow;
+use std::path::{Path, PathBuf};
+use worldtokens_loader::package::{read_text_files, Configs, DTYPE_KEY, FILE_PREFIX, FORMAT, FORMAT_KEY};
+use worldtokens_loader::pt::{PtArchive, PtDtype};
+use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
+use worldtokens_loader::{Architecture, Checkpoint, FileDtype};
+
+/// The prefix of the VLM's keys in a starVLA framework checkpoint.
+const FRAMEWORK_VLM: &str = "qwen_vl_interface.model.";
+
+/// What a conversion did.
+#[derive(Debug)]
+pub struct Report {
+    pub out: PathBuf,
+    /// What the source was, in words.
+    pub source: String,
+    pub kept: usize,
+    /// Tensors in the source the engine does not use, with the reason.
+    pub dropped: Vec<(String, &'static str)>,
+    pub bytes: usize,
+}
+
+/// The source's element type, as far as conversion cares.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Elem {
+    F64,
+    F32,
+    F16,
+    BF16,
+    Other(&'static str),
+}
+
+enum Tensors {
+    Safetensors(Vec<Checkpoint>),
+    Pt(PtArchive),
+}
+
+struct Source {
+    tensors: Tensors,
+    /// Source key → engine key (framework checkpoints nest the VLM under a prefix).
+    rename: bool,
+    what: String,
+}
+
+impl Source {
+    fn engine_name(&self, key: &str) -> String {
+        match (self.rename, key.strip_prefix(FRAMEWORK_VLM)) {
+            (true, Some(rest)) => rest.to_string(),
+            _ => key.to_string(),
+        }
+    }
+
+    /// (source key, engine key) of every tensor.
+    fn names(&self) -> Vec<(String, String)> {
+        let keys: Vec<String> = match &self.tensors {
+            Tensors::Safetensors(cks) => cks.iter().flat_map(|c| c.names().into_iter().map(str::to_string)).collect(),
+            Tensors::Pt(a) => a.tensors().iter().map(|t| t.name.clone()).collect(),
+        };
+        keys.into_iter().map(|k| (self.engine_name(&k), k)).map(|(e, k)| (k, e)).collect()
+    }
+
+    fn get(&self, key: &str) -> Result<Option<(Elem, Vec<usize>, Cow<'_, [u8]>)>> {
+        match &self.tensors {
+            Tensors::Safetensors(cks) => Ok(cks.iter().find_map(|c| c.get(key)).map(|t| {
+                let elem = match t.dtype {
+                    FileDtype::F32 => Elem::F32,
+                    FileDtype::F16 => Elem::F16,
+                    FileDtype::BF16 => Elem::BF16,
+                    FileDtype::I64 => Elem::Other("I64"),
+                    FileDtype::Other => Elem::Other("a non-float dtype"),
+                };
+                (elem, t.shape.to_vec(), Cow::Borrowed(t.bytes))
+            })),
+            Tensors::Pt(a) => {
+                let Some(t) = a.tensors().iter().find(|t| t.name == key) else { return Ok(None) };
+                let elem = match t.dtype {
+                    PtDtype::F64 => Elem::F64,
+                    PtDtype::F32 => Elem::F32,
+                    PtDtype::F16 => Elem::F16,
+                    PtDtype::BF16 => Elem::BF16,
+                    other => Elem::Other(other.name()),
+                };
+                Ok(Some((elem, t.shape.clone(), a.data(t)?)))
+            }
+        }
+    }
+}
+
+fn bad(m: String) -> ModelError {
+    ModelError::Input(m)
+}
+
+/// Open `src` and find its configs (`configs` for framework checkpoints: default the file's folder,
+/// then its parent, where starVLA keeps the run's files).
+fn open_source(src: &Path, configs: Option<&Path>) -> Result<(Source, Vec<(String, String)>)> {
+    if !src.exists() {
+        return Err(bad(format!("{} does not exist", src.display())));
+    }
+    if src.is_dir() {
+        let files = read_text_files(configs.unwrap_or(src))?;
+        let mut cks = vec![Checkpoint::open(src)?];
+        let policy = src.join("policy.safetensors");
+        if !policy.is_file() {
+            return Err(bad(format!(
+                "{} not found: a source package keeps the adapter and head weights there",
+                policy.display()
+            )));
+        }
+        cks.push(Checkpoint::open(&policy)?);
+        let what = format!("source package {}", src.display());
+        return Ok((Source { tensors: Tensors::Safetensors(cks), rename: false, what }, files));
+    }
+    let is_pt = matches!(src.extension().and_then(|e| e.to_str()), Some("pt" | "pth" | "bin"));
+    let tensors = if is_pt {
+        Tensors::Pt(PtArchive::open(src)?)
+    } else {
+        let ck = Checkpoint::open(src)?;
+        if ck.metadata(FORMAT_KEY) == Some(FORMAT) {
+            // An already converted file: its own text files come along.
+            let files = ck
+                .metadata_keys()
+                .iter()
+                .filter_map(|k| Some((k.strip_prefix(FILE_PREFIX)?.to_string(), ck.metadata(k)?.to_string())))
+                .collect();
+            let what = format!("converted policy {}", src.display());
+            return Ok((Source { tensors: Tensors::Safetensors(vec![ck]), rename: false, what }, files));
+        }
+        Tensors::Safetensors(vec![ck])
+    };
+    let folder = src.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let candidates: Vec<PathBuf> = match configs {
+        Some(c) => vec![c.to_path_buf()],
+        None => [Some(folder), folder.parent()].into_iter().flatten().map(Path::to_path_buf).collect(),
+    };
+    let dir = candidates.iter().find(|d| d.join("policy_config.json").is_file()).ok_or_else(|| {
+        bad(format!(
+            "{} is a framework checkpoint; its configs (policy_config.json, config.json, tokenizer.json, and \
+             optionally preprocessor_config.json, dataset_statistics.json) were not found in {}; pass --configs DIR",
+            src.display(),
+            candidates.iter().map(|c| c.display().to_string()).collect::<Vec<_>>().join(" or ")
+        ))
+    })?;
+    let files = read_text_files(dir)?;
+    let kind = if is_pt { "PyTorch" } else { "safetensors" };
+    let what = format!("{kind} framework checkpoint {} (configs from {})", src.display(), dir.display());
+    Ok((Source { tensors, rename: true, what }, files))
+}
+
+/// Why a source tensor the engine does not read is dropped.
+fn drop_reason(name: &str) -> &'static str {
+    if name == "lm_head.weight" {
+        "the language-model head (tied to the token embedding); a policy computes no logits"
+    } else if name.starts_with("world_model.") || name.contains(".world_model.") {
+        "training-only world-model branch"
+    } else {
+        "not part of the deployed policy"
+    }
+}
+
+/// Which dtype the engine reads a tensor in: weight matrices in the chosen dtype; vectors and the
+/// learned token tables in f32 (what they are uploaded as); the host-side tables in their source
+/// dtype, because the reference computes in it (the vision position table is resampled with
+/// rounding in its own dtype) and the token table is only gathered row by row.
+fn stored_dtype(name: &str, shape: &[usize], elem: Elem, dtype: StoreDtype) -> StoreDtype {
+    let f32_tables =
+        ["world_adapter.queries", "action_model.future_tokens.weight", "action_model.position_embedding.weight"];
+    let host_tables = ["model.visual.pos_embed.weight", "model.language_model.embed_tokens.weight"];
+    if host_tables.contains(&name) {
+        return match elem {
+            Elem::F16 => StoreDtype::F16,
+            Elem::BF16 => StoreDtype::BF16,
+            _ => StoreDtype::F32,
+        };
+    }
+    if shape.len() < 2 || f32_tables.contains(&name) {
+        StoreDtype::F32
+    } else {
+        dtype
+    }
+}
+
+/// The first non-finite element, read straight from the bytes (no copy of multi-GB tensors).
+fn first_non_finite(elem: Elem, bytes: &[u8]) -> Option<usize> {
+    match elem {
+        Elem::F64 => {
+            bytes.chunks_exact(8).position(|c| !f64::from_le_bytes(c.try_into().expect("8 bytes")).is_finite())
+        }
+        Elem::F32 => bytes
+            .chunks_exact(4)
+            .position(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & 0x7f80_0000 == 0x7f80_0000),
+        Elem::F16 => bytes.chunks_exact(2).position(|c| u16::from_le_bytes([c[0], c[1]]) & 0x7c00 == 0x7c00),
+        Elem::BF16 => bytes.chunks_exact(2).position(|c| u16::from_le_bytes([c[0], c[1]]) & 0x7f80 == 0x7f80),
+        Elem::Other(_) => None,
+    }
+}
+
+fn decode(elem: Elem, bytes: &[u8]) -> Vec<f32> {
+    match elem {
+        Elem::F64 => bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32).collect(),
+        Elem::F32 => bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        Elem::F16 => bytes.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+        Elem::BF16 => bytes.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+        Elem::Other(_) => Vec::new(),
+    }
+}
+
+/// Convert `src` into the file `out` (written to `<out>.partial`, renamed when complete, so a
+/// failure leaves nothing behind). `progress(done, total)` counts bytes written.
+pub fn convert(
+    src: &Path,
+    configs: Option<&Path>,
+    out: &Path,
+    dtype: StoreDtype,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Report> {
+    if out.is_dir() {
+        return Err(bad(format!(
+            "--out {} is a folder; give a file name such as policy.wt.safetensors",
+            out.display()
+        )));
+    }
+    let (source, files) = open_source(src, configs)?;
+    let cfg = Configs::parse(&source.what, files)?;
+    let names = source.names();
+    let has_adapter = names.iter().any(|(_, e)| e.starts_with("world_adapter."));
+    match (cfg.policy.architecture, has_adapter) {
+        (Architecture::WorldTokens, false) => {
+            return Err(bad(format!(
+                "policy_config.json says world_tokens but {} has no world_adapter.* weights",
+                source.what
+            )))
+        }
+        (Architecture::QwenGr00t, true) => {
+            return Err(bad(format!(
+                "policy_config.json says qwen_gr00t but {} has world_adapter.* weights",
+                source.what
+            )))
+        }
+        _ => {}
+    }
+    let mut wanted = manifest(&cfg.vlm);
+    wanted.extend(policy_manifest(&cfg.vlm, &cfg.policy));
+    let by_engine: std::collections::HashMap<&str, &str> =
+        names.iter().map(|(k, e)| (e.as_str(), k.as_str())).collect();
+    let mut specs = Vec::new();
+    for (name, shape) in &wanted {
+        let key = by_engine
+            .get(name.as_str())
+            .ok_or_else(|| bad(format!("{}: missing tensor `{name}` (expected shape {shape:?})", source.what)))?;
+        let (elem, got, _) = source.get(key)?.expect("listed names exist");
+        if &got != shape {
+            return Err(bad(format!("{}: tensor `{key}` has shape {got:?}, expected {shape:?}", source.what)));
+        }
+        if let Elem::Other(d) = elem {
+            return Err(bad(format!("{}: tensor `{key}` is {d}; weights must be f32, f16, bf16 or f64", source.what)));
+        }
+        specs.push(Spec { name: name.clone(), shape: shape.clone(), dtype: stored_dtype(name, shape, elem, dtype) });
+    }
+    let wanted_names: std::collections::HashSet<&str> = wanted.iter().map(|(n, _)| n.as_str()).collect();
+    let dropped: Vec<(String, &'static str)> = names
+        .iter()
+        .filter(|(_, e)| !wanted_names.contains(e.as_str()))
+        .map(|(k, e)| (k.clone(), drop_reason(e)))
+        .collect();
+
+    let mut meta: Vec<(String, String)> = vec![
+        (FORMAT_KEY.into(), FORMAT.into()),
+        (DTYPE_KEY.into(), dtype.name().to_ascii_lowercase()),
+        ("worldtokens.source".into(), source.what.clone()),
+    ];
+    meta.extend(cfg.files.iter().map(|(n, t)| (format!("{FILE_PREFIX}{n}"), t.clone())));
+    let meta_refs: Vec<(&str, &str)> = meta.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+    let total: usize = specs.iter().map(|s| s.shape.iter().product::<usize>() * s.dtype.bytes()).sum();
+    let mut w = Writer::create(out, specs.clone(), &meta_refs)?;
+    let mut done = 0;
+    for spec in &specs {
+        let key = by_engine[spec.name.as_str()];
+        let (elem, _, bytes) = source.get(key)?.expect("checked above");
+        if let Some(i) = first_non_finite(elem, &bytes) {
+            return Err(bad(format!(
+                "{}: tensor `{key}` has a non-finite value (NaN or infinity) at element {i}",
+                source.what
+            )));
+        }
+        let same = matches!(
+            (elem, spec.dtype),
+            (Elem::F32, StoreDtype::F32) | (Elem::F16, StoreDtype::F16) | (Elem::BF16, StoreDtype::BF16)
+        );
+        if same {
+            w.write_next_bytes(&bytes)?;
+        } else {
+            // Narrowing rounds to nearest even; an f32 value beyond the f16 range is refused.
+            let values = decode(elem, &bytes);
+            if spec.dtype == StoreDtype::F16 {
+                if let Some(i) = values.iter().position(|v| v.abs() > 65504.0) {
+                    return Err(bad(format!(
+                        "{}: tensor `{key}` element {i} ({}) overflows f16; convert with --dtype bf16 or f32",
+                        source.what, values[i]
+                    )));
+                }
+            }
+            w.write_next(&values)?;
+        }
+        done += spec.shape.iter().product::<usize>() * spec.dtype.bytes();
+        progress(done, total);
+    }
+    w.finish()?;
+    Ok(Report { out: out.to_path_buf(), source: source.what, kept: specs.len(), dropped, bytes: total })
+}
