@@ -118,7 +118,11 @@ fn synth_convert_inspect_act_bench() {
         ]
     );
     assert_eq!(dump.tensor("adapter.world_tokens").unwrap().shape(), [16, 64]);
-    assert_eq!(dump.tensor("vision.pixel_values").unwrap().shape(), [2 * 256, 1536], "224² views become 256² (min_pixels)");
+    assert_eq!(
+        dump.tensor("vision.pixel_values").unwrap().shape(),
+        [2 * 256, 1536],
+        "224² views become 256² (min_pixels)"
+    );
     let dumped: Vec<f64> = dump
         .tensor("actions")
         .unwrap()

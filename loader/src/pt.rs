@@ -184,7 +184,7 @@ impl PtArchive {
 
         let byteorder = format!("{folder}/byteorder");
         if records.contains_key(&byteorder) {
-            let order = record_bytes(&cx, &map, &records, &byteorder)?;
+            let order = record_bytes(&map, &records, &byteorder).map_err(|p| p.at(&cx))?;
             match std::str::from_utf8(order).map(str::trim) {
                 Ok("little") => {}
                 Ok("big") => {
@@ -198,7 +198,7 @@ impl PtArchive {
         }
 
         let pickle_name = format!("{folder}/data.pkl");
-        let pickle = record_bytes(&cx, &map, &records, &pickle_name)?;
+        let pickle = record_bytes(&map, &records, &pickle_name).map_err(|p| p.at(&cx))?;
         if pickle.len() > MAX_PICKLE_BYTES {
             return Err(cx.err(
                 format!(
@@ -211,11 +211,11 @@ impl PtArchive {
         }
         let vm = Vm::run(&cx, pickle)?;
 
-        let mut tensors = Vec::new();
-        let mut other = Vec::new();
-        vm.flatten(vm.root, String::new(), 0, &mut VISIT_BUDGET.clone(), &mut tensors, &mut other)?;
+        let mut flat = Flat { tensors: Vec::new(), other: Vec::new(), budget: VISIT_BUDGET };
+        vm.flatten(vm.root, String::new(), 0, &mut flat)?;
+        let Flat { tensors, other, .. } = flat;
         let mut seen = HashSet::new();
-        for name in tensors.iter().map(|t: &Leaf| &t.0).chain(other.iter().map(|o| &o.0)) {
+        for name in tensors.iter().map(|t| &t.0).chain(other.iter().map(|o| &o.0)) {
             if !seen.insert(name.as_str()) {
                 return Err(cx.err(format!("has two entries that both flatten to the name `{name}`"), RESAVE));
             }
@@ -224,8 +224,8 @@ impl PtArchive {
         let mut out = Vec::with_capacity(tensors.len());
         for (name, spec) in tensors {
             let record = format!("{folder}/data/{}", spec.key);
-            let bytes = record_bytes(&cx, &map, &records, &record)
-                .map_err(|e| cx.err(format!("tensor `{name}`: {}", strip(&e)), CORRUPT))?;
+            let bytes = record_bytes(&map, &records, &record)
+                .map_err(|p| cx.err(format!("tensor `{name}`: {}", p.what), p.todo))?;
             let t = PtTensor {
                 name,
                 dtype: spec.dtype,
@@ -266,8 +266,14 @@ impl PtArchive {
     pub fn data(&self, t: &PtTensor) -> Result<Cow<'_, [u8]>> {
         let cx = Cx { path: &self.path };
         // `t` may come from another archive; everything is checked again rather than trusted.
-        let bytes = record_bytes(&cx, &self.map, &self.records, &t.record)
-            .map_err(|e| cx.err(format!("tensor `{}`: {}", t.name, strip(&e)), "pass a tensor of this archive"))?;
+        if !self.records.contains_key(&t.record) {
+            return Err(cx.err(
+                format!("tensor `{}` is not from this archive (there is no record `{}`)", t.name, t.record),
+                "pass a tensor from this archive's `tensors()`",
+            ));
+        }
+        let bytes = record_bytes(&self.map, &self.records, &t.record)
+            .map_err(|p| cx.err(format!("tensor `{}`: {}", t.name, p.what), p.todo))?;
         let extent = check_extent(&cx, t, bytes.len())?;
         let elem = t.dtype.size();
         let Some(numel) = extent else { return Ok(Cow::Borrowed(&[])) };
@@ -364,17 +370,24 @@ impl Cx<'_> {
     }
 }
 
-/// The middle of an error made by [`Cx::err`], to nest it in a more specific one.
-fn strip(e: &LoadError) -> String {
-    let LoadError::Checkpoint(m) = e else { return e.to_string() };
-    let m = m.split_once(": ").map_or(m.as_str(), |(_, rest)| rest);
-    m.rsplit_once("; ").map_or(m, |(what, _)| what).to_string()
+/// What is wrong and what to do, before the caller adds the file (and maybe the tensor).
+struct Problem {
+    what: String,
+    todo: &'static str,
+}
+
+impl Problem {
+    fn at(self, cx: &Cx) -> LoadError {
+        cx.err(self.what, self.todo)
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
 // Zip
 
 const EOCD_LEN: usize = 22;
+/// A checkpoint has one record per storage; the largest models have ~1e5.
+const MAX_RECORDS: u64 = 1 << 22;
 const EOCD_SIG: u32 = 0x0605_4b50;
 const EOCD64_LOCATOR_SIG: u32 = 0x0706_4b50;
 const EOCD64_SIG: u32 = 0x0606_4b50;
@@ -413,15 +426,18 @@ fn read_zip(cx: &Cx, map: &[u8]) -> Result<HashMap<String, Record>> {
     let z = Le(map);
     let corrupt = |what: &str| cx.err(format!("is not a readable zip archive ({what})"), CORRUPT);
     let eocd = find_eocd(map).ok_or_else(|| {
-        let legacy = if map.first() == Some(&0x80) {
-            " It starts like a bare pickle: a legacy (pre-1.6) `torch.save` file, which this reader does not support"
+        if map.first() == Some(&0x80) {
+            cx.err(
+                "is a bare pickle, not a zip archive: the legacy format of `torch.save` before PyTorch 1.6 \
+                 (or `_use_new_zipfile_serialization=False`), which this reader does not support",
+                "re-save it with `torch.save` from PyTorch 1.6 or newer",
+            )
         } else {
-            ""
-        };
-        cx.err(
-            format!("is not a zip archive (no end-of-central-directory record found).{legacy}"),
-            "check that it is a complete `torch.save` checkpoint, or re-save it with a recent PyTorch",
-        )
+            cx.err(
+                "has no zip end-of-central-directory record, so it is truncated or not a zip archive",
+                "check that it is a complete `torch.save` checkpoint (copy or download it again)",
+            )
+        }
     })?;
     let e = |off| z.u16(eocd + off).unwrap_or(0);
     let (disk, cd_disk) = (e(4), e(6));
@@ -459,7 +475,12 @@ fn read_zip(cx: &Cx, map: &[u8]) -> Result<HashMap<String, Record>> {
     if entries > (cd_len / 46) as u64 {
         return Err(corrupt("more central-directory entries than fit in it"));
     }
-    let mut records = HashMap::with_capacity(entries as usize);
+    if entries > MAX_RECORDS {
+        return Err(
+            cx.err(format!("has {entries} zip entries, more than the {MAX_RECORDS} this reader accepts"), RESAVE)
+        );
+    }
+    let mut records = HashMap::new();
     let mut at = cd_start;
     for _ in 0..entries {
         let cut = || corrupt("a central-directory entry is cut short");
@@ -576,10 +597,19 @@ fn find_folder(cx: &Cx, records: &HashMap<String, Record>) -> Result<String> {
     }
 }
 
-fn record_bytes<'m>(cx: &Cx, map: &'m [u8], records: &HashMap<String, Record>, name: &str) -> Result<&'m [u8]> {
-    let r = records.get(name).ok_or_else(|| cx.err(format!("has no record `{name}`"), CORRUPT))?;
+fn record_bytes<'m>(
+    map: &'m [u8],
+    records: &HashMap<String, Record>,
+    name: &str,
+) -> std::result::Result<&'m [u8], Problem> {
+    let Some(r) = records.get(name) else {
+        return Err(Problem { what: format!("has no record `{name}`"), todo: CORRUPT });
+    };
     if r.flags & 1 != 0 {
-        return Err(cx.err(format!("record `{name}` is encrypted"), "save it again without encryption"));
+        return Err(Problem {
+            what: format!("record `{name}` is encrypted"),
+            todo: "save it again without encryption",
+        });
     }
     if r.method != 0 {
         let kind = match r.method {
@@ -590,16 +620,16 @@ fn record_bytes<'m>(cx: &Cx, map: &'m [u8], records: &HashMap<String, Record>, n
             93 => " (zstd)",
             _ => "",
         };
-        return Err(cx.err(
-            format!(
+        return Err(Problem {
+            what: format!(
                 "record `{name}` is compressed with zip method {}{kind}; `torch.save` stores records uncompressed",
                 r.method
             ),
-            "re-save it with `torch.save`, or re-zip it without compression (`zip -0`)",
-        ));
+            todo: "re-save it with `torch.save`, or re-zip it without compression (`zip -0`)",
+        });
     }
     // In range: checked when the directory was read.
-    map.get(r.start..r.start + r.len).ok_or_else(|| cx.err(format!("record `{name}` is out of range"), CORRUPT))
+    map.get(r.start..r.start + r.len).ok_or(Problem { what: format!("record `{name}` is out of range"), todo: CORRUPT })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -613,7 +643,8 @@ const MAX_MEMO: usize = 16 << 20;
 /// Containers inside containers (marks open at once, and dict levels when flattening).
 const MAX_NESTING: usize = 256;
 const MAX_RANK: usize = 64;
-/// Objects visited when flattening: bounds a small pickle that shares one list many times over.
+/// Objects visited when flattening: bounds a small pickle that shares one list many times over
+/// (each visit of a tensor costs a copy of its description; real checkpoints have at most ~1e5).
 const VISIT_BUDGET: usize = 1 << 20;
 
 /// An index into the VM's object arena. Python objects are shared by reference (the memo hands
@@ -663,6 +694,17 @@ impl Global {
             ("torch._utils", "_rebuild_parameter_with_state") => Global::RebuildParameterWithState,
             ("collections", "OrderedDict") => Global::OrderedDict,
             ("_codecs", "encode") => Global::CodecsEncode,
+            // Torch uses it only for the dtypes without a legacy storage type (float8, uint16, ...).
+            ("torch._utils", "_rebuild_tensor_v3") => {
+                return Err(cx.err(
+                    format!(
+                        "holds tensors of a dtype new in PyTorch 2 (float8, uint16, ...: saved by \
+                         `torch._utils._rebuild_tensor_v3`), which this reader does not support (it reads {})",
+                        supported_list()
+                    ),
+                    "convert those tensors to a supported dtype before saving, or convert the file to safetensors",
+                ))
+            }
             ("torch", n) => {
                 if let Some(d) = PtDtype::ALL.iter().find(|d| d.storage_name() == n) {
                     Global::StorageType(*d)
@@ -748,8 +790,13 @@ struct TensorSpec {
     strides: Vec<usize>,
 }
 
-/// A tensor found when flattening, with its dotted name.
-type Leaf = (String, TensorSpec);
+/// What flattening found: tensors and plain values by dotted name, in order.
+struct Flat {
+    tensors: Vec<(String, TensorSpec)>,
+    other: Vec<(String, String)>,
+    /// Objects still to visit.
+    budget: usize,
+}
 
 struct Vm<'c, 'p> {
     cx: &'c Cx<'p>,
@@ -866,7 +913,7 @@ impl<'c, 'p> Vm<'c, 'p> {
             0x80 => {
                 let v = inp.u8()?;
                 if v > 5 {
-                    return Err(Step::Msg(format!("pickle protocol {v} is newer than the 5 this reader knows")));
+                    return Err(msg(format!("pickle protocol {v} is newer than the 5 this reader knows")));
                 }
             }
             0x95 => {
@@ -878,7 +925,7 @@ impl<'c, 'p> Vm<'c, 'p> {
             }
             b'(' => {
                 if self.marks.len() >= MAX_NESTING {
-                    return Err(Step::Msg(format!("more than {MAX_NESTING} nested containers")));
+                    return Err(msg(format!("more than {MAX_NESTING} nested containers")));
                 }
                 self.marks.push(self.stack.len());
             }
@@ -949,7 +996,7 @@ impl<'c, 'p> Vm<'c, 'p> {
                 self.put(i)?;
             }
             0x94 => {
-                let i = u32::try_from(self.memo.len()).map_err(|_| Step::Msg("memo too large".into()))?;
+                let i = u32::try_from(self.memo.len()).map_err(|_| msg("memo too large"))?;
                 self.put(i)?;
             }
             b'h' => {
@@ -1001,14 +1048,14 @@ impl<'c, 'p> Vm<'c, 'p> {
                 };
                 // `take` checks the length against the bytes that are there before anything is allocated.
                 let b = inp.take(usize::try_from(n).unwrap_or(usize::MAX))?;
-                let s = std::str::from_utf8(b).map_err(|_| Step::Msg("a string that is not UTF-8".into()))?;
+                let s = std::str::from_utf8(b).map_err(|_| msg("a string that is not UTF-8"))?;
                 self.push(Obj::Str(s.to_string()))?;
             }
             b'T' | b'U' => {
                 // Python 2 `str`: bytes, read as Latin-1 like `torch.load(encoding="latin1")`.
                 let n = if op == b'T' {
                     let n = inp.u32()? as i32;
-                    usize::try_from(n).map_err(|_| Step::Msg("a negative string length".into()))?
+                    usize::try_from(n).map_err(|_| msg("a negative string length"))?
                 } else {
                     usize::from(inp.u8()?)
                 };
@@ -1034,7 +1081,7 @@ impl<'c, 'p> Vm<'c, 'p> {
                 let name = self.pop()?;
                 let module = self.pop()?;
                 let (Obj::Str(module), Obj::Str(name)) = (&self.objs[module], &self.objs[name]) else {
-                    return Err(Step::Msg("module and name are not strings".into()));
+                    return Err(msg("module and name are not strings"));
                 };
                 let g = Global::resolve(self.cx, module, name).map_err(Step::Err)?;
                 self.push(Obj::Global(g))?;
@@ -1054,7 +1101,7 @@ impl<'c, 'p> Vm<'c, 'p> {
                 let cls = self.pop()?;
                 match self.objs[cls] {
                     Obj::Global(Global::OrderedDict) => self.push(Obj::Dict(Vec::new()))?,
-                    _ => return Err(Step::Msg(format!("cannot create an instance of {}", self.what(cls)))),
+                    _ => return Err(msg(format!("cannot create an instance of {}", self.what(cls)))),
                 }
             }
             b'b' => {
@@ -1062,7 +1109,7 @@ impl<'c, 'p> Vm<'c, 'p> {
                 let _state = self.pop()?;
                 let obj = self.top()?;
                 if !matches!(self.objs[obj], Obj::Dict(_)) {
-                    return Err(Step::Msg(format!("cannot set the state of {}", self.what(obj))));
+                    return Err(msg(format!("cannot set the state of {}", self.what(obj))));
                 }
             }
             b'Q' => {
@@ -1071,15 +1118,13 @@ impl<'c, 'p> Vm<'c, 'p> {
                 self.push(Obj::Storage(Box::new(storage)))?;
             }
             _ => {
-                return Err(Step::Err(self.cx.err(
-                    format!(
-                    "its pickle uses opcode {} ({}), which this reader does not support (it reads what `torch.save` \
-                         writes with protocols 2 to 5)",
+                let what = format!(
+                    "its pickle uses opcode {} ({}), which this reader does not support (it reads what \
+                     `torch.save` writes with pickle protocols 2 to 5)",
                     opcode_name(op),
                     op_hex(op)
-                ),
-                    RESAVE,
-                )))
+                );
+                return Err(Step::Err(self.cx.err(what, RESAVE)));
             }
         }
         Ok(())
@@ -1087,32 +1132,28 @@ impl<'c, 'p> Vm<'c, 'p> {
 
     fn reduce(&mut self, f: Id, args: Id) -> Result<Id, Step> {
         let Obj::Global(g) = self.objs[f] else {
-            return Err(Step::Msg(format!("cannot call {}", self.what(f))));
+            return Err(msg(format!("cannot call {}", self.what(f))));
         };
         let Obj::Tuple(a) = &self.objs[args] else {
-            return Err(Step::Msg("call arguments are not a tuple".into()));
+            return Err(msg("call arguments are not a tuple"));
         };
         let a = a.clone();
         let arity =
-            |ok: bool| if ok { Ok(()) } else { Err(Step::Msg(format!("{} with {} arguments", g.describe(), a.len()))) };
+            |ok: bool| if ok { Ok(()) } else { Err(msg(format!("{} with {} arguments", g.describe(), a.len()))) };
         match g {
             Global::RebuildTensorV2 | Global::RebuildTensor => {
                 // (storage, storage_offset, size, stride[, requires_grad, backward_hooks[, metadata]]); the
                 // flags and hooks only matter to autograd.
                 arity(if g == Global::RebuildTensor { a.len() == 4 } else { a.len() == 6 || a.len() == 7 })?;
                 let Obj::Storage(s) = &self.objs[a[0]] else {
-                    return Err(Step::Msg(format!("a tensor's storage is {}", self.what(a[0]))));
+                    return Err(msg(format!("a tensor's storage is {}", self.what(a[0]))));
                 };
                 let (key, dtype) = (s.key.clone(), s.dtype);
                 let offset = self.index(a[1])?;
                 let shape = self.indices(a[2])?;
                 let mut strides = self.indices(a[3])?;
                 if shape.len() != strides.len() {
-                    return Err(Step::Msg(format!(
-                        "a tensor with {} sizes but {} strides",
-                        shape.len(),
-                        strides.len()
-                    )));
+                    return Err(msg(format!("a tensor with {} sizes but {} strides", shape.len(), strides.len())));
                 }
                 // A size-1 dim never moves the index, so its stride (any value torch liked) is not
                 // bounded by the extent check; zero keeps the gather's index arithmetic in range.
@@ -1125,7 +1166,7 @@ impl<'c, 'p> Vm<'c, 'p> {
                 // (data, requires_grad, backward_hooks[, state]): a Parameter is its data for reading.
                 arity(a.len() == if g == Global::RebuildParameter { 3 } else { 4 })?;
                 if !matches!(self.objs[a[0]], Obj::Tensor(_)) {
-                    return Err(Step::Msg(format!("a parameter wraps {}", self.what(a[0]))));
+                    return Err(msg(format!("a parameter wraps {}", self.what(a[0]))));
                 }
                 Ok(a[0])
             }
@@ -1136,24 +1177,24 @@ impl<'c, 'p> Vm<'c, 'p> {
             Global::CodecsEncode => {
                 arity(a.len() == 2)?;
                 let (Obj::Str(s), Obj::Str(enc)) = (&self.objs[a[0]], &self.objs[a[1]]) else {
-                    return Err(Step::Msg("_codecs.encode of non-strings".into()));
+                    return Err(msg("_codecs.encode of non-strings"));
                 };
                 if enc != "latin1" && enc != "latin-1" {
-                    return Err(Step::Msg(format!("_codecs.encode with encoding `{enc}`")));
+                    return Err(msg(format!("_codecs.encode with encoding `{enc}`")));
                 }
                 if s.chars().any(|c| u32::from(c) > 0xFF) {
-                    return Err(Step::Msg("_codecs.encode of a string outside Latin-1".into()));
+                    return Err(msg("_codecs.encode of a string outside Latin-1"));
                 }
                 let n = s.chars().count();
                 self.push_obj(Obj::Bytes(n))
             }
-            Global::StorageType(_) | Global::Dtype(_) => Err(Step::Msg(format!("cannot call {}", g.describe()))),
+            Global::StorageType(_) | Global::Dtype(_) => Err(msg(format!("cannot call {}", g.describe()))),
         }
     }
 
     /// BINPERSID's `('storage', storage_type, key, location, numel)`.
     fn persistent_load(&self, pid: Id) -> Result<Storage, Step> {
-        let bad = || Step::Msg("a persistent id that is not ('storage', type, key, location, numel)".into());
+        let bad = || msg("a persistent id that is not ('storage', type, key, location, numel)");
         let Obj::Tuple(t) = &self.objs[pid] else { return Err(bad()) };
         let [tag, ty, key, _location, numel] = t.as_slice() else { return Err(bad()) };
         let (Obj::Str(tag), Obj::Global(ty), Obj::Str(key), Obj::Int(_)) =
@@ -1173,19 +1214,17 @@ impl<'c, 'p> Vm<'c, 'p> {
 
     fn index(&self, id: Id) -> Result<usize, Step> {
         match self.objs[id] {
-            Obj::Int(v) => {
-                usize::try_from(v).map_err(|_| Step::Msg(format!("a negative size, stride or offset ({v})")))
-            }
-            _ => Err(Step::Msg(format!("a size, stride or offset that is {}", self.what(id)))),
+            Obj::Int(v) => usize::try_from(v).map_err(|_| msg(format!("a negative size, stride or offset ({v})"))),
+            _ => Err(msg(format!("a size, stride or offset that is {}", self.what(id)))),
         }
     }
 
     fn indices(&self, id: Id) -> Result<Vec<usize>, Step> {
         let (Obj::Tuple(v) | Obj::List(v)) = &self.objs[id] else {
-            return Err(Step::Msg(format!("a tensor size or stride that is {}", self.what(id))));
+            return Err(msg(format!("a tensor size or stride that is {}", self.what(id))));
         };
         if v.len() > MAX_RANK {
-            return Err(Step::Msg(format!("a tensor with {} dimensions (at most {MAX_RANK} are read)", v.len())));
+            return Err(msg(format!("a tensor with {} dimensions (at most {MAX_RANK} are read)", v.len())));
         }
         v.iter().map(|&i| self.index(i)).collect()
     }
@@ -1205,7 +1244,7 @@ impl<'c, 'p> Vm<'c, 'p> {
 
     fn push_obj(&mut self, o: Obj) -> Result<Id, Step> {
         if self.objs.len() >= MAX_OBJECTS {
-            return Err(Step::Msg(format!("more than {MAX_OBJECTS} objects")));
+            return Err(msg(format!("more than {MAX_OBJECTS} objects")));
         }
         self.objs.push(o);
         Ok(self.objs.len() - 1)
@@ -1218,7 +1257,7 @@ impl<'c, 'p> Vm<'c, 'p> {
 
     fn push_id(&mut self, id: Id) -> Result<(), Step> {
         if self.stack.len() >= MAX_STACK {
-            return Err(Step::Msg(format!("more than {MAX_STACK} values on the stack")));
+            return Err(msg(format!("more than {MAX_STACK} values on the stack")));
         }
         self.stack.push(id);
         Ok(())
@@ -1231,81 +1270,72 @@ impl<'c, 'p> Vm<'c, 'p> {
 
     fn pop(&mut self) -> Result<Id, Step> {
         if self.stack.len() <= self.fence() {
-            return Err(Step::Msg("stack underflow".into()));
+            return Err(underflow());
         }
-        self.stack.pop().ok_or(Step::Msg("stack underflow".into()))
+        self.stack.pop().ok_or_else(underflow)
     }
 
     fn pop_n(&mut self, n: usize) -> Result<Vec<Id>, Step> {
         if self.stack.len() < self.fence() + n {
-            return Err(Step::Msg("stack underflow".into()));
+            return Err(underflow());
         }
         Ok(self.stack.split_off(self.stack.len() - n))
     }
 
     fn top(&self) -> Result<Id, Step> {
         if self.stack.len() <= self.fence() {
-            return Err(Step::Msg("stack underflow".into()));
+            return Err(underflow());
         }
-        self.stack.last().copied().ok_or(Step::Msg("stack underflow".into()))
+        self.stack.last().copied().ok_or_else(underflow)
     }
 
     fn pop_mark(&mut self) -> Result<Vec<Id>, Step> {
-        let m = self.marks.pop().ok_or(Step::Msg("no MARK to close".into()))?;
+        let m = self.marks.pop().ok_or_else(|| msg("no MARK to close"))?;
         Ok(self.stack.split_off(m))
     }
 
     fn put(&mut self, i: u32) -> Result<(), Step> {
         let top = self.top()?;
         if self.memo.len() >= MAX_MEMO && !self.memo.contains_key(&i) {
-            return Err(Step::Msg(format!("more than {MAX_MEMO} memo entries")));
+            return Err(msg(format!("more than {MAX_MEMO} memo entries")));
         }
         self.memo.insert(i, top);
         Ok(())
     }
 
     fn get(&mut self, i: u32) -> Result<(), Step> {
-        let id = *self.memo.get(&i).ok_or(Step::Msg(format!("memo entry {i} was never stored")))?;
+        let id = *self.memo.get(&i).ok_or_else(|| msg(format!("memo entry {i} was never stored")))?;
         self.push_id(id)
     }
 
     fn list_mut(&mut self, id: Id) -> Result<&mut Vec<Id>, Step> {
         match &mut self.objs[id] {
             Obj::List(v) => Ok(v),
-            _ => Err(Step::Msg("appending to something that is not a list".into())),
+            _ => Err(msg("appending to something that is not a list")),
         }
     }
 
     fn dict_mut(&mut self, id: Id) -> Result<&mut Vec<(Id, Id)>, Step> {
         match &mut self.objs[id] {
             Obj::Dict(v) => Ok(v),
-            _ => Err(Step::Msg("setting an item of something that is not a dict".into())),
+            _ => Err(msg("setting an item of something that is not a dict")),
         }
     }
 
     /// Walks the result depth-first in insertion order, naming each leaf by its dotted path.
-    #[allow(clippy::too_many_arguments)]
-    fn flatten(
-        &self,
-        id: Id,
-        name: String,
-        depth: usize,
-        budget: &mut usize,
-        tensors: &mut Vec<Leaf>,
-        other: &mut Vec<(String, String)>,
-    ) -> Result<()> {
+    fn flatten(&self, id: Id, name: String, depth: usize, out: &mut Flat) -> Result<()> {
         let cx = self.cx;
         if depth > MAX_NESTING {
             return Err(
                 cx.err(format!("`{name}` is nested more than {MAX_NESTING} levels deep, or contains itself"), RESAVE)
             );
         }
-        if *budget == 0 {
+        if out.budget == 0 {
             return Err(
                 cx.err(format!("holds more than {VISIT_BUDGET} values (counting shared ones each time)"), RESAVE)
             );
         }
-        *budget -= 1;
+        out.budget -= 1;
         let join = |key: &str| if name.is_empty() { key.to_string() } else { format!("{name}.{key}") };
         match &self.objs[id] {
             Obj::Dict(items) if !items.is_empty() => {
@@ -1320,18 +1350,18 @@ impl<'c, 'p> Vm<'c, 'p> {
                             ))
                         }
                     };
-                    self.flatten(v, join(&key), depth + 1, budget, tensors, other)?;
+                    self.flatten(v, join(&key), depth + 1, out)?;
                 }
             }
             Obj::List(items) | Obj::Tuple(items) if !items.is_empty() => {
                 for (i, &v) in items.iter().enumerate() {
-                    self.flatten(v, join(&i.to_string()), depth + 1, budget, tensors, other)?;
+                    self.flatten(v, join(&i.to_string()), depth + 1, out)?;
                 }
             }
-            Obj::Tensor(t) => tensors.push((name, (**t).clone())),
+            Obj::Tensor(t) => out.tensors.push((name, (**t).clone())),
             // An empty top-level dict is an empty checkpoint, not an entry.
             Obj::Dict(_) if depth == 0 => {}
-            o => other.push((name, describe(o))),
+            o => out.other.push((name, describe(o))),
         }
         Ok(())
     }
@@ -1343,13 +1373,21 @@ enum Step {
     Err(LoadError),
 }
 
+fn msg(m: impl Into<String>) -> Step {
+    Step::Msg(m.into())
+}
+
+fn underflow() -> Step {
+    msg("stack underflow")
+}
+
 fn op_hex(op: u8) -> String {
     format!("0x{op:02x}")
 }
 
 fn pairs(items: Vec<Id>) -> Result<Vec<(Id, Id)>, Step> {
     if !items.len().is_multiple_of(2) {
-        return Err(Step::Msg("an odd number of keys and values".into()));
+        return Err(msg("an odd number of keys and values"));
     }
     Ok(items.chunks_exact(2).map(|c| (c[0], c[1])).collect())
 }
@@ -1363,7 +1401,7 @@ struct Input<'d> {
 impl<'d> Input<'d> {
     fn take(&mut self, n: usize) -> Result<&'d [u8], Step> {
         let end = self.pos.checked_add(n).filter(|&e| e <= self.data.len());
-        let end = end.ok_or(Step::Msg("the pickle ends inside its argument".into()))?;
+        let end = end.ok_or_else(|| msg("the pickle ends inside its argument"))?;
         let s = &self.data[self.pos..end];
         self.pos = end;
         Ok(s)
@@ -1391,8 +1429,7 @@ impl<'d> Input<'d> {
     /// GLOBAL's newline-terminated arguments.
     fn line(&mut self) -> Result<String, Step> {
         let rest = &self.data[self.pos..];
-        let n =
-            rest.iter().position(|&c| c == b'\n').ok_or(Step::Msg("the pickle ends inside a global's name".into()))?;
+        let n = rest.iter().position(|&c| c == b'\n').ok_or_else(|| msg("the pickle ends inside a global's name"))?;
         self.pos += n + 1;
         Ok(String::from_utf8_lossy(&rest[..n]).into_owned())
     }
@@ -1411,6 +1448,7 @@ fn describe(o: &Obj) -> String {
         }
         Obj::Str(s) => format!("str {s:?}"),
         Obj::Bytes(n) => format!("bytes ({n})"),
+        // Non-empty containers are flattened, never described.
         Obj::Tuple(_) => "empty tuple".into(),
         Obj::List(_) => "empty list".into(),
         Obj::Dict(_) => "empty dict".into(),

@@ -10,8 +10,8 @@
 //! All three: two cameras (`primary`, `wrist`) resized to 224×224, 7-D actions, an 8-action chunk,
 //! 4 Euler steps, interleaved cross/self DiT. `small` and `tiny` also have a 7-D state encoder.
 //! The tokenizer is the real Qwen BPE restricted to its first 2,048 merges (the project's
-//! tokenizer fixture) with the 26 special tokens; for `full` they sit at their real ids
-//! (151,643…), for the scaled-down presets right after the 2,048 ranks. The weights are random:
+//! tokenizer fixture) with the 26 special tokens right after the 2,048 ranks (`full` keeps the real
+//! 151,936-row vocabulary; only its special-token ids differ from the real checkpoint's). The weights are random:
 //! nothing these packages compute means anything, and every tool that uses them says so.
 
 use crate::action_expert;
@@ -28,8 +28,6 @@ use worldtokens_loader::{Qwen3VlConfig, TextConfig, VisionConfig};
 const TOKENIZER: &str = include_str!("../../tests/fixtures/tokenizer/qwen-2048/tokenizer.json");
 /// Ranks in the reduced tokenizer; its special tokens follow.
 const RANKS: u32 = 2048;
-/// The real id of `<|endoftext|>`, the first Qwen special token.
-const REAL_SPECIALS: u32 = 151_643;
 
 pub const PRESETS: [&str; 3] = ["full", "small", "tiny"];
 
@@ -105,12 +103,25 @@ fn scaled_vlm(vision: [usize; 4], text: [usize; 5], deepstack: Vec<usize>) -> Qw
     }
 }
 
+/// The special-token ids of the reduced tokenizer: right after its 2,048 ranks.
+fn reduced_ids(cfg: Qwen3VlConfig) -> Qwen3VlConfig {
+    Qwen3VlConfig {
+        image_token_id: RANKS + 12,
+        video_token_id: RANKS + 13,
+        vision_start_token_id: RANKS + 9,
+        vision_end_token_id: RANKS + 10,
+        ..cfg
+    }
+}
+
 /// The preset called `name`.
 pub fn preset(name: &str) -> Result<Preset> {
     let (about, vlm, json) = match name {
         "full" => (
             "the paper's geometry: Qwen3-VL-2B, a 256 × 2048 World Adapter with 12 blocks, a DiT-B action expert",
-            Qwen3VlConfig::qwen3_vl_2b(),
+            // The token ids of the reduced tokenizer (a tokenizer.json cannot leave a gap between
+            // its vocabulary and its special tokens); the vocabulary keeps its real 151,936 rows.
+            Qwen3VlConfig { ..reduced_ids(Qwen3VlConfig::qwen3_vl_2b()) },
             policy_json([256, 12, 2048, 8, 2048], [768, 12, 16, 1024, 1024, 32, 1024], 0),
         ),
         "small" => (
@@ -135,21 +146,6 @@ pub fn preset(name: &str) -> Result<Preset> {
         policy,
         policy_json: json,
     })
-}
-
-/// The reduced Qwen tokenizer with its special tokens at the ids `cfg` expects.
-fn tokenizer_json(cfg: &Qwen3VlConfig) -> Result<String> {
-    let mut v: serde_json::Value = serde_json::from_str(TOKENIZER).expect("the bundled tokenizer is valid JSON");
-    let shift = cfg.image_token_id - (RANKS + 12);
-    if shift != 0 && shift != REAL_SPECIALS - RANKS {
-        return Err(ModelError::Input(format!("no tokenizer layout puts <|image_pad|> at {}", cfg.image_token_id)));
-    }
-    for t in v["added_tokens"].as_array_mut().into_iter().flatten() {
-        if let Some(id) = t["id"].as_u64() {
-            t["id"] = (id + shift as u64).into();
-        }
-    }
-    Ok(serde_json::to_string(&v).expect("a JSON value always serializes"))
 }
 
 /// Synthetic min/max statistics for the 7-D actions (gripper not normalized).
@@ -209,7 +205,7 @@ pub fn synth_package(
     let result = (|| -> Result<()> {
         let write = |name: &str, text: &str| std::fs::write(tmp.join(name), text).map_err(|e| io(&tmp.join(name), e));
         write("config.json", &p.vlm.to_json())?;
-        write("tokenizer.json", &tokenizer_json(&p.vlm)?)?;
+        write("tokenizer.json", TOKENIZER)?;
         write("policy_config.json", &p.policy_json)?;
         write("dataset_statistics.json", STATISTICS)?;
         write(

@@ -42,3 +42,41 @@ fn synthesized_checkpoint_loads_and_runs() {
     assert!(r.outputs[out].iter().any(|&v| v != 0.0));
     std::fs::remove_file(&path).unwrap();
 }
+
+/// The presets' geometry: `full` is the paper's (the DiT-B head's parameter count is the one
+/// policy-reference.md §5B.1 verified against starVLA), and every preset's tokenizer matches its
+/// config's special-token ids.
+#[test]
+fn presets_have_the_documented_geometry() {
+    use worldtokens_models::presets::{policy_manifest, preset, PRESETS};
+    let count = |m: &[(String, Vec<usize>)], prefix: &str| -> usize {
+        m.iter().filter(|(n, _)| n.starts_with(prefix)).map(|(_, s)| s.iter().product::<usize>()).sum()
+    };
+    let full = preset("full").unwrap();
+    assert_eq!(count(&manifest(&full.vlm), "model."), 2_127_532_032);
+    let with_state = worldtokens_loader::PolicyConfig {
+        action_head: worldtokens_loader::policy::HeadSizes { state_dim: 7, ..full.policy.action_head.clone() },
+        ..full.policy.clone()
+    };
+    let m = policy_manifest(&full.vlm, &with_state);
+    assert_eq!(count(&m, "action_model.model."), 150_740_992, "DiT-B");
+    assert_eq!(count(&m, "action_model."), 155_181_319, "the whole head with a 7-D state encoder");
+    let adapter = count(&m, "world_adapter.");
+    assert!((480_000_000..540_000_000).contains(&adapter), "about 0.5 B adapter parameters, got {adapter}");
+    for name in PRESETS {
+        let p = preset(name).unwrap();
+        let tok = worldtokens_loader::Tokenizer::parse(include_str!(
+            "../../tests/fixtures/tokenizer/qwen-2048/tokenizer.json"
+        ))
+        .unwrap();
+        assert_eq!(tok.token_id("<|image_pad|>"), Some(p.vlm.image_token_id), "{name}");
+        assert_eq!(tok.token_id("<|vision_start|>"), Some(p.vlm.vision_start_token_id), "{name}");
+        assert!(p.vlm.text.vocab_size >= tok.vocab_size(), "{name}");
+        assert_eq!(
+            worldtokens_loader::Qwen3VlConfig::parse(&p.vlm.to_json()).unwrap(),
+            p.vlm,
+            "{name}: config.json round trip"
+        );
+    }
+    assert!(preset("huge").unwrap_err().to_string().contains("full, small, tiny"));
+}
