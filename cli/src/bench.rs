@@ -58,6 +58,25 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
     Ok((w, h))
 }
 
+/// Read files through a 16 MiB buffer; (milliseconds, bytes).
+fn read_files(files: &[PathBuf]) -> Result<(f64, u64), String> {
+    use std::io::Read;
+    let t = Instant::now();
+    let mut buf = vec![0u8; 16 << 20];
+    let mut total = 0u64;
+    for f in files {
+        let mut file = std::fs::File::open(f).map_err(|e| format!("cannot read {}: {e}", f.display()))?;
+        loop {
+            let n = file.read(&mut buf).map_err(|e| format!("cannot read {}: {e}", f.display()))?;
+            if n == 0 {
+                break;
+            }
+            total += n as u64;
+        }
+    }
+    Ok((t.elapsed().as_secs_f64() * 1e3, total))
+}
+
 /// The q-quantile of sorted values (nearest rank).
 fn quantile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
@@ -100,8 +119,14 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
         package.policy.cameras = (0..a.views).map(|i| format!("view{i}")).collect();
     }
     package.policy.image_size = Some([a.image_size.0, a.image_size.1]);
+    let mut files: Vec<PathBuf> =
+        package.vlm_weights.paths().iter().chain(&package.policy_weights.paths()).map(|p| p.to_path_buf()).collect();
+    files.dedup();
     let policy = Policy::from_package(&e, package, dtype).map_err(|e| err(&e))?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    // The yardstick for the load: reading the same weight files once, sequentially (through the
+    // page cache, which the load has just warmed: both are measured warm).
+    let (read_ms, weight_bytes) = read_files(&files)?;
     let samples = builtin::sample_views();
     let images: Vec<Rgb8> = (0..a.views)
         .map(|i| resize_bicubic(&samples[i % samples.len()], a.image_size.0, a.image_size.1, Resampler::Pil))
@@ -193,8 +218,10 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
                     ("compile", num(compile_ms)),
                     ("first_step", num(first_ms)),
                     ("total", num(device_ms + load_ms + compile_ms + first_ms)),
+                    ("read_weights", num(read_ms)),
                 ]),
             ),
+            ("weight_file_bytes", Value::Int(weight_bytes)),
             (
                 "step_ms",
                 Value::obj(vec![
@@ -224,6 +251,11 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
     );
     println!(
         "cold start   device {device_ms:.0} ms, load + upload {load_ms:.0} ms, compile {compile_ms:.0} ms, first step {first_ms:.0} ms"
+    );
+    println!(
+        "load         {:.2}× the time to read the {:.1} MB of weight files ({read_ms:.0} ms, page cache warm for both)",
+        load_ms / read_ms.max(1e-3),
+        weight_bytes as f64 / 1e6
     );
     println!(
         "steady state median {med:.1} ms  p10 {:.1}  p90 {:.1}  max {:.1}  ({} iterations after {} warm-up)",

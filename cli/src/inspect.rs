@@ -4,11 +4,12 @@ use crate::json::Value;
 use clap::Args;
 use std::path::PathBuf;
 use worldtokens_loader::policy::{Architecture, NormMode, VlmFeatures};
+use worldtokens_loader::pt::PtArchive;
 use worldtokens_loader::{Checkpoint, FileDtype, Package, PackageFormat};
 
 #[derive(Args)]
 pub struct InspectArgs {
-    /// A source package folder or a converted file
+    /// A source package folder, a converted file, or any checkpoint (.safetensors, .pt)
     path: PathBuf,
     /// Also list every tensor (name, dtype, shape)
     #[arg(long)]
@@ -38,8 +39,96 @@ fn dtype_name(d: FileDtype) -> &'static str {
     }
 }
 
+/// A checkpoint that is not a policy package (a framework checkpoint, a plain safetensors file):
+/// its tensors grouped by key prefix, so one can see what a conversion would keep.
+fn raw(a: &InspectArgs) -> Result<(), String> {
+    let mut rows: Vec<(String, String, Vec<usize>)> = Vec::new();
+    let is_pt = matches!(a.path.extension().and_then(|e| e.to_str()), Some("pt" | "pth" | "bin"));
+    if is_pt {
+        let ar = PtArchive::open(&a.path).map_err(|e| e.to_string())?;
+        rows.extend(ar.tensors().iter().map(|t| (t.name.clone(), t.dtype.name().to_string(), t.shape.clone())));
+    } else {
+        let ck = Checkpoint::open(&a.path).map_err(|e| e.to_string())?;
+        for n in ck.names() {
+            let t = ck.get(n).expect("listed");
+            rows.push((n.to_string(), dtype_name(t.dtype).to_string(), t.shape.to_vec()));
+        }
+    }
+    let mut groups: Vec<(String, usize, usize)> = Vec::new();
+    for (n, _, shape) in &rows {
+        let depth = if n.starts_with("qwen_vl_interface.") { 4 } else { 1 };
+        let prefix: String = n.split('.').take(depth).collect::<Vec<_>>().join(".");
+        let count: usize = shape.iter().product();
+        match groups.iter_mut().find(|(p, _, _)| *p == prefix) {
+            Some(g) => {
+                g.1 += 1;
+                g.2 += count;
+            }
+            None => groups.push((prefix, 1, count)),
+        }
+    }
+    if a.json {
+        let g = groups
+            .iter()
+            .map(|(p, n, c)| {
+                Value::obj(vec![
+                    ("prefix", Value::str(p.clone())),
+                    ("tensors", Value::Int(*n as u64)),
+                    ("parameters", Value::Int(*c as u64)),
+                ])
+            })
+            .collect();
+        let mut fields = vec![
+            ("path", Value::str(a.path.display().to_string())),
+            ("format", Value::str("checkpoint (not a policy package)")),
+            ("groups", Value::Arr(g)),
+        ];
+        if a.tensors {
+            let l = rows
+                .iter()
+                .map(|(n, d, s)| {
+                    Value::obj(vec![
+                        ("name", Value::str(n.clone())),
+                        ("dtype", Value::str(d.clone())),
+                        ("shape", Value::Arr(s.iter().map(|&x| Value::Int(x as u64)).collect())),
+                    ])
+                })
+                .collect();
+            fields.push(("tensors", Value::Arr(l)));
+        }
+        println!("{}", Value::obj(fields).render());
+        return Ok(());
+    }
+    println!(
+        "{} — a checkpoint, not a policy package ({} tensors); `worldtokens convert` turns it into one",
+        a.path.display(),
+        rows.len()
+    );
+    for (p, n, c) in &groups {
+        println!("  {p:<48} {n:>6} tensors {:>10.1} M params", *c as f64 / 1e6);
+    }
+    if a.tensors {
+        for (n, d, s) in &rows {
+            println!("  {n}  {d} {s:?}");
+        }
+    }
+    Ok(())
+}
+
 pub fn run(a: &InspectArgs) -> Result<(), String> {
-    let p = Package::open(&a.path).map_err(|e| e.to_string())?;
+    let is_file = a.path.is_file();
+    let p = match Package::open(&a.path) {
+        Ok(p) => p,
+        // Not a package but a readable checkpoint: show what it holds.
+        Err(e)
+            if is_file
+                && (e.to_string().contains("not a converted worldtokens policy")
+                    || a.path.extension().is_some_and(|x| x == "pt" || x == "pth" || x == "bin")) =>
+        {
+            return raw(a)
+        }
+        Err(e) => return Err(e.to_string()),
+    };
     let cks: Vec<&Checkpoint> = match p.format {
         PackageFormat::Source => vec![&p.vlm_weights, &p.policy_weights],
         PackageFormat::Converted => vec![&p.vlm_weights],

@@ -215,6 +215,12 @@ fn framework_checkpoint_converts_like_its_source_package() {
         assert_eq!((x.dtype(), x.shape()), (y.dtype(), y.shape()), "{n}");
         assert!(x.data() == y.data(), "tensor {n} differs between the .pt and the source package");
     }
+    // inspect shows what a framework checkpoint holds, by prefix.
+    let out = ok(w(&["inspect", pt.to_str().unwrap()]), "inspect .pt");
+    assert!(
+        out.contains("not a policy package") && out.contains("world_model") && out.contains("action_model"),
+        "{out}"
+    );
     // A pickle that asks to run code is refused before anything is written.
     let evil = fixtures().join("pt/evil.pt");
     let args = ["convert", evil.to_str().unwrap(), "--configs", pkg.to_str().unwrap(), "--out", "evil.wt.safetensors"];

@@ -13,7 +13,7 @@
 //!   backward_hooks[, metadata])`, and each storage a *persistent id*, the tuple
 //!   `('storage', torch.FloatStorage (or a dtype), key, location, numel)`, that names its bytes;
 //! * `<folder>/data/<key>`: the raw bytes of each storage, in the byte order of
-//! * `<folder>/byteorder`: `little` or `big` (absent in files older than PyTorch 1.10: little);
+//! * `<folder>/byteorder`: `little` or `big` (older files lack it and are little-endian);
 //! * `<folder>/version`, `<folder>/.data/serialization_id`, ...: not needed here.
 //!
 //! The zip layer is read from the central directory (torch writes zero sizes and CRCs into the local
@@ -29,12 +29,15 @@
 //! never imports, calls or executes anything. `GLOBAL`/`STACK_GLOBAL` are accepted only for a short
 //! allow-list (the tensor and parameter rebuild functions, `collections.OrderedDict`, the storage
 //! types and dtypes, `_codecs.encode` for bytes), each of which this module implements itself as a
-//! pure data constructor; any other global is refused with an error that names it, before anything
-//! else happens. Opcodes outside the list that real checkpoints use are refused too. Every size,
-//! offset and stride read from the file is checked, with overflow-checked arithmetic, against the
-//! bytes actually there, and the machine's stack, memo, object count and nesting are bounded, so a
-//! hostile or truncated file yields an error, never a panic, an out-of-bounds read or an
-//! unbounded allocation.
+//! pure data constructor; any other global is refused, with an error that names it, as soon as it
+//! is read. So are the opcodes `torch.save` never writes (INST, OBJ, EXT*, protocol 0's text forms,
+//! out-of-band buffers); BUILD is accepted only on a dict, and its state (a state dict's `_metadata`)
+//! is ignored. Every size, offset and stride read from the file is checked, with overflow-checked
+//! arithmetic, against the bytes actually there, and the machine's stack, memo, object count and
+//! nesting are bounded, so a hostile or truncated file yields an error, never a panic, an
+//! out-of-bounds read or an allocation out of proportion to the file. (One exception by design: a
+//! tensor with stride-0 dims, as `expand` makes, is larger than its storage when gathered; see
+//! [`PtArchive::data`].)
 
 use crate::error::{LoadError, Result};
 use std::borrow::Cow;
@@ -154,6 +157,8 @@ pub struct PtArchive {
     map: memmap2::Mmap,
     records: HashMap<String, Record>,
     tensors: Vec<PtTensor>,
+    /// Name to position in `tensors`.
+    by_name: HashMap<String, usize>,
     other: Vec<(String, String)>,
 }
 
@@ -214,6 +219,7 @@ impl PtArchive {
         let mut flat = Flat { tensors: Vec::new(), other: Vec::new(), budget: VISIT_BUDGET };
         vm.flatten(vm.root, String::new(), 0, &mut flat)?;
         let Flat { tensors, other, .. } = flat;
+        let by_name: HashMap<String, usize> = tensors.iter().enumerate().map(|(i, t)| (t.0.clone(), i)).collect();
         let mut seen = HashSet::new();
         for name in tensors.iter().map(|t| &t.0).chain(other.iter().map(|o| &o.0)) {
             if !seen.insert(name.as_str()) {
@@ -237,7 +243,7 @@ impl PtArchive {
             check_extent(&cx, &t, bytes.len())?;
             out.push(t);
         }
-        Ok(PtArchive { path: path.to_path_buf(), map, records, tensors: out, other })
+        Ok(PtArchive { path: path.to_path_buf(), map, records, tensors: out, by_name, other })
     }
 
     /// The file this archive was opened from.
@@ -252,7 +258,7 @@ impl PtArchive {
 
     /// The tensor with this dotted name.
     pub fn get(&self, name: &str) -> Option<&PtTensor> {
-        self.tensors.iter().find(|t| t.name == name)
+        self.by_name.get(name).map(|&i| &self.tensors[i])
     }
 
     /// Non-tensor plain values found in the dict (name, short description), e.g. `("epoch", "int 3")`,
@@ -262,7 +268,8 @@ impl PtArchive {
     }
 
     /// The tensor's elements in row-major (C-contiguous) order, little-endian: borrowed from the mapping
-    /// when the stored tensor is contiguous, gathered through its strides otherwise.
+    /// when the stored tensor is contiguous, gathered through its strides otherwise. A stride-0 (expanded)
+    /// tensor gathers to more bytes than the file holds: check [`PtTensor::nbytes`] first if that matters.
     pub fn data(&self, t: &PtTensor) -> Result<Cow<'_, [u8]>> {
         let cx = Cx { path: &self.path };
         // `t` may come from another archive; everything is checked again rather than trusted.
@@ -808,79 +815,91 @@ struct Vm<'c, 'p> {
     root: Id,
 }
 
-/// Pickle opcodes by byte, for the names in error messages.
-fn opcode_name(op: u8) -> &'static str {
-    match op {
-        b'(' => "MARK",
-        b'.' => "STOP",
-        b'0' => "POP",
-        b'1' => "POP_MARK",
-        b'2' => "DUP",
-        b'F' => "FLOAT",
-        b'I' => "INT",
-        b'J' => "BININT",
-        b'K' => "BININT1",
-        b'L' => "LONG",
-        b'M' => "BININT2",
-        b'N' => "NONE",
-        b'P' => "PERSID",
-        b'Q' => "BINPERSID",
-        b'R' => "REDUCE",
-        b'S' => "STRING",
-        b'T' => "BINSTRING",
-        b'U' => "SHORT_BINSTRING",
-        b'V' => "UNICODE",
-        b'X' => "BINUNICODE",
-        b'a' => "APPEND",
-        b'b' => "BUILD",
-        b'c' => "GLOBAL",
-        b'd' => "DICT",
-        b'}' => "EMPTY_DICT",
-        b'e' => "APPENDS",
-        b'g' => "GET",
-        b'h' => "BINGET",
-        b'i' => "INST",
-        b'j' => "LONG_BINGET",
-        b'l' => "LIST",
-        b']' => "EMPTY_LIST",
-        b'o' => "OBJ",
-        b'p' => "PUT",
-        b'q' => "BINPUT",
-        b'r' => "LONG_BINPUT",
-        b's' => "SETITEM",
-        b't' => "TUPLE",
-        b')' => "EMPTY_TUPLE",
-        b'u' => "SETITEMS",
-        b'G' => "BINFLOAT",
-        0x80 => "PROTO",
-        0x81 => "NEWOBJ",
-        0x82 => "EXT1",
-        0x83 => "EXT2",
-        0x84 => "EXT4",
-        0x85 => "TUPLE1",
-        0x86 => "TUPLE2",
-        0x87 => "TUPLE3",
-        0x88 => "NEWTRUE",
-        0x89 => "NEWFALSE",
-        0x8a => "LONG1",
-        0x8b => "LONG4",
-        b'B' => "BINBYTES",
-        b'C' => "SHORT_BINBYTES",
-        0x8c => "SHORT_BINUNICODE",
-        0x8d => "BINUNICODE8",
-        0x8e => "BINBYTES8",
-        0x8f => "EMPTY_SET",
-        0x90 => "ADDITEMS",
-        0x91 => "FROZENSET",
-        0x92 => "NEWOBJ_EX",
-        0x93 => "STACK_GLOBAL",
-        0x94 => "MEMOIZE",
-        0x95 => "FRAME",
-        0x96 => "BYTEARRAY8",
-        0x97 => "NEXT_BUFFER",
-        0x98 => "READONLY_BUFFER",
-        _ => "unknown",
-    }
+/// The pickle opcodes with CPython's `pickletools` names, including those refused (for messages).
+macro_rules! opcodes {
+    ($($name:ident = $code:expr,)*) => {
+        mod op {
+            $(pub const $name: u8 = $code;)*
+        }
+
+        fn opcode_name(code: u8) -> &'static str {
+            match code {
+                $(op::$name => stringify!($name),)*
+                _ => "unknown",
+            }
+        }
+    };
+}
+
+opcodes! {
+    MARK = b'(',
+    STOP = b'.',
+    POP = b'0',
+    POP_MARK = b'1',
+    DUP = b'2',
+    FLOAT = b'F',
+    INT = b'I',
+    BININT = b'J',
+    BININT1 = b'K',
+    LONG = b'L',
+    BININT2 = b'M',
+    NONE = b'N',
+    PERSID = b'P',
+    BINPERSID = b'Q',
+    REDUCE = b'R',
+    STRING = b'S',
+    BINSTRING = b'T',
+    SHORT_BINSTRING = b'U',
+    UNICODE = b'V',
+    BINUNICODE = b'X',
+    APPEND = b'a',
+    BUILD = b'b',
+    GLOBAL = b'c',
+    DICT = b'd',
+    EMPTY_DICT = b'}',
+    APPENDS = b'e',
+    GET = b'g',
+    BINGET = b'h',
+    INST = b'i',
+    LONG_BINGET = b'j',
+    LIST = b'l',
+    EMPTY_LIST = b']',
+    OBJ = b'o',
+    PUT = b'p',
+    BINPUT = b'q',
+    LONG_BINPUT = b'r',
+    SETITEM = b's',
+    TUPLE = b't',
+    EMPTY_TUPLE = b')',
+    SETITEMS = b'u',
+    BINFLOAT = b'G',
+    PROTO = 0x80,
+    NEWOBJ = 0x81,
+    EXT1 = 0x82,
+    EXT2 = 0x83,
+    EXT4 = 0x84,
+    TUPLE1 = 0x85,
+    TUPLE2 = 0x86,
+    TUPLE3 = 0x87,
+    NEWTRUE = 0x88,
+    NEWFALSE = 0x89,
+    LONG1 = 0x8a,
+    LONG4 = 0x8b,
+    BINBYTES = b'B',
+    SHORT_BINBYTES = b'C',
+    SHORT_BINUNICODE = 0x8c,
+    BINUNICODE8 = 0x8d,
+    BINBYTES8 = 0x8e,
+    EMPTY_SET = 0x8f,
+    ADDITEMS = 0x90,
+    FROZENSET = 0x91,
+    NEWOBJ_EX = 0x92,
+    STACK_GLOBAL = 0x93,
+    MEMOIZE = 0x94,
+    FRAME = 0x95,
+    BYTEARRAY8 = 0x96,
+    NEXT_BUFFER = 0x97,
+    READONLY_BUFFER = 0x98,
 }
 
 impl<'c, 'p> Vm<'c, 'p> {
@@ -890,15 +909,15 @@ impl<'c, 'p> Vm<'c, 'p> {
         let mut inp = Input { data, pos: 0 };
         loop {
             let at = inp.pos;
-            let Some(&op) = data.get(at) else {
+            let Some(&code) = data.get(at) else {
                 return Err(vm.bad(at, "ends before its STOP opcode"));
             };
             inp.pos += 1;
-            vm.step(&mut inp, op).map_err(|e| match e {
+            vm.step(&mut inp, code).map_err(|e| match e {
                 Step::Err(e) => e,
-                Step::Msg(m) => vm.bad(at, &format!("{} ({}): {m}", opcode_name(op), op_hex(op))),
+                Step::Msg(m) => vm.bad(at, &format!("{} ({}): {m}", opcode_name(code), op_hex(code))),
             })?;
-            if op == b'.' {
+            if code == op::STOP {
                 return Ok(vm);
             }
         }
@@ -908,28 +927,28 @@ impl<'c, 'p> Vm<'c, 'p> {
         self.cx.err(format!("its pickle (`data.pkl`) is malformed at byte {at}: {what}"), CORRUPT)
     }
 
-    fn step(&mut self, inp: &mut Input, op: u8) -> Result<(), Step> {
-        match op {
-            0x80 => {
+    fn step(&mut self, inp: &mut Input, code: u8) -> Result<(), Step> {
+        match code {
+            op::PROTO => {
                 let v = inp.u8()?;
                 if v > 5 {
                     return Err(msg(format!("pickle protocol {v} is newer than the 5 this reader knows")));
                 }
             }
-            0x95 => {
+            op::FRAME => {
                 // Frames only group opcodes for buffered reading; the opcodes inside are read as usual.
                 inp.u64()?;
             }
-            b'.' => {
+            op::STOP => {
                 self.root = self.pop()?;
             }
-            b'(' => {
+            op::MARK => {
                 if self.marks.len() >= MAX_NESTING {
                     return Err(msg(format!("more than {MAX_NESTING} nested containers")));
                 }
                 self.marks.push(self.stack.len());
             }
-            b'0' => {
+            op::POP => {
                 // As CPython: a MARK on top is popped like a value.
                 if self.marks.last() == Some(&self.stack.len()) {
                     self.marks.pop();
@@ -937,89 +956,89 @@ impl<'c, 'p> Vm<'c, 'p> {
                     self.pop()?;
                 }
             }
-            b'1' => {
+            op::POP_MARK => {
                 self.pop_mark()?;
             }
-            b'2' => {
+            op::DUP => {
                 let top = self.top()?;
                 self.push_id(top)?;
             }
-            b'}' => self.push(Obj::Dict(Vec::new()))?,
-            b']' => self.push(Obj::List(Vec::new()))?,
-            b')' => self.push(Obj::Tuple(Vec::new()))?,
-            b't' => {
+            op::EMPTY_DICT => self.push(Obj::Dict(Vec::new()))?,
+            op::EMPTY_LIST => self.push(Obj::List(Vec::new()))?,
+            op::EMPTY_TUPLE => self.push(Obj::Tuple(Vec::new()))?,
+            op::TUPLE => {
                 let items = self.pop_mark()?;
                 self.push(Obj::Tuple(items))?;
             }
-            0x85..=0x87 => {
-                let n = usize::from(op - 0x84);
+            op::TUPLE1..=op::TUPLE3 => {
+                let n = usize::from(code - op::TUPLE1 + 1);
                 let items = self.pop_n(n)?;
                 self.push(Obj::Tuple(items))?;
             }
-            b'l' => {
+            op::LIST => {
                 let items = self.pop_mark()?;
                 self.push(Obj::List(items))?;
             }
-            b'd' => {
+            op::DICT => {
                 let items = self.pop_mark()?;
                 let pairs = pairs(items)?;
                 self.push(Obj::Dict(pairs))?;
             }
-            b'a' => {
+            op::APPEND => {
                 let v = self.pop()?;
                 let list = self.top()?;
                 self.list_mut(list)?.push(v);
             }
-            b'e' => {
+            op::APPENDS => {
                 let items = self.pop_mark()?;
                 let list = self.top()?;
                 self.list_mut(list)?.extend(items);
             }
-            b's' => {
+            op::SETITEM => {
                 let v = self.pop()?;
                 let k = self.pop()?;
                 let dict = self.top()?;
                 self.dict_mut(dict)?.push((k, v));
             }
-            b'u' => {
+            op::SETITEMS => {
                 let items = self.pop_mark()?;
                 let pairs = pairs(items)?;
                 let dict = self.top()?;
                 self.dict_mut(dict)?.extend(pairs);
             }
-            b'q' => {
+            op::BINPUT => {
                 let i = inp.u8()?.into();
                 self.put(i)?;
             }
-            b'r' => {
+            op::LONG_BINPUT => {
                 let i = inp.u32()?;
                 self.put(i)?;
             }
-            0x94 => {
+            op::MEMOIZE => {
                 let i = u32::try_from(self.memo.len()).map_err(|_| msg("memo too large"))?;
                 self.put(i)?;
             }
-            b'h' => {
+            op::BINGET => {
                 let i = inp.u8()?.into();
                 self.get(i)?;
             }
-            b'j' => {
+            op::LONG_BINGET => {
                 let i = inp.u32()?;
                 self.get(i)?;
             }
-            b'J' => {
+            op::BININT => {
                 let v = inp.u32()? as i32;
                 self.push(Obj::Int(v.into()))?;
             }
-            b'K' => {
+            op::BININT1 => {
                 let v = inp.u8()?;
                 self.push(Obj::Int(v.into()))?;
             }
-            b'M' => {
+            op::BININT2 => {
                 let v = inp.u16()?;
                 self.push(Obj::Int(v.into()))?;
             }
-            0x8a => {
+            op::LONG1 => {
                 let n = usize::from(inp.u8()?);
                 let b = inp.take(n)?;
                 let obj = if n <= 8 {
@@ -1033,17 +1052,17 @@ impl<'c, 'p> Vm<'c, 'p> {
                 };
                 self.push(obj)?;
             }
-            b'G' => {
+            op::BINFLOAT => {
                 let v = f64::from_bits(inp.u64()?.swap_bytes());
                 self.push(Obj::Float(v))?;
             }
-            b'N' => self.push(Obj::None)?,
-            0x88 => self.push(Obj::Bool(true))?,
-            0x89 => self.push(Obj::Bool(false))?,
-            b'X' | 0x8c | 0x8d => {
-                let n = match op {
-                    b'X' => inp.u32()?.into(),
-                    0x8c => inp.u8()?.into(),
+            op::NONE => self.push(Obj::None)?,
+            op::NEWTRUE => self.push(Obj::Bool(true))?,
+            op::NEWFALSE => self.push(Obj::Bool(false))?,
+            op::BINUNICODE | op::SHORT_BINUNICODE | op::BINUNICODE8 => {
+                let n = match code {
+                    op::BINUNICODE => inp.u32()?.into(),
+                    op::SHORT_BINUNICODE => inp.u8()?.into(),
                     _ => inp.u64()?,
                 };
                 // `take` checks the length against the bytes that are there before anything is allocated.
@@ -1051,9 +1070,9 @@ impl<'c, 'p> Vm<'c, 'p> {
                 let s = std::str::from_utf8(b).map_err(|_| msg("a string that is not UTF-8"))?;
                 self.push(Obj::Str(s.to_string()))?;
             }
-            b'T' | b'U' => {
+            op::BINSTRING | op::SHORT_BINSTRING => {
                 // Python 2 `str`: bytes, read as Latin-1 like `torch.load(encoding="latin1")`.
-                let n = if op == b'T' {
+                let n = if code == op::BINSTRING {
                     let n = inp.u32()? as i32;
                     usize::try_from(n).map_err(|_| msg("a negative string length"))?
                 } else {
@@ -1062,22 +1081,22 @@ impl<'c, 'p> Vm<'c, 'p> {
                 let s = inp.take(n)?.iter().map(|&c| char::from(c)).collect();
                 self.push(Obj::Str(s))?;
             }
-            b'B' | b'C' | 0x8e => {
-                let n = match op {
-                    b'B' => inp.u32()?.into(),
-                    b'C' => inp.u8()?.into(),
+            op::BINBYTES | op::SHORT_BINBYTES | op::BINBYTES8 => {
+                let n = match code {
+                    op::BINBYTES => inp.u32()?.into(),
+                    op::SHORT_BINBYTES => inp.u8()?.into(),
                     _ => inp.u64()?,
                 };
                 let b = inp.take(usize::try_from(n).unwrap_or(usize::MAX))?;
                 self.push(Obj::Bytes(b.len()))?;
             }
-            b'c' => {
+            op::GLOBAL => {
                 let module = inp.line()?;
                 let name = inp.line()?;
                 let g = Global::resolve(self.cx, &module, &name).map_err(Step::Err)?;
                 self.push(Obj::Global(g))?;
             }
-            0x93 => {
+            op::STACK_GLOBAL => {
                 let name = self.pop()?;
                 let module = self.pop()?;
                 let (Obj::Str(module), Obj::Str(name)) = (&self.objs[module], &self.objs[name]) else {
@@ -1086,15 +1105,15 @@ impl<'c, 'p> Vm<'c, 'p> {
                 let g = Global::resolve(self.cx, module, name).map_err(Step::Err)?;
                 self.push(Obj::Global(g))?;
             }
-            b'R' => {
+            op::REDUCE => {
                 let args = self.pop()?;
                 let f = self.pop()?;
                 let out = self.reduce(f, args)?;
                 self.push_id(out)?;
             }
-            0x81 | 0x92 => {
+            op::NEWOBJ | op::NEWOBJ_EX => {
                 // `cls.__new__(cls, *args)`: only an empty OrderedDict can be made this way.
-                if op == 0x92 {
+                if code == op::NEWOBJ_EX {
                     self.pop()?;
                 }
                 let _args = self.pop()?;
@@ -1104,7 +1123,7 @@ impl<'c, 'p> Vm<'c, 'p> {
                     _ => return Err(msg(format!("cannot create an instance of {}", self.what(cls)))),
                 }
             }
-            b'b' => {
+            op::BUILD => {
                 // An OrderedDict with attributes (a state dict's `_metadata`): the state is not needed.
                 let _state = self.pop()?;
                 let obj = self.top()?;
@@ -1112,7 +1131,7 @@ impl<'c, 'p> Vm<'c, 'p> {
                     return Err(msg(format!("cannot set the state of {}", self.what(obj))));
                 }
             }
-            b'Q' => {
+            op::BINPERSID => {
                 let pid = self.pop()?;
                 let storage = self.persistent_load(pid)?;
                 self.push(Obj::Storage(Box::new(storage)))?;
@@ -1121,8 +1140,8 @@ impl<'c, 'p> Vm<'c, 'p> {
                 let what = format!(
                     "its pickle uses opcode {} ({}), which this reader does not support (it reads what \
                      `torch.save` writes with pickle protocols 2 to 5)",
-                    opcode_name(op),
-                    op_hex(op)
+                    opcode_name(code),
+                    op_hex(code)
                 );
                 return Err(Step::Err(self.cx.err(what, RESAVE)));
             }

@@ -45,6 +45,9 @@ enum Elem {
     Other(&'static str),
 }
 
+/// A source tensor: element type, shape, bytes (borrowed from the mapping where possible).
+type Fetched<'a> = (Elem, Vec<usize>, Cow<'a, [u8]>);
+
 enum Tensors {
     Safetensors(Vec<Checkpoint>),
     Pt(PtArchive),
@@ -74,7 +77,7 @@ impl Source {
         keys.into_iter().map(|k| (self.engine_name(&k), k)).map(|(e, k)| (k, e)).collect()
     }
 
-    fn get(&self, key: &str) -> Result<Option<(Elem, Vec<usize>, Cow<'_, [u8]>)>> {
+    fn get(&self, key: &str) -> Result<Option<Fetched<'_>>> {
         match &self.tensors {
             Tensors::Safetensors(cks) => Ok(cks.iter().find_map(|c| c.get(key)).map(|t| {
                 let elem = match t.dtype {

@@ -206,9 +206,14 @@ impl Policy {
         let fio = self.head.record(&mut rec, &encoder, &flow)?;
         let out = rec.output(&fio.actions)?;
         let captured = if opts.capture {
-            let f = rec.output(&features)?;
-            let w = world_tokens.as_ref().map(|w| rec.output(w)).transpose()?;
-            Some((f, w, features.shape().to_vec(), world_tokens.as_ref().map(|w| w.shape().to_vec())))
+            Some(CaptureSlots {
+                features: rec.output(&features)?,
+                feature_shape: features.shape().to_vec(),
+                world_tokens: match &world_tokens {
+                    Some(w) => Some((rec.output(w)?, w.shape().to_vec())),
+                    None => None,
+                },
+            })
         } else {
             None
         };
@@ -234,6 +239,13 @@ impl Policy {
     }
 }
 
+/// Where the captured tensors are among the graph's outputs, and their shapes.
+struct CaptureSlots {
+    features: usize,
+    feature_shape: Vec<usize>,
+    world_tokens: Option<(usize, Vec<usize>)>,
+}
+
 /// A policy compiled for one camera set, image size and maximum instruction length.
 pub struct CompiledPolicy<'p> {
     policy: &'p Policy,
@@ -250,8 +262,8 @@ pub struct CompiledPolicy<'p> {
     key_mask: Tensor,
     graph: Graph,
     out: usize,
-    /// Output slots of the features and world tokens, with their shapes, when capturing.
-    captured: Option<(usize, Option<usize>, Vec<usize>, Option<Vec<usize>>)>,
+    /// Output slots of the features and world tokens when capturing.
+    captured: Option<CaptureSlots>,
     rng: u64,
 }
 
@@ -365,17 +377,17 @@ impl CompiledPolicy<'_> {
         if let Some(stats) = &p.package.statistics {
             stats.unnormalize(cfg.normalization_mode, &mut actions);
         }
-        let capture = self.captured.as_ref().map(|(f, w, fshape, wshape)| {
-            let d = fshape[1];
+        let capture = self.captured.as_ref().map(|slots| {
+            let d = slots.feature_shape[1];
             let patch_dim = pre.patch_dim();
             Capture {
                 pixel_shape: [pixels.len() / patch_dim, patch_dim],
                 pixel_values: pixels,
                 input_ids: ids[..real].to_vec(),
                 // Only the real prompt rows: the pads are not part of the reference's input.
-                features: report.outputs[*f][..real * d].to_vec(),
+                features: report.outputs[slots.features][..real * d].to_vec(),
                 feature_shape: [real, d],
-                world_tokens: w.zip(wshape.as_ref()).map(|(w, s)| (report.outputs[w].clone(), [s[0], s[1]])),
+                world_tokens: slots.world_tokens.as_ref().map(|(w, s)| (report.outputs[*w].clone(), [s[0], s[1]])),
             }
         });
         Ok(ActionChunk {
