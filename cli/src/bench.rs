@@ -123,6 +123,7 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
         package.vlm_weights.paths().iter().chain(&package.policy_weights.paths()).map(|p| p.to_path_buf()).collect();
     files.dedup();
     let policy = Policy::from_package(&e, package, dtype).map_err(|e| err(&e))?;
+    e.finish_uploads().map_err(|e| err(&e))?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     // The yardstick for the load: reading the same weight files once, sequentially (through the
     // page cache, which the load has just warmed: both are measured warm).

@@ -221,6 +221,17 @@ impl Engine {
         Ok(t)
     }
 
+    /// Wait until every queued upload has reached the device (uploads are otherwise flushed by
+    /// the next submit); for honest load timings.
+    pub fn finish_uploads(&self) -> Result<()> {
+        self.gpu.queue.submit([]);
+        self.gpu
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("waiting for uploads: {e}")))?;
+        Ok(())
+    }
+
     /// A weight whose bytes are already in `dtype` (little-endian, row-major, as safetensors stores
     /// them): copied to the GPU as they are, with no conversion. Rows are padded to 8 columns only
     /// when the width needs it, so the usual case is one straight copy from the memory map.

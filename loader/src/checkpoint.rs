@@ -130,6 +130,9 @@ impl Checkpoint {
             // SAFETY: the mapping is read-only; a checkpoint modified while in use is the user's
             // error and at worst yields wrong values, as with any reader of a changing file.
             let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| io(path, e))?;
+            // Weights are read front to back once at load: ask for aggressive read-ahead.
+            #[cfg(unix)]
+            let _ = map.advise(memmap2::Advice::Sequential);
             let (header, meta) = safetensors::SafeTensors::read_metadata(&map)
                 .map_err(|e| io(path, format!("not a valid safetensors file ({e:?})")))?;
             let base = 8 + header;
