@@ -116,6 +116,12 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
     let random = package.files.iter().any(|(_, t)| t.contains("random weights (synthetic"));
     // The protocol fixes the views: N cameras, each fed at the benchmark's size.
     if package.policy.cameras.len() != a.views {
+        eprintln!(
+            "timing {} view(s); the package has {} camera(s) ({})",
+            a.views,
+            package.policy.cameras.len(),
+            package.policy.cameras.join(", ")
+        );
         package.policy.cameras = (0..a.views).map(|i| format!("view{i}")).collect();
     }
     package.policy.image_size = Some([a.image_size.0, a.image_size.1]);
