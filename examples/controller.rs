@@ -26,6 +26,9 @@ fn arg(name: &str) -> Option<String> {
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let hz: f64 = arg("--hz").map(|v| v.parse()).transpose()?.unwrap_or(5.0);
     let steps: usize = arg("--steps").map(|v| v.parse()).transpose()?.unwrap_or(20);
+    if !(hz.is_finite() && hz > 0.0) || steps == 0 {
+        return Err("--hz must be a positive rate and --steps at least 1".into());
+    }
     let synthesized = arg("--model").is_none();
     let model = match arg("--model") {
         Some(m) => PathBuf::from(m),

@@ -94,6 +94,7 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
     }
     let e = Engine::new(opts).map_err(|e| err(&e))?;
     let package = Package::open(&path).map_err(|e| err(&e))?;
+    package.notes.iter().for_each(|n| eprintln!("note: {n}"));
     let dtype = match (&a.dtype, &package.stored_dtype) {
         (Some(d), _) | (None, Some(d)) => DType::parse(d).map_err(|e| err(&e))?,
         (None, None) => DType::BF16,
@@ -127,9 +128,8 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         dump(path, &tensors)?;
     }
     if builtin && !a.json {
-        println!(
-            "policy: the built-in `small` preset (RANDOM weights: the actions mean nothing) with bundled sample views"
-        );
+        let views = if a.images.is_empty() { " with the bundled sample views" } else { "" };
+        println!("policy: the built-in `small` preset (RANDOM weights: the actions mean nothing){views}");
     }
     let rows: Vec<&[f32]> = chunk.actions.chunks(chunk.action_dim).collect();
     if a.json {

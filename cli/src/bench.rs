@@ -77,13 +77,16 @@ fn read_files(files: &[PathBuf]) -> Result<(f64, u64), String> {
     Ok((t.elapsed().as_secs_f64() * 1e3, total))
 }
 
-/// The q-quantile of sorted values (nearest rank).
+/// The q-quantile of sorted values, interpolated linearly between the order statistics (numpy's
+/// default): the median of an even count is the mean of the two middle values.
 fn quantile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }
-    let i = ((q * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1);
-    sorted[i]
+    let pos = q.clamp(0.0, 1.0) * (sorted.len() - 1) as f64;
+    let (lo, frac) = (pos.floor() as usize, pos.fract());
+    let hi = (lo + 1).min(sorted.len() - 1);
+    sorted[lo] + frac * (sorted[hi] - sorted[lo])
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -109,6 +112,7 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
     let device_ms = t.elapsed().as_secs_f64() * 1e3;
     let t = Instant::now();
     let mut package = Package::open(&path).map_err(|e| err(&e))?;
+    package.notes.iter().for_each(|n| eprintln!("note: {n}"));
     let dtype = match (&a.dtype, &package.stored_dtype) {
         (Some(d), _) | (None, Some(d)) => DType::parse(d).map_err(|e| err(&e))?,
         (None, None) => DType::BF16,
@@ -280,4 +284,18 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
     }
     println!("throughput   {:.1} actions/s ({:.2} chunks/s)", horizon as f64 / (med / 1e3), 1e3 / med);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::quantile;
+
+    #[test]
+    fn quantiles_interpolate_between_order_statistics() {
+        assert_eq!(quantile(&[221.0, 227.0], 0.5), 224.0, "the median of two is their mean");
+        assert_eq!(quantile(&[1.0, 2.0, 3.0], 0.5), 2.0);
+        assert_eq!(quantile(&[85.0, 88.0, 98.0], 0.9), 96.0);
+        assert_eq!(quantile(&[5.0], 0.1), 5.0);
+        assert!(quantile(&[], 0.5).is_nan());
+    }
 }

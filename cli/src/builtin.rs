@@ -38,8 +38,12 @@ pub fn preset_package(name: &str) -> Result<PathBuf, String> {
     eprintln!("synthesizing the `{name}` preset (random weights) into {} — once", dir.display());
     let total = worldtokens_models::presets::package_bytes(&p, StoreDtype::BF16);
     let mut bar = Progress::new("synth", total, Unit::Bytes);
-    synth_package(&p, &dir, 0, StoreDtype::BF16, &mut |d, _| bar.set(d)).map_err(|e| e.to_string())?;
-    Ok(dir)
+    match synth_package(&p, &dir, 0, StoreDtype::BF16, &mut |d, _| bar.set(d)) {
+        Ok(()) => Ok(dir),
+        // Another process synthesized it meanwhile: use theirs.
+        Err(_) if dir.join("policy.safetensors").is_file() => Ok(dir),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
 /// The two bundled camera views (a 224×224 photo and a 200×300 one).

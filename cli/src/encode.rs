@@ -178,7 +178,10 @@ pub fn dump(path: &Path, tensors: &[(&str, Data, Vec<usize>)]) -> Result<(), Str
         .map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b).map_err(|e| format!("{n}: {e:?}"))?)))
         .collect::<Result<_, String>>()?;
     let tmp = path.with_extension("safetensors.partial");
-    safetensors::serialize_to_file(views, None, &tmp).map_err(|e| format!("cannot write {}: {e:?}", tmp.display()))?;
+    safetensors::serialize_to_file(views, None, &tmp).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        format!("cannot write {}: {e:?}", tmp.display())
+    })?;
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         format!("cannot write {}: {e}", path.display())

@@ -31,6 +31,7 @@ const HOST_ONLY: [&str; 2] = ["model.language_model.embed_tokens.weight", "model
 
 fn dtype_name(d: FileDtype) -> &'static str {
     match d {
+        FileDtype::F64 => "f64",
         FileDtype::F32 => "f32",
         FileDtype::F16 => "f16",
         FileDtype::BF16 => "bf16",
@@ -129,6 +130,7 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
         }
         Err(e) => return Err(e.to_string()),
     };
+    p.notes.iter().for_each(|n| eprintln!("note: {n}"));
     let cks: Vec<&Checkpoint> = match p.format {
         PackageFormat::Source => vec![&p.vlm_weights, &p.policy_weights],
         PackageFormat::Converted => vec![&p.vlm_weights],
@@ -177,12 +179,16 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
         Architecture::QwenGr00t => p.vlm.text.hidden_size,
     };
     // Detected from the weights: a self-attention block reads D-wide keys, a cross one encoder-wide.
-    let odd_k = p.policy_weights.get("action_model.model.transformer_blocks.1.attn1.to_k.weight").map(|t| t.shape[1]);
+    // When the encoder is as wide as the DiT the shapes cannot tell; the config decides then.
+    let odd_k = p
+        .policy_weights
+        .get("action_model.model.transformer_blocks.1.attn1.to_k.weight")
+        .and_then(|t| t.shape.get(1).copied());
     let variant = match odd_k {
-        Some(k) if k == encoder && k != h.hidden_size => "legacy all-cross-attention",
-        Some(_) => "interleaved cross/self-attention",
-        None if h.interleave_self_attention => "interleaved cross/self-attention",
-        None => "legacy all-cross-attention",
+        Some(k) if encoder != h.hidden_size && k == encoder => "legacy all-cross-attention",
+        Some(k) if encoder != h.hidden_size && k == h.hidden_size => "interleaved cross/self-attention",
+        _ if h.interleave_self_attention => "interleaved cross/self-attention",
+        _ => "legacy all-cross-attention",
     };
     let arch = match cfg.architecture {
         Architecture::WorldTokens => "world_tokens",

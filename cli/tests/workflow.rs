@@ -150,6 +150,8 @@ fn synth_convert_inspect_act_bench() {
 
     // Bad input: refused, and nothing half-written is left.
     fails(w(&["synth", "--preset", "huge", "--out", "x"]), "unknown preset `huge`");
+    ok(w(&["synth", "--preset", "tiny", "--out", "slash/"]), "synth with a trailing slash");
+    assert!(d.join("slash/policy.safetensors").is_file());
     fails(w(&["synth", "--preset", "tiny", "--out", "tiny"]), "already exists");
     fails(w(&["convert", "tiny", "--out", "t16.wt.safetensors", "--dtype", "f8"]), "unknown dtype `f8`");
     let full = std::fs::read(d.join("tiny.wt.safetensors")).unwrap();

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 /// A tensor's element type in the file.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FileDtype {
+    F64,
     F32,
     F16,
     BF16,
@@ -20,6 +21,7 @@ pub enum FileDtype {
 impl FileDtype {
     fn of(d: Dtype) -> FileDtype {
         match d {
+            Dtype::F64 => FileDtype::F64,
             Dtype::F32 => FileDtype::F32,
             Dtype::F16 => FileDtype::F16,
             Dtype::BF16 => FileDtype::BF16,
@@ -47,10 +49,13 @@ impl TensorData<'_> {
         self.len() == 0
     }
 
-    /// The values as f32 (f32, f16 and bf16 files).
+    /// The values as f32 (f64, f32, f16 and bf16 files; f64 rounds).
     pub fn to_f32(&self) -> Result<Vec<f32>> {
         let b = self.bytes;
         Ok(match self.dtype {
+            FileDtype::F64 => {
+                b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32).collect()
+            }
             FileDtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
             FileDtype::F16 => b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
             FileDtype::BF16 => b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),

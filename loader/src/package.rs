@@ -48,6 +48,8 @@ pub struct Package {
     pub stored_dtype: Option<String>,
     /// The text files as read (name, contents), for converters and `inspect`.
     pub files: Vec<(String, String)>,
+    /// Things a user should know about this package (tools print them).
+    pub notes: Vec<String>,
 }
 
 fn config_err(file: &str, e: LoadError) -> LoadError {
@@ -116,6 +118,13 @@ impl Package {
             PackageFormat::Converted => format!("{} (converted)", path.display()),
         };
         let Configs { policy, vlm, preprocess, tokenizer, statistics, files } = Configs::parse(&label, files)?;
+        let mut notes = Vec::new();
+        if files.iter().any(|(n, _)| n == "chat_template.json") {
+            notes.push(format!(
+                "{label}: chat_template.json is kept but not interpreted; the prompt is the built-in Qwen3-VL \
+                 Instruct layout (policy-reference.md §4.2)"
+            ));
+        }
         Ok(Package {
             path: path.to_path_buf(),
             format,
@@ -128,6 +137,7 @@ impl Package {
             policy_weights,
             stored_dtype,
             files,
+            notes,
         })
     }
 }

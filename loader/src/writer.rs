@@ -43,6 +43,8 @@ pub struct Writer {
     out: std::io::BufWriter<std::fs::File>,
     tmp: PathBuf,
     path: PathBuf,
+    /// Set once the file is complete at its path; until then dropping removes the temp file.
+    committed: bool,
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> LoadError {
@@ -93,7 +95,7 @@ impl Writer {
         let mut out = std::io::BufWriter::with_capacity(1 << 22, file);
         out.write_all(&(header.len() as u64).to_le_bytes()).map_err(|e| io(&tmp, e))?;
         out.write_all(header.as_bytes()).map_err(|e| io(&tmp, e))?;
-        Ok(Writer { specs, next: 0, out, tmp, path: path.to_path_buf() })
+        Ok(Writer { specs, next: 0, out, tmp, path: path.to_path_buf(), committed: false })
     }
 
     /// The next tensor's spec, if any remain.
@@ -138,17 +140,19 @@ impl Writer {
     /// Finish: every declared tensor must have been written; then the file appears at its path.
     pub fn finish(mut self) -> Result<()> {
         if self.next != self.specs.len() {
-            let _ = std::fs::remove_file(&self.tmp);
             return Err(io(&self.path, format!("only {} of {} tensors written", self.next, self.specs.len())));
         }
         self.out.flush().map_err(|e| io(&self.tmp, e))?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| io(&self.path, e))
+        self.out.get_ref().sync_all().map_err(|e| io(&self.tmp, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| io(&self.path, e))?;
+        self.committed = true;
+        Ok(())
     }
 }
 
 impl Drop for Writer {
     fn drop(&mut self) {
-        if self.next != self.specs.len() {
+        if !self.committed {
             let _ = std::fs::remove_file(&self.tmp);
         }
     }

@@ -81,6 +81,7 @@ impl Source {
         match &self.tensors {
             Tensors::Safetensors(cks) => Ok(cks.iter().find_map(|c| c.get(key)).map(|t| {
                 let elem = match t.dtype {
+                    FileDtype::F64 => Elem::F64,
                     FileDtype::F32 => Elem::F32,
                     FileDtype::F16 => Elem::F16,
                     FileDtype::BF16 => Elem::BF16,
@@ -212,6 +213,21 @@ fn first_non_finite(elem: Elem, bytes: &[u8]) -> Option<usize> {
     }
 }
 
+/// Element `i` of the source, at full precision, for messages.
+fn decode_one(elem: Elem, bytes: &[u8], i: usize) -> f64 {
+    match elem {
+        Elem::F64 => f64::from_le_bytes(bytes[8 * i..8 * i + 8].try_into().expect("8 bytes")),
+        Elem::F32 | Elem::F16 | Elem::BF16 => {
+            let n = match elem {
+                Elem::F32 => 4,
+                _ => 2,
+            };
+            decode(elem, &bytes[n * i..n * (i + 1)])[0] as f64
+        }
+        Elem::Other(_) => f64::NAN,
+    }
+}
+
 fn decode(elem: Elem, bytes: &[u8]) -> Vec<f32> {
     match elem {
         Elem::F64 => bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32).collect(),
@@ -307,15 +323,21 @@ pub fn convert(
         if same {
             w.write_next_bytes(&bytes)?;
         } else {
-            // Narrowing rounds to nearest even; an f32 value beyond the f16 range is refused.
+            // Narrowing rounds to nearest even; a value that overflows the target dtype is refused
+            // (the check above saw the source values, which may be finite where these are not).
             let values = decode(elem, &bytes);
-            if spec.dtype == StoreDtype::F16 {
-                if let Some(i) = values.iter().position(|v| v.abs() > 65504.0) {
-                    return Err(bad(format!(
-                        "{}: tensor `{key}` element {i} ({}) overflows f16; convert with --dtype bf16 or f32",
-                        source.what, values[i]
-                    )));
-                }
+            let overflows = |v: f32| match spec.dtype {
+                StoreDtype::F32 => !v.is_finite(),
+                StoreDtype::F16 => !half::f16::from_f32(v).is_finite(),
+                StoreDtype::BF16 => !half::bf16::from_f32(v).is_finite(),
+            };
+            if let Some(i) = values.iter().position(|&v| overflows(v)) {
+                return Err(bad(format!(
+                    "{}: tensor `{key}` element {i} ({}) overflows {}; convert with a wider --dtype",
+                    source.what,
+                    decode_one(elem, &bytes, i),
+                    spec.dtype.name().to_ascii_lowercase()
+                )));
             }
             w.write_next(&values)?;
         }

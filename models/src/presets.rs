@@ -19,7 +19,7 @@ use crate::error::{ModelError, Result};
 use crate::qwen3vl::manifest::manifest;
 use crate::synth::random_checkpoint;
 use crate::world_adapter;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use worldtokens_loader::policy::PolicyConfig;
 use worldtokens_loader::writer::StoreDtype;
 use worldtokens_loader::{Qwen3VlConfig, TextConfig, VisionConfig};
@@ -181,8 +181,8 @@ pub fn package_bytes(p: &Preset, dtype: StoreDtype) -> usize {
 }
 
 /// Write the preset as a source package into `dir`, which must not exist yet. Everything goes to
-/// `<dir>.partial` first and is renamed at the end, so an interrupted run leaves no package
-/// behind. `progress(done, total)` is called in bytes as the weights are written.
+/// a hidden temp folder beside it first and is renamed at the end, so a failed run leaves no
+/// package behind. `progress(done, total)` is called in bytes as the weights are written.
 pub fn synth_package(
     p: &Preset,
     dir: &Path,
@@ -197,11 +197,12 @@ pub fn synth_package(
             dir.display()
         )));
     }
-    let mut tmp = dir.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = PathBuf::from(tmp);
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    // A temp folder beside the target, unique to this process (so concurrent first uses of the
+    // built-in policy do not collide, and no folder of the user's is ever reused or deleted).
+    let name = dir.file_name().ok_or_else(|| ModelError::Input(format!("--out {} names no folder", dir.display())))?;
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let tmp = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
+    std::fs::create_dir(&tmp).map_err(|e| io(&tmp, e))?;
     let result = (|| -> Result<()> {
         let write = |name: &str, text: &str| std::fs::write(tmp.join(name), text).map_err(|e| io(&tmp.join(name), e));
         write("config.json", &p.vlm.to_json())?;
@@ -228,11 +229,9 @@ pub fn synth_package(
         random_checkpoint(&tmp.join("policy.safetensors"), &pm, dtype, seed ^ 0x5eed, &mut step)?;
         Ok(())
     })();
-    match result {
-        Ok(()) => std::fs::rename(&tmp, dir).map_err(|e| io(dir, e)),
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&tmp);
-            Err(e)
-        }
+    let result = result.and_then(|()| std::fs::rename(&tmp, dir).map_err(|e| io(dir, e)));
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
     }
+    result
 }

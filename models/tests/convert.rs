@@ -166,5 +166,14 @@ fn bad_tensors_are_refused_by_name() {
         let partial = out(&dir, &format!("{name}.wt.safetensors.partial"));
         assert!(!partial.exists(), "{name}: a partial file was left behind");
     }
+    // A finite f32 value that f16 cannot hold is refused, not written as infinity.
+    let mut t = good.clone();
+    let x = t.iter_mut().find(|x| x.0 == KEY).unwrap();
+    x.3[0..4].copy_from_slice(&70000f32.to_le_bytes());
+    write_all(&dir.join("policy.safetensors"), &t);
+    let target = out(&dir, "f16.wt.safetensors");
+    let msg = convert(&dir, None, &target, StoreDtype::F16, &mut |_, _| {}).unwrap_err().to_string();
+    assert!(msg.contains("element 0 (70000) overflows f16"), "{msg}");
+    assert!(!target.exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
