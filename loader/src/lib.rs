@@ -6,6 +6,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+pub mod jpeg;
 pub mod package;
 pub mod policy;
 pub mod preprocess;

@@ -32,8 +32,26 @@ impl Rgb8 {
     }
 
     /// Decode PNG or JPEG bytes. Grayscale and RGBA images are converted to RGB (alpha dropped, as
-    /// PIL's `convert("RGB")` does); anything else is refused.
+    /// PIL's `convert("RGB")` does); anything else is refused. JPEGs go through [`crate::jpeg`],
+    /// which matches Pillow's decode bit for bit; the JPEG kinds it does not handle (CMYK, 12-bit,
+    /// arithmetic coding, …) fall back to the `image` crate, whose decode differs from Pillow's by
+    /// a few LSB.
     pub fn decode(bytes: &[u8]) -> Result<Rgb8> {
+        if crate::jpeg::is_jpeg(bytes) {
+            let limits = crate::jpeg::Limits { max_side: MAX_SIDE, max_bytes: 1 << 30 };
+            match crate::jpeg::decode_rgb(bytes, limits) {
+                Ok(d) => return Rgb8::new(d.width, d.height, d.rgb),
+                Err(crate::jpeg::JpegError::Unsupported(_)) => {} // the image crate below
+                Err(crate::jpeg::JpegError::TooLarge(m)) => {
+                    return Err(LoadError::Image(format!("image too large ({m}); downscale it first")))
+                }
+                Err(crate::jpeg::JpegError::Invalid(m)) => {
+                    return Err(LoadError::Image(format!(
+                        "cannot decode JPEG: {m}; check that the file is complete, or save it again as PNG or JPEG"
+                    )))
+                }
+            }
+        }
         let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
             .with_guessed_format()
             .map_err(|e| LoadError::Image(format!("cannot read: {e}")))?;
