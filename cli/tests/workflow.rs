@@ -178,6 +178,22 @@ fn synth_convert_inspect_act_bench() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+/// The README's first command: `act` with no arguments runs the built-in `small` policy on the
+/// bundled views, synthesized once into the cache, and says its weights are random.
+#[test]
+fn act_runs_the_built_in_policy() {
+    let d = tmp("builtin");
+    let out = ok(worldtokens(&d.join("cache")).arg("act").output().unwrap(), "act");
+    assert!(out.contains("built-in `small` preset (RANDOM weights") && out.contains("bundled sample views"), "{out}");
+    assert_eq!(out.lines().filter(|l| l.starts_with("  ")).count(), 8, "8 action rows: {out}");
+    assert!(d.join("cache/preset-small-seed0-bf16-v1/policy.safetensors").is_file());
+    // Second use: no synthesis, the same actions (seed 0).
+    let again = ok(worldtokens(&d.join("cache")).arg("act").output().unwrap(), "act again");
+    let rows = |s: &str| s.lines().filter(|l| l.starts_with("  ")).map(str::to_string).collect::<Vec<_>>();
+    assert_eq!(rows(&out), rows(&again));
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
 #[test]
 fn framework_checkpoint_converts_like_its_source_package() {
     let d = tmp("framework");
