@@ -332,7 +332,8 @@ fn elementwise_ops_match_reference() {
             let bt = strided(e, "b", rows, cols, 1, &b);
             type Op = fn(&mut Recorder, &Tensor, &Tensor, &Tensor) -> worldtokens::engine::Result<()>;
             let silu = |x: f64| x / (1.0 + (-x).exp());
-            let ops: Vec<(&str, Op, Box<dyn Fn(usize) -> f64>)> = vec![
+            type Reference<'r> = Box<dyn Fn(usize) -> f64 + 'r>;
+            let ops: Vec<(&str, Op, Reference)> = vec![
                 ("copy", |r, a, _, y| kernels::copy(r, a, y), Box::new(|i| a[i] as f64)),
                 ("add", |r, a, b, y| kernels::add(r, a, b, y), Box::new(|i| a[i] as f64 + b[i] as f64)),
                 ("mul", |r, a, b, y| kernels::mul(r, a, b, y), Box::new(|i| a[i] as f64 * b[i] as f64)),

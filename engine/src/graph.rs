@@ -163,6 +163,9 @@ impl<'e> Recorder<'e> {
         engine.gpu.queue.write_buffer(&arena, 0, &bytes);
 
         type GroupKey<'s> = (&'s KernelKey, u64, Vec<(u32, wgpu::Buffer, (u64, u64))>);
+        // wgpu::Buffer has interior mutability, but its Hash and Eq are by resource identity,
+        // which never changes, so it is a sound key.
+        #[allow(clippy::mutable_key_type)]
         let mut groups: HashMap<GroupKey, usize> = HashMap::new();
         let mut bind_groups: Vec<wgpu::BindGroup> = Vec::new();
         let mut steps = Vec::with_capacity(self.steps.len());

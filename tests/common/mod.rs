@@ -88,6 +88,8 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f64], bound: impl Fn(usize)
     for i in 0..got.len() {
         let err = (got[i] as f64 - want[i]).abs();
         let b = bound(i);
+        // Written so that a NaN error fails too.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(err <= b) {
             panic!("{what}: element {i}: got {} want {} (|err| {err:e} > bound {b:e})", got[i], want[i]);
         }
