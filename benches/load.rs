@@ -11,7 +11,7 @@
 use std::io::Read;
 use std::path::PathBuf;
 use std::time::Instant;
-use worldtokens::engine::{DType, DeviceOptions, Engine};
+use worldtokens::engine::{DeviceOptions, Engine};
 use worldtokens::loader::writer::StoreDtype;
 use worldtokens::loader::Package;
 use worldtokens::models::policy::Policy;
@@ -54,7 +54,7 @@ fn main() {
     let mut files: Vec<PathBuf> =
         package.vlm_weights.paths().iter().chain(&package.policy_weights.paths()).map(|p| p.to_path_buf()).collect();
     files.dedup();
-    let dtype = package.stored_dtype.as_deref().map(|d| DType::parse(d).unwrap()).unwrap_or(DType::BF16);
+    let dtype = Policy::runtime_dtype(&package, None).unwrap();
     let policy = Policy::from_package(&e, package, dtype).unwrap();
     e.finish_uploads().unwrap();
     let load = t.elapsed().as_secs_f64();

@@ -5,7 +5,7 @@ use crate::encode::{dump, Data};
 use crate::json::Value;
 use clap::Args;
 use std::path::PathBuf;
-use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_engine::{DeviceOptions, Engine};
 use worldtokens_loader::{Package, Rgb8};
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
 
@@ -95,10 +95,7 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
     let e = Engine::new(opts).map_err(|e| err(&e))?;
     let package = Package::open(&path).map_err(|e| err(&e))?;
     package.notes.iter().for_each(|n| eprintln!("note: {n}"));
-    let dtype = match (&a.dtype, &package.stored_dtype) {
-        (Some(d), _) | (None, Some(d)) => DType::parse(d).map_err(|e| err(&e))?,
-        (None, None) => DType::BF16,
-    };
+    let dtype = Policy::runtime_dtype(&package, a.dtype.as_deref()).map_err(|e| err(&e))?;
     let policy = Policy::from_package(&e, package, dtype).map_err(|e| err(&e))?;
     let sizes: Vec<(usize, usize)> = images.iter().map(|i| (i.width, i.height)).collect();
     let copts = CompileOptions {

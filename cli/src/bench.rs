@@ -10,7 +10,7 @@ use crate::progress::{Progress, Unit};
 use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;
-use worldtokens_engine::{DType, DeviceOptions, Engine};
+use worldtokens_engine::{DeviceOptions, Engine};
 use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
 
@@ -113,11 +113,8 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
     let t = Instant::now();
     let mut package = Package::open(&path).map_err(|e| err(&e))?;
     package.notes.iter().for_each(|n| eprintln!("note: {n}"));
-    let dtype = match (&a.dtype, &package.stored_dtype) {
-        (Some(d), _) | (None, Some(d)) => DType::parse(d).map_err(|e| err(&e))?,
-        (None, None) => DType::BF16,
-    };
-    let random = package.files.iter().any(|(_, t)| t.contains("random weights (synthetic"));
+    let dtype = Policy::runtime_dtype(&package, a.dtype.as_deref()).map_err(|e| err(&e))?;
+    let random = package.random_weights();
     // The protocol fixes the views: N cameras, each fed at the benchmark's size.
     if package.policy.cameras.len() != a.views {
         eprintln!(

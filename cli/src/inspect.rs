@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use worldtokens_loader::policy::{Architecture, NormMode, VlmFeatures};
 use worldtokens_loader::pt::PtArchive;
 use worldtokens_loader::{Checkpoint, FileDtype, Package, PackageFormat};
+use worldtokens_models::policy::Policy;
 
 #[derive(Args)]
 pub struct InspectArgs {
@@ -135,9 +136,9 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
         PackageFormat::Source => vec![&p.vlm_weights, &p.policy_weights],
         PackageFormat::Converted => vec![&p.vlm_weights],
     };
-    // The runtime dtype of the matrices: what the converter stored, else bf16 (the CLI default).
-    let runtime = p.stored_dtype.clone().unwrap_or_else(|| "bf16".into());
-    let rt_bytes = if runtime == "f32" { 4 } else { 2 };
+    // The dtype the matrices would run in by default.
+    let runtime_dtype = Policy::runtime_dtype(&p, None).map_err(|e| e.to_string())?;
+    let (runtime, rt_bytes) = (runtime_dtype.name().to_string(), runtime_dtype.bytes());
     let mut parts = Vec::new();
     let mut dtypes: Vec<(&str, usize)> = Vec::new();
     let mut listing = Vec::new();
@@ -204,7 +205,7 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
         (Some(_), NormMode::MinMax) => format!("min_max from {}", cfg.statistics_file),
         (Some(_), NormMode::Q99) => format!("q99 from {}", cfg.statistics_file),
     };
-    let random = p.files.iter().any(|(_, t)| t.contains("random weights (synthetic"));
+    let random = p.random_weights();
     let format = match p.format {
         PackageFormat::Source => "source package",
         PackageFormat::Converted => "converted (worldtokens-policy/1)",

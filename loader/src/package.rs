@@ -22,6 +22,10 @@ pub const DTYPE_KEY: &str = "worldtokens.dtype";
 /// Prefix of the metadata keys holding the package's text files.
 pub const FILE_PREFIX: &str = "worldtokens.file.";
 
+/// What synthesized packages write into their `policy_config.json` (and weight-file metadata), so
+/// every tool can say the weights are random.
+pub const RANDOM_WEIGHTS: &str = "random weights (synthetic";
+
 /// The package's text files, by name, as a converter copies them.
 pub const TEXT_FILES: [&str; 5] =
     ["config.json", "policy_config.json", "tokenizer.json", "preprocessor_config.json", "chat_template.json"];
@@ -60,6 +64,11 @@ fn config_err(file: &str, e: LoadError) -> LoadError {
 }
 
 impl Package {
+    /// Whether the package was synthesized (`worldtokens synth`): its weights are random.
+    pub fn random_weights(&self) -> bool {
+        self.files.iter().any(|(_, t)| t.contains(RANDOM_WEIGHTS))
+    }
+
     /// Open a source folder or a converted file.
     pub fn open(path: &Path) -> Result<Package> {
         if !path.exists() {

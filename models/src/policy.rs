@@ -102,6 +102,15 @@ impl CompileOptions {
 }
 
 impl Policy {
+    /// The dtype the matrices run in: `requested` when given, else the one a converted file
+    /// stores them in (so its load is a straight copy), else bf16.
+    pub fn runtime_dtype(package: &Package, requested: Option<&str>) -> Result<DType> {
+        match requested.or(package.stored_dtype.as_deref()) {
+            Some(d) => Ok(DType::parse(d)?),
+            None => Ok(DType::BF16),
+        }
+    }
+
     /// Load a source package folder or a converted file, matrices in `dtype`.
     pub fn load(e: &Engine, path: &Path, dtype: DType) -> Result<Policy> {
         Policy::from_package(e, Package::open(path)?, dtype)

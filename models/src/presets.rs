@@ -20,6 +20,7 @@ use crate::qwen3vl::manifest::manifest;
 use crate::synth::random_checkpoint;
 use crate::world_adapter;
 use std::path::Path;
+use worldtokens_loader::package::RANDOM_WEIGHTS;
 use worldtokens_loader::policy::PolicyConfig;
 use worldtokens_loader::writer::StoreDtype;
 use worldtokens_loader::{Qwen3VlConfig, TextConfig, VisionConfig};
@@ -58,7 +59,7 @@ fn policy_json(adapter: [usize; 5], head: [usize; 7], state_dim: usize) -> Strin
         "image_size": [224, 224],
         "prompt": "{instruction}",
         "action_normalization": {"mode": "min_max", "stats": "dataset_statistics.json", "dataset": null},
-        "worldtokens": "random weights (synthetic preset); nothing this policy outputs means anything"
+        "worldtokens": format!("{RANDOM_WEIGHTS} preset); nothing this policy outputs means anything")
     });
     serde_json::to_string_pretty(&v).expect("a JSON value always serializes")
 }

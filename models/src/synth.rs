@@ -5,6 +5,7 @@
 
 use crate::error::Result;
 use std::path::Path;
+use worldtokens_loader::package::RANDOM_WEIGHTS;
 use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
 
 /// splitmix64 → uniform f32 in [-1, 1).
@@ -31,7 +32,8 @@ pub fn random_checkpoint(
     written: &mut dyn FnMut(usize),
 ) -> Result<()> {
     let specs: Vec<Spec> = manifest.iter().map(|(n, s)| Spec { name: n.clone(), shape: s.clone(), dtype }).collect();
-    let mut w = Writer::create(path, specs, &[("format", "pt"), ("worldtokens", "random weights (synthetic)")])?;
+    let marker = format!("{RANDOM_WEIGHTS})");
+    let mut w = Writer::create(path, specs, &[("format", "pt"), ("worldtokens", &marker)])?;
     let mut rng = Rng(seed);
     for (name, shape) in manifest {
         let n: usize = shape.iter().product();
