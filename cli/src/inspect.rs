@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use worldtokens_loader::policy::{Architecture, NormMode, VlmFeatures};
 use worldtokens_loader::pt::PtArchive;
 use worldtokens_loader::{Checkpoint, FileDtype, Package, PackageFormat};
+use worldtokens_models::convert::{placement, Placement};
 use worldtokens_models::policy::Policy;
 
 #[derive(Args)]
@@ -20,15 +21,13 @@ pub struct InspectArgs {
     json: bool,
 }
 
-/// The parts of a policy by key prefix; the token table and the vision position table stay on
-/// the host (rows are gathered / resampled there), everything else is uploaded.
+/// The parts of a policy by key prefix.
 const PARTS: [(&str, &str); 4] = [
     ("vision", "model.visual."),
     ("language_model", "model.language_model."),
     ("world_adapter", "world_adapter."),
     ("action_expert", "action_model."),
 ];
-const HOST_ONLY: [&str; 2] = ["model.language_model.embed_tokens.weight", "model.visual.pos_embed.weight"];
 
 fn dtype_name(d: FileDtype) -> &'static str {
     match d {
@@ -149,17 +148,13 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
                 let t = ck.get(name).expect("listed");
                 let n = t.len();
                 params += n;
-                if HOST_ONLY.contains(&name) {
-                    host += t.bytes.len();
-                } else if t.shape.len() >= 2
-                    && !name.ends_with("queries")
-                    && !name.contains("future_tokens")
-                    && !name.contains("position_embedding")
-                {
-                    let cols = t.shape[1..].iter().product::<usize>();
-                    gpu += t.shape[0] * cols.div_ceil(8) * 8 * rt_bytes;
-                } else {
-                    gpu += n * 4;
+                match placement(name, t.shape) {
+                    Placement::Host => host += t.bytes.len(),
+                    Placement::Matrix => {
+                        let cols = t.shape[1..].iter().product::<usize>();
+                        gpu += t.shape[0] * cols.div_ceil(8) * 8 * rt_bytes;
+                    }
+                    Placement::F32 => gpu += n * 4,
                 }
                 let d = dtype_name(t.dtype);
                 match dtypes.iter_mut().find(|(k, _)| *k == d) {

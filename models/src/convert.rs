@@ -176,25 +176,44 @@ fn drop_reason(name: &str) -> &'static str {
     }
 }
 
-/// Which dtype the engine reads a tensor in: weight matrices in the chosen dtype; vectors and the
-/// learned token tables in f32 (what they are uploaded as); the host-side tables in their source
-/// dtype, because the reference computes in it (the vision position table is resampled with
-/// rounding in its own dtype) and the token table is only gathered row by row.
-fn stored_dtype(name: &str, shape: &[usize], elem: Elem, dtype: StoreDtype) -> StoreDtype {
+/// How the engine holds a tensor of a policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Placement {
+    /// A weight matrix on the GPU, in the runtime dtype, rows padded to 8 columns.
+    Matrix,
+    /// A vector (norm weight, bias) or a learned query / token table, on the GPU in f32.
+    F32,
+    /// The token table (gathered row by row) and the vision position table (resampled): host-side.
+    Host,
+}
+
+/// Where the engine keeps the tensor `name`.
+pub fn placement(name: &str, shape: &[usize]) -> Placement {
     let f32_tables =
         ["world_adapter.queries", "action_model.future_tokens.weight", "action_model.position_embedding.weight"];
     let host_tables = ["model.visual.pos_embed.weight", "model.language_model.embed_tokens.weight"];
     if host_tables.contains(&name) {
-        return match elem {
+        Placement::Host
+    } else if shape.len() < 2 || f32_tables.contains(&name) {
+        Placement::F32
+    } else {
+        Placement::Matrix
+    }
+}
+
+/// Which dtype a converted file stores a tensor in: matrices in the chosen dtype; f32 tensors in
+/// f32 (what they are uploaded as); the host-side tables in their source dtype, because the
+/// reference computes in it (the vision position table is resampled with rounding in its own
+/// dtype) and the token table is only gathered row by row.
+fn stored_dtype(name: &str, shape: &[usize], elem: Elem, dtype: StoreDtype) -> StoreDtype {
+    match placement(name, shape) {
+        Placement::Matrix => dtype,
+        Placement::F32 => StoreDtype::F32,
+        Placement::Host => match elem {
             Elem::F16 => StoreDtype::F16,
             Elem::BF16 => StoreDtype::BF16,
             _ => StoreDtype::F32,
-        };
-    }
-    if shape.len() < 2 || f32_tables.contains(&name) {
-        StoreDtype::F32
-    } else {
-        dtype
+        },
     }
 }
 
