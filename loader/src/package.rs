@@ -90,28 +90,15 @@ impl Package {
                 path.display()
             )));
         }
-        let mut files = Vec::new();
-        for key in ck.metadata_keys() {
-            if let Some(name) = key.strip_prefix(FILE_PREFIX) {
-                files.push((name.to_string(), ck.metadata(&key).unwrap_or_default().to_string()));
-            }
-        }
+        let files = embedded_files(&ck);
         let stored_dtype = ck.metadata(DTYPE_KEY).map(str::to_string);
         Package::assemble(path, PackageFormat::Converted, files, ck.clone(), ck, stored_dtype)
     }
 
     fn open_source(dir: &Path) -> Result<Package> {
         let files = read_text_files(dir)?;
-        let vlm = Arc::new(Checkpoint::open(dir)?);
-        let policy_file = dir.join("policy.safetensors");
-        if !policy_file.is_file() {
-            return Err(LoadError::Checkpoint(format!(
-                "{} not found: a policy package keeps the adapter and head weights (world_adapter.*, action_model.*) there",
-                policy_file.display()
-            )));
-        }
-        let heads = Arc::new(Checkpoint::open(&policy_file)?);
-        Package::assemble(dir, PackageFormat::Source, files, vlm, heads, None)
+        let (vlm, heads) = source_weights(dir)?;
+        Package::assemble(dir, PackageFormat::Source, files, Arc::new(vlm), Arc::new(heads), None)
     }
 
     fn assemble(
@@ -149,6 +136,27 @@ impl Package {
             notes,
         })
     }
+}
+
+/// The text files a converted policy carries in its header metadata (empty for other files).
+pub fn embedded_files(ck: &Checkpoint) -> Vec<(String, String)> {
+    ck.metadata_keys()
+        .iter()
+        .filter_map(|k| Some((k.strip_prefix(FILE_PREFIX)?.to_string(), ck.metadata(k)?.to_string())))
+        .collect()
+}
+
+/// A source folder's two weight sets: the Hugging Face Qwen3-VL checkpoint and `policy.safetensors`.
+pub fn source_weights(dir: &Path) -> Result<(Checkpoint, Checkpoint)> {
+    let vlm = Checkpoint::open(dir)?;
+    let policy_file = dir.join("policy.safetensors");
+    if !policy_file.is_file() {
+        return Err(LoadError::Checkpoint(format!(
+            "{} not found: a policy package keeps the adapter and head weights (world_adapter.*, action_model.*) there",
+            policy_file.display()
+        )));
+    }
+    Ok((vlm, Checkpoint::open(&policy_file)?))
 }
 
 /// The package's text files of a folder: the known ones, plus the statistics file the policy

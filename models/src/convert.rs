@@ -15,10 +15,12 @@ use crate::presets::policy_manifest;
 use crate::qwen3vl::manifest::manifest;
 use std::borrow::Cow;
 use std::path::{Path, PathBuf};
-use worldtokens_loader::package::{read_text_files, Configs, DTYPE_KEY, FILE_PREFIX, FORMAT, FORMAT_KEY};
+use worldtokens_loader::package::{
+    embedded_files, read_text_files, source_weights, Configs, DTYPE_KEY, FILE_PREFIX, FORMAT, FORMAT_KEY,
+};
 use worldtokens_loader::pt::{PtArchive, PtDtype};
 use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
-use worldtokens_loader::{Architecture, Checkpoint, FileDtype};
+use worldtokens_loader::{Architecture, Checkpoint, FileDtype, TensorData};
 
 /// The prefix of the VLM's keys in a starVLA framework checkpoint.
 const FRAMEWORK_VLM: &str = "qwen_vl_interface.model.";
@@ -117,15 +119,8 @@ fn open_source(src: &Path, configs: Option<&Path>) -> Result<(Source, Vec<(Strin
     }
     if src.is_dir() {
         let files = read_text_files(configs.unwrap_or(src))?;
-        let mut cks = vec![Checkpoint::open(src)?];
-        let policy = src.join("policy.safetensors");
-        if !policy.is_file() {
-            return Err(bad(format!(
-                "{} not found: a source package keeps the adapter and head weights there",
-                policy.display()
-            )));
-        }
-        cks.push(Checkpoint::open(&policy)?);
+        let (vlm, heads) = source_weights(src)?;
+        let cks = vec![vlm, heads];
         let what = format!("source package {}", src.display());
         return Ok((Source { tensors: Tensors::Safetensors(cks), rename: false, what }, files));
     }
@@ -136,11 +131,7 @@ fn open_source(src: &Path, configs: Option<&Path>) -> Result<(Source, Vec<(Strin
         let ck = Checkpoint::open(src)?;
         if ck.metadata(FORMAT_KEY) == Some(FORMAT) {
             // An already converted file: its own text files come along.
-            let files = ck
-                .metadata_keys()
-                .iter()
-                .filter_map(|k| Some((k.strip_prefix(FILE_PREFIX)?.to_string(), ck.metadata(k)?.to_string())))
-                .collect();
+            let files = embedded_files(&ck);
             let what = format!("converted policy {}", src.display());
             return Ok((Source { tensors: Tensors::Safetensors(vec![ck]), rename: false, what }, files));
         }
@@ -247,14 +238,16 @@ fn decode_one(elem: Elem, bytes: &[u8], i: usize) -> f64 {
     }
 }
 
+/// The values as f32, through the checkpoint reader's own decoding.
 fn decode(elem: Elem, bytes: &[u8]) -> Vec<f32> {
-    match elem {
-        Elem::F64 => bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32).collect(),
-        Elem::F32 => bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-        Elem::F16 => bytes.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-        Elem::BF16 => bytes.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-        Elem::Other(_) => Vec::new(),
-    }
+    let dtype = match elem {
+        Elem::F64 => FileDtype::F64,
+        Elem::F32 => FileDtype::F32,
+        Elem::F16 => FileDtype::F16,
+        Elem::BF16 => FileDtype::BF16,
+        Elem::Other(_) => return Vec::new(),
+    };
+    TensorData { name: "", dtype, shape: &[], bytes }.to_f32().unwrap_or_default()
 }
 
 /// Convert `src` into the file `out` (written to `<out>.partial`, renamed when complete, so a
