@@ -8,31 +8,14 @@
 //! Run it twice for a warm page cache, or drop the caches first (as root:
 //! `sync; echo 3 > /proc/sys/vm/drop_caches`) for the cold, from-disk numbers.
 
-use std::io::Read;
 use std::path::PathBuf;
 use std::time::Instant;
 use worldtokens::engine::{DeviceOptions, Engine};
+use worldtokens::loader::package::read_through;
 use worldtokens::loader::writer::StoreDtype;
 use worldtokens::loader::Package;
 use worldtokens::models::policy::Policy;
 use worldtokens::models::presets::{preset, synth_package};
-
-fn read_all(files: &[PathBuf]) -> (f64, u64) {
-    let t = Instant::now();
-    let mut buf = vec![0u8; 16 << 20];
-    let mut total = 0;
-    for f in files {
-        let mut file = std::fs::File::open(f).unwrap();
-        loop {
-            let n = file.read(&mut buf).unwrap();
-            if n == 0 {
-                break;
-            }
-            total += n as u64;
-        }
-    }
-    (t.elapsed().as_secs_f64(), total)
-}
 
 fn main() {
     let path = match std::env::var_os("WORLDTOKENS_BENCH_PACKAGE") {
@@ -51,15 +34,15 @@ fn main() {
     eprintln!("adapter: {}", e.gpu.describe());
     let t = Instant::now();
     let package = Package::open(&path).unwrap();
-    let mut files: Vec<PathBuf> =
-        package.vlm_weights.paths().iter().chain(&package.policy_weights.paths()).map(|p| p.to_path_buf()).collect();
-    files.dedup();
+    let files = package.weight_files();
     let dtype = Policy::runtime_dtype(&package, None).unwrap();
     let policy = Policy::from_package(&e, package, dtype).unwrap();
     e.finish_uploads().unwrap();
     let load = t.elapsed().as_secs_f64();
     drop(policy);
-    let (read, bytes) = read_all(&files);
+    let t = Instant::now();
+    let bytes = read_through(&files).unwrap();
+    let read = t.elapsed().as_secs_f64();
     println!(
         "{}: load {load:.2} s, read {read:.2} s ({:.2} GB): load / read = {:.2}",
         path.display(),

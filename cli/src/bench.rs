@@ -11,6 +11,7 @@ use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;
 use worldtokens_engine::{DeviceOptions, Engine};
+use worldtokens_loader::package::read_through;
 use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
 
@@ -56,25 +57,6 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
         return Err("the image size must be positive".into());
     }
     Ok((w, h))
-}
-
-/// Read files through a 16 MiB buffer; (milliseconds, bytes).
-fn read_files(files: &[PathBuf]) -> Result<(f64, u64), String> {
-    use std::io::Read;
-    let t = Instant::now();
-    let mut buf = vec![0u8; 16 << 20];
-    let mut total = 0u64;
-    for f in files {
-        let mut file = std::fs::File::open(f).map_err(|e| format!("cannot read {}: {e}", f.display()))?;
-        loop {
-            let n = file.read(&mut buf).map_err(|e| format!("cannot read {}: {e}", f.display()))?;
-            if n == 0 {
-                break;
-            }
-            total += n as u64;
-        }
-    }
-    Ok((t.elapsed().as_secs_f64() * 1e3, total))
 }
 
 /// The q-quantile of sorted values, interpolated linearly between the order statistics (numpy's
@@ -126,15 +108,15 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
         package.policy.cameras = (0..a.views).map(|i| format!("view{i}")).collect();
     }
     package.policy.image_size = Some([a.image_size.0, a.image_size.1]);
-    let mut files: Vec<PathBuf> =
-        package.vlm_weights.paths().iter().chain(&package.policy_weights.paths()).map(|p| p.to_path_buf()).collect();
-    files.dedup();
+    let files = package.weight_files();
     let policy = Policy::from_package(&e, package, dtype).map_err(|e| err(&e))?;
     e.finish_uploads().map_err(|e| err(&e))?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     // The yardstick for the load: reading the same weight files once, sequentially (through the
     // page cache, which the load has just warmed: both are measured warm).
-    let (read_ms, weight_bytes) = read_files(&files)?;
+    let t = Instant::now();
+    let weight_bytes = read_through(&files).map_err(|e| err(&e))?;
+    let read_ms = t.elapsed().as_secs_f64() * 1e3;
     let samples = builtin::sample_views();
     let images: Vec<Rgb8> = (0..a.views)
         .map(|i| resize_bicubic(&samples[i % samples.len()], a.image_size.0, a.image_size.1, Resampler::Pil))

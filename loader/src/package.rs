@@ -64,6 +64,15 @@ fn config_err(file: &str, e: LoadError) -> LoadError {
 }
 
 impl Package {
+    /// The files holding the weights (one, for a converted policy).
+    pub fn weight_files(&self) -> Vec<PathBuf> {
+        let mut files: Vec<PathBuf> =
+            self.vlm_weights.paths().into_iter().chain(self.policy_weights.paths()).map(Path::to_path_buf).collect();
+        files.sort();
+        files.dedup();
+        files
+    }
+
     /// Whether the package was synthesized (`worldtokens synth`): its weights are random.
     pub fn random_weights(&self) -> bool {
         self.files.iter().any(|(_, t)| t.contains(RANDOM_WEIGHTS))
@@ -136,6 +145,26 @@ impl Package {
             notes,
         })
     }
+}
+
+/// Read `files` once, front to back, through a 16 MiB buffer: the yardstick load times are
+/// compared against. Returns the bytes read.
+pub fn read_through(files: &[PathBuf]) -> Result<u64> {
+    use std::io::Read;
+    let mut buf = vec![0u8; 16 << 20];
+    let mut total = 0u64;
+    for f in files {
+        let fail = |e: std::io::Error| LoadError::Checkpoint(format!("cannot read {}: {e}", f.display()));
+        let mut file = std::fs::File::open(f).map_err(fail)?;
+        loop {
+            let n = file.read(&mut buf).map_err(fail)?;
+            if n == 0 {
+                break;
+            }
+            total += n as u64;
+        }
+    }
+    Ok(total)
 }
 
 /// The text files a converted policy carries in its header metadata (empty for other files).

@@ -279,13 +279,7 @@ pub struct CompiledPolicy<'p> {
 impl CompiledPolicy<'_> {
     /// Standard normal noise from a seeded splitmix64 + Box–Muller generator.
     fn gaussian(&mut self, n: usize) -> Vec<f32> {
-        let mut next = || {
-            self.rng = self.rng.wrapping_add(0x9e3779b97f4a7c15);
-            let mut z = self.rng;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut next = || (crate::synth::splitmix64(&mut self.rng) >> 11) as f64 / (1u64 << 53) as f64;
         (0..n)
             .map(|_| {
                 let (u, v) = (next().max(f64::MIN_POSITIVE), next());

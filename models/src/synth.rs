@@ -8,17 +8,21 @@ use std::path::Path;
 use worldtokens_loader::package::RANDOM_WEIGHTS;
 use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
 
+/// The next value of a splitmix64 stream: small, seedable, and the same on every platform.
+pub fn splitmix64(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9e3779b97f4a7c15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+    z ^ (z >> 31)
+}
+
 /// splitmix64 → uniform f32 in [-1, 1).
 struct Rng(u64);
 
 impl Rng {
     fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_add(0x9e3779b97f4a7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
-        z ^= z >> 31;
-        (z >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        (splitmix64(&mut self.0) >> 40) as f32 / (1u64 << 23) as f32 - 1.0
     }
 }
 
