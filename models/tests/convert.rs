@@ -6,12 +6,11 @@
 mod common;
 
 use common::package::{baseline_package, package};
-use common::{engine, f32s, fixture, rel_err};
+use common::{engine, f32s, fixture, rel_err, tiny_a_views};
 use safetensors::tensor::{Dtype, TensorView};
 use std::path::{Path, PathBuf};
 use worldtokens_engine::DType;
 use worldtokens_loader::writer::StoreDtype;
-use worldtokens_loader::Rgb8;
 use worldtokens_models::convert::convert;
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
 
@@ -94,9 +93,7 @@ fn converted_baseline_acts_like_its_source() {
     let dir = baseline_package("convert-baseline");
     let file = out(&dir, "baseline.wt.safetensors");
     convert(&dir, None, &file, StoreDtype::F32, &mut |_, _| {}).unwrap();
-    let vlm = fixture("qwen3vl/tiny-a");
-    let views = [Rgb8::open(&vlm.join("view0.png")).unwrap(), Rgb8::open(&vlm.join("view1.png")).unwrap()];
-    let sizes: Vec<(usize, usize)> = views.iter().map(|v| (v.width, v.height)).collect();
+    let (views, sizes) = tiny_a_views();
     let want_bytes = std::fs::read(fixture("policy/baseline/expected.safetensors")).unwrap();
     let want = safetensors::SafeTensors::deserialize(&want_bytes).unwrap();
     let noise = f32s(&want.tensor("noise").unwrap());

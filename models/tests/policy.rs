@@ -7,9 +7,8 @@
 mod common;
 
 use common::package::{baseline_package, package};
-use common::{engine, f32s, fixture, rel_err};
+use common::{engine, f32s, fixture, rel_err, tiny_a_views};
 use worldtokens_engine::DType;
-use worldtokens_loader::Rgb8;
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
 
 #[test]
@@ -17,9 +16,7 @@ fn act_matches_the_references_and_handles_bad_input() {
     let e = engine();
     let dir = package("act");
     let policy = Policy::load(&e, &dir, DType::F32).unwrap();
-    let vlm = fixture("qwen3vl/tiny-a");
-    let views = [Rgb8::open(&vlm.join("view0.png")).unwrap(), Rgb8::open(&vlm.join("view1.png")).unwrap()];
-    let sizes: Vec<(usize, usize)> = views.iter().map(|v| (v.width, v.height)).collect();
+    let (views, sizes) = tiny_a_views();
     let opts = CompileOptions { max_instruction_tokens: 16, with_state: true, seed: 42, ..CompileOptions::new(&sizes) };
     let mut compiled = policy.compile(&e, &opts).unwrap();
     let want_bytes = std::fs::read(fixture("policy/end-to-end/expected.safetensors")).unwrap();
@@ -96,9 +93,7 @@ fn baseline_reads_the_vlm_features_with_the_prompt_mask() {
     let e = engine();
     let dir = baseline_package("baseline");
     let policy = Policy::load(&e, &dir, DType::F32).unwrap();
-    let vlm = fixture("qwen3vl/tiny-a");
-    let views = [Rgb8::open(&vlm.join("view0.png")).unwrap(), Rgb8::open(&vlm.join("view1.png")).unwrap()];
-    let sizes: Vec<(usize, usize)> = views.iter().map(|v| (v.width, v.height)).collect();
+    let (views, sizes) = tiny_a_views();
     let want_bytes = std::fs::read(fixture("policy/baseline/expected.safetensors")).unwrap();
     let want = safetensors::SafeTensors::deserialize(&want_bytes).unwrap();
     let noise = f32s(&want.tensor("noise").unwrap());
@@ -117,7 +112,7 @@ fn baseline_reads_the_vlm_features_with_the_prompt_mask() {
     let cap = chunk.capture.unwrap();
     assert!(cap.world_tokens.is_none());
     // The features the head read are the VLM's last pre-norm hidden state.
-    let tiny = std::fs::read(vlm.join("expected.safetensors")).unwrap();
+    let tiny = std::fs::read(fixture("qwen3vl/tiny-a/expected.safetensors")).unwrap();
     let tiny = safetensors::SafeTensors::deserialize(&tiny).unwrap();
     let ids = common::i64s(&tiny.tensor("input_ids").unwrap());
     assert_eq!(cap.input_ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), ids);
@@ -138,9 +133,7 @@ fn capture_gives_the_world_tokens_and_uncached_conditioning_agrees() {
     let e = engine();
     let dir = package("capture");
     let policy = Policy::load(&e, &dir, DType::F32).unwrap();
-    let vlm = fixture("qwen3vl/tiny-a");
-    let views = [Rgb8::open(&vlm.join("view0.png")).unwrap(), Rgb8::open(&vlm.join("view1.png")).unwrap()];
-    let sizes: Vec<(usize, usize)> = views.iter().map(|v| (v.width, v.height)).collect();
+    let (views, sizes) = tiny_a_views();
     let want_bytes = std::fs::read(fixture("policy/end-to-end/expected.safetensors")).unwrap();
     let want = safetensors::SafeTensors::deserialize(&want_bytes).unwrap();
     let (noise, state) = (f32s(&want.tensor("noise").unwrap()), f32s(&want.tensor("state").unwrap()));

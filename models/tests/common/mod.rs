@@ -7,6 +7,15 @@ use std::path::PathBuf;
 use worldtokens_engine::{DeviceOptions, Engine};
 use worldtokens_loader::policy::HeadSizes;
 
+/// tiny-a's two camera views (real photos) and their (W, H) sizes.
+pub fn tiny_a_views() -> (Vec<worldtokens_loader::Rgb8>, Vec<(usize, usize)>) {
+    let dir = fixture("qwen3vl/tiny-a");
+    let views: Vec<_> =
+        ["view0.png", "view1.png"].iter().map(|v| worldtokens_loader::Rgb8::open(&dir.join(v)).unwrap()).collect();
+    let sizes = views.iter().map(|v| (v.width, v.height)).collect();
+    (views, sizes)
+}
+
 /// A folder under tests/fixtures/.
 pub fn fixture(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
