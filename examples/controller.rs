@@ -11,12 +11,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use worldtokens::engine::{DType, DeviceOptions, Engine};
 use worldtokens::loader::writer::StoreDtype;
-use worldtokens::loader::Rgb8;
 use worldtokens::models::policy::{CompileOptions, Observation, Policy};
-use worldtokens::models::presets::{preset, synth_package};
-
-const PRIMARY: &[u8] = include_bytes!("../tests/fixtures/preprocess/astronaut_224.png");
-const WRIST: &[u8] = include_bytes!("../tests/fixtures/preprocess/coffee_200x300.png");
+use worldtokens::models::presets::{preset, sample_views, synth_package, SAMPLE_INSTRUCTION};
 
 fn arg(name: &str) -> Option<String> {
     let args: Vec<String> = std::env::args().collect();
@@ -46,7 +42,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let e = Engine::new(&DeviceOptions::default()).map_err(|e| e.to_string())?;
         println!("adapter: {}", e.gpu.describe());
         let policy = Policy::load(&e, &model, DType::BF16).map_err(|e| e.to_string())?;
-        let views: Vec<Rgb8> = [PRIMARY, WRIST].iter().map(|b| Rgb8::decode(b).expect("bundled PNG")).collect();
+        let views = sample_views();
         let sizes: Vec<(usize, usize)> = views.iter().map(|v| (v.width, v.height)).collect();
         let state_dim = policy.config().action_head.state_dim;
         let opts = CompileOptions { with_state: state_dim > 0, ..CompileOptions::new(&sizes) };
@@ -54,7 +50,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let state = vec![0.0f32; state_dim];
         let observe = || Observation {
             images: &views,
-            instruction: "put the black bowl on the plate",
+            instruction: SAMPLE_INSTRUCTION,
             state: (state_dim > 0).then_some(&state[..]),
             noise: None,
         };

@@ -69,23 +69,17 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         None => None,
     };
     let noise = a.noise.as_ref().map(read_noise).transpose()?;
-    let (path, images, builtin) = match &a.model {
-        Some(m) => {
-            if a.images.is_empty() {
-                return Err("give one --image per camera of the policy (see `worldtokens inspect MODEL`)".into());
-            }
-            let images: Vec<Rgb8> =
-                a.images.iter().map(|p| Rgb8::open(p).map_err(|e| err(&e))).collect::<Result<_, _>>()?;
-            (m.clone(), images, false)
+    let builtin = a.model.is_none();
+    let images: Vec<Rgb8> = match (a.images.is_empty(), builtin) {
+        (true, true) => crate::builtin::sample_views(),
+        (true, false) => {
+            return Err("give one --image per camera of the policy (see `worldtokens inspect MODEL`)".into())
         }
-        None => {
-            let images = if a.images.is_empty() {
-                crate::builtin::sample_views()
-            } else {
-                a.images.iter().map(|p| Rgb8::open(p).map_err(|e| err(&e))).collect::<Result<_, _>>()?
-            };
-            (crate::builtin::preset_package("small")?, images, true)
-        }
+        (false, _) => a.images.iter().map(|p| Rgb8::open(p).map_err(|e| err(&e))).collect::<Result<_, _>>()?,
+    };
+    let path = match &a.model {
+        Some(m) => m.clone(),
+        None => crate::builtin::preset_package("small")?,
     };
     if let Some(d) = &a.dump {
         if d.exists() {

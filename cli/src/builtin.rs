@@ -1,18 +1,13 @@
 //! The built-in default policy and sample camera views, so `act` and `bench` run on a fresh
 //! machine with no weights: the `small` random-weight preset, synthesized once into the cache
 //! folder (`WORLDTOKENS_CACHE`, else `$XDG_CACHE_HOME/worldtokens`, else `~/.cache/worldtokens`),
-//! and two photos bundled in the binary (the project's preprocessing fixtures).
+//! and the two sample photos bundled with the presets.
 
 use crate::progress::{Progress, Unit};
 use std::path::PathBuf;
 use worldtokens_loader::writer::StoreDtype;
-use worldtokens_loader::Rgb8;
 use worldtokens_models::presets::{preset, synth_package};
-
-const PRIMARY: &[u8] = include_bytes!("../../tests/fixtures/preprocess/astronaut_224.png");
-const WRIST: &[u8] = include_bytes!("../../tests/fixtures/preprocess/coffee_200x300.png");
-/// The instruction `act` uses when none is given.
-pub const INSTRUCTION: &str = "put the black bowl on the plate";
+pub use worldtokens_models::presets::{sample_views, SAMPLE_INSTRUCTION as INSTRUCTION};
 
 pub fn cache_dir() -> PathBuf {
     if let Some(d) = std::env::var_os("WORLDTOKENS_CACHE") {
@@ -44,9 +39,4 @@ pub fn preset_package(name: &str) -> Result<PathBuf, String> {
         Err(_) if dir.join("policy.safetensors").is_file() => Ok(dir),
         Err(e) => Err(e.to_string()),
     }
-}
-
-/// The two bundled camera views (a 224×224 photo and a 200×300 one).
-pub fn sample_views() -> Vec<Rgb8> {
-    [PRIMARY, WRIST].iter().map(|b| Rgb8::decode(b).expect("the bundled sample views are valid PNGs")).collect()
 }

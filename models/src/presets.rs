@@ -25,6 +25,21 @@ use worldtokens_loader::policy::PolicyConfig;
 use worldtokens_loader::writer::StoreDtype;
 use worldtokens_loader::{Qwen3VlConfig, TextConfig, VisionConfig};
 
+/// Two real photos bundled as sample camera views (the project's preprocessing fixtures), for
+/// the built-in policy, benchmarks and examples: a 224×224 one and a 200×300 one.
+const PRIMARY: &[u8] = include_bytes!("../../tests/fixtures/preprocess/astronaut_224.png");
+const WRIST: &[u8] = include_bytes!("../../tests/fixtures/preprocess/coffee_200x300.png");
+/// The instruction sample observations carry.
+pub const SAMPLE_INSTRUCTION: &str = "put the black bowl on the plate";
+
+/// The two bundled sample views, decoded.
+pub fn sample_views() -> Vec<worldtokens_loader::Rgb8> {
+    [PRIMARY, WRIST]
+        .iter()
+        .map(|b| worldtokens_loader::Rgb8::decode(b).expect("the bundled sample views are valid PNGs"))
+        .collect()
+}
+
 /// The reduced Qwen tokenizer (tests/fixtures/tokenizer, made by generate_tokenizer.py).
 const TOKENIZER: &str = include_str!("../../tests/fixtures/tokenizer/qwen-2048/tokenizer.json");
 /// Ranks in the reduced tokenizer; its special tokens follow.
