@@ -47,9 +47,6 @@ enum Elem {
     Other(&'static str),
 }
 
-/// A source tensor: element type, shape, bytes (borrowed from the mapping where possible).
-type Fetched<'a> = (Elem, Vec<usize>, Cow<'a, [u8]>);
-
 enum Tensors {
     Safetensors(Vec<Checkpoint>),
     Pt(PtArchive),
@@ -79,9 +76,10 @@ impl Source {
         keys.into_iter().map(|k| (self.engine_name(&k), k)).map(|(e, k)| (k, e)).collect()
     }
 
-    fn get(&self, key: &str) -> Result<Option<Fetched<'_>>> {
+    /// A listed tensor's element type and shape, without touching its bytes.
+    fn meta(&self, key: &str) -> Option<(Elem, Vec<usize>)> {
         match &self.tensors {
-            Tensors::Safetensors(cks) => Ok(cks.iter().find_map(|c| c.get(key)).map(|t| {
+            Tensors::Safetensors(cks) => cks.iter().find_map(|c| c.get(key)).map(|t| {
                 let elem = match t.dtype {
                     FileDtype::F64 => Elem::F64,
                     FileDtype::F32 => Elem::F32,
@@ -90,10 +88,9 @@ impl Source {
                     FileDtype::I64 => Elem::Other("I64"),
                     FileDtype::Other => Elem::Other("a non-float dtype"),
                 };
-                (elem, t.shape.to_vec(), Cow::Borrowed(t.bytes))
-            })),
-            Tensors::Pt(a) => {
-                let Some(t) = a.tensors().iter().find(|t| t.name == key) else { return Ok(None) };
+                (elem, t.shape.to_vec())
+            }),
+            Tensors::Pt(a) => a.get(key).map(|t| {
                 let elem = match t.dtype {
                     PtDtype::F64 => Elem::F64,
                     PtDtype::F32 => Elem::F32,
@@ -101,8 +98,18 @@ impl Source {
                     PtDtype::BF16 => Elem::BF16,
                     other => Elem::Other(other.name()),
                 };
-                Ok(Some((elem, t.shape.clone(), a.data(t)?)))
+                (elem, t.shape.clone())
+            }),
+        }
+    }
+
+    /// A listed tensor's bytes (row-major; gathered once for a non-contiguous `.pt` tensor).
+    fn bytes(&self, key: &str) -> Result<Cow<'_, [u8]>> {
+        match &self.tensors {
+            Tensors::Safetensors(cks) => {
+                Ok(Cow::Borrowed(cks.iter().find_map(|c| c.get(key)).expect("a listed name").bytes))
             }
+            Tensors::Pt(a) => Ok(a.data(a.get(key).expect("a listed name"))?),
         }
     }
 }
@@ -293,7 +300,7 @@ pub fn convert(
         let key = by_engine
             .get(name.as_str())
             .ok_or_else(|| bad(format!("{}: missing tensor `{name}` (expected shape {shape:?})", source.what)))?;
-        let (elem, got, _) = source.get(key)?.expect("listed names exist");
+        let (elem, got) = source.meta(key).expect("listed names exist");
         if &got != shape {
             return Err(bad(format!("{}: tensor `{key}` has shape {got:?}, expected {shape:?}", source.what)));
         }
@@ -321,7 +328,8 @@ pub fn convert(
     let mut done = 0;
     for spec in &specs {
         let key = by_engine[spec.name.as_str()];
-        let (elem, _, bytes) = source.get(key)?.expect("checked above");
+        let (elem, _) = source.meta(key).expect("checked above");
+        let bytes = source.bytes(key)?;
         if let Some(i) = first_non_finite(elem, &bytes) {
             return Err(bad(format!(
                 "{}: tensor `{key}` has a non-finite value (NaN or infinity) at element {i}",
