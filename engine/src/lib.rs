@@ -8,6 +8,7 @@ pub mod graph;
 pub mod kernels;
 pub mod probe;
 pub mod reference;
+pub mod rng;
 pub mod shader;
 pub mod tensor;
 
