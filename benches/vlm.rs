@@ -33,7 +33,7 @@ fn main() {
     let text = Text::load(&e, ck.clone(), &cfg.text, DType::BF16).unwrap();
     let load_s = t.elapsed().as_secs_f64();
 
-    // The two-view prompt layout of policy-reference.md §4.3 with a 20-token instruction.
+    // The two-view prompt layout of docs/REFERENCE.md §4.2 with a 20-token instruction.
     let grids = [[1, 16, 16], [1, 16, 16]];
     let (pad, vs, ve) = (cfg.image_token_id, cfg.vision_start_token_id, cfg.vision_end_token_id);
     let mut ids: Vec<u32> = vec![151644, 872, 198];

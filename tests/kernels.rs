@@ -453,7 +453,7 @@ fn sinusoidal_features() {
 
 #[test]
 fn patch_merge_is_a_view() {
-    // Rows arrive in merge-block order (policy-reference §2.1), so the 2×2 merge (N, C) → (N/4, 4C)
+    // Rows arrive in merge-block order (docs/REFERENCE.md §3.5), so the 2×2 merge (N, C) → (N/4, 4C)
     // is a reshape of the same buffer: row i of the merged view is rows 4i..4i+4 back to back.
     each(|e| {
         let (n, c) = (12, 5);

@@ -198,7 +198,7 @@ fn act_runs_the_built_in_policy() {
 fn framework_checkpoint_converts_like_its_source_package() {
     let d = tmp("framework");
     let w = |args: &[&str]| worldtokens(&d).current_dir(&d).args(args).output().unwrap();
-    // The source package twin: the same fixture tensors in the world-adapter.md layout.
+    // The source package twin: the same fixture tensors in the source package layout (docs/REFERENCE.md §12.1).
     let pkg = package::package("cli-framework");
     let out = ok(
         w(&["convert", pkg.to_str().unwrap(), "--out", "from-source.wt.safetensors", "--dtype", "f32"]),

@@ -107,7 +107,7 @@ fn unsupported(what: String) -> LoadError {
 }
 
 impl Qwen3VlConfig {
-    /// The deployed geometry: Qwen3-VL-2B-Instruct (policy-reference.md §1).
+    /// The deployed geometry: Qwen3-VL-2B-Instruct (docs/REFERENCE.md §2).
     pub fn qwen3_vl_2b() -> Qwen3VlConfig {
         Qwen3VlConfig {
             text: TextConfig {

@@ -1,5 +1,5 @@
 //! A policy package, whichever way it is stored:
-//! * a **source package**: a folder in the world-adapter.md layout (the Hugging Face Qwen3-VL
+//! * a **source package**: a folder in the source layout of docs/REFERENCE.md §12.1 (the Hugging Face Qwen3-VL
 //!   files, `policy_config.json`, `policy.safetensors`, optional `dataset_statistics.json`);
 //! * a **converted policy**: one safetensors file written by `worldtokens convert`, holding every
 //!   tensor in the storage dtype the kernels read and the package's text files in its header
@@ -82,7 +82,7 @@ impl Package {
     pub fn open(path: &Path) -> Result<Package> {
         if !path.exists() {
             return Err(LoadError::Config(format!(
-                "{} does not exist; pass a policy folder (world-adapter.md layout) or a file written by `worldtokens convert`",
+                "{} does not exist; pass a policy folder (the layout of docs/REFERENCE.md §12.1) or a file written by `worldtokens convert`",
                 path.display()
             )));
         }
@@ -127,7 +127,7 @@ impl Package {
         if files.iter().any(|(n, _)| n == "chat_template.json") {
             notes.push(format!(
                 "{label}: chat_template.json is kept but not interpreted; the prompt is the built-in Qwen3-VL \
-                 Instruct layout (policy-reference.md §4.2)"
+                 Instruct layout (docs/REFERENCE.md §4.1)"
             ));
         }
         Ok(Package {

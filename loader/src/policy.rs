@@ -1,4 +1,4 @@
-//! The policy package's own files (world-adapter.md): `policy_config.json` (architecture, which
+//! The policy package's own files (docs/REFERENCE.md §12.2, §10.2): `policy_config.json` (architecture, which
 //! VLM features feed the heads, adapter and head sizes, cameras, prompt, normalization) and
 //! `dataset_statistics.json` (the statistics that turn normalized actions back into robot units).
 
@@ -14,7 +14,7 @@ pub enum Architecture {
     QwenGr00t,
 }
 
-/// Which VLM hidden states the heads read (policy-reference.md §3.7).
+/// Which VLM hidden states the heads read (docs/REFERENCE.md §6.7).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum VlmFeatures {
     /// The residual stream after the last layer, before the final RMSNorm (starVLA + transformers 4.57).
@@ -147,7 +147,7 @@ impl PolicyConfig {
         })
     }
 
-    /// Parse `policy_config.json`; absent fields take the paper's defaults (world-adapter.md).
+    /// Parse `policy_config.json`; absent fields take the paper's defaults (docs/REFERENCE.md §12.2).
     pub fn parse(json: &str) -> Result<PolicyConfig> {
         let r: RawPolicy = serde_json::from_str(json).map_err(|e| bad(format!("not a policy config: {e}")))?;
         let architecture = match r.architecture.as_deref().unwrap_or("world_tokens") {

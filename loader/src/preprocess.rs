@@ -1,4 +1,4 @@
-//! Qwen3-VL image preprocessing, as `Qwen2VLImageProcessorFast` does it (policy-reference.md §4.1):
+//! Qwen3-VL image preprocessing, as `Qwen2VLImageProcessorFast` does it (docs/REFERENCE.md §3):
 //! RGB8 → smart resize to multiples of patch·merge → antialiased bicubic (a = −0.5, in PyTorch's
 //! uint8 integer arithmetic, which the fast processor runs) → (u8 − 127.5) / 127.5 → frame duplicated in time → patches in
 //! merge-block order.
@@ -336,7 +336,7 @@ mod tests {
 
     #[test]
     fn smart_resize_table() {
-        // policy-reference.md §4.1, verified against transformers.
+        // docs/REFERENCE.md §3.2, verified against transformers.
         let f = |h, w| smart_resize(h, w, 32, 65536, 16777216).unwrap();
         assert_eq!(f(224, 224), (256, 256));
         assert_eq!(f(256, 256), (256, 256));

@@ -65,7 +65,7 @@ fn refuses_what_it_cannot_run() {
 
 #[test]
 fn preprocessor_config() {
-    // Qwen3-VL's 390-byte preprocessor_config.json (policy-reference.md §4.1).
+    // Qwen3-VL's 390-byte preprocessor_config.json (docs/REFERENCE.md §3.1).
     let json = r#"{"size": {"longest_edge": 16777216, "shortest_edge": 65536}, "patch_size": 16,
       "temporal_patch_size": 2, "merge_size": 2, "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
       "processor_class": "Qwen3VLProcessor", "image_processor_type": "Qwen2VLImageProcessorFast"}"#;
