@@ -3,7 +3,6 @@
 
 use crate::device::{DeviceOptions, Gpu};
 use crate::error::{Error, Result};
-use crate::graph::Recorder;
 use crate::shader::KernelKey;
 use crate::tensor::{DType, Tensor};
 use std::collections::HashMap;
@@ -105,11 +104,6 @@ impl Engine {
 
     pub fn limits(&self) -> &wgpu::Limits {
         &self.gpu.limits
-    }
-
-    /// Start recording a graph.
-    pub fn recorder(&self) -> Recorder<'_> {
-        Recorder::new(self)
     }
 
     /// The compiled pipeline for a specialization, compiling it on first use.
@@ -310,11 +304,11 @@ impl Engine {
         }
         let start = (t.offset * 4) as u64;
         let size = (t.extent() * 4) as u64;
-        let staging = crate::graph::staging_buffer(&self.gpu.device, &self.counters, &t.name, size);
+        let staging = staging_buffer(&self.gpu.device, &self.counters, &t.name, size);
         let mut enc = self.gpu.device.create_command_encoder(&Default::default());
         enc.copy_buffer_to_buffer(&t.buffer, start, &staging, 0, size);
         self.gpu.queue.submit([enc.finish()]);
-        let raw = crate::graph::map_read(&self.gpu.device, &staging, size)?;
+        let raw = map_read(&self.gpu.device, &staging, size)?;
         let all: &[f32] = bytemuck::cast_slice(&raw);
         let mut out = Vec::with_capacity(t.len());
         for r in 0..t.rows() {
@@ -327,4 +321,32 @@ impl Engine {
     pub fn poison(&self, t: &Tensor) -> Result<()> {
         self.write(t, &vec![f32::NAN; t.len()])
     }
+}
+
+/// A mappable buffer for reading `size` bytes back (at least 4, rounded up to 4), counted with
+/// the engine's buffers. Shared by `Engine::read` and the graphs' output and timestamp readback.
+pub(crate) fn staging_buffer(device: &wgpu::Device, counters: &Counters, name: &str, size: u64) -> wgpu::Buffer {
+    Counters::add(&counters.buffers);
+    device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(name),
+        size: size.max(4).div_ceil(4) * 4,
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    })
+}
+
+/// Map `buffer` for reading, wait, copy out `size` bytes and unmap.
+pub(crate) fn map_read(device: &wgpu::Device, buffer: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    buffer.map_async(wgpu::MapMode::Read, 0..size, move |r| {
+        let _ = tx.send(r);
+    });
+    device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("waiting for readback: {e}")))?;
+    rx.recv()
+        .map_err(|_| Error::Gpu("readback callback never ran".into()))?
+        .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
+    let data =
+        buffer.get_mapped_range(0..size).map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e:?}")))?.to_vec();
+    buffer.unmap();
+    Ok(data)
 }

@@ -4,7 +4,7 @@
 //! pipelines come from the engine's cache, bind groups and the parameter arena are made at build,
 //! and outputs are copied into persistent staging buffers in the same submit.
 
-use crate::engine::{Counters, Engine};
+use crate::engine::{map_read, staging_buffer, Counters, Engine};
 use crate::error::{Error, Result};
 use crate::shader::KernelKey;
 use crate::tensor::Tensor;
@@ -40,11 +40,15 @@ pub struct Recorder<'e> {
     outputs: Vec<Tensor>,
 }
 
-impl<'e> Recorder<'e> {
-    pub(crate) fn new(engine: &'e Engine) -> Recorder<'e> {
-        Recorder { engine, steps: Vec::new(), regions: Vec::new(), outputs: Vec::new() }
+// Defined here, beside the recorder, so that graphs depend on the engine and not the reverse.
+impl Engine {
+    /// Start recording a graph.
+    pub fn recorder(&self) -> Recorder<'_> {
+        Recorder { engine: self, steps: Vec::new(), regions: Vec::new(), outputs: Vec::new() }
     }
+}
 
+impl<'e> Recorder<'e> {
     pub fn engine(&self) -> &'e Engine {
         self.engine
     }
@@ -418,30 +422,4 @@ impl Graph {
         }
         Ok(RunReport { wall_ms: t0.elapsed().as_secs_f64() * 1e3, encode_ms, gpu_ms, outputs })
     }
-}
-
-pub(crate) fn staging_buffer(device: &wgpu::Device, counters: &Counters, name: &str, size: u64) -> wgpu::Buffer {
-    Counters::add(&counters.buffers);
-    device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some(name),
-        size: size.max(4).div_ceil(4) * 4,
-        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    })
-}
-
-/// Map `buffer` for reading, wait, copy out `size` bytes and unmap.
-pub(crate) fn map_read(device: &wgpu::Device, buffer: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {
-    let (tx, rx) = std::sync::mpsc::channel();
-    buffer.map_async(wgpu::MapMode::Read, 0..size, move |r| {
-        let _ = tx.send(r);
-    });
-    device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("waiting for readback: {e}")))?;
-    rx.recv()
-        .map_err(|_| Error::Gpu("readback callback never ran".into()))?
-        .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
-    let data =
-        buffer.get_mapped_range(0..size).map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e:?}")))?.to_vec();
-    buffer.unmap();
-    Ok(data)
 }

@@ -1,9 +1,11 @@
 //! Ready-made graphs at the policy's shapes, for measuring an adapter: shared by the criterion
 //! benches, `worldtokens kernels` and the `gemm_probe` example so they all time the same thing.
 
+use crate::engine::Engine;
 use crate::error::Result;
+use crate::graph::Graph;
 use crate::kernels::{self, Activation, Attention, Epilogue, Mask};
-use crate::{DType, Engine, Graph};
+use crate::tensor::DType;
 
 /// Deterministic values in [-0.05, 0.05) (xorshift), so runs are repeatable without a RNG crate.
 pub fn pseudo_random(n: usize, seed: u32) -> Vec<f32> {

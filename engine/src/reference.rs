@@ -48,6 +48,21 @@ pub fn erf(x: f64) -> f64 {
     }
 }
 
+impl Activation {
+    /// The activation in f64, for CPU references (the kernels evaluate it in f32).
+    pub fn apply(self, x: f64) -> f64 {
+        match self {
+            Activation::None => x,
+            Activation::GeluTanh => {
+                0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).tanh())
+            }
+            Activation::GeluErf => 0.5 * x * (1.0 + erf(x / std::f64::consts::SQRT_2)),
+            Activation::Silu => x / (1.0 + (-x).exp()),
+            Activation::Relu => x.max(0.0),
+        }
+    }
+}
+
 /// `act(x·Wᵀ + b)`: x (m, k), w (n, k).
 pub fn linear(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize, act: Activation) -> Vec<f64> {
     let mut y = vec![0.0; m * n];

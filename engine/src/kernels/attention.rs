@@ -1,6 +1,6 @@
 //! Multi-head attention (self, causal, segmented, cross, grouped-query) with an online softmax.
 
-use super::{check, f32_only, u32_of};
+use super::support::{check, f32_only, u32_of};
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;

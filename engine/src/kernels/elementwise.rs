@@ -1,6 +1,6 @@
 //! Element-wise kernels over 2-D strided views.
 
-use super::{check, f32_only, rows_grid, u32_of, Activation};
+use super::support::{check, f32_only, rows_grid, u32_of, Activation};
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;

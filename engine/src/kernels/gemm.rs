@@ -1,6 +1,6 @@
 //! `y = act(x·Wᵀ + b)` or `y += act(x·Wᵀ + b)`, W in PyTorch (out, in) layout.
 
-use super::{check, f32_only, u32_of, Activation};
+use super::support::{check, f32_only, u32_of, Activation};
 use crate::engine::Tuning;
 use crate::error::Result;
 use crate::graph::Recorder;

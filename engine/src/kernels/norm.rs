@@ -1,6 +1,6 @@
 //! LayerNorm, RMSNorm (per row or per head) and the AdaLN modulation `norm(x)·(1 + scale) + shift`.
 
-use super::{check, f32_only, rows_grid, u32_of};
+use super::support::{check, f32_only, rows_grid, u32_of};
 use crate::engine::{Caps, Tuning};
 use crate::error::{Error, Result};
 use crate::graph::Recorder;

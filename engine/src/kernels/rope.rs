@@ -1,6 +1,6 @@
 //! Rotary embedding (rotate-half) applied in place from per-row cos/sin tables.
 
-use super::{check, f32_only, rows_grid, u32_of};
+use super::support::{check, f32_only, rows_grid, u32_of};
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;

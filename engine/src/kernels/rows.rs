@@ -1,6 +1,6 @@
 //! Row gather/scatter by index and sinusoidal features.
 
-use super::{check, f32_only, rows_grid, u32_of};
+use super::support::{check, f32_only, rows_grid, u32_of};
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
