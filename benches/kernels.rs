@@ -6,7 +6,7 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use std::time::Duration;
-use worldtokens::engine::kernels::POLICY_GEMM_SHAPES;
+use worldtokens::models::shapes::POLICY_GEMM_SHAPES;
 use worldtokens::engine::{probe, DType, DeviceOptions, Engine};
 
 fn engine() -> Engine {

@@ -2,7 +2,7 @@
 
 use crate::json::Value;
 use clap::Args;
-use worldtokens_engine::kernels::POLICY_GEMM_SHAPES;
+use worldtokens_models::shapes::POLICY_GEMM_SHAPES;
 use worldtokens_engine::{probe, DType, DeviceOptions, Engine};
 
 #[derive(Args)]

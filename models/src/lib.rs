@@ -8,6 +8,7 @@ pub mod error;
 pub mod policy;
 pub mod presets;
 pub mod qwen3vl;
+pub mod shapes;
 pub mod synth;
 mod weights;
 pub mod world_adapter;

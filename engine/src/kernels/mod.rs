@@ -20,17 +20,6 @@ pub use support::Activation;
 use crate::engine::{Caps, Tuning};
 use crate::shader::KernelKey;
 
-/// The GEMMs that dominate each part of the policy at its deployed geometry (two 224×224 views,
-/// a ~20-token instruction): (label, M, K, N). Benchmarks and `worldtokens kernels` time these.
-pub const POLICY_GEMM_SHAPES: &[(&str, usize, usize, usize)] = &[
-    ("vision qkv", 512, 1024, 3072),
-    ("vision fc1", 512, 1024, 4096),
-    ("text q/o", 170, 2048, 2048),
-    ("text gate/up", 170, 2048, 6144),
-    ("adapter", 256, 2048, 2048),
-    ("head ffn", 41, 768, 3072),
-];
-
 /// Every specialization the launchers can produce for these tunings and capabilities: the
 /// portability test translates each one to every backend's shading language.
 pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> {
