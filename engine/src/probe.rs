@@ -5,19 +5,12 @@ use crate::engine::Engine;
 use crate::error::Result;
 use crate::graph::Graph;
 use crate::kernels::{self, Activation, Attention, Epilogue, Mask};
+use crate::rng::SplitMix64;
 use crate::tensor::DType;
 
-/// Deterministic values in [-0.05, 0.05) (xorshift), so runs are repeatable without a RNG crate.
-pub fn pseudo_random(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s as f32 / u32::MAX as f32 - 0.5) * 0.1
-        })
-        .collect()
+/// Deterministic values in [-0.05, 0.05), so runs are repeatable.
+fn pseudo_random(n: usize, seed: u64) -> Vec<f32> {
+    SplitMix64::new(seed).vec(n, 0.05)
 }
 
 /// One `y = gelu_tanh(x·Wᵀ + b)` of M × K × N with W stored in `dtype`.

@@ -1,9 +1,10 @@
 //! Shared test support: one engine per configuration (the adapter's optional features on, and all
-//! forced off so every fallback runs), seeded random data, and tolerance checks.
+//! forced off so every fallback runs) and tolerance checks. Seeded inputs come from
+//! `worldtokens_engine::rng::SplitMix64`.
 #![allow(dead_code)]
 
 use std::sync::OnceLock;
-use worldtokens::engine::{DeviceOptions, Engine};
+use worldtokens_engine::{DeviceOptions, Engine};
 
 pub struct Config {
     pub name: &'static str,
@@ -52,32 +53,6 @@ pub fn each(f: impl Fn(&Engine)) {
 pub fn each_private(f: impl Fn(&Engine)) {
     for (name, off) in [("features", false), ("fallback", true)] {
         run_in(&open(name, off), &f);
-    }
-}
-
-/// splitmix64: small, seeded, reproducible.
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Rng {
-        Rng(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e3779b97f4a7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [-1, 1).
-    pub fn uniform(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-    }
-    pub fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
-        (0..n).map(|_| self.uniform() * scale).collect()
-    }
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.next_u64() % n as u64) as usize
     }
 }
 

@@ -3,14 +3,15 @@
 
 mod common;
 
-use common::{assert_allclose, each, each_private, Rng};
-use worldtokens::engine::kernels::{self, Activation, Attention, Epilogue, Mask};
-use worldtokens::engine::{reference, DType};
+use common::{assert_allclose, each, each_private};
+use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask};
+use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::{reference, DType};
 
 #[test]
 fn replay_is_identical_and_creates_nothing() {
     each_private(|e| {
-        let mut rng = Rng::new(11);
+        let mut rng = SplitMix64::new(11);
         let (s, d, heads, f) = (19, 48, 3, 72);
         let hd = d / heads;
         let x0 = rng.vec(s * d, 1.0);

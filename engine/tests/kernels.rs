@@ -7,9 +7,10 @@
 
 mod common;
 
-use common::{assert_allclose, assert_close, each, Rng};
-use worldtokens::engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
-use worldtokens::engine::{reference, DType, Engine, Recorder, Tensor};
+use common::{assert_allclose, assert_close, each};
+use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
+use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::{reference, DType, Engine, Recorder, Tensor};
 
 fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
     let mut rec = e.recorder();
@@ -40,7 +41,7 @@ fn linear_matches_reference() {
         (true, Epilogue::RESIDUAL),
     ];
     each(|e| {
-        let mut rng = Rng::new(1);
+        let mut rng = SplitMix64::new(1);
         for (si, &(m, k, n)) in shapes.iter().enumerate() {
             for dtype in [DType::F32, DType::F16, DType::BF16] {
                 let (with_bias, ep) = epilogues[(si + dtype as usize) % epilogues.len()];
@@ -78,7 +79,7 @@ fn linear_matches_reference() {
 #[test]
 fn norms_match_reference() {
     each(|e| {
-        let mut rng = Rng::new(2);
+        let mut rng = SplitMix64::new(2);
         for &(rows, cols) in &[(1, 1), (3, 7), (5, 100), (2, 1000), (4, 2051)] {
             let x: Vec<f32> = rng.vec(rows * cols, 2.0).into_iter().map(|v| v + 3.0).collect();
             let w = rng.vec(cols, 1.0);
@@ -121,7 +122,7 @@ fn norms_match_reference() {
 fn per_head_rms_norm() {
     // q_norm / k_norm: (S, H·D) viewed as (S·H, D), one weight of D shared by all heads.
     each(|e| {
-        let mut rng = Rng::new(3);
+        let mut rng = SplitMix64::new(3);
         let (s, h, d) = (5, 3, 24);
         let x = rng.vec(s * h * d, 3.0);
         let w = rng.vec(d, 1.0);
@@ -141,7 +142,7 @@ fn per_head_rms_norm() {
 #[test]
 fn adaln_modulation() {
     each(|e| {
-        let mut rng = Rng::new(4);
+        let mut rng = SplitMix64::new(4);
         let (rows, cols) = (41, 77);
         let x = rng.vec(rows * cols, 2.0);
         let xt = e.upload("x", &[rows, cols], &x).unwrap();
@@ -171,7 +172,7 @@ fn adaln_modulation() {
 #[test]
 fn rope_matches_reference() {
     each(|e| {
-        let mut rng = Rng::new(5);
+        let mut rng = SplitMix64::new(5);
         for &(rows, heads, d) in &[(1, 1, 2), (5, 3, 10), (17, 4, 64), (9, 2, 128)] {
             let half = d / 2;
             // Applied to the k columns of a fused [q | k | v] projection, as in the vision tower.
@@ -240,7 +241,7 @@ fn attention_matches_reference() {
         c(5, 67, 1, 1, 100, false, None, true),   // head_dim not a multiple of the workgroup
     ];
     each(|e| {
-        let mut rng = Rng::new(6);
+        let mut rng = SplitMix64::new(6);
         for a in &cases {
             let (hd, kd) = (a.heads * a.d, a.kv_heads * a.d);
             let q = rng.vec(a.sq * hd, 1.0);
@@ -324,13 +325,13 @@ fn attention_row_without_keys_is_zero() {
 #[test]
 fn elementwise_ops_match_reference() {
     each(|e| {
-        let mut rng = Rng::new(7);
+        let mut rng = SplitMix64::new(7);
         for &(rows, cols) in &[(1, 1), (3, 65), (70, 33)] {
             let n = rows * cols;
             let (a, b, y0) = (rng.vec(n, 3.0), rng.vec(n, 3.0), rng.vec(n, 1.0));
             let at = strided(e, "a", rows, cols, 2, &a);
             let bt = strided(e, "b", rows, cols, 1, &b);
-            type Op = fn(&mut Recorder, &Tensor, &Tensor, &Tensor) -> worldtokens::engine::Result<()>;
+            type Op = fn(&mut Recorder, &Tensor, &Tensor, &Tensor) -> worldtokens_engine::Result<()>;
             let silu = |x: f64| x / (1.0 + (-x).exp());
             type Reference<'r> = Box<dyn Fn(usize) -> f64 + 'r>;
             let ops: Vec<(&str, Op, Reference)> = vec![
@@ -377,7 +378,7 @@ fn elementwise_ops_match_reference() {
 #[test]
 fn gather_and_scatter_rows() {
     each(|e| {
-        let mut rng = Rng::new(8);
+        let mut rng = SplitMix64::new(8);
         let (rows, cols) = (13, 37);
         for dtype in [DType::F32, DType::F16, DType::BF16] {
             let table: Vec<f32> = rng.vec(rows * cols, 2.0).into_iter().map(|v| dtype.round(v)).collect();

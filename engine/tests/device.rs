@@ -2,7 +2,7 @@
 
 mod common;
 
-use worldtokens::engine::device::{select_adapter, DeviceOptions};
+use worldtokens_engine::device::{select_adapter, DeviceOptions};
 
 #[test]
 fn engine_runs_with_the_adapters_real_limits() {

@@ -7,8 +7,8 @@
 //! are validated with no optional capability at all.
 
 use naga::valid::{Capabilities, ValidationFlags, Validator};
-use worldtokens::engine::kernels::all_specializations;
-use worldtokens::engine::{Caps, Tuning};
+use worldtokens_engine::kernels::all_specializations;
+use worldtokens_engine::{Caps, Tuning};
 
 #[test]
 fn every_specialization_translates_to_every_backend() {
