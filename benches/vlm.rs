@@ -21,7 +21,7 @@ fn main() {
     let file = dir.join("model.safetensors");
     if !file.exists() {
         let t = Instant::now();
-        random_checkpoint(&file, &manifest(&cfg), StoreDtype::BF16, 1, &mut |_| {}).unwrap();
+        random_checkpoint(&file, &manifest(&cfg).unwrap(), StoreDtype::BF16, 1, &mut |_| {}).unwrap();
         eprintln!("synthesized {} in {:.1} s (random weights)", file.display(), t.elapsed().as_secs_f64());
     }
     let software = std::env::var("WORLDTOKENS_BENCH_SOFTWARE").is_ok_and(|v| v != "0");

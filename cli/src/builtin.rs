@@ -31,7 +31,7 @@ pub fn preset_package(name: &str) -> Result<PathBuf, String> {
     }
     std::fs::create_dir_all(cache_dir()).map_err(|e| format!("cannot create {}: {e}", cache_dir().display()))?;
     eprintln!("synthesizing the `{name}` preset (random weights) into {} — once", dir.display());
-    let total = worldtokens_models::presets::package_bytes(&p, StoreDtype::BF16);
+    let total = worldtokens_models::presets::package_bytes(&p, StoreDtype::BF16).map_err(|e| e.to_string())?;
     let mut bar = Progress::new("synth", total, Unit::Bytes);
     match synth_package(&p, &dir, 0, StoreDtype::BF16, &mut |d, _| bar.set(d)) {
         Ok(()) => Ok(dir),

@@ -34,7 +34,7 @@ pub fn parse_store_dtype(s: &str) -> Result<StoreDtype, String> {
 pub fn run(a: &SynthArgs) -> Result<(), String> {
     let dtype = parse_store_dtype(&a.dtype)?;
     let p = preset(&a.preset).map_err(|e| e.to_string())?;
-    let total = package_bytes(&p, dtype);
+    let total = package_bytes(&p, dtype).map_err(|e| e.to_string())?;
     eprintln!(
         "writing the `{}` preset ({}) with RANDOM weights, seed {}: {:.1} MB",
         p.name,

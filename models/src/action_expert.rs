@@ -1,4 +1,4 @@
-//! The GR00T-style DiT flow-matching action expert (policy-reference.md §5B–§6) and its Euler loop,
+//! The GR00T-style DiT flow-matching action expert (docs/REFERENCE.md §8–§9) and its Euler loop,
 //! compiled for a fixed number of steps with the conditioning cached:
 //! * once, at compile: the timestep embedding of every step's bucket, every AdaLN modulation
 //!   vector (per step and block, and the output one) and the action encoder's sinusoid features;
@@ -7,42 +7,74 @@
 //! * per flow step: action encoder, the DiT blocks, output AdaLN, decoder, `x += dt · v`.
 
 use crate::error::{ModelError, Result};
-use crate::weights::Linear;
-use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Sinusoid};
+use crate::layers::{
+    AdaLayerNorm, AttentionScratch, Heads, Keys, LayerNorm, Linear, Live, Load, Manifest, Mlp, Mode, ModulationOrder,
+    MultiHeadAttention, WeightSpec, Weights,
+};
+use std::sync::Arc;
+use worldtokens_engine::kernels::{self, Activation, Epilogue, Mask, Sinusoid};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
 
-struct Block {
-    modulation: Linear,
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    out: Linear,
-    ff1: Linear,
-    ff2: Linear,
+/// One DiT block: AdaLN → attention (cross to the encoder tokens, or self) → plain LN → FFN.
+struct Block<M: Mode> {
+    norm1: AdaLayerNorm<M>,
+    attn1: MultiHeadAttention<M>,
+    /// `norm3`, affine-free: the FFN's norm is not modulated.
+    norm3: LayerNorm<M>,
+    ff: Mlp<M>,
     cross: bool,
 }
 
-pub struct ActionExpert {
+impl<M: Mode> Block<M> {
+    fn new(w: &impl Weights<Mode = M>, c: &HeadSizes, encoder_dim: usize, index: usize) -> Result<Block<M>> {
+        let d = c.hidden_size;
+        let cross = !c.interleave_self_attention || index % 2 == 0;
+        let kv_in = if cross { encoder_dim } else { d };
+        if let Some(shape) = w.shape_of("attn1.to_k.weight") {
+            if shape != [d, kv_in] {
+                return Err(ModelError::Input(format!(
+                    "transformer_blocks.{index}.attn1.to_k is {shape:?} but a {} block needs ({d}, {kv_in}); \
+                     set interleave_self_attention to match the checkpoint",
+                    if cross { "cross-attention" } else { "self-attention" }
+                )));
+            }
+        }
+        let names = ["to_q", "to_k", "to_v", "to_out.0"];
+        Ok(Block {
+            norm1: AdaLayerNorm::new(&w.pp("norm1.linear"), d, d, ModulationOrder::ScaleShift, 1e-5)?,
+            attn1: MultiHeadAttention::new(&w.pp("attn1"), names, d, kv_in, Heads::split(d, c.num_heads), true)?,
+            norm3: LayerNorm::no_affine(1e-5),
+            ff: Mlp::new(&w.pp("ff"), ["net.0.proj", "net.2"], d, c.ffn_size, d, Activation::GeluTanh)?,
+            cross,
+        })
+    }
+}
+
+/// The action encoder: `layer3(swish(layer2([layer1(x), τ])))`.
+struct ActionEncoder<M: Mode> {
+    layer1: Linear<M>,
+    layer2: Linear<M>,
+    layer3: Linear<M>,
+}
+
+pub struct ActionExpert<M: Mode = Live> {
     /// Sizes from `policy_config.json`; even blocks cross-attend and odd ones self-attend unless
     /// `interleave_self_attention` is false (the legacy all-cross DiT).
     pub cfg: HeadSizes,
     /// Width of the encoder tokens (the world tokens, or the VLM features for the baseline).
     pub encoder_dim: usize,
-    t_lin1: Linear,
-    t_lin2: Linear,
-    blocks: Vec<Block>,
-    proj_out_1: Linear,
-    proj_out_2: Linear,
-    a1: Linear,
-    a2: Linear,
-    a3: Linear,
-    state: Option<(Linear, Linear)>,
-    d1: Linear,
-    d2: Linear,
-    future: Tensor,
-    position: Tensor,
+    timestep_embedder: Mlp<M>,
+    transformer_blocks: Vec<Block<M>>,
+    /// `norm_out` modulated by `proj_out_1` (shift first).
+    norm_out: AdaLayerNorm<M>,
+    proj_out_2: Linear<M>,
+    action_encoder: ActionEncoder<M>,
+    state_encoder: Option<Mlp<M>>,
+    action_decoder: Mlp<M>,
+    future_tokens: M::Gpu,
+    position_embedding: M::Gpu,
 }
 
 /// How to compile the flow loop.
@@ -81,83 +113,154 @@ pub struct FlowIo {
     pub velocities: Vec<Tensor>,
 }
 
-impl ActionExpert {
-    /// Load `action_model.*`; which blocks cross-attend follows the config and is checked against
-    /// the `to_k` shapes where they tell the variants apart.
-    pub fn load(
-        e: &Engine,
-        ck: &Checkpoint,
-        cfg: &HeadSizes,
-        encoder_dim: usize,
-        dtype: DType,
-    ) -> Result<ActionExpert> {
-        let (d, enc) = (cfg.hidden_size, encoder_dim);
+/// The flow loop's intermediate tensors.
+struct Scratch {
+    /// (H, A) the integrated sample.
+    x: Tensor,
+    /// (T, D) state token | future tokens, written once per control step.
+    template: Tensor,
+    /// (T, D) the DiT's residual stream: template rows, then the action rows.
+    sequence: Tensor,
+    normed: Tensor,
+    attention: AttentionScratch,
+    ffn: Tensor,
+    action_features: Tensor,
+    action_hidden: Tensor,
+    output_normed: Tensor,
+    output: Tensor,
+    decoder_hidden: Tensor,
+    /// Per cross-attention block, the encoder tokens' K and V.
+    encoder_kv: Vec<Option<(Tensor, Tensor)>>,
+    /// Rows of `sequence` before the action rows.
+    first_action: usize,
+}
+
+impl<M: Mode> ActionExpert<M> {
+    /// The head under `w` (`action_model`) reading `encoder_dim`-wide encoder tokens; which blocks
+    /// cross-attend follows the config and is checked against the `to_k` shapes where they tell
+    /// the variants apart. Declared in the checkpoint's order.
+    pub fn new(w: &impl Weights<Mode = M>, cfg: &HeadSizes, encoder_dim: usize) -> Result<ActionExpert<M>> {
+        let (d, mlp) = (cfg.hidden_size, cfg.mlp_hidden_size);
         if cfg.ffn_size != 4 * d {
             return Err(ModelError::Input(format!("the DiT FFN is 4 × its width ({}), not {}", 4 * d, cfg.ffn_size)));
         }
         if cfg.num_heads == 0 || d % cfg.num_heads != 0 {
             return Err(ModelError::Input(format!("DiT width {d} is not a multiple of {} heads", cfg.num_heads)));
         }
-        let s = ck.scope("action_model");
-        let m = s.pp("model");
-        let lin = |sc: worldtokens_loader::Scope, o: usize, i: usize| Linear::load(e, &sc, o, &[i], true, dtype);
+        let m = w.pp("model");
         let t = m.pp("timestep_encoder.timestep_embedder");
-        let blocks = (0..cfg.num_layers)
-            .map(|i| {
-                let b = m.pp(format!("transformer_blocks.{i}"));
-                let cross = !cfg.interleave_self_attention || i % 2 == 0;
-                let kv_in = if cross { enc } else { d };
-                if let Some(k) = ck.get(&b.key("attn1.to_k.weight")) {
-                    if k.shape != [d, kv_in] {
-                        return Err(ModelError::Input(format!(
-                            "transformer_blocks.{i}.attn1.to_k is {:?} but a {} block needs ({d}, {kv_in}); \
-                             set interleave_self_attention to match the checkpoint",
-                            k.shape,
-                            if cross { "cross-attention" } else { "self-attention" }
-                        )));
-                    }
-                }
-                Ok(Block {
-                    modulation: lin(b.pp("norm1.linear"), 2 * d, d)?,
-                    q: lin(b.pp("attn1.to_q"), d, d)?,
-                    k: lin(b.pp("attn1.to_k"), d, kv_in)?,
-                    v: lin(b.pp("attn1.to_v"), d, kv_in)?,
-                    out: lin(b.pp("attn1.to_out.0"), d, d)?,
-                    ff1: lin(b.pp("ff.net.0.proj"), 4 * d, d)?,
-                    ff2: lin(b.pp("ff.net.2"), d, 4 * d)?,
-                    cross,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let table = |name: &str, rows: usize| -> Result<Tensor> {
-            let t = s.expect(name, &[rows, d])?;
-            Ok(e.upload(&s.key(name), &[rows, d], &t.to_f32()?)?)
-        };
-        let state = if cfg.state_dim > 0 {
-            Some((
-                lin(s.pp("state_encoder.layer1"), cfg.mlp_hidden_size, cfg.state_dim)?,
-                lin(s.pp("state_encoder.layer2"), d, cfg.mlp_hidden_size)?,
-            ))
-        } else {
-            None
-        };
+        let layer = |name: &str, out: usize, inp: usize| Linear::biased(&w.pp(name), out, inp);
         Ok(ActionExpert {
             cfg: cfg.clone(),
             encoder_dim,
-            t_lin1: lin(t.pp("linear_1"), d, 256)?,
-            t_lin2: lin(t.pp("linear_2"), d, d)?,
-            blocks,
-            proj_out_1: lin(m.pp("proj_out_1"), 2 * d, d)?,
-            proj_out_2: lin(m.pp("proj_out_2"), cfg.output_dim, d)?,
-            a1: lin(s.pp("action_encoder.layer1"), d, cfg.action_dim)?,
-            a2: lin(s.pp("action_encoder.layer2"), d, 2 * d)?,
-            a3: lin(s.pp("action_encoder.layer3"), d, d)?,
-            state,
-            d1: lin(s.pp("action_decoder.layer1"), cfg.mlp_hidden_size, cfg.output_dim)?,
-            d2: lin(s.pp("action_decoder.layer2"), cfg.action_dim, cfg.mlp_hidden_size)?,
-            future: table("future_tokens.weight", cfg.num_future_tokens)?,
-            position: table("position_embedding.weight", cfg.max_seq_len)?,
+            timestep_embedder: Mlp::new(&t, ["linear_1", "linear_2"], 256, d, d, Activation::Silu)?,
+            transformer_blocks: (0..cfg.num_layers)
+                .map(|i| Block::new(&m.pp(format!("transformer_blocks.{i}")), cfg, encoder_dim, i))
+                .collect::<Result<_>>()?,
+            norm_out: AdaLayerNorm::new(&m.pp("proj_out_1"), d, d, ModulationOrder::ShiftScale, 1e-6)?,
+            proj_out_2: Linear::biased(&m.pp("proj_out_2"), cfg.output_dim, d)?,
+            action_encoder: ActionEncoder {
+                layer1: layer("action_encoder.layer1", d, cfg.action_dim)?,
+                layer2: layer("action_encoder.layer2", d, 2 * d)?,
+                layer3: layer("action_encoder.layer3", d, d)?,
+            },
+            state_encoder: match cfg.state_dim {
+                0 => None,
+                s => Some(Mlp::new(&w.pp("state_encoder"), ["layer1", "layer2"], s, mlp, d, Activation::Relu)?),
+            },
+            action_decoder: Mlp::new(
+                &w.pp("action_decoder"),
+                ["layer1", "layer2"],
+                cfg.output_dim,
+                mlp,
+                cfg.action_dim,
+                Activation::Relu,
+            )?,
+            future_tokens: w.f32("future_tokens.weight", &[cfg.num_future_tokens, d])?,
+            position_embedding: w.f32("position_embedding.weight", &[cfg.max_seq_len, d])?,
         })
+    }
+}
+
+/// Every `action_model.*` tensor for these sizes reading `encoder_dim`-wide encoder tokens
+/// (docs/REFERENCE.md §11.3), in checkpoint order; the state encoder only when `state_dim > 0`.
+pub fn manifest(cfg: &HeadSizes, encoder_dim: usize) -> Result<Vec<WeightSpec>> {
+    Manifest::collect(|m| ActionExpert::new(&m.pp("action_model"), cfg, encoder_dim))
+}
+
+impl Block<Live> {
+    /// `sequence` through the block, with this step's `modulation` row (scale | shift).
+    fn record(
+        &self,
+        rec: &mut Recorder,
+        modulation: &Tensor,
+        encoder_kv: Option<&(Tensor, Tensor)>,
+        encoder_mask: Option<&Tensor>,
+        s: &Scratch,
+    ) -> Result<()> {
+        let (seq, n) = (&s.sequence, &s.normed);
+        self.norm1.record(rec, seq, modulation, n)?;
+        let (keys, mask) = match encoder_kv {
+            // Cross-attention skips padded encoder rows (the baseline reads the right-padded prompt).
+            Some((k, v)) => (Keys::Projected { k, v }, Mask { key_mask: encoder_mask, ..Mask::default() }),
+            None => (Keys::SelfAttention, Mask::default()),
+        };
+        self.attn1.record(rec, n, keys, mask, &s.attention, seq)?;
+        self.norm3.record(rec, seq, n)?;
+        self.ff.record(rec, n, &s.ffn, seq, Epilogue::RESIDUAL)
+    }
+}
+
+impl Scratch {
+    fn new(e: &Engine, head: &ActionExpert, t_len: usize, first_action: usize, encoder_rows: usize) -> Result<Scratch> {
+        let c = &head.cfg;
+        let (d, h) = (c.hidden_size, c.action_horizon);
+        let z = |name: &str, shape: &[usize]| e.zeros(&format!("flow.{name}"), shape);
+        let encoder_kv = head
+            .transformer_blocks
+            .iter()
+            .enumerate()
+            .map(|(i, b)| match b.cross {
+                true => Ok(Some((
+                    z(&format!("encoder_k.{i}"), &[encoder_rows, d])?,
+                    z(&format!("encoder_v.{i}"), &[encoder_rows, d])?,
+                ))),
+                false => Ok(None),
+            })
+            .collect::<Result<_>>()?;
+        Ok(Scratch {
+            x: z("x", &[h, c.action_dim])?,
+            template: z("template", &[t_len, d])?,
+            sequence: z("sequence", &[t_len, d])?,
+            normed: z("normed", &[t_len, d])?,
+            attention: AttentionScratch::new(e, "flow", t_len, &Heads::split(d, c.num_heads))?,
+            ffn: z("ffn", &[t_len, c.ffn_size])?,
+            action_features: z("action_features", &[h, 2 * d])?,
+            action_hidden: z("action_hidden", &[h, d])?,
+            output_normed: z("output_normed", &[h, d])?,
+            output: z("output", &[h, c.output_dim])?,
+            decoder_hidden: z("decoder_hidden", &[h, c.mlp_hidden_size])?,
+            encoder_kv,
+            first_action,
+        })
+    }
+
+    /// The action rows of the sequence.
+    fn actions(&self, horizon: usize) -> Result<Tensor> {
+        Ok(self.sequence.slice_rows(self.first_action, horizon)?)
+    }
+}
+
+impl ActionExpert {
+    /// Load `action_model.*` (matrices in `dtype`, the rest in f32).
+    pub fn load(
+        e: &Engine,
+        ck: &Arc<Checkpoint>,
+        cfg: &HeadSizes,
+        encoder_dim: usize,
+        dtype: DType,
+    ) -> Result<ActionExpert> {
+        ActionExpert::new(&Load::new(e, ck, dtype).pp("action_model"), cfg, encoder_dim)
     }
 
     /// Record the conditioning for these buckets into `rec`: per bucket temb → silu → every
@@ -170,24 +273,17 @@ impl ActionExpert {
         kernels::sinusoidal(rec, &Sinusoid { half: 128, denom: 127.0, base: 10000.0, cos_first: true }, &bt, &tp)?;
         let t1 = e.zeros(&format!("{name}.temb_hidden"), &[n, d])?;
         let temb = e.zeros(&format!("{name}.temb"), &[n, d])?;
-        let l1 = &self.t_lin1;
-        kernels::linear(rec, &tp, &l1.weight, l1.bias.as_ref(), &t1, Epilogue::act(Activation::Silu))?;
-        kernels::linear(rec, &t1, &self.t_lin2.weight, self.t_lin2.bias.as_ref(), &temb, Epilogue::NONE)?;
+        self.timestep_embedder.record(rec, &tp, &t1, &temb, Epilogue::NONE)?;
         let st = e.zeros(&format!("{name}.silu_temb"), &[n, d])?;
         kernels::activation(rec, Activation::Silu, &temb, &st)?;
-        let mods: Vec<Tensor> = self
-            .blocks
-            .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                let m = e.zeros(&format!("{name}.modulation.{i}"), &[n, 2 * d])?;
-                kernels::linear(rec, &st, &b.modulation.weight, b.modulation.bias.as_ref(), &m, Epilogue::NONE)?;
-                Ok(m)
-            })
-            .collect::<Result<_>>()?;
+        let mut mods = Vec::with_capacity(self.transformer_blocks.len());
+        for (i, b) in self.transformer_blocks.iter().enumerate() {
+            let m = e.zeros(&format!("{name}.modulation.{i}"), &[n, 2 * d])?;
+            b.norm1.modulation(rec, &st, &m)?;
+            mods.push(m);
+        }
         let out_mod = e.zeros(&format!("{name}.output_modulation"), &[n, 2 * d])?;
-        let p1 = &self.proj_out_1;
-        kernels::linear(rec, &st, &p1.weight, p1.bias.as_ref(), &out_mod, Epilogue::NONE)?;
+        self.norm_out.modulation(rec, &st, &out_mod)?;
         let step_rows: Vec<f32> = buckets.iter().flat_map(|&b| std::iter::repeat_n(b, h)).collect();
         let br = e.upload(&format!("{name}.bucket_rows"), &[n * h], &step_rows)?;
         let tau = e.zeros(&format!("{name}.action_time_features"), &[n * h, d])?;
@@ -196,17 +292,12 @@ impl ActionExpert {
         Ok(Conditioning { mods, out_mod, tau })
     }
 
-    /// Compile the Euler loop reading `encoder` (S_enc, encoder_dim). With cached conditioning the
-    /// conditioning graph runs once, now; without, it is recorded into every flow step (the
-    /// uncached baseline the benchmark compares against).
-    pub fn record(&self, rec: &mut Recorder, encoder: &Tensor, opts: &FlowOptions) -> Result<FlowIo> {
-        let e = rec.engine();
+    fn check(&self, encoder: &Tensor, opts: &FlowOptions) -> Result<()> {
         let c = &self.cfg;
-        let (d, h, a, steps, with_state) = (c.hidden_size, c.action_horizon, c.action_dim, opts.steps, opts.with_state);
-        if steps == 0 {
+        if opts.steps == 0 {
             return Err(ModelError::Input("the flow needs at least one step".into()));
         }
-        if with_state && self.state.is_none() {
+        if opts.with_state && self.state_encoder.is_none() {
             return Err(ModelError::Input(
                 "a state was given but the policy has no state encoder (state_dim = 0)".into(),
             ));
@@ -218,15 +309,24 @@ impl ActionExpert {
                 encoder.shape()
             )));
         }
-        if h > c.max_seq_len {
+        if c.action_horizon > c.max_seq_len {
             return Err(ModelError::Input(format!(
-                "action horizon {h} exceeds the position table ({})",
-                c.max_seq_len
+                "action horizon {} exceeds the position table ({})",
+                c.action_horizon, c.max_seq_len
             )));
         }
-        let s0 = with_state as usize;
-        let t_len = s0 + c.num_future_tokens + h;
-        let first_action = s0 + c.num_future_tokens;
+        Ok(())
+    }
+
+    /// Compile the Euler loop reading `encoder` (S_enc, encoder_dim). With cached conditioning the
+    /// conditioning graph runs once, now; without, it is recorded into every flow step (the
+    /// uncached baseline the benchmark compares against).
+    pub fn record(&self, rec: &mut Recorder, encoder: &Tensor, opts: &FlowOptions) -> Result<FlowIo> {
+        self.check(encoder, opts)?;
+        let e = rec.engine();
+        let c = &self.cfg;
+        let (h, a, steps) = (c.action_horizon, c.action_dim, opts.steps);
+        let first_action = opts.with_state as usize + c.num_future_tokens;
         let buckets: Vec<f32> =
             (0..steps).map(|k| ((k as f64 / steps as f64) * c.num_timestep_buckets as f64) as u32 as f32).collect();
         let cached = if opts.cache_conditioning {
@@ -237,161 +337,88 @@ impl ActionExpert {
         } else {
             None
         };
-
-        // Per control step: inputs, the state token, the template rows and the encoder K/V.
-        let noise = e.zeros("flow.noise", &[h, a])?;
-        let x = e.zeros("flow.x", &[h, a])?;
-        let state = if with_state { Some(e.zeros("flow.state", &[1, c.state_dim])?) } else { None };
-        let template = e.zeros("flow.template", &[t_len, d])?;
-        let seq = e.zeros("flow.sequence", &[t_len, d])?;
-        let n = e.zeros("flow.normed", &[t_len, d])?;
-        let q = e.zeros("flow.q", &[t_len, d])?;
-        let (ks, vs) = (e.zeros("flow.k", &[t_len, d])?, e.zeros("flow.v", &[t_len, d])?);
-        let att = e.zeros("flow.attention", &[t_len, d])?;
-        let ff = e.zeros("flow.ffn", &[t_len, 4 * d])?;
-        let cat = e.zeros("flow.action_features", &[h, 2 * d])?;
-        let ah = e.zeros("flow.action_hidden", &[h, d])?;
-        let yo = e.zeros("flow.output_normed", &[h, d])?;
-        let y = e.zeros("flow.output", &[h, c.output_dim])?;
-        let dh = e.zeros("flow.decoder_hidden", &[h, c.mlp_hidden_size])?;
-        let actions = e.zeros("flow.actions", &[h, a])?;
-        let velocities: Vec<Tensor> =
-            (0..steps).map(|k| e.zeros(&format!("flow.velocity.{k}"), &[h, a])).collect::<Result<_, _>>()?;
-        let s_enc = encoder.rows();
-        let enc_kv: Vec<Option<(Tensor, Tensor)>> = self
-            .blocks
-            .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                if !b.cross {
-                    return Ok(None);
-                }
-                Ok(Some((
-                    e.zeros(&format!("flow.encoder_k.{i}"), &[s_enc, d])?,
-                    e.zeros(&format!("flow.encoder_v.{i}"), &[s_enc, d])?,
-                )))
-            })
-            .collect::<Result<_>>()?;
-        let hd = d / c.num_heads;
-        let spec = Attention {
-            heads: c.num_heads,
-            kv_heads: c.num_heads,
-            head_dim: hd,
-            scale: 1.0 / (hd as f32).sqrt(),
-            mask: Mask::default(),
+        let io = FlowIo {
+            noise: e.zeros("flow.noise", &[h, a])?,
+            state: if opts.with_state { Some(e.zeros("flow.state", &[1, c.state_dim])?) } else { None },
+            actions: e.zeros("flow.actions", &[h, a])?,
+            velocities: (0..steps)
+                .map(|k| e.zeros(&format!("flow.velocity.{k}"), &[h, a]))
+                .collect::<Result<_, _>>()?,
         };
-        // Cross-attention skips padded encoder rows (the baseline reads the right-padded prompt).
-        let cross_spec = Attention { mask: Mask { key_mask: opts.encoder_mask, ..Mask::default() }, ..spec };
-        let lin = |rec: &mut Recorder, l: &Linear, x: &Tensor, y: &Tensor, ep: Epilogue| {
-            kernels::linear(rec, x, &l.weight, l.bias.as_ref(), y, ep)
-        };
+        let s = Scratch::new(e, self, first_action + h, first_action, encoder.rows())?;
 
         rec.region("head");
-        kernels::copy(rec, &noise, &x)?;
-        if let (Some(st_in), Some((l1, l2))) = (&state, &self.state) {
-            let sh = e.zeros("flow.state_hidden", &[1, c.mlp_hidden_size])?;
-            lin(rec, l1, st_in, &sh, Epilogue::act(Activation::Relu))?;
-            lin(rec, l2, &sh, &template.slice_rows(0, 1)?, Epilogue::NONE)?;
-        }
-        kernels::copy(rec, &self.future, &template.slice_rows(s0, c.num_future_tokens)?)?;
-        let encoder_kv = |rec: &mut Recorder| -> Result<()> {
-            for (b, kv) in self.blocks.iter().zip(&enc_kv) {
-                if let Some((k, v)) = kv {
-                    lin(rec, &b.k, encoder, k, Epilogue::NONE)?;
-                    lin(rec, &b.v, encoder, v, Epilogue::NONE)?;
-                }
-            }
-            Ok(())
-        };
+        kernels::copy(rec, &io.noise, &s.x)?;
+        self.tokens_before_actions(rec, &io, &s)?;
         if cached.is_some() {
-            encoder_kv(rec)?;
+            self.encoder_kv(rec, encoder, &s)?;
         }
-        let actions_rows = seq.slice_rows(first_action, h)?;
-        let dt = 1.0 / steps as f32;
-        for k in 0..steps {
+        for (k, velocity) in io.velocities.iter().enumerate() {
             let (cond, row) = match &cached {
                 Some(cond) => (cond.clone(), k),
                 None => {
-                    encoder_kv(rec)?;
+                    self.encoder_kv(rec, encoder, &s)?;
                     (self.conditioning(rec, &format!("flow.step{k}"), &buckets[k..k + 1])?, 0)
                 }
             };
-            // Action encoder: [layer1(x), τ_k] → swish(layer2) → layer3, + position rows 0..H.
-            lin(rec, &self.a1, &x, &cat.slice_cols(0, d)?, Epilogue::NONE)?;
-            kernels::copy(rec, &cond.tau.slice_rows(row * h, h)?, &cat.slice_cols(d, d)?)?;
-            lin(rec, &self.a2, &cat, &ah, Epilogue::act(Activation::Silu))?;
-            if first_action > 0 {
-                kernels::copy(rec, &template.slice_rows(0, first_action)?, &seq.slice_rows(0, first_action)?)?;
-            }
-            lin(rec, &self.a3, &ah, &actions_rows, Epilogue::NONE)?;
-            kernels::axpy(rec, 1.0, &self.position.slice_rows(0, h)?, &actions_rows)?;
-            for (i, (b, kv)) in self.blocks.iter().zip(&enc_kv).enumerate() {
-                let m = cond.mods[i].slice_rows(row, 1)?;
-                let (scale, shift) = (m.slice_cols(0, d)?, m.slice_cols(d, d)?);
-                kernels::adaln(rec, &seq, &scale, &shift, 1e-5, &n)?;
-                lin(rec, &b.q, &n, &q, Epilogue::NONE)?;
-                match kv {
-                    Some((ke, ve)) => kernels::attention(rec, &cross_spec, &q, ke, ve, &att)?,
-                    None => {
-                        lin(rec, &b.k, &n, &ks, Epilogue::NONE)?;
-                        lin(rec, &b.v, &n, &vs, Epilogue::NONE)?;
-                        kernels::attention(rec, &spec, &q, &ks, &vs, &att)?;
-                    }
-                }
-                lin(rec, &b.out, &att, &seq, Epilogue::RESIDUAL)?;
-                kernels::layer_norm(rec, &seq, None, None, 1e-5, &n)?;
-                lin(rec, &b.ff1, &n, &ff, Epilogue::act(Activation::GeluTanh))?;
-                lin(rec, &b.ff2, &ff, &seq, Epilogue::RESIDUAL)?;
-            }
-            // Output AdaLN (shift first), projection and decoder, on the action rows only: the
-            // velocity is the last H rows and everything after the blocks is row-wise.
-            let om = cond.out_mod.slice_rows(row, 1)?;
-            let (shift, scale) = (om.slice_cols(0, d)?, om.slice_cols(d, d)?);
-            kernels::adaln(rec, &actions_rows, &scale, &shift, 1e-6, &yo)?;
-            lin(rec, &self.proj_out_2, &yo, &y, Epilogue::NONE)?;
-            lin(rec, &self.d1, &y, &dh, Epilogue::act(Activation::Relu))?;
-            lin(rec, &self.d2, &dh, &velocities[k], Epilogue::NONE)?;
-            kernels::euler_step(rec, dt, &velocities[k], &x)?;
+            self.velocity(rec, &cond, row, opts.encoder_mask, &s, velocity)?;
+            kernels::euler_step(rec, 1.0 / steps as f32, velocity, &s.x)?;
         }
-        kernels::copy(rec, &x, &actions)?;
-        Ok(FlowIo { noise, state, actions, velocities })
+        kernels::copy(rec, &s.x, &io.actions)?;
+        Ok(io)
     }
-}
 
-/// (key, shape) of every `action_model.*` tensor for these sizes reading `encoder_dim`-wide
-/// encoder tokens (policy-reference.md §5B.2); the state encoder only when `state_dim > 0`.
-pub fn manifest(cfg: &HeadSizes, encoder_dim: usize) -> Vec<(String, Vec<usize>)> {
-    let (d, mlp) = (cfg.hidden_size, cfg.mlp_hidden_size);
-    let mut m: Vec<(String, Vec<usize>)> = Vec::new();
-    let mut lin = |k: &str, o: usize, i: usize| {
-        m.push((format!("action_model.{k}.weight"), vec![o, i]));
-        m.push((format!("action_model.{k}.bias"), vec![o]));
-    };
-    lin("model.timestep_encoder.timestep_embedder.linear_1", d, 256);
-    lin("model.timestep_encoder.timestep_embedder.linear_2", d, d);
-    for i in 0..cfg.num_layers {
-        let b = format!("model.transformer_blocks.{i}");
-        let kv = if !cfg.interleave_self_attention || i % 2 == 0 { encoder_dim } else { d };
-        lin(&format!("{b}.norm1.linear"), 2 * d, d);
-        lin(&format!("{b}.attn1.to_q"), d, d);
-        lin(&format!("{b}.attn1.to_k"), d, kv);
-        lin(&format!("{b}.attn1.to_v"), d, kv);
-        lin(&format!("{b}.attn1.to_out.0"), d, d);
-        lin(&format!("{b}.ff.net.0.proj"), cfg.ffn_size, d);
-        lin(&format!("{b}.ff.net.2"), d, cfg.ffn_size);
+    /// The template rows before the actions: the state token (when fed) and the future tokens.
+    fn tokens_before_actions(&self, rec: &mut Recorder, io: &FlowIo, s: &Scratch) -> Result<()> {
+        let e = rec.engine();
+        let rows_before = s.first_action - self.cfg.num_future_tokens;
+        if let (Some(state), Some(encoder)) = (&io.state, &self.state_encoder) {
+            let hidden = e.zeros("flow.state_hidden", &[1, self.cfg.mlp_hidden_size])?;
+            encoder.record(rec, state, &hidden, &s.template.slice_rows(0, 1)?, Epilogue::NONE)?;
+        }
+        let future = s.template.slice_rows(rows_before, self.cfg.num_future_tokens)?;
+        Ok(kernels::copy(rec, &self.future_tokens, &future)?)
     }
-    lin("model.proj_out_1", 2 * d, d);
-    lin("model.proj_out_2", cfg.output_dim, d);
-    lin("action_encoder.layer1", d, cfg.action_dim);
-    lin("action_encoder.layer2", d, 2 * d);
-    lin("action_encoder.layer3", d, d);
-    if cfg.state_dim > 0 {
-        lin("state_encoder.layer1", mlp, cfg.state_dim);
-        lin("state_encoder.layer2", d, mlp);
+
+    /// K and V of the encoder tokens for every cross-attention block.
+    fn encoder_kv(&self, rec: &mut Recorder, encoder: &Tensor, s: &Scratch) -> Result<()> {
+        for (b, kv) in self.transformer_blocks.iter().zip(&s.encoder_kv) {
+            if let Some((k, v)) = kv {
+                b.attn1.project_kv(rec, encoder, k, v)?;
+            }
+        }
+        Ok(())
     }
-    lin("action_decoder.layer1", mlp, cfg.output_dim);
-    lin("action_decoder.layer2", cfg.action_dim, mlp);
-    m.push(("action_model.future_tokens.weight".into(), vec![cfg.num_future_tokens, d]));
-    m.push(("action_model.position_embedding.weight".into(), vec![cfg.max_seq_len, d]));
-    m
+
+    /// One flow step's velocity from the sample `s.x`, conditioning row `row`.
+    fn velocity(
+        &self,
+        rec: &mut Recorder,
+        cond: &Conditioning,
+        row: usize,
+        encoder_mask: Option<&Tensor>,
+        s: &Scratch,
+        velocity: &Tensor,
+    ) -> Result<()> {
+        let (d, h) = (self.cfg.hidden_size, self.cfg.action_horizon);
+        let actions = s.actions(h)?;
+        // Action encoder: [layer1(x), τ_k] → swish(layer2) → layer3, + position rows 0..H.
+        let enc = &self.action_encoder;
+        enc.layer1.record(rec, &s.x, &s.action_features.slice_cols(0, d)?, Epilogue::NONE)?;
+        kernels::copy(rec, &cond.tau.slice_rows(row * h, h)?, &s.action_features.slice_cols(d, d)?)?;
+        enc.layer2.record(rec, &s.action_features, &s.action_hidden, Epilogue::act(Activation::Silu))?;
+        if s.first_action > 0 {
+            kernels::copy(rec, &s.template.slice_rows(0, s.first_action)?, &s.sequence.slice_rows(0, s.first_action)?)?;
+        }
+        enc.layer3.record(rec, &s.action_hidden, &actions, Epilogue::NONE)?;
+        kernels::axpy(rec, 1.0, &self.position_embedding.slice_rows(0, h)?, &actions)?;
+        for ((b, kv), m) in self.transformer_blocks.iter().zip(&s.encoder_kv).zip(&cond.mods) {
+            b.record(rec, &m.slice_rows(row, 1)?, kv.as_ref(), encoder_mask, s)?;
+        }
+        // Output AdaLN, projection and decoder, on the action rows only: the velocity is the last
+        // H rows and everything after the blocks is row-wise.
+        self.norm_out.record(rec, &actions, &cond.out_mod.slice_rows(row, 1)?, &s.output_normed)?;
+        self.proj_out_2.record(rec, &s.output_normed, &s.output, Epilogue::NONE)?;
+        self.action_decoder.record(rec, &s.output, &s.decoder_hidden, velocity, Epilogue::NONE)
+    }
 }

@@ -4,16 +4,18 @@
 //! query / token tables in f32, which is what they are uploaded as), and the package's text files
 //! in the header metadata. Loading it is a memory map with no per-tensor conversion.
 //!
-//! Sources: a source package folder (world-adapter.md layout), a starVLA-style framework checkpoint
+//! Sources: a source package folder (docs/REFERENCE.md §12.1), a starVLA-style framework checkpoint
 //! (`qwen_vl_interface.model.*` + `action_model.*` + `world_adapter.*`, as `.safetensors` or as a
 //! PyTorch `.pt` archive, read without Python) with its configs in a folder, or an already
 //! converted file (to change its dtype). Every tensor the configs call for is checked (present,
 //! shape, floating dtype, finite); everything else is dropped and reported.
 
 use crate::error::{ModelError, Result};
-use crate::presets::policy_manifest;
-use crate::qwen3vl::manifest::manifest;
+pub use crate::layers::Placement;
+use crate::layers::WeightSpec;
+use crate::presets::package_manifest;
 use std::borrow::Cow;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use worldtokens_loader::package::{
     embedded_files, read_text_files, source_weights, Configs, DTYPE_KEY, FILE_PREFIX, FORMAT, FORMAT_KEY,
@@ -174,37 +176,12 @@ fn drop_reason(name: &str) -> &'static str {
     }
 }
 
-/// How the engine holds a tensor of a policy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Placement {
-    /// A weight matrix on the GPU, in the runtime dtype, rows padded to 8 columns.
-    Matrix,
-    /// A vector (norm weight, bias) or a learned query / token table, on the GPU in f32.
-    F32,
-    /// The token table (gathered row by row) and the vision position table (resampled): host-side.
-    Host,
-}
-
-/// Where the engine keeps the tensor `name`.
-pub fn placement(name: &str, shape: &[usize]) -> Placement {
-    let f32_tables =
-        ["world_adapter.queries", "action_model.future_tokens.weight", "action_model.position_embedding.weight"];
-    let host_tables = ["model.visual.pos_embed.weight", "model.language_model.embed_tokens.weight"];
-    if host_tables.contains(&name) {
-        Placement::Host
-    } else if shape.len() < 2 || f32_tables.contains(&name) {
-        Placement::F32
-    } else {
-        Placement::Matrix
-    }
-}
-
 /// Which dtype a converted file stores a tensor in: matrices in the chosen dtype; f32 tensors in
 /// f32 (what they are uploaded as); the host-side tables in their source dtype, because the
 /// reference computes in it (the vision position table is resampled with rounding in its own
 /// dtype) and the token table is only gathered row by row.
-fn stored_dtype(name: &str, shape: &[usize], elem: Elem, dtype: StoreDtype) -> StoreDtype {
-    match placement(name, shape) {
+fn stored_dtype(placement: Placement, elem: Elem, dtype: StoreDtype) -> StoreDtype {
+    match placement {
         Placement::Matrix => dtype,
         Placement::F32 => StoreDtype::F32,
         Placement::Host => match elem {
@@ -275,41 +252,11 @@ pub fn convert(
     let (source, files) = open_source(src, configs)?;
     let cfg = Configs::parse(&source.what, files)?;
     let names = source.names();
-    let has_adapter = names.iter().any(|(_, e)| e.starts_with("world_adapter."));
-    match (cfg.policy.architecture, has_adapter) {
-        (Architecture::WorldTokens, false) => {
-            return Err(bad(format!(
-                "policy_config.json says world_tokens but {} has no world_adapter.* weights",
-                source.what
-            )))
-        }
-        (Architecture::QwenGr00t, true) => {
-            return Err(bad(format!(
-                "policy_config.json says qwen_gr00t but {} has world_adapter.* weights",
-                source.what
-            )))
-        }
-        _ => {}
-    }
-    let mut wanted = manifest(&cfg.vlm);
-    wanted.extend(policy_manifest(&cfg.vlm, &cfg.policy));
-    let by_engine: std::collections::HashMap<&str, &str> =
-        names.iter().map(|(k, e)| (e.as_str(), k.as_str())).collect();
-    let mut specs = Vec::new();
-    for (name, shape) in &wanted {
-        let key = by_engine
-            .get(name.as_str())
-            .ok_or_else(|| bad(format!("{}: missing tensor `{name}` (expected shape {shape:?})", source.what)))?;
-        let (elem, got) = source.meta(key).expect("listed names exist");
-        if &got != shape {
-            return Err(bad(format!("{}: tensor `{key}` has shape {got:?}, expected {shape:?}", source.what)));
-        }
-        if let Elem::Other(d) = elem {
-            return Err(bad(format!("{}: tensor `{key}` is {d}; weights must be f32, f16, bf16 or f64", source.what)));
-        }
-        specs.push(Spec { name: name.clone(), shape: shape.clone(), dtype: stored_dtype(name, shape, elem, dtype) });
-    }
-    let wanted_names: std::collections::HashSet<&str> = wanted.iter().map(|(n, _)| n.as_str()).collect();
+    check_architecture(&cfg, &names, &source.what)?;
+    let by_engine: HashMap<&str, &str> = names.iter().map(|(k, e)| (e.as_str(), k.as_str())).collect();
+    let wanted = package_manifest(&cfg.vlm, &cfg.policy)?;
+    let specs = wanted.iter().map(|w| plan(&source, &by_engine, w, dtype)).collect::<Result<Vec<_>>>()?;
+    let wanted_names: HashSet<&str> = wanted.iter().map(|t| t.key.as_str()).collect();
     let dropped: Vec<(String, &'static str)> = names
         .iter()
         .filter(|(_, e)| !wanted_names.contains(e.as_str()))
@@ -327,43 +274,79 @@ pub fn convert(
     let mut w = Writer::create(out, specs.clone(), &meta_refs)?;
     let mut done = 0;
     for spec in &specs {
-        let key = by_engine[spec.name.as_str()];
-        let (elem, _) = source.meta(key).expect("checked above");
-        let bytes = source.bytes(key)?;
-        if let Some(i) = first_non_finite(elem, &bytes) {
-            return Err(bad(format!(
-                "{}: tensor `{key}` has a non-finite value (NaN or infinity) at element {i}",
-                source.what
-            )));
-        }
-        let same = matches!(
-            (elem, spec.dtype),
-            (Elem::F32, StoreDtype::F32) | (Elem::F16, StoreDtype::F16) | (Elem::BF16, StoreDtype::BF16)
-        );
-        if same {
-            w.write_next_bytes(&bytes)?;
-        } else {
-            // Narrowing rounds to nearest even; a value that overflows the target dtype is refused
-            // (the check above saw the source values, which may be finite where these are not).
-            let values = decode(elem, &bytes);
-            let overflows = |v: f32| match spec.dtype {
-                StoreDtype::F32 => !v.is_finite(),
-                StoreDtype::F16 => !half::f16::from_f32(v).is_finite(),
-                StoreDtype::BF16 => !half::bf16::from_f32(v).is_finite(),
-            };
-            if let Some(i) = values.iter().position(|&v| overflows(v)) {
-                return Err(bad(format!(
-                    "{}: tensor `{key}` element {i} ({}) overflows {}; convert with a wider --dtype",
-                    source.what,
-                    decode_one(elem, &bytes, i),
-                    spec.dtype.name().to_ascii_lowercase()
-                )));
-            }
-            w.write_next(&values)?;
-        }
+        write_tensor(&mut w, &source, by_engine[spec.name.as_str()], spec)?;
         done += spec.shape.iter().product::<usize>() * spec.dtype.bytes();
         progress(done, total);
     }
     w.finish()?;
     Ok(Report { out: out.to_path_buf(), source: source.what, kept: specs.len(), dropped, bytes: total })
+}
+
+/// The architecture the config names must match the weights present (shapes cannot tell: the
+/// adapter and the VLM are both 2048 wide in the full geometry).
+fn check_architecture(cfg: &Configs, names: &[(String, String)], what: &str) -> Result<()> {
+    let has_adapter = names.iter().any(|(_, e)| e.starts_with("world_adapter."));
+    match (cfg.policy.architecture, has_adapter) {
+        (Architecture::WorldTokens, false) => {
+            Err(bad(format!("policy_config.json says world_tokens but {what} has no world_adapter.* weights")))
+        }
+        (Architecture::QwenGr00t, true) => {
+            Err(bad(format!("policy_config.json says qwen_gr00t but {what} has world_adapter.* weights")))
+        }
+        _ => Ok(()),
+    }
+}
+
+/// How the declared tensor `w` will be written: found in the source under its engine name, with
+/// the declared shape and a floating dtype, stored as its placement prescribes.
+fn plan(source: &Source, by_engine: &HashMap<&str, &str>, w: &WeightSpec, dtype: StoreDtype) -> Result<Spec> {
+    let WeightSpec { key: name, shape, placement } = w;
+    let key = by_engine
+        .get(name.as_str())
+        .ok_or_else(|| bad(format!("{}: missing tensor `{name}` (expected shape {shape:?})", source.what)))?;
+    let (elem, got) = source.meta(key).expect("listed names exist");
+    if &got != shape {
+        return Err(bad(format!("{}: tensor `{key}` has shape {got:?}, expected {shape:?}", source.what)));
+    }
+    if let Elem::Other(d) = elem {
+        return Err(bad(format!("{}: tensor `{key}` is {d}; weights must be f32, f16, bf16 or f64", source.what)));
+    }
+    Ok(Spec { name: name.clone(), shape: shape.clone(), dtype: stored_dtype(*placement, elem, dtype) })
+}
+
+/// Copy or narrow one tensor into the file; non-finite values and values that overflow the
+/// target dtype are refused.
+fn write_tensor(w: &mut Writer, source: &Source, key: &str, spec: &Spec) -> Result<()> {
+    let (elem, _) = source.meta(key).expect("checked by plan");
+    let bytes = source.bytes(key)?;
+    if let Some(i) = first_non_finite(elem, &bytes) {
+        return Err(bad(format!(
+            "{}: tensor `{key}` has a non-finite value (NaN or infinity) at element {i}",
+            source.what
+        )));
+    }
+    let same = matches!(
+        (elem, spec.dtype),
+        (Elem::F32, StoreDtype::F32) | (Elem::F16, StoreDtype::F16) | (Elem::BF16, StoreDtype::BF16)
+    );
+    if same {
+        return Ok(w.write_next_bytes(&bytes)?);
+    }
+    // Narrowing rounds to nearest even; a value that overflows the target dtype is refused (the
+    // check above saw the source values, which may be finite where these are not).
+    let values = decode(elem, &bytes);
+    let overflows = |v: f32| match spec.dtype {
+        StoreDtype::F32 => !v.is_finite(),
+        StoreDtype::F16 => !half::f16::from_f32(v).is_finite(),
+        StoreDtype::BF16 => !half::bf16::from_f32(v).is_finite(),
+    };
+    if let Some(i) = values.iter().position(|&v| overflows(v)) {
+        return Err(bad(format!(
+            "{}: tensor `{key}` element {i} ({}) overflows {}; convert with a wider --dtype",
+            source.what,
+            decode_one(elem, &bytes, i),
+            spec.dtype.name().to_ascii_lowercase()
+        )));
+    }
+    Ok(w.write_next(&values)?)
 }

@@ -1,4 +1,4 @@
-//! The World Tokens policy behind one call: a package folder (world-adapter.md layout) is loaded,
+//! The World Tokens policy behind one call: a package folder (docs/REFERENCE.md §12.1) is loaded,
 //! compiled once for a camera set, image size and maximum instruction length into one graph
 //! (Qwen3-VL → World Adapter → DiT flow), and then `act` turns an observation into an action chunk
 //! with one submit: write the inputs, replay, read back only the H × A actions.
@@ -9,6 +9,7 @@ use crate::qwen3vl::{positions, prompt, Text, TextIo, Vision, VisionFeatures, Vi
 use crate::world_adapter::WorldAdapter;
 use std::path::Path;
 use std::time::Instant;
+use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{DType, Engine, Graph, Tensor};
 use worldtokens_loader::policy::{Architecture, PolicyConfig, VlmFeatures};
 use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
@@ -163,22 +164,29 @@ impl Policy {
         }
     }
 
-    /// Compile the control step: one graph from pixels and token embeddings to the action chunk.
-    pub fn compile<'p>(&'p self, e: &Engine, opts: &CompileOptions) -> Result<CompiledPolicy<'p>> {
-        let (cfg, vlm, pre) = (&self.package.policy, &self.package.vlm, &self.package.preprocess);
-        if opts.view_sizes.len() != cfg.cameras.len() {
+    /// The (t, h, w) patch grid of each camera's view for these compiled view sizes.
+    fn grids(&self, view_sizes: &[(usize, usize)]) -> Result<Vec<[usize; 3]>> {
+        let cfg = &self.package.policy;
+        if view_sizes.len() != cfg.cameras.len() {
             return Err(ModelError::Input(format!(
                 "the policy has {} cameras ({}) but {} view sizes were given",
                 cfg.cameras.len(),
                 cfg.cameras.join(", "),
-                opts.view_sizes.len()
+                view_sizes.len()
             )));
         }
         let mut grids = Vec::new();
-        for &(w, h) in &opts.view_sizes {
+        for &(w, h) in view_sizes {
             let probe = Rgb8::new(w, h, vec![0; w * h * 3])?;
-            grids.push(pre.patches(&self.view(&probe))?.grid_thw);
+            grids.push(self.package.preprocess.patches(&self.view(&probe))?.grid_thw);
         }
+        Ok(grids)
+    }
+
+    /// Compile the control step: one graph from pixels and token embeddings to the action chunk.
+    pub fn compile<'p>(&'p self, e: &Engine, opts: &CompileOptions) -> Result<CompiledPolicy<'p>> {
+        let (cfg, vlm) = (&self.package.policy, &self.package.vlm);
+        let grids = self.grids(&opts.view_sizes)?;
         // The prompt with an empty instruction, to size the template; instructions are right-padded.
         let template = prompt::build(&self.package.tokenizer, vlm, &grids, &cfg.prompt_for(""))?;
         let seq_len = template.input_ids.len() + opts.max_instruction_tokens;
@@ -199,35 +207,12 @@ impl Policy {
             _ => tio.hidden_prenorm.clone(),
         };
         let key_mask = e.upload_u32("policy.key_mask", &vec![1; seq_len])?;
-        let (encoder, encoder_mask, world_tokens) = match &self.adapter {
-            Some(adapter) => {
-                let aio = adapter.record(&mut rec, &features, Some(&key_mask))?;
-                (aio.world_tokens.clone(), None, Some(aio.world_tokens))
-            }
-            None => (features.clone(), Some(&key_mask), None),
-        };
-        let flow = FlowOptions {
-            steps: opts.steps.unwrap_or(cfg.action_head.num_inference_steps),
-            with_state: opts.with_state,
-            cache_conditioning: opts.cache_conditioning,
-            encoder_mask,
-        };
-        let fio = self.head.record(&mut rec, &encoder, &flow)?;
+        let (fio, world_tokens) = self.record_heads(&mut rec, &features, &key_mask, opts)?;
         let out = rec.output(&fio.actions)?;
-        let captured = if opts.capture {
-            Some(CaptureSlots {
-                features: rec.output(&features)?,
-                feature_shape: features.shape().to_vec(),
-                world_tokens: match &world_tokens {
-                    Some(w) => Some((rec.output(w)?, w.shape().to_vec())),
-                    None => None,
-                },
-            })
-        } else {
-            None
+        let captured = match opts.capture {
+            true => Some(CaptureSlots::record(&mut rec, &features, world_tokens.as_ref())?),
+            false => None,
         };
-        let graph = rec.finish()?;
-        let pad = self.package.tokenizer.token_id("<|endoftext|>").unwrap_or(0);
         Ok(CompiledPolicy {
             policy: self,
             view_sizes: opts.view_sizes.clone(),
@@ -235,16 +220,42 @@ impl Policy {
             image_positions: template.image_positions,
             template_len: template.input_ids.len(),
             seq_len,
-            pad,
+            pad: self.package.tokenizer.token_id("<|endoftext|>").unwrap_or(0),
             vio,
             tio,
             fio,
             key_mask,
-            graph,
+            graph: rec.finish()?,
             out,
             captured,
-            rng: opts.seed | 1,
+            rng: SplitMix64::new(opts.seed | 1),
         })
+    }
+
+    /// The adapter (when the architecture has one) and the action expert's flow loop, reading the
+    /// VLM `features` whose padded rows `key_mask` marks. Returns the world tokens too.
+    fn record_heads(
+        &self,
+        rec: &mut worldtokens_engine::Recorder,
+        features: &Tensor,
+        key_mask: &Tensor,
+        opts: &CompileOptions,
+    ) -> Result<(FlowIo, Option<Tensor>)> {
+        let (encoder, encoder_mask, world_tokens) = match &self.adapter {
+            Some(adapter) => {
+                let aio = adapter.record(rec, features, Some(key_mask))?;
+                (aio.world_tokens.clone(), None, Some(aio.world_tokens))
+            }
+            // The baseline's head reads the padded prompt itself, so it masks the pads.
+            None => (features.clone(), Some(key_mask), None),
+        };
+        let flow = FlowOptions {
+            steps: opts.steps.unwrap_or(self.package.policy.action_head.num_inference_steps),
+            with_state: opts.with_state,
+            cache_conditioning: opts.cache_conditioning,
+            encoder_mask,
+        };
+        Ok((self.head.record(rec, &encoder, &flow)?, world_tokens))
     }
 }
 
@@ -253,6 +264,23 @@ struct CaptureSlots {
     features: usize,
     feature_shape: Vec<usize>,
     world_tokens: Option<(usize, Vec<usize>)>,
+}
+
+impl CaptureSlots {
+    fn record(
+        rec: &mut worldtokens_engine::Recorder,
+        features: &Tensor,
+        world_tokens: Option<&Tensor>,
+    ) -> Result<Self> {
+        Ok(CaptureSlots {
+            features: rec.output(features)?,
+            feature_shape: features.shape().to_vec(),
+            world_tokens: match world_tokens {
+                Some(w) => Some((rec.output(w)?, w.shape().to_vec())),
+                None => None,
+            },
+        })
+    }
 }
 
 /// A policy compiled for one camera set, image size and maximum instruction length.
@@ -273,27 +301,46 @@ pub struct CompiledPolicy<'p> {
     out: usize,
     /// Output slots of the features and world tokens when capturing.
     captured: Option<CaptureSlots>,
-    rng: u64,
+    rng: SplitMix64,
+}
+
+/// One observation turned into the graph's inputs.
+struct Inputs {
+    pixels: Vec<f32>,
+    /// The right-padded prompt and its real length.
+    ids: Vec<u32>,
+    real: usize,
 }
 
 impl CompiledPolicy<'_> {
-    /// Standard normal noise from a seeded splitmix64 + Box–Muller generator.
-    fn gaussian(&mut self, n: usize) -> Vec<f32> {
-        let mut next = || (crate::synth::splitmix64(&mut self.rng) >> 11) as f64 / (1u64 << 53) as f64;
-        (0..n)
-            .map(|_| {
-                let (u, v) = (next().max(f64::MIN_POSITIVE), next());
-                ((-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()) as f32
-            })
-            .collect()
-    }
-
     /// Observation in, action chunk out. Errors leave the compiled policy usable.
     pub fn act(&mut self, e: &Engine, obs: &Observation) -> Result<ActionChunk> {
         let t0 = Instant::now();
+        self.check(obs)?;
+        let noise = self.noise(obs.noise)?;
+        let inputs = self.write_inputs(e, obs, &noise)?;
+        let report = self.graph.run()?;
         let p = self.policy;
-        let (cfg, vlm, pre, tok) = (&p.package.policy, &p.package.vlm, &p.package.preprocess, &p.package.tokenizer);
-        let hs = &cfg.action_head;
+        let normalized = report.outputs[self.out].clone();
+        let mut actions = normalized.clone();
+        if let Some(stats) = &p.package.statistics {
+            stats.unnormalize(p.package.policy.normalization_mode, &mut actions);
+        }
+        let hs = &p.package.policy.action_head;
+        Ok(ActionChunk {
+            actions,
+            normalized,
+            horizon: hs.action_horizon,
+            action_dim: hs.action_dim,
+            total_ms: t0.elapsed().as_secs_f64() * 1e3,
+            capture: self.capture(&report.outputs, inputs),
+            gpu_ms: report.gpu_ms,
+        })
+    }
+
+    /// The observation fits what was compiled: cameras, view sizes, state.
+    fn check(&self, obs: &Observation) -> Result<()> {
+        let hs = &self.policy.package.policy.action_head;
         if obs.images.len() != self.view_sizes.len() {
             return Err(ModelError::Input(format!(
                 "{} images given; the policy was compiled for {} cameras",
@@ -311,39 +358,40 @@ impl CompiledPolicy<'_> {
         }
         match (obs.state, &self.fio.state) {
             (Some(s), Some(_)) if s.len() != hs.state_dim => {
-                return Err(ModelError::Input(format!(
-                    "state has {} values, the policy expects {}",
-                    s.len(),
-                    hs.state_dim
-                )))
+                Err(ModelError::Input(format!("state has {} values, the policy expects {}", s.len(), hs.state_dim)))
             }
             (Some(s), Some(_)) if s.iter().any(|v| !v.is_finite()) => {
-                return Err(ModelError::Input("state contains NaN or infinity".into()))
+                Err(ModelError::Input("state contains NaN or infinity".into()))
             }
-            (None, Some(_)) => return Err(ModelError::Input("the policy was compiled with a state; give one".into())),
-            (Some(_), None) => return Err(ModelError::Input("the policy was compiled without a state".into())),
-            _ => {}
+            (None, Some(_)) => Err(ModelError::Input("the policy was compiled with a state; give one".into())),
+            (Some(_), None) => Err(ModelError::Input("the policy was compiled without a state".into())),
+            _ => Ok(()),
         }
-        let noise = match obs.noise {
-            Some(n) if n.len() != hs.action_horizon * hs.action_dim => {
-                return Err(ModelError::Input(format!(
-                    "noise has {} values, expected {}×{}",
-                    n.len(),
-                    hs.action_horizon,
-                    hs.action_dim
-                )))
+    }
+
+    /// The given noise, checked, or standard normal noise from the seeded generator.
+    fn noise(&mut self, given: Option<&[f32]>) -> Result<Vec<f32>> {
+        let hs = &self.policy.package.policy.action_head;
+        let n = hs.action_horizon * hs.action_dim;
+        match given {
+            Some(v) if v.len() != n => Err(ModelError::Input(format!(
+                "noise has {} values, expected {}×{}",
+                v.len(),
+                hs.action_horizon,
+                hs.action_dim
+            ))),
+            Some(v) if v.iter().any(|x| !x.is_finite()) => {
+                Err(ModelError::Input("noise contains NaN or infinity".into()))
             }
-            Some(n) if n.iter().any(|v| !v.is_finite()) => {
-                return Err(ModelError::Input("noise contains NaN or infinity".into()))
-            }
-            Some(n) => n.to_vec(),
-            None => self.gaussian(hs.action_horizon * hs.action_dim),
-        };
-        let mut pixels = Vec::new();
-        for img in obs.images {
-            pixels.extend(pre.patches(&p.view(img))?.values);
+            Some(v) => Ok(v.to_vec()),
+            None => Ok((0..n).map(|_| self.rng.gaussian()).collect()),
         }
-        let pr = prompt::build(tok, vlm, &self.grids, &cfg.prompt_for(obs.instruction))?;
+    }
+
+    /// The instruction's prompt, right-padded to the compiled length, and its real length.
+    fn prompt(&self, instruction: &str) -> Result<(Vec<u32>, usize)> {
+        let p = &self.policy.package;
+        let pr = prompt::build(&p.tokenizer, &p.vlm, &self.grids, &p.policy.prompt_for(instruction))?;
         if pr.input_ids.len() > self.seq_len {
             return Err(ModelError::Input(format!(
                 "the instruction needs {} tokens but the policy was compiled for at most {}; compile with a larger maximum",
@@ -357,8 +405,21 @@ impl CompiledPolicy<'_> {
         let real = pr.input_ids.len();
         let mut ids = pr.input_ids;
         ids.resize(self.seq_len, self.pad);
+        Ok((ids, real))
+    }
+
+    /// Preprocess the observation and write every input of the graph.
+    fn write_inputs(&self, e: &Engine, obs: &Observation, noise: &[f32]) -> Result<Inputs> {
+        let p = self.policy;
+        let vlm = &p.package.vlm;
+        let mut pixels = Vec::new();
+        for img in obs.images {
+            pixels.extend(p.package.preprocess.patches(&p.view(img))?.values);
+        }
+        let (ids, real) = self.prompt(obs.instruction)?;
         let mut pos =
             positions::position_ids(&ids[..real], vlm.image_token_id, &self.grids, vlm.vision.spatial_merge_size)?;
+        // The pads continue the last position one by one, as plain text would.
         let next = pos.iter().flat_map(|v| v.iter()).copied().max().unwrap_or(-1) + 1;
         for axis in pos.iter_mut() {
             axis.extend((0..(self.seq_len - real) as i64).map(|k| next + k));
@@ -370,37 +431,26 @@ impl CompiledPolicy<'_> {
         e.write(&self.tio.rope_cos, &cos)?;
         e.write(&self.tio.rope_sin, &sin)?;
         e.write_u32(&self.key_mask, &mask)?;
-        e.write(&self.fio.noise, &noise)?;
+        e.write(&self.fio.noise, noise)?;
         if let (Some(s), Some(t)) = (obs.state, &self.fio.state) {
             e.write(t, s)?;
         }
-        let report = self.graph.run()?;
-        let normalized = report.outputs[self.out].clone();
-        let mut actions = normalized.clone();
-        if let Some(stats) = &p.package.statistics {
-            stats.unnormalize(cfg.normalization_mode, &mut actions);
-        }
-        let capture = self.captured.as_ref().map(|slots| {
-            let d = slots.feature_shape[1];
-            let patch_dim = pre.patch_dim();
-            Capture {
-                pixel_shape: [pixels.len() / patch_dim, patch_dim],
-                pixel_values: pixels,
-                input_ids: ids[..real].to_vec(),
-                // Only the real prompt rows: the pads are not part of the reference's input.
-                features: report.outputs[slots.features][..real * d].to_vec(),
-                feature_shape: [real, d],
-                world_tokens: slots.world_tokens.as_ref().map(|(w, s)| (report.outputs[*w].clone(), [s[0], s[1]])),
-            }
-        });
-        Ok(ActionChunk {
-            actions,
-            normalized,
-            horizon: hs.action_horizon,
-            action_dim: hs.action_dim,
-            total_ms: t0.elapsed().as_secs_f64() * 1e3,
-            gpu_ms: report.gpu_ms,
-            capture,
+        Ok(Inputs { pixels, ids, real })
+    }
+
+    /// The captured intermediate results, when compiled with `capture`.
+    fn capture(&self, outputs: &[Vec<f32>], inputs: Inputs) -> Option<Capture> {
+        let slots = self.captured.as_ref()?;
+        let (d, real) = (slots.feature_shape[1], inputs.real);
+        let patch_dim = self.policy.package.preprocess.patch_dim();
+        Some(Capture {
+            pixel_shape: [inputs.pixels.len() / patch_dim, patch_dim],
+            pixel_values: inputs.pixels,
+            input_ids: inputs.ids[..real].to_vec(),
+            // Only the real prompt rows: the pads are not part of the reference's input.
+            features: outputs[slots.features][..real * d].to_vec(),
+            feature_shape: [real, d],
+            world_tokens: slots.world_tokens.as_ref().map(|(w, s)| (outputs[*w].clone(), [s[0], s[1]])),
         })
     }
 }

@@ -16,6 +16,7 @@
 
 use crate::action_expert;
 use crate::error::{ModelError, Result};
+use crate::layers::WeightSpec;
 use crate::qwen3vl::manifest::manifest;
 use crate::synth::random_checkpoint;
 use crate::world_adapter;
@@ -178,22 +179,28 @@ const STATISTICS: &str = r#"{
 "#;
 
 /// Every tensor of the policy file (`world_adapter.*` then `action_model.*`).
-pub fn policy_manifest(vlm: &Qwen3VlConfig, policy: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
+pub fn policy_manifest(vlm: &Qwen3VlConfig, policy: &PolicyConfig) -> Result<Vec<WeightSpec>> {
     use worldtokens_loader::Architecture;
     let (mut m, encoder) = match policy.architecture {
         Architecture::WorldTokens => {
-            (world_adapter::manifest(&policy.world_adapter, vlm.text.hidden_size), policy.world_adapter.hidden_size)
+            (world_adapter::manifest(&policy.world_adapter, vlm.text.hidden_size)?, policy.world_adapter.hidden_size)
         }
         Architecture::QwenGr00t => (Vec::new(), vlm.text.hidden_size),
     };
-    m.extend(action_expert::manifest(&policy.action_head, encoder));
-    m
+    m.extend(action_expert::manifest(&policy.action_head, encoder)?);
+    Ok(m)
+}
+
+/// Every tensor of a package: the VLM's, then the policy file's.
+pub fn package_manifest(vlm: &Qwen3VlConfig, policy: &PolicyConfig) -> Result<Vec<WeightSpec>> {
+    let mut m = manifest(vlm)?;
+    m.extend(policy_manifest(vlm, policy)?);
+    Ok(m)
 }
 
 /// Bytes the synthesized package's two weight files take in `dtype`.
-pub fn package_bytes(p: &Preset, dtype: StoreDtype) -> usize {
-    let count = |m: Vec<(String, Vec<usize>)>| m.iter().map(|(_, s)| s.iter().product::<usize>()).sum::<usize>();
-    (count(manifest(&p.vlm)) + count(policy_manifest(&p.vlm, &p.policy))) * dtype.bytes()
+pub fn package_bytes(p: &Preset, dtype: StoreDtype) -> Result<usize> {
+    Ok(package_manifest(&p.vlm, &p.policy)?.iter().map(WeightSpec::elements).sum::<usize>() * dtype.bytes())
 }
 
 /// Write the preset as a source package into `dir`, which must not exist yet. Everything goes to
@@ -234,14 +241,14 @@ pub fn synth_package(
                 p.name, p.about, p.name
             ),
         )?;
-        let total = package_bytes(p, dtype);
+        let total = package_bytes(p, dtype)?;
         let mut done = 0;
         let mut step = |n: usize| {
             done += n;
             progress(done, total);
         };
-        random_checkpoint(&tmp.join("model.safetensors"), &manifest(&p.vlm), dtype, seed, &mut step)?;
-        let pm = policy_manifest(&p.vlm, &p.policy);
+        random_checkpoint(&tmp.join("model.safetensors"), &manifest(&p.vlm)?, dtype, seed, &mut step)?;
+        let pm = policy_manifest(&p.vlm, &p.policy)?;
         random_checkpoint(&tmp.join("policy.safetensors"), &pm, dtype, seed ^ 0x5eed, &mut step)?;
         Ok(())
     })();

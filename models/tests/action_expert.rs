@@ -1,5 +1,5 @@
 //! The DiT action expert and its Euler loop against the PyTorch reference written from
-//! policy-reference.md §5B–§6 (tests/fixtures/reference_policy.py): the interleaved variant with a
+//! docs/REFERENCE.md §8–§9 (tests/fixtures/reference_policy.py): the interleaved variant with a
 //! state token over 4 steps, and the legacy all-cross variant without state over 3 steps; every
 //! step's velocity and the final actions, and the actions for 1, 2, 5 and 8 steps. Error:
 //! max |engine − reference| / max |reference|; bounds f32 1e-4, bf16 3e-2. Replaying the compiled
@@ -34,7 +34,7 @@ fn action_expert_matches_reference() {
     for (name, cfg, encoder_dim) in [("head-a", base, 48), ("head-b", legacy, 80)] {
         let steps = cfg.num_inference_steps;
         let dir = fixture(&format!("policy/{name}"));
-        let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
+        let ck = std::sync::Arc::new(Checkpoint::open(&dir.join("policy.safetensors")).unwrap());
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
         let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let enc = f32s(&want.tensor("encoder").unwrap());
@@ -103,7 +103,7 @@ fn action_expert_matches_reference() {
 fn mismatched_variant_and_state_are_refused() {
     let e = engine();
     let dir = fixture("policy/head-a");
-    let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
+    let ck = std::sync::Arc::new(Checkpoint::open(&dir.join("policy.safetensors")).unwrap());
     let cfg = head_a();
     // The fixture's cross blocks read 48-wide tokens; claim 64.
     let err = ActionExpert::load(&e, &ck, &cfg, 64, DType::F32).err().unwrap().to_string();

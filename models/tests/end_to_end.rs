@@ -33,8 +33,8 @@ fn images_and_instruction_to_actions() {
     let prompt = prompt::build(&tok, &cfg, &grids, "put the black bowl on the plate").unwrap();
     let pos = positions::position_ids(&prompt.input_ids, cfg.image_token_id, &grids, 2).unwrap();
 
-    let adapter_ck = Checkpoint::open(&fixture("policy/adapter-a/policy.safetensors")).unwrap();
-    let head_ck = Checkpoint::open(&fixture("policy/head-a/policy.safetensors")).unwrap();
+    let adapter_ck = std::sync::Arc::new(Checkpoint::open(&fixture("policy/adapter-a/policy.safetensors")).unwrap());
+    let head_ck = std::sync::Arc::new(Checkpoint::open(&fixture("policy/head-a/policy.safetensors")).unwrap());
     let sizes =
         AdapterSizes { num_queries: 12, num_layers: 2, hidden_size: 48, num_heads: 4, ffn_size: 56, norm_eps: 1e-5 };
     let head_sizes = head_a();

@@ -17,7 +17,7 @@ fn vision_tower_matches_transformers() {
     for name in ["tiny-a", "tiny-b"] {
         let dir = fixture(&format!("qwen3vl/{name}"));
         let cfg = Qwen3VlConfig::open(&dir).unwrap();
-        let ck = Checkpoint::open(&dir).unwrap();
+        let ck = std::sync::Arc::new(Checkpoint::open(&dir).unwrap());
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
         let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let grids = grids(&want);

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use worldtokens_engine::DType;
 use worldtokens_loader::writer::StoreDtype;
 use worldtokens_loader::{Checkpoint, FileDtype, Qwen3VlConfig};
+use worldtokens_models::layers::WeightSpec;
 use worldtokens_models::qwen3vl::{manifest::manifest, Text, Vision, VisionFeatures};
 use worldtokens_models::synth::random_checkpoint;
 
@@ -15,12 +16,12 @@ use worldtokens_models::synth::random_checkpoint;
 fn synthesized_checkpoint_loads_and_runs() {
     let cfg = Qwen3VlConfig::open(&fixture("qwen3vl/tiny-b")).unwrap();
     let path = std::env::temp_dir().join(format!("wt-synth-{}.safetensors", std::process::id()));
-    let m = manifest(&cfg);
+    let m = manifest(&cfg).unwrap();
     random_checkpoint(&path, &m, StoreDtype::BF16, 7, &mut |_| {}).unwrap();
     let ck = Arc::new(Checkpoint::open(&path).unwrap());
-    for (k, s) in &m {
-        let t = ck.expect(k, s).unwrap();
-        assert_eq!(t.dtype, FileDtype::BF16, "{k}");
+    for w in &m {
+        let t = ck.expect(&w.key, &w.shape).unwrap();
+        assert_eq!(t.dtype, FileDtype::BF16, "{}", w.key);
     }
     let e = engine();
     let vision = Vision::load(&e, &ck, &cfg.vision, DType::BF16).unwrap();
@@ -44,25 +45,27 @@ fn synthesized_checkpoint_loads_and_runs() {
 }
 
 /// The presets' geometry: `full` is the paper's (the DiT-B head's parameter count is the one
-/// policy-reference.md §5B.1 verified against starVLA), and every preset's tokenizer matches its
+/// docs/REFERENCE.md §8.1 gives, as verified against starVLA), and every preset's tokenizer matches its
 /// config's special-token ids.
 #[test]
 fn presets_have_the_documented_geometry() {
     use worldtokens_models::presets::{policy_manifest, preset, PRESETS};
-    let count = |m: &[(String, Vec<usize>)], prefix: &str| -> usize {
-        m.iter().filter(|(n, _)| n.starts_with(prefix)).map(|(_, s)| s.iter().product::<usize>()).sum()
+    let count = |m: &[WeightSpec], prefix: &str| -> usize {
+        m.iter().filter(|w| w.key.starts_with(prefix)).map(WeightSpec::elements).sum()
     };
     let full = preset("full").unwrap();
-    assert_eq!(count(&manifest(&full.vlm), "model."), 2_127_532_032);
+    assert_eq!(count(&manifest(&full.vlm).unwrap(), "model."), 2_127_532_032);
     let with_state = worldtokens_loader::PolicyConfig {
         action_head: worldtokens_loader::policy::HeadSizes { state_dim: 7, ..full.policy.action_head.clone() },
         ..full.policy.clone()
     };
-    let m = policy_manifest(&full.vlm, &with_state);
+    let m = policy_manifest(&full.vlm, &with_state).unwrap();
     assert_eq!(count(&m, "action_model.model."), 150_740_992, "DiT-B");
     assert_eq!(count(&m, "action_model."), 155_181_319, "the whole head with a 7-D state encoder");
-    let adapter = count(&m, "world_adapter.");
-    assert!((480_000_000..540_000_000).contains(&adapter), "about 0.5 B adapter parameters, got {adapter}");
+    // 256 × 2048 queries; per block four LayerNorms (2 × 2048 each), eight 2048² projections with
+    // biases and a 2048 → 2048 → 2048 FFN; the output norm.
+    let block = 4 * 2 * 2048 + 8 * (2048 * 2048 + 2048) + 2 * (2048 * 2048 + 2048);
+    assert_eq!(count(&m, "world_adapter."), 256 * 2048 + 12 * block + 2 * 2048, "the adapter at the paper's geometry");
     for name in PRESETS {
         let p = preset(name).unwrap();
         let tok = worldtokens_loader::Tokenizer::parse(include_str!(

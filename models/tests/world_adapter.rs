@@ -1,4 +1,4 @@
-//! The World Adapter against the PyTorch reference written from world-adapter.md
+//! The World Adapter against the PyTorch reference written from docs/REFERENCE.md §7
 //! (tests/fixtures/reference_policy.py): two configurations, one with a padded context. Error:
 //! max |engine − reference| / max |reference|; bounds f32 1e-4, bf16 2e-2.
 
@@ -34,7 +34,7 @@ fn world_adapter_matches_reference() {
     ];
     for (name, cfg, context_size) in cases {
         let dir = fixture(&format!("policy/{name}"));
-        let ck = Checkpoint::open(&dir.join("policy.safetensors")).unwrap();
+        let ck = std::sync::Arc::new(Checkpoint::open(&dir.join("policy.safetensors")).unwrap());
         let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
         let want = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let h = f32s(&want.tensor("context").unwrap());

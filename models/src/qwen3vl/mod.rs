@@ -1,4 +1,4 @@
-//! Qwen3-VL (policy-reference.md §1–§3): the vision tower, the language model and the prompt's
+//! Qwen3-VL (docs/REFERENCE.md §2–§6): the vision tower, the language model and the prompt's
 //! 3-D positions.
 
 pub mod manifest;

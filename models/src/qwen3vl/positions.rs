@@ -1,5 +1,5 @@
-//! 3-D position ids of the Qwen3-VL prompt (`get_rope_index`, policy-reference.md §3.2) and the
-//! interleaved-MRoPE angle tables built from them (§3.3).
+//! 3-D position ids of the Qwen3-VL prompt (`get_rope_index`, docs/REFERENCE.md §6.2) and the
+//! interleaved-MRoPE angle tables built from them (§6.3).
 
 use crate::error::{ModelError, Result};
 use worldtokens_loader::TextConfig;
@@ -88,7 +88,7 @@ mod tests {
 
     #[test]
     fn two_view_layout_of_the_spec() {
-        // policy-reference.md §3.2: two 8×8 merged images, then text at idx − 112.
+        // docs/REFERENCE.md §6.2: two 8×8 merged images, then text at idx − 112.
         let (img, vs, ve) = (151655, 151652, 151653);
         let mut ids = vec![151644, 872, 198, vs];
         ids.extend(std::iter::repeat_n(img, 64));

@@ -1,4 +1,4 @@
-//! The Qwen3-VL Instruct prompt (policy-reference.md §4.2–4.3): one user turn holding one
+//! The Qwen3-VL Instruct prompt (docs/REFERENCE.md §4.1–§4.2): one user turn holding one
 //! `<|vision_start|><|image_pad|><|vision_end|>` block per view in camera order, then the
 //! instruction, then the generation prompt; no system message. Each `<|image_pad|>` is expanded to
 //! one token per merged patch, as the processor does.

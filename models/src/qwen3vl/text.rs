@@ -1,4 +1,4 @@
-//! The Qwen3-VL language model over all prompt tokens in one prefill (policy-reference.md §3):
+//! The Qwen3-VL language model over all prompt tokens in one prefill (docs/REFERENCE.md §6):
 //! RMSNorm, q_norm / k_norm, grouped-query causal attention with interleaved MRoPE, SwiGLU, and
 //! DeepStack injection into the image positions after the first layers.
 //!
@@ -6,31 +6,53 @@
 //! checkpoint for each prompt (`embed`), so the 151936-row table never needs a GPU binding.
 
 use crate::error::{ModelError, Result};
-use crate::weights::{vector, Linear};
+use crate::layers::{
+    AttentionScratch, Heads, Live, Load, Mode, MultiHeadAttention, RmsNorm, SwiGlu, SwiGluScratch, Weights,
+};
 use std::sync::Arc;
-use worldtokens_engine::kernels::{self, Attention, Epilogue, Mask};
+use worldtokens_engine::kernels::{self, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::{Checkpoint, TextConfig};
 
-struct Layer {
-    input_norm: Tensor,
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
-    q_norm: Tensor,
-    k_norm: Tensor,
-    post_norm: Tensor,
-    gate: Linear,
-    up: Linear,
-    down: Linear,
+/// Grouped-query causal attention with per-head q/k RMSNorm and interleaved MRoPE.
+struct SelfAttn<M: Mode> {
+    proj: MultiHeadAttention<M>,
+    q_norm: RmsNorm<M>,
+    k_norm: RmsNorm<M>,
 }
 
-pub struct Text {
+struct Layer<M: Mode> {
+    input_layernorm: RmsNorm<M>,
+    self_attn: SelfAttn<M>,
+    post_attention_layernorm: RmsNorm<M>,
+    mlp: SwiGlu<M>,
+}
+
+impl<M: Mode> Layer<M> {
+    /// Declared in the checkpoint's order.
+    fn new(w: &impl Weights<Mode = M>, c: &TextConfig) -> Result<Layer<M>> {
+        let (d, hd, eps) = (c.hidden_size, c.head_dim, c.rms_norm_eps as f32);
+        let heads = Heads { heads: c.num_attention_heads, kv_heads: c.num_key_value_heads, head_dim: hd };
+        let a = w.pp("self_attn");
+        Ok(Layer {
+            input_layernorm: RmsNorm::new(&w.pp("input_layernorm"), d, eps)?,
+            self_attn: SelfAttn {
+                proj: MultiHeadAttention::new(&a, ["q_proj", "k_proj", "v_proj", "o_proj"], d, d, heads, false)?,
+                q_norm: RmsNorm::new(&a.pp("q_norm"), hd, eps)?,
+                k_norm: RmsNorm::new(&a.pp("k_norm"), hd, eps)?,
+            },
+            post_attention_layernorm: RmsNorm::new(&w.pp("post_attention_layernorm"), d, eps)?,
+            mlp: SwiGlu::new(&w.pp("mlp"), d, c.intermediate_size)?,
+        })
+    }
+}
+
+pub struct Text<M: Mode = Live> {
     pub cfg: TextConfig,
-    ckpt: Arc<Checkpoint>,
-    layers: Vec<Layer>,
-    norm: Tensor,
+    /// The token table, gathered on the host.
+    embed_tokens: M::Host,
+    layers: Vec<Layer<M>>,
+    norm: RmsNorm<M>,
 }
 
 /// The graph's inputs and outputs for one prompt length.
@@ -58,42 +80,85 @@ pub struct VisionFeatures<'a> {
     pub positions: &'a [usize],
 }
 
+/// The prefill's intermediate tensors for S tokens.
+struct Scratch {
+    normed: Tensor,
+    attention: AttentionScratch,
+    q_normed: Tensor,
+    k_normed: Tensor,
+    mlp: SwiGluScratch,
+}
+
+impl Scratch {
+    fn new(e: &Engine, c: &TextConfig, s: usize) -> Result<Scratch> {
+        let heads = Heads { heads: c.num_attention_heads, kv_heads: c.num_key_value_heads, head_dim: c.head_dim };
+        let z = |name: &str, cols: usize| e.zeros(&format!("text.{name}"), &[s, cols]);
+        Ok(Scratch {
+            normed: z("normed", c.hidden_size)?,
+            attention: AttentionScratch::new(e, "text", s, &heads)?,
+            q_normed: z("q_normed", heads.q_width())?,
+            k_normed: z("k_normed", heads.kv_width())?,
+            mlp: SwiGluScratch {
+                gate: z("gate", c.intermediate_size)?,
+                up: z("up", c.intermediate_size)?,
+                product: z("mlp", c.intermediate_size)?,
+            },
+        })
+    }
+}
+
+impl SelfAttn<Live> {
+    fn record(&self, rec: &mut Recorder, x: &Tensor, io: &TextIo, s: &Scratch, residual: &Tensor) -> Result<()> {
+        let (p, a) = (&self.proj, &s.attention);
+        let Heads { heads, kv_heads, head_dim } = p.heads;
+        p.q.record(rec, x, &a.q, kernels::Epilogue::NONE)?;
+        p.project_kv(rec, x, &a.k, &a.v)?;
+        self.q_norm.record_per(rec, head_dim, &a.q, &s.q_normed)?;
+        self.k_norm.record_per(rec, head_dim, &a.k, &s.k_normed)?;
+        kernels::rope(rec, &s.q_normed, heads, head_dim, &io.rope_cos, &io.rope_sin)?;
+        kernels::rope(rec, &s.k_normed, kv_heads, head_dim, &io.rope_cos, &io.rope_sin)?;
+        let causal = Mask { causal: Some(0), ..Default::default() };
+        kernels::attention(rec, &p.heads.spec(causal), &s.q_normed, &s.k_normed, &a.v, &a.out)?;
+        p.o.record(rec, &a.out, residual, kernels::Epilogue::RESIDUAL)
+    }
+}
+
+impl Layer<Live> {
+    fn record(&self, rec: &mut Recorder, io: &TextIo, s: &Scratch) -> Result<()> {
+        let x = &io.hidden_prenorm;
+        self.input_layernorm.record(rec, x, &s.normed)?;
+        self.self_attn.record(rec, &s.normed, io, s, x)?;
+        self.post_attention_layernorm.record(rec, x, &s.normed)?;
+        self.mlp.record(rec, &s.normed, &s.mlp, x)
+    }
+}
+
+impl<M: Mode> Text<M> {
+    /// The language model under `w` (`model.language_model`); the embedding table stays in the
+    /// checkpoint.
+    pub fn new(w: &impl Weights<Mode = M>, cfg: &TextConfig) -> Result<Text<M>> {
+        Ok(Text {
+            cfg: cfg.clone(),
+            embed_tokens: w.host("embed_tokens.weight", &[cfg.vocab_size, cfg.hidden_size])?,
+            layers: (0..cfg.num_hidden_layers)
+                .map(|l| Layer::new(&w.pp(format!("layers.{l}")), cfg))
+                .collect::<Result<_>>()?,
+            norm: RmsNorm::new(&w.pp("norm"), cfg.hidden_size, cfg.rms_norm_eps as f32)?,
+        })
+    }
+}
+
 impl Text {
     /// Load `model.language_model.*` (matrices in `dtype`, norms in f32); the embedding table stays
     /// in the mapped checkpoint.
     pub fn load(e: &Engine, ckpt: Arc<Checkpoint>, cfg: &TextConfig, dtype: DType) -> Result<Text> {
-        let s = ckpt.scope("model.language_model");
-        let (d, hd) = (cfg.hidden_size, cfg.head_dim);
-        let (qd, kvd, f) = (cfg.num_attention_heads * hd, cfg.num_key_value_heads * hd, cfg.intermediate_size);
-        s.expect("embed_tokens.weight", &[cfg.vocab_size, d])?;
-        let layers = (0..cfg.num_hidden_layers)
-            .map(|l| {
-                let b = s.pp(format!("layers.{l}"));
-                let a = b.pp("self_attn");
-                let m = b.pp("mlp");
-                Ok(Layer {
-                    input_norm: vector(e, &b.pp("input_layernorm"), "weight", d)?,
-                    q: Linear::load(e, &a.pp("q_proj"), qd, &[d], false, dtype)?,
-                    k: Linear::load(e, &a.pp("k_proj"), kvd, &[d], false, dtype)?,
-                    v: Linear::load(e, &a.pp("v_proj"), kvd, &[d], false, dtype)?,
-                    o: Linear::load(e, &a.pp("o_proj"), d, &[qd], false, dtype)?,
-                    q_norm: vector(e, &a.pp("q_norm"), "weight", hd)?,
-                    k_norm: vector(e, &a.pp("k_norm"), "weight", hd)?,
-                    post_norm: vector(e, &b.pp("post_attention_layernorm"), "weight", d)?,
-                    gate: Linear::load(e, &m.pp("gate_proj"), f, &[d], false, dtype)?,
-                    up: Linear::load(e, &m.pp("up_proj"), f, &[d], false, dtype)?,
-                    down: Linear::load(e, &m.pp("down_proj"), d, &[f], false, dtype)?,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let norm = vector(e, &s.pp("norm"), "weight", d)?;
-        Ok(Text { cfg: cfg.clone(), ckpt, layers, norm })
+        Text::new(&Load::new(e, &ckpt, dtype).pp("model.language_model"), cfg)
     }
 
     /// Input embeddings of `ids` (S × d, f32), gathered on the host from the mapped table.
     pub fn embed(&self, ids: &[u32]) -> Result<Vec<f32>> {
         let d = self.cfg.hidden_size;
-        let t = self.ckpt.expect("model.language_model.embed_tokens.weight", &[self.cfg.vocab_size, d])?;
+        let t = self.embed_tokens.data()?;
         let eb = t.bytes.len() / (self.cfg.vocab_size * d);
         let mut out = Vec::with_capacity(ids.len() * d);
         for &id in ids {
@@ -139,95 +204,62 @@ impl Text {
             None => self.layers.len(),
         };
         let e = rec.engine();
-        let c = &self.cfg;
-        let (s, d, hd) = (seq_len, c.hidden_size, c.head_dim);
-        let (heads, kv) = (c.num_attention_heads, c.num_key_value_heads);
-        let eps = c.rms_norm_eps as f32;
-        let embeds = e.zeros("text.embeds", &[s, d])?;
-        let rope_cos = e.zeros("text.rope.cos", &[s, hd / 2])?;
-        let rope_sin = e.zeros("text.rope.sin", &[s, hd / 2])?;
-        let x = e.zeros("text.hidden", &[s, d])?;
-        let h = e.zeros("text.normed", &[s, d])?;
-        let q = e.zeros("text.q", &[s, heads * hd])?;
-        let k = e.zeros("text.k", &[s, kv * hd])?;
-        let v = e.zeros("text.v", &[s, kv * hd])?;
-        let qn = e.zeros("text.q_normed", &[s, heads * hd])?;
-        let kn = e.zeros("text.k_normed", &[s, kv * hd])?;
-        let att = e.zeros("text.attention", &[s, heads * hd])?;
-        let gate = e.zeros("text.gate", &[s, c.intermediate_size])?;
-        let up = e.zeros("text.up", &[s, c.intermediate_size])?;
-        let mlp = e.zeros("text.mlp", &[s, c.intermediate_size])?;
-        let hidden_normed = e.zeros("text.hidden_normed", &[s, d])?;
+        let (s, d, hd) = (seq_len, self.cfg.hidden_size, self.cfg.head_dim);
+        let mut io = TextIo {
+            embeds: e.zeros("text.embeds", &[s, d])?,
+            rope_cos: e.zeros("text.rope.cos", &[s, hd / 2])?,
+            rope_sin: e.zeros("text.rope.sin", &[s, hd / 2])?,
+            hidden_prenorm: e.zeros("text.hidden", &[s, d])?,
+            hidden_normed: e.zeros("text.hidden_normed", &[s, d])?,
+            layers: Vec::new(),
+        };
+        let scratch = Scratch::new(e, &self.cfg, s)?;
         let slots = match &vision {
-            Some(vf) => {
-                if vf.positions.len() != vf.image_embeds.rows() {
-                    return Err(ModelError::Input(format!(
-                        "{} image tokens in the prompt but {} image embeddings",
-                        vf.positions.len(),
-                        vf.image_embeds.rows()
-                    )));
-                }
-                if vf.deepstack.len() > self.layers.len() {
-                    return Err(ModelError::Input("more DeepStack features than text layers".into()));
-                }
-                let idx: Vec<u32> = vf.positions.iter().map(|&p| p as u32).collect();
-                Some(e.upload_u32("text.image_positions", &idx)?)
-            }
+            Some(vf) => Some(self.image_slots(e, vf)?),
             None => None,
         };
-        let spec = Attention {
-            heads,
-            kv_heads: kv,
-            head_dim: hd,
-            scale: 1.0 / (hd as f32).sqrt(),
-            mask: Mask { causal: Some(0), ..Default::default() },
-        };
-        let mut layers = Vec::new();
-        let mut capture = |rec: &mut Recorder, name: String| -> Result<()> {
+        let capture = |rec: &mut Recorder, io: &mut TextIo, name: String| -> Result<()> {
             if capture_layers {
                 let t = e.zeros(&name, &[s, d])?;
-                kernels::copy(rec, &x, &t)?;
-                layers.push(t);
+                kernels::copy(rec, &io.hidden_prenorm, &t)?;
+                io.layers.push(t);
             }
             Ok(())
         };
 
         rec.region("text");
-        kernels::copy(rec, &embeds, &x)?;
+        kernels::copy(rec, &io.embeds, &io.hidden_prenorm)?;
         if let (Some(vf), Some(slots)) = (&vision, &slots) {
-            kernels::scatter_rows(rec, vf.image_embeds, slots, &x, false)?;
+            kernels::scatter_rows(rec, vf.image_embeds, slots, &io.hidden_prenorm, false)?;
         }
-        capture(rec, "text.hidden.0".into())?;
-        for (l, ly) in self.layers.iter().enumerate().take(layers_run) {
-            kernels::rms_norm(rec, &x, Some(&ly.input_norm), eps, &h)?;
-            kernels::linear(rec, &h, &ly.q.weight, None, &q, Epilogue::NONE)?;
-            kernels::linear(rec, &h, &ly.k.weight, None, &k, Epilogue::NONE)?;
-            kernels::linear(rec, &h, &ly.v.weight, None, &v, Epilogue::NONE)?;
-            kernels::rms_norm(
-                rec,
-                &q.reshape(&[s * heads, hd])?,
-                Some(&ly.q_norm),
-                eps,
-                &qn.reshape(&[s * heads, hd])?,
-            )?;
-            kernels::rms_norm(rec, &k.reshape(&[s * kv, hd])?, Some(&ly.k_norm), eps, &kn.reshape(&[s * kv, hd])?)?;
-            kernels::rope(rec, &qn, heads, hd, &rope_cos, &rope_sin)?;
-            kernels::rope(rec, &kn, kv, hd, &rope_cos, &rope_sin)?;
-            kernels::attention(rec, &spec, &qn, &kn, &v, &att)?;
-            kernels::linear(rec, &att, &ly.o.weight, None, &x, Epilogue::RESIDUAL)?;
-            kernels::rms_norm(rec, &x, Some(&ly.post_norm), eps, &h)?;
-            kernels::linear(rec, &h, &ly.gate.weight, None, &gate, Epilogue::NONE)?;
-            kernels::linear(rec, &h, &ly.up.weight, None, &up, Epilogue::NONE)?;
-            kernels::swiglu(rec, &gate, &up, &mlp)?;
-            kernels::linear(rec, &mlp, &ly.down.weight, None, &x, Epilogue::RESIDUAL)?;
+        capture(rec, &mut io, "text.hidden.0".into())?;
+        for (l, layer) in self.layers.iter().enumerate().take(layers_run) {
+            layer.record(rec, &io, &scratch)?;
+            // DeepStack: the l-th tap's features are added into the image rows after layer l.
             if let (Some(vf), Some(slots)) = (&vision, &slots) {
                 if let Some(ds) = vf.deepstack.get(l) {
-                    kernels::scatter_rows(rec, ds, slots, &x, true)?;
+                    kernels::scatter_rows(rec, ds, slots, &io.hidden_prenorm, true)?;
                 }
             }
-            capture(rec, format!("text.hidden.{}", l + 1))?;
+            capture(rec, &mut io, format!("text.hidden.{}", l + 1))?;
         }
-        kernels::rms_norm(rec, &x, Some(&self.norm), eps, &hidden_normed)?;
-        Ok(TextIo { embeds, rope_cos, rope_sin, hidden_prenorm: x, hidden_normed, layers })
+        self.norm.record(rec, &io.hidden_prenorm, &io.hidden_normed)?;
+        Ok(io)
+    }
+
+    /// The image tokens' prompt positions as a GPU index list, checked against the features.
+    fn image_slots(&self, e: &Engine, vf: &VisionFeatures) -> Result<Tensor> {
+        if vf.positions.len() != vf.image_embeds.rows() {
+            return Err(ModelError::Input(format!(
+                "{} image tokens in the prompt but {} image embeddings",
+                vf.positions.len(),
+                vf.image_embeds.rows()
+            )));
+        }
+        if vf.deepstack.len() > self.layers.len() {
+            return Err(ModelError::Input("more DeepStack features than text layers".into()));
+        }
+        let idx: Vec<u32> = vf.positions.iter().map(|&p| p as u32).collect();
+        Ok(e.upload_u32("text.image_positions", &idx)?)
     }
 }

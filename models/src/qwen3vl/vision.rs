@@ -1,4 +1,4 @@
-//! The Qwen3-VL vision tower (policy-reference.md §2): patch embedding as a GEMM, the bilinearly
+//! The Qwen3-VL vision tower (docs/REFERENCE.md §5): patch embedding as a GEMM, the bilinearly
 //! resampled learned position embedding, 2-D RoPE, per-image bidirectional attention, DeepStack
 //! taps and the patch merger, recorded as one graph for a fixed set of image grids.
 //!
@@ -6,40 +6,72 @@
 //! computed on the host when the graph is recorded.
 
 use crate::error::{ModelError, Result};
-use crate::weights::{LayerNorm, Linear};
-use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask};
+use crate::layers::{Heads, LayerNorm, Linear, Live, Load, Mlp, Mode, Weights};
+use std::sync::Arc;
+use worldtokens_engine::kernels::{self, Activation, Epilogue, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::{Checkpoint, VisionConfig};
 
 const EPS: f32 = 1e-6;
 
-struct Block {
-    norm1: LayerNorm,
-    qkv: Linear,
-    proj: Linear,
-    norm2: LayerNorm,
-    fc1: Linear,
-    fc2: Linear,
+/// Bidirectional attention with one fused `qkv` projection and 2-D RoPE on q and k.
+struct VisionAttention<M: Mode> {
+    qkv: Linear<M>,
+    proj: Linear<M>,
+    heads: Heads,
 }
 
-struct Merger {
-    norm: LayerNorm,
-    fc1: Linear,
-    fc2: Linear,
+struct Block<M: Mode> {
+    norm1: LayerNorm<M>,
+    norm2: LayerNorm<M>,
+    attn: VisionAttention<M>,
+    mlp: Mlp<M>,
+}
+
+impl<M: Mode> Block<M> {
+    /// Declared in the checkpoint's order: both norms, then attention, then the MLP.
+    fn new(w: &impl Weights<Mode = M>, c: &VisionConfig) -> Result<Block<M>> {
+        let d = c.hidden_size;
+        Ok(Block {
+            norm1: LayerNorm::new(&w.pp("norm1"), d, EPS)?,
+            norm2: LayerNorm::new(&w.pp("norm2"), d, EPS)?,
+            attn: VisionAttention {
+                qkv: Linear::biased(&w.pp("attn.qkv"), 3 * d, d)?,
+                proj: Linear::biased(&w.pp("attn.proj"), d, d)?,
+                heads: Heads::split(d, c.num_heads),
+            },
+            mlp: Mlp::new(&w.pp("mlp"), ["linear_fc1", "linear_fc2"], d, c.intermediate_size, d, Activation::GeluTanh)?,
+        })
+    }
+}
+
+/// A patch merger: LayerNorm (before or after the 2×2 shuffle), fc1, GELU (erf), fc2.
+struct Merger<M: Mode> {
+    norm: LayerNorm<M>,
+    mlp: Mlp<M>,
     /// DeepStack mergers normalize after the 2×2 shuffle (over 4·D), the final one before (over D).
     post_shuffle: bool,
 }
 
-pub struct Vision {
+impl<M: Mode> Merger<M> {
+    fn new(w: &impl Weights<Mode = M>, c: &VisionConfig, post_shuffle: bool) -> Result<Merger<M>> {
+        let wide = c.hidden_size * c.spatial_merge_size * c.spatial_merge_size;
+        Ok(Merger {
+            norm: LayerNorm::new(&w.pp("norm"), if post_shuffle { wide } else { c.hidden_size }, EPS)?,
+            mlp: Mlp::new(w, ["linear_fc1", "linear_fc2"], wide, wide, c.out_hidden_size, Activation::GeluErf)?,
+            post_shuffle,
+        })
+    }
+}
+
+pub struct Vision<M: Mode = Live> {
     pub cfg: VisionConfig,
-    patch: Linear,
+    patch_embed: Linear<M>,
     /// The learned position table, kept on the host: it is resampled per grid at record time.
-    pos_table: Vec<f32>,
-    /// The table's dtype in the checkpoint: the reference rounds the interpolation in it.
-    pos_dtype: DType,
-    blocks: Vec<Block>,
-    merger: Merger,
-    deepstack: Vec<Merger>,
+    pos_embed: M::Host,
+    blocks: Vec<Block<M>>,
+    merger: Merger<M>,
+    deepstack_merger_list: Vec<Merger<M>>,
 }
 
 /// The graph's inputs and outputs for one set of grids.
@@ -52,6 +84,40 @@ pub struct VisionIo {
     pub deepstack: Vec<Tensor>,
 }
 
+/// The tower's intermediate tensors for N patches.
+struct Scratch {
+    hidden: Tensor,
+    normed: Tensor,
+    qkv: Tensor,
+    attention: Tensor,
+    mlp: Tensor,
+    /// (N/4, 4·D) the merger's normed input and its hidden layer.
+    merged_normed: Tensor,
+    merged_hidden: Tensor,
+}
+
+impl Scratch {
+    fn new(e: &Engine, c: &VisionConfig, n: usize) -> Result<Scratch> {
+        let (d, m2) = (c.hidden_size, c.spatial_merge_size * c.spatial_merge_size);
+        let z = |name: &str, shape: &[usize]| e.zeros(&format!("vision.{name}"), shape);
+        Ok(Scratch {
+            hidden: z("hidden", &[n, d])?,
+            normed: z("normed", &[n, d])?,
+            qkv: z("qkv", &[n, 3 * d])?,
+            attention: z("attention", &[n, d])?,
+            mlp: z("mlp", &[n, c.intermediate_size])?,
+            merged_normed: z("merger.normed", &[n / m2, d * m2])?,
+            merged_hidden: z("merger.hidden", &[n / m2, d * m2])?,
+        })
+    }
+}
+
+/// The 2-D RoPE tables of the grids (per patch, merge-block order).
+struct Rope {
+    cos: Tensor,
+    sin: Tensor,
+}
+
 fn file_dtype(d: worldtokens_loader::FileDtype) -> DType {
     match d {
         worldtokens_loader::FileDtype::BF16 => DType::BF16,
@@ -60,49 +126,59 @@ fn file_dtype(d: worldtokens_loader::FileDtype) -> DType {
     }
 }
 
-impl Vision {
-    /// Load `model.visual.*` from a checkpoint, matrices stored in `dtype`.
-    pub fn load(e: &Engine, ck: &Checkpoint, cfg: &VisionConfig, dtype: DType) -> Result<Vision> {
-        let s = ck.scope("model.visual");
-        let d = cfg.hidden_size;
-        let (p, t) = (cfg.patch_size, cfg.temporal_patch_size);
-        let m2 = cfg.spatial_merge_size * cfg.spatial_merge_size;
-        let patch = Linear::load(e, &s.pp("patch_embed.proj"), d, &[3, t, p, p], true, dtype)?;
-        let pos = s.expect("pos_embed.weight", &[cfg.num_position_embeddings, d])?;
-        let blocks = (0..cfg.depth)
-            .map(|i| {
-                let b = s.pp(format!("blocks.{i}"));
-                Ok(Block {
-                    norm1: LayerNorm::load(e, &b.pp("norm1"), d)?,
-                    qkv: Linear::load(e, &b.pp("attn.qkv"), 3 * d, &[d], true, dtype)?,
-                    proj: Linear::load(e, &b.pp("attn.proj"), d, &[d], true, dtype)?,
-                    norm2: LayerNorm::load(e, &b.pp("norm2"), d)?,
-                    fc1: Linear::load(e, &b.pp("mlp.linear_fc1"), cfg.intermediate_size, &[d], true, dtype)?,
-                    fc2: Linear::load(e, &b.pp("mlp.linear_fc2"), d, &[cfg.intermediate_size], true, dtype)?,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let merger = |sc: worldtokens_loader::Scope, post_shuffle: bool| -> Result<Merger> {
-            let wide = d * m2;
-            Ok(Merger {
-                norm: LayerNorm::load(e, &sc.pp("norm"), if post_shuffle { wide } else { d })?,
-                fc1: Linear::load(e, &sc.pp("linear_fc1"), wide, &[wide], true, dtype)?,
-                fc2: Linear::load(e, &sc.pp("linear_fc2"), cfg.out_hidden_size, &[wide], true, dtype)?,
-                post_shuffle,
-            })
-        };
-        let deepstack = (0..cfg.deepstack_visual_indexes.len())
-            .map(|j| merger(s.pp(format!("deepstack_merger_list.{j}")), true))
-            .collect::<Result<Vec<_>>>()?;
+impl<M: Mode> Vision<M> {
+    /// The tower under `w` (`model.visual`), declared in the checkpoint's order.
+    pub fn new(w: &impl Weights<Mode = M>, cfg: &VisionConfig) -> Result<Vision<M>> {
+        let (d, p, t) = (cfg.hidden_size, cfg.patch_size, cfg.temporal_patch_size);
         Ok(Vision {
             cfg: cfg.clone(),
-            patch,
-            pos_table: pos.to_f32()?,
-            pos_dtype: file_dtype(pos.dtype),
-            blocks,
-            merger: merger(s.pp("merger"), false)?,
-            deepstack,
+            patch_embed: Linear::new(&w.pp("patch_embed.proj"), d, &[3, t, p, p], true)?,
+            pos_embed: w.host("pos_embed.weight", &[cfg.num_position_embeddings, d])?,
+            blocks: (0..cfg.depth).map(|i| Block::new(&w.pp(format!("blocks.{i}")), cfg)).collect::<Result<_>>()?,
+            merger: Merger::new(&w.pp("merger"), cfg, false)?,
+            deepstack_merger_list: (0..cfg.deepstack_visual_indexes.len())
+                .map(|j| Merger::new(&w.pp(format!("deepstack_merger_list.{j}")), cfg, true))
+                .collect::<Result<_>>()?,
         })
+    }
+}
+
+impl Block<Live> {
+    fn record(&self, rec: &mut Recorder, mask: Mask, rope: &Rope, s: &Scratch) -> Result<()> {
+        let (x, h) = (&s.hidden, &s.normed);
+        let a = &self.attn;
+        let (d, heads, hd) = (a.heads.q_width(), a.heads.heads, a.heads.head_dim);
+        self.norm1.record(rec, x, h)?;
+        a.qkv.record(rec, h, &s.qkv, Epilogue::NONE)?;
+        let (q, k, v) = (s.qkv.slice_cols(0, d)?, s.qkv.slice_cols(d, d)?, s.qkv.slice_cols(2 * d, d)?);
+        kernels::rope(rec, &q, heads, hd, &rope.cos, &rope.sin)?;
+        kernels::rope(rec, &k, heads, hd, &rope.cos, &rope.sin)?;
+        kernels::attention(rec, &a.heads.spec(mask), &q, &k, &v, &s.attention)?;
+        a.proj.record(rec, &s.attention, x, Epilogue::RESIDUAL)?;
+        self.norm2.record(rec, x, h)?;
+        self.mlp.record(rec, h, &s.mlp, x, Epilogue::RESIDUAL)
+    }
+}
+
+impl Merger<Live> {
+    /// The shuffle is a view: rows are already in merge-block order.
+    fn record(&self, rec: &mut Recorder, s: &Scratch, out: &Tensor) -> Result<()> {
+        let wide = s.merged_normed.shape().to_vec();
+        let input = if self.post_shuffle {
+            self.norm.record(rec, &s.hidden.reshape(&wide)?, &s.merged_normed)?;
+            s.merged_normed.clone()
+        } else {
+            self.norm.record(rec, &s.hidden, &s.normed)?;
+            s.normed.reshape(&wide)?
+        };
+        self.mlp.record(rec, &input, &s.merged_hidden, out, Epilogue::NONE)
+    }
+}
+
+impl Vision {
+    /// Load `model.visual.*` from a checkpoint, matrices stored in `dtype`.
+    pub fn load(e: &Engine, ck: &Arc<Checkpoint>, cfg: &VisionConfig, dtype: DType) -> Result<Vision> {
+        Vision::new(&Load::new(e, ck, dtype).pp("model.visual"), cfg)
     }
 
     /// Record the tower for images of these (t, h, w) patch grids, in prompt order.
@@ -118,94 +194,49 @@ impl Vision {
             }
         }
         let n: usize = grids.iter().map(|g| g.iter().product::<usize>()).sum();
-        let (d, heads) = (c.hidden_size, c.num_heads);
-        let hd = d / heads;
-        let (nm, wide) = (n / (m * m), d * m * m);
+        let (d, hd) = (c.hidden_size, c.hidden_size / c.num_heads);
         let pixel_values =
             e.zeros("vision.pixel_values", &[n, 3 * c.temporal_patch_size * c.patch_size * c.patch_size])?;
-        let x = e.zeros("vision.hidden", &[n, d])?;
-        let h = e.zeros("vision.normed", &[n, d])?;
-        let qkv = e.zeros("vision.qkv", &[n, 3 * d])?;
-        let att = e.zeros("vision.attention", &[n, d])?;
-        let mlp = e.zeros("vision.mlp", &[n, c.intermediate_size])?;
-        let merged_norm = e.zeros("vision.merger.normed", &[nm, wide])?;
-        let merged_mid = e.zeros("vision.merger.hidden", &[nm, wide])?;
-        let image_embeds = e.zeros("vision.image_embeds", &[nm, c.out_hidden_size])?;
-        let deepstack: Vec<Tensor> = (0..self.deepstack.len())
-            .map(|j| e.zeros(&format!("vision.deepstack.{j}"), &[nm, c.out_hidden_size]))
+        let s = Scratch::new(e, c, n)?;
+        let out = |name: String| e.zeros(&name, &[n / (m * m), c.out_hidden_size]);
+        let image_embeds = out("vision.image_embeds".into())?;
+        let deepstack: Vec<Tensor> = (0..self.deepstack_merger_list.len())
+            .map(|j| out(format!("vision.deepstack.{j}")))
             .collect::<Result<_, _>>()?;
-        let pos = e.upload("vision.pos_embed", &[n, d], &self.position_embeddings(grids))?;
+        let pos = e.upload("vision.pos_embed", &[n, d], &self.position_embeddings(grids)?)?;
         let (cos, sin) = rope_tables(grids, hd, m);
-        let cos = e.upload("vision.rope.cos", &[n, hd / 2], &cos)?;
-        let sin = e.upload("vision.rope.sin", &[n, hd / 2], &sin)?;
+        let rope = Rope {
+            cos: e.upload("vision.rope.cos", &[n, hd / 2], &cos)?,
+            sin: e.upload("vision.rope.sin", &[n, hd / 2], &sin)?,
+        };
         // One segment per image frame: patches never attend across images or frames.
         let lengths: Vec<usize> = grids.iter().flat_map(|g| std::iter::repeat_n(g[1] * g[2], g[0])).collect();
         let ranges = Mask::segments(&lengths);
-        let spec = Attention {
-            heads,
-            kv_heads: heads,
-            head_dim: hd,
-            scale: 1.0 / (hd as f32).sqrt(),
-            mask: Mask { ranges: Some(&ranges), ..Default::default() },
-        };
 
         rec.region("vision");
-        kernels::linear(rec, &pixel_values, &self.patch.weight, self.patch.bias.as_ref(), &x, Epilogue::NONE)?;
-        kernels::axpy(rec, 1.0, &pos, &x)?;
-        let mut tap = 0;
+        self.patch_embed.record(rec, &pixel_values, &s.hidden, Epilogue::NONE)?;
+        kernels::axpy(rec, 1.0, &pos, &s.hidden)?;
+        let mut taps =
+            c.deepstack_visual_indexes.iter().zip(self.deepstack_merger_list.iter().zip(&deepstack)).peekable();
         for (i, b) in self.blocks.iter().enumerate() {
-            kernels::layer_norm(rec, &x, Some(&b.norm1.weight), Some(&b.norm1.bias), EPS, &h)?;
-            kernels::linear(rec, &h, &b.qkv.weight, b.qkv.bias.as_ref(), &qkv, Epilogue::NONE)?;
-            let (q, k, v) = (qkv.slice_cols(0, d)?, qkv.slice_cols(d, d)?, qkv.slice_cols(2 * d, d)?);
-            kernels::rope(rec, &q, heads, hd, &cos, &sin)?;
-            kernels::rope(rec, &k, heads, hd, &cos, &sin)?;
-            kernels::attention(rec, &spec, &q, &k, &v, &att)?;
-            kernels::linear(rec, &att, &b.proj.weight, b.proj.bias.as_ref(), &x, Epilogue::RESIDUAL)?;
-            kernels::layer_norm(rec, &x, Some(&b.norm2.weight), Some(&b.norm2.bias), EPS, &h)?;
-            kernels::linear(rec, &h, &b.fc1.weight, b.fc1.bias.as_ref(), &mlp, Epilogue::act(Activation::GeluTanh))?;
-            kernels::linear(rec, &mlp, &b.fc2.weight, b.fc2.bias.as_ref(), &x, Epilogue::RESIDUAL)?;
-            if c.deepstack_visual_indexes.get(tap) == Some(&i) {
-                self.merge(rec, &self.deepstack[tap], &x, &h, &merged_norm, &merged_mid, &deepstack[tap])?;
-                tap += 1;
+            b.record(rec, Mask { ranges: Some(&ranges), ..Default::default() }, &rope, &s)?;
+            if let Some((_, (merger, out))) = taps.next_if(|(&tap, _)| tap == i) {
+                merger.record(rec, &s, out)?;
             }
         }
-        self.merge(rec, &self.merger, &x, &h, &merged_norm, &merged_mid, &image_embeds)?;
+        self.merger.record(rec, &s, &image_embeds)?;
         Ok(VisionIo { pixel_values, image_embeds, deepstack })
-    }
-
-    /// A patch merger: LayerNorm (before or after the 2×2 shuffle), fc1, GELU (erf), fc2. The
-    /// shuffle is a view: rows are already in merge-block order.
-    #[allow(clippy::too_many_arguments)]
-    fn merge(
-        &self,
-        rec: &mut Recorder,
-        mg: &Merger,
-        x: &Tensor,
-        h: &Tensor,
-        normed: &Tensor,
-        mid: &Tensor,
-        out: &Tensor,
-    ) -> Result<()> {
-        let wide = normed.shape().to_vec();
-        let input = if mg.post_shuffle {
-            kernels::layer_norm(rec, &x.reshape(&wide)?, Some(&mg.norm.weight), Some(&mg.norm.bias), EPS, normed)?;
-            normed.clone()
-        } else {
-            kernels::layer_norm(rec, x, Some(&mg.norm.weight), Some(&mg.norm.bias), EPS, h)?;
-            h.reshape(&wide)?
-        };
-        kernels::linear(rec, &input, &mg.fc1.weight, mg.fc1.bias.as_ref(), mid, Epilogue::act(Activation::GeluErf))?;
-        kernels::linear(rec, mid, &mg.fc2.weight, mg.fc2.bias.as_ref(), out, Epilogue::NONE)?;
-        Ok(())
     }
 
     /// The learned position table resampled bilinearly to each grid, in merge-block order and
     /// repeated per frame, computed like the reference (`fast_pos_embed_interpolate`): f32
     /// coordinates and weights, the products and sums rounded in the table's dtype.
-    fn position_embeddings(&self, grids: &[[usize; 3]]) -> Vec<f32> {
+    fn position_embeddings(&self, grids: &[[usize; 3]]) -> Result<Vec<f32>> {
         let d = self.cfg.hidden_size;
         let side = (self.cfg.num_position_embeddings as f64).sqrt() as usize;
-        let r = |v: f32| self.pos_dtype.round(v);
+        let data = self.pos_embed.data()?;
+        let (table, dtype) = (data.to_f32()?, file_dtype(data.dtype));
+        let r = |v: f32| dtype.round(v);
         let m = self.cfg.spatial_merge_size;
         let mut out = Vec::new();
         for g in grids {
@@ -227,7 +258,7 @@ impl Vision {
                     ];
                     let o = &mut frame[(row * gw + col) * d..(row * gw + col + 1) * d];
                     for (k, (idx, wgt)) in corners.iter().enumerate() {
-                        let src = &self.pos_table[idx * d..(idx + 1) * d];
+                        let src = &table[idx * d..(idx + 1) * d];
                         for c in 0..d {
                             let term = r(src[c] * wgt);
                             o[c] = if k == 0 { term } else { r(o[c] + term) };
@@ -244,12 +275,12 @@ impl Vision {
                 out.extend_from_slice(&ordered);
             }
         }
-        out
+        Ok(out)
     }
 }
 
 /// Patch (row, col) coordinates in merge-block order: blocks row-major, patches inside a block
-/// row-major (policy-reference.md §2.1).
+/// row-major (docs/REFERENCE.md §3.5).
 fn merge_order(gh: usize, gw: usize, m: usize) -> impl Iterator<Item = (usize, usize)> {
     (0..gh / m).flat_map(move |br| {
         (0..gw / m).flat_map(move |bc| (0..m).flat_map(move |ir| (0..m).map(move |ic| (br * m + ir, bc * m + ic))))

@@ -1,0 +1,38 @@
+//! A linear layer `y = x·Wᵀ + b`, with the GEMM's epilogue (activation, residual accumulate).
+
+use super::weights::{Live, Mode, Weights};
+use crate::error::Result;
+use worldtokens_engine::kernels::{self, Epilogue};
+use worldtokens_engine::{Recorder, Tensor};
+
+/// `weight` (out, in) and an optional `bias` (out), as checkpoints name them.
+pub struct Linear<M: Mode = Live> {
+    pub weight: M::Gpu,
+    pub bias: Option<M::Gpu>,
+}
+
+impl<M: Mode> Linear<M> {
+    /// A layer from `inputs` features (any leading shape, flattened, as a convolution's
+    /// `(in, t, p, p)`) to `out`.
+    pub fn new(w: &impl Weights<Mode = M>, out: usize, inputs: &[usize], bias: bool) -> Result<Linear<M>> {
+        let shape: Vec<usize> = std::iter::once(out).chain(inputs.iter().copied()).collect();
+        Ok(Linear { weight: w.matrix("weight", &shape)?, bias: if bias { Some(w.f32("bias", &[out])?) } else { None } })
+    }
+
+    /// The usual 2-D layer `in → out` with a bias.
+    pub fn biased(w: &impl Weights<Mode = M>, out: usize, inp: usize) -> Result<Linear<M>> {
+        Linear::new(w, out, &[inp], true)
+    }
+
+    /// `in → out` without a bias.
+    pub fn plain(w: &impl Weights<Mode = M>, out: usize, inp: usize) -> Result<Linear<M>> {
+        Linear::new(w, out, &[inp], false)
+    }
+}
+
+impl Linear {
+    /// `y = epilogue(x·Wᵀ + b)`; with `Epilogue::RESIDUAL`, `y += x·Wᵀ + b`.
+    pub fn record(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, ep: Epilogue) -> Result<()> {
+        Ok(kernels::linear(rec, x, &self.weight, self.bias.as_ref(), y, ep)?)
+    }
+}

@@ -1,0 +1,15 @@
+//! The building blocks the models are composed of. Each is a struct built from a [`Weights`]
+//! scope (so the same constructor loads the layer or declares its tensors) with a `record`
+//! method that appends its kernels to a graph, in the spirit of candle's `new` + `forward`.
+
+mod attention;
+mod linear;
+mod mlp;
+mod norm;
+pub mod weights;
+
+pub use attention::{AttentionScratch, Heads, Keys, MultiHeadAttention};
+pub use linear::Linear;
+pub use mlp::{Mlp, SwiGlu, SwiGluScratch};
+pub use norm::{AdaLayerNorm, LayerNorm, ModulationOrder, RmsNorm};
+pub use weights::{HostTensor, Live, Load, Manifest, Mode, Placement, Spec, WeightSpec, Weights};

@@ -1,0 +1,219 @@
+//! Where a model's weights come from. A model's constructor names each tensor once, through a
+//! [`Weights`] source, and the same constructor serves two purposes:
+//! * [`Load`] reads the tensors from a checkpoint and uploads them (mode [`Live`]: the model
+//!   holds GPU tensors and can record graphs);
+//! * [`Manifest`] only writes down each key, shape and placement (mode [`Spec`]: the model holds
+//!   nothing), which is what synthesis, conversion and `inspect` need.
+//!
+//! So the list of weight names is the loading code itself (candle's `VarBuilder` plays the same
+//! trick by building models against zeros).
+
+use crate::error::{ModelError, Result};
+use std::cell::RefCell;
+use std::fmt::Display;
+use std::rc::Rc;
+use std::sync::Arc;
+use worldtokens_engine::{DType, Engine, Tensor};
+use worldtokens_loader::{Checkpoint, FileDtype, TensorData};
+
+/// What a model holds for each weight: GPU tensors when loaded, nothing when only declared.
+pub trait Mode {
+    /// A tensor on the GPU.
+    type Gpu;
+    /// A tensor that stays in the (memory-mapped) checkpoint on the host.
+    type Host;
+}
+
+/// Weights loaded: models in this mode record graphs.
+pub struct Live;
+/// Weights declared only: models in this mode list their tensors.
+pub struct Spec;
+
+impl Mode for Live {
+    type Gpu = Tensor;
+    type Host = HostTensor;
+}
+
+impl Mode for Spec {
+    type Gpu = ();
+    type Host = ();
+}
+
+/// How the engine holds a tensor of a policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Placement {
+    /// A weight matrix on the GPU, in the runtime dtype, rows padded to 8 columns.
+    Matrix,
+    /// A vector (norm weight, bias) or a learned query / token table, on the GPU in f32.
+    F32,
+    /// A table read on the host (the token embeddings are gathered row by row, the vision
+    /// position table is resampled per image grid).
+    Host,
+}
+
+/// One declared tensor.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct WeightSpec {
+    pub key: String,
+    pub shape: Vec<usize>,
+    pub placement: Placement,
+}
+
+impl WeightSpec {
+    pub fn elements(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// A source of named weights under a key prefix.
+pub trait Weights: Sized {
+    type Mode: Mode;
+
+    /// The same source under `prefix.sub`.
+    fn pp(&self, sub: impl Display) -> Self;
+    /// The full key of `name` under this prefix.
+    fn key(&self, name: &str) -> String;
+    /// A linear layer's weight `(out, in…)`, flattened to `(out, Π in)`, in the runtime dtype.
+    fn matrix(&self, name: &str, shape: &[usize]) -> Result<<Self::Mode as Mode>::Gpu>;
+    /// A vector or table in f32, viewed as rows × last dimension.
+    fn f32(&self, name: &str, shape: &[usize]) -> Result<<Self::Mode as Mode>::Gpu>;
+    /// A tensor left in the checkpoint, read on the host.
+    fn host(&self, name: &str, shape: &[usize]) -> Result<<Self::Mode as Mode>::Host>;
+    /// The shape the checkpoint gives `name`, where there is a checkpoint to ask (models use it
+    /// to tell variants apart that the config cannot); `None` when declaring.
+    fn shape_of(&self, name: &str) -> Option<Vec<usize>>;
+}
+
+fn join(prefix: &str, name: &str) -> String {
+    if prefix.is_empty() {
+        name.to_string()
+    } else {
+        format!("{prefix}.{name}")
+    }
+}
+
+/// Loads weights from a checkpoint onto the engine: matrices in `dtype`, the rest in f32.
+#[derive(Clone)]
+pub struct Load<'a> {
+    engine: &'a Engine,
+    ckpt: &'a Arc<Checkpoint>,
+    dtype: DType,
+    prefix: String,
+}
+
+impl<'a> Load<'a> {
+    pub fn new(engine: &'a Engine, ckpt: &'a Arc<Checkpoint>, dtype: DType) -> Load<'a> {
+        Load { engine, ckpt, dtype, prefix: String::new() }
+    }
+}
+
+impl Weights for Load<'_> {
+    type Mode = Live;
+
+    fn pp(&self, sub: impl Display) -> Self {
+        Load { prefix: join(&self.prefix, &sub.to_string()), ..self.clone() }
+    }
+
+    fn key(&self, name: &str) -> String {
+        join(&self.prefix, name)
+    }
+
+    fn matrix(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let key = self.key(name);
+        let t = self.ckpt.expect(&key, shape)?;
+        let (rows, cols) = (shape[0], shape[1..].iter().product::<usize>());
+        let stored = match t.dtype {
+            FileDtype::F32 => Some(DType::F32),
+            FileDtype::F16 => Some(DType::F16),
+            FileDtype::BF16 => Some(DType::BF16),
+            _ => None,
+        };
+        if stored == Some(self.dtype) {
+            // Already in the storage dtype (a converted file, or a bf16 checkpoint run in bf16).
+            return Ok(self.engine.upload_weight_bytes(&key, &[rows, cols], self.dtype, t.bytes)?);
+        }
+        Ok(self.engine.upload_weight(&key, &[rows, cols], self.dtype, &t.to_f32()?)?)
+    }
+
+    fn f32(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let key = self.key(name);
+        let t = self.ckpt.expect(&key, shape)?;
+        Ok(self.engine.upload(&key, shape, &t.to_f32()?)?)
+    }
+
+    fn host(&self, name: &str, shape: &[usize]) -> Result<HostTensor> {
+        let key = self.key(name);
+        self.ckpt.expect(&key, shape)?;
+        Ok(HostTensor { ckpt: self.ckpt.clone(), key })
+    }
+
+    fn shape_of(&self, name: &str) -> Option<Vec<usize>> {
+        self.ckpt.get(&self.key(name)).map(|t| t.shape.to_vec())
+    }
+}
+
+/// A tensor left in its memory-mapped checkpoint (checked present with its shape at load).
+#[derive(Clone)]
+pub struct HostTensor {
+    ckpt: Arc<Checkpoint>,
+    key: String,
+}
+
+impl HostTensor {
+    pub fn data(&self) -> Result<TensorData<'_>> {
+        self.ckpt.get(&self.key).ok_or_else(|| ModelError::Input(format!("tensor `{}` left the checkpoint", self.key)))
+    }
+}
+
+/// Declares weights without loading anything: each call appends a [`WeightSpec`].
+#[derive(Clone, Default)]
+pub struct Manifest {
+    list: Rc<RefCell<Vec<WeightSpec>>>,
+    prefix: String,
+}
+
+impl Manifest {
+    /// Run `declare` (a model constructor) against a fresh manifest and return what it declared,
+    /// in declaration order.
+    pub fn collect<T>(declare: impl FnOnce(&Manifest) -> Result<T>) -> Result<Vec<WeightSpec>> {
+        let m = Manifest::default();
+        declare(&m)?;
+        let list = m.list.borrow().clone();
+        Ok(list)
+    }
+
+    fn push(&self, name: &str, shape: &[usize], placement: Placement) {
+        self.list.borrow_mut().push(WeightSpec { key: self.key(name), shape: shape.to_vec(), placement });
+    }
+}
+
+impl Weights for Manifest {
+    type Mode = Spec;
+
+    fn pp(&self, sub: impl Display) -> Self {
+        Manifest { list: self.list.clone(), prefix: join(&self.prefix, &sub.to_string()) }
+    }
+
+    fn key(&self, name: &str) -> String {
+        join(&self.prefix, name)
+    }
+
+    fn matrix(&self, name: &str, shape: &[usize]) -> Result<()> {
+        self.push(name, shape, Placement::Matrix);
+        Ok(())
+    }
+
+    fn f32(&self, name: &str, shape: &[usize]) -> Result<()> {
+        self.push(name, shape, Placement::F32);
+        Ok(())
+    }
+
+    fn host(&self, name: &str, shape: &[usize]) -> Result<()> {
+        self.push(name, shape, Placement::Host);
+        Ok(())
+    }
+
+    fn shape_of(&self, _name: &str) -> Option<Vec<usize>> {
+        None
+    }
+}
