@@ -2,8 +2,7 @@
 //! fixtures: explicit noise gives the references' actions (un-normalized), --json has the documented
 //! shape, and bad input exits non-zero with a message.
 
-#[path = "../../models/tests/common/package.rs"]
-mod package;
+use worldtokens_test_support::package;
 
 use std::path::PathBuf;
 use std::process::Command;

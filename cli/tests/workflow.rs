@@ -4,8 +4,7 @@
 //! tensors of its source-package twin; bad input exits non-zero with a message, never panics and
 //! leaves no partial output behind.
 
-#[path = "../../models/tests/common/package.rs"]
-mod package;
+use worldtokens_test_support::package;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

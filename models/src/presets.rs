@@ -26,10 +26,10 @@ use worldtokens_loader::policy::PolicyConfig;
 use worldtokens_loader::writer::StoreDtype;
 use worldtokens_loader::{Qwen3VlConfig, TextConfig, VisionConfig};
 
-/// Two real photos bundled as sample camera views (the project's preprocessing fixtures), for
-/// the built-in policy, benchmarks and examples: a 224×224 one and a 200×300 one.
-const PRIMARY: &[u8] = include_bytes!("../../tests/fixtures/preprocess/astronaut_224.png");
-const WRIST: &[u8] = include_bytes!("../../tests/fixtures/preprocess/coffee_200x300.png");
+/// Two real photos bundled as sample camera views (models/assets/README.md), for the built-in
+/// policy, benchmarks and examples: a 224×224 one and a 300×200 one.
+const PRIMARY: &[u8] = include_bytes!("../assets/primary_224x224.png");
+const WRIST: &[u8] = include_bytes!("../assets/wrist_300x200.png");
 /// The instruction sample observations carry.
 pub const SAMPLE_INSTRUCTION: &str = "put the black bowl on the plate";
 

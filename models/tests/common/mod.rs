@@ -1,9 +1,9 @@
 //! Shared by the model tests: fixture paths, tensor decoding, the error measure, the engine.
 #![allow(dead_code)]
 
-pub mod package;
+#[allow(unused_imports)]
+pub use worldtokens_test_support::{fixture, package};
 
-use std::path::PathBuf;
 use worldtokens_engine::{DeviceOptions, Engine};
 use worldtokens_loader::policy::HeadSizes;
 
@@ -14,11 +14,6 @@ pub fn tiny_a_views() -> (Vec<worldtokens_loader::Rgb8>, Vec<(usize, usize)>) {
         ["view0.png", "view1.png"].iter().map(|v| worldtokens_loader::Rgb8::open(&dir.join(v)).unwrap()).collect();
     let sizes = views.iter().map(|v| (v.width, v.height)).collect();
     (views, sizes)
-}
-
-/// A folder under tests/fixtures/.
-pub fn fixture(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
 }
 
 pub fn f32s(t: &safetensors::tensor::TensorView) -> Vec<f32> {

@@ -1,14 +1,11 @@
 //! A tiny policy package assembled from the fixtures (tiny-a's Qwen3-VL, adapter-a, head-a, a
-//! policy_config.json and dataset_statistics.json) in a fresh temporary folder. Shared by the model
-//! tests and the CLI tests (included by path).
+//! policy_config.json and dataset_statistics.json) in a fresh temporary folder, for the model and
+//! CLI tests.
 
+use crate::fixture;
 use std::path::{Path, PathBuf};
 use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
 use worldtokens_loader::Checkpoint;
-
-fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
-}
 
 fn folder(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("wt-policy-{tag}-{}", std::process::id()));
@@ -42,7 +39,6 @@ fn merge(dir: &Path, parts: &[&str]) {
 
 /// The matched baseline (qwen_gr00t): tiny-a's VLM and head-b (legacy all-cross DiT, no state,
 /// 3 steps) reading the VLM features directly; no adapter, no statistics.
-#[allow(dead_code)]
 pub fn baseline_package(tag: &str) -> PathBuf {
     let dir = folder(tag);
     merge(&dir, &["head-b"]);

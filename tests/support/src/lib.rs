@@ -1,0 +1,11 @@
+//! Test-only helpers shared by the crates' integration tests (a dev-dependency, never a
+//! dependency): where the committed fixtures are, and tiny policy packages built from them.
+
+pub mod package;
+
+use std::path::PathBuf;
+
+/// A path under the repository's `tests/fixtures/`.
+pub fn fixture(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures").join(rel)
+}
