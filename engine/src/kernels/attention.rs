@@ -1,6 +1,6 @@
 //! Multi-head attention (self, causal, segmented, cross, grouped-query) with an online softmax.
 
-use super::support::{check, f32_only, u32_of};
+use super::support::{check, f32_only, params, u32_of};
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
@@ -44,25 +44,26 @@ pub struct Attention<'a> {
     pub mask: Mask<'a>,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    sq: u32,
-    skv: u32,
-    heads: u32,
-    kv_heads: u32,
-    d: u32,
-    q_off: u32,
-    q_stride: u32,
-    k_off: u32,
-    k_stride: u32,
-    v_off: u32,
-    v_stride: u32,
-    o_off: u32,
-    o_stride: u32,
-    causal_shift: u32,
-    scale: f32,
-    pad: u32,
+params! {
+    "attention.wgsl",
+    struct Params {
+        sq: u32,
+        skv: u32,
+        heads: u32,
+        kv_heads: u32,
+        d: u32,
+        q_off: u32,
+        q_stride: u32,
+        k_off: u32,
+        k_stride: u32,
+        v_off: u32,
+        v_stride: u32,
+        o_off: u32,
+        o_stride: u32,
+        causal_shift: u32,
+        scale: f32,
+        pad0: u32,
+    }
 }
 
 /// Query rows per workgroup (one invocation each).
@@ -170,7 +171,7 @@ pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &
         o_stride: views[3].stride,
         causal_shift: u32_of(a.mask.causal.unwrap_or(0), "causal shift")?,
         scale: a.scale,
-        pad: 0,
+        pad0: 0,
     };
     let mut bindings: Vec<_> = views.into_iter().enumerate().map(|(i, v)| (i as u32 + 1, v)).collect();
     if let Some(r) = a.mask.ranges {

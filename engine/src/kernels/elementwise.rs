@@ -1,6 +1,6 @@
 //! Element-wise kernels over 2-D strided views.
 
-use super::support::{check, f32_only, rows_grid, u32_of, Activation};
+use super::support::{check, f32_only, params, rows_grid, u32_of, Activation};
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
@@ -8,19 +8,22 @@ use crate::tensor::Tensor;
 
 const WG: u32 = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    rows: u32,
-    cols: u32,
-    a_off: u32,
-    a_stride: u32,
-    b_off: u32,
-    b_stride: u32,
-    y_off: u32,
-    y_stride: u32,
-    alpha: f32,
-    pad: [u32; 3],
+params! {
+    "elementwise.wgsl",
+    struct Params {
+        rows: u32,
+        cols: u32,
+        a_off: u32,
+        a_stride: u32,
+        b_off: u32,
+        b_stride: u32,
+        y_off: u32,
+        y_stride: u32,
+        alpha: f32,
+        pad0: u32,
+        pad1: u32,
+        pad2: u32,
+    }
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -74,7 +77,9 @@ fn record(
         y_off: yv.off,
         y_stride: yv.stride,
         alpha,
-        pad: [0; 3],
+        pad0: 0,
+        pad1: 0,
+        pad2: 0,
     };
     let mut bindings = vec![(1, av), (3, yv)];
     if let Some(b) = b {

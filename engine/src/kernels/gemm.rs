@@ -1,6 +1,6 @@
 //! `y = act(x·Wᵀ + b)` or `y += act(x·Wᵀ + b)`, W in PyTorch (out, in) layout.
 
-use super::support::{check, f32_only, u32_of, Activation};
+use super::support::{check, f32_only, params, u32_of, Activation};
 use crate::engine::Tuning;
 use crate::error::Result;
 use crate::graph::Recorder;
@@ -26,20 +26,22 @@ impl Epilogue {
 /// Rows up to which the split-K path is used.
 pub const SMALL_M: usize = 8;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    x_off: u32,
-    x_stride: u32,
-    w_off: u32,
-    w_stride: u32,
-    y_off: u32,
-    y_stride: u32,
-    b_off: u32,
-    pad: [u32; 2],
+params! {
+    "gemm.wgsl",
+    struct Params {
+        m: u32,
+        n: u32,
+        k: u32,
+        x_off: u32,
+        x_stride: u32,
+        w_off: u32,
+        w_stride: u32,
+        y_off: u32,
+        y_stride: u32,
+        b_off: u32,
+        pad0: u32,
+        pad1: u32,
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -128,7 +130,8 @@ pub fn linear(
         y_off: yv.off,
         y_stride: yv.stride,
         b_off,
-        pad: [0; 2],
+        pad0: 0,
+        pad1: 0,
     };
     let grid = if small {
         [u32_of(n.div_ceil(4), "linear workgroups")?, 1, 1]

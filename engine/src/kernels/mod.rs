@@ -15,7 +15,7 @@ pub use gemm::{linear, Epilogue};
 pub use norm::{adaln, layer_norm, norm, rms_norm, Modulation, Norm, NormKind};
 pub use rope::rope;
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
-pub use support::Activation;
+pub use support::{Activation, ParamsLayout};
 
 use crate::engine::{Caps, Tuning};
 use crate::shader::KernelKey;
@@ -38,3 +38,15 @@ pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> 
     keys.dedup();
     keys
 }
+
+/// Every launcher's parameter block as Rust lays it out: the layout test holds each to the WGSL
+/// struct at binding 0 of its shader, in every specialization.
+pub const PARAMS_LAYOUTS: &[ParamsLayout] = &[
+    attention::Params::LAYOUT,
+    elementwise::Params::LAYOUT,
+    gemm::Params::LAYOUT,
+    norm::Params::LAYOUT,
+    rope::Params::LAYOUT,
+    rows::RowParams::LAYOUT,
+    rows::SinParams::LAYOUT,
+];

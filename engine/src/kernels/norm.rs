@@ -1,6 +1,6 @@
 //! LayerNorm, RMSNorm (per row or per head) and the AdaLN modulation `norm(x)·(1 + scale) + shift`.
 
-use super::support::{check, f32_only, rows_grid, u32_of};
+use super::support::{check, f32_only, params, rows_grid, u32_of};
 use crate::engine::{Caps, Tuning};
 use crate::error::{Error, Result};
 use crate::graph::Recorder;
@@ -31,23 +31,26 @@ pub struct Norm<'a> {
     pub modulation: Option<Modulation<'a>>,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    rows: u32,
-    cols: u32,
-    x_off: u32,
-    x_stride: u32,
-    y_off: u32,
-    y_stride: u32,
-    w_off: u32,
-    b_off: u32,
-    scale_off: u32,
-    shift_off: u32,
-    mod_stride: u32,
-    mod_group: u32,
-    eps: f32,
-    pad: [u32; 3],
+params! {
+    "norm.wgsl",
+    struct Params {
+        rows: u32,
+        cols: u32,
+        x_off: u32,
+        x_stride: u32,
+        y_off: u32,
+        y_stride: u32,
+        w_off: u32,
+        b_off: u32,
+        scale_off: u32,
+        shift_off: u32,
+        mod_stride: u32,
+        mod_group: u32,
+        eps: f32,
+        pad0: u32,
+        pad1: u32,
+        pad2: u32,
+    }
 }
 
 fn key(t: &Tuning, c: &Caps, kind: NormKind, affine: bool, bias: bool, modulate: bool) -> KernelKey {
@@ -108,7 +111,9 @@ pub fn norm(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor) -> Result<()> 
         mod_stride: 0,
         mod_group: 1,
         eps: n.eps,
-        pad: [0; 3],
+        pad0: 0,
+        pad1: 0,
+        pad2: 0,
     };
     if let Some(w) = n.weight {
         let v = rec.view(w)?;

@@ -1,6 +1,6 @@
 //! Rotary embedding (rotate-half) applied in place from per-row cos/sin tables.
 
-use super::support::{check, f32_only, rows_grid, u32_of};
+use super::support::{check, f32_only, params, rows_grid, u32_of};
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
@@ -8,17 +8,18 @@ use crate::tensor::Tensor;
 
 const WG: u32 = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    rows: u32,
-    heads: u32,
-    half: u32,
-    x_off: u32,
-    x_stride: u32,
-    head_stride: u32,
-    t_off: u32,
-    t_stride: u32,
+params! {
+    "rope.wgsl",
+    struct Params {
+        rows: u32,
+        heads: u32,
+        half: u32,
+        x_off: u32,
+        x_stride: u32,
+        head_stride: u32,
+        t_off: u32,
+        t_stride: u32,
+    }
 }
 
 fn key() -> KernelKey {

@@ -1,6 +1,6 @@
 //! Row gather/scatter by index and sinusoidal features.
 
-use super::support::{check, f32_only, rows_grid, u32_of};
+use super::support::{check, f32_only, params, rows_grid, u32_of};
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
@@ -8,17 +8,18 @@ use crate::tensor::{DType, Tensor};
 
 const WG: u32 = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct RowParams {
-    n: u32,
-    cols: u32,
-    src_off: u32,
-    src_stride: u32,
-    src_rows: u32,
-    y_off: u32,
-    y_stride: u32,
-    y_rows: u32,
+params! {
+    "rows.wgsl",
+    struct RowParams {
+        n: u32,
+        cols: u32,
+        src_off: u32,
+        src_stride: u32,
+        src_rows: u32,
+        y_off: u32,
+        y_stride: u32,
+        y_rows: u32,
+    }
 }
 
 fn row_key(scatter: bool, accumulate: bool, wdt: u32) -> KernelKey {
@@ -121,16 +122,18 @@ impl Sinusoid {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct SinParams {
-    rows: u32,
-    half: u32,
-    t_off: u32,
-    y_off: u32,
-    y_stride: u32,
-    f_off: u32,
-    pad: [u32; 2],
+params! {
+    "sinusoid.wgsl",
+    struct SinParams {
+        rows: u32,
+        half: u32,
+        t_off: u32,
+        y_off: u32,
+        y_stride: u32,
+        f_off: u32,
+        pad0: u32,
+        pad1: u32,
+    }
 }
 
 /// `y[r] = features(t[r])`: t is (rows) f32, y a (rows, 2·half) view.
@@ -156,7 +159,8 @@ pub fn sinusoidal(rec: &mut Recorder, s: &Sinusoid, t: &Tensor, y: &Tensor) -> R
         y_off: yv.off,
         y_stride: yv.stride,
         f_off: fv.off,
-        pad: [0; 2],
+        pad0: 0,
+        pad1: 0,
     };
     let gx = u32_of(s.half.div_ceil(WG as usize), "workgroups")?;
     let label = format!("sinusoidal {}", y.name());

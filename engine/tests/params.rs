@@ -1,0 +1,115 @@
+//! Each launcher's parameter block exists twice: as a Rust struct (`engine/src/kernels`, declared
+//! with `params!`) and as the WGSL struct its shader binds at `@group(0) @binding(0)`. The bytes
+//! one writes are the bytes the other reads, so the two must agree to the byte: for every
+//! specialization the engine can dispatch, the WGSL struct (laid out by naga from the preprocessed
+//! source) has the Rust struct's size and, in order, its field names, types and offsets.
+
+use std::collections::{BTreeMap, BTreeSet};
+use worldtokens_engine::kernels::{all_specializations, ParamsLayout, PARAMS_LAYOUTS};
+use worldtokens_engine::{Caps, Tuning};
+
+/// (name, type, byte offset) per field, as `ParamsLayout::fields` has them.
+type Fields = Vec<(String, String, usize)>;
+
+/// The struct bound as the uniform at group 0, binding 0: (its name, its size, its fields).
+fn wgsl_params(module: &naga::Module) -> Result<(String, usize, Fields), String> {
+    let binding = naga::ResourceBinding { group: 0, binding: 0 };
+    let (_, var) = module
+        .global_variables
+        .iter()
+        .find(|(_, v)| v.binding == Some(binding))
+        .ok_or("nothing is bound at @group(0) @binding(0)")?;
+    if var.space != naga::AddressSpace::Uniform {
+        return Err(format!("@group(0) @binding(0) is in {:?}, not a uniform", var.space));
+    }
+    let ty = &module.types[var.ty];
+    let name = ty.name.clone().unwrap_or_default();
+    let naga::TypeInner::Struct { members, span } = &ty.inner else {
+        return Err(format!("the uniform at binding 0 is a {:?}, not a struct", ty.inner));
+    };
+    let fields = members
+        .iter()
+        .map(|m| {
+            let ty = match module.types[m.ty].inner {
+                naga::TypeInner::Scalar(naga::Scalar::U32) => "u32".to_string(),
+                naga::TypeInner::Scalar(naga::Scalar::I32) => "i32".to_string(),
+                naga::TypeInner::Scalar(naga::Scalar::F32) => "f32".to_string(),
+                ref other => format!("{other:?}"),
+            };
+            (m.name.clone().unwrap_or_default(), ty, m.offset as usize)
+        })
+        .collect();
+    Ok((name, *span as usize, fields))
+}
+
+fn render(fields: &Fields) -> String {
+    fields.iter().map(|(n, t, o)| format!("{n}: {t} @{o}")).collect::<Vec<_>>().join(", ")
+}
+
+/// Why the WGSL struct differs from the Rust one, or None.
+fn mismatch(rust: &ParamsLayout, wgsl: &(String, usize, Fields)) -> Option<String> {
+    let (name, size, fields) = wgsl;
+    let want: Fields = rust.fields.iter().map(|&(n, t, o)| (n.to_string(), t.to_string(), o)).collect();
+    if *size == rust.size && *fields == want {
+        return None;
+    }
+    let first = want
+        .iter()
+        .zip(fields)
+        .position(|(r, w)| r != w)
+        .map_or("the field count".to_string(), |i| format!("field {i}"));
+    Some(format!(
+        "{}: WGSL `{name}` ({size} bytes) and Rust `{}` ({} bytes) differ first at {first}\n  WGSL: {}\n  Rust: {}",
+        rust.shader,
+        rust.name,
+        rust.size,
+        render(fields),
+        render(&want)
+    ))
+}
+
+#[test]
+fn rust_and_wgsl_parameter_blocks_agree() {
+    let shaders: BTreeSet<&str> = PARAMS_LAYOUTS.iter().map(|l| l.shader).collect();
+    assert_eq!(shaders.len(), PARAMS_LAYOUTS.len(), "two Rust parameter blocks name the same shader");
+    let caps = [
+        Caps { subgroups: true, timestamps: true, timestamps_in_passes: true },
+        Caps { subgroups: false, timestamps: false, timestamps_in_passes: false },
+    ];
+    let keys = all_specializations(&[Tuning::SOFTWARE, Tuning::HARDWARE], &caps);
+    // Failure message -> the specializations that show it (one message per layout, not per key).
+    let mut failures: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let mut checked = BTreeSet::new();
+    for key in &keys {
+        let Some(rust) = PARAMS_LAYOUTS.iter().find(|l| l.shader == key.shader) else {
+            failures.entry(format!("{}: no Rust parameter block declares this shader", key.shader)).or_default();
+            continue;
+        };
+        let source = key.source().unwrap_or_else(|e| panic!("{e}"));
+        let module = naga::front::wgsl::parse_str(&source)
+            .unwrap_or_else(|e| panic!("{key}: WGSL parse: {}", e.emit_to_string(&source)));
+        let problem = match wgsl_params(&module) {
+            Ok(wgsl) => mismatch(rust, &wgsl),
+            Err(e) => Some(format!("{}: {e}", key.shader)),
+        };
+        if let Some(p) = problem {
+            failures.entry(p).or_default().push(key.to_string());
+        }
+        checked.insert(key.shader);
+    }
+    for l in PARAMS_LAYOUTS {
+        if !checked.contains(l.shader) {
+            failures
+                .entry(format!("{}: Rust `{}` names a shader no launcher dispatches", l.shader, l.name))
+                .or_default();
+        }
+    }
+    let report: Vec<String> = failures
+        .iter()
+        .map(|(msg, keys)| match keys.first() {
+            Some(k) => format!("{msg}\n  (in {} specialization(s), e.g. {k})", keys.len()),
+            None => msg.clone(),
+        })
+        .collect();
+    assert!(report.is_empty(), "parameter blocks disagree:\n{}", report.join("\n"));
+}
