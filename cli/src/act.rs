@@ -2,7 +2,7 @@
 //! instruction and optionally a state; prints the action chunk.
 
 use crate::encode::{dump, Data};
-use crate::json::Value;
+use crate::json::{self, Fields, F32};
 use clap::Args;
 use std::path::PathBuf;
 use worldtokens_engine::{DeviceOptions, Engine};
@@ -124,11 +124,15 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
     }
     let rows: Vec<&[f32]> = chunk.actions.chunks(chunk.action_dim).collect();
     if a.json {
-        let actions =
-            Value::Arr(rows.iter().map(|r| Value::Arr(r.iter().map(|&v| Value::Num(v as f64)).collect())).collect());
-        let mut timing = vec![("total", Value::Num(chunk.total_ms))];
-        timing.extend(chunk.gpu_ms.iter().map(|(n, v)| (n.as_str(), Value::Num(*v))));
-        println!("{}", Value::obj(vec![("actions", actions), ("timing_ms", Value::obj(timing))]).render());
+        #[derive(serde::Serialize)]
+        struct Out<'a> {
+            actions: Vec<Vec<F32>>,
+            timing_ms: Fields<&'a str, f64>,
+        }
+        let mut timing = vec![("total", chunk.total_ms)];
+        timing.extend(chunk.gpu_ms.iter().map(|(n, v)| (n.as_str(), *v)));
+        let actions = rows.iter().map(|r| r.iter().map(|&v| F32(v)).collect()).collect();
+        json::print(&Out { actions, timing_ms: Fields(timing) })?;
     } else {
         println!("adapter: {}", e.gpu.describe());
         println!("{} actions × {} dims (weights {}):", chunk.horizon, chunk.action_dim, dtype.name());

@@ -5,9 +5,10 @@
 //! the timed iterations after warm-up), with the VLM / adapter / head split from GPU timestamps.
 
 use crate::builtin;
-use crate::json::Value;
+use crate::json::{self, Fields};
 use crate::progress::{Progress, Unit};
 use clap::Args;
+use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 use worldtokens_engine::{DeviceOptions, Engine};
@@ -177,57 +178,97 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
     let info = &e.gpu.info;
     let arch = format!("{:?}", policy.config().architecture);
     if a.json {
-        let num = Value::Num;
-        let split_json = if regions.is_empty() {
-            Value::Str("unavailable (the adapter has no timestamp queries)".into())
+        #[derive(Serialize)]
+        struct ColdStart {
+            device: f64,
+            load: f64,
+            compile: f64,
+            first_step: f64,
+            total: f64,
+            read_weights: f64,
+        }
+        #[derive(Serialize)]
+        struct Steps<'a> {
+            median: f64,
+            p10: f64,
+            p90: f64,
+            max: f64,
+            samples: &'a [f64],
+        }
+        /// The GPU split's medians, or why there is none.
+        #[derive(Serialize)]
+        #[serde(untagged)]
+        enum Split {
+            Unavailable(&'static str),
+            Medians(Fields<&'static str, f64>),
+        }
+        #[derive(Serialize)]
+        struct Out<'a> {
+            model: &'a str,
+            random_weights: bool,
+            architecture: String,
+            adapter: &'a str,
+            backend: String,
+            device_type: String,
+            driver: String,
+            dtype: &'a str,
+            views: usize,
+            image_size: [usize; 2],
+            steps: usize,
+            action_horizon: usize,
+            action_dim: usize,
+            cache_conditioning: bool,
+            warmup: usize,
+            iters: usize,
+            cold_start_ms: ColdStart,
+            weight_file_bytes: u64,
+            step_ms: Steps<'a>,
+            gpu_split_ms: Split,
+            actions_per_second: f64,
+            chunks_per_second: f64,
+        }
+        let gpu_split_ms = if regions.is_empty() {
+            Split::Unavailable("unavailable (the adapter has no timestamp queries)")
         } else {
-            Value::obj(split.iter().filter_map(|(n, v)| v.map(|v| (*n, num(v)))).collect())
+            Split::Medians(Fields(split.iter().filter_map(|(n, v)| v.map(|v| (*n, v))).collect()))
         };
-        let v = Value::obj(vec![
-            ("model", Value::str(label)),
-            ("random_weights", Value::Bool(random)),
-            ("architecture", Value::str(arch)),
-            ("adapter", Value::str(info.name.clone())),
-            ("backend", Value::str(format!("{:?}", info.backend))),
-            ("device_type", Value::str(format!("{:?}", info.device_type))),
-            ("driver", Value::str(format!("{} {}", info.driver, info.driver_info).trim().to_string())),
-            ("dtype", Value::str(dtype.name())),
-            ("views", Value::Int(a.views as u64)),
-            ("image_size", Value::Arr(vec![Value::Int(a.image_size.0 as u64), Value::Int(a.image_size.1 as u64)])),
-            ("steps", Value::Int(steps as u64)),
-            ("action_horizon", Value::Int(horizon as u64)),
-            ("action_dim", Value::Int(action_dim as u64)),
-            ("cache_conditioning", Value::Bool(!a.no_cache_conditioning)),
-            ("warmup", Value::Int(a.warmup as u64)),
-            ("iters", Value::Int(a.iters as u64)),
-            (
-                "cold_start_ms",
-                Value::obj(vec![
-                    ("device", num(device_ms)),
-                    ("load", num(load_ms)),
-                    ("compile", num(compile_ms)),
-                    ("first_step", num(first_ms)),
-                    ("total", num(device_ms + load_ms + compile_ms + first_ms)),
-                    ("read_weights", num(read_ms)),
-                ]),
-            ),
-            ("weight_file_bytes", Value::Int(weight_bytes)),
-            (
-                "step_ms",
-                Value::obj(vec![
-                    ("median", num(med)),
-                    ("p10", num(quantile(&sorted, 0.1))),
-                    ("p90", num(quantile(&sorted, 0.9))),
-                    ("max", num(*sorted.last().expect("iters ≥ 1"))),
-                    ("samples", Value::Arr(totals.iter().map(|&t| num(t)).collect())),
-                ]),
-            ),
-            ("gpu_split_ms", split_json),
-            ("actions_per_second", num(horizon as f64 / (med / 1e3))),
-            ("chunks_per_second", num(1e3 / med)),
-        ]);
-        println!("{}", v.render());
-        return Ok(());
+        return json::print(&Out {
+            model: &label,
+            random_weights: random,
+            architecture: arch,
+            adapter: &info.name,
+            backend: format!("{:?}", info.backend),
+            device_type: format!("{:?}", info.device_type),
+            driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
+            dtype: dtype.name(),
+            views: a.views,
+            image_size: [a.image_size.0, a.image_size.1],
+            steps,
+            action_horizon: horizon,
+            action_dim,
+            cache_conditioning: !a.no_cache_conditioning,
+            warmup: a.warmup,
+            iters: a.iters,
+            cold_start_ms: ColdStart {
+                device: device_ms,
+                load: load_ms,
+                compile: compile_ms,
+                first_step: first_ms,
+                total: device_ms + load_ms + compile_ms + first_ms,
+                read_weights: read_ms,
+            },
+            weight_file_bytes: weight_bytes,
+            step_ms: Steps {
+                median: med,
+                p10: quantile(&sorted, 0.1),
+                p90: quantile(&sorted, 0.9),
+                max: *sorted.last().expect("iters ≥ 1"),
+                samples: &totals,
+            },
+            gpu_split_ms,
+            actions_per_second: horizon as f64 / (med / 1e3),
+            chunks_per_second: 1e3 / med,
+        });
     }
     println!("worldtokens bench — {label}{}", if random { " (RANDOM weights)" } else { "" });
     println!("adapter      {}", e.gpu.describe());

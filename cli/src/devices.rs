@@ -1,6 +1,7 @@
 //! `worldtokens devices`: what wgpu finds and what the engine would use.
 
-use crate::json::Value;
+use crate::json::{self, Fields};
+use serde::Serialize;
 use worldtokens_engine::device::{enumerate, select_adapter};
 use worldtokens_engine::{wgpu, DeviceOptions};
 
@@ -30,27 +31,38 @@ pub fn run(opts: &DeviceOptions, json: bool) -> Result<(), String> {
     let picked = select_adapter(opts).map(|a| a.get_info());
     let is_picked = |i: &wgpu::AdapterInfo| picked.as_ref().is_ok_and(|p| p.name == i.name && p.backend == i.backend);
     if json {
-        let list = adapters
+        #[derive(Serialize)]
+        struct Adapter {
+            name: String,
+            backend: String,
+            device_type: String,
+            driver: String,
+            picked: bool,
+            features: Fields<&'static str, bool>,
+            limits: Fields<&'static str, u64>,
+        }
+        #[derive(Serialize)]
+        struct Out<'a> {
+            adapters: Vec<Adapter>,
+            picked: &'a str,
+        }
+        let adapters = adapters
             .iter()
             .map(|a| {
                 let i = a.get_info();
                 let f = a.features();
-                Value::obj(vec![
-                    ("name", Value::str(&i.name)),
-                    ("backend", Value::str(format!("{:?}", i.backend).to_lowercase())),
-                    ("device_type", Value::str(format!("{:?}", i.device_type))),
-                    ("driver", Value::str(format!("{} {}", i.driver, i.driver_info).trim())),
-                    ("picked", Value::Bool(is_picked(&i))),
-                    ("features", Value::obj(FEATURES.iter().map(|(n, x)| (*n, Value::Bool(f.contains(*x)))).collect())),
-                    ("limits", Value::obj(limits(&a.limits()).into_iter().map(|(n, v)| (n, Value::Int(v))).collect())),
-                ])
+                Adapter {
+                    backend: format!("{:?}", i.backend).to_lowercase(),
+                    device_type: format!("{:?}", i.device_type),
+                    driver: format!("{} {}", i.driver, i.driver_info).trim().to_string(),
+                    picked: is_picked(&i),
+                    features: Fields(FEATURES.iter().map(|(n, x)| (*n, f.contains(*x))).collect()),
+                    limits: Fields(limits(&a.limits())),
+                    name: i.name,
+                }
             })
             .collect();
-        let out = Value::obj(vec![
-            ("adapters", Value::Arr(list)),
-            ("picked", picked.as_ref().map_or(Value::Str(String::new()), |p| Value::str(&p.name))),
-        ]);
-        println!("{}", out.render());
+        json::print(&Out { adapters, picked: picked.as_ref().map_or("", |p| p.name.as_str()) })?;
     } else {
         if adapters.is_empty() {
             println!("no adapters found");

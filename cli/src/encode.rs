@@ -1,7 +1,7 @@
 //! `worldtokens encode`: run the Qwen3-VL of a Hugging Face checkpoint folder on camera views and
 //! an instruction, print a summary, and optionally dump the tensors.
 
-use crate::json::Value;
+use crate::json::{self, Fields};
 use clap::Args;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -110,26 +110,33 @@ pub fn run(opts: &DeviceOptions, a: &EncodeArgs) -> Result<(), String> {
             ],
         )?;
     }
-    let gpu: Vec<(&str, Value)> = report.gpu_ms.iter().map(|(n, v)| (n.as_str(), Value::Num(*v))).collect();
     if a.json {
-        let v = Value::obj(vec![
-            ("adapter", Value::str(e.gpu.describe())),
-            ("tokens", Value::Int(s as u64)),
-            ("image_tokens", Value::Int(prompt.image_positions.len() as u64)),
-            ("hidden_size", Value::Int(d as u64)),
-            ("dtype", Value::str(dtype.name())),
-            (
-                "timing_ms",
-                Value::obj(vec![
-                    ("device", Value::Num(device_ms)),
-                    ("load", Value::Num(load_ms)),
-                    ("build", Value::Num(build_ms)),
-                    ("run", Value::Num(run_ms)),
-                    ("gpu", Value::obj(gpu)),
-                ]),
-            ),
-        ]);
-        println!("{}", v.render());
+        #[derive(serde::Serialize)]
+        struct Timing<'a> {
+            device: f64,
+            load: f64,
+            build: f64,
+            run: f64,
+            gpu: Fields<&'a str, f64>,
+        }
+        #[derive(serde::Serialize)]
+        struct Out<'a> {
+            adapter: String,
+            tokens: usize,
+            image_tokens: usize,
+            hidden_size: usize,
+            dtype: &'a str,
+            timing_ms: Timing<'a>,
+        }
+        let gpu = Fields(report.gpu_ms.iter().map(|(n, v)| (n.as_str(), *v)).collect());
+        json::print(&Out {
+            adapter: e.gpu.describe(),
+            tokens: s,
+            image_tokens: prompt.image_positions.len(),
+            hidden_size: d,
+            dtype: dtype.name(),
+            timing_ms: Timing { device: device_ms, load: load_ms, build: build_ms, run: run_ms, gpu },
+        })?;
     } else {
         println!("adapter: {}", e.gpu.describe());
         let g: Vec<String> =

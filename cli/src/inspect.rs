@@ -1,7 +1,8 @@
 //! `worldtokens inspect`: what a policy package or converted file holds, without a GPU.
 
-use crate::json::Value;
+use crate::json::{self, Fields};
 use clap::Args;
+use serde::Serialize;
 use std::path::PathBuf;
 use worldtokens_loader::policy::{Architecture, NormMode, VlmFeatures};
 use worldtokens_loader::pt::PtArchive;
@@ -28,6 +29,14 @@ const PARTS: [(&str, &str); 4] = [
     ("world_adapter", "world_adapter."),
     ("action_expert", "action_model."),
 ];
+
+/// One tensor of the `--json --tensors` listing.
+#[derive(Serialize)]
+struct TensorRow<'a> {
+    name: &'a str,
+    dtype: &'a str,
+    shape: &'a [usize],
+}
 
 fn dtype_name(d: FileDtype) -> &'static str {
     match d {
@@ -69,36 +78,29 @@ fn raw(a: &InspectArgs) -> Result<(), String> {
         }
     }
     if a.json {
-        let g = groups
-            .iter()
-            .map(|(p, n, c)| {
-                Value::obj(vec![
-                    ("prefix", Value::str(p.clone())),
-                    ("tensors", Value::Int(*n as u64)),
-                    ("parameters", Value::Int(*c as u64)),
-                ])
-            })
-            .collect();
-        let mut fields = vec![
-            ("path", Value::str(a.path.display().to_string())),
-            ("format", Value::str("checkpoint (not a policy package)")),
-            ("groups", Value::Arr(g)),
-        ];
-        if a.tensors {
-            let l = rows
-                .iter()
-                .map(|(n, d, s)| {
-                    Value::obj(vec![
-                        ("name", Value::str(n.clone())),
-                        ("dtype", Value::str(d.clone())),
-                        ("shape", Value::Arr(s.iter().map(|&x| Value::Int(x as u64)).collect())),
-                    ])
-                })
-                .collect();
-            fields.push(("tensors", Value::Arr(l)));
+        #[derive(Serialize)]
+        struct Group<'a> {
+            prefix: &'a str,
+            tensors: usize,
+            parameters: usize,
         }
-        println!("{}", Value::obj(fields).render());
-        return Ok(());
+        #[derive(Serialize)]
+        struct Out<'a> {
+            path: String,
+            format: &'a str,
+            groups: Vec<Group<'a>>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            tensors: Option<Vec<TensorRow<'a>>>,
+        }
+        let groups = groups.iter().map(|(p, n, c)| Group { prefix: p, tensors: *n, parameters: *c }).collect();
+        let tensors =
+            a.tensors.then(|| rows.iter().map(|(n, d, s)| TensorRow { name: n, dtype: d, shape: s }).collect());
+        return json::print(&Out {
+            path: a.path.display().to_string(),
+            format: "checkpoint (not a policy package)",
+            groups,
+            tensors,
+        });
     }
     println!(
         "{} — a checkpoint, not a policy package ({} tensors); `worldtokens convert` turns it into one",
@@ -208,48 +210,50 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
     let (v, t) = (&p.vlm.vision, &p.vlm.text);
     let total: usize = parts.iter().map(|x| x.1).sum();
     if a.json {
-        let parts_json = parts
-            .iter()
-            .map(|(n, params, gpu, host)| {
-                (
-                    *n,
-                    Value::obj(vec![
-                        ("parameters", Value::Int(*params as u64)),
-                        ("gpu_bytes", Value::Int(*gpu as u64)),
-                        ("host_bytes", Value::Int(*host as u64)),
-                    ]),
-                )
-            })
-            .collect();
-        let mut fields = vec![
-            ("path", Value::str(a.path.display().to_string())),
-            ("format", Value::str(format)),
-            ("architecture", Value::str(arch)),
-            ("vlm_features", Value::str(features)),
-            ("random_weights", Value::Bool(random)),
-            ("runtime_dtype", Value::str(runtime.clone())),
-            ("file_dtypes", Value::obj(dtypes.iter().map(|(d, n)| (*d, Value::Int(*n as u64))).collect())),
-            ("parameters", Value::Int(total as u64)),
-            ("parts", Value::obj(parts_json)),
-            ("dit_variant", Value::str(variant)),
-            ("cameras", Value::Arr(cfg.cameras.iter().map(|c| Value::str(c.clone())).collect())),
-            ("normalization", Value::str(norm)),
-        ];
-        if a.tensors {
-            let l = listing
-                .iter()
-                .map(|(n, d, s)| {
-                    Value::obj(vec![
-                        ("name", Value::str(n.clone())),
-                        ("dtype", Value::str(*d)),
-                        ("shape", Value::Arr(s.iter().map(|&x| Value::Int(x as u64)).collect())),
-                    ])
-                })
-                .collect();
-            fields.push(("tensors", Value::Arr(l)));
+        #[derive(Serialize)]
+        struct Part {
+            parameters: usize,
+            gpu_bytes: usize,
+            host_bytes: usize,
         }
-        println!("{}", Value::obj(fields).render());
-        return Ok(());
+        #[derive(Serialize)]
+        struct Out<'a> {
+            path: String,
+            format: &'a str,
+            architecture: &'a str,
+            vlm_features: String,
+            random_weights: bool,
+            runtime_dtype: &'a str,
+            file_dtypes: Fields<&'a str, usize>,
+            parameters: usize,
+            parts: Fields<&'a str, Part>,
+            dit_variant: &'a str,
+            cameras: &'a [String],
+            normalization: String,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            tensors: Option<Vec<TensorRow<'a>>>,
+        }
+        let parts = parts
+            .iter()
+            .map(|&(n, parameters, gpu_bytes, host_bytes)| (n, Part { parameters, gpu_bytes, host_bytes }))
+            .collect();
+        let tensors =
+            a.tensors.then(|| listing.iter().map(|(n, d, s)| TensorRow { name: n, dtype: d, shape: s }).collect());
+        return json::print(&Out {
+            path: a.path.display().to_string(),
+            format,
+            architecture: arch,
+            vlm_features: features,
+            random_weights: random,
+            runtime_dtype: &runtime,
+            file_dtypes: Fields(dtypes),
+            parameters: total,
+            parts: Fields(parts),
+            dit_variant: variant,
+            cameras: &cfg.cameras,
+            normalization: norm,
+            tensors,
+        });
     }
     println!("{} — {format}{}", a.path.display(), if random { " (RANDOM weights)" } else { "" });
     println!(

@@ -1,9 +1,10 @@
 //! `worldtokens kernels`: kernel throughput at the policy's shapes on the selected adapter.
 
-use crate::json::Value;
+use crate::json;
 use clap::Args;
-use worldtokens_models::shapes::POLICY_GEMM_SHAPES;
+use serde::Serialize;
 use worldtokens_engine::{probe, DType, DeviceOptions, Engine};
+use worldtokens_models::shapes::POLICY_GEMM_SHAPES;
 
 #[derive(Args)]
 pub struct KernelsArgs {
@@ -16,6 +17,36 @@ pub struct KernelsArgs {
     /// Print one JSON object instead of text
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Serialize)]
+struct Gemm {
+    label: &'static str,
+    m: usize,
+    k: usize,
+    n: usize,
+    dtype: &'static str,
+    median_ms: f64,
+    gflops: f64,
+    timing: &'static str,
+}
+
+#[derive(Serialize)]
+struct Attention {
+    label: &'static str,
+    median_ms: f64,
+    timing: &'static str,
+}
+
+/// The `--json` object.
+#[derive(Serialize)]
+struct Out {
+    adapter: String,
+    gemm: Vec<Gemm>,
+    attention: Vec<Attention>,
+    dispatch_overhead_us: f64,
+    dispatch_gpu_us: f64,
+    dispatch_encode_us: f64,
 }
 
 pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
@@ -39,16 +70,7 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
                 "gemm {label:<13} {m:>4}x{k:<5}x{n:<5} {:<4} {ms:>9.2} ms  {gflops:>7.2} GFLOPS ({source})",
                 dtype.name()
             ));
-            gemms.push(Value::obj(vec![
-                ("label", Value::str(label)),
-                ("m", Value::Int(m as u64)),
-                ("k", Value::Int(k as u64)),
-                ("n", Value::Int(n as u64)),
-                ("dtype", Value::str(dtype.name())),
-                ("median_ms", Value::Num(ms)),
-                ("gflops", Value::Num(gflops)),
-                ("timing", Value::str(source)),
-            ]));
+            gemms.push(Gemm { label, m, k, n, dtype: dtype.name(), median_ms: ms, gflops, timing: source });
         }
     }
     let mut attn = Vec::new();
@@ -56,11 +78,7 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
         let g = probe::attention_graph(&e, case).map_err(|e| e.to_string())?;
         let (ms, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
         say(format!("attention {:<24} {ms:>9.2} ms ({source})", case.0));
-        attn.push(Value::obj(vec![
-            ("label", Value::str(case.0)),
-            ("median_ms", Value::Num(ms)),
-            ("timing", Value::str(source)),
-        ]));
+        attn.push(Attention { label: case.0, median_ms: ms, timing: source });
     }
     let n = 2000;
     let g = probe::dispatch_graph(&e, n).map_err(|e| e.to_string())?;
@@ -73,15 +91,14 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
          {per_encode:.2} µs encoding; {n} tiny dispatches, one submit"
     ));
     if args.json {
-        let out = Value::obj(vec![
-            ("adapter", Value::str(e.gpu.describe())),
-            ("gemm", Value::Arr(gemms)),
-            ("attention", Value::Arr(attn)),
-            ("dispatch_overhead_us", Value::Num(per_wall)),
-            ("dispatch_gpu_us", Value::Num(per_gpu)),
-            ("dispatch_encode_us", Value::Num(per_encode)),
-        ]);
-        println!("{}", out.render());
+        json::print(&Out {
+            adapter: e.gpu.describe(),
+            gemm: gemms,
+            attention: attn,
+            dispatch_overhead_us: per_wall,
+            dispatch_gpu_us: per_gpu,
+            dispatch_encode_us: per_encode,
+        })?;
     }
     Ok(())
 }
