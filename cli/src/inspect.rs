@@ -7,8 +7,9 @@ use std::path::PathBuf;
 use worldtokens_loader::policy::{Architecture, NormMode, VlmFeatures};
 use worldtokens_loader::pt::PtArchive;
 use worldtokens_loader::{Checkpoint, FileDtype, Package, PackageFormat};
-use worldtokens_models::convert::{placement, Placement};
+use worldtokens_models::layers::Placement;
 use worldtokens_models::policy::Policy;
+use worldtokens_models::presets::package_manifest;
 
 #[derive(Args)]
 pub struct InspectArgs {
@@ -140,6 +141,13 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
     // The dtype the matrices would run in by default.
     let runtime_dtype = Policy::runtime_dtype(&p, None).map_err(|e| e.to_string())?;
     let (runtime, rt_bytes) = (runtime_dtype.name().to_string(), runtime_dtype.bytes());
+    // Where the engine keeps each tensor, as the models declare it; tensors they do not read
+    // (an unused lm_head, say) take no memory.
+    let placements: std::collections::HashMap<String, Placement> = package_manifest(&p.vlm, &p.policy)
+        .map_err(|e| e.to_string())?
+        .into_iter()
+        .map(|w| (w.key, w.placement))
+        .collect();
     let mut parts = Vec::new();
     let mut dtypes: Vec<(&str, usize)> = Vec::new();
     let mut listing = Vec::new();
@@ -150,13 +158,14 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
                 let t = ck.get(name).expect("listed");
                 let n = t.len();
                 params += n;
-                match placement(name, t.shape) {
-                    Placement::Host => host += t.bytes.len(),
-                    Placement::Matrix => {
+                match placements.get(name) {
+                    Some(Placement::Host) => host += t.bytes.len(),
+                    Some(Placement::Matrix) => {
                         let cols = t.shape[1..].iter().product::<usize>();
                         gpu += t.shape[0] * cols.div_ceil(8) * 8 * rt_bytes;
                     }
-                    Placement::F32 => gpu += n * 4,
+                    Some(Placement::F32) => gpu += n * 4,
+                    None => {}
                 }
                 let d = dtype_name(t.dtype);
                 match dtypes.iter_mut().find(|(k, _)| *k == d) {

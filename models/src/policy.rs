@@ -177,8 +177,12 @@ impl Policy {
         }
         let mut grids = Vec::new();
         for &(w, h) in view_sizes {
-            let probe = Rgb8::new(w, h, vec![0; w * h * 3])?;
-            grids.push(self.package.preprocess.patches(&self.view(&probe))?.grid_thw);
+            // The processor sees the package's `image_size` resize of the view, when it has one.
+            let (vw, vh) = match cfg.image_size {
+                Some([iw, ih]) if w > 0 && h > 0 => (iw, ih),
+                _ => (w, h),
+            };
+            grids.push(self.package.preprocess.grid(vw, vh)?);
         }
         Ok(grids)
     }
