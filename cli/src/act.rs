@@ -2,7 +2,7 @@
 //! instruction and optionally a state; prints the action chunk.
 
 use crate::encode::{dump, Data};
-use crate::json::{self, Fields, F32};
+use crate::json::{self, Fields};
 use clap::Args;
 use std::path::PathBuf;
 use worldtokens_engine::{DeviceOptions, Engine};
@@ -126,13 +126,12 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
     if a.json {
         #[derive(serde::Serialize)]
         struct Out<'a> {
-            actions: Vec<Vec<F32>>,
+            actions: &'a [&'a [f32]],
             timing_ms: Fields<&'a str, f64>,
         }
         let mut timing = vec![("total", chunk.total_ms)];
         timing.extend(chunk.gpu_ms.iter().map(|(n, v)| (n.as_str(), *v)));
-        let actions = rows.iter().map(|r| r.iter().map(|&v| F32(v)).collect()).collect();
-        json::print(&Out { actions, timing_ms: Fields(timing) })?;
+        json::print(&Out { actions: &rows, timing_ms: Fields(timing) })?;
     } else {
         println!("adapter: {}", e.gpu.describe());
         println!("{} actions × {} dims (weights {}):", chunk.horizon, chunk.action_dim, dtype.name());
