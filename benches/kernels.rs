@@ -6,8 +6,8 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use std::time::Duration;
-use worldtokens::models::shapes::POLICY_GEMM_SHAPES;
 use worldtokens::engine::{probe, DType, DeviceOptions, Engine};
+use worldtokens::models::shapes::{POLICY_ATTENTION, POLICY_GEMM_SHAPES};
 
 fn engine() -> Engine {
     let software = std::env::var("WORLDTOKENS_BENCH_SOFTWARE").is_ok_and(|v| v != "0");
@@ -40,7 +40,7 @@ fn attention(c: &mut Criterion) {
     let e = engine();
     let mut g = c.benchmark_group("attention");
     g.sample_size(10).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(4));
-    for case in probe::POLICY_ATTENTION {
+    for case in POLICY_ATTENTION {
         let graph = probe::attention_graph(&e, case).unwrap();
         graph.run().unwrap();
         g.bench_function(case.0, |b| b.iter(|| graph.run().unwrap()));

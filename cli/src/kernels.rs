@@ -4,7 +4,7 @@ use crate::json;
 use clap::Args;
 use serde::Serialize;
 use worldtokens_engine::{probe, DType, DeviceOptions, Engine};
-use worldtokens_models::shapes::POLICY_GEMM_SHAPES;
+use worldtokens_models::shapes::{POLICY_ATTENTION, POLICY_GEMM_SHAPES};
 
 #[derive(Args)]
 pub struct KernelsArgs {
@@ -74,7 +74,7 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
         }
     }
     let mut attn = Vec::new();
-    for case in probe::POLICY_ATTENTION {
+    for case in POLICY_ATTENTION {
         let g = probe::attention_graph(&e, case).map_err(|e| e.to_string())?;
         let (ms, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
         say(format!("attention {:<24} {ms:>9.2} ms ({source})", case.0));

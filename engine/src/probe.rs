@@ -1,5 +1,6 @@
-//! Ready-made graphs at the policy's shapes, for measuring an adapter: shared by the criterion
-//! benches, `worldtokens kernels` and the `gemm_probe` example so they all time the same thing.
+//! Ready-made graphs of one kernel at a given shape, for measuring an adapter: shared by the
+//! criterion benches, `worldtokens kernels` and the `gemm_probe` example so they all time the same
+//! thing. The policy's shapes themselves are the models crate's (`models::shapes`).
 
 use crate::engine::Engine;
 use crate::error::Result;
@@ -26,14 +27,6 @@ pub fn gemm_graph(e: &Engine, m: usize, k: usize, n: usize, dtype: DType) -> Res
 
 /// An attention case: (label, Sq, Skv, heads, kv_heads, head_dim, causal, segment length).
 pub type AttentionCase = (&'static str, usize, usize, usize, usize, usize, bool, Option<usize>);
-
-/// The attention shapes of the policy.
-pub const POLICY_ATTENTION: &[AttentionCase] = &[
-    ("vision 2x256 segments", 512, 512, 16, 16, 64, false, Some(256)),
-    ("text causal GQA", 170, 170, 16, 8, 128, true, None),
-    ("adapter cross", 256, 170, 8, 8, 256, false, None),
-    ("head cross", 41, 256, 12, 12, 64, false, None),
-];
 
 pub fn attention_graph(e: &Engine, case: &AttentionCase) -> Result<Graph> {
     let &(_, sq, skv, h, hkv, d, causal, seg) = case;

@@ -219,38 +219,4 @@ impl Checkpoint {
         }
         Ok(t)
     }
-
-    /// Prefix-scoped access (`vb.pp("blocks.0")` in candle's terms).
-    pub fn scope<'c>(&'c self, prefix: &str) -> Scope<'c> {
-        Scope { ckpt: self, prefix: prefix.to_string() }
-    }
-}
-
-/// A view of a checkpoint under a key prefix.
-#[derive(Clone)]
-pub struct Scope<'c> {
-    ckpt: &'c Checkpoint,
-    prefix: String,
-}
-
-impl<'c> Scope<'c> {
-    pub fn key(&self, name: &str) -> String {
-        if self.prefix.is_empty() {
-            name.to_string()
-        } else {
-            format!("{}.{name}", self.prefix)
-        }
-    }
-
-    pub fn pp(&self, sub: impl std::fmt::Display) -> Scope<'c> {
-        Scope { ckpt: self.ckpt, prefix: self.key(&sub.to_string()) }
-    }
-
-    pub fn expect(&self, name: &str, shape: &[usize]) -> Result<TensorData<'c>> {
-        self.ckpt.expect(&self.key(name), shape)
-    }
-
-    pub fn contains(&self, name: &str) -> bool {
-        self.ckpt.contains(&self.key(name))
-    }
 }

@@ -17,7 +17,7 @@ pub mod tokenizer;
 pub mod writer;
 
 pub use crate::image::{resize_bicubic, Resampler, Rgb8};
-pub use checkpoint::{Checkpoint, FileDtype, Scope, TensorData};
+pub use checkpoint::{Checkpoint, FileDtype, TensorData};
 pub use config::{Qwen3VlConfig, TextConfig, VisionConfig};
 pub use error::{LoadError, Result};
 pub use package::{Package, PackageFormat};

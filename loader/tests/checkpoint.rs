@@ -42,9 +42,6 @@ fn single_file_and_folder() {
         assert_eq!((t.dtype, t.to_f32().unwrap()), (FileDtype::F32, vec![1.0, 2.0, 3.0, 4.0]));
         assert_eq!(ck.get("model.language_model.norm.weight").unwrap().to_f32().unwrap(), vec![1.5, -2.0, 0.25]);
         assert_eq!(ck.get("half").unwrap().to_f32().unwrap(), vec![3.0, 65504.0]);
-        let scoped = ck.scope("model").pp("language_model");
-        assert!(scoped.contains("norm.weight"));
-        assert_eq!(scoped.expect("norm.weight", &[3]).unwrap().len(), 3);
 
         let e = ck.expect("model.visual.blocks.0.attn.qkv.weight", &[3072, 1024]).unwrap_err().to_string();
         assert!(e.contains("model.visual.blocks.0.attn.qkv.weight") && e.contains("[3072, 1024]"), "{e}");

@@ -30,7 +30,7 @@ struct Block<M: Mode> {
 impl<M: Mode> Block<M> {
     fn new(w: &impl Weights<Mode = M>, c: &HeadSizes, encoder_dim: usize, index: usize) -> Result<Block<M>> {
         let d = c.hidden_size;
-        let cross = !c.interleave_self_attention || index % 2 == 0;
+        let cross = !c.interleave_self_attention || index.is_multiple_of(2);
         let kv_in = if cross { encoder_dim } else { d };
         if let Some(shape) = w.shape_of("attn1.to_k.weight") {
             if shape != [d, kv_in] {
@@ -144,7 +144,7 @@ impl<M: Mode> ActionExpert<M> {
         if cfg.ffn_size != 4 * d {
             return Err(ModelError::Input(format!("the DiT FFN is 4 × its width ({}), not {}", 4 * d, cfg.ffn_size)));
         }
-        if cfg.num_heads == 0 || d % cfg.num_heads != 0 {
+        if cfg.num_heads == 0 || !d.is_multiple_of(cfg.num_heads) {
             return Err(ModelError::Input(format!("DiT width {d} is not a multiple of {} heads", cfg.num_heads)));
         }
         let m = w.pp("model");

@@ -1,5 +1,8 @@
-//! The policy's GEMM shapes at the paper's geometry (two 224×224 views, a ~20-token instruction),
-//! for the kernel benchmarks: the criterion benches and `worldtokens kernels` time these.
+//! The policy's GEMM and attention shapes at the paper's geometry (two 224×224 views, a ~20-token
+//! instruction), for the kernel benchmarks: the criterion benches and `worldtokens kernels` time
+//! these.
+
+use worldtokens_engine::probe::AttentionCase;
 
 /// The GEMMs that dominate each part of the policy at its deployed geometry: (label, M, K, N).
 pub const POLICY_GEMM_SHAPES: &[(&str, usize, usize, usize)] = &[
@@ -9,4 +12,12 @@ pub const POLICY_GEMM_SHAPES: &[(&str, usize, usize, usize)] = &[
     ("text gate/up", 170, 2048, 6144),
     ("adapter", 256, 2048, 2048),
     ("head ffn", 41, 768, 3072),
+];
+
+/// The policy's attention shapes: (label, Sq, Skv, heads, kv_heads, head_dim, causal, segment).
+pub const POLICY_ATTENTION: &[AttentionCase] = &[
+    ("vision 2x256 segments", 512, 512, 16, 16, 64, false, Some(256)),
+    ("text causal GQA", 170, 170, 16, 8, 128, true, None),
+    ("adapter cross", 256, 170, 8, 8, 256, false, None),
+    ("head cross", 41, 256, 12, 12, 64, false, None),
 ];

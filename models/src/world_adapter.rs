@@ -104,7 +104,7 @@ impl<M: Mode> WorldAdapter<M> {
     /// The adapter under `w` (`world_adapter`), reading `context_size`-wide VLM features.
     pub fn new(w: &impl Weights<Mode = M>, cfg: &AdapterSizes, context_size: usize) -> Result<WorldAdapter<M>> {
         let d = cfg.hidden_size;
-        if cfg.num_heads == 0 || d % cfg.num_heads != 0 {
+        if cfg.num_heads == 0 || !d.is_multiple_of(cfg.num_heads) {
             return Err(ModelError::Input(format!(
                 "world adapter width {d} is not a multiple of {} heads",
                 cfg.num_heads
