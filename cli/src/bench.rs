@@ -153,9 +153,13 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
     }
     let mut totals = Vec::new();
     let mut regions: Vec<(String, Vec<f64>)> = Vec::new();
+    let mut host: [Vec<f64>; 3] = Default::default();
     for i in 0..a.iters {
         let chunk = compiled.act(&e, &obs).map_err(|e| err(&e))?;
         totals.push(chunk.total_ms);
+        for (v, ms) in host.iter_mut().zip([chunk.host_ms.prepare, chunk.host_ms.encode, chunk.host_ms.submit]) {
+            v.push(ms);
+        }
         for (name, ms) in chunk.gpu_ms {
             match regions.iter_mut().find(|(n, _)| *n == name) {
                 Some((_, v)) => v.push(ms),
@@ -175,6 +179,8 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
         Some(sum)
     };
     let split = [("vlm", region(&["vision", "text"])), ("adapter", region(&["adapter"])), ("head", region(&["head"]))];
+    let [prepare, encode, submit] = host.map(|mut v| median(&mut v));
+    let stats = compiled.stats();
     let info = &e.gpu.info;
     let arch = format!("{:?}", policy.config().architecture);
     if a.json {
@@ -194,6 +200,19 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
             p90: f64,
             max: f64,
             samples: &'a [f64],
+        }
+        #[derive(Serialize)]
+        struct Host {
+            prepare: f64,
+            encode: f64,
+            submit: f64,
+        }
+        #[derive(Serialize)]
+        struct GraphShape {
+            dispatches: usize,
+            compute_passes: usize,
+            submits: usize,
+            weight_bytes: u64,
         }
         /// The GPU split's medians, or why there is none.
         #[derive(Serialize)]
@@ -224,6 +243,8 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
             weight_file_bytes: u64,
             step_ms: Steps<'a>,
             gpu_split_ms: Split,
+            host_ms: Host,
+            per_step: GraphShape,
             actions_per_second: f64,
             chunks_per_second: f64,
         }
@@ -266,6 +287,13 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
                 samples: &totals,
             },
             gpu_split_ms,
+            host_ms: Host { prepare, encode, submit },
+            per_step: GraphShape {
+                dispatches: stats.dispatches,
+                compute_passes: stats.compute_passes,
+                submits: stats.submits,
+                weight_bytes: stats.weight_bytes,
+            },
             actions_per_second: horizon as f64 / (med / 1e3),
             chunks_per_second: 1e3 / med,
         });
@@ -302,6 +330,14 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
         let parts: Vec<String> = split.iter().filter_map(|(n, v)| v.map(|v| format!("{n} {v:.1} ms"))).collect();
         println!("split (GPU)  {}", parts.join(", "));
     }
+    println!("host (CPU)   prepare inputs {prepare:.2} ms, encode {encode:.2} ms, submit {submit:.2} ms (medians)");
+    println!(
+        "per step     {} dispatches, {} compute pass(es), {} submit; {:.1} MB of weights read",
+        stats.dispatches,
+        stats.compute_passes,
+        stats.submits,
+        stats.weight_bytes as f64 / 1e6
+    );
     println!("throughput   {:.1} actions/s ({:.2} chunks/s)", horizon as f64 / (med / 1e3), 1e3 / med);
     Ok(())
 }

@@ -28,14 +28,41 @@ struct Gemm {
     dtype: &'static str,
     median_ms: f64,
     gflops: f64,
+    /// Weight bytes read per ms, for the shapes with few rows (M ≤ 64), which are bound by them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    weight_gbps: Option<f64>,
     timing: &'static str,
 }
 
 #[derive(Serialize)]
 struct Attention {
     label: &'static str,
+    sq: usize,
+    skv: usize,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+    causal: bool,
+    segment: Option<usize>,
+    /// QKᵀ and PV over the keys each query actually attends to.
+    flops: f64,
     median_ms: f64,
+    gflops: f64,
     timing: &'static str,
+}
+
+/// Rows at or below which a GEMM reads each weight about once and is bound by those reads.
+const FEW_ROWS: usize = 64;
+
+/// FLOPs of an attention case: 2 · 2 · head_dim per (query, head, attended key).
+fn attention_flops(case: &probe::AttentionCase) -> f64 {
+    let &(_, sq, skv, heads, _, d, causal, seg) = case;
+    let pairs = match (causal, seg) {
+        (true, _) => (1..=sq).map(|i| i.min(skv)).sum::<usize>(),
+        (false, Some(len)) => sq * len,
+        (false, None) => sq * skv,
+    };
+    4.0 * (d * heads * pairs) as f64
 }
 
 /// The `--json` object.
@@ -66,19 +93,49 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
             let g = probe::gemm_graph(&e, m, k, n, dtype).map_err(|e| e.to_string())?;
             let (ms, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
             let gflops = 2.0 * (m * k * n) as f64 / (ms * 1e6);
+            // The engine stores rows padded to 8 columns; that is what a dispatch reads.
+            let weight_bytes = (n * k.div_ceil(8) * 8 * dtype.bytes()) as f64;
+            let weight_gbps = (m <= FEW_ROWS).then(|| weight_bytes / (ms * 1e6));
+            let bw = weight_gbps.map(|g| format!("  {g:>7.2} GB/s of weights")).unwrap_or_default();
             say(format!(
-                "gemm {label:<13} {m:>4}x{k:<5}x{n:<5} {:<4} {ms:>9.2} ms  {gflops:>7.2} GFLOPS ({source})",
+                "gemm {label:<16} {m:>4}x{k:<5}x{n:<5} {:<4} {ms:>9.2} ms  {gflops:>7.2} GFLOPS{bw} ({source})",
                 dtype.name()
             ));
-            gemms.push(Gemm { label, m, k, n, dtype: dtype.name(), median_ms: ms, gflops, timing: source });
+            gemms.push(Gemm {
+                label,
+                m,
+                k,
+                n,
+                dtype: dtype.name(),
+                median_ms: ms,
+                gflops,
+                weight_gbps,
+                timing: source,
+            });
         }
     }
     let mut attn = Vec::new();
     for case in POLICY_ATTENTION {
         let g = probe::attention_graph(&e, case).map_err(|e| e.to_string())?;
         let (ms, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
-        say(format!("attention {:<24} {ms:>9.2} ms ({source})", case.0));
-        attn.push(Attention { label: case.0, median_ms: ms, timing: source });
+        let flops = attention_flops(case);
+        let gflops = flops / (ms * 1e6);
+        say(format!("attention {:<24} {ms:>9.2} ms  {gflops:>7.2} GFLOPS ({source})", case.0));
+        let &(label, sq, skv, heads, kv_heads, head_dim, causal, segment) = case;
+        attn.push(Attention {
+            label,
+            sq,
+            skv,
+            heads,
+            kv_heads,
+            head_dim,
+            causal,
+            segment,
+            flops,
+            median_ms: ms,
+            gflops,
+            timing: source,
+        });
     }
     let n = 2000;
     let g = probe::dispatch_graph(&e, n).map_err(|e| e.to_string())?;
@@ -101,4 +158,19 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
         })?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::attention_flops;
+
+    #[test]
+    fn attention_flops_count_the_attended_keys() {
+        // 4 · head_dim · heads per (query, key) pair.
+        assert_eq!(attention_flops(&("full", 3, 5, 2, 2, 8, false, None)), 4.0 * 8.0 * 2.0 * 15.0);
+        // Causal: row i sees i + 1 keys: 1 + 2 + 3.
+        assert_eq!(attention_flops(&("causal", 3, 3, 1, 1, 4, true, None)), 4.0 * 4.0 * 6.0);
+        // Two segments of 2: each row sees its own 2 keys.
+        assert_eq!(attention_flops(&("segments", 4, 4, 1, 1, 4, false, Some(2))), 4.0 * 4.0 * 8.0);
+    }
 }

@@ -81,6 +81,9 @@ pub struct Engine {
     pub gpu: Gpu,
     pub caps: Caps,
     pub tuning: Tuning,
+    /// Shader modules are created without runtime checks (release builds, or
+    /// `DeviceOptions::unchecked_shaders`).
+    pub unchecked_shaders: bool,
     pub(crate) counters: Arc<Counters>,
     pipelines: Mutex<HashMap<KernelKey, wgpu::ComputePipeline>>,
 }
@@ -95,7 +98,15 @@ impl Engine {
                 .has(wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),
         };
         let tuning = Tuning::for_device(gpu.info.device_type);
-        Ok(Engine { gpu, caps, tuning, counters: Arc::new(Counters::default()), pipelines: Mutex::new(HashMap::new()) })
+        let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);
+        Ok(Engine {
+            gpu,
+            caps,
+            tuning,
+            unchecked_shaders,
+            counters: Arc::new(Counters::default()),
+            pipelines: Mutex::new(HashMap::new()),
+        })
     }
 
     pub fn counters(&self) -> CounterSnapshot {
@@ -118,12 +129,13 @@ impl Engine {
         let desc =
             wgpu::ShaderModuleDescriptor { label: Some(key.shader), source: wgpu::ShaderSource::Wgsl(source.into()) };
         // Release builds drop the bounds-check clamps; the kernels clamp their own indices.
-        let module = if cfg!(debug_assertions) {
-            device.create_shader_module(desc)
-        } else {
-            // SAFETY: every kernel clamps or guards its indices against the bound sizes, and
-            // debug builds (all tests) run the same shaders with runtime checks on.
+        let module = if self.unchecked_shaders {
+            // SAFETY: every kernel clamps or guards its indices against the bound sizes; the tests
+            // run every kernel both ways (checked, and unchecked through
+            // `DeviceOptions::unchecked_shaders`).
             unsafe { device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
+        } else {
+            device.create_shader_module(desc)
         };
         Counters::add(&self.counters.shader_modules);
         let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -170,6 +182,7 @@ impl Engine {
             dtype,
             offset: 0,
             row_stride,
+            weight: false,
         })
     }
 
@@ -184,6 +197,12 @@ impl Engine {
         let t = self.zeros(name, shape)?;
         self.write(&t, data)?;
         Ok(t)
+    }
+
+    /// An f32 model parameter (a norm weight, a bias, a learned table): like `upload`, but
+    /// counted as weights read by the graphs that bind it.
+    pub fn upload_parameter(&self, name: &str, shape: &[usize], data: &[f32]) -> Result<Tensor> {
+        Ok(Tensor { weight: true, ..self.upload(name, shape, data)? })
     }
 
     /// A u32 tensor (indices, key ranges, masks).
@@ -210,7 +229,7 @@ impl Engine {
         for r in 0..rows {
             padded[r * stride..r * stride + cols].copy_from_slice(&data[r * cols..(r + 1) * cols]);
         }
-        let t = self.tensor_in(name, shape, dtype, stride)?;
+        let t = Tensor { weight: true, ..self.tensor_in(name, shape, dtype, stride)? };
         self.gpu.queue.write_buffer(&t.buffer, 0, &dtype.encode(&padded));
         Ok(t)
     }
@@ -243,7 +262,7 @@ impl Engine {
         }
         let cols = shape.last().copied().unwrap_or(1);
         let stride = cols.div_ceil(8) * 8;
-        let t = self.tensor_in(name, shape, dtype, stride)?;
+        let t = Tensor { weight: true, ..self.tensor_in(name, shape, dtype, stride)? };
         if stride == cols {
             self.gpu.queue.write_buffer(&t.buffer, 0, bytes);
         } else {

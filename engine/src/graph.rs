@@ -21,6 +21,8 @@ pub struct View {
     pub off: u32,
     /// Row stride in elements.
     pub stride: u32,
+    /// Bytes the tensor spans when it is a model parameter, else 0 (for `GraphStats`).
+    pub(crate) weight_bytes: u64,
 }
 
 struct Step {
@@ -102,6 +104,7 @@ impl<'e> Recorder<'e> {
             window: (w0, w1 - w0),
             off: to_u32(off, "element offset")?,
             stride: to_u32(t.row_stride as u64, "row stride")?,
+            weight_bytes: if t.weight { t.extent() as u64 * eb } else { 0 },
         })
     }
 
@@ -173,6 +176,7 @@ impl<'e> Recorder<'e> {
         let mut groups: HashMap<GroupKey, usize> = HashMap::new();
         let mut bind_groups: Vec<wgpu::BindGroup> = Vec::new();
         let mut steps = Vec::with_capacity(self.steps.len());
+        let weight_bytes = self.steps.iter().flat_map(|s| &s.bindings).map(|(_, v)| v.weight_bytes).sum();
         for (s, &si) in self.steps.iter().zip(&step_slot) {
             let pipeline = engine.pipeline(&s.key)?;
             let gkey: GroupKey =
@@ -257,6 +261,7 @@ impl<'e> Recorder<'e> {
             regions,
             timer,
             outputs,
+            weight_bytes,
             _arena: arena,
         })
     }
@@ -290,6 +295,8 @@ pub struct RunReport {
     /// CPU time spent recording and finishing the command buffer (the engine's and wgpu's share of
     /// a replay, before the driver runs anything).
     pub encode_ms: f64,
+    /// CPU time of the submit call itself.
+    pub submit_ms: f64,
     /// GPU time per region in milliseconds (empty where the adapter has no timestamps).
     pub gpu_ms: Vec<(String, f64)>,
     /// The tensors marked with `Recorder::output`, in order, rows × cols values each.
@@ -305,10 +312,35 @@ pub struct Graph {
     regions: Vec<(String, usize)>,
     timer: Option<Timer>,
     outputs: Vec<Output>,
+    /// Bytes of model parameters the dispatches bind, summed over dispatches.
+    weight_bytes: u64,
     _arena: wgpu::Buffer,
 }
 
+/// The shape of one replay: what a control step costs the driver and the memory system.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct GraphStats {
+    pub dispatches: usize,
+    /// One, or one per timed region where the adapter cannot write timestamps inside a pass.
+    pub compute_passes: usize,
+    pub submits: usize,
+    /// Bytes of model parameters bound by the dispatches, each dispatch counted (a weight read
+    /// in every flow step counts every time): the weight traffic of one replay, assuming each
+    /// dispatch reads what it binds once.
+    pub weight_bytes: u64,
+}
+
 impl Graph {
+    pub fn stats(&self) -> GraphStats {
+        let one_pass = self.timer.as_ref().is_none_or(|t| t.in_pass);
+        GraphStats {
+            dispatches: self.steps.len(),
+            compute_passes: if one_pass { 1 } else { self.regions.len() },
+            submits: 1,
+            weight_bytes: self.weight_bytes,
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.steps.len()
     }
@@ -390,7 +422,9 @@ impl Graph {
         let commands = enc.finish();
         let encode_ms = t0.elapsed().as_secs_f64() * 1e3;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let t_submit = Instant::now();
         self.queue.submit([commands]);
+        let submit_ms = t_submit.elapsed().as_secs_f64() * 1e3;
         if let Some(err) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu(err.to_string()));
         }
@@ -420,6 +454,6 @@ impl Graph {
                 gpu_ms.push((name.clone(), dt));
             }
         }
-        Ok(RunReport { wall_ms: t0.elapsed().as_secs_f64() * 1e3, encode_ms, gpu_ms, outputs })
+        Ok(RunReport { wall_ms: t0.elapsed().as_secs_f64() * 1e3, encode_ms, submit_ms, gpu_ms, outputs })
     }
 }

@@ -15,7 +15,7 @@ pub mod tensor;
 pub use device::{DeviceOptions, Gpu};
 pub use engine::{Caps, CounterSnapshot, Engine, Tuning};
 pub use error::{Error, Result};
-pub use graph::{Graph, Recorder, RunReport, View};
+pub use graph::{Graph, GraphStats, Recorder, RunReport, View};
 pub use shader::KernelKey;
 pub use tensor::{DType, Tensor};
 pub use wgpu;

@@ -83,6 +83,9 @@ pub struct Tensor {
     pub(crate) offset: usize,
     /// Elements between the starts of consecutive rows.
     pub(crate) row_stride: usize,
+    /// A model parameter (uploaded with `upload_weight*` or `upload_parameter`): graphs count the
+    /// bytes their dispatches read from such tensors.
+    pub(crate) weight: bool,
 }
 
 impl Tensor {
@@ -112,6 +115,10 @@ impl Tensor {
     }
     pub fn offset(&self) -> usize {
         self.offset
+    }
+    /// Whether this is a model parameter (see `Engine::upload_parameter`).
+    pub fn is_weight(&self) -> bool {
+        self.weight
     }
     pub fn is_contiguous(&self) -> bool {
         self.row_stride == self.cols()

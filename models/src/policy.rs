@@ -10,7 +10,7 @@ use crate::world_adapter::WorldAdapter;
 use std::path::Path;
 use std::time::Instant;
 use worldtokens_engine::rng::SplitMix64;
-use worldtokens_engine::{DType, Engine, Graph, Tensor};
+use worldtokens_engine::{DType, Engine, Graph, GraphStats, Tensor};
 use worldtokens_loader::policy::{Architecture, PolicyConfig, VlmFeatures};
 use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
 
@@ -47,9 +47,23 @@ pub struct ActionChunk {
     pub action_dim: usize,
     /// CPU time of the whole call, and GPU time per part where the adapter has timestamps.
     pub total_ms: f64,
+    /// The host's share: preparing the inputs (preprocessing, prompt, embeddings, writes), then
+    /// encoding and submitting the one command buffer.
+    pub host_ms: HostTimes,
     pub gpu_ms: Vec<(String, f64)>,
     /// The intermediate results, when compiled with `capture`.
     pub capture: Option<Capture>,
+}
+
+/// Where a control step's CPU time goes before the GPU runs.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct HostTimes {
+    /// Preprocessing, tokenization, embedding gather, position tables and input writes.
+    pub prepare: f64,
+    /// Recording and finishing the command buffer.
+    pub encode: f64,
+    /// The submit call.
+    pub submit: f64,
 }
 
 /// What the heads were fed, for `act --dump` and stage-by-stage comparisons.
@@ -317,12 +331,18 @@ struct Inputs {
 }
 
 impl CompiledPolicy<'_> {
+    /// Dispatches, passes, submits and weight bytes of one control step.
+    pub fn stats(&self) -> GraphStats {
+        self.graph.stats()
+    }
+
     /// Observation in, action chunk out. Errors leave the compiled policy usable.
     pub fn act(&mut self, e: &Engine, obs: &Observation) -> Result<ActionChunk> {
         let t0 = Instant::now();
         self.check(obs)?;
         let noise = self.noise(obs.noise)?;
         let inputs = self.write_inputs(e, obs, &noise)?;
+        let prepare = t0.elapsed().as_secs_f64() * 1e3;
         let report = self.graph.run()?;
         let p = self.policy;
         let normalized = report.outputs[self.out].clone();
@@ -337,6 +357,7 @@ impl CompiledPolicy<'_> {
             horizon: hs.action_horizon,
             action_dim: hs.action_dim,
             total_ms: t0.elapsed().as_secs_f64() * 1e3,
+            host_ms: HostTimes { prepare, encode: report.encode_ms, submit: report.submit_ms },
             capture: self.capture(&report.outputs, inputs),
             gpu_ms: report.gpu_ms,
         })

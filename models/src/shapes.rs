@@ -12,6 +12,8 @@ pub const POLICY_GEMM_SHAPES: &[(&str, usize, usize, usize)] = &[
     ("text gate/up", 170, 2048, 6144),
     ("adapter", 256, 2048, 2048),
     ("head ffn", 41, 768, 3072),
+    ("head attention", 41, 768, 768),
+    ("head encoder K/V", 256, 768, 768),
 ];
 
 /// The policy's attention shapes: (label, Sq, Skv, heads, kv_heads, head_dim, causal, segment).

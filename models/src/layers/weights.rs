@@ -138,7 +138,7 @@ impl Weights for Load<'_> {
     fn f32(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
         let key = self.key(name);
         let t = self.ckpt.expect(&key, shape)?;
-        Ok(self.engine.upload(&key, shape, &t.to_f32()?)?)
+        Ok(self.engine.upload_parameter(&key, shape, &t.to_f32()?)?)
     }
 
     fn host(&self, name: &str, shape: &[usize]) -> Result<HostTensor> {
