@@ -1,0 +1,129 @@
+#!/usr/bin/env bash
+# One go on a GPU machine (benches/gpu/README.md): worldtokens through Vulkan against the PyTorch
+# peer on CUDA, at the paper's geometry, everything written to OUT as it is measured.
+#
+#   benches/gpu/run.sh OUT [--bin PATH] [--vulkan-lib DIR] [--preset full|small|tiny] [--iters N]
+#                          [--skip-peer] [--software]
+#
+# Needs: a prebuilt release `worldtokens` (default target/release/worldtokens or ./worldtokens),
+# the Vulkan loader (libvulkan.so.1, system or --vulkan-lib DIR), the NVIDIA Vulkan driver
+# manifest (found in the usual places or given as VK_DRIVER_FILES), python3 with torch and
+# transformers for the peer. No network, no Rust toolchain. A step that fails is logged and the
+# rest still run; the summary table comes last.
+set -u
+
+usage() { sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'; exit "${1:-0}"; }
+[ $# -ge 1 ] || usage 2
+case "$1" in -h|--help) usage 0 ;; esac
+OUT=$1; shift
+ROOT=$(cd "$(dirname "$0")/../.." && pwd)
+BIN=""; VKLIB=""; PRESET=full; ITERS=20; SKIP_PEER=0; SOFTWARE=0
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --bin) BIN=$2; shift 2 ;;
+    --vulkan-lib) VKLIB=$2; shift 2 ;;
+    --preset) PRESET=$2; shift 2 ;;
+    --iters) ITERS=$2; shift 2 ;;
+    --skip-peer) SKIP_PEER=1; shift ;;
+    --software) SOFTWARE=1; shift ;;   # rehearsal on a machine without a GPU: lavapipe + the peer on CPU
+    -h|--help) usage 0 ;;
+    *) echo "unknown argument $1" >&2; usage 2 ;;
+  esac
+done
+mkdir -p "$OUT"
+OUT=$(cd "$OUT" && pwd)
+LOG="$OUT/run.log"
+: > "$LOG"
+say() { echo "== $*" | tee -a "$LOG"; }
+T0=$(date +%s)
+elapsed() { echo "$(( $(date +%s) - T0 )) s"; }
+
+# --- the binary and the Vulkan loader -------------------------------------------------------
+for b in "$BIN" "$ROOT/target/release/worldtokens" "$ROOT/worldtokens" "$(command -v worldtokens 2>/dev/null)"; do
+  if [ -n "$b" ] && [ -x "$b" ]; then BIN=$b; break; fi
+done
+if [ -z "$BIN" ] || [ ! -x "$BIN" ]; then
+  say "no worldtokens binary: build one with 'cargo build --release -p worldtokens-cli' elsewhere and pass --bin"
+  exit 1
+fi
+[ -n "$VKLIB" ] && export LD_LIBRARY_PATH="$VKLIB${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+export XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-$(mktemp -d)}
+WT=("$BIN")
+if [ "$SOFTWARE" = 1 ]; then
+  export WGPU_BACKEND=vulkan
+  export VK_ICD_FILENAMES=${VK_ICD_FILENAMES:-$(ls /usr/share/vulkan/icd.d/lvp_icd.*.json 2>/dev/null | head -n 1)}
+  WT+=(--software)
+  PEER_DEVICE=cpu
+else
+  if [ -z "${VK_DRIVER_FILES:-}" ] && [ -z "${VK_ICD_FILENAMES:-}" ]; then
+    for m in /usr/share/vulkan/icd.d/nvidia_icd.json /etc/vulkan/icd.d/nvidia_icd.json \
+             /usr/share/vulkan/icd.d/nvidia_icd.x86_64.json /etc/vulkan/icd.d/nvidia_icd.x86_64.json \
+             /usr/local/share/vulkan/icd.d/nvidia_icd.json /usr/share/vulkan/icd.d/nvidia_layers.json; do
+      if [ -f "$m" ]; then export VK_DRIVER_FILES=$m; break; fi
+    done
+  fi
+  export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
+  PEER_DEVICE=cuda
+fi
+say "binary $BIN; VK_DRIVER_FILES=${VK_DRIVER_FILES:-${VK_ICD_FILENAMES:-unset}}; LD_LIBRARY_PATH=${LD_LIBRARY_PATH:-}"
+{ uname -a; nvidia-smi 2>&1 | head -n 15; } >> "$LOG" 2>&1
+
+# run NAME CMD...: stdout to OUT/NAME, stderr to OUT/NAME.log; failures are recorded, not fatal.
+FAILED=()
+run() {
+  local name=$1; shift
+  say "$name ($(elapsed) so far)"
+  "$@" > "$OUT/$name" 2> "$OUT/$name.log"
+  local rc=$?
+  if [ $rc -eq 0 ]; then
+    tail -n 3 "$OUT/$name.log" >> "$LOG"
+  else
+    FAILED+=("$name"); echo "   FAILED (exit $rc): see $OUT/$name.log" | tee -a "$LOG"; tail -n 5 "$OUT/$name.log" | tee -a "$LOG"
+  fi
+}
+
+# --- 1. devices ------------------------------------------------------------------------------
+run devices.txt "${WT[@]}" devices
+cat "$OUT/devices.txt"
+
+# --- 2. the preset (full: the paper's geometry) on local disk ---------------------------------
+PKG=${WT_PACKAGE:-$OUT/$PRESET}
+if [ ! -f "$PKG/policy.safetensors" ]; then
+  rm -rf "$PKG"
+  run synth.txt "${WT[@]}" synth --preset "$PRESET" --out "$PKG"
+fi
+
+# --- 3. worldtokens kernels and bench ----------------------------------------------------------
+run kernels.json "${WT[@]}" kernels --dtype bf16,f16 --iters 5 --json
+run bench.json "${WT[@]}" bench --model "$PKG" --iters "$ITERS" --warmup 3 --json
+
+# --- 4. the PyTorch peer ---------------------------------------------------------------------
+PEER="$ROOT/benches/peer/peer.py"
+if [ "$SKIP_PEER" = 0 ]; then
+  if python3 -c "import torch, transformers" >> "$LOG" 2>&1; then
+    python3 -c "import torch, transformers; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'transformers', transformers.__version__)" | tee -a "$LOG"
+    run peer-kernels.json python3 "$PEER" kernels --device "$PEER_DEVICE" --dtype bf16 --json
+    run peer-bench-eager.json python3 "$PEER" bench --model "$PKG" --device "$PEER_DEVICE" --dtype bf16 --iters "$ITERS" --json
+    run peer-bench-compiled.json python3 "$PEER" bench --model "$PKG" --device "$PEER_DEVICE" --dtype bf16 --compile --iters "$ITERS" --json
+  else
+    FAILED+=(peer); say "python3 cannot import torch and transformers: the peer is skipped"
+  fi
+fi
+
+# --- 5. the side-by-side table ---------------------------------------------------------------
+say "summary ($(elapsed) in all)"
+COMPARE="$ROOT/benches/peer/compare.py"
+for peer in peer-bench-eager.json peer-bench-compiled.json; do
+  if [ -s "$OUT/bench.json" ] && [ -s "$OUT/$peer" ]; then
+    echo "--- worldtokens vs $peer" | tee -a "$OUT/summary.txt"
+    python3 "$COMPARE" "$OUT/bench.json" "$OUT/$peer" 2>&1 | tee -a "$OUT/summary.txt"
+  fi
+done
+if [ -s "$OUT/kernels.json" ] && [ -s "$OUT/peer-kernels.json" ]; then
+  echo "--- kernels" | tee -a "$OUT/summary.txt"
+  python3 "$COMPARE" --kernels "$OUT/kernels.json" "$OUT/peer-kernels.json" 2>&1 | tee -a "$OUT/summary.txt"
+fi
+if [ ${#FAILED[@]} -gt 0 ]; then
+  say "failed steps: ${FAILED[*]} (logs in $OUT)"; exit 1
+fi
+say "all steps done; files in $OUT"
