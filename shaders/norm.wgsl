@@ -4,7 +4,10 @@
 //                                                                  (S, H·D) as (S·H, D))
 //   MODULATE: AdaLN       y = norm(x) · (1 + scale) + shift, scale/shift rows from `md`
 // Statistics are two-pass in f32 (mean first, then centred squares) for accuracy on large means.
-// Defines: WG, RMS, AFFINE, BIAS, MODULATE, SUBGROUPS.
+//   FLAG:     flags[flag_slot] = bits of 1.0 when the row's sum of squares is not finite, i.e. the
+//             row holds a NaN or an infinity, or is so large its statistics overflow. The flags
+//             are atomics here and f32 (0.0 or 1.0) to the host, which zeroes them before a run.
+// Defines: WG, RMS, AFFINE, BIAS, MODULATE, FLAG, SUBGROUPS.
 
 #include "reduce.wgsl"
 
@@ -24,7 +27,8 @@ struct Params {
     // Rows sharing one modulation row (e.g. all tokens of a sequence); ignored when mod_stride = 0.
     mod_group: u32,
     eps: f32,
-    pad0: u32,
+    // Element of `flags` raised by FLAG.
+    flag_slot: u32,
     pad1: u32,
     pad2: u32,
 }
@@ -40,6 +44,9 @@ struct Params {
 #endif
 #if MODULATE
 @group(0) @binding(5) var<storage, read> md: array<f32>;
+#endif
+#if FLAG
+@group(0) @binding(6) var<storage, read_write> flags: array<atomic<u32>>;
 #endif
 
 @compute @workgroup_size(WG)
@@ -74,7 +81,15 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         let d = x[xb + c] - mean;
         q += d * d;
     }
-    let inv = inverseSqrt(wg_sum(q, lane) / n + p.eps);
+    let squares = wg_sum(q, lane);
+#if FLAG
+    // By the bits: an all-ones exponent is an infinity or a NaN (compilers may assume neither
+    // exists in float comparisons).
+    if (lid == 0u && (bitcast<u32>(squares) & 0x7f800000u) == 0x7f800000u) {
+        atomicOr(&flags[p.flag_slot], 0x3f800000u);
+    }
+#endif
+    let inv = inverseSqrt(squares / n + p.eps);
     let yb = p.y_off + row * p.y_stride;
 #if MODULATE
     let mrow = select(0u, (row / max(p.mod_group, 1u)) * p.mod_stride, p.mod_stride != 0u);

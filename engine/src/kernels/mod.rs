@@ -12,7 +12,7 @@ mod support;
 pub use attention::{attention, Attention, Mask};
 pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
 pub use gemm::{linear, Epilogue};
-pub use norm::{adaln, layer_norm, norm, rms_norm, Modulation, Norm, NormKind};
+pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::rope;
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
 pub use support::{Activation, ParamsLayout};

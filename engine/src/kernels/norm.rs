@@ -47,21 +47,42 @@ params! {
         mod_stride: u32,
         mod_group: u32,
         eps: f32,
-        pad0: u32,
+        flag_slot: u32,
         pad1: u32,
         pad2: u32,
     }
 }
 
-fn key(t: &Tuning, c: &Caps, kind: NormKind, affine: bool, bias: bool, modulate: bool) -> KernelKey {
+/// Where a norm reports a non-finite input: element `slot` of `flags` (an f32 tensor the caller
+/// zeroes before each run) becomes 1.0 when any row it normalizes holds a NaN or an infinity, or
+/// overflows its statistics. Norms read whole rows anyway, so this check costs one comparison per
+/// row and no extra pass over the tensor.
+#[derive(Clone, Copy, Debug)]
+pub struct FiniteFlag<'a> {
+    pub flags: &'a Tensor,
+    pub slot: usize,
+}
+
+/// Which optional parts a norm specialization has.
+#[derive(Clone, Copy)]
+struct Variant {
+    kind: NormKind,
+    affine: bool,
+    bias: bool,
+    modulate: bool,
+    flag: bool,
+}
+
+fn key(t: &Tuning, c: &Caps, v: Variant) -> KernelKey {
     KernelKey::new(
         "norm.wgsl",
         &[
             ("WG", t.reduce_wg),
-            ("RMS", (kind == NormKind::Rms) as u32),
-            ("AFFINE", affine as u32),
-            ("BIAS", bias as u32),
-            ("MODULATE", modulate as u32),
+            ("RMS", (v.kind == NormKind::Rms) as u32),
+            ("AFFINE", v.affine as u32),
+            ("BIAS", v.bias as u32),
+            ("MODULATE", v.modulate as u32),
+            ("FLAG", v.flag as u32),
             ("SUBGROUPS", c.subgroups as u32),
         ],
     )
@@ -73,7 +94,9 @@ pub(super) fn keys(t: &Tuning, c: &Caps) -> Vec<KernelKey> {
         for affine in [false, true] {
             for bias in [false, true] {
                 for modulate in [false, true] {
-                    v.push(key(t, c, kind, affine, bias, modulate));
+                    for flag in [false, true] {
+                        v.push(key(t, c, Variant { kind, affine, bias, modulate, flag }));
+                    }
                 }
             }
         }
@@ -83,6 +106,11 @@ pub(super) fn keys(t: &Tuning, c: &Caps) -> Vec<KernelKey> {
 
 /// Record `y = norm(x)` over the last dimension of x (rows × cols views; x and y must differ).
 pub fn norm(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor) -> Result<()> {
+    norm_flagged(rec, n, x, y, None)
+}
+
+/// [`norm`], also raising `flag` when the input holds a non-finite value.
+pub fn norm_flagged(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor, flag: Option<FiniteFlag>) -> Result<()> {
     f32_only(&[(x, "input"), (y, "output")], "norm")?;
     let (rows, cols) = (x.rows(), x.cols());
     check(y.rows() == rows && y.cols() == cols, || {
@@ -111,7 +139,7 @@ pub fn norm(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor) -> Result<()> 
         mod_stride: 0,
         mod_group: 1,
         eps: n.eps,
-        pad0: 0,
+        flag_slot: 0,
         pad1: 0,
         pad2: 0,
     };
@@ -152,9 +180,25 @@ pub fn norm(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor) -> Result<()> 
         params.mod_group = u32_of(rows / g, "modulation group")?;
         bindings.push((5, sv));
     }
+    if let Some(f) = flag {
+        f32_only(&[(f.flags, "flags")], "norm")?;
+        check(f.flags.rows() == 1 && f.slot < f.flags.cols(), || {
+            format!("flag slot {} is outside `{}` {:?}", f.slot, f.flags.name(), f.flags.shape())
+        })?;
+        let v = rec.view(f.flags)?;
+        params.flag_slot = v.off + u32_of(f.slot, "flag slot")?;
+        bindings.push((6, v));
+    }
     let t = rec.engine().tuning;
     let c = rec.engine().caps;
-    let key = key(&t, &c, n.kind, n.weight.is_some(), n.bias.is_some(), n.modulation.is_some());
+    let variant = Variant {
+        kind: n.kind,
+        affine: n.weight.is_some(),
+        bias: n.bias.is_some(),
+        modulate: n.modulation.is_some(),
+        flag: flag.is_some(),
+    };
+    let key = key(&t, &c, variant);
     let (gx, gy) = rows_grid(params.rows);
     let label = format!("norm {}", x.name());
     rec.dispatch(key, &label, &params, bindings, [gx, gy, 1])
