@@ -10,6 +10,7 @@ mod inspect;
 mod json;
 mod kernels;
 mod progress;
+mod serve;
 mod synth;
 
 use clap::{Args, Parser, Subcommand};
@@ -66,6 +67,7 @@ impl DeviceArgs {
             adapter_name: self.adapter.clone(),
             software: self.software,
             no_optional_features: self.no_optional_features,
+            ..Default::default()
         }
     }
 }

@@ -18,6 +18,10 @@ pub struct DeviceOptions {
     pub software: bool,
     /// Do not enable optional features (f16, subgroups, timestamps): exercises every fallback.
     pub no_optional_features: bool,
+    /// Create shader modules without wgpu's runtime checks (index clamping, loop bounding) in debug
+    /// builds too. Release builds always do (docs/DESIGN.md, "Release shaders"); this lets the
+    /// tests, which are debug builds, run the shader path that users run.
+    pub unchecked_shaders: bool,
 }
 
 /// Optional features the engine can use when the adapter has them.

@@ -2,7 +2,9 @@
 
 mod common;
 
+use common::Setup;
 use worldtokens_engine::device::{select_adapter, DeviceOptions};
+use worldtokens_engine::wgpu;
 
 #[test]
 fn engine_runs_with_the_adapters_real_limits() {
@@ -15,6 +17,20 @@ fn engine_runs_with_the_adapters_real_limits() {
     let fallback = &common::configs()[1].engine;
     assert!(fallback.gpu.features.is_empty(), "fallback configuration enabled {:?}", fallback.gpu.features);
     assert!(!fallback.caps.subgroups && !fallback.caps.timestamps);
+}
+
+/// The configurations are what they claim (`open` checks the enabled features; on lavapipe f16,
+/// subgroups and timestamps): subgroup kernels run wherever the adapter has subgroups, except in
+/// the fallback, and only the `unchecked` configuration skips wgpu's shader checks in a debug build.
+#[test]
+fn configurations_are_what_they_claim() {
+    let setups: Vec<Setup> = common::configs().iter().map(|c| c.setup).collect();
+    assert_eq!(setups, Setup::ALL);
+    for c in common::configs() {
+        let has = c.engine.gpu.adapter_features.contains(wgpu::Features::SUBGROUP);
+        assert_eq!(c.engine.caps.subgroups, has && c.setup != Setup::Fallback, "{}", c.name());
+        assert_eq!(c.engine.unchecked_shaders, c.setup == Setup::Unchecked || !cfg!(debug_assertions), "{}", c.name());
+    }
 }
 
 #[test]

@@ -151,31 +151,34 @@ fn repeated_dispatches_share_bind_groups_and_parameters() {
     });
 }
 
+/// A tensor larger than one storage binding is refused when recorded, by name; a window of it that
+/// fits is bound at an offset. Where even the buffer limit is below one binding's worth plus a row,
+/// such a tensor cannot exist, and creating it must be refused by name instead.
 #[test]
 fn oversized_binding_names_the_tensor() {
+    const NAME: &str = "model.language_model.embed_tokens.weight";
     each(|e| {
-        let limit = e.limits().max_storage_buffer_binding_size as usize;
-        let max_buffer = e.limits().max_buffer_size as usize;
-        if limit >= max_buffer || limit / 4 + 1024 > 600 << 20 {
-            return; // nothing larger than one binding can exist here (or it would be too big to test)
-        }
+        let limit = e.limits().max_storage_buffer_binding_size as usize; // bytes
         let cols = 1024;
-        let rows = limit / 4 / cols + 1;
-        let big = e.zeros("model.language_model.embed_tokens.weight", &[rows, cols]).unwrap();
-        let y = e.zeros("y", &[rows, cols]).unwrap();
-        let mut rec = e.recorder();
-        let err = kernels::copy(&mut rec, &big, &y).unwrap_err().to_string();
-        assert!(
-            err.contains("model.language_model.embed_tokens.weight") && err.contains("max_storage_buffer_binding_size"),
-            "{err}"
-        );
+        let rows = limit / (4 * cols) + 1; // one f32 row more than one binding holds
+        if (rows * cols * 4) as u64 > e.limits().max_buffer_size {
+            let err = e.zeros(NAME, &[rows, cols]).unwrap_err().to_string();
+            assert!(err.contains(NAME) && err.contains("max_buffer_size"), "{err}");
+            return;
+        }
+        let big = e.zeros(NAME, &[rows, cols]).unwrap();
+        // A gather reads the whole table but writes only 3 rows: one big allocation, not two.
+        let ids = e.upload_u32("ids", &[0, 1, 2]).unwrap();
+        let out = e.zeros("rows", &[3, cols]).unwrap();
+        let err = kernels::gather_rows(&mut e.recorder(), &big, &ids, &out).unwrap_err().to_string();
+        assert!(err.contains(NAME) && err.contains("max_storage_buffer_binding_size"), "{err}");
         // A window of the same buffer that fits is fine: rows at the end are bound at an offset.
         let tail = big.slice_rows(rows - 3, 3).unwrap();
-        let out = e.zeros("tail", &[3, cols]).unwrap();
+        e.write(&tail, &(0..3 * cols).map(|v| v as f32).collect::<Vec<_>>()).unwrap();
         e.poison(&out).unwrap();
         let mut rec = e.recorder();
-        kernels::copy(&mut rec, &tail, &out).unwrap();
+        kernels::gather_rows(&mut rec, &tail, &ids, &out).unwrap();
         rec.finish().unwrap().run().unwrap();
-        assert_eq!(e.read(&out).unwrap(), vec![0.0; 3 * cols]);
+        assert_eq!(e.read(&out).unwrap(), (0..3 * cols).map(|v| v as f32).collect::<Vec<_>>());
     });
 }

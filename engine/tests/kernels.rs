@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{assert_allclose, assert_close, each};
+use common::{assert_allclose, assert_close, each, engine, Setup};
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{reference, DType, Engine, Recorder, Tensor};
@@ -18,21 +18,50 @@ fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
     rec.finish().expect("build graph").run().expect("run graph");
 }
 
-/// An f32 tensor inside a wider buffer: the returned view is columns `pad..pad + cols` of a
-/// (rows, cols + 2·pad) tensor, so kernels must honour offsets and strides.
-fn strided(e: &Engine, name: &str, rows: usize, cols: usize, pad: usize, data: &[f32]) -> Tensor {
-    let wide = e.zeros(name, &[rows, cols + 2 * pad]).unwrap();
-    e.poison(&wide).unwrap();
-    let v = wide.slice_cols(pad, cols).unwrap();
-    e.write(&v, data).unwrap();
-    v
+/// An f32 tensor inside a wider buffer: the view is columns `pad..pad + cols` of a poisoned
+/// (rows, cols + 2·pad) tensor, so kernels must honour offsets and strides, and must not write
+/// beside the view (`assert_padding_untouched`).
+struct Strided {
+    view: Tensor,
+    wide: Tensor,
+    pad: usize,
 }
 
-#[test]
-fn linear_matches_reference() {
-    // (M, K, N): single row, GEMV, tile remainders, K not a multiple of 8, large K.
-    let shapes = [(1, 7, 5), (3, 33, 17), (8, 64, 9), (9, 100, 300), (37, 129, 67), (70, 1030, 261), (20, 4100, 12)];
-    let epilogues = [
+impl std::ops::Deref for Strided {
+    type Target = Tensor;
+    fn deref(&self) -> &Tensor {
+        &self.view
+    }
+}
+
+impl Strided {
+    /// The columns beside the view still hold the poison after the run.
+    fn assert_padding_untouched(&self, e: &Engine, what: &str) {
+        let (wide, cols) = (self.wide.cols(), self.view.cols());
+        for (r, row) in e.read(&self.wide).unwrap().chunks(wide).enumerate() {
+            for c in (0..self.pad).chain(self.pad + cols..wide) {
+                assert_eq!(
+                    row[c].to_bits(),
+                    f32::NAN.to_bits(),
+                    "{what}: row {r}, column {c} beside the {cols}-column view was written ({})",
+                    row[c]
+                );
+            }
+        }
+    }
+}
+
+fn strided(e: &Engine, name: &str, rows: usize, cols: usize, pad: usize, data: &[f32]) -> Strided {
+    let wide = e.zeros(name, &[rows, cols + 2 * pad]).unwrap();
+    e.poison(&wide).unwrap();
+    let view = wide.slice_cols(pad, cols).unwrap();
+    e.write(&view, data).unwrap();
+    Strided { view, wide, pad }
+}
+
+/// (with bias, epilogue) pairs the GEMM tests cycle through.
+fn epilogue(i: usize) -> (bool, Epilogue) {
+    let all = [
         (false, Epilogue::NONE),
         (true, Epilogue::act(Activation::GeluTanh)),
         (true, Epilogue::act(Activation::GeluErf)),
@@ -40,37 +69,83 @@ fn linear_matches_reference() {
         (true, Epilogue::act(Activation::Relu)),
         (true, Epilogue::RESIDUAL),
     ];
+    all[i % all.len()]
+}
+
+/// One GEMM against the reference, x a view with `x_pad` columns each side (y with one), the
+/// padding checked afterwards. `xvec`: whether x must qualify for the vec4 read path (XVEC: the
+/// bound view's offset and stride multiples of 4) or must not.
+#[allow(clippy::too_many_arguments)]
+fn check_linear(
+    e: &Engine,
+    rng: &mut SplitMix64,
+    (m, k, n): (usize, usize, usize),
+    dtype: DType,
+    x_pad: usize,
+    xvec: bool,
+    (with_bias, ep): (bool, Epilogue),
+) {
+    let x = rng.vec(m * k, 1.0);
+    let w: Vec<f32> = rng.vec(n * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
+    let b = rng.vec(n, 0.5);
+    let y0 = rng.vec(m * n, 1.0);
+    let xt = strided(e, "x", m, k, x_pad, &x);
+    let wt = e.upload_weight("w", &[n, k], dtype, &w).unwrap();
+    let bt = e.upload("b", &[n], &b).unwrap();
+    let yt = strided(e, "y", m, n, 1, &y0);
+    if !ep.accumulate {
+        e.poison(&yt).unwrap();
+    }
+    let what = format!("linear M={m} K={k} N={n} {} bias={with_bias} {ep:?} x_pad={x_pad}", dtype.name());
+    run(e, |r| {
+        let v = r.view(&xt).unwrap();
+        assert_eq!(v.off % 4 == 0 && v.stride % 4 == 0, xvec, "{what}: not the intended x read path");
+        kernels::linear(r, &xt, &wt, with_bias.then_some(&bt), &yt, ep).unwrap()
+    });
+    let got = e.read(&yt).unwrap();
+    let mut want = reference::linear(&x, &w, with_bias.then_some(&b[..]), m, k, n, ep.act);
+    if ep.accumulate {
+        want.iter_mut().zip(&y0).for_each(|(w, y)| *w += *y as f64);
+    }
+    let mag: Vec<f64> = (0..m * n)
+        .map(|i| {
+            let (r, c) = (i / n, i % n);
+            (0..k).map(|j| (x[r * k + j] * w[c * k + j]).abs() as f64).sum::<f64>()
+        })
+        .collect();
+    assert_close(&what, &got, &want, |i| 1e-5 * mag[i] + 1e-5 * want[i].abs() + 1e-6);
+    yt.assert_padding_untouched(e, &what);
+}
+
+#[test]
+fn linear_matches_reference() {
+    // (M, K, N): single row, GEMV, tile remainders, K not a multiple of 8, large K. Pad 4 keeps x
+    // vec4-aligned when K is a multiple of 4 (XVEC path), pad 3 never is.
+    let shapes = [(1, 7, 5), (3, 33, 17), (8, 64, 9), (9, 100, 300), (37, 129, 67), (70, 1030, 261), (20, 4100, 12)];
     each(|e| {
         let mut rng = SplitMix64::new(1);
         for (si, &(m, k, n)) in shapes.iter().enumerate() {
             for dtype in [DType::F32, DType::F16, DType::BF16] {
-                let (with_bias, ep) = epilogues[(si + dtype as usize) % epilogues.len()];
-                let x = rng.vec(m * k, 1.0);
-                let w: Vec<f32> = rng.vec(n * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
-                let b = rng.vec(n, 0.5);
-                let y0 = rng.vec(m * n, 1.0);
-                // Pad 4 keeps x vec4-aligned when K is a multiple of 4 (XVEC path), pad 3 never is.
-                let xt = strided(e, "x", m, k, if si % 2 == 0 { 4 } else { 3 }, &x);
-                let wt = e.upload_weight("w", &[n, k], dtype, &w).unwrap();
-                let bt = e.upload("b", &[n], &b).unwrap();
-                let yt = strided(e, "y", m, n, 1, &y0);
-                if !ep.accumulate {
-                    e.poison(&yt).unwrap();
-                }
-                run(e, |r| kernels::linear(r, &xt, &wt, with_bias.then_some(&bt), &yt, ep).unwrap());
-                let got = e.read(&yt).unwrap();
-                let mut want = reference::linear(&x, &w, with_bias.then_some(&b[..]), m, k, n, ep.act);
-                if ep.accumulate {
-                    want.iter_mut().zip(&y0).for_each(|(w, y)| *w += *y as f64);
-                }
-                let mag: Vec<f64> = (0..m * n)
-                    .map(|i| {
-                        let (r, c) = (i / n, i % n);
-                        (0..k).map(|j| (x[r * k + j] * w[c * k + j]).abs() as f64).sum::<f64>()
-                    })
-                    .collect();
-                let what = format!("linear M={m} K={k} N={n} {} bias={with_bias} {ep:?}", dtype.name());
-                assert_close(&what, &got, &want, |i| 1e-5 * mag[i] + 1e-5 * want[i].abs() + 1e-6);
+                let ep = epilogue(si + dtype as usize);
+                let pad = if si % 2 == 0 { 4 } else { 3 };
+                check_linear(e, &mut rng, (m, k, n), dtype, pad, pad == 4 && k % 4 == 0, ep);
+            }
+        }
+    });
+}
+
+#[test]
+fn linear_vec4_path_matches_reference() {
+    // The XVEC path (x read as vec4) on shapes around its tiles: K a multiple of 4 but not of 8
+    // (a ragged 8-chunk), N below, at and past one workgroup's 256 columns, M below and past the
+    // row block (and the split-K path for M ≤ 8), large K.
+    let shapes = [(9, 4, 3), (16, 12, 256), (17, 36, 257), (33, 260, 70), (64, 1028, 9), (5, 516, 33), (2, 8, 600)];
+    each(|e| {
+        let mut rng = SplitMix64::new(12);
+        for (si, &shape) in shapes.iter().enumerate() {
+            for dtype in [DType::F32, DType::F16, DType::BF16] {
+                let ep = epilogue(si + 2 * dtype as usize);
+                check_linear(e, &mut rng, shape, dtype, 4, true, ep);
             }
         }
     });
@@ -106,13 +181,9 @@ fn norms_match_reference() {
                     bias.then_some(&b[..]),
                     None,
                 );
-                assert_allclose(
-                    &format!("{kind:?} ({rows}, {cols}) affine={affine} bias={bias}"),
-                    &e.read(&y).unwrap(),
-                    &want,
-                    1e-5,
-                    1e-5,
-                );
+                let what = format!("{kind:?} ({rows}, {cols}) affine={affine} bias={bias}");
+                assert_allclose(&what, &e.read(&y).unwrap(), &want, 1e-5, 1e-5);
+                y.assert_padding_untouched(e, &what);
             }
         }
     });
@@ -127,8 +198,10 @@ fn per_head_rms_norm() {
         let x = rng.vec(s * h * d, 3.0);
         let w = rng.vec(d, 1.0);
         let xt = e.upload("q", &[s, h * d], &x).unwrap();
-        let yt = e.zeros("q normed", &[s, h * d]).unwrap();
-        e.poison(&yt).unwrap();
+        // The output is rows 1..=s of a poisoned (s + 2)-row buffer: the rows around it must stay.
+        let around = e.zeros("q normed", &[s + 2, h * d]).unwrap();
+        e.poison(&around).unwrap();
+        let yt = around.slice_rows(1, s).unwrap();
         let wt = e.upload("q_norm", &[d], &w).unwrap();
         run(e, |r| {
             kernels::rms_norm(r, &xt.reshape(&[s * h, d]).unwrap(), Some(&wt), 1e-6, &yt.reshape(&[s * h, d]).unwrap())
@@ -136,6 +209,12 @@ fn per_head_rms_norm() {
         });
         let want = reference::norm(&x, d, true, 1e-6, Some(&w), None, None);
         assert_allclose("per-head RMSNorm", &e.read(&yt).unwrap(), &want, 1e-5, 1e-5);
+        let all = e.read(&around).unwrap();
+        let outside = all[..h * d].iter().chain(&all[(s + 1) * h * d..]);
+        assert!(
+            outside.into_iter().all(|v| v.to_bits() == f32::NAN.to_bits()),
+            "per-head RMSNorm wrote outside its rows"
+        );
     });
 }
 
@@ -151,7 +230,7 @@ fn adaln_modulation() {
             let m = rng.vec(groups * 2 * cols, 1.0);
             let mt = e.upload("emb", &[groups, 2 * cols], &m).unwrap();
             let (scale, shift) = (mt.slice_cols(0, cols).unwrap(), mt.slice_cols(cols, cols).unwrap());
-            let y = e.zeros("y", &[rows, cols]).unwrap();
+            let y = strided(e, "y", rows, cols, 2, &vec![0.0; rows * cols]);
             e.poison(&y).unwrap();
             let n = Norm {
                 kind: NormKind::Layer,
@@ -164,7 +243,9 @@ fn adaln_modulation() {
             let sc: Vec<f32> = (0..groups).flat_map(|g| m[g * 2 * cols..g * 2 * cols + cols].to_vec()).collect();
             let sh: Vec<f32> = (0..groups).flat_map(|g| m[g * 2 * cols + cols..(g + 1) * 2 * cols].to_vec()).collect();
             let want = reference::norm(&x, cols, false, 1e-5, None, None, Some((&sc, &sh, groups)));
-            assert_allclose(&format!("AdaLN groups={groups}"), &e.read(&y).unwrap(), &want, 1e-5, 1e-5);
+            let what = format!("AdaLN groups={groups}");
+            assert_allclose(&what, &e.read(&y).unwrap(), &want, 1e-5, 1e-5);
+            y.assert_padding_untouched(e, &what);
         }
     });
 }
@@ -286,21 +367,71 @@ fn attention_matches_reference() {
                 a.sq, a.skv, a.heads, a.kv_heads, a.d, a.causal, a.segments, a.key_pad
             );
             assert_allclose(&what, &e.read(&ot).unwrap(), &want, 2e-5, 1e-4);
+            ot.assert_padding_untouched(e, &what);
         }
     });
 }
 
+/// On llvmpipe the launcher refuses a shape whose loops would pass the driver's silent iteration
+/// limit (docs/DESIGN.md); on any other adapter the same shape must be accepted (the limit is
+/// llvmpipe's own), so the test checks something on every adapter.
 #[test]
 fn attention_refuses_what_llvmpipe_would_cut_short() {
-    let e = &common::configs()[0].engine;
-    if !e.gpu.info.driver.contains("llvmpipe") {
-        return; // the limit is llvmpipe's own
-    }
+    let e = engine(Setup::Features);
     let (q, k) = (e.zeros("q", &[1, 256]).unwrap(), e.zeros("k", &[1200, 256]).unwrap());
     let o = e.zeros("o", &[1, 256]).unwrap();
     let spec = Attention { heads: 1, kv_heads: 1, head_dim: 256, scale: 1.0, mask: Mask::default() };
-    let err = kernels::attention(&mut e.recorder(), &spec, &q, &k, &k, &o).unwrap_err().to_string();
-    assert!(err.contains("llvmpipe") && err.contains("1200 keys"), "{err}");
+    let r = kernels::attention(&mut e.recorder(), &spec, &q, &k, &k, &o);
+    if e.gpu.info.driver.contains("llvmpipe") {
+        let err = r.unwrap_err().to_string();
+        assert!(err.contains("llvmpipe") && err.contains("1200 keys"), "{err}");
+    } else {
+        r.unwrap_or_else(|e| panic!("refused off llvmpipe: {e}"));
+    }
+}
+
+/// The shaders' f16 and bf16 unpacking (shaders/weights.wgsl) against the `half` crate on every
+/// 16-bit pattern: zeros, subnormals, the extreme exponents, ±inf and NaN. Through the gather
+/// (one element at a time) and, for every finite pattern, through the tiled GEMM's 8-element reads
+/// (x = the identity, so y = Wᵀ exactly).
+#[test]
+fn half_and_bfloat_decode_every_bit_pattern() {
+    let cols = 128;
+    each(|e| {
+        for dtype in [DType::F16, DType::BF16] {
+            let decode = |b: u16| match dtype {
+                DType::F16 => half::f16::from_bits(b).to_f32(),
+                _ => half::bf16::from_bits(b).to_f32(),
+            };
+            let all: Vec<u16> = (0..=u16::MAX).collect();
+            let bytes: Vec<u8> = all.iter().flat_map(|b| b.to_le_bytes()).collect();
+            let rows = all.len() / cols;
+            let table = e.upload_weight_bytes("every pattern", &[rows, cols], dtype, &bytes).unwrap();
+            let ids = e.upload_u32("ids", &(0..rows as u32).collect::<Vec<_>>()).unwrap();
+            let y = e.zeros("decoded", &[rows, cols]).unwrap();
+            e.poison(&y).unwrap();
+            run(e, |r| kernels::gather_rows(r, &table, &ids, &y).unwrap());
+            let want: Vec<f32> = all.iter().map(|&b| decode(b)).collect();
+            let got = e.read(&y).unwrap();
+            assert_allclose(&format!("{} decode (gather)", dtype.name()), &got, &want, 0.0, 0.0);
+            // Signed zeros keep their sign (the comparison above cannot see it).
+            for b in [0x0000u16, 0x8000] {
+                assert_eq!(got[b as usize].to_bits(), want[b as usize].to_bits(), "{} {b:#06x}", dtype.name());
+            }
+
+            let finite: Vec<u16> = all.iter().copied().filter(|&b| decode(b).is_finite()).collect();
+            let n = finite.len() / cols;
+            let bytes: Vec<u8> = finite[..n * cols].iter().flat_map(|b| b.to_le_bytes()).collect();
+            let w = e.upload_weight_bytes("finite patterns", &[n, cols], dtype, &bytes).unwrap();
+            let eye: Vec<f32> = (0..cols * cols).map(|i| f32::from(i / cols == i % cols)).collect();
+            let x = e.upload("identity", &[cols, cols], &eye).unwrap();
+            let yt = e.zeros("Wᵀ", &[cols, n]).unwrap();
+            e.poison(&yt).unwrap();
+            run(e, |r| kernels::linear(r, &x, &w, None, &yt, Epilogue::NONE).unwrap());
+            let want: Vec<f32> = (0..cols * n).map(|i| decode(finite[(i % n) * cols + i / n])).collect();
+            assert_allclose(&format!("{} decode (GEMM)", dtype.name()), &e.read(&yt).unwrap(), &want, 0.0, 0.0);
+        }
+    });
 }
 
 #[test]
@@ -369,7 +500,9 @@ fn elementwise_ops_match_reference() {
                 }
                 run(e, |r| op(r, &at, &bt, &yt).unwrap());
                 let want: Vec<f64> = (0..n).map(&want_fn).collect();
-                assert_allclose(&format!("{name} ({rows}, {cols})"), &e.read(&yt).unwrap(), &want, 1e-5, 1e-5);
+                let what = format!("{name} ({rows}, {cols})");
+                assert_allclose(&what, &e.read(&yt).unwrap(), &want, 1e-5, 1e-5);
+                yt.assert_padding_untouched(e, &what);
             }
         }
     });
@@ -386,7 +519,7 @@ fn gather_and_scatter_rows() {
             let idx = [12u32, 0, 5, 5, 99, 7];
             let it = e.upload_u32("ids", &idx).unwrap();
             let y0 = rng.vec(idx.len() * cols, 1.0);
-            let yt = e.upload("rows", &[idx.len(), cols], &y0).unwrap();
+            let yt = strided(e, "rows", idx.len(), cols, 3, &y0);
             run(e, |r| kernels::gather_rows(r, &tt, &it, &yt).unwrap());
             let want: Vec<f64> = idx
                 .iter()
@@ -394,7 +527,9 @@ fn gather_and_scatter_rows() {
                 .flat_map(|(i, &j)| (0..cols).map(move |c| (i, j as usize, c)))
                 .map(|(i, j, c)| if j < rows { table[j * cols + c] as f64 } else { y0[i * cols + c] as f64 })
                 .collect();
-            assert_allclose(&format!("gather {}", dtype.name()), &e.read(&yt).unwrap(), &want, 0.0, 0.0);
+            let what = format!("gather {}", dtype.name());
+            assert_allclose(&what, &e.read(&yt).unwrap(), &want, 0.0, 0.0);
+            yt.assert_padding_untouched(e, &what);
         }
         // Scatter into prompt slots, then accumulate (DeepStack) into the same slots.
         let (s, n) = (20, 6);
@@ -448,6 +583,7 @@ fn sinusoidal_features() {
             }
             let want = reference::sinusoid(&t, &freq, s.cos_first);
             assert_allclose(&format!("{s:?}"), &e.read(&y).unwrap(), &want, 2e-6, 0.0);
+            y.assert_padding_untouched(e, &format!("{s:?}"));
         }
     });
 }
@@ -470,7 +606,7 @@ fn patch_merge_is_a_view() {
 
 #[test]
 fn shape_errors_name_the_tensors() {
-    let e = &common::configs()[0].engine;
+    let e = engine(Setup::Features);
     let x = e.zeros("activations", &[4, 16]).unwrap();
     let w = e.upload_weight("blocks.0.fc1.weight", &[8, 12], DType::BF16, &[0.0; 96]).unwrap();
     let y = e.zeros("out", &[4, 8]).unwrap();

@@ -79,6 +79,8 @@ pub struct Capture {
     pub feature_shape: [usize; 2],
     /// (K, d) world tokens (`world_tokens` architecture only).
     pub world_tokens: Option<(Vec<f32>, [usize; 2])>,
+    /// (H × A) the initial noise the flow started from: the observation's, or the one drawn.
+    pub noise: Vec<f32>,
 }
 
 /// How to compile a control step.
@@ -246,7 +248,7 @@ impl Policy {
             graph: rec.finish()?,
             out,
             captured,
-            rng: SplitMix64::new(opts.seed | 1),
+            rng: SplitMix64::new(opts.seed),
         })
     }
 
@@ -358,7 +360,7 @@ impl CompiledPolicy<'_> {
             action_dim: hs.action_dim,
             total_ms: t0.elapsed().as_secs_f64() * 1e3,
             host_ms: HostTimes { prepare, encode: report.encode_ms, submit: report.submit_ms },
-            capture: self.capture(&report.outputs, inputs),
+            capture: self.capture(&report.outputs, inputs, noise),
             gpu_ms: report.gpu_ms,
         })
     }
@@ -464,7 +466,7 @@ impl CompiledPolicy<'_> {
     }
 
     /// The captured intermediate results, when compiled with `capture`.
-    fn capture(&self, outputs: &[Vec<f32>], inputs: Inputs) -> Option<Capture> {
+    fn capture(&self, outputs: &[Vec<f32>], inputs: Inputs, noise: Vec<f32>) -> Option<Capture> {
         let slots = self.captured.as_ref()?;
         let (d, real) = (slots.feature_shape[1], inputs.real);
         let patch_dim = self.policy.package.preprocess.patch_dim();
@@ -476,6 +478,7 @@ impl CompiledPolicy<'_> {
             features: outputs[slots.features][..real * d].to_vec(),
             feature_shape: [real, d],
             world_tokens: slots.world_tokens.as_ref().map(|(w, s)| (outputs[*w].clone(), [s[0], s[1]])),
+            noise,
         })
     }
 }

@@ -1,0 +1,164 @@
+//! The engines the GPU tests run on: one adapter, in the three configurations the README promises.
+//!
+//! * `features`: the adapter's optional features on (on lavapipe: f16, subgroups, timestamps);
+//! * `fallback`: every optional feature forced off, so each fallback runs;
+//! * `unchecked`: features on, shader modules created without wgpu's runtime checks, the path a
+//!   release build takes (`DeviceOptions::unchecked_shaders`; tests are debug builds).
+//!
+//! The adapter: `WORLDTOKENS_TEST_ADAPTER` (a name substring) if set; else the default adapter if
+//! `WORLDTOKENS_TEST_HARDWARE` is set; else the software adapter when one exists (CI: lavapipe),
+//! otherwise the default one. The CLI tests select the same adapter and configuration with the
+//! binary's flags (`Setup::cli_args`).
+
+use std::sync::OnceLock;
+use worldtokens_engine::device::{select_adapter, OPTIONAL_FEATURES};
+use worldtokens_engine::{wgpu, DeviceOptions, Engine};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Setup {
+    Features,
+    Fallback,
+    Unchecked,
+}
+
+impl Setup {
+    pub const ALL: [Setup; 3] = [Setup::Features, Setup::Fallback, Setup::Unchecked];
+    /// What the CLI binary can select with its flags (a debug binary has no unchecked path).
+    pub const CLI: [Setup; 2] = [Setup::Features, Setup::Fallback];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Setup::Features => "features",
+            Setup::Fallback => "fallback",
+            Setup::Unchecked => "unchecked shaders",
+        }
+    }
+
+    pub fn options(self) -> DeviceOptions {
+        DeviceOptions {
+            no_optional_features: self == Setup::Fallback,
+            unchecked_shaders: self == Setup::Unchecked,
+            ..adapter()
+        }
+    }
+
+    /// The `worldtokens` flags that select the same adapter and configuration.
+    pub fn cli_args(self) -> Vec<String> {
+        assert!(self != Setup::Unchecked, "the CLI tests run a debug binary: no unchecked shader path");
+        let a = adapter();
+        let mut args = Vec::new();
+        if a.software {
+            args.push("--software".to_string());
+        }
+        if let Some(name) = a.adapter_name {
+            args.extend(["--adapter".to_string(), name]);
+        }
+        if self == Setup::Fallback {
+            args.push("--no-optional-features".to_string());
+        }
+        args
+    }
+}
+
+/// The `worldtokens` binary at `bin` (a CLI test's `env!("CARGO_BIN_EXE_worldtokens")`) on the
+/// tests' adapter, in `setup`.
+pub fn command(bin: &str, setup: Setup) -> std::process::Command {
+    let mut c = std::process::Command::new(bin);
+    c.args(setup.cli_args());
+    c
+}
+
+/// The adapter part of the options (see the module documentation).
+fn adapter() -> DeviceOptions {
+    static CHOICE: OnceLock<DeviceOptions> = OnceLock::new();
+    CHOICE
+        .get_or_init(|| {
+            if let Ok(name) = std::env::var("WORLDTOKENS_TEST_ADAPTER") {
+                return DeviceOptions { adapter_name: Some(name), ..Default::default() };
+            }
+            let software = DeviceOptions { software: true, ..Default::default() };
+            if std::env::var_os("WORLDTOKENS_TEST_HARDWARE").is_some() || select_adapter(&software).is_err() {
+                return DeviceOptions::default();
+            }
+            software
+        })
+        .clone()
+}
+
+pub struct Config {
+    pub setup: Setup,
+    pub engine: Engine,
+}
+
+impl Config {
+    pub fn name(&self) -> &'static str {
+        self.setup.name()
+    }
+}
+
+/// Open one configuration and check that it is what it claims: the fallback enables nothing, the
+/// others every optional feature the adapter has, and on lavapipe that includes f16, subgroups
+/// and timestamps (or the subgroup kernels would silently never run). Panics (failing the test)
+/// with install instructions when no adapter exists.
+pub fn open(setup: Setup) -> Config {
+    let engine = Engine::new(&setup.options()).unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"));
+    let gpu = &engine.gpu;
+    if setup == Setup::Fallback {
+        assert!(gpu.features.is_empty(), "the fallback configuration enabled {:?}", gpu.features);
+        assert!(!engine.caps.subgroups && !engine.caps.timestamps);
+    } else {
+        assert_eq!(gpu.features, gpu.adapter_features & OPTIONAL_FEATURES, "optional features left off");
+        if gpu.info.driver.contains("llvmpipe") {
+            let want = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16 | wgpu::Features::TIMESTAMP_QUERY;
+            assert!(gpu.features.contains(want), "lavapipe without {:?}: got {:?}", want, gpu.features);
+            assert!(engine.caps.subgroups && engine.caps.timestamps_in_passes);
+        }
+    }
+    assert_eq!(engine.unchecked_shaders, setup == Setup::Unchecked || !cfg!(debug_assertions));
+    Config { setup, engine }
+}
+
+/// The three configurations, shared by every test of the binary.
+pub fn configs() -> &'static [Config] {
+    static CONFIGS: OnceLock<Vec<Config>> = OnceLock::new();
+    CONFIGS.get_or_init(|| Setup::ALL.iter().map(|&s| open(s)).collect())
+}
+
+/// The shared engine of one configuration.
+pub fn engine(setup: Setup) -> &'static Engine {
+    &configs().iter().find(|c| c.setup == setup).expect("every setup is opened").engine
+}
+
+fn run_in(c: &Config, f: &impl Fn(&Engine)) {
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&c.engine)));
+    if let Err(e) = r {
+        eprintln!("failed in configuration `{}` on {}", c.name(), c.engine.gpu.describe());
+        std::panic::resume_unwind(e);
+    }
+}
+
+/// Run `f` once per configuration on the shared engines.
+pub fn each(f: impl Fn(&Engine)) {
+    for c in configs() {
+        run_in(c, &f);
+    }
+}
+
+/// Which configuration an engine was opened in, from what it enabled (for messages).
+pub fn config_name(e: &Engine) -> &'static str {
+    if e.gpu.features.is_empty() && !(e.gpu.adapter_features & OPTIONAL_FEATURES).is_empty() {
+        Setup::Fallback.name()
+    } else if e.unchecked_shaders && cfg!(debug_assertions) {
+        Setup::Unchecked.name()
+    } else {
+        Setup::Features.name()
+    }
+}
+
+/// Run `f` once per configuration on engines of its own, for tests that count created objects
+/// (tests of one binary run in parallel and would otherwise see each other's objects).
+pub fn each_private(f: impl Fn(&Engine)) {
+    for s in Setup::ALL {
+        run_in(&open(s), &f);
+    }
+}
