@@ -1,22 +1,20 @@
 //! `worldtokens act` end to end (the real binary) on a tiny policy package assembled from the
-//! fixtures: explicit noise gives the references' actions (un-normalized), --json has the documented
-//! shape, and bad input exits non-zero with a message.
-
-use worldtokens_test_support::package;
+//! fixtures: explicit noise gives the references' actions (un-normalized), with the adapter's
+//! optional features on and forced off; --json has the documented shape, and bad input exits
+//! non-zero with a message.
 
 use std::path::PathBuf;
 use std::process::Command;
+use worldtokens_test_support::compare::{assert_err_over_rms, F32_BOUND};
+use worldtokens_test_support::engines::{command, engine, Setup};
+use worldtokens_test_support::package;
 
 fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures")
+    worldtokens_test_support::fixture("")
 }
 
-fn worldtokens() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_worldtokens"));
-    if std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err() {
-        c.arg("--software");
-    }
-    c
+fn worldtokens(setup: Setup) -> Command {
+    command(env!("CARGO_BIN_EXE_worldtokens"), setup)
 }
 
 #[test]
@@ -36,40 +34,50 @@ fn act_prints_the_reference_actions() {
     safetensors::serialize_to_file([("noise", view)], None, &noise_file).unwrap();
     let state: Vec<String> = f32s("state").iter().map(|v| format!("{v}")).collect();
     let vlm = fx.join("qwen3vl/tiny-a");
-    let o = worldtokens()
-        .args([
-            "act",
-            "--json",
-            "--dtype",
-            "f32",
-            "--instruction",
-            "put the black bowl on the plate",
-            "--state",
-            &state.join(","),
-        ])
-        .arg("--model")
-        .arg(&dir)
-        .arg("--image")
-        .arg(vlm.join("view0.png"))
-        .arg("--image")
-        .arg(vlm.join("view1.png"))
-        .arg("--noise")
-        .arg(&noise_file)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let out: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let rows = out["actions"].as_array().unwrap();
-    assert_eq!(rows.len(), 8);
-    let got: Vec<f32> =
-        rows.iter().flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32)).collect();
-    // The package's statistics double dims 3..6 (min −2, max 2) and leave the rest.
-    let want_norm = f32s("actions");
-    for (i, (g, n)) in got.iter().zip(&want_norm).enumerate() {
-        let w = if (3..6).contains(&(i % 7)) { 2.0 * n } else { *n };
-        assert!((g - w).abs() <= 1e-4 * 3.0, "action {i}: {g} vs {w}");
+    for setup in Setup::CLI {
+        let o = worldtokens(setup)
+            .args([
+                "act",
+                "--json",
+                "--dtype",
+                "f32",
+                "--instruction",
+                "put the black bowl on the plate",
+                "--state",
+                &state.join(","),
+            ])
+            .arg("--model")
+            .arg(&dir)
+            .arg("--image")
+            .arg(vlm.join("view0.png"))
+            .arg("--image")
+            .arg(vlm.join("view1.png"))
+            .arg("--noise")
+            .arg(&noise_file)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}: {}", setup.name(), String::from_utf8_lossy(&o.stderr));
+        let out: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let rows = out["actions"].as_array().unwrap();
+        assert_eq!(rows.len(), 8);
+        let got: Vec<f32> =
+            rows.iter().flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32)).collect();
+        // The package's statistics double dims 3..6 (min −2, max 2) and leave the rest.
+        let want_actions: Vec<f32> = f32s("actions")
+            .iter()
+            .enumerate()
+            .map(|(i, n)| if (3..6).contains(&(i % 7)) { 2.0 * n } else { *n })
+            .collect();
+        assert_err_over_rms(&format!("act [{}] actions", setup.name()), &got, &want_actions, F32_BOUND);
+        // The parts of the step fit in its total (the GPU regions only where there are timestamps).
+        let t = &out["timing_ms"];
+        let total = t["total"].as_f64().unwrap();
+        assert!(total > 0.0, "{t}");
+        let parts: Vec<f64> = ["vision", "text", "adapter", "head"].iter().filter_map(|k| t[k].as_f64()).collect();
+        let timed = setup != Setup::Fallback && engine(Setup::Features).caps.timestamps;
+        assert_eq!(parts.len(), if timed { 4 } else { 0 }, "{}: {t}", setup.name());
+        assert!(parts.iter().all(|&p| p > 0.0) && parts.iter().sum::<f64>() <= total, "{}: {t}", setup.name());
     }
-    assert!(out["timing_ms"]["total"].as_f64().unwrap() > 0.0);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -82,7 +90,7 @@ fn act_refuses_bad_input() {
         (vec!["--state", "1,2"], "state has 2 values"),
         (vec!["--noise", "/no/such/noise.safetensors"], "cannot read /no/such/noise.safetensors"),
     ] {
-        let o = worldtokens()
+        let o = worldtokens(Setup::Features)
             .args(["act", "--instruction", "go"])
             .arg("--model")
             .arg(&dir)
@@ -96,7 +104,7 @@ fn act_refuses_bad_input() {
         let stderr = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && stderr.contains(says) && !stderr.contains("panicked"), "{extra:?}: {stderr}");
     }
-    let o = worldtokens()
+    let o = worldtokens(Setup::Features)
         .args(["act", "--instruction", "go", "--image"])
         .arg(vlm.join("view0.png"))
         .arg("--model")

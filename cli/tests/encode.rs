@@ -1,21 +1,20 @@
 //! `worldtokens encode` end to end (the real binary): camera-view files and an instruction in, the
 //! dumped tensors out, compared with transformers 4.57.0 (tests/fixtures/generate_qwen3vl.py):
-//! input ids, position ids and pixel values exactly, hidden states to 1e-4 relative (f32 weights).
-//! Bad input exits non-zero with a message and leaves no output file.
+//! input ids, position ids and pixel values exactly, hidden states within `F32_BOUND` of the RMS
+//! (f32 weights), with the adapter's optional features on and forced off. Bad input exits non-zero
+//! with a message and leaves no output file.
 
 use std::path::PathBuf;
 use std::process::Command;
+use worldtokens_test_support::compare::{assert_err_over_rms, F32_BOUND};
+use worldtokens_test_support::engines::{command, Setup};
 
 fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/qwen3vl/tiny-a")
+    worldtokens_test_support::fixture("qwen3vl/tiny-a")
 }
 
-fn worldtokens() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_worldtokens"));
-    if std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err() {
-        c.arg("--software");
-    }
-    c
+fn worldtokens(setup: Setup) -> Command {
+    command(env!("CARGO_BIN_EXE_worldtokens"), setup)
 }
 
 fn tensors(bytes: &[u8]) -> safetensors::SafeTensors<'_> {
@@ -32,38 +31,38 @@ fn i64s(st: &safetensors::SafeTensors, k: &str) -> Vec<i64> {
 
 #[test]
 fn encode_matches_the_reference() {
-    let dir = fixture();
-    let out = std::env::temp_dir().join(format!("wt-encode-{}.safetensors", std::process::id()));
-    let o = worldtokens()
-        .args(["encode", "--dtype", "f32", "--instruction", "put the black bowl on the plate", "--model"])
-        .arg(&dir)
-        .arg("--image")
-        .arg(dir.join("view0.png"))
-        .arg("--image")
-        .arg(dir.join("view1.png"))
-        .arg("--dump")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(stdout.contains("39 tokens") && stdout.contains("14 image tokens"), "{stdout}");
-    let got_bytes = std::fs::read(&out).unwrap();
-    let want_bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
-    let (got, want) = (tensors(&got_bytes), tensors(&want_bytes));
-    assert_eq!(i64s(&got, "vlm.input_ids"), i64s(&want, "input_ids"));
-    assert_eq!(i64s(&got, "vlm.position_ids"), i64s(&want, "position_ids"));
-    assert_eq!(f32s(&got, "vision.pixel_values"), f32s(&want, "pixel_values"));
-    let layers = want.names().iter().filter(|n| n.starts_with("hidden.")).count() - 1;
-    for (g, w) in
-        [("vlm.hidden_prenorm", format!("hidden.{layers}")), ("vlm.hidden_normed", "hidden_normed".to_string())]
-    {
-        let (a, b) = (f32s(&got, g), f32s(&want, &w));
-        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let err = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-        assert!(err / scale <= 1e-4, "{g}: relative error {}", err / scale);
+    for setup in Setup::CLI {
+        let dir = fixture();
+        let out = std::env::temp_dir().join(format!("wt-encode-{}.safetensors", std::process::id()));
+        let o = worldtokens(setup)
+            .args(["encode", "--dtype", "f32", "--instruction", "put the black bowl on the plate", "--model"])
+            .arg(&dir)
+            .arg("--image")
+            .arg(dir.join("view0.png"))
+            .arg("--image")
+            .arg(dir.join("view1.png"))
+            .arg("--dump")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}: {}", setup.name(), String::from_utf8_lossy(&o.stderr));
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert!(stdout.contains("39 tokens") && stdout.contains("14 image tokens"), "{stdout}");
+        let got_bytes = std::fs::read(&out).unwrap();
+        let want_bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
+        let (got, want) = (tensors(&got_bytes), tensors(&want_bytes));
+        assert_eq!(i64s(&got, "vlm.input_ids"), i64s(&want, "input_ids"));
+        assert_eq!(i64s(&got, "vlm.position_ids"), i64s(&want, "position_ids"));
+        assert_eq!(f32s(&got, "vision.pixel_values"), f32s(&want, "pixel_values"));
+        let layers = want.names().iter().filter(|n| n.starts_with("hidden.")).count() - 1;
+        for (g, w) in
+            [("vlm.hidden_prenorm", format!("hidden.{layers}")), ("vlm.hidden_normed", "hidden_normed".to_string())]
+        {
+            let what = format!("encode [{}] {g}", setup.name());
+            assert_err_over_rms(&what, &f32s(&got, g), &f32s(&want, &w), F32_BOUND);
+        }
+        std::fs::remove_file(&out).unwrap();
     }
-    std::fs::remove_file(&out).unwrap();
 }
 
 #[test]
@@ -78,7 +77,7 @@ fn bad_input_is_explained_and_leaves_nothing() {
         (vec!["--image".into(), dir.join("view0.png").into(), "--dtype".into(), "f64".into()], "unknown dtype `f64`"),
     ];
     for (extra, says) in cases {
-        let o = worldtokens()
+        let o = worldtokens(Setup::Features)
             .args(["encode", "--instruction", "x", "--model"])
             .arg(&dir)
             .args(&extra)
@@ -91,7 +90,7 @@ fn bad_input_is_explained_and_leaves_nothing() {
         assert!(!stderr.contains("panicked"), "{stderr}");
         assert!(!out.exists(), "{extra:?} left an output file");
     }
-    let o = worldtokens()
+    let o = worldtokens(Setup::Features)
         .args(["encode", "--instruction", "x", "--model", "/no/such/model", "--image", "a.png"])
         .output()
         .unwrap();

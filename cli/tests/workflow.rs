@@ -4,20 +4,21 @@
 //! tensors of its source-package twin; bad input exits non-zero with a message, never panics and
 //! leaves no partial output behind.
 
-use worldtokens_test_support::package;
-
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use worldtokens_test_support::engines::{command, Setup};
+use worldtokens_test_support::package;
 
 fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures")
+    worldtokens_test_support::fixture("")
 }
 
 fn worldtokens(cache: &Path) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_worldtokens"));
-    if std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err() {
-        c.arg("--software");
-    }
+    in_setup(cache, Setup::Features)
+}
+
+fn in_setup(cache: &Path, setup: Setup) -> Command {
+    let mut c = command(env!("CARGO_BIN_EXE_worldtokens"), setup);
     c.env("WORLDTOKENS_CACHE", cache);
     c
 }
@@ -55,6 +56,55 @@ fn actions(v: &serde_json::Value) -> Vec<f64> {
         .iter()
         .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
         .collect()
+}
+
+/// What `bench --json` reports must hang together: the quantiles are those of its samples, the
+/// cold start's total is its parts' sum, the GPU split (medians of the timed regions) fits in the
+/// median step, and the rates follow from the median.
+fn check_bench(bench: &serde_json::Value, setup: Setup) {
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("not a number: {v} in {bench}"));
+    let steps = &bench["step_ms"];
+    let mut samples: Vec<f64> = steps["samples"].as_array().unwrap().iter().map(f).collect();
+    assert_eq!(samples.len(), 2, "{bench}");
+    assert!(samples.iter().all(|&s| s > 0.0), "{bench}");
+    samples.sort_by(f64::total_cmp);
+    // Two samples: the quantiles interpolate between them, and the median is their mean, so the
+    // GPU split (the sum of the regions' means) fits in it exactly as each step's regions fit in
+    // that step.
+    let (lo, hi) = (samples[0], samples[1]);
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs();
+    assert!(close(f(&steps["median"]), (lo + hi) / 2.0), "{bench}");
+    assert_eq!(f(&steps["max"]), hi, "{bench}");
+    assert!(close(f(&steps["p10"]), lo + 0.1 * (hi - lo)) && close(f(&steps["p90"]), lo + 0.9 * (hi - lo)), "{bench}");
+    let median = f(&steps["median"]);
+    let cold = &bench["cold_start_ms"];
+    let parts: f64 = ["device", "load", "compile", "first_step"].iter().map(|k| f(&cold[k])).sum();
+    assert!(close(f(&cold["total"]), parts), "{bench}");
+    assert!(f(&cold["read_weights"]) > 0.0, "{bench}");
+    match (&bench["gpu_split_ms"], setup) {
+        (serde_json::Value::String(why), Setup::Fallback) => assert!(why.contains("unavailable"), "{bench}"),
+        (serde_json::Value::Object(split), Setup::Features) => {
+            let keys: Vec<&str> = split.keys().map(String::as_str).collect();
+            assert_eq!(keys, ["adapter", "head", "vlm"], "{bench}"); // serde_json's map is sorted
+            let sum: f64 = split.values().map(f).sum();
+            assert!(
+                split.values().all(|v| f(v) > 0.0) && sum <= median,
+                "GPU split {sum} ms > median step {median} ms"
+            );
+        }
+        (split, _) => panic!("{}: unexpected GPU split {split}", setup.name()),
+    }
+    let horizon = bench["action_horizon"].as_u64().unwrap() as f64;
+    assert!(
+        (f(&bench["actions_per_second"]) - horizon * 1e3 / median).abs() < 1e-9 * horizon * 1e3 / median,
+        "{bench}"
+    );
+    assert!((f(&bench["chunks_per_second"]) - 1e3 / median).abs() < 1e-9 * 1e3 / median, "{bench}");
+    assert_eq!(bench["steps"], 4);
+    assert_eq!(bench["views"], 2);
+    assert_eq!(bench["image_size"], serde_json::json!([224, 224]));
+    assert_eq!(bench["random_weights"], true);
+    assert!(bench["adapter"].as_str().is_some() && bench["dtype"] == "f32");
 }
 
 #[test]
@@ -132,20 +182,13 @@ fn synth_convert_inspect_act_bench() {
     let printed: Vec<f32> = actions(&b).iter().map(|&v| v as f32).collect();
     assert_eq!(dumped.iter().map(|&v| v as f32).collect::<Vec<_>>(), printed, "--dump and --json disagree");
 
-    let bench =
-        json(&ok(w(&["bench", "--model", "tiny.wt.safetensors", "--json", "--iters", "2", "--warmup", "0"]), "bench"));
-    for k in ["median", "p10", "p90", "max"] {
-        assert!(bench["step_ms"][k].as_f64().unwrap() > 0.0, "{bench}");
+    // bench --json: the figures are consistent with each other and with its samples, in both
+    // configurations (the fallback has no timestamps, so no GPU split).
+    for setup in Setup::CLI {
+        let args = ["bench", "--model", "tiny.wt.safetensors", "--json", "--iters", "2", "--warmup", "0"];
+        let bench = json(&ok(in_setup(&d, setup).current_dir(&d).args(args).output().unwrap(), "bench"));
+        check_bench(&bench, setup);
     }
-    for k in ["device", "load", "compile", "first_step"] {
-        assert!(bench["cold_start_ms"][k].as_f64().is_some(), "{bench}");
-    }
-    assert_eq!(bench["steps"], 4);
-    assert_eq!(bench["views"], 2);
-    assert_eq!(bench["image_size"], serde_json::json!([224, 224]));
-    assert_eq!(bench["random_weights"], true);
-    assert!(bench["actions_per_second"].as_f64().unwrap() > 0.0);
-    assert!(bench["adapter"].as_str().is_some() && bench["dtype"] == "f32");
 
     // Bad input: refused, and nothing half-written is left.
     fails(w(&["synth", "--preset", "huge", "--out", "x"]), "unknown preset `huge`");
@@ -184,12 +227,27 @@ fn act_runs_the_built_in_policy() {
     let d = tmp("builtin");
     let out = ok(worldtokens(&d.join("cache")).arg("act").output().unwrap(), "act");
     assert!(out.contains("built-in `small` preset (RANDOM weights") && out.contains("bundled sample views"), "{out}");
-    assert_eq!(out.lines().filter(|l| l.starts_with("  ")).count(), 8, "8 action rows: {out}");
+    // 8 rows of 7 finite actions.
+    let rows: Vec<Vec<f64>> = out
+        .lines()
+        .filter(|l| l.starts_with("  "))
+        .map(|l| l.split_whitespace().map(|v| v.parse::<f64>().unwrap_or_else(|_| panic!("`{v}` in {l}"))).collect())
+        .collect();
+    assert_eq!(rows.len(), 8, "8 action rows: {out}");
+    assert!(rows.iter().all(|r| r.len() == 7 && r.iter().all(|v| v.is_finite())), "8 × 7 finite actions: {out}");
     assert!(d.join("cache/preset-small-seed0-bf16-v1/policy.safetensors").is_file());
-    // Second use: no synthesis, the same actions (seed 0).
-    let again = ok(worldtokens(&d.join("cache")).arg("act").output().unwrap(), "act again");
-    let rows = |s: &str| s.lines().filter(|l| l.starts_with("  ")).map(str::to_string).collect::<Vec<_>>();
-    assert_eq!(rows(&out), rows(&again));
+    // Second use, as JSON: no synthesis, the same actions (seed 0) as the text printed to 4 places.
+    let again = json(&ok(worldtokens(&d.join("cache")).args(["act", "--json"]).output().unwrap(), "act again"));
+    let printed: Vec<f64> = rows.concat();
+    let exact = actions(&again);
+    assert_eq!(exact.len(), printed.len());
+    for (i, (a, p)) in exact.iter().zip(&printed).enumerate() {
+        assert!((a - p).abs() <= 5e-5 + 1e-12 * a.abs(), "action {i}: JSON {a}, text {p}");
+    }
+    // Another seed draws other noise, hence other actions.
+    let other =
+        json(&ok(worldtokens(&d.join("cache")).args(["act", "--json", "--seed", "1"]).output().unwrap(), "act"));
+    assert_ne!(actions(&other), exact, "--seed 1 gave the actions of seed 0");
     std::fs::remove_dir_all(&d).unwrap();
 }
 

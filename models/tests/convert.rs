@@ -6,7 +6,7 @@
 mod common;
 
 use common::package::{baseline_package, package};
-use common::{engine, f32s, fixture, rel_err, tiny_a_views};
+use common::{assert_err_over_rms, config_name, each, f32s, fixture, tiny_a_views, F32_BOUND};
 use safetensors::tensor::{Dtype, TensorView};
 use std::path::{Path, PathBuf};
 use worldtokens_engine::DType;
@@ -89,30 +89,31 @@ fn framework_checkpoint_and_source_package_convert_alike() {
 
 #[test]
 fn converted_baseline_acts_like_its_source() {
-    let e = engine();
-    let dir = baseline_package("convert-baseline");
-    let file = out(&dir, "baseline.wt.safetensors");
-    convert(&dir, None, &file, StoreDtype::F32, &mut |_, _| {}).unwrap();
-    let (views, sizes) = tiny_a_views();
-    let want_bytes = std::fs::read(fixture("policy/baseline/expected.safetensors")).unwrap();
-    let want = safetensors::SafeTensors::deserialize(&want_bytes).unwrap();
-    let noise = f32s(&want.tensor("noise").unwrap());
-    let obs = Observation {
-        images: &views,
-        instruction: "put the black bowl on the plate",
-        state: None,
-        noise: Some(&noise),
-    };
-    let mut got = Vec::new();
-    for path in [&dir, &file] {
-        let policy = Policy::load(&e, path, DType::F32).unwrap();
-        let chunk = policy.compile(&e, &CompileOptions::new(&sizes)).unwrap().act(&e, &obs).unwrap();
-        got.push(chunk.normalized);
-    }
-    assert_eq!(got[0], got[1], "converted and source baseline differ");
-    let err = rel_err(&got[1], &f32s(&want.tensor("actions").unwrap()));
-    assert!(err <= 1e-4, "converted baseline vs reference: {err:e}");
-    std::fs::remove_dir_all(&dir).unwrap();
+    each(|e| {
+        let dir = baseline_package("convert-baseline");
+        let file = out(&dir, "baseline.wt.safetensors");
+        convert(&dir, None, &file, StoreDtype::F32, &mut |_, _| {}).unwrap();
+        let (views, sizes) = tiny_a_views();
+        let want_bytes = std::fs::read(fixture("policy/baseline/expected.safetensors")).unwrap();
+        let want = safetensors::SafeTensors::deserialize(&want_bytes).unwrap();
+        let noise = f32s(&want.tensor("noise").unwrap());
+        let obs = Observation {
+            images: &views,
+            instruction: "put the black bowl on the plate",
+            state: None,
+            noise: Some(&noise),
+        };
+        let mut got = Vec::new();
+        for path in [&dir, &file] {
+            let policy = Policy::load(e, path, DType::F32).unwrap();
+            let chunk = policy.compile(e, &CompileOptions::new(&sizes)).unwrap().act(e, &obs).unwrap();
+            got.push(chunk.normalized);
+        }
+        assert_eq!(got[0], got[1], "converted and source baseline differ");
+        let what = format!("converted baseline [{}] actions", config_name(e));
+        assert_err_over_rms(&what, &got[1], &f32s(&want.tensor("actions").unwrap()), F32_BOUND);
+        std::fs::remove_dir_all(&dir).unwrap();
+    });
 }
 
 #[test]

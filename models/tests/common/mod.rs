@@ -1,10 +1,15 @@
-//! Shared by the model tests: fixture paths, tensor decoding, the error measure, the engine.
+//! Shared by the model tests: fixture paths, tensor decoding; from the test-support crate the
+//! engines (every test runs in each configuration: optional features on, forced off, and the
+//! unchecked shader path of release builds) and the error measure.
 #![allow(dead_code)]
 
 #[allow(unused_imports)]
+pub use worldtokens_test_support::compare::{assert_allclose, assert_err_over_rms, err_over_rms, F32_BOUND};
+#[allow(unused_imports)]
+pub use worldtokens_test_support::engines::{config_name, each, each_private, engine, Setup};
+#[allow(unused_imports)]
 pub use worldtokens_test_support::{fixture, package};
 
-use worldtokens_engine::{DeviceOptions, Engine};
 use worldtokens_loader::policy::HeadSizes;
 
 /// tiny-a's two camera views (real photos) and their (W, H) sizes.
@@ -30,24 +35,6 @@ pub fn grids(want: &safetensors::SafeTensors) -> Vec<[usize; 3]> {
         .chunks(3)
         .map(|g| [g[0] as usize, g[1] as usize, g[2] as usize])
         .collect()
-}
-
-/// max |got − want| / max |want| (NaN counts as infinitely wrong).
-pub fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(0f64, |m, v| m.max(v.abs() as f64));
-    let err = got
-        .iter()
-        .zip(want)
-        .fold(0f64, |m, (a, b)| m.max(if a.is_nan() { f64::INFINITY } else { (a - b).abs() as f64 }));
-    err / scale
-}
-
-/// The software adapter (CI: lavapipe), or the default one with WORLDTOKENS_TEST_HARDWARE set.
-pub fn engine() -> Engine {
-    let software = std::env::var("WORLDTOKENS_TEST_HARDWARE").is_err();
-    Engine::new(&DeviceOptions { software, ..Default::default() })
-        .unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"))
 }
 
 /// The head-a fixture's sizes (interleaved, with a state).
