@@ -12,7 +12,7 @@ use crate::layers::{
     MultiHeadAttention, WeightSpec, Weights,
 };
 use std::sync::Arc;
-use worldtokens_engine::kernels::{self, Activation, Epilogue, Mask, Sinusoid};
+use worldtokens_engine::kernels::{self, Activation, Epilogue, FiniteFlag, Mask, Sinusoid};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
@@ -197,16 +197,17 @@ impl Block<Live> {
         encoder_kv: Option<&(Tensor, Tensor)>,
         encoder_mask: Option<&Tensor>,
         s: &Scratch,
+        flag: Option<FiniteFlag>,
     ) -> Result<()> {
         let (seq, n) = (&s.sequence, &s.normed);
-        self.norm1.record(rec, seq, modulation, n)?;
+        self.norm1.record_flagged(rec, seq, modulation, n, flag)?;
         let (keys, mask) = match encoder_kv {
             // Cross-attention skips padded encoder rows (the baseline reads the right-padded prompt).
             Some((k, v)) => (Keys::Projected { k, v }, Mask { key_mask: encoder_mask, ..Mask::default() }),
             None => (Keys::SelfAttention, Mask::default()),
         };
         self.attn1.record(rec, n, keys, mask, &s.attention, seq)?;
-        self.norm3.record(rec, seq, n)?;
+        self.norm3.record_flagged(rec, seq, n, flag)?;
         self.ff.record(rec, n, &s.ffn, seq, Epilogue::RESIDUAL)
     }
 }
@@ -322,6 +323,18 @@ impl ActionExpert {
     /// conditioning graph runs once, now; without, it is recorded into every flow step (the
     /// uncached baseline the benchmark compares against).
     pub fn record(&self, rec: &mut Recorder, encoder: &Tensor, opts: &FlowOptions) -> Result<FlowIo> {
+        self.record_checked(rec, encoder, opts, None)
+    }
+
+    /// [`Self::record`], raising element `k` of `flags` when a norm of flow step k (every block's,
+    /// over the whole sequence, and the output's) reads a non-finite value.
+    pub fn record_checked(
+        &self,
+        rec: &mut Recorder,
+        encoder: &Tensor,
+        opts: &FlowOptions,
+        flags: Option<&Tensor>,
+    ) -> Result<FlowIo> {
         self.check(encoder, opts)?;
         let e = rec.engine();
         let c = &self.cfg;
@@ -361,7 +374,8 @@ impl ActionExpert {
                     (self.conditioning(rec, &format!("flow.step{k}"), &buckets[k..k + 1])?, 0)
                 }
             };
-            self.velocity(rec, &cond, row, opts.encoder_mask, &s, velocity)?;
+            let flag = flags.map(|flags| FiniteFlag { flags, slot: k });
+            self.velocity(rec, &cond, row, opts.encoder_mask, &s, velocity, flag)?;
             kernels::euler_step(rec, 1.0 / steps as f32, velocity, &s.x)?;
         }
         kernels::copy(rec, &s.x, &io.actions)?;
@@ -391,6 +405,7 @@ impl ActionExpert {
     }
 
     /// One flow step's velocity from the sample `s.x`, conditioning row `row`.
+    #[allow(clippy::too_many_arguments)]
     fn velocity(
         &self,
         rec: &mut Recorder,
@@ -399,6 +414,7 @@ impl ActionExpert {
         encoder_mask: Option<&Tensor>,
         s: &Scratch,
         velocity: &Tensor,
+        flag: Option<FiniteFlag>,
     ) -> Result<()> {
         let (d, h) = (self.cfg.hidden_size, self.cfg.action_horizon);
         let actions = s.actions(h)?;
@@ -413,11 +429,11 @@ impl ActionExpert {
         enc.layer3.record(rec, &s.action_hidden, &actions, Epilogue::NONE)?;
         kernels::axpy(rec, 1.0, &self.position_embedding.slice_rows(0, h)?, &actions)?;
         for ((b, kv), m) in self.transformer_blocks.iter().zip(&s.encoder_kv).zip(&cond.mods) {
-            b.record(rec, &m.slice_rows(row, 1)?, kv.as_ref(), encoder_mask, s)?;
+            b.record(rec, &m.slice_rows(row, 1)?, kv.as_ref(), encoder_mask, s, flag)?;
         }
         // Output AdaLN, projection and decoder, on the action rows only: the velocity is the last
         // H rows and everything after the blocks is row-wise.
-        self.norm_out.record(rec, &actions, &cond.out_mod.slice_rows(row, 1)?, &s.output_normed)?;
+        self.norm_out.record_flagged(rec, &actions, &cond.out_mod.slice_rows(row, 1)?, &s.output_normed, flag)?;
         self.proj_out_2.record(rec, &s.output_normed, &s.output, Epilogue::NONE)?;
         self.action_decoder.record(rec, &s.output, &s.decoder_hidden, velocity, Epilogue::NONE)
     }

@@ -8,6 +8,9 @@ pub enum ModelError {
     Load(worldtokens_loader::LoadError),
     /// Inputs that do not fit the model (wrong image count, grid, sequence length …).
     Input(String),
+    /// A control step produced a NaN or an infinity; the message names the first stage it
+    /// appeared in. No actions are returned from such a step.
+    NonFinite(String),
 }
 
 pub type Result<T, E = ModelError> = std::result::Result<T, E>;
@@ -18,6 +21,7 @@ impl fmt::Display for ModelError {
             ModelError::Engine(e) => e.fmt(f),
             ModelError::Load(e) => e.fmt(f),
             ModelError::Input(m) => write!(f, "input: {m}"),
+            ModelError::NonFinite(m) => write!(f, "non-finite values: {m}"),
         }
     }
 }

@@ -9,6 +9,7 @@ use crate::qwen3vl::{positions, prompt, Text, TextIo, Vision, VisionFeatures, Vi
 use crate::world_adapter::WorldAdapter;
 use std::path::Path;
 use std::time::Instant;
+use worldtokens_engine::kernels::FiniteFlag;
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{DType, Engine, Graph, GraphStats, Tensor};
 use worldtokens_loader::policy::{Architecture, PolicyConfig, VlmFeatures};
@@ -210,8 +211,10 @@ impl Policy {
         // The prompt with an empty instruction, to size the template; instructions are right-padded.
         let template = prompt::build(&self.package.tokenizer, vlm, &grids, &cfg.prompt_for(""))?;
         let seq_len = template.input_ids.len() + opts.max_instruction_tokens;
+        let steps = opts.steps.unwrap_or(cfg.action_head.num_inference_steps);
+        let checks = FiniteChecks::new(e, steps)?;
         let mut rec = e.recorder();
-        let vio = self.vision.record(&mut rec, &grids)?;
+        let vio = self.vision.record_checked(&mut rec, &grids, checks.slot(VISION))?;
         let feats = VisionFeatures {
             image_embeds: &vio.image_embeds,
             deepstack: &vio.deepstack,
@@ -221,14 +224,15 @@ impl Policy {
             VlmFeatures::Layer(n) => Some(n),
             _ => None,
         };
-        let tio = self.text.record(&mut rec, seq_len, Some(feats), false, last)?;
+        let tio = self.text.record_checked(&mut rec, seq_len, Some(feats), false, last, checks.slot(TEXT))?;
         let features = match cfg.vlm_features {
             VlmFeatures::LastNormed => tio.hidden_normed.clone(),
             _ => tio.hidden_prenorm.clone(),
         };
         let key_mask = e.upload_u32("policy.key_mask", &vec![1; seq_len])?;
-        let (fio, world_tokens) = self.record_heads(&mut rec, &features, &key_mask, opts)?;
+        let (fio, world_tokens) = self.record_heads(&mut rec, &features, &key_mask, opts, &checks)?;
         let out = rec.output(&fio.actions)?;
+        let flags_out = rec.output(&checks.flags)?;
         let captured = match opts.capture {
             true => Some(CaptureSlots::record(&mut rec, &features, world_tokens.as_ref())?),
             false => None,
@@ -247,6 +251,8 @@ impl Policy {
             key_mask,
             graph: rec.finish()?,
             out,
+            checks,
+            flags_out,
             captured,
             rng: SplitMix64::new(opts.seed),
         })
@@ -260,22 +266,65 @@ impl Policy {
         features: &Tensor,
         key_mask: &Tensor,
         opts: &CompileOptions,
+        checks: &FiniteChecks,
     ) -> Result<(FlowIo, Option<Tensor>)> {
         let (encoder, encoder_mask, world_tokens) = match &self.adapter {
             Some(adapter) => {
-                let aio = adapter.record(rec, features, Some(key_mask))?;
+                let aio = adapter.record_checked(rec, features, Some(key_mask), checks.slot(ADAPTER))?;
                 (aio.world_tokens.clone(), None, Some(aio.world_tokens))
             }
             // The baseline's head reads the padded prompt itself, so it masks the pads.
             None => (features.clone(), Some(key_mask), None),
         };
         let flow = FlowOptions {
-            steps: opts.steps.unwrap_or(self.package.policy.action_head.num_inference_steps),
+            steps: checks.steps,
             with_state: opts.with_state,
             cache_conditioning: opts.cache_conditioning,
             encoder_mask,
         };
-        Ok((self.head.record(rec, &encoder, &flow)?, world_tokens))
+        Ok((self.head.record_checked(rec, &encoder, &flow, Some(&checks.flow_steps()?))?, world_tokens))
+    }
+}
+
+/// The non-finite flags of a control step, one per stage, raised by every norm of the stage (they
+/// read each row of the residual stream anyway, so the check costs one comparison per row): the
+/// vision tower, the language model, the adapter, then one per flow step. The actions are checked
+/// on the host, where they are read back anyway.
+struct FiniteChecks {
+    flags: Tensor,
+    steps: usize,
+}
+
+const VISION: usize = 0;
+const TEXT: usize = 1;
+const ADAPTER: usize = 2;
+const FLOW: usize = 3;
+
+impl FiniteChecks {
+    fn new(e: &Engine, steps: usize) -> Result<FiniteChecks> {
+        Ok(FiniteChecks { flags: e.zeros("policy.finite_flags", &[1, FLOW + steps])?, steps })
+    }
+
+    fn slot(&self, slot: usize) -> Option<FiniteFlag<'_>> {
+        Some(FiniteFlag { flags: &self.flags, slot })
+    }
+
+    /// The flow steps' flags, slot k for step k.
+    fn flow_steps(&self) -> Result<Tensor> {
+        Ok(self.flags.slice_cols(FLOW, self.steps)?)
+    }
+
+    /// The first stage whose flag is raised, in the order the step computes them.
+    fn first_raised(&self, flags: &[f32], actions: &[f32]) -> Option<String> {
+        if let Some(i) = flags.iter().position(|&f| f != 0.0) {
+            return Some(match i {
+                VISION => "the vision tower".to_string(),
+                TEXT => "the language model (the VLM features)".to_string(),
+                ADAPTER => "the World Adapter (the world tokens)".to_string(),
+                k => format!("flow step {} of {} of the action expert (check the state)", k - FLOW, self.steps),
+            });
+        }
+        actions.iter().any(|a| !a.is_finite()).then(|| "the actions (the action decoder's output)".to_string())
     }
 }
 
@@ -319,6 +368,9 @@ pub struct CompiledPolicy<'p> {
     key_mask: Tensor,
     graph: Graph,
     out: usize,
+    checks: FiniteChecks,
+    /// Output slot of the flags.
+    flags_out: usize,
     /// Output slots of the features and world tokens when capturing.
     captured: Option<CaptureSlots>,
     rng: SplitMix64,
@@ -344,10 +396,16 @@ impl CompiledPolicy<'_> {
         self.check(obs)?;
         let noise = self.noise(obs.noise)?;
         let inputs = self.write_inputs(e, obs, &noise)?;
+        e.write(&self.checks.flags, &vec![0.0; self.checks.flags.len()])?;
         let prepare = t0.elapsed().as_secs_f64() * 1e3;
         let report = self.graph.run()?;
         let p = self.policy;
         let normalized = report.outputs[self.out].clone();
+        if let Some(stage) = self.checks.first_raised(&report.outputs[self.flags_out], &normalized) {
+            return Err(ModelError::NonFinite(format!(
+                "a NaN or an infinity first appeared in {stage}; no actions are returned from this step"
+            )));
+        }
         let mut actions = normalized.clone();
         if let Some(stats) = &p.package.statistics {
             stats.unnormalize(p.package.policy.normalization_mode, &mut actions);

@@ -7,7 +7,7 @@ use crate::layers::{
     AttentionScratch, Heads, Keys, LayerNorm, Live, Load, Manifest, Mlp, Mode, MultiHeadAttention, WeightSpec, Weights,
 };
 use std::sync::Arc;
-use worldtokens_engine::kernels::{Activation, Epilogue, Mask};
+use worldtokens_engine::kernels::{Activation, Epilogue, FiniteFlag, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::policy::AdapterSizes;
 use worldtokens_loader::Checkpoint;
@@ -70,16 +70,23 @@ impl Scratch {
 }
 
 impl Block<Live> {
-    fn record(&self, rec: &mut Recorder, context: &Tensor, key_mask: Option<&Tensor>, s: &Scratch) -> Result<()> {
+    fn record(
+        &self,
+        rec: &mut Recorder,
+        context: &Tensor,
+        key_mask: Option<&Tensor>,
+        s: &Scratch,
+        flag: Option<FiniteFlag>,
+    ) -> Result<()> {
         let q = &s.queries;
-        self.norm_context.record(rec, context, &s.context_normed)?;
-        self.norm_query.record(rec, q, &s.normed)?;
+        self.norm_context.record_flagged(rec, context, &s.context_normed, flag)?;
+        self.norm_query.record_flagged(rec, q, &s.normed, flag)?;
         let keys = Keys::Context { context: &s.context_normed, k: &s.cross_k, v: &s.cross_v };
         let padded = Mask { key_mask, ..Mask::default() };
         self.cross_attn.record(rec, &s.normed, keys, padded, &s.attention, q)?;
-        self.norm_self.record(rec, q, &s.normed)?;
+        self.norm_self.record_flagged(rec, q, &s.normed, flag)?;
         self.self_attn.record(rec, &s.normed, Keys::SelfAttention, Mask::default(), &s.attention, q)?;
-        self.norm_ffn.record(rec, q, &s.normed)?;
+        self.norm_ffn.record_flagged(rec, q, &s.normed, flag)?;
         self.ffn.record(rec, &s.normed, &s.ffn, q, Epilogue::RESIDUAL)
     }
 }
@@ -138,6 +145,17 @@ impl WorldAdapter {
     /// Record the adapter reading `context` (S, d_h); `key_mask` (u32 per context row, 0 = padding)
     /// masks padded prompt tokens out of the cross-attention keys.
     pub fn record(&self, rec: &mut Recorder, context: &Tensor, key_mask: Option<&Tensor>) -> Result<AdapterIo> {
+        self.record_checked(rec, context, key_mask, None)
+    }
+
+    /// [`Self::record`], raising `flag` when a norm of the adapter reads a non-finite value.
+    pub fn record_checked(
+        &self,
+        rec: &mut Recorder,
+        context: &Tensor,
+        key_mask: Option<&Tensor>,
+        flag: Option<FiniteFlag>,
+    ) -> Result<AdapterIo> {
         let e = rec.engine();
         if context.cols() != self.context_size {
             return Err(ModelError::Input(format!(
@@ -152,9 +170,9 @@ impl WorldAdapter {
         rec.region("adapter");
         worldtokens_engine::kernels::copy(rec, &self.queries, &s.queries)?;
         for b in &self.blocks {
-            b.record(rec, context, key_mask, &s)?;
+            b.record(rec, context, key_mask, &s, flag)?;
         }
-        self.norm_out.record(rec, &s.queries, &world_tokens)?;
+        self.norm_out.record_flagged(rec, &s.queries, &world_tokens, flag)?;
         Ok(AdapterIo { world_tokens })
     }
 }

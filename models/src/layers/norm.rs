@@ -4,7 +4,7 @@
 use super::linear::Linear;
 use super::weights::{Live, Mode, Weights};
 use crate::error::Result;
-use worldtokens_engine::kernels::{self, Epilogue};
+use worldtokens_engine::kernels::{self, Epilogue, FiniteFlag, Modulation, Norm, NormKind};
 use worldtokens_engine::{Recorder, Tensor};
 
 /// LayerNorm over the last dimension; `weight` and `bias` are absent for an affine-free norm.
@@ -28,7 +28,19 @@ impl<M: Mode> LayerNorm<M> {
 
 impl LayerNorm {
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor) -> Result<()> {
-        Ok(kernels::layer_norm(rec, x, self.weight.as_ref(), self.bias.as_ref(), self.eps, y)?)
+        self.record_flagged(rec, x, y, None)
+    }
+
+    /// [`Self::record`], raising `flag` when `x` holds a non-finite value.
+    pub fn record_flagged(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, flag: Option<FiniteFlag>) -> Result<()> {
+        let n = Norm {
+            kind: NormKind::Layer,
+            eps: self.eps,
+            weight: self.weight.as_ref(),
+            bias: self.bias.as_ref(),
+            modulation: None,
+        };
+        Ok(kernels::norm_flagged(rec, &n, x, y, flag)?)
     }
 }
 
@@ -46,7 +58,13 @@ impl<M: Mode> RmsNorm<M> {
 
 impl RmsNorm {
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor) -> Result<()> {
-        Ok(kernels::rms_norm(rec, x, Some(&self.weight), self.eps, y)?)
+        self.record_flagged(rec, x, y, None)
+    }
+
+    /// [`Self::record`], raising `flag` when `x` holds a non-finite value.
+    pub fn record_flagged(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, flag: Option<FiniteFlag>) -> Result<()> {
+        let n = Norm { kind: NormKind::Rms, eps: self.eps, weight: Some(&self.weight), bias: None, modulation: None };
+        Ok(kernels::norm_flagged(rec, &n, x, y, flag)?)
     }
 
     /// The norm applied to each `width`-wide slice of the rows (q_norm / k_norm per head).
@@ -94,12 +112,31 @@ impl AdaLayerNorm {
 
     /// `y = norm(x)·(1 + scale) + shift` with `modulation` one row of [`Self::modulation`].
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, modulation: &Tensor, y: &Tensor) -> Result<()> {
+        self.record_flagged(rec, x, modulation, y, None)
+    }
+
+    /// [`Self::record`], raising `flag` when `x` holds a non-finite value.
+    pub fn record_flagged(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        modulation: &Tensor,
+        y: &Tensor,
+        flag: Option<FiniteFlag>,
+    ) -> Result<()> {
         let d = modulation.cols() / 2;
         let (first, second) = (modulation.slice_cols(0, d)?, modulation.slice_cols(d, d)?);
         let (scale, shift) = match self.order {
-            ModulationOrder::ScaleShift => (first, second),
-            ModulationOrder::ShiftScale => (second, first),
+            ModulationOrder::ScaleShift => (&first, &second),
+            ModulationOrder::ShiftScale => (&second, &first),
         };
-        Ok(kernels::adaln(rec, x, &scale, &shift, self.eps, y)?)
+        let n = Norm {
+            kind: NormKind::Layer,
+            eps: self.eps,
+            weight: None,
+            bias: None,
+            modulation: Some(Modulation { scale, shift }),
+        };
+        Ok(kernels::norm_flagged(rec, &n, x, y, flag)?)
     }
 }

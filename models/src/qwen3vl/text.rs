@@ -10,7 +10,7 @@ use crate::layers::{
     AttentionScratch, Heads, Live, Load, Mode, MultiHeadAttention, RmsNorm, SwiGlu, SwiGluScratch, Weights,
 };
 use std::sync::Arc;
-use worldtokens_engine::kernels::{self, Mask};
+use worldtokens_engine::kernels::{self, FiniteFlag, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::{Checkpoint, TextConfig};
 
@@ -124,11 +124,11 @@ impl SelfAttn<Live> {
 }
 
 impl Layer<Live> {
-    fn record(&self, rec: &mut Recorder, io: &TextIo, s: &Scratch) -> Result<()> {
+    fn record(&self, rec: &mut Recorder, io: &TextIo, s: &Scratch, flag: Option<FiniteFlag>) -> Result<()> {
         let x = &io.hidden_prenorm;
-        self.input_layernorm.record(rec, x, &s.normed)?;
+        self.input_layernorm.record_flagged(rec, x, &s.normed, flag)?;
         self.self_attn.record(rec, &s.normed, io, s, x)?;
-        self.post_attention_layernorm.record(rec, x, &s.normed)?;
+        self.post_attention_layernorm.record_flagged(rec, x, &s.normed, flag)?;
         self.mlp.record(rec, &s.normed, &s.mlp, x)
     }
 }
@@ -193,6 +193,20 @@ impl Text {
         capture_layers: bool,
         last_layer: Option<usize>,
     ) -> Result<TextIo> {
+        self.record_checked(rec, seq_len, vision, capture_layers, last_layer, None)
+    }
+
+    /// [`Self::record`], raising `flag` when a norm of the model reads a non-finite value (the
+    /// last one reads the features the policy takes).
+    pub fn record_checked(
+        &self,
+        rec: &mut Recorder,
+        seq_len: usize,
+        vision: Option<VisionFeatures>,
+        capture_layers: bool,
+        last_layer: Option<usize>,
+        flag: Option<FiniteFlag>,
+    ) -> Result<TextIo> {
         let layers_run = match last_layer {
             Some(n) if n >= self.layers.len() => {
                 return Err(ModelError::Input(format!(
@@ -234,7 +248,7 @@ impl Text {
         }
         capture(rec, &mut io, "text.hidden.0".into())?;
         for (l, layer) in self.layers.iter().enumerate().take(layers_run) {
-            layer.record(rec, &io, &scratch)?;
+            layer.record(rec, &io, &scratch, flag)?;
             // DeepStack: the l-th tap's features are added into the image rows after layer l.
             if let (Some(vf), Some(slots)) = (&vision, &slots) {
                 if let Some(ds) = vf.deepstack.get(l) {
@@ -243,7 +257,7 @@ impl Text {
             }
             capture(rec, &mut io, format!("text.hidden.{}", l + 1))?;
         }
-        self.norm.record(rec, &io.hidden_prenorm, &io.hidden_normed)?;
+        self.norm.record_flagged(rec, &io.hidden_prenorm, &io.hidden_normed, flag)?;
         Ok(io)
     }
 

@@ -8,7 +8,7 @@
 use crate::error::{ModelError, Result};
 use crate::layers::{Heads, LayerNorm, Linear, Live, Load, Mlp, Mode, Weights};
 use std::sync::Arc;
-use worldtokens_engine::kernels::{self, Activation, Epilogue, Mask};
+use worldtokens_engine::kernels::{self, Activation, Epilogue, FiniteFlag, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::{Checkpoint, VisionConfig};
 
@@ -144,31 +144,31 @@ impl<M: Mode> Vision<M> {
 }
 
 impl Block<Live> {
-    fn record(&self, rec: &mut Recorder, mask: Mask, rope: &Rope, s: &Scratch) -> Result<()> {
+    fn record(&self, rec: &mut Recorder, mask: Mask, rope: &Rope, s: &Scratch, flag: Option<FiniteFlag>) -> Result<()> {
         let (x, h) = (&s.hidden, &s.normed);
         let a = &self.attn;
         let (d, heads, hd) = (a.heads.q_width(), a.heads.heads, a.heads.head_dim);
-        self.norm1.record(rec, x, h)?;
+        self.norm1.record_flagged(rec, x, h, flag)?;
         a.qkv.record(rec, h, &s.qkv, Epilogue::NONE)?;
         let (q, k, v) = (s.qkv.slice_cols(0, d)?, s.qkv.slice_cols(d, d)?, s.qkv.slice_cols(2 * d, d)?);
         kernels::rope(rec, &q, heads, hd, &rope.cos, &rope.sin)?;
         kernels::rope(rec, &k, heads, hd, &rope.cos, &rope.sin)?;
         kernels::attention(rec, &a.heads.spec(mask), &q, &k, &v, &s.attention)?;
         a.proj.record(rec, &s.attention, x, Epilogue::RESIDUAL)?;
-        self.norm2.record(rec, x, h)?;
+        self.norm2.record_flagged(rec, x, h, flag)?;
         self.mlp.record(rec, h, &s.mlp, x, Epilogue::RESIDUAL)
     }
 }
 
 impl Merger<Live> {
     /// The shuffle is a view: rows are already in merge-block order.
-    fn record(&self, rec: &mut Recorder, s: &Scratch, out: &Tensor) -> Result<()> {
+    fn record(&self, rec: &mut Recorder, s: &Scratch, out: &Tensor, flag: Option<FiniteFlag>) -> Result<()> {
         let wide = s.merged_normed.shape().to_vec();
         let input = if self.post_shuffle {
-            self.norm.record(rec, &s.hidden.reshape(&wide)?, &s.merged_normed)?;
+            self.norm.record_flagged(rec, &s.hidden.reshape(&wide)?, &s.merged_normed, flag)?;
             s.merged_normed.clone()
         } else {
-            self.norm.record(rec, &s.hidden, &s.normed)?;
+            self.norm.record_flagged(rec, &s.hidden, &s.normed, flag)?;
             s.normed.reshape(&wide)?
         };
         self.mlp.record(rec, &input, &s.merged_hidden, out, Epilogue::NONE)
@@ -183,6 +183,16 @@ impl Vision {
 
     /// Record the tower for images of these (t, h, w) patch grids, in prompt order.
     pub fn record(&self, rec: &mut Recorder, grids: &[[usize; 3]]) -> Result<VisionIo> {
+        self.record_checked(rec, grids, None)
+    }
+
+    /// [`Self::record`], raising `flag` when a norm of the tower reads a non-finite value.
+    pub fn record_checked(
+        &self,
+        rec: &mut Recorder,
+        grids: &[[usize; 3]],
+        flag: Option<FiniteFlag>,
+    ) -> Result<VisionIo> {
         let e = rec.engine();
         let c = &self.cfg;
         let m = c.spatial_merge_size;
@@ -219,12 +229,12 @@ impl Vision {
         let mut taps =
             c.deepstack_visual_indexes.iter().zip(self.deepstack_merger_list.iter().zip(&deepstack)).peekable();
         for (i, b) in self.blocks.iter().enumerate() {
-            b.record(rec, Mask { ranges: Some(&ranges), ..Default::default() }, &rope, &s)?;
+            b.record(rec, Mask { ranges: Some(&ranges), ..Default::default() }, &rope, &s, flag)?;
             if let Some((_, (merger, out))) = taps.next_if(|(&tap, _)| tap == i) {
-                merger.record(rec, &s, out)?;
+                merger.record(rec, &s, out, flag)?;
             }
         }
-        self.merger.record(rec, &s, &image_embeds)?;
+        self.merger.record(rec, &s, &image_embeds, flag)?;
         Ok(VisionIo { pixel_values, image_embeds, deepstack })
     }
 
