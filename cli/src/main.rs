@@ -135,6 +135,16 @@ enum Command {
     #[command(after_help = "Examples:\n  worldtokens synth --preset tiny --out ./tiny-policy\n  \
                             worldtokens synth --preset full --out ./full-policy --seed 1")]
     Synth(synth::SynthArgs),
+    /// Serve a policy to robot clients over openpi's websocket protocol (openpi-client's
+    /// WebsocketClientPolicy connects unchanged) and starVLA's envelope, with GET /healthz
+    #[command(after_help = "Examples:\n  worldtokens serve --model ./my-policy --port 8000\n  \
+                            worldtokens serve --model policy.wt.safetensors --host 0.0.0.0 \\\n    \
+                            --image-key observation/image --image-key observation/wrist_image\n\n\
+                            Python client:\n  from openpi_client import websocket_client_policy\n  \
+                            policy = websocket_client_policy.WebsocketClientPolicy(\"localhost\", 8000)\n  \
+                            actions = policy.infer({\"observation/image\": img, \"observation/wrist_image\": wrist,\n  \
+                                                    \"observation/state\": state, \"prompt\": \"pick up the cup\"})[\"actions\"]")]
+    Serve(serve::ServeArgs),
 }
 
 fn main() -> ExitCode {
@@ -148,6 +158,7 @@ fn main() -> ExitCode {
         Command::Convert(args) => convert::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Synth(args) => synth::run(args),
+        Command::Serve(args) => serve::run(cli.device.options(), args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

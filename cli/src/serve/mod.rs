@@ -1,0 +1,132 @@
+//! `worldtokens serve`: a policy behind openpi's websocket protocol (the `openpi-client` package's
+//! `WebsocketClientPolicy` connects unchanged) and starVLA's envelope on the same port, with
+//! `GET /healthz`. One thread per connection; every step runs on the one device thread, in arrival
+//! order. Protocol, metadata and keys: docs/CLI.md.
+
+mod connection;
+mod numpy;
+mod worker;
+
+use clap::Args;
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+use worldtokens_engine::DeviceOptions;
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// A policy package folder or converted file (default: the built-in `small` random-weight policy)
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Address to listen on (0.0.0.0 to accept other machines)
+    #[arg(long, default_value = "127.0.0.1")]
+    host: String,
+    /// Port (0 picks a free one and prints it)
+    #[arg(long, default_value_t = 8000)]
+    port: u16,
+    /// Observation key of each camera's image, in the package's camera order (default: openpi's
+    /// LIBERO keys observation/image, observation/wrist_image)
+    #[arg(long = "image-key")]
+    image_keys: Vec<String>,
+    /// Observation key of the robot state
+    #[arg(long, default_value = "observation/state")]
+    state_key: String,
+    /// Observation key of the instruction
+    #[arg(long, default_value = "prompt")]
+    prompt_key: String,
+    /// Largest request accepted, in MiB
+    #[arg(long, default_value_t = 64)]
+    max_message_mib: usize,
+    /// Seed of the initial noise of each compiled step (requests may also send `noise`)
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Storage dtype of the weight matrices: bf16, f16 or f32 (default: the converted file's, else bf16)
+    #[arg(long)]
+    dtype: Option<String>,
+    /// Longest instruction (in tokens) a compiled step accepts
+    #[arg(long, default_value_t = 64)]
+    max_instruction_tokens: usize,
+}
+
+/// Which observation keys feed which input.
+pub struct Keys {
+    /// One per camera, in the package's camera order.
+    pub images: Vec<String>,
+    pub state: String,
+    pub prompt: String,
+}
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
+    let model = match &a.model {
+        Some(m) => m.clone(),
+        None => crate::builtin::preset_package("small")?,
+    };
+    let opts = worker::Options {
+        device,
+        model: model.clone(),
+        dtype: a.dtype.clone(),
+        seed: a.seed,
+        max_instruction_tokens: a.max_instruction_tokens,
+    };
+    let (queue, meta) = worker::spawn(opts)?;
+    let cams = &meta.cameras;
+    let images = if !a.image_keys.is_empty() {
+        a.image_keys.clone()
+    } else {
+        match cams.len() {
+            1 => vec!["observation/image".to_string()],
+            2 => vec!["observation/image".to_string(), "observation/wrist_image".to_string()],
+            n => {
+                return Err(format!(
+                    "the policy has {n} cameras ({}); name their keys with --image-key, in order",
+                    cams.join(", ")
+                ))
+            }
+        }
+    };
+    if images.len() != cams.len() {
+        return Err(format!("{} --image-key given for {} cameras ({})", images.len(), cams.len(), cams.join(", ")));
+    }
+    let keys = Keys { images, state: a.state_key.clone(), prompt: a.prompt_key.clone() };
+    let listener = TcpListener::bind((a.host.as_str(), a.port))
+        .map_err(|e| format!("cannot listen on {}:{}: {e}", a.host, a.port))?;
+    listener.set_nonblocking(true).map_err(|e| e.to_string())?;
+    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed)).map_err(|e| format!("cannot handle SIGINT: {e}"))?;
+    eprintln!(
+        "serving {} ({}{}) on {}",
+        model.display(),
+        meta.architecture,
+        if meta.random_weights { ", RANDOM weights" } else { "" },
+        meta.adapter
+    );
+    for (cam, key) in cams.iter().zip(&keys.images) {
+        eprintln!("  camera {cam:<12} ← {key}");
+    }
+    eprintln!("  state ← {}, instruction ← {}", keys.state, keys.prompt);
+    eprintln!("listening on ws://{addr} (GET /healthz); Ctrl-C stops");
+    let max_message = a.max_message_mib.checked_mul(1 << 20).ok_or("--max-message-mib is too large")?;
+    std::thread::scope(|scope| {
+        while !STOP.load(Ordering::Relaxed) {
+            match listener.accept() {
+                Ok((stream, peer)) => {
+                    let _ = stream.set_nonblocking(false);
+                    let shared =
+                        connection::Shared { meta: &meta, keys: &keys, queue: queue.clone(), max_message, stop: &STOP };
+                    scope.spawn(move || {
+                        if let Err(e) = connection::handle(stream, shared) {
+                            eprintln!("{peer}: {e}");
+                        }
+                    });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(20)),
+                Err(e) => eprintln!("accept: {e}"),
+            }
+        }
+    });
+    eprintln!("stopped");
+    Ok(())
+}
