@@ -1,6 +1,7 @@
 //! The JPEG decoder against Pillow 13.0.0's `Image.open(f).convert("RGB")` (fixtures from
-//! tests/fixtures/generate_jpeg.py): every baseline and progressive fixture bit-identical, the
-//! kinds left to the image crate handed over, and damaged or hostile input refused without a panic.
+//! tests/fixtures/generate_jpeg.py): every fixture marked "exact" bit-identical, the kinds left to
+//! the image crate handed over and decoded within stated bounds, the kinds neither decoder reads
+//! refused with a message, and damaged or hostile input refused without a panic.
 
 use std::path::PathBuf;
 use worldtokens_loader::jpeg::{decode_rgb, JpegError, Limits};
@@ -10,10 +11,21 @@ fn dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/jpeg")
 }
 
+/// What index.json expects of a fixture.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Expect {
+    /// Bit-identical to Pillow.
+    Exact,
+    /// Unsupported here, decoded by the image crate (not exactly).
+    Fallback,
+    /// Unsupported here and by the image crate: an error with a message.
+    Refused,
+}
+
 struct Case {
     name: String,
     size: (usize, usize),
-    exact: bool,
+    expect: Expect,
     png: bool,
     fnv: u64,
     what: String,
@@ -29,7 +41,12 @@ fn cases() -> Vec<Case> {
         .map(|(name, c)| Case {
             name: name.clone(),
             size: (c["size"][0].as_u64().unwrap() as usize, c["size"][1].as_u64().unwrap() as usize),
-            exact: c["expect"] == "exact",
+            expect: match c["expect"].as_str().unwrap() {
+                "exact" => Expect::Exact,
+                "fallback" => Expect::Fallback,
+                "refused" => Expect::Refused,
+                other => panic!("{name}: unknown expectation `{other}`"),
+            },
             png: c["png"].as_bool().unwrap(),
             fnv: u64::from_str_radix(c["rgb_fnv1a64"].as_str().unwrap(), 16).unwrap(),
             what: c["what"].as_str().unwrap().to_string(),
@@ -67,9 +84,10 @@ fn diff(a: &[u8], b: &[u8]) -> (i32, usize) {
 #[test]
 fn fixtures_decode_bit_identically_to_pillow() {
     let cases = cases();
-    assert!(cases.iter().filter(|c| c.exact).count() >= 20, "expected the committed fixtures");
+    // 27 of the 30 committed fixtures (index.json); the other three are the fallback and refused kinds.
+    assert_eq!(cases.iter().filter(|c| c.expect == Expect::Exact).count(), 27, "expected the committed fixtures");
     let mut failures = Vec::new();
-    for case in cases.iter().filter(|c| c.exact) {
+    for case in cases.iter().filter(|c| c.expect == Expect::Exact) {
         let got = match decode_rgb(&jpeg(&case.name), Limits::default()) {
             Ok(d) => d,
             Err(e) => {
@@ -97,7 +115,7 @@ fn fixtures_decode_bit_identically_to_pillow() {
 
 #[test]
 fn rgb8_decode_takes_the_exact_path_for_jpeg() {
-    for case in cases().iter().filter(|c| c.exact && c.png).take(6) {
+    for case in cases().iter().filter(|c| c.expect == Expect::Exact && c.png).take(6) {
         let img = Rgb8::decode(&jpeg(&case.name)).unwrap();
         assert_eq!((img.width, img.height), case.size);
         assert_eq!(diff(&img.data, &reference(case).unwrap()), (0, 0), "{}", case.name);
@@ -105,24 +123,66 @@ fn rgb8_decode_takes_the_exact_path_for_jpeg() {
 }
 
 /// Kinds the decoder does not handle (CMYK; a progressive file whose coefficients stay at
-/// reduced precision, which libjpeg block-smooths) are Unsupported, and Rgb8::decode still
-/// decodes them through the image crate (not exactly; the difference is reported).
+/// reduced precision, which libjpeg block-smooths) are Unsupported, and Rgb8::decode decodes them
+/// through the image crate, within these bounds of Pillow's decode: (largest difference in LSB,
+/// most values that may differ). Measured: CMYK 1 LSB in 30 of 4,608 values (the colour
+/// conversion's rounding); the unrefined progressive file 6 LSB in 18,884 of 38,121 (the image
+/// crate does not block-smooth). The image crate is pinned by Cargo.lock, so its output only moves
+/// with an update; the bounds leave a little room for one.
+const FALLBACK_BOUNDS: [(&str, i32, usize); 2] =
+    [("coffee_48x32_cmyk", 2, 100), ("chelsea_131x97_progressive_unrefined", 8, 21_000)];
+
 #[test]
 fn unsupported_kinds_fall_back_to_the_image_crate() {
     let cases = cases();
-    let fallback: Vec<&Case> = cases.iter().filter(|c| !c.exact).collect();
-    assert!(fallback.len() >= 2);
+    let fallback: Vec<&Case> = cases.iter().filter(|c| c.expect == Expect::Fallback).collect();
+    assert_eq!(fallback.len(), FALLBACK_BOUNDS.len());
     for case in fallback {
         let bytes = jpeg(&case.name);
         match decode_rgb(&bytes, Limits::default()) {
-            Err(JpegError::Unsupported(m)) => println!("{}: unsupported ({m})", case.name),
+            Err(JpegError::Unsupported(_)) => {}
             Err(e) => panic!("{}: expected Unsupported, got {e}", case.name),
             Ok(_) => panic!("{}: expected Unsupported, got an image", case.name),
         }
         let img = Rgb8::decode(&bytes).unwrap();
         assert_eq!((img.width, img.height), case.size);
         let (worst, n) = diff(&img.data, &reference(case).unwrap());
-        println!("{}: the fallback (image crate) differs from Pillow by up to {worst} LSB in {n} values", case.name);
+        let &(_, max_lsb, max_values) = FALLBACK_BOUNDS
+            .iter()
+            .find(|b| b.0 == case.name)
+            .unwrap_or_else(|| panic!("{}: no stated bound for this fallback fixture", case.name));
+        println!("{}: the fallback differs from Pillow by up to {worst} LSB in {n} values", case.name);
+        assert!(
+            worst <= max_lsb && n <= max_values,
+            "{}: {worst} LSB in {n} values, bound {max_lsb} in {max_values}",
+            case.name
+        );
+    }
+}
+
+/// Arithmetic-coded and 12-bit files: neither this decoder nor the image crate reads them, so
+/// Rgb8::decode refuses them with a message (not an image, not a panic). The arithmetic file is a
+/// fixture Pillow decodes; the 12-bit one a header (no tool here writes a 12-bit file).
+#[test]
+fn arithmetic_and_twelve_bit_files_are_refused() {
+    let cases = cases();
+    let refused: Vec<&Case> = cases.iter().filter(|c| c.expect == Expect::Refused).collect();
+    assert_eq!(refused.len(), 1);
+    let mut twelve = header(16, 16, &[(1, 0x11, 0), (2, 0x11, 0), (3, 0x11, 0)]);
+    let sof = twelve.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+    twelve[sof + 4] = 12;
+    let files: Vec<(String, Vec<u8>, &str)> = refused
+        .iter()
+        .map(|c| (c.name.clone(), jpeg(&c.name), "arithmetic coding"))
+        .chain([("12-bit header".to_string(), twelve, "12-bit samples")])
+        .collect();
+    for (name, bytes, why) in files {
+        match decode_rgb(&bytes, Limits::default()) {
+            Err(JpegError::Unsupported(m)) => assert!(m.contains(why), "{name}: {m}"),
+            other => panic!("{name}: expected Unsupported, got {other:?}"),
+        }
+        let e = Rgb8::decode(&bytes).unwrap_err().to_string();
+        assert!(e.contains("cannot decode"), "{name}: {e}");
     }
 }
 
@@ -361,12 +421,9 @@ fn malformed_headers_are_errors() {
 /// `JPEG_DIFF_DIR=DIR cargo test --release -p worldtokens-loader --test jpeg pillow_differential
 /// -- --ignored --nocapture`. Fails if a file both decode comes out different.
 #[test]
-#[ignore]
+#[ignore = "needs JPEG_DIFF_DIR, a folder from generate_jpeg.py --decode-dir"]
 fn pillow_differential() {
-    let Ok(folder) = std::env::var("JPEG_DIFF_DIR") else {
-        println!("set JPEG_DIFF_DIR");
-        return;
-    };
+    let folder = std::env::var("JPEG_DIFF_DIR").expect("set JPEG_DIFF_DIR (see this test's documentation)");
     let folder = PathBuf::from(folder);
     let mut names: Vec<PathBuf> = std::fs::read_dir(&folder)
         .unwrap()
@@ -431,7 +488,7 @@ fn pillow_differential() {
 /// Rough decode speed, ours and the image crate's: `cargo test --release -p worldtokens-loader
 /// --test jpeg -- --ignored --nocapture`.
 #[test]
-#[ignore]
+#[ignore = "a timing, for --release runs"]
 fn decode_speed() {
     let bytes = jpeg("astronaut_480x360_q75_420");
     let time = |f: &dyn Fn()| {

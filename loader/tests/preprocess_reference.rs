@@ -1,6 +1,7 @@
 //! The image preprocessing against transformers' Qwen2VLImageProcessorFast (fixtures from
 //! tests/fixtures/generate_preprocess.py, real photographs of several sizes and aspect ratios):
-//! grid sizes exact, the resized image exact (the requirement is ≤ 1 LSB), pixel values exact.
+//! grid sizes exact, the resized image exact (the requirement is ≤ 1 LSB), and the whole
+//! pixel-value tensor exact.
 
 use std::path::PathBuf;
 use worldtokens_loader::{PreprocessConfig, Rgb8};
@@ -66,7 +67,43 @@ fn matches_the_reference_processor() {
             want.height,
             want.data.len()
         );
-        // Pixel values: the same normalization, bit for bit.
-        assert_eq!(&got.values[..head.len()], &head[..], "{name}: pixel_values (first 4 rows)");
+        // Pixel values, the whole tensor: the fixture holds the processor's first 4 rows and its
+        // resized image, which the generator recovered from the full pixel_values and checked to
+        // give them back bit for bit (`(u8 − 127.5) / 127.5`, patchified as
+        // `reshape(t, gh/2, gw/2, 2, 2, 3, 2, 16, 16)`); the reference tensor is rebuilt from it
+        // with that layout, and anchored to the stored rows.
+        let want_all = pixel_values_from_resized(&want, grid[1] as usize, grid[2] as usize);
+        assert_eq!(&want_all[..head.len()], &head[..], "{name}: the rebuilt reference's first rows");
+        assert_eq!(got.values.len(), want_all.len(), "{name}: pixel_values size");
+        let off = got.values.iter().zip(&want_all).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(off, 0, "{name}: {off} of {} pixel values differ", want_all.len());
     }
+}
+
+/// The processor's pixel_values for one image from its resized image, in the layout of
+/// generate_preprocess.py: rows in 2×2 merge-block order, each row (channel, temporal copy, y, x).
+fn pixel_values_from_resized(img: &Rgb8, gh: usize, gw: usize) -> Vec<f32> {
+    let (m, p) = (2, 16);
+    assert_eq!((img.width, img.height), (gw * p, gh * p));
+    let mut out = Vec::with_capacity(gh * gw * 3 * 2 * p * p);
+    for bh in 0..gh / m {
+        for bw in 0..gw / m {
+            for ih in 0..m {
+                for iw in 0..m {
+                    for c in 0..3 {
+                        for _temporal in 0..2 {
+                            for y in 0..p {
+                                for x in 0..p {
+                                    let (row, col) = ((bh * m + ih) * p + y, (bw * m + iw) * p + x);
+                                    let u8 = img.data[(row * img.width + col) * 3 + c];
+                                    out.push((u8 as f32 - 127.5) / 127.5);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
 }

@@ -1,7 +1,7 @@
 //! The tokenizer against the reference (tests/fixtures/generate_tokenizer.py): real instructions
 //! through a committed real-format Qwen tokenizer over the first 2048 ranks of the Qwen
-//! vocabulary, and, where the full converted tokenizer is available (`WORLDTOKENS_QWEN_TOKENIZER`,
-//! which CI sets), through the full one, whose ids the generator checked against tiktoken.
+//! vocabulary, and (an ignored test that .ci/run runs, with `WORLDTOKENS_QWEN_TOKENIZER` set)
+//! through the full converted one, whose ids the generator checked against tiktoken.
 
 use std::path::PathBuf;
 use worldtokens_loader::Tokenizer;
@@ -38,12 +38,16 @@ fn small_real_format_tokenizer_matches() {
     assert_eq!(&ids[ids.len() - 3..], &[2048 + 9, 2048 + 12, 2048 + 10]);
 }
 
+/// Needs the full converted tokenizer (7 MB, not committed): .ci/run builds it with
+/// `generate_tokenizer.py --full-out FILE --check`, sets `WORLDTOKENS_QWEN_TOKENIZER=FILE` and runs
+/// this test with `--ignored`.
 #[test]
-fn full_qwen_tokenizer_matches_when_available() {
-    let Ok(path) = std::env::var("WORLDTOKENS_QWEN_TOKENIZER") else {
-        eprintln!("WORLDTOKENS_QWEN_TOKENIZER not set: the full-vocabulary check runs in CI (.ci/run)");
-        return;
-    };
+#[ignore = "needs WORLDTOKENS_QWEN_TOKENIZER (the full Qwen tokenizer .ci/run builds); .ci/run runs it"]
+fn full_qwen_tokenizer_matches() {
+    let path = std::env::var("WORLDTOKENS_QWEN_TOKENIZER").expect(
+        "set WORLDTOKENS_QWEN_TOKENIZER to the full tokenizer.json from \
+         `tests/fixtures/generate_tokenizer.py --full-out FILE` (what .ci/run does)",
+    );
     let tok = Tokenizer::open(&PathBuf::from(path)).unwrap();
     let (texts, full, _) = expected();
     for (t, want) in texts.iter().zip(&full) {
