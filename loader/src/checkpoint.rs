@@ -49,23 +49,37 @@ impl TensorData<'_> {
         self.len() == 0
     }
 
-    /// The values as f32 (f64, f32, f16 and bf16 files; f64 rounds).
+    /// The values as f32 (f64, f32, f16 and bf16 files; f64 rounds). The host buffer is reserved
+    /// first, so a tensor too large for the host's memory is an error, not an abort.
     pub fn to_f32(&self) -> Result<Vec<f32>> {
         let b = self.bytes;
-        Ok(match self.dtype {
+        let n = match self.dtype {
+            FileDtype::F64 => b.len() / 8,
+            FileDtype::F32 => b.len() / 4,
+            _ => b.len() / 2,
+        };
+        let mut out: Vec<f32> = Vec::new();
+        if out.try_reserve_exact(n).is_err() {
+            return Err(LoadError::Checkpoint(format!(
+                "tensor `{}` ({n} values) does not fit in host memory as f32",
+                self.name
+            )));
+        }
+        match self.dtype {
             FileDtype::F64 => {
-                b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32).collect()
+                out.extend(b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32))
             }
-            FileDtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-            FileDtype::F16 => b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-            FileDtype::BF16 => b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            FileDtype::F32 => out.extend(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))),
+            FileDtype::F16 => out.extend(b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())),
+            FileDtype::BF16 => out.extend(b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())),
             FileDtype::I64 | FileDtype::Other => {
                 return Err(LoadError::Checkpoint(format!(
                     "tensor `{}` is {:?}, not a floating-point tensor",
                     self.name, self.dtype
                 )))
             }
-        })
+        }
+        Ok(out)
     }
 }
 
@@ -88,6 +102,34 @@ struct Mapped {
 pub struct Checkpoint {
     files: Vec<Mapped>,
     tensors: HashMap<String, Entry>,
+    /// Refuse non-finite values in [`Checkpoint::expect`] (source packages; see
+    /// [`Checkpoint::check_finite`]).
+    finite: bool,
+}
+
+/// The position of the first NaN or infinity among the elements, read straight from the bytes
+/// (no copy of multi-GB tensors; `None` for integer dtypes). The one finite check: `convert`
+/// applies it to every tensor it writes, source packages at load ([`Checkpoint::check_finite`]).
+pub fn first_non_finite(dtype: FileDtype, bytes: &[u8]) -> Option<usize> {
+    // Blocks are tested with a branch-free fold (which vectorizes), then searched when one fails.
+    fn scan<const N: usize>(bytes: &[u8], bad: impl Fn(&[u8]) -> bool) -> Option<usize> {
+        const BLOCK: usize = 4096;
+        let block = bytes.chunks(BLOCK * N).position(|b| b.chunks_exact(N).fold(false, |acc, c| acc | bad(c)))?;
+        let start = block * BLOCK;
+        let at = bytes[start * N..].chunks_exact(N).position(bad)?;
+        Some(start + at)
+    }
+    match dtype {
+        FileDtype::F64 => scan::<8>(bytes, |c| {
+            u64::from_le_bytes(c.try_into().expect("8 bytes")) & 0x7ff0_0000_0000_0000 == 0x7ff0_0000_0000_0000
+        }),
+        FileDtype::F32 => {
+            scan::<4>(bytes, |c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & 0x7f80_0000 == 0x7f80_0000)
+        }
+        FileDtype::F16 => scan::<2>(bytes, |c| u16::from_le_bytes([c[0], c[1]]) & 0x7c00 == 0x7c00),
+        FileDtype::BF16 => scan::<2>(bytes, |c| u16::from_le_bytes([c[0], c[1]]) & 0x7f80 == 0x7f80),
+        FileDtype::I64 | FileDtype::Other => None,
+    }
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> LoadError {
@@ -102,18 +144,36 @@ impl Checkpoint {
             return Checkpoint::open_files(&[path.to_path_buf()]);
         }
         let index = path.join("model.safetensors.index.json");
-        if index.is_file() {
-            let text = std::fs::read_to_string(&index).map_err(|e| io(&index, e))?;
+        if std::fs::symlink_metadata(&index).is_ok() {
+            let text =
+                crate::files::read_text(&index, crate::limits::MAX_TEXT_FILE_BYTES).map_err(|e| io(&index, e))?;
             let json: serde_json::Value =
                 serde_json::from_str(&text).map_err(|e| io(&index, format!("not valid JSON: {e}")))?;
             let map = json
                 .get("weight_map")
                 .and_then(|m| m.as_object())
                 .ok_or_else(|| io(&index, "has no `weight_map` object"))?;
-            let mut shards: Vec<String> = map.values().filter_map(|v| v.as_str().map(str::to_string)).collect();
-            shards.sort();
+            let mut shards = Vec::new();
+            for (tensor, v) in map {
+                let shard =
+                    v.as_str().ok_or_else(|| io(&index, format!("`weight_map.{tensor}` is not a file name")))?;
+                shards.push(shard);
+            }
+            shards.sort_unstable();
             shards.dedup();
-            let files: Vec<PathBuf> = shards.iter().map(|s| path.join(s)).collect();
+            if shards.len() > crate::limits::MAX_SHARDS {
+                return Err(io(
+                    &index,
+                    format!("names {} shard files, over the limit of {}", shards.len(), crate::limits::MAX_SHARDS),
+                ));
+            }
+            let mut files = Vec::with_capacity(shards.len());
+            for shard in shards {
+                let file = crate::files::package_file(path, shard).map_err(|m| io(&index, m))?.ok_or_else(|| {
+                    io(&index, format!("names the shard `{shard}`, which is not in {}", path.display()))
+                })?;
+                files.push(file);
+            }
             return Checkpoint::open_files(&files);
         }
         let single = path.join("model.safetensors");
@@ -131,7 +191,7 @@ impl Checkpoint {
         let mut files = Vec::new();
         let mut tensors = HashMap::new();
         for path in paths {
-            let file = std::fs::File::open(path).map_err(|e| io(path, e))?;
+            let (file, _) = crate::files::open_regular(path).map_err(|e| io(path, e))?;
             // SAFETY: the mapping is read-only; a checkpoint modified while in use is the user's
             // error and at worst yields wrong values, as with any reader of a changing file.
             let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| io(path, e))?;
@@ -156,7 +216,15 @@ impl Checkpoint {
             let metadata = meta.metadata().clone().unwrap_or_default();
             files.push(Mapped { path: path.clone(), map, metadata });
         }
-        Ok(Checkpoint { files, tensors })
+        Ok(Checkpoint { files, tensors, finite: false })
+    }
+
+    /// From now on [`Checkpoint::expect`] (what the models load through) refuses a tensor holding
+    /// a NaN or infinity, naming the key and the element. For the weights of source packages, which
+    /// nothing has checked before (a converted file was checked by `convert`): the scan reads each
+    /// tensor once more, from the page cache the upload has just filled.
+    pub fn check_finite(&mut self) {
+        self.finite = true;
     }
 
     /// Every tensor name, sorted.
@@ -216,6 +284,15 @@ impl Checkpoint {
             .ok_or_else(|| LoadError::Checkpoint(format!("missing tensor `{name}` (expected shape {shape:?})")))?;
         if t.shape != shape {
             return Err(LoadError::Checkpoint(format!("tensor `{name}` has shape {:?}, expected {shape:?}", t.shape)));
+        }
+        if self.finite {
+            if let Some(i) = first_non_finite(t.dtype, t.bytes) {
+                let file = self.file_of(name).map(|p| p.display().to_string()).unwrap_or_default();
+                return Err(LoadError::Checkpoint(format!(
+                    "{file}: tensor `{name}` has a non-finite value (NaN or infinity) at element {i}; the \
+                     checkpoint is corrupt or was saved from a diverged run"
+                )));
+            }
         }
         Ok(t)
     }

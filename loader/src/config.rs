@@ -3,6 +3,7 @@
 //! `rope_scaling` + `rope_theta` (transformers 4.x) and `rope_parameters` (5.x).
 
 use crate::error::{LoadError, Result};
+use crate::limits::{self, check};
 use crate::preprocess::PreprocessConfig;
 use serde::Deserialize;
 use std::path::Path;
@@ -151,7 +152,7 @@ impl Qwen3VlConfig {
             )));
         }
         let file = if path.is_dir() { path.join("config.json") } else { path.to_path_buf() };
-        let text = std::fs::read_to_string(&file)
+        let text = crate::files::read_text(&file, limits::MAX_TEXT_FILE_BYTES)
             .map_err(|e| LoadError::Config(format!("cannot read {}: {e}", file.display())))?;
         Qwen3VlConfig::parse(&text).map_err(|e| match e {
             LoadError::Config(m) => LoadError::Config(format!("{}: {m}", file.display())),
@@ -215,6 +216,7 @@ impl Qwen3VlConfig {
         }
         let t = raw.text_config;
         let v = raw.vision_config;
+        check_sizes(&t, &v)?;
         let act = t.hidden_act.as_deref().unwrap_or("silu");
         if act != "silu" {
             return Err(unsupported(format!("text hidden_act `{act}` is not supported (only silu)")));
@@ -235,6 +237,7 @@ impl Qwen3VlConfig {
             return Err(LoadError::Config(format!("{heads} attention heads is not a multiple of {kv} KV heads")));
         }
         let head_dim = t.head_dim.unwrap_or(t.hidden_size / heads);
+        check("text_config.head_dim", head_dim, 2, limits::MAX_HEAD_DIM)?;
         let rope = t.rope_parameters.as_ref().or(t.rope_scaling.as_ref());
         let rope_type = rope.and_then(|r| r.rope_type.clone().or(r.kind.clone())).unwrap_or_else(|| "default".into());
         if rope_type != "default" {
@@ -313,6 +316,44 @@ impl Qwen3VlConfig {
     }
 }
 
+/// Every size of the two configs against [`crate::limits`], before anything is derived from them.
+fn check_sizes(t: &RawText, v: &RawVision) -> Result<()> {
+    use limits::{MAX_HEADS, MAX_LAYERS, MAX_MERGE_SIZE, MAX_PATCH_SIZE, MAX_VOCAB, MAX_WIDTH};
+    let text = [
+        ("hidden_size", t.hidden_size, MAX_WIDTH),
+        ("intermediate_size", t.intermediate_size, MAX_WIDTH),
+        ("num_hidden_layers", t.num_hidden_layers, MAX_LAYERS),
+        ("num_attention_heads", t.num_attention_heads, MAX_HEADS),
+        ("num_key_value_heads", t.num_key_value_heads.unwrap_or(1), MAX_HEADS),
+        ("vocab_size", t.vocab_size, MAX_VOCAB),
+    ];
+    for (name, value, max) in text {
+        check(&format!("text_config.{name}"), value, 1, max)?;
+    }
+    let vision = [
+        ("depth", v.depth, MAX_LAYERS),
+        ("hidden_size", v.hidden_size, MAX_WIDTH),
+        ("intermediate_size", v.intermediate_size, MAX_WIDTH),
+        ("num_heads", v.num_heads, MAX_HEADS),
+        ("out_hidden_size", v.out_hidden_size, MAX_WIDTH),
+        ("num_position_embeddings", v.num_position_embeddings, limits::MAX_POSITION_EMBEDDINGS),
+        ("patch_size", v.patch_size.unwrap_or(16), MAX_PATCH_SIZE),
+        ("spatial_merge_size", v.spatial_merge_size.unwrap_or(2), MAX_MERGE_SIZE),
+        ("temporal_patch_size", v.temporal_patch_size.unwrap_or(2), MAX_MERGE_SIZE),
+    ];
+    for (name, value, max) in vision {
+        check(&format!("vision_config.{name}"), value, 1, max)?;
+    }
+    let deepstack = v.deepstack_visual_indexes.as_ref().map_or(0, Vec::len);
+    check("vision_config.deepstack_visual_indexes (entries)", deepstack, 0, MAX_LAYERS)?;
+    if let Some(s) = t.rope_parameters.as_ref().or(t.rope_scaling.as_ref()).and_then(|r| r.mrope_section.as_ref()) {
+        for &n in s {
+            check("text_config mrope_section entry", n, 0, limits::MAX_HEAD_DIM)?;
+        }
+    }
+    Ok(())
+}
+
 #[derive(Deserialize)]
 struct RawSize {
     shortest_edge: Option<usize>,
@@ -343,7 +384,7 @@ impl PreprocessConfig {
         if !file.exists() {
             return Ok(PreprocessConfig::default());
         }
-        let text = std::fs::read_to_string(&file)
+        let text = crate::files::read_text(&file, limits::MAX_TEXT_FILE_BYTES)
             .map_err(|e| LoadError::Config(format!("cannot read {}: {e}", file.display())))?;
         PreprocessConfig::parse(&text).map_err(|e| match e {
             LoadError::Config(m) => LoadError::Config(format!("{}: {m}", file.display())),
@@ -383,10 +424,39 @@ impl PreprocessConfig {
             image_mean: raw.image_mean.unwrap_or(d.image_mean),
             image_std: raw.image_std.unwrap_or(d.image_std),
         };
-        if cfg.patch_size == 0 || cfg.merge_size == 0 || cfg.temporal_patch_size == 0 || cfg.min_pixels > cfg.max_pixels
-        {
-            return Err(LoadError::Config(format!("inconsistent preprocessor settings {cfg:?}")));
+        check("patch_size", cfg.patch_size, 1, limits::MAX_PATCH_SIZE)?;
+        check("merge_size", cfg.merge_size, 1, limits::MAX_MERGE_SIZE)?;
+        check("temporal_patch_size", cfg.temporal_patch_size, 1, limits::MAX_MERGE_SIZE)?;
+        check("min_pixels (size.shortest_edge)", cfg.min_pixels, 0, limits::MAX_IMAGE_PIXELS)?;
+        check("max_pixels (size.longest_edge)", cfg.max_pixels, 1, limits::MAX_IMAGE_PIXELS)?;
+        if cfg.min_pixels > cfg.max_pixels {
+            return Err(LoadError::Config(format!(
+                "min_pixels {} is above max_pixels {}",
+                cfg.min_pixels, cfg.max_pixels
+            )));
+        }
+        if cfg.image_std.iter().any(|&s| !s.is_finite() || s <= 0.0) || cfg.image_mean.iter().any(|m| !m.is_finite()) {
+            return Err(LoadError::Config(format!(
+                "image_mean {:?} and image_std {:?} must be finite, with std positive",
+                cfg.image_mean, cfg.image_std
+            )));
         }
         Ok(cfg)
+    }
+
+    /// The processor must cut the patches the vision tower was built for: its patch, merge and
+    /// temporal sizes are the vision config's (a mismatch would feed the tower wrong patches).
+    pub fn check_against(&self, vision: &crate::VisionConfig) -> Result<()> {
+        let mine = (self.patch_size, self.merge_size, self.temporal_patch_size);
+        let tower = (vision.patch_size, vision.spatial_merge_size, vision.temporal_patch_size);
+        if mine != tower {
+            return Err(LoadError::Config(format!(
+                "preprocessor_config.json (patch_size {}, merge_size {}, temporal_patch_size {}) does not match \
+                 config.json's vision tower (patch_size {}, spatial_merge_size {}, temporal_patch_size {}); \
+                 the two files must come from the same checkpoint",
+                mine.0, mine.1, mine.2, tower.0, tower.1, tower.2
+            )));
+        }
+        Ok(())
     }
 }

@@ -5,8 +5,9 @@
 
 use crate::error::{LoadError, Result};
 
-/// The largest image side accepted (camera views are far smaller; this bounds memory on bad input).
-pub const MAX_SIDE: u32 = 16384;
+/// The largest image side accepted (camera views are far smaller; this bounds memory on bad input):
+/// [`crate::limits::MAX_IMAGE_SIDE`].
+pub const MAX_SIDE: u32 = crate::limits::MAX_IMAGE_SIDE as u32;
 
 /// An RGB image, 8 bits per channel, rows top to bottom, pixels interleaved.
 #[derive(Clone, Debug, PartialEq)]
@@ -21,10 +22,10 @@ impl Rgb8 {
         if width == 0 || height == 0 {
             return Err(LoadError::Image(format!("image of zero size ({width}×{height})")));
         }
-        if data.len() != width * height * 3 {
+        if width.checked_mul(height).and_then(|n| n.checked_mul(3)) != Some(data.len()) {
             return Err(LoadError::Image(format!(
                 "raw RGB8 image of {width}×{height} needs {} bytes, got {}",
-                width * height * 3,
+                width.saturating_mul(height).saturating_mul(3),
                 data.len()
             )));
         }
@@ -38,7 +39,7 @@ impl Rgb8 {
     /// a few LSB.
     pub fn decode(bytes: &[u8]) -> Result<Rgb8> {
         if crate::jpeg::is_jpeg(bytes) {
-            let limits = crate::jpeg::Limits { max_side: MAX_SIDE, max_bytes: 1 << 30 };
+            let limits = crate::jpeg::Limits { max_side: MAX_SIDE, max_bytes: crate::limits::MAX_DECODED_IMAGE_BYTES };
             match crate::jpeg::decode_rgb(bytes, limits) {
                 Ok(d) => return Rgb8::new(d.width, d.height, d.rgb),
                 Err(crate::jpeg::JpegError::Unsupported(_)) => {} // the image crate below
@@ -58,7 +59,7 @@ impl Rgb8 {
         let mut limits = ::image::Limits::default();
         limits.max_image_width = Some(MAX_SIDE);
         limits.max_image_height = Some(MAX_SIDE);
-        limits.max_alloc = Some(1 << 30);
+        limits.max_alloc = Some(crate::limits::MAX_DECODED_IMAGE_BYTES);
         reader.limits(limits);
         let img = reader.decode().map_err(|e| match e {
             ::image::ImageError::Limits(_) => LoadError::Image(format!(
@@ -80,10 +81,11 @@ impl Rgb8 {
         Rgb8::new(w, h, rgb.into_raw())
     }
 
-    /// Read and decode an image file.
+    /// Read and decode an image file: a regular file (a device such as `/dev/zero` or a FIFO is
+    /// refused) of at most [`crate::limits::MAX_IMAGE_FILE_BYTES`].
     pub fn open(path: &std::path::Path) -> Result<Rgb8> {
-        let bytes =
-            std::fs::read(path).map_err(|e| LoadError::Image(format!("cannot read {}: {e}", path.display())))?;
+        let bytes = crate::files::read_capped(path, crate::limits::MAX_IMAGE_FILE_BYTES)
+            .map_err(|e| LoadError::Image(format!("cannot read {}: {e}", path.display())))?;
         Rgb8::decode(&bytes).map_err(|e| match e {
             LoadError::Image(m) => LoadError::Image(format!("{}: {m}", path.display())),
             other => other,

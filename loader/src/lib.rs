@@ -7,8 +7,10 @@
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+pub mod files;
 pub mod image;
 pub mod jpeg;
+pub mod limits;
 pub mod package;
 pub mod policy;
 pub mod preprocess;

@@ -10,6 +10,7 @@
 
 use crate::error::{LoadError, Result};
 use crate::policy::{ActionStatistics, PolicyConfig};
+use crate::{files, limits};
 use crate::{Checkpoint, PreprocessConfig, Qwen3VlConfig, Tokenizer};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -106,7 +107,10 @@ impl Package {
 
     fn open_source(dir: &Path) -> Result<Package> {
         let files = read_text_files(dir)?;
-        let (vlm, heads) = source_weights(dir)?;
+        let (mut vlm, mut heads) = source_weights(dir)?;
+        // Nothing has checked a source package's values yet (convert checks what it writes).
+        vlm.check_finite();
+        heads.check_finite();
         Package::assemble(dir, PackageFormat::Source, files, Arc::new(vlm), Arc::new(heads), None)
     }
 
@@ -124,6 +128,13 @@ impl Package {
         };
         let Configs { policy, vlm, preprocess, tokenizer, statistics, files } = Configs::parse(&label, files)?;
         let mut notes = Vec::new();
+        if statistics.is_none() {
+            notes.push(format!(
+                "{label}: no statistics file ({}): the actions are returned normalized, in [-1, 1], not in robot \
+                 units; add the dataset's statistics to un-normalize them",
+                policy.statistics_file
+            ));
+        }
         if files.iter().any(|(n, _)| n == "chat_template.json") {
             notes.push(format!(
                 "{label}: chat_template.json is kept but not interpreted; the prompt is the built-in Qwen3-VL \
@@ -189,24 +200,33 @@ pub fn source_weights(dir: &Path) -> Result<(Checkpoint, Checkpoint)> {
 }
 
 /// The package's text files of a folder: the known ones, plus the statistics file the policy
-/// config names. Absent optional files are simply not listed.
+/// config names. Absent optional files are simply not listed. Each must be a regular file inside
+/// the folder (symlinks resolved; see [`crate::files::package_file`]) of at most
+/// [`limits::MAX_TEXT_FILE_BYTES`].
 pub fn read_text_files(dir: &Path) -> Result<Vec<(String, String)>> {
-    let read = |file: &Path| {
-        std::fs::read_to_string(file).map_err(|e| LoadError::Config(format!("cannot read {}: {e}", file.display())))
+    let read = |name: &str| -> Result<Option<String>> {
+        let at = |m: String| LoadError::Config(format!("{}: {m}", dir.join(name).display()));
+        let Some(file) = files::package_file(dir, name).map_err(|m| at(format!("the package {m}")))? else {
+            return Ok(None);
+        };
+        let text = files::read_text(&file, limits::MAX_TEXT_FILE_BYTES).map_err(|e| at(format!("cannot read: {e}")))?;
+        Ok(Some(text))
     };
     let mut files = Vec::new();
     for name in TEXT_FILES {
-        let file = dir.join(name);
-        if file.is_file() {
-            files.push((name.to_string(), read(&file)?));
+        if let Some(text) = read(name)? {
+            files.push((name.to_string(), text));
         }
     }
     if let Some((_, text)) = files.iter().find(|(n, _)| n == "policy_config.json") {
         let cfg = PolicyConfig::parse(text)
             .map_err(|e| config_err(&dir.join("policy_config.json").display().to_string(), e))?;
-        let stats = dir.join(&cfg.statistics_file);
-        if stats.is_file() {
-            files.push((cfg.statistics_file.clone(), read(&stats)?));
+        let stats = read(&cfg.statistics_file).map_err(|e| match e {
+            LoadError::Config(m) => LoadError::Config(format!("{m} (policy_config.json action_normalization.stats)")),
+            other => other,
+        })?;
+        if let Some(text) = stats {
+            files.push((cfg.statistics_file.clone(), text));
         }
     }
     Ok(files)
@@ -238,6 +258,7 @@ impl Configs {
             Some(t) => PreprocessConfig::parse(t).map_err(|e| config_err(&where_("preprocessor_config.json"), e))?,
             None => PreprocessConfig::default(),
         };
+        preprocess.check_against(&vlm.vision).map_err(|e| config_err(label, e))?;
         let tokenizer =
             Tokenizer::parse(need("tokenizer.json", "a policy needs the Qwen tokenizer")?).map_err(|e| match e {
                 LoadError::Tokenizer(m) => LoadError::Tokenizer(format!("{}: {m}", where_("tokenizer.json"))),
@@ -248,6 +269,14 @@ impl Configs {
                 ActionStatistics::parse(t, policy.statistics_dataset.as_deref(), policy.action_head.action_dim)
                     .map_err(|e| config_err(&where_(&policy.statistics_file), e))?,
             ),
+            None if policy.statistics_named => {
+                return Err(LoadError::Config(format!(
+                    "{}: policy_config.json names the statistics file `{}` (action_normalization.stats) but the \
+                     package has no such file; without it the actions would stay normalized. Add the file, or \
+                     remove the field to run with normalized actions on purpose",
+                    label, policy.statistics_file
+                )))
+            }
             None => None,
         };
         Ok(Configs { policy, vlm, preprocess, tokenizer, statistics, files })

@@ -3,6 +3,7 @@
 //! `dataset_statistics.json` (the statistics that turn normalized actions back into robot units).
 
 use crate::error::{LoadError, Result};
+use crate::limits::{self, check};
 use serde::Deserialize;
 use std::path::Path;
 
@@ -72,6 +73,9 @@ pub struct PolicyConfig {
     pub prompt: String,
     pub normalization_mode: NormMode,
     pub statistics_file: String,
+    /// Whether `action_normalization.stats` names the statistics file (then it must be there);
+    /// false when `statistics_file` is the default, which may be absent.
+    pub statistics_named: bool,
     pub statistics_dataset: Option<String>,
 }
 
@@ -140,7 +144,8 @@ fn bad(m: String) -> LoadError {
 impl PolicyConfig {
     pub fn open(dir: &Path) -> Result<PolicyConfig> {
         let file = dir.join("policy_config.json");
-        let text = std::fs::read_to_string(&file).map_err(|e| bad(format!("cannot read {}: {e}", file.display())))?;
+        let text = crate::files::read_text(&file, limits::MAX_TEXT_FILE_BYTES)
+            .map_err(|e| bad(format!("cannot read {}: {e}", file.display())))?;
         PolicyConfig::parse(&text).map_err(|e| match e {
             LoadError::Config(m) => bad(format!("{}: {m}", file.display())),
             other => other,
@@ -195,6 +200,7 @@ impl PolicyConfig {
             num_timestep_buckets: h.num_timestep_buckets.unwrap_or(1000),
             num_inference_steps: h.num_inference_steps.unwrap_or(4),
         };
+        check_sizes(&world_adapter, &action_head)?;
         if action_head.ffn_size != 4 * hidden {
             return Err(bad(format!(
                 "action_head.ffn_size {} must be 4 × hidden_size ({})",
@@ -218,15 +224,24 @@ impl PolicyConfig {
             "q99" => NormMode::Q99,
             other => return Err(bad(format!("action_normalization.mode `{other}` is not min_max or q99"))),
         };
+        let cameras = r.cameras.unwrap_or_else(|| vec!["primary".into(), "wrist".into()]);
+        check("cameras (entries)", cameras.len(), 1, limits::MAX_CAMERAS)?;
+        if let Some([w, h]) = r.image_size {
+            limits::check_image_size("image_size", w, h)?;
+        }
+        if let VlmFeatures::Layer(n) = vlm_features {
+            check("vlm_features.layer", n, 0, limits::MAX_LAYERS)?;
+        }
         Ok(PolicyConfig {
             architecture,
             vlm_features,
             world_adapter,
             action_head,
-            cameras: r.cameras.unwrap_or_else(|| vec!["primary".into(), "wrist".into()]),
+            cameras,
             image_size: r.image_size,
             prompt,
             normalization_mode,
+            statistics_named: n.stats.is_some(),
             statistics_file: n.stats.unwrap_or_else(|| "dataset_statistics.json".into()),
             statistics_dataset: n.dataset,
         })
@@ -236,6 +251,37 @@ impl PolicyConfig {
     pub fn prompt_for(&self, instruction: &str) -> String {
         self.prompt.replace("{instruction}", instruction)
     }
+}
+
+/// The adapter's and the head's sizes against [`crate::limits`] (zero where it makes no sense).
+fn check_sizes(a: &AdapterSizes, h: &HeadSizes) -> Result<()> {
+    use limits::{MAX_HEADS, MAX_LAYERS, MAX_TOKENS, MAX_WIDTH};
+    let sizes = [
+        ("world_adapter.num_queries", a.num_queries, 1, MAX_TOKENS),
+        ("world_adapter.num_layers", a.num_layers, 0, MAX_LAYERS),
+        ("world_adapter.hidden_size", a.hidden_size, 1, MAX_WIDTH),
+        ("world_adapter.num_heads", a.num_heads, 1, MAX_HEADS),
+        ("world_adapter.ffn_size", a.ffn_size, 1, MAX_WIDTH),
+        ("action_head.hidden_size", h.hidden_size, 1, MAX_WIDTH),
+        ("action_head.num_heads", h.num_heads, 1, MAX_HEADS),
+        ("action_head.num_layers", h.num_layers, 1, MAX_LAYERS),
+        ("action_head.ffn_size", h.ffn_size, 1, 4 * MAX_WIDTH),
+        ("action_head.output_dim", h.output_dim, 1, MAX_WIDTH),
+        ("action_head.mlp_hidden_size", h.mlp_hidden_size, 1, MAX_WIDTH),
+        ("action_head.num_future_tokens", h.num_future_tokens, 0, MAX_TOKENS),
+        ("action_head.max_seq_len", h.max_seq_len, 1, MAX_TOKENS),
+        ("action_head.action_dim", h.action_dim, 1, limits::MAX_ACTION_DIM),
+        ("action_head.state_dim", h.state_dim, 0, limits::MAX_ACTION_DIM),
+        ("action_head.action_horizon", h.action_horizon, 1, limits::MAX_HORIZON),
+        ("action_head.num_inference_steps", h.num_inference_steps, 1, limits::MAX_FLOW_STEPS),
+    ];
+    for (what, value, min, max) in sizes {
+        check(what, value, min, max)?;
+    }
+    if !a.norm_eps.is_finite() || a.norm_eps <= 0.0 {
+        return Err(bad(format!("world_adapter.norm_eps {} must be a positive number", a.norm_eps)));
+    }
+    Ok(())
 }
 
 /// Per-dimension action statistics of one dataset.
@@ -303,6 +349,15 @@ impl ActionStatistics {
         let mask = raw.mask.unwrap_or_else(|| vec![true; action_dim]);
         if mask.len() != action_dim {
             return Err(bad(format!("action `mask` has {} values for action_dim {action_dim}", mask.len())));
+        }
+        for (lo_name, hi_name, lo, hi) in [("min", "max", &min, &max), ("q01", "q99", &q01, &q99)] {
+            if let Some(j) = (0..action_dim).find(|&j| lo[j] > hi[j]) {
+                return Err(bad(format!(
+                    "action `{lo_name}` {} is above `{hi_name}` {} in dimension {j}; the statistics are swapped \
+                     or corrupt (un-normalizing with them would mirror the actions)",
+                    lo[j], hi[j]
+                )));
+            }
         }
         Ok(ActionStatistics { min, max, q01, q99, mask })
     }

@@ -19,9 +19,12 @@ impl Tokenizer {
                 file.display()
             )));
         }
-        let inner = tokenizers::Tokenizer::from_file(&file)
-            .map_err(|e| LoadError::Tokenizer(format!("{}: not a valid tokenizer.json ({e})", file.display())))?;
-        Ok(Tokenizer { inner })
+        let text = crate::files::read_text(&file, crate::limits::MAX_TEXT_FILE_BYTES)
+            .map_err(|e| LoadError::Tokenizer(format!("cannot read {}: {e}", file.display())))?;
+        Tokenizer::parse(&text).map_err(|e| match e {
+            LoadError::Tokenizer(m) => LoadError::Tokenizer(format!("{}: {m}", file.display())),
+            other => other,
+        })
     }
 
     /// A tokenizer from the text of a `tokenizer.json` (e.g. embedded in a converted policy).

@@ -1,8 +1,11 @@
 //! Writing safetensors files tensor by tensor, so multi-GB checkpoints (synthesized or converted)
 //! never need to sit in memory at once. The header is computed up front from the shapes; data is
-//! streamed in the same order. Files are written to `<path>.partial` and renamed when complete.
+//! streamed in the same order. Files are written to a temporary file of a unique name beside the
+//! destination ([`crate::files::TempFile`]) and linked into place when complete, only if nothing is
+//! there: no existing file (the user's `X.partial` included) is ever truncated, replaced or deleted.
 
 use crate::error::{LoadError, Result};
+use crate::files::TempFile;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -41,10 +44,10 @@ pub struct Writer {
     specs: Vec<Spec>,
     next: usize,
     out: std::io::BufWriter<std::fs::File>,
+    /// Removed when dropped unless persisted by `finish`.
+    temp: TempFile,
     tmp: PathBuf,
     path: PathBuf,
-    /// Set once the file is complete at its path; until then dropping removes the temp file.
-    committed: bool,
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> LoadError {
@@ -88,14 +91,16 @@ impl Writer {
         while header.len() % 8 != 0 {
             header.push(' ');
         }
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".partial");
-        let tmp = PathBuf::from(tmp);
-        let file = std::fs::File::create(&tmp).map_err(|e| io(&tmp, e))?;
+        if std::fs::symlink_metadata(path).is_ok() {
+            return Err(io(path, "already exists; nothing is overwritten (remove it or write elsewhere)"));
+        }
+        let (temp, file) =
+            TempFile::beside(path).map_err(|e| io(path, format!("cannot create a file beside it ({e})")))?;
+        let tmp = temp.path().to_path_buf();
         let mut out = std::io::BufWriter::with_capacity(1 << 22, file);
         out.write_all(&(header.len() as u64).to_le_bytes()).map_err(|e| io(&tmp, e))?;
         out.write_all(header.as_bytes()).map_err(|e| io(&tmp, e))?;
-        Ok(Writer { specs, next: 0, out, tmp, path: path.to_path_buf(), committed: false })
+        Ok(Writer { specs, next: 0, out, temp, tmp, path: path.to_path_buf() })
     }
 
     /// The next tensor's spec, if any remain.
@@ -137,23 +142,16 @@ impl Writer {
         Ok(())
     }
 
-    /// Finish: every declared tensor must have been written; then the file appears at its path.
+    /// Finish: every declared tensor must have been written; then the file appears at its path
+    /// (refused if something appeared there meanwhile). On any error the temporary file goes.
     pub fn finish(mut self) -> Result<()> {
         if self.next != self.specs.len() {
             return Err(io(&self.path, format!("only {} of {} tensors written", self.next, self.specs.len())));
         }
         self.out.flush().map_err(|e| io(&self.tmp, e))?;
         self.out.get_ref().sync_all().map_err(|e| io(&self.tmp, e))?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| io(&self.path, e))?;
-        self.committed = true;
-        Ok(())
-    }
-}
-
-impl Drop for Writer {
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+        let Writer { out, temp, path, .. } = self;
+        drop(out);
+        temp.persist_new(&path).map_err(|e| io(&path, e))
     }
 }

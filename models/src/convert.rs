@@ -17,6 +17,7 @@ use crate::presets::package_manifest;
 use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
+use worldtokens_loader::checkpoint::first_non_finite;
 use worldtokens_loader::package::{
     embedded_files, read_text_files, source_weights, Configs, DTYPE_KEY, FILE_PREFIX, FORMAT, FORMAT_KEY,
 };
@@ -192,17 +193,13 @@ fn stored_dtype(placement: Placement, elem: Elem, dtype: StoreDtype) -> StoreDty
     }
 }
 
-/// The first non-finite element, read straight from the bytes (no copy of multi-GB tensors).
-fn first_non_finite(elem: Elem, bytes: &[u8]) -> Option<usize> {
+/// The checkpoint reader's dtype for a source element type (`None` for non-float ones).
+fn file_dtype(elem: Elem) -> Option<FileDtype> {
     match elem {
-        Elem::F64 => {
-            bytes.chunks_exact(8).position(|c| !f64::from_le_bytes(c.try_into().expect("8 bytes")).is_finite())
-        }
-        Elem::F32 => bytes
-            .chunks_exact(4)
-            .position(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & 0x7f80_0000 == 0x7f80_0000),
-        Elem::F16 => bytes.chunks_exact(2).position(|c| u16::from_le_bytes([c[0], c[1]]) & 0x7c00 == 0x7c00),
-        Elem::BF16 => bytes.chunks_exact(2).position(|c| u16::from_le_bytes([c[0], c[1]]) & 0x7f80 == 0x7f80),
+        Elem::F64 => Some(FileDtype::F64),
+        Elem::F32 => Some(FileDtype::F32),
+        Elem::F16 => Some(FileDtype::F16),
+        Elem::BF16 => Some(FileDtype::BF16),
         Elem::Other(_) => None,
     }
 }
@@ -216,22 +213,16 @@ fn decode_one(elem: Elem, bytes: &[u8], i: usize) -> f64 {
                 Elem::F32 => 4,
                 _ => 2,
             };
-            decode(elem, &bytes[n * i..n * (i + 1)])[0] as f64
+            decode(elem, &bytes[n * i..n * (i + 1)]).ok().and_then(|v| v.first().copied()).unwrap_or(f32::NAN) as f64
         }
         Elem::Other(_) => f64::NAN,
     }
 }
 
 /// The values as f32, through the checkpoint reader's own decoding.
-fn decode(elem: Elem, bytes: &[u8]) -> Vec<f32> {
-    let dtype = match elem {
-        Elem::F64 => FileDtype::F64,
-        Elem::F32 => FileDtype::F32,
-        Elem::F16 => FileDtype::F16,
-        Elem::BF16 => FileDtype::BF16,
-        Elem::Other(_) => return Vec::new(),
-    };
-    TensorData { name: "", dtype, shape: &[], bytes }.to_f32().unwrap_or_default()
+fn decode(elem: Elem, bytes: &[u8]) -> Result<Vec<f32>> {
+    let Some(dtype) = file_dtype(elem) else { return Ok(Vec::new()) };
+    Ok(TensorData { name: "", dtype, shape: &[], bytes }.to_f32()?)
 }
 
 /// Convert `src` into the file `out` (written to `<out>.partial`, renamed when complete, so a
@@ -319,7 +310,7 @@ fn plan(source: &Source, by_engine: &HashMap<&str, &str>, w: &WeightSpec, dtype:
 fn write_tensor(w: &mut Writer, source: &Source, key: &str, spec: &Spec) -> Result<()> {
     let (elem, _) = source.meta(key).expect("checked by plan");
     let bytes = source.bytes(key)?;
-    if let Some(i) = first_non_finite(elem, &bytes) {
+    if let Some(i) = file_dtype(elem).and_then(|d| first_non_finite(d, &bytes)) {
         return Err(bad(format!(
             "{}: tensor `{key}` has a non-finite value (NaN or infinity) at element {i}",
             source.what
@@ -334,7 +325,7 @@ fn write_tensor(w: &mut Writer, source: &Source, key: &str, spec: &Spec) -> Resu
     }
     // Narrowing rounds to nearest even; a value that overflows the target dtype is refused (the
     // check above saw the source values, which may be finite where these are not).
-    let values = decode(elem, &bytes);
+    let values = decode(elem, &bytes)?;
     let overflows = |v: f32| match spec.dtype {
         StoreDtype::F32 => !v.is_finite(),
         StoreDtype::F16 => !half::f16::from_f32(v).is_finite(),

@@ -37,6 +37,15 @@ pub(super) struct Frame {
     pub(super) mcuy: usize,
     pub(super) allocated: bool,
     pub(super) progressive: bool,
+    /// Blocks decoded by the scans so far (bounded per block of the frame, see `limits`).
+    pub(super) visits: u64,
+}
+
+impl Frame {
+    /// 8×8 blocks of all components' padded planes.
+    pub(super) fn blocks(&self) -> u64 {
+        self.comps.iter().map(|c| (c.stride / 8 * self.mcuy * c.v) as u64).sum()
+    }
 }
 
 /// A vector of `n` copies of `v`, or TooLarge where the allocation fails.

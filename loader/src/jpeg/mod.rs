@@ -88,6 +88,7 @@ mod zigzag;
 
 pub use error::JpegError;
 
+use crate::limits::{MAX_JPEG_BLOCK_VISITS_PER_BLOCK, MAX_JPEG_SCANS};
 use bits::next_marker;
 use color::ColorSpace;
 use error::{invalid, unsupported, Result};
@@ -464,7 +465,8 @@ impl<'a> Decoder<'a> {
                 self.limits.max_bytes
             )));
         }
-        self.frame = Some(Frame { width, height, comps, hmax, vmax, mcux, mcuy, allocated: false, progressive });
+        self.frame =
+            Some(Frame { width, height, comps, hmax, vmax, mcux, mcuy, allocated: false, progressive, visits: 0 });
         Ok(())
     }
 
@@ -474,6 +476,20 @@ impl<'a> Decoder<'a> {
         let Some(mut frame) = self.frame.take() else {
             return invalid("scan (SOS) before the frame header (SOF)");
         };
+        // Bounded work: at most MAX_JPEG_SCANS scans, and at most MAX_JPEG_BLOCK_VISITS_PER_BLOCK
+        // block decodes per block of the frame over all of them (a few bytes of end-of-band runs
+        // can sweep a large frame once per scan).
+        if self.scans >= MAX_JPEG_SCANS {
+            return invalid(format!(
+                "more than {MAX_JPEG_SCANS} scans (libjpeg-turbo's own fuzzers stop at 500; encoders write about 10)"
+            ));
+        }
+        if frame.visits > MAX_JPEG_BLOCK_VISITS_PER_BLOCK * frame.blocks() {
+            return invalid(format!(
+                "its scans decode every block more than {MAX_JPEG_BLOCK_VISITS_PER_BLOCK} times over \
+                 (encoders need about 6)"
+            ));
+        }
         // The colour space is libjpeg's guess once the header is complete (at the first SOS).
         if self.color.is_none() {
             let ids: Vec<u8> = frame.comps.iter().map(|c| c.id).collect();

@@ -128,6 +128,9 @@ pub(super) fn decode_scan(cx: &ScanContext, frame: &mut Frame, seg: &[u8], start
         frame.allocated = true;
     }
 
+    let per_unit: usize =
+        if single { 1 } else { members.iter().map(|m| frame.comps[m.0].h * frame.comps[m.0].v).sum() };
+    frame.visits += (units * per_unit) as u64;
     let restart = cx.restart_interval;
     let mut bits = Bits::new(cx.data, start);
     let mut preds = [0i32; 4];

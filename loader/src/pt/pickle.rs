@@ -5,15 +5,20 @@
 //! the allow-list in `globals.rs`, `REDUCE` applies those as data constructors, the opcodes
 //! `torch.save` never writes (INST, OBJ, EXT*, protocol 0's text forms, out-of-band buffers) are
 //! refused, and BUILD is accepted only on a dict (its state, a state dict's `_metadata`, is
-//! ignored). The stack, memo, object count and nesting are bounded, so a hostile or truncated
-//! pickle yields an error, never a panic or an allocation out of proportion to the file. The result
-//! is flattened into dotted names for the archive API.
+//! ignored). The stack, memo, object count and nesting are bounded, and so are the work and the
+//! bytes: the opcodes executed ([`MAX_PICKLE_OPS`]) and every byte of strings and names the reader
+//! materializes, each copy counted ([`MAX_PICKLE_MATERIALIZED_BYTES`]: a 12 KB pickle that shares one
+//! long key through the memo and reaches it a million times would otherwise spell out gigabytes of
+//! names). So a hostile or truncated pickle yields an error, never a panic, an allocation out of
+//! proportion to the file or a run of minutes. The result is flattened into dotted names for the
+//! archive API.
 
 use super::dtype::PtDtype;
 use super::globals::Global;
 use super::opcodes::{op, opcode_name};
 use super::problem::{Cx, CORRUPT, RESAVE};
 use crate::error::{LoadError, Result};
+use crate::limits::{MAX_PICKLE_MATERIALIZED_BYTES, MAX_PICKLE_OPS};
 use std::collections::HashMap;
 
 /// Real state-dict pickles take ~100 bytes a tensor; this is far above any model's.
@@ -47,7 +52,8 @@ pub(super) fn load(cx: &Cx, pickle: &[u8]) -> Result<Flat> {
         ));
     }
     let vm = Vm::run(cx, pickle)?;
-    let mut flat = Flat { tensors: Vec::new(), other: Vec::new(), budget: VISIT_BUDGET };
+    let bytes = MAX_PICKLE_MATERIALIZED_BYTES.saturating_sub(vm.materialized);
+    let mut flat = Flat { tensors: Vec::new(), other: Vec::new(), budget: VISIT_BUDGET, bytes };
     vm.flatten(vm.root, String::new(), 0, &mut flat)?;
     Ok(flat)
 }
@@ -93,6 +99,27 @@ pub(super) struct Flat {
     pub(super) other: Vec<(String, String)>,
     /// Objects still to visit.
     budget: usize,
+    /// Bytes of names and descriptions still to be made.
+    bytes: usize,
+}
+
+impl Flat {
+    /// Charge `n` bytes about to be materialized against the budget.
+    fn spend(&mut self, cx: &Cx, n: usize) -> Result<()> {
+        self.bytes = self.bytes.checked_sub(n).ok_or_else(|| too_many_bytes(cx))?;
+        Ok(())
+    }
+}
+
+fn too_many_bytes(cx: &Cx) -> LoadError {
+    cx.err(
+        format!(
+            "would make the reader spell out more than {} MiB of names and strings (counting each copy of \
+             a shared one)",
+            MAX_PICKLE_MATERIALIZED_BYTES >> 20
+        ),
+        RESAVE,
+    )
 }
 
 struct Vm<'c, 'p> {
@@ -103,15 +130,28 @@ struct Vm<'c, 'p> {
     marks: Vec<usize>,
     memo: HashMap<u32, Id>,
     root: Id,
+    /// Bytes of strings copied out of the arena so far (storage and tensor keys).
+    materialized: usize,
 }
 
 impl<'c, 'p> Vm<'c, 'p> {
     /// Interprets the pickle up to STOP.
     fn run(cx: &'c Cx<'p>, data: &[u8]) -> Result<Vm<'c, 'p>> {
-        let mut vm = Vm { cx, objs: Vec::new(), stack: Vec::new(), marks: Vec::new(), memo: HashMap::new(), root: 0 };
+        let mut vm = Vm {
+            cx,
+            objs: Vec::new(),
+            stack: Vec::new(),
+            marks: Vec::new(),
+            memo: HashMap::new(),
+            root: 0,
+            materialized: 0,
+        };
         let mut inp = Input { data, pos: 0 };
-        loop {
+        for ops in 0.. {
             let at = inp.pos;
+            if ops >= MAX_PICKLE_OPS {
+                return Err(cx.err(format!("its pickle runs more than {MAX_PICKLE_OPS} opcodes"), RESAVE));
+            }
             let Some(&code) = data.get(at) else {
                 return Err(vm.bad(at, "ends before its STOP opcode"));
             };
@@ -124,6 +164,16 @@ impl<'c, 'p> Vm<'c, 'p> {
                 return Ok(vm);
             }
         }
+        unreachable!("the opcode count is bounded above")
+    }
+
+    /// Charge `n` bytes about to be copied out of the arena.
+    fn spend(&mut self, n: usize) -> Result<(), Step> {
+        self.materialized = self.materialized.saturating_add(n);
+        if self.materialized > MAX_PICKLE_MATERIALIZED_BYTES {
+            return Err(Step::Err(too_many_bytes(self.cx)));
+        }
+        Ok(())
     }
 
     fn bad(&self, at: usize, what: &str) -> LoadError {
@@ -337,6 +387,7 @@ impl<'c, 'p> Vm<'c, 'p> {
             op::BINPERSID => {
                 let pid = self.pop()?;
                 let storage = self.persistent_load(pid)?;
+                self.spend(storage.key.len())?;
                 self.push(Obj::Storage(Box::new(storage)))?;
             }
             _ => {
@@ -371,6 +422,7 @@ impl<'c, 'p> Vm<'c, 'p> {
                     return Err(msg(format!("a tensor's storage is {}", self.what(a[0]))));
                 };
                 let (key, dtype) = (s.key.clone(), s.dtype);
+                self.spend(key.len())?;
                 let offset = self.index(a[1])?;
                 let shape = self.indices(a[2])?;
                 let mut strides = self.indices(a[3])?;
@@ -404,6 +456,9 @@ impl<'c, 'p> Vm<'c, 'p> {
                 if enc != "latin1" && enc != "latin-1" {
                     return Err(msg(format!("_codecs.encode with encoding `{enc}`")));
                 }
+                let n = s.len();
+                self.spend(n)?;
+                let Obj::Str(s) = &self.objs[a[0]] else { unreachable!("matched above") };
                 if s.chars().any(|c| u32::from(c) > 0xFF) {
                     return Err(msg("_codecs.encode of a string outside Latin-1"));
                 }
@@ -558,13 +613,17 @@ impl<'c, 'p> Vm<'c, 'p> {
             );
         }
         out.budget -= 1;
-        let join = |key: &str| if name.is_empty() { key.to_string() } else { format!("{name}.{key}") };
+        // Every name made is charged before it is made: the child's name is this one, a dot and the key.
+        let join = |key: &str, out: &mut Flat| -> Result<String> {
+            out.spend(cx, name.len() + 1 + key.len())?;
+            Ok(if name.is_empty() { key.to_string() } else { format!("{name}.{key}") })
+        };
         match &self.objs[id] {
             Obj::Dict(items) if !items.is_empty() => {
                 for &(k, v) in items {
-                    let key = match &self.objs[k] {
-                        Obj::Str(s) => s.clone(),
-                        Obj::Int(i) => i.to_string(),
+                    let child = match &self.objs[k] {
+                        Obj::Str(s) => join(s, out)?,
+                        Obj::Int(i) => join(&i.to_string(), out)?,
                         _ => {
                             return Err(cx.err(
                                 format!("`{name}` has a key that is {}, not a string or integer", self.what(k)),
@@ -572,18 +631,28 @@ impl<'c, 'p> Vm<'c, 'p> {
                             ))
                         }
                     };
-                    self.flatten(v, join(&key), depth + 1, out)?;
+                    self.flatten(v, child, depth + 1, out)?;
                 }
             }
             Obj::List(items) | Obj::Tuple(items) if !items.is_empty() => {
                 for (i, &v) in items.iter().enumerate() {
-                    self.flatten(v, join(&i.to_string()), depth + 1, out)?;
+                    let child = join(&i.to_string(), out)?;
+                    self.flatten(v, child, depth + 1, out)?;
                 }
             }
-            Obj::Tensor(t) => out.tensors.push((name, (**t).clone())),
+            Obj::Tensor(t) => {
+                out.spend(cx, t.key.len() + 16 * (t.shape.len() + t.strides.len()))?;
+                out.tensors.push((name, (**t).clone()))
+            }
             // An empty top-level dict is an empty checkpoint, not an entry.
             Obj::Dict(_) if depth == 0 => {}
-            o => out.other.push((name, describe(o))),
+            o => {
+                // Describing a string reads all of it (to count its characters).
+                out.spend(cx, if let Obj::Str(s) = o { s.len() } else { 0 })?;
+                let d = describe(o);
+                out.spend(cx, d.len())?;
+                out.other.push((name, d))
+            }
         }
         Ok(())
     }
