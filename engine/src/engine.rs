@@ -40,6 +40,50 @@ impl Counters {
     }
 }
 
+/// What the device reported outside any error scope: that it was lost, and errors no scope
+/// captured (wgpu's default for those is a panic; the engine turns them into errors instead).
+#[derive(Debug, Default)]
+pub(crate) struct Health {
+    lost: Mutex<Option<String>>,
+    uncaptured: Mutex<Vec<String>>,
+}
+
+impl Health {
+    /// Route the device's loss and its uncaptured errors here instead of panicking.
+    fn watch(self: &Arc<Self>, device: &wgpu::Device) {
+        let h = self.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            let m = if message.is_empty() { format!("{reason:?}") } else { format!("{reason:?}: {message}") };
+            *h.lost.lock().unwrap_or_else(|p| p.into_inner()) = Some(m);
+        });
+        let h = self.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            let mut errors = h.uncaptured.lock().unwrap_or_else(|p| p.into_inner());
+            if errors.len() < 16 {
+                errors.push(e.to_string());
+            }
+        }));
+    }
+
+    /// An error if the device is lost or has reported an error nobody captured (taken, so it is
+    /// reported once). With `poll`, a non-blocking poll first gives wgpu the chance to notice a
+    /// loss (its callback runs from polls).
+    pub(crate) fn check(&self, device: &wgpu::Device, poll: bool) -> Result<()> {
+        if poll && self.lost.lock().map_or(true, |l| l.is_none()) {
+            let _ = device.poll(wgpu::PollType::Poll);
+        }
+        if let Some(m) = self.lost.lock().unwrap_or_else(|p| p.into_inner()).clone() {
+            return Err(Error::DeviceLost(m));
+        }
+        let mut errors = self.uncaptured.lock().unwrap_or_else(|p| p.into_inner());
+        if !errors.is_empty() {
+            let all = std::mem::take(&mut *errors);
+            return Err(Error::Gpu(format!("an earlier GPU operation failed: {}", all.join("; "))));
+        }
+        Ok(())
+    }
+}
+
 /// What the kernels may use on this device, after `DeviceOptions::no_optional_features`.
 #[derive(Debug, Clone, Copy)]
 pub struct Caps {
@@ -85,6 +129,7 @@ pub struct Engine {
     /// `DeviceOptions::unchecked_shaders`).
     pub unchecked_shaders: bool,
     pub(crate) counters: Arc<Counters>,
+    pub(crate) health: Arc<Health>,
     pipelines: Mutex<HashMap<KernelKey, wgpu::ComputePipeline>>,
 }
 
@@ -99,14 +144,47 @@ impl Engine {
         };
         let tuning = Tuning::for_device(gpu.info.device_type);
         let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);
+        let health = Arc::new(Health::default());
+        health.watch(&gpu.device);
         Ok(Engine {
             gpu,
             caps,
             tuning,
             unchecked_shaders,
             counters: Arc::new(Counters::default()),
+            health,
             pipelines: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// An error if the device was lost (`Error::DeviceLost`) or reported an error outside any
+    /// error scope since the last check; every operation of the engine and its graphs checks
+    /// this first, so after a loss each call fails with that error instead of aborting.
+    pub fn check_device(&self) -> Result<()> {
+        self.health.check(&self.gpu.device, true)
+    }
+
+    /// Whether a tensor of `shape` in `dtype` (rows padded to `row_stride` elements, or to the
+    /// last dimension when `None`) fits in one buffer on this adapter, without creating it: the
+    /// check a loader makes before converting a large weight on the host.
+    pub fn check_fits(&self, name: &str, shape: &[usize], dtype: DType, row_stride: Option<usize>) -> Result<()> {
+        let cols = shape.last().copied().unwrap_or(1);
+        let rows: usize = shape[..shape.len().saturating_sub(1)].iter().product();
+        let bytes =
+            (rows as u64).saturating_mul(row_stride.unwrap_or(cols) as u64).saturating_mul(dtype.bytes() as u64);
+        self.check_buffer_size(name, bytes)
+    }
+
+    fn check_buffer_size(&self, name: &str, bytes: u64) -> Result<()> {
+        let size = bytes.max(16).div_ceil(16).saturating_mul(16);
+        if size > self.gpu.limits.max_buffer_size {
+            return Err(Error::Limit(format!(
+                "tensor `{name}` needs {size} bytes but this adapter's max_buffer_size is {}; use a narrower \
+                 dtype (bf16/f16), a smaller model, or an adapter with larger limits",
+                self.gpu.limits.max_buffer_size
+            )));
+        }
+        Ok(())
     }
 
     pub fn counters(&self) -> CounterSnapshot {
@@ -119,6 +197,7 @@ impl Engine {
 
     /// The compiled pipeline for a specialization, compiling it on first use.
     pub(crate) fn pipeline(&self, key: &KernelKey) -> Result<wgpu::ComputePipeline> {
+        self.health.check(&self.gpu.device, false)?;
         let mut cache = self.pipelines.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
         if let Some(p) = cache.get(key) {
             return Ok(p.clone());
@@ -154,27 +233,32 @@ impl Engine {
         Ok(pipeline)
     }
 
-    fn buffer(&self, name: &str, bytes: usize) -> Result<wgpu::Buffer> {
+    fn buffer(&self, name: &str, bytes: u64) -> Result<wgpu::Buffer> {
+        self.check_device()?;
+        self.check_buffer_size(name, bytes)?;
         // Round up to 16 bytes: kernels read weights as vec4.
-        let size = (bytes.max(16) as u64).div_ceil(16) * 16;
-        if size > self.gpu.limits.max_buffer_size {
-            return Err(Error::Limit(format!(
-                "tensor `{name}` needs {size} bytes but this adapter's max_buffer_size is {}",
-                self.gpu.limits.max_buffer_size
-            )));
-        }
-        Counters::add(&self.counters.buffers);
-        Ok(self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+        let size = bytes.max(16).div_ceil(16) * 16;
+        // Out of memory is an error naming the tensor, not wgpu's default panic.
+        let scope = self.gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let buffer = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(name),
             size,
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
             mapped_at_creation: false,
-        }))
+        });
+        if let Some(err) = pollster::block_on(scope.pop()) {
+            return Err(Error::Limit(format!(
+                "the adapter is out of memory creating tensor `{name}` ({size} bytes): {err}; the weights and \
+                 activations do not fit this adapter's memory (use a narrower dtype, a smaller model or a larger GPU)"
+            )));
+        }
+        Counters::add(&self.counters.buffers);
+        Ok(buffer)
     }
 
     fn tensor_in(&self, name: &str, shape: &[usize], dtype: DType, row_stride: usize) -> Result<Tensor> {
         let rows: usize = shape[..shape.len().saturating_sub(1)].iter().product();
-        let bytes = rows * row_stride * dtype.bytes();
+        let bytes = (rows as u64).saturating_mul(row_stride as u64).saturating_mul(dtype.bytes() as u64);
         Ok(Tensor {
             buffer: self.buffer(name, bytes)?,
             name: name.into(),
@@ -225,11 +309,11 @@ impl Engine {
         let cols = shape.last().copied().unwrap_or(1);
         let stride = cols.div_ceil(8) * 8;
         let rows = n / cols.max(1);
+        let t = Tensor { weight: true, ..self.tensor_in(name, shape, dtype, stride)? };
         let mut padded = vec![0f32; rows * stride];
         for r in 0..rows {
             padded[r * stride..r * stride + cols].copy_from_slice(&data[r * cols..(r + 1) * cols]);
         }
-        let t = Tensor { weight: true, ..self.tensor_in(name, shape, dtype, stride)? };
         self.gpu.queue.write_buffer(&t.buffer, 0, &dtype.encode(&padded));
         Ok(t)
     }
@@ -237,12 +321,13 @@ impl Engine {
     /// Wait until every queued upload has reached the device (uploads are otherwise flushed by
     /// the next submit); for honest load timings.
     pub fn finish_uploads(&self) -> Result<()> {
+        self.check_device()?;
         self.gpu.queue.submit([]);
         self.gpu
             .device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::Gpu(format!("waiting for uploads: {e}")))?;
-        Ok(())
+        self.check_device()
     }
 
     /// A weight whose bytes are already in `dtype` (little-endian, row-major, as safetensors stores
@@ -278,6 +363,7 @@ impl Engine {
 
     /// Overwrite an f32 tensor (or view) with `data` (rows × cols values).
     pub fn write(&self, t: &Tensor, data: &[f32]) -> Result<()> {
+        self.health.check(&self.gpu.device, false)?;
         t.expect_dtype(DType::F32, "write")?;
         if data.len() != t.len() {
             return Err(Error::Shape(format!(
@@ -301,6 +387,7 @@ impl Engine {
 
     /// Overwrite a u32 tensor (indices, masks) with `data`.
     pub fn write_u32(&self, t: &Tensor, data: &[u32]) -> Result<()> {
+        self.health.check(&self.gpu.device, false)?;
         t.expect_dtype(DType::U32, "write_u32")?;
         if data.len() != t.len() || !t.is_contiguous() {
             return Err(Error::Shape(format!(
@@ -317,6 +404,7 @@ impl Engine {
     /// Read an f32 tensor (or view) back, waiting for all submitted work. For tests and tools; a
     /// graph reads its outputs through persistent staging buffers instead.
     pub fn read(&self, t: &Tensor) -> Result<Vec<f32>> {
+        self.check_device()?;
         t.expect_dtype(DType::F32, "read")?;
         if t.is_empty() {
             return Ok(Vec::new());
@@ -327,7 +415,10 @@ impl Engine {
         let mut enc = self.gpu.device.create_command_encoder(&Default::default());
         enc.copy_buffer_to_buffer(&t.buffer, start, &staging, 0, size);
         self.gpu.queue.submit([enc.finish()]);
-        let raw = map_read(&self.gpu.device, &staging, size)?;
+        let raw = map_read(&self.gpu.device, &staging, size);
+        // A loss during the copy shows as a failed map: say what happened.
+        self.check_device()?;
+        let raw = raw?;
         let all: &[f32] = bytemuck::cast_slice(&raw);
         let mut out = Vec::with_capacity(t.len());
         for r in 0..t.rows() {

@@ -18,6 +18,9 @@ pub enum Error {
     Limit(String),
     /// The GPU reported an error while running or reading back.
     Gpu(String),
+    /// The device is gone (destroyed, reset after a fault or timeout, driver crash): nothing more
+    /// can run on this `Engine`; a new one may be created.
+    DeviceLost(String),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
@@ -37,6 +40,11 @@ impl fmt::Display for Error {
             Error::Shader { kernel, message } => write!(f, "shader `{kernel}` failed: {message}"),
             Error::Limit(m) => write!(f, "adapter limit exceeded: {m}"),
             Error::Gpu(m) => write!(f, "GPU error: {m}"),
+            Error::DeviceLost(m) => write!(
+                f,
+                "the GPU device was lost ({m}); nothing more can run on this engine: drop it and everything made \
+                 with it (policies, compiled steps) and create a new one"
+            ),
         }
     }
 }

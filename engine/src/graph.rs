@@ -4,11 +4,12 @@
 //! pipelines come from the engine's cache, bind groups and the parameter arena are made at build,
 //! and outputs are copied into persistent staging buffers in the same submit.
 
-use crate::engine::{map_read, staging_buffer, Counters, Engine};
+use crate::engine::{map_read, staging_buffer, Counters, Engine, Health};
 use crate::error::{Error, Result};
 use crate::shader::KernelKey;
 use crate::tensor::Tensor;
 use std::collections::HashMap;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// One storage binding: a window of a buffer no larger than the adapter's binding limit, and the
@@ -140,6 +141,7 @@ impl<'e> Recorder<'e> {
     /// Compile what is missing and build every bind group: after this, running creates nothing.
     pub fn finish(self) -> Result<Graph> {
         let engine = self.engine;
+        engine.check_device()?;
         let device = &engine.gpu.device;
         let counters = &engine.counters;
         let slot = engine.limits().min_uniform_buffer_offset_alignment.max(256) as u64;
@@ -256,6 +258,7 @@ impl<'e> Recorder<'e> {
         Ok(Graph {
             device: device.clone(),
             queue: engine.gpu.queue.clone(),
+            health: engine.health.clone(),
             steps,
             bind_groups,
             regions,
@@ -307,6 +310,8 @@ pub struct RunReport {
 pub struct Graph {
     device: wgpu::Device,
     queue: wgpu::Queue,
+    /// The engine's record of a lost device and of uncaptured errors.
+    health: Arc<Health>,
     steps: Vec<BuiltStep>,
     bind_groups: Vec<wgpu::BindGroup>,
     regions: Vec<(String, usize)>,
@@ -416,6 +421,7 @@ impl Graph {
 
     /// Replay the graph once: one encoder, one submit, then read back the outputs (and timestamps).
     pub fn run(&self) -> Result<RunReport> {
+        self.health.check(&self.device, true)?;
         let t0 = Instant::now();
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("graph") });
         self.encode(&mut enc);
@@ -426,11 +432,15 @@ impl Graph {
         self.queue.submit([commands]);
         let submit_ms = t_submit.elapsed().as_secs_f64() * 1e3;
         if let Some(err) = pollster::block_on(scope.pop()) {
+            self.health.check(&self.device, true)?;
             return Err(Error::Gpu(err.to_string()));
         }
         let mut outputs = Vec::with_capacity(self.outputs.len());
         for o in &self.outputs {
-            let raw = map_read(&self.device, &o.staging, o.staging.size())?;
+            let raw = map_read(&self.device, &o.staging, o.staging.size());
+            // A device lost while the graph ran shows as a failed map: report the loss.
+            self.health.check(&self.device, false)?;
+            let raw = raw?;
             let all: &[f32] = bytemuck::cast_slice(&raw);
             let t = &o.tensor;
             let mut v = Vec::with_capacity(t.len());
@@ -446,7 +456,9 @@ impl Graph {
         }
         let mut gpu_ms = Vec::new();
         if let Some(t) = &self.timer {
-            let raw = map_read(&self.device, &t.staging, t.staging.size())?;
+            let raw = map_read(&self.device, &t.staging, t.staging.size());
+            self.health.check(&self.device, false)?;
+            let raw = raw?;
             let ticks: &[u64] = bytemuck::cast_slice(&raw);
             let period = self.queue.get_timestamp_period() as f64;
             for (r, (name, _)) in self.regions.iter().enumerate() {
@@ -454,6 +466,8 @@ impl Graph {
                 gpu_ms.push((name.clone(), dt));
             }
         }
+        // Results read after a loss (or an uncaptured error) are not results.
+        self.health.check(&self.device, false)?;
         Ok(RunReport { wall_ms: t0.elapsed().as_secs_f64() * 1e3, encode_ms, submit_ms, gpu_ms, outputs })
     }
 }
