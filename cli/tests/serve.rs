@@ -89,7 +89,8 @@ fn array(dtype: &str, data: Vec<u8>, shape: &[usize]) -> Value {
 
 fn f32s(v: &Value) -> (Vec<f32>, Vec<usize>) {
     let data = get(v, "data").and_then(Value::as_slice).unwrap();
-    let shape = get(v, "shape").and_then(Value::as_array).unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+    let shape =
+        get(v, "shape").and_then(Value::as_array).unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
     (data.chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(), shape)
 }
 
@@ -180,7 +181,11 @@ fn the_real_openpi_client_gets_metadata_the_act_actions_errors_and_concurrency()
     assert!(act.status.success(), "act: {}", String::from_utf8_lossy(&act.stderr));
     let want: serde_json::Value = serde_json::from_slice(&act.stdout).unwrap();
     let as_f32 = |v: &serde_json::Value| -> Vec<f32> {
-        v.as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32)).collect()
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32))
+            .collect()
     };
     assert_eq!(as_f32(&got["actions"]), as_f32(&want["actions"]), "serve and act differ");
     let (a, b) = (as_f32(&got["concurrent"][0]), as_f32(&got["concurrent"][1]));
@@ -226,10 +231,19 @@ fn starvla_envelope_infer_ping_and_errors_in_the_reply() {
     };
     let map = |e: Vec<(&str, Value)>| Value::Map(e.into_iter().map(|(k, v)| (Value::from(k), v)).collect());
     let pong = call(&mut ws, map(vec![("type", "ping".into()), ("request_id", 7.into())]));
-    assert_eq!((get(&pong, "type").and_then(Value::as_str), get(&pong, "request_id")), (Some("pong"), Some(&Value::from(7))));
+    assert_eq!(
+        (get(&pong, "type").and_then(Value::as_str), get(&pong, "request_id")),
+        (Some("pong"), Some(&Value::from(7)))
+    );
     let obs = observation();
     let example = map(vec![
-        ("image", Value::Array(vec![get(&obs, "observation/image").unwrap().clone(), get(&obs, "observation/wrist_image").unwrap().clone()])),
+        (
+            "image",
+            Value::Array(vec![
+                get(&obs, "observation/image").unwrap().clone(),
+                get(&obs, "observation/wrist_image").unwrap().clone(),
+            ]),
+        ),
         ("lang", "stack the cups".into()),
         ("state", get(&obs, "observation/state").unwrap().clone()),
     ]);
@@ -237,7 +251,13 @@ fn starvla_envelope_infer_ping_and_errors_in_the_reply() {
         map(vec![
             ("type", "infer".into()),
             ("request_id", "r1".into()),
-            ("payload", map(vec![("examples", Value::Array(vec![example.clone(), example.clone()])), ("unnorm_key", key.into())])),
+            (
+                "payload",
+                map(vec![
+                    ("examples", Value::Array(vec![example.clone(), example.clone()])),
+                    ("unnorm_key", key.into()),
+                ]),
+            ),
         ])
     };
     let ok = call(&mut ws, infer("synthetic"));

@@ -10,8 +10,19 @@ pub mod layers;
 pub mod policy;
 pub mod presets;
 pub mod qwen3vl;
+pub mod runner;
 pub mod shapes;
 pub mod synth;
 pub mod world_adapter;
 
 pub use error::{ModelError, Result};
+
+// A `Policy` and its `CompiledPolicy` may be moved to another thread or shared behind a lock (a
+// controller thread, a server's device thread): checked here at compile time, so a field that is
+// not thread-safe cannot creep in (models/tests/threads.rs runs two compiled steps at once).
+const _: () = {
+    const fn send_sync<T: Send + Sync>() {}
+    send_sync::<policy::Policy>();
+    send_sync::<policy::CompiledPolicy<'static>>();
+    send_sync::<worldtokens_engine::Engine>();
+};

@@ -258,3 +258,37 @@ pub fn synth_package(
     }
     result
 }
+
+/// The cache folder the built-in policy lives in: `WORLDTOKENS_CACHE`, else
+/// `$XDG_CACHE_HOME/worldtokens`, else `~/.cache/worldtokens`.
+pub fn cache_dir() -> std::path::PathBuf {
+    use std::path::PathBuf;
+    if let Some(d) = std::env::var_os("WORLDTOKENS_CACHE") {
+        return PathBuf::from(d);
+    }
+    if let Some(d) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(d).join("worldtokens");
+    }
+    match std::env::var_os("HOME") {
+        Some(h) => PathBuf::from(h).join(".cache").join("worldtokens"),
+        None => std::env::temp_dir().join("worldtokens-cache"),
+    }
+}
+
+/// The package of a preset (random weights, seed 0, bf16) in the cache folder, synthesized on
+/// first use; `progress(done, total)` in bytes while it is written.
+pub fn cached_package(name: &str, progress: &mut dyn FnMut(usize, usize)) -> Result<std::path::PathBuf> {
+    let p = preset(name)?;
+    let dir = cache_dir().join(format!("preset-{name}-seed0-bf16-v1"));
+    if dir.join("policy.safetensors").is_file() {
+        return Ok(dir);
+    }
+    std::fs::create_dir_all(cache_dir())
+        .map_err(|e| ModelError::Input(format!("cannot create {}: {e}", cache_dir().display())))?;
+    match synth_package(&p, &dir, 0, StoreDtype::BF16, progress) {
+        Ok(()) => Ok(dir),
+        // Another process synthesized it meanwhile: use theirs.
+        Err(_) if dir.join("policy.safetensors").is_file() => Ok(dir),
+        Err(e) => Err(e),
+    }
+}

@@ -4,7 +4,6 @@
 //! this thread keeps reading, so pings are answered during long steps.
 
 use super::numpy::{self, get};
-use super::worker::{Metadata, Reply, Request};
 use super::Keys;
 use rmpv::Value;
 use std::collections::VecDeque;
@@ -17,6 +16,7 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::{Message, WebSocket};
 use worldtokens_loader::Rgb8;
+use worldtokens_models::runner::{Metadata, Reply, Request, Runner};
 
 /// How often a waiting connection looks at its socket (pings) and the shutdown flag.
 const POLL: Duration = Duration::from_millis(20);
@@ -27,7 +27,7 @@ const MAX_HEAD: usize = 16 << 10;
 pub struct Shared<'a> {
     pub meta: &'a Metadata,
     pub keys: &'a Keys,
-    pub queue: mpsc::Sender<Request>,
+    pub runner: Runner,
     pub max_message: usize,
     pub stop: &'a AtomicBool,
 }
@@ -196,13 +196,11 @@ fn fail(ws: &mut Ws, message: &str) -> Result<(), String> {
 
 /// Run one observation on the device thread, answering pings (and queueing anything else that
 /// arrives) until the reply comes.
-fn run(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, mut req: Request) -> Result<Reply, String> {
-    let (tx, rx) = mpsc::channel();
-    req.reply = tx;
-    s.queue.send(req).map_err(|_| "the device thread has stopped".to_string())?;
+fn run(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, req: Request) -> Result<Reply, String> {
+    let rx = s.runner.submit(req).map_err(|e| e.to_string())?;
     loop {
         match rx.recv_timeout(POLL) {
-            Ok(r) => return r,
+            Ok(r) => return r.map_err(|e| e.to_string()),
             Err(mpsc::RecvTimeoutError::Disconnected) => return Err("the device thread has stopped".into()),
             Err(mpsc::RecvTimeoutError::Timeout) => match pump(ws) {
                 Pumped::Message(m) => queued.push_back(m),
@@ -234,7 +232,7 @@ fn openpi(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, obs: &Value) 
     let state = get(obs, &s.keys.state).map(|v| vector(v, &s.keys.state)).transpose()?;
     let noise = get(obs, "noise").map(|v| noise(v, s.meta)).transpose()?;
     let unnorm_key = get(obs, "unnorm_key").and_then(Value::as_str).map(str::to_string);
-    let req = Request { images, instruction, state, noise, unnorm_key, reply: mpsc::channel().0 };
+    let req = Request { images, instruction, state, noise, unnorm_key };
     run(ws, s, queued, req)
 }
 
@@ -298,7 +296,6 @@ fn starvla_infer(
             state,
             noise: None,
             unnorm_key: unnorm_key.clone(),
-            reply: mpsc::channel().0,
         };
         let r = run(ws, s, queued, req)?;
         (h, a) = (r.horizon, r.action_dim);

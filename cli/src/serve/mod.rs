@@ -5,7 +5,6 @@
 
 mod connection;
 mod numpy;
-mod worker;
 
 use clap::Args;
 use std::net::TcpListener;
@@ -13,6 +12,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 use worldtokens_engine::DeviceOptions;
+use worldtokens_models::runner::{self, Runner};
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -64,14 +64,15 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
         Some(m) => m.clone(),
         None => crate::builtin::preset_package("small")?,
     };
-    let opts = worker::Options {
+    let opts = runner::Options {
         device,
         model: model.clone(),
         dtype: a.dtype.clone(),
         seed: a.seed,
         max_instruction_tokens: a.max_instruction_tokens,
     };
-    let (queue, meta) = worker::spawn(opts)?;
+    let runner = Runner::start(opts).map_err(|e| e.to_string())?;
+    let meta = runner.metadata.clone();
     let cams = &meta.cameras;
     let images = if !a.image_keys.is_empty() {
         a.image_keys.clone()
@@ -115,7 +116,7 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
                 Ok((stream, peer)) => {
                     let _ = stream.set_nonblocking(false);
                     let shared =
-                        connection::Shared { meta: &meta, keys: &keys, queue: queue.clone(), max_message, stop: &STOP };
+                        connection::Shared { meta: &meta, keys: &keys, runner: runner.clone(), max_message, stop: &STOP };
                     scope.spawn(move || {
                         if let Err(e) = connection::handle(stream, shared) {
                             eprintln!("{peer}: {e}");

@@ -1,14 +1,17 @@
-//! The one thread that owns the device: it loads the policy, keeps one compiled control step per
-//! distinct set of view sizes, and runs the connections' requests one after another, so several
-//! clients share the GPU without interleaving their steps.
+//! A policy on a thread of its own that owns the device: it loads the package, keeps one compiled
+//! control step per distinct set of view sizes, and runs requests one after another, so several
+//! callers (the websocket server's connections, Python threads) share one GPU without
+//! interleaving their steps, and a caller can wait without holding anything (a socket's pings, the
+//! Python GIL).
 
+use crate::error::{ModelError, Result};
+use crate::policy::{CompileOptions, CompiledPolicy, Observation, Policy};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::mpsc;
 use std::time::Instant;
 use worldtokens_engine::{DType, DeviceOptions, Engine};
 use worldtokens_loader::{ActionStatistics, Architecture, Package, Rgb8};
-use worldtokens_models::policy::{CompileOptions, CompiledPolicy, Observation, Policy};
 
 /// Compiled steps kept at once; the oldest goes when a new view geometry needs room.
 const MAX_COMPILED: usize = 4;
@@ -22,10 +25,15 @@ pub struct Request {
     pub noise: Option<Vec<f32>>,
     /// The dataset whose statistics un-normalize the actions (`None`: the package's default).
     pub unnorm_key: Option<String>,
-    pub reply: mpsc::Sender<Result<Reply, String>>,
+}
+
+struct Job {
+    request: Request,
+    reply: mpsc::Sender<Result<Reply>>,
 }
 
 /// An action chunk and how long it took.
+#[derive(Clone, Debug)]
 pub struct Reply {
     /// H × A actions, row-major.
     pub actions: Vec<f32>,
@@ -37,8 +45,8 @@ pub struct Reply {
     pub gpu_ms: Vec<(String, f64)>,
 }
 
-/// What the server tells each client on connect.
-#[derive(Clone)]
+/// What a policy is, for clients: cameras, chunk shape, state, datasets.
+#[derive(Clone, Debug)]
 pub struct Metadata {
     pub cameras: Vec<String>,
     /// The policy's own `image_size` resize, [W, H], when it has one.
@@ -54,6 +62,7 @@ pub struct Metadata {
     pub adapter: String,
 }
 
+/// How to start a [`Runner`].
 pub struct Options {
     pub device: DeviceOptions,
     pub model: PathBuf,
@@ -62,11 +71,41 @@ pub struct Options {
     pub max_instruction_tokens: usize,
 }
 
-/// Start the worker; returns once the policy is loaded (or failed to), with the queue and the
-/// metadata.
-pub fn spawn(opts: Options) -> Result<(mpsc::Sender<Request>, Metadata), String> {
-    let (tx, rx) = mpsc::channel::<Request>();
-    let (ready_tx, ready_rx) = mpsc::channel::<Result<Metadata, String>>();
+/// A running policy thread. Cloning gives another handle to the same thread; the thread ends when
+/// the last handle is dropped.
+#[derive(Clone)]
+pub struct Runner {
+    queue: mpsc::Sender<Job>,
+    pub metadata: Metadata,
+}
+
+impl Runner {
+    /// Start the thread; returns once the policy is loaded (or failed to load).
+    pub fn start(opts: Options) -> Result<Runner> {
+        let (queue, metadata) = spawn(opts)?;
+        Ok(Runner { queue, metadata })
+    }
+
+    /// Queue a request; the answer arrives on the returned channel.
+    pub fn submit(&self, request: Request) -> Result<mpsc::Receiver<Result<Reply>>> {
+        let (reply, rx) = mpsc::channel();
+        self.queue.send(Job { request, reply }).map_err(|_| stopped())?;
+        Ok(rx)
+    }
+
+    /// Run a request and wait for its answer.
+    pub fn act(&self, request: Request) -> Result<Reply> {
+        self.submit(request)?.recv().map_err(|_| stopped())?
+    }
+}
+
+fn stopped() -> ModelError {
+    ModelError::Input("the policy thread has stopped".into())
+}
+
+fn spawn(opts: Options) -> Result<(mpsc::Sender<Job>, Metadata)> {
+    let (tx, rx) = mpsc::channel::<Job>();
+    let (ready_tx, ready_rx) = mpsc::channel::<Result<Metadata>>();
     std::thread::Builder::new()
         .name("worldtokens-device".into())
         .spawn(move || {
@@ -81,17 +120,16 @@ pub fn spawn(opts: Options) -> Result<(mpsc::Sender<Request>, Metadata), String>
                 }
             }
         })
-        .map_err(|e| format!("cannot start the device thread: {e}"))?;
-    let meta = ready_rx.recv().map_err(|_| "the device thread stopped while loading".to_string())??;
+        .map_err(|e| ModelError::Input(format!("cannot start the policy thread: {e}")))?;
+    let meta = ready_rx.recv().map_err(|_| ModelError::Input("the policy thread stopped while loading".into()))??;
     Ok((tx, meta))
 }
 
-fn load(opts: &Options) -> Result<(Engine, Policy, Metadata), String> {
-    let err = |e: &dyn std::fmt::Display| e.to_string();
-    let engine = Engine::new(&opts.device).map_err(|e| err(&e))?;
-    let package = Package::open(&opts.model).map_err(|e| err(&e))?;
+fn load(opts: &Options) -> Result<(Engine, Policy, Metadata)> {
+    let engine = Engine::new(&opts.device)?;
+    let package = Package::open(&opts.model)?;
     package.notes.iter().for_each(|n| eprintln!("note: {n}"));
-    let dtype: DType = Policy::runtime_dtype(&package, opts.dtype.as_deref()).map_err(|e| err(&e))?;
+    let dtype: DType = Policy::runtime_dtype(&package, opts.dtype.as_deref())?;
     let datasets = statistics_text(&package)
         .and_then(|t| serde_json::from_str::<serde_json::Value>(t).ok())
         .and_then(|v| v.as_object().map(|o| o.keys().cloned().collect()))
@@ -112,7 +150,7 @@ fn load(opts: &Options) -> Result<(Engine, Policy, Metadata), String> {
         random_weights: package.random_weights(),
         adapter: engine.gpu.describe(),
     };
-    let policy = Policy::from_package(&engine, package, dtype).map_err(|e| err(&e))?;
+    let policy = Policy::from_package(&engine, package, dtype)?;
     Ok((engine, policy, meta))
 }
 
@@ -121,16 +159,16 @@ fn statistics_text(p: &Package) -> Option<&str> {
     p.files.iter().find(|(n, _)| *n == p.policy.statistics_file).map(|(_, t)| t.as_str())
 }
 
-fn serve(e: &Engine, policy: &Policy, opts: &Options, rx: mpsc::Receiver<Request>) {
+fn serve(e: &Engine, policy: &Policy, opts: &Options, rx: mpsc::Receiver<Job>) {
     let mut compiled: Vec<(Vec<(usize, usize)>, CompiledPolicy)> = Vec::new();
     let mut stats: HashMap<String, ActionStatistics> = HashMap::new();
-    for req in rx {
+    for job in rx {
         let t0 = Instant::now();
-        let result = step(e, policy, opts, &mut compiled, &mut stats, &req).map(|mut r| {
+        let result = step(e, policy, opts, &mut compiled, &mut stats, &job.request).map(|mut r| {
             r.infer_ms = t0.elapsed().as_secs_f64() * 1e3;
             r
         });
-        let _ = req.reply.send(result);
+        let _ = job.reply.send(result);
     }
 }
 
@@ -141,12 +179,15 @@ fn step<'p>(
     compiled: &mut Vec<(Vec<(usize, usize)>, CompiledPolicy<'p>)>,
     stats: &mut HashMap<String, ActionStatistics>,
     req: &Request,
-) -> Result<Reply, String> {
+) -> Result<Reply> {
     let head = &policy.config().action_head;
     let sizes: Vec<(usize, usize)> = req.images.iter().map(|i| (i.width, i.height)).collect();
     let with_state = head.state_dim > 0;
     if with_state && req.state.is_none() {
-        return Err(format!("the policy needs a state of {} values with every observation", head.state_dim));
+        return Err(ModelError::Input(format!(
+            "the policy needs a state of {} values with every observation",
+            head.state_dim
+        )));
     }
     let index = match compiled.iter().position(|(k, _)| *k == sizes) {
         Some(i) => i,
@@ -157,7 +198,7 @@ fn step<'p>(
                 seed: opts.seed,
                 ..CompileOptions::new(&sizes)
             };
-            let step = policy.compile(e, &copts).map_err(|e| e.to_string())?;
+            let step = policy.compile(e, &copts)?;
             if compiled.len() == MAX_COMPILED {
                 compiled.remove(0);
             }
@@ -167,14 +208,15 @@ fn step<'p>(
     };
     let state = if with_state { req.state.as_deref() } else { None };
     let obs = Observation { images: &req.images, instruction: &req.instruction, state, noise: req.noise.as_deref() };
-    let chunk = compiled[index].1.act(e, &obs).map_err(|e| e.to_string())?;
+    let chunk = compiled[index].1.act(e, &obs)?;
     let actions = match &req.unnorm_key {
         None => chunk.actions,
         Some(key) => {
             if !stats.contains_key(key) {
-                let text = statistics_text(&policy.package)
-                    .ok_or_else(|| format!("unnorm_key `{key}` given, but the package has no statistics file"))?;
-                let s = ActionStatistics::parse(text, Some(key), head.action_dim).map_err(|e| e.to_string())?;
+                let text = statistics_text(&policy.package).ok_or_else(|| {
+                    ModelError::Input(format!("unnorm_key `{key}` given, but the package has no statistics file"))
+                })?;
+                let s = ActionStatistics::parse(text, Some(key), head.action_dim)?;
                 stats.insert(key.clone(), s);
             }
             let mut a = chunk.normalized.clone();

@@ -1,0 +1,165 @@
+//! The `worldtokens` Python module: `Policy` runs a policy package on its own device thread
+//! (`models::runner`), so a step releases the GIL while it waits, and other Python threads keep
+//! running. Inputs are NumPy arrays in NumPy's order: images (H, W, 3) uint8, state (S,), noise
+//! (H, A); actions come back as an (H, A) float32 array.
+
+use numpy::{AllowTypeChange, PyArray2, PyArrayLike1, PyArrayLike2, PyArrayMethods, PyReadonlyArray3, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+use std::path::PathBuf;
+use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::DeviceOptions;
+use worldtokens_loader::Rgb8;
+use worldtokens_models::runner::{Options, Reply, Request, Runner};
+use worldtokens_models::ModelError;
+
+fn runtime(e: ModelError) -> PyErr {
+    match e {
+        ModelError::Input(m) => PyValueError::new_err(m),
+        other => PyRuntimeError::new_err(other.to_string()),
+    }
+}
+
+/// A World Tokens policy: `Policy(path=None, adapter=None, dtype=None, software=False, seed=0)`.
+/// No path means the built-in `small` random-weight policy (synthesized once into the cache).
+#[pyclass(module = "worldtokens", subclass)]
+struct Policy {
+    runner: Runner,
+    last: Option<Reply>,
+}
+
+/// (H, W, 3) uint8 arrays as images; non-contiguous arrays are copied in order.
+fn images(list: Vec<PyReadonlyArray3<u8>>) -> PyResult<Vec<Rgb8>> {
+    list.iter()
+        .enumerate()
+        .map(|(i, a)| {
+            let shape = a.shape();
+            if shape[2] != 3 {
+                return Err(PyValueError::new_err(format!(
+                    "image {i} has shape {shape:?}; images are (H, W, 3) uint8, NumPy's HWC order"
+                )));
+            }
+            let data = match a.as_slice() {
+                Ok(s) => s.to_vec(),
+                Err(_) => a.as_array().iter().copied().collect(),
+            };
+            Rgb8::new(shape[1], shape[0], data).map_err(|e| PyValueError::new_err(format!("image {i}: {e}")))
+        })
+        .collect()
+}
+
+#[pymethods]
+impl Policy {
+    #[new]
+    #[pyo3(signature = (path=None, adapter=None, dtype=None, software=false, seed=0))]
+    fn new(
+        py: Python<'_>,
+        path: Option<PathBuf>,
+        adapter: Option<String>,
+        dtype: Option<String>,
+        software: bool,
+        seed: u64,
+    ) -> PyResult<Policy> {
+        let runner = py.detach(|| {
+            let model = match path {
+                Some(p) => p,
+                None => worldtokens_models::presets::cached_package("small", &mut |_, _| {})?,
+            };
+            let device = DeviceOptions { adapter_name: adapter, software, ..Default::default() };
+            Runner::start(Options { device, model, dtype, seed, max_instruction_tokens: 64 })
+        });
+        Ok(Policy { runner: runner.map_err(runtime)?, last: None })
+    }
+
+    /// One control step: `images` one per camera in the package's order, the instruction, the
+    /// state when the policy has one, and either explicit `noise` (H, A) or a `seed` for it
+    /// (otherwise the policy's own seeded stream). Returns the (H, A) actions in robot units.
+    #[pyo3(signature = (images, instruction, state=None, noise=None, seed=None, unnorm_key=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn act<'py>(
+        &mut self,
+        py: Python<'py>,
+        images: Vec<PyReadonlyArray3<'py, u8>>,
+        instruction: String,
+        state: Option<PyArrayLike1<'py, f32, AllowTypeChange>>,
+        noise: Option<PyArrayLike2<'py, f32, AllowTypeChange>>,
+        seed: Option<u64>,
+        unnorm_key: Option<String>,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let m = &self.runner.metadata;
+        let (h, a) = (m.action_horizon, m.action_dim);
+        let noise = match (noise, seed) {
+            (Some(n), _) => {
+                if n.shape() != [h, a] {
+                    return Err(PyValueError::new_err(format!("noise must be ({h}, {a}), got {:?}", n.shape())));
+                }
+                Some(n.as_array().iter().copied().collect())
+            }
+            (None, Some(s)) => {
+                let mut rng = SplitMix64::new(s);
+                Some((0..h * a).map(|_| rng.gaussian()).collect())
+            }
+            (None, None) => None,
+        };
+        let request = Request {
+            images: self::images(images)?,
+            instruction,
+            state: state.map(|s| s.as_array().to_vec()),
+            noise,
+            unnorm_key,
+        };
+        let runner = &self.runner;
+        let reply = py.detach(|| runner.act(request)).map_err(runtime)?;
+        let out = PyArray2::from_vec2(py, &reply.actions.chunks(reply.action_dim).map(<[f32]>::to_vec).collect::<Vec<_>>())
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        self.last = Some(reply);
+        Ok(out)
+    }
+
+    /// The timing of the last step: `infer_ms` and the GPU regions (`vision_ms`, …).
+    #[getter]
+    fn timing<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let Some(r) = &self.last else { return Ok(None) };
+        let d = PyDict::new(py);
+        d.set_item("infer_ms", r.infer_ms)?;
+        for (name, ms) in &r.gpu_ms {
+            d.set_item(format!("{name}_ms"), ms)?;
+        }
+        Ok(Some(d))
+    }
+
+    /// What the policy is: cameras, chunk shape, state size, datasets, architecture, random weights.
+    #[getter]
+    fn metadata<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let m = &self.runner.metadata;
+        let d = PyDict::new(py);
+        d.set_item("cameras", PyList::new(py, &m.cameras)?)?;
+        d.set_item("image_size", m.image_size.map(|[w, h]| (h, w)))?;
+        d.set_item("action_horizon", m.action_horizon)?;
+        d.set_item("action_dim", m.action_dim)?;
+        d.set_item("state_dim", m.state_dim)?;
+        d.set_item("datasets", PyList::new(py, &m.datasets)?)?;
+        d.set_item("architecture", m.architecture)?;
+        d.set_item("random_weights", m.random_weights)?;
+        d.set_item("adapter", &m.adapter)?;
+        Ok(d)
+    }
+}
+
+/// An image file (PNG or JPEG) as an (H, W, 3) uint8 array, decoded as the engine decodes camera
+/// files (JPEG bit-exact to Pillow).
+#[pyfunction]
+fn load_image<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, numpy::PyArray3<u8>>> {
+    let img = Rgb8::open(&path).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    let flat = numpy::PyArray1::from_vec(py, img.data);
+    flat.reshape([img.height, img.width, 3]).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+}
+
+#[pymodule]
+fn _worldtokens(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Policy>()?;
+    m.add_function(wrap_pyfunction!(load_image, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

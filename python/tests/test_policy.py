@@ -1,0 +1,123 @@
+"""The Python module on the tiny preset: the same actions as `worldtokens act` for the same inputs
+and seed; openpi's `infer`; bad input raises with the engine's message; a step releases the GIL;
+the LeRobot-style queue. Needs the CLI binary (WORLDTOKENS_BIN, default target/debug/worldtokens)
+to synthesize the preset and run `act`."""
+
+import json
+import os
+import pathlib
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import worldtokens
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+BIN = os.environ.get("WORLDTOKENS_BIN", str(ROOT / "target" / "debug" / "worldtokens"))
+ASSETS = ROOT / "models" / "assets"
+VIEWS = [ASSETS / "primary_224x224.png", ASSETS / "wrist_300x200.png"]
+STATE = [0.1, -0.2, 0.3, 0.0, 0.5, -0.6, 1.0]
+INSTRUCTION = "put the black bowl on the plate"
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pkg") / "tiny"
+    subprocess.run([BIN, "synth", "--preset", "tiny", "--out", str(out)], check=True, capture_output=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def policy(tiny):
+    return worldtokens.Policy(str(tiny), software=True)
+
+
+def cli_actions(tiny, seed):
+    args = [BIN, "--software", "act", "--json", "--model", str(tiny), "--instruction", INSTRUCTION,
+            f"--state={','.join(map(str, STATE))}", "--seed", str(seed)]
+    for v in VIEWS:
+        args += ["--image", str(v)]
+    out = subprocess.run(args, check=True, capture_output=True, text=True).stdout
+    return np.array(json.loads(out)["actions"], dtype=np.float32)
+
+
+def test_actions_equal_the_cli_for_the_same_inputs_and_seed(policy, tiny):
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    assert images[0].shape == (224, 224, 3) and images[1].shape == (200, 300, 3) and images[0].dtype == np.uint8
+    got = policy.act(images, INSTRUCTION, state=np.array(STATE), seed=3)
+    assert got.shape == (8, 7) and got.dtype == np.float32
+    np.testing.assert_array_equal(got, cli_actions(tiny, 3))
+    assert not np.array_equal(got, policy.act(images, INSTRUCTION, state=np.array(STATE), seed=4))
+    t = policy.timing
+    assert t["infer_ms"] > 0 and {"vision_ms", "text_ms", "adapter_ms", "head_ms"} <= set(t)
+
+
+def test_infer_follows_openpi(policy):
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    noise = np.linspace(-1, 1, 56, dtype=np.float32).reshape(8, 7)
+    obs = {"observation/image": images[0], "observation/wrist_image": images[1],
+           "observation/state": STATE, "prompt": INSTRUCTION, "noise": noise}
+    out = policy.infer(obs)
+    np.testing.assert_array_equal(out["actions"], policy.act(images, INSTRUCTION, state=STATE, noise=noise))
+    assert out["policy_timing"]["infer_ms"] > 0
+    policy.reset()
+    meta = policy.metadata
+    assert meta["cameras"] == ["primary", "wrist"] and (meta["action_horizon"], meta["action_dim"]) == (8, 7)
+    assert meta["random_weights"] is True
+
+
+def test_bad_input_raises_with_the_engine_message(policy):
+    img = worldtokens.load_image(str(VIEWS[0]))
+    with pytest.raises(ValueError, match="2 cameras"):
+        policy.act([img], INSTRUCTION, state=STATE)
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        policy.act([img[:, :, :2].copy(), img], INSTRUCTION, state=STATE)
+    with pytest.raises(ValueError, match="needs a state"):
+        policy.act([img, img], INSTRUCTION)
+    with pytest.raises(ValueError, match="noise must be"):
+        policy.act([img, img], INSTRUCTION, state=STATE, noise=np.zeros((7, 8), np.float32))
+    with pytest.raises(KeyError):
+        policy.infer({"prompt": "x"})
+    with pytest.raises(ValueError):
+        worldtokens.load_image("/no/such/file.png")
+    # Still usable.
+    assert policy.act([img, img], INSTRUCTION, state=STATE).shape == (8, 7)
+
+
+def test_a_step_releases_the_gil(policy):
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    ticks, stop = [0], threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            ticks[0] += 1
+            time.sleep(0.001)
+
+    t = threading.Thread(target=spin)
+    t.start()
+    before = ticks[0]
+    start = time.perf_counter()
+    policy.act(images, INSTRUCTION, state=STATE)
+    elapsed = time.perf_counter() - start
+    during = ticks[0] - before
+    stop.set()
+    t.join()
+    # With the GIL held for the whole step the other thread could not tick at all.
+    assert during >= max(3, int(elapsed * 1000 * 0.2)), f"{during} ticks in {elapsed * 1e3:.0f} ms"
+
+
+def test_chunked_policy_queues_the_chunk(policy):
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    chw = [np.transpose(i, (2, 0, 1))[None].astype(np.float32) / 255.0 for i in images]  # LeRobot's layout
+    batch = {"observation.images.image": chw[0], "observation.images.wrist_image": chw[1],
+             "observation.state": np.array([STATE], np.float32), "task": [INSTRUCTION]}
+    cp = worldtokens.ChunkedPolicy(policy, ["observation.images.image", "observation.images.wrist_image"], n_action_steps=3)
+    cp.reset()
+    first = [cp.select_action(batch) for _ in range(3)]
+    assert all(a.shape == (7,) for a in first)
+    assert len(cp._queue) == 0
+    cp.select_action(batch)
+    assert len(cp._queue) == 2, "a new chunk is predicted only when the queue runs dry"
