@@ -22,10 +22,16 @@ pub struct ActArgs {
     /// The instruction
     #[arg(long, default_value = crate::builtin::INSTRUCTION)]
     instruction: String,
-    /// Robot state, comma-separated (e.g. "-0.1,0.2,…")
-    #[arg(long, allow_hyphen_values = true)]
+    /// Robot state, comma-separated (e.g. "-0.1,0.2,…"); required when the policy has a state
+    /// encoder (action_head.state_dim > 0), unless --no-state
+    #[arg(long, allow_hyphen_values = true, conflicts_with = "no_state")]
     state: Option<String>,
-    /// A safetensors file whose tensor `noise` (H × A, f32) replaces the seeded initial noise
+    /// Run a policy that has a state encoder without its state token (only meaningful if it was
+    /// trained to work without one; otherwise its actions are plausible but wrong)
+    #[arg(long)]
+    no_state: bool,
+    /// A safetensors file whose tensor `noise` (shape [H, A] or [1, H, A], f32) replaces the seeded
+    /// initial noise
     #[arg(long)]
     noise: Option<PathBuf>,
     /// Seed of the initial noise when --noise is not given
@@ -35,8 +41,8 @@ pub struct ActArgs {
     /// file's, else bf16)
     #[arg(long)]
     dtype: Option<String>,
-    /// Longest instruction (in tokens) the compiled step accepts
-    #[arg(long, default_value_t = 64)]
+    /// Longest instruction (in tokens) the compiled step accepts (at most 8192)
+    #[arg(long, default_value_t = 64, value_parser = crate::flags::at_most(worldtokens_loader::limits::MAX_INSTRUCTION_TOKENS))]
     max_instruction_tokens: usize,
     /// Write the intermediate results to this safetensors file: vision.pixel_values, vlm.input_ids,
     /// vlm.features, adapter.world_tokens (world_tokens only), actions.normalized, actions
@@ -47,15 +53,33 @@ pub struct ActArgs {
     json: bool,
 }
 
-fn read_noise(path: &PathBuf) -> Result<Vec<f32>, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+/// The `noise` tensor of a safetensors file (f32), with its shape; the file is read capped.
+fn read_noise(path: &PathBuf) -> Result<(Vec<f32>, Vec<usize>), String> {
+    use worldtokens_loader::{files, limits};
+    let bytes = files::read_capped(path, limits::MAX_NOISE_FILE_BYTES)
+        .map_err(|e| format!("cannot read {}: {e} (--noise)", path.display()))?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| format!("{}: not a safetensors file ({e:?})", path.display()))?;
     let t = st.tensor("noise").map_err(|_| format!("{} has no tensor `noise`", path.display()))?;
     if t.dtype() != safetensors::Dtype::F32 {
         return Err(format!("{}: `noise` must be f32, is {:?}", path.display(), t.dtype()));
     }
-    Ok(t.data().chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+    let values = t.data().chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    Ok((values, t.shape().to_vec()))
+}
+
+/// The noise must have the chunk's shape exactly: [H, A] (or [1, H, A]). A transposed [A, H]
+/// tensor has the same number of values and would silently be read in the wrong order.
+fn check_noise_shape(path: &std::path::Path, shape: &[usize], horizon: usize, dim: usize) -> Result<(), String> {
+    if shape == [horizon, dim] || shape == [1, horizon, dim] {
+        return Ok(());
+    }
+    let hint = if shape == [dim, horizon] { " (it looks transposed)" } else { "" };
+    Err(format!(
+        "--noise {}: tensor `noise` has shape {shape:?} but the policy's chunk is [{horizon}, {dim}] \
+         (action_horizon × action_dim; [1, {horizon}, {dim}] is accepted too){hint}",
+        path.display()
+    ))
 }
 
 pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
@@ -68,7 +92,7 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         ),
         None => None,
     };
-    let noise = a.noise.as_ref().map(read_noise).transpose()?;
+    let noise_file = a.noise.as_ref().map(read_noise).transpose()?;
     let builtin = a.model.is_none();
     let images: Vec<Rgb8> = match (a.images.is_empty(), builtin) {
         (true, true) => crate::builtin::sample_views(),
@@ -82,7 +106,7 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         None => crate::builtin::preset_package("small")?,
     };
     if let Some(d) = &a.dump {
-        if d.exists() {
+        if std::fs::symlink_metadata(d).is_ok() {
             return Err(format!("--dump {} already exists; act never overwrites", d.display()));
         }
     }
@@ -90,16 +114,43 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
     let package = Package::open(&path).map_err(|e| err(&e))?;
     package.notes.iter().for_each(|n| eprintln!("note: {n}"));
     let dtype = Policy::runtime_dtype(&package, a.dtype.as_deref()).map_err(|e| err(&e))?;
+    let head = &package.policy.action_head;
+    if let (Some((_, shape)), Some(path)) = (&noise_file, &a.noise) {
+        check_noise_shape(path, shape, head.action_horizon, head.action_dim)?;
+    }
+    let noise = noise_file.map(|(values, _)| values);
+    if state.is_some() && head.state_dim == 0 {
+        return Err("--state given but the policy has no state encoder (action_head.state_dim = 0)".into());
+    }
+    // A policy with a state encoder run without its state gives plausible but wrong actions: the
+    // step is compiled with the state unless --no-state says otherwise, and a missing --state is
+    // an error below (the built-in random policy takes a zero state).
+    let with_state = state.is_some() || (head.state_dim > 0 && !a.no_state);
+    let state_dim = head.state_dim;
     let policy = Policy::from_package(&e, package, dtype).map_err(|e| err(&e))?;
     let sizes: Vec<(usize, usize)> = images.iter().map(|i| (i.width, i.height)).collect();
     let copts = CompileOptions {
         max_instruction_tokens: a.max_instruction_tokens,
-        with_state: state.is_some(),
+        with_state,
         seed: a.seed,
         capture: a.dump.is_some(),
         ..CompileOptions::new(&sizes)
     };
     let mut compiled = policy.compile(&e, &copts).map_err(|e| err(&e))?;
+    let state = match state {
+        None if with_state && builtin => {
+            eprintln!("note: the built-in policy's {state_dim}-D state is all zeros (give --state to set it)");
+            Some(vec![0.0; state_dim])
+        }
+        None if with_state => {
+            return Err(format!(
+                "the policy has a {state_dim}-D state encoder (policy_config.json action_head.state_dim); give \
+                 --state with {state_dim} comma-separated values, or --no-state to run it without its state \
+                 token (only meaningful if it was trained that way)"
+            ))
+        }
+        s => s,
+    };
     let obs =
         Observation { images: &images, instruction: &a.instruction, state: state.as_deref(), noise: noise.as_deref() };
     let chunk = compiled.act(&e, &obs).map_err(|e| err(&e))?;

@@ -5,6 +5,7 @@
 //! the timed iterations after warm-up), with the VLM / adapter / head split from GPU timestamps.
 
 use crate::builtin;
+use crate::flags;
 use crate::json::{self, Fields};
 use crate::progress::{Progress, Unit};
 use clap::Args;
@@ -12,6 +13,7 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 use worldtokens_engine::{DeviceOptions, Engine};
+use worldtokens_loader::limits;
 use worldtokens_loader::package::read_through;
 use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
@@ -24,20 +26,20 @@ pub struct BenchArgs {
     /// A random-weight preset (full, small, tiny), synthesized into the cache on first use
     #[arg(long)]
     preset: Option<String>,
-    /// Camera views per observation
-    #[arg(long, default_value_t = 2)]
+    /// Camera views per observation (at most 64)
+    #[arg(long, default_value_t = 2, value_parser = flags::in_range(1, limits::MAX_CAMERAS))]
     views: usize,
-    /// Size of each view fed to the processor, WxH
-    #[arg(long, default_value = "224x224", value_parser = parse_size)]
+    /// Size of each view fed to the processor, WxH (at most 16384 a side and 4096² pixels)
+    #[arg(long, default_value = "224x224", value_parser = flags::image_size)]
     image_size: (usize, usize),
-    /// Euler steps of the flow (default: the policy's, 4 for the presets)
-    #[arg(long)]
+    /// Euler steps of the flow (default: the policy's, 4 for the presets; at most 1000)
+    #[arg(long, value_parser = flags::in_range(1, limits::MAX_FLOW_STEPS))]
     steps: Option<usize>,
     /// Timed iterations
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = flags::in_range(1, limits::MAX_BENCH_ITERS))]
     iters: usize,
     /// Untimed iterations after the first step
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, value_parser = flags::at_most(limits::MAX_BENCH_ITERS))]
     warmup: usize,
     /// Recompute the timestep embeddings, modulation vectors and encoder K/V in every flow step
     #[arg(long)]
@@ -48,16 +50,6 @@ pub struct BenchArgs {
     /// Print one JSON object (fields documented in docs/CLI.md)
     #[arg(long)]
     json: bool,
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("`{s}` is not WxH (e.g. 224x224)"))?;
-    let p = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("`{s}` is not WxH (e.g. 224x224)"));
-    let (w, h) = (p(w)?, p(h)?);
-    if w == 0 || h == 0 {
-        return Err("the image size must be positive".into());
-    }
-    Ok((w, h))
 }
 
 /// The q-quantile of sorted values, interpolated linearly between the order statistics (numpy's

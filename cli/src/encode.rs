@@ -47,16 +47,12 @@ pub fn run(opts: &DeviceOptions, a: &EncodeArgs) -> Result<(), String> {
     let t = Instant::now();
     let cfg = Qwen3VlConfig::open(&a.model).map_err(|e| err(&e))?;
     let pre = PreprocessConfig::open(&a.model).map_err(|e| err(&e))?;
-    if (pre.patch_size, pre.merge_size, pre.temporal_patch_size)
-        != (cfg.vision.patch_size, cfg.vision.spatial_merge_size, cfg.vision.temporal_patch_size)
-    {
-        return Err(format!(
-            "preprocessor_config.json (patch {}, merge {}, temporal {}) does not match config.json's vision tower",
-            pre.patch_size, pre.merge_size, pre.temporal_patch_size
-        ));
-    }
+    pre.check_against(&cfg.vision).map_err(|e| err(&e))?;
     let tok = Tokenizer::open(&a.model).map_err(|e| err(&e))?;
-    let ck = Arc::new(Checkpoint::open(&a.model).map_err(|e| err(&e))?);
+    let mut ck = Checkpoint::open(&a.model).map_err(|e| err(&e))?;
+    // A source checkpoint nothing has checked yet: NaN or infinity is refused at load, by key.
+    ck.check_finite();
+    let ck = Arc::new(ck);
     let mut pixels = Vec::new();
     let mut grids = Vec::new();
     for path in &a.images {
@@ -165,8 +161,9 @@ pub enum Data<'a> {
     I64(&'a [i64]),
 }
 
-/// Write tensors to a safetensors file atomically: a temporary file next to it, renamed at the end,
-/// so a failure leaves no partial output.
+/// Write tensors to a new safetensors file atomically: a temporary file of a unique name next to
+/// it, linked into place at the end only if nothing is there (an existing file, the user's
+/// `X.partial` included, is never replaced or deleted), so a failure leaves no partial output.
 pub fn dump(path: &Path, tensors: &[(&str, Data, Vec<usize>)]) -> Result<(), String> {
     use safetensors::tensor::{Dtype, TensorView};
     let bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = tensors
@@ -184,13 +181,13 @@ pub fn dump(path: &Path, tensors: &[(&str, Data, Vec<usize>)]) -> Result<(), Str
         .iter()
         .map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b).map_err(|e| format!("{n}: {e:?}"))?)))
         .collect::<Result<_, String>>()?;
-    let tmp = path.with_extension("safetensors.partial");
-    safetensors::serialize_to_file(views, None, &tmp).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        format!("cannot write {}: {e:?}", tmp.display())
-    })?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        format!("cannot write {}: {e}", path.display())
-    })
+    let bytes = safetensors::serialize(views, None).map_err(|e| format!("cannot write {}: {e:?}", path.display()))?;
+    // A temporary file of a unique name (never an existing one of the user's), linked into place
+    // only if nothing is there; removed on any failure.
+    let fail = |e: std::io::Error| format!("cannot write {}: {e}", path.display());
+    let (tmp, mut file) = worldtokens_loader::files::TempFile::beside(path).map_err(fail)?;
+    use std::io::Write;
+    file.write_all(&bytes).and_then(|()| file.sync_all()).map_err(fail)?;
+    drop(file);
+    tmp.persist_new(path).map_err(fail)
 }

@@ -134,6 +134,9 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
         Err(e) => return Err(e.to_string()),
     };
     p.notes.iter().for_each(|n| eprintln!("note: {n}"));
+    // The sizes were checked against the limits when the configs were parsed; the weights must be
+    // what the configs call for, or the package would not load.
+    worldtokens_models::convert::check_weights(&p).map_err(|e| e.to_string())?;
     let cks: Vec<&Checkpoint> = match p.format {
         PackageFormat::Source => vec![&p.vlm_weights, &p.policy_weights],
         PackageFormat::Converted => vec![&p.vlm_weights],

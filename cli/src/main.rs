@@ -6,6 +6,7 @@ mod builtin;
 mod convert;
 mod devices;
 mod encode;
+mod flags;
 mod inspect;
 mod json;
 mod kernels;

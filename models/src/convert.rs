@@ -23,7 +23,7 @@ use worldtokens_loader::package::{
 };
 use worldtokens_loader::pt::{PtArchive, PtDtype};
 use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
-use worldtokens_loader::{Architecture, Checkpoint, FileDtype, TensorData};
+use worldtokens_loader::{Architecture, Checkpoint, FileDtype, Package, TensorData};
 
 /// The prefix of the VLM's keys in a starVLA framework checkpoint.
 const FRAMEWORK_VLM: &str = "qwen_vl_interface.model.";
@@ -286,6 +286,44 @@ fn check_architecture(cfg: &Configs, names: &[(String, String)], what: &str) -> 
         }
         _ => Ok(()),
     }
+}
+
+/// Check an opened package's weights against what its configs call for, without loading them:
+/// the architecture (adapter weights present or not) and every declared tensor present, of its
+/// declared shape and a floating dtype. What `inspect` runs so that it never calls a package valid
+/// that would not load (the same checks as [`plan`] makes for `convert`).
+pub fn check_weights(p: &Package) -> Result<()> {
+    let names: Vec<(String, String)> = [&p.vlm_weights, &p.policy_weights]
+        .iter()
+        .flat_map(|ck| ck.names().into_iter().map(|n| (n.to_string(), n.to_string())))
+        .collect();
+    let what = p.path.display().to_string();
+    let has_adapter = names.iter().any(|(_, e)| e.starts_with("world_adapter."));
+    match (p.policy.architecture, has_adapter) {
+        (Architecture::WorldTokens, false) => {
+            return Err(bad(format!("policy_config.json says world_tokens but {what} has no world_adapter.* weights")))
+        }
+        (Architecture::QwenGr00t, true) => {
+            return Err(bad(format!("policy_config.json says qwen_gr00t but {what} has world_adapter.* weights")))
+        }
+        _ => {}
+    }
+    for w in package_manifest(&p.vlm, &p.policy)? {
+        let ck = if w.key.starts_with("model.") { &p.vlm_weights } else { &p.policy_weights };
+        let t = ck.get(&w.key).ok_or_else(|| {
+            bad(format!("{what}: missing tensor `{}` (the configs call for shape {:?})", w.key, w.shape))
+        })?;
+        if t.shape != w.shape.as_slice() {
+            return Err(bad(format!(
+                "{what}: tensor `{}` has shape {:?} but the configs call for {:?}",
+                w.key, t.shape, w.shape
+            )));
+        }
+        if matches!(t.dtype, FileDtype::I64 | FileDtype::Other) {
+            return Err(bad(format!("{what}: tensor `{}` is not a floating-point tensor", w.key)));
+        }
+    }
+    Ok(())
 }
 
 /// How the declared tensor `w` will be written: found in the source under its engine name, with

@@ -104,6 +104,22 @@ pub struct CompileOptions {
 }
 
 impl CompileOptions {
+    /// Every size against the stated limits (`worldtokens_loader::limits`), before anything is
+    /// allocated from it: the instruction length, the step count, the view sizes.
+    pub fn check(&self) -> Result<()> {
+        use worldtokens_loader::limits;
+        let max = limits::MAX_INSTRUCTION_TOKENS;
+        limits::check("the maximum instruction length (tokens)", self.max_instruction_tokens, 0, max)?;
+        if let Some(steps) = self.steps {
+            limits::check("the number of Euler steps", steps, 1, limits::MAX_FLOW_STEPS)?;
+        }
+        limits::check("the number of camera views", self.view_sizes.len(), 1, limits::MAX_CAMERAS)?;
+        for &(w, h) in &self.view_sizes {
+            limits::check_image_size("a compiled view size", w, h)?;
+        }
+        Ok(())
+    }
+
     /// Two-camera-style defaults for these view sizes: 64 instruction tokens, no state, seed 0,
     /// the package's step count, cached conditioning, no capture.
     pub fn new(view_sizes: &[(usize, usize)]) -> CompileOptions {
@@ -207,10 +223,11 @@ impl Policy {
     /// Compile the control step: one graph from pixels and token embeddings to the action chunk.
     pub fn compile<'p>(&'p self, e: &Engine, opts: &CompileOptions) -> Result<CompiledPolicy<'p>> {
         let (cfg, vlm) = (&self.package.policy, &self.package.vlm);
+        opts.check()?;
         let grids = self.grids(&opts.view_sizes)?;
         // The prompt with an empty instruction, to size the template; instructions are right-padded.
         let template = prompt::build(&self.package.tokenizer, vlm, &grids, &cfg.prompt_for(""))?;
-        let seq_len = template.input_ids.len() + opts.max_instruction_tokens;
+        let seq_len = template.input_ids.len().saturating_add(opts.max_instruction_tokens);
         let steps = opts.steps.unwrap_or(cfg.action_head.num_inference_steps);
         let checks = FiniteChecks::new(e, steps)?;
         let mut rec = e.recorder();

@@ -122,6 +122,8 @@ impl Weights for Load<'_> {
         let key = self.key(name);
         let t = self.ckpt.expect(&key, shape)?;
         let (rows, cols) = (shape[0], shape[1..].iter().product::<usize>());
+        // Before any host conversion: a matrix too large for one buffer fails here, naming the limit.
+        self.engine.check_fits(&key, &[rows, cols], self.dtype, Some(cols.div_ceil(8) * 8))?;
         let stored = match t.dtype {
             FileDtype::F32 => Some(DType::F32),
             FileDtype::F16 => Some(DType::F16),
@@ -138,6 +140,7 @@ impl Weights for Load<'_> {
     fn f32(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
         let key = self.key(name);
         let t = self.ckpt.expect(&key, shape)?;
+        self.engine.check_fits(&key, shape, DType::F32, None)?;
         Ok(self.engine.upload_parameter(&key, shape, &t.to_f32()?)?)
     }
 
