@@ -18,13 +18,16 @@ fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
     rec.finish().expect("build graph").run().expect("run graph");
 }
 
-/// An f32 tensor inside a wider buffer: the view is columns `pad..pad + cols` of a poisoned
+/// An f32 tensor inside a wider buffer: the view is columns `pad..pad + cols` of a
 /// (rows, cols + 2·pad) tensor, so kernels must honour offsets and strides, and must not write
-/// beside the view (`assert_padding_untouched`).
+/// beside the view (`assert_padding_untouched`). The columns beside it hold a NaN whose bits are
+/// this tensor's own (a signalling NaN with a payload), so they poison any read of them, and a
+/// write there — even of NaN computed from NaN, or of another tensor's padding — changes them.
 struct Strided {
     view: Tensor,
     wide: Tensor,
     pad: usize,
+    sentinel: u32,
 }
 
 impl std::ops::Deref for Strided {
@@ -42,7 +45,7 @@ impl Strided {
             for c in (0..self.pad).chain(self.pad + cols..wide) {
                 assert_eq!(
                     row[c].to_bits(),
-                    f32::NAN.to_bits(),
+                    self.sentinel,
                     "{what}: row {r}, column {c} beside the {cols}-column view was written ({})",
                     row[c]
                 );
@@ -52,11 +55,15 @@ impl Strided {
 }
 
 fn strided(e: &Engine, name: &str, rows: usize, cols: usize, pad: usize, data: &[f32]) -> Strided {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    // Exponent all ones, quiet bit clear, a non-zero payload of 22 bits.
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let sentinel = 0x7f80_0000 | (1 + n % 0x3f_fffe);
     let wide = e.zeros(name, &[rows, cols + 2 * pad]).unwrap();
-    e.poison(&wide).unwrap();
+    e.write(&wide, &vec![f32::from_bits(sentinel); rows * (cols + 2 * pad)]).unwrap();
     let view = wide.slice_cols(pad, cols).unwrap();
     e.write(&view, data).unwrap();
-    Strided { view, wide, pad }
+    Strided { view, wide, pad, sentinel }
 }
 
 /// (with bias, epilogue) pairs the GEMM tests cycle through.

@@ -90,8 +90,9 @@ pub fn assert_err_over_rms<W: Copy + Into<f64>>(what: &str, got: &[f32], want: &
 /// for every model fixture: the engine and the references then differ only in the order of f32
 /// roundings. Measured on lavapipe in all three configurations (`cargo test -p worldtokens-models
 /// -- --nocapture`): at most 5.6e-6 (tiny-a's normed hidden state), world tokens 2.9e-6, velocities
-/// 5.4e-6, actions 1.7e-6. 2e-5 leaves about 3.5× for other adapters' summation orders; a wrong
-/// activation, mask or norm moves these by 1e-3 or more.
+/// 5.4e-6, actions 1.7e-6. 2e-5 leaves about 3.5× for other adapters' summation orders; GELU-erf
+/// computed in its tanh form (a difference of at most 4.6e-4 per activation) moves them by 2.2e-4
+/// (actions) to 1.1e-3 (hidden states), 10× the bound or more (docs/DESIGN.md, "Testing").
 pub const F32_BOUND: f64 = 2e-5;
 
 #[cfg(test)]
