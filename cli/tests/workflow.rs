@@ -95,11 +95,8 @@ fn check_bench(bench: &serde_json::Value, setup: Setup) {
         (split, _) => panic!("{}: unexpected GPU split {split}", setup.name()),
     }
     let horizon = bench["action_horizon"].as_u64().unwrap() as f64;
-    assert!(
-        (f(&bench["actions_per_second"]) - horizon * 1e3 / median).abs() < 1e-9 * horizon * 1e3 / median,
-        "{bench}"
-    );
-    assert!((f(&bench["chunks_per_second"]) - 1e3 / median).abs() < 1e-9 * 1e3 / median, "{bench}");
+    assert!(close(f(&bench["actions_per_second"]), horizon * 1e3 / median), "{bench}");
+    assert!(close(f(&bench["chunks_per_second"]), 1e3 / median), "{bench}");
     assert_eq!(bench["steps"], 4);
     assert_eq!(bench["views"], 2);
     assert_eq!(bench["image_size"], serde_json::json!([224, 224]));
