@@ -8,10 +8,9 @@
 
 mod common;
 
-use common::{assert_err_over_rms, config_name, each, f32s, fixture, head_a, F32_BOUND};
+use common::{adapter_a, assert_err_over_rms, config_name, each, f32s, fixture, head_a, F32_BOUND};
 use std::sync::Arc;
 use worldtokens_engine::DType;
-use worldtokens_loader::policy::AdapterSizes;
 use worldtokens_loader::{Checkpoint, PreprocessConfig, Qwen3VlConfig, Rgb8, Tokenizer};
 use worldtokens_models::action_expert::{ActionExpert, FlowOptions};
 use worldtokens_models::qwen3vl::{positions, prompt, Text, Vision, VisionFeatures};
@@ -37,14 +36,7 @@ fn images_and_instruction_to_actions() {
         let adapter_ck =
             std::sync::Arc::new(Checkpoint::open(&fixture("policy/adapter-a/policy.safetensors")).unwrap());
         let head_ck = std::sync::Arc::new(Checkpoint::open(&fixture("policy/head-a/policy.safetensors")).unwrap());
-        let sizes = AdapterSizes {
-            num_queries: 12,
-            num_layers: 2,
-            hidden_size: 48,
-            num_heads: 4,
-            ffn_size: 56,
-            norm_eps: 1e-5,
-        };
+        let sizes = adapter_a();
         let head_sizes = head_a();
         let vision = Vision::load(e, &ck, &cfg.vision, DType::F32).unwrap();
         let text = Text::load(e, ck.clone(), &cfg.text, DType::F32).unwrap();

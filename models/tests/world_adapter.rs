@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{assert_err_over_rms, config_name, each, f32s, fixture, F32_BOUND};
+use common::{adapter_a, assert_err_over_rms, config_name, each, f32s, fixture, F32_BOUND};
 use worldtokens_engine::DType;
 use worldtokens_loader::policy::AdapterSizes;
 use worldtokens_loader::Checkpoint;
@@ -17,18 +17,7 @@ use worldtokens_models::world_adapter::WorldAdapter;
 fn world_adapter_matches_reference() {
     each(|e| {
         let cases = [
-            (
-                "adapter-a",
-                AdapterSizes {
-                    num_queries: 12,
-                    num_layers: 2,
-                    hidden_size: 48,
-                    num_heads: 4,
-                    ffn_size: 56,
-                    norm_eps: 1e-5,
-                },
-                80,
-            ),
+            ("adapter-a", adapter_a(), 80),
             (
                 "adapter-b",
                 AdapterSizes {

@@ -10,7 +10,7 @@ pub use worldtokens_test_support::engines::{config_name, each, each_private, eng
 #[allow(unused_imports)]
 pub use worldtokens_test_support::{fixture, package};
 
-use worldtokens_loader::policy::HeadSizes;
+use worldtokens_loader::policy::{AdapterSizes, HeadSizes};
 
 /// tiny-a's two camera views (real photos) and their (W, H) sizes.
 pub fn tiny_a_views() -> (Vec<worldtokens_loader::Rgb8>, Vec<(usize, usize)>) {
@@ -35,6 +35,11 @@ pub fn grids(want: &safetensors::SafeTensors) -> Vec<[usize; 3]> {
         .chunks(3)
         .map(|g| [g[0] as usize, g[1] as usize, g[2] as usize])
         .collect()
+}
+
+/// The adapter-a fixture's sizes (12 queries over an 80-wide context).
+pub fn adapter_a() -> AdapterSizes {
+    AdapterSizes { num_queries: 12, num_layers: 2, hidden_size: 48, num_heads: 4, ffn_size: 56, norm_eps: 1e-5 }
 }
 
 /// The head-a fixture's sizes (interleaved, with a state).
