@@ -163,13 +163,18 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let chunks = (p.k + 7u) / 8u;
     let full = p.k / 8u;
     var acc: array<vec4<f32>, MAX_M>;
+    // The row count as the loop bound, but not recognizably a uniform: Mesa 22.3's lavapipe inlines
+    // uniforms that bound loops and recompiles the shader for them at every dispatch, leaking the
+    // code (11 MiB and ~4 ms per control step of the tiny preset). `MAX_M + lid` is at least MAX_M
+    // >= p.m (the launcher's bound), so this is p.m; no compiler can fold it away.
+    let m = min(p.m, MAX_M + lid);
     for (var c = lid; c < chunks; c += WG) {
         let e = c * 8u;
         let b0 = load_w8(wr.x + e);
         let b1 = load_w8(wr.y + e);
         let b2 = load_w8(wr.z + e);
         let b3 = load_w8(wr.w + e);
-        for (var r = 0u; r < p.m; r++) {
+        for (var r = 0u; r < m; r++) {
             let a = load_x8(r, c, c >= full);
             acc[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
         }

@@ -54,7 +54,7 @@ pub struct ActArgs {
 }
 
 /// The `noise` tensor of a safetensors file (f32), with its shape; the file is read capped.
-fn read_noise(path: &PathBuf) -> Result<(Vec<f32>, Vec<usize>), String> {
+fn read_noise(path: &std::path::Path) -> Result<(Vec<f32>, Vec<usize>), String> {
     use worldtokens_loader::{files, limits};
     let bytes = files::read_capped(path, limits::MAX_NOISE_FILE_BYTES)
         .map_err(|e| format!("cannot read {}: {e} (--noise)", path.display()))?;
@@ -92,7 +92,7 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         ),
         None => None,
     };
-    let noise_file = a.noise.as_ref().map(read_noise).transpose()?;
+    let noise_file = a.noise.as_deref().map(read_noise).transpose()?;
     let builtin = a.model.is_none();
     let images: Vec<Rgb8> = match (a.images.is_empty(), builtin) {
         (true, true) => crate::builtin::sample_views(),

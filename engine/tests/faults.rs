@@ -58,3 +58,41 @@ fn tensors_beyond_the_buffer_limit_are_refused_before_allocating() {
     assert!(e.check_fits("wrap", &[usize::MAX, usize::MAX], DType::F32, None).is_err());
     assert!(e.zeros("wrap", &[1 << 40, 1 << 40]).is_err());
 }
+
+/// Mappings of this process (Linux): a driver that compiles code at run time adds executable ones.
+fn mappings() -> Option<usize> {
+    std::fs::read_to_string("/proc/self/maps").ok().map(|m| m.lines().count())
+}
+
+/// Replaying a graph must not make the driver compile anything: Mesa 22's lavapipe recompiled the
+/// split-K GEMM at every dispatch (inlining its uniform row count) and never freed the code, 11 MiB
+/// a control step of the tiny preset, until shaders/gemm.wgsl hid that bound (docs/RELIABILITY.md).
+#[test]
+fn replays_compile_nothing_and_keep_the_process_mappings_flat() {
+    use worldtokens_engine::probe;
+    for setup in [Setup::Features, Setup::Unchecked] {
+        let e = engine(setup);
+        let graphs = [
+            ("gemv m=1", probe::gemm_graph(e, 1, 256, 256, DType::BF16).unwrap()),
+            ("gemv m=4", probe::gemm_graph(e, 4, 256, 256, DType::F16).unwrap()),
+            ("gemv m=8", probe::gemm_graph(e, 8, 512, 128, DType::F32).unwrap()),
+            ("gemm m=64", probe::gemm_graph(e, 64, 256, 256, DType::BF16).unwrap()),
+            ("attention", probe::attention_graph(e, &("a", 64, 64, 4, 2, 32, true, None)).unwrap()),
+        ];
+        for (what, g) in &graphs {
+            for _ in 0..3 {
+                g.run().unwrap();
+            }
+            let Some(before) = mappings() else { return };
+            for _ in 0..40 {
+                g.run().unwrap();
+            }
+            let grew = mappings().unwrap() - before;
+            assert!(
+                grew <= 2,
+                "{what} [{}]: 40 replays added {grew} mappings (the driver compiled code)",
+                setup.name()
+            );
+        }
+    }
+}

@@ -28,15 +28,24 @@ impl Tokenizer {
     }
 
     /// A tokenizer from the text of a `tokenizer.json` (e.g. embedded in a converted policy).
+    ///
+    /// The text is checked to be JSON first: `tokenizers` 0.22 panics (an `expect` in its decoder
+    /// deserializer) on a syntax error inside the `decoder` object, which fuzzing found; any other
+    /// panic inside the crate is caught and reported as an error too.
     pub fn parse(json: &str) -> Result<Tokenizer> {
-        let inner: tokenizers::Tokenizer =
-            json.parse().map_err(|e| LoadError::Tokenizer(format!("not a valid tokenizer.json ({e})")))?;
-        Ok(Tokenizer { inner })
+        let bad = |e: String| LoadError::Tokenizer(format!("not a valid tokenizer.json ({e})"));
+        serde_json::from_str::<serde::de::IgnoredAny>(json).map_err(|e| bad(e.to_string()))?;
+        let parsed = std::panic::catch_unwind(|| json.parse::<tokenizers::Tokenizer>())
+            .map_err(|_| bad("the tokenizers crate failed on it".into()))?;
+        Ok(Tokenizer { inner: parsed.map_err(|e| bad(e.to_string()))? })
     }
 
     /// Token ids of `text`, special tokens included where they are written.
     pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
-        let enc = self.inner.encode(text, false).map_err(|e| LoadError::Tokenizer(format!("cannot tokenize: {e}")))?;
+        let fail = |e: String| LoadError::Tokenizer(format!("cannot tokenize: {e}"));
+        let enc = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.inner.encode(text, false)))
+            .map_err(|_| fail("the tokenizers crate failed on this text".into()))?
+            .map_err(|e| fail(e.to_string()))?;
         Ok(enc.get_ids().to_vec())
     }
 

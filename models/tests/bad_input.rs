@@ -110,7 +110,7 @@ fn a_weight_beyond_the_buffer_limit_fails_at_load_naming_the_limit() {
     let ck = Arc::new(Checkpoint::open(&file).unwrap());
     for dtype in [DType::BF16, DType::F32] {
         let t = Instant::now();
-        let msg = Load::new(e, &ck, dtype).matrix("huge.weight", &[rows, cols]).err().expect("refused").to_string();
+        let msg = Load::new(e, &ck, dtype).matrix("huge.weight", &[rows, cols]).expect_err("refused").to_string();
         assert!(msg.contains("huge.weight") && msg.contains("max_buffer_size"), "{dtype:?}: {msg}");
         // Refused by its size, before gigabytes are converted and padded on the host.
         assert!(t.elapsed() < Duration::from_secs(1), "{dtype:?}: took {:?}", t.elapsed());

@@ -29,9 +29,10 @@ pub fn position_ids(
         let g = grids.get(image).ok_or_else(|| {
             ModelError::Input(format!("the prompt has more image blocks than the {} images given", grids.len()))
         })?;
-        let (t, h, w) = (g[0], g[1] / merge, g[2] / merge);
-        let count = t * h * w;
-        if i + count > input_ids.len() || input_ids[i..i + count].iter().any(|&id| id != image_token_id) {
+        let (t, h, w) = (g[0], g[1] / merge.max(1), g[2] / merge.max(1));
+        let count = t.saturating_mul(h).saturating_mul(w);
+        // An empty merged grid would never advance past its image token.
+        if count == 0 || count > input_ids.len() - i || input_ids[i..i + count].iter().any(|&id| id != image_token_id) {
             return Err(ModelError::Input(format!(
                 "image {image} needs {count} consecutive image tokens at prompt position {i}"
             )));

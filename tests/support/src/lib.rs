@@ -1,9 +1,11 @@
 //! Test-only helpers shared by the crates' integration tests (a dev-dependency, never a
 //! dependency): the engines the GPU tests run on (`engines`), the one way tests compare numbers
-//! (`compare`), where the committed fixtures are, and tiny policy packages built from them.
+//! (`compare`), the fuzz driver (`fuzz`), where the committed fixtures are, and tiny policy packages
+//! built from them.
 
 pub mod compare;
 pub mod engines;
+pub mod fuzz;
 pub mod package;
 
 use std::path::PathBuf;
