@@ -36,6 +36,19 @@ fn fails(o: Output, says: &str) -> String {
     err
 }
 
+/// The state the test package's 5-D state encoder takes.
+const STATE: [&str; 2] = ["--state", "0.1,0.2,0.3,0.4,0.5"];
+
+/// A scratch folder and a fresh copy of the test package (tiny-a, adapter-a, head-a).
+fn scene(tag: &str) -> (PathBuf, PathBuf) {
+    (tmp(tag), package::package(&format!("cli-bad-{tag}")))
+}
+
+fn clean(scene: (PathBuf, PathBuf)) {
+    std::fs::remove_dir_all(&scene.0).unwrap();
+    std::fs::remove_dir_all(&scene.1).unwrap();
+}
+
 fn views() -> [PathBuf; 2] {
     let v = fixture("qwen3vl/tiny-a");
     [v.join("view0.png"), v.join("view1.png")]
@@ -64,16 +77,6 @@ fn noise_file(path: &Path, shape: &[usize]) {
     safetensors::serialize_to_file([("noise", view)], None, path).unwrap();
 }
 
-fn actions(out: &str) -> Vec<f64> {
-    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-    v["actions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
-        .collect()
-}
-
 /// Class 2: sizes on the command line are checked against the limits before anything is made.
 #[test]
 fn absurd_flags_are_refused_before_anything_is_allocated() {
@@ -94,8 +97,7 @@ fn absurd_flags_are_refused_before_anything_is_allocated() {
 /// Class 3: an image path that never ends is refused.
 #[test]
 fn endless_image_paths_are_refused() {
-    let d = tmp("images");
-    let pkg = package::package("cli-bad-images");
+    let (d, pkg) = scene("images");
     let [v0, _] = views();
     let o = worldtokens(&d)
         .args(["act", "--model"])
@@ -105,55 +107,48 @@ fn endless_image_paths_are_refused() {
         .output()
         .unwrap();
     fails(o, "not a regular file");
-    std::fs::remove_dir_all(&d).unwrap();
-    std::fs::remove_dir_all(&pkg).unwrap();
+    clean((d, pkg));
 }
 
 /// Class 5: the noise must have the chunk's shape; a needed state cannot be left out silently.
 #[test]
 fn noise_shape_and_state_are_checked() {
-    let d = tmp("noise");
-    let pkg = package::package("cli-bad-noise");
-    let state = ["--state", "0.1,0.2,0.3,0.4,0.5"];
+    let (d, pkg) = scene("noise");
     // [H, A] and [1, H, A] give the same actions; [A, H] (the same 56 values) is refused.
     noise_file(&d.join("ha.safetensors"), &[8, 7]);
     noise_file(&d.join("1ha.safetensors"), &[1, 8, 7]);
     noise_file(&d.join("ah.safetensors"), &[7, 8]);
-    let with = |f: &'static str| [&state[..], &["--noise", f]].concat();
+    let with = |f: &'static str| [&STATE[..], &["--noise", f]].concat();
     let (a, _) = ok(act(&d, &pkg, &with("ha.safetensors")), "act [H, A] noise");
     let (b, _) = ok(act(&d, &pkg, &with("1ha.safetensors")), "act [1, H, A] noise");
+    let actions = |out: &str| serde_json::from_str::<serde_json::Value>(out.trim()).unwrap()["actions"].clone();
     assert_eq!(actions(&a), actions(&b));
     let e = fails(act(&d, &pkg, &with("ah.safetensors")), "has shape [7, 8]");
     assert!(e.contains("[8, 7]") && e.contains("transposed"), "{e}");
     // The package's head has a 5-D state encoder: no --state is an error, unless --no-state.
     fails(act(&d, &pkg, &[]), "--no-state");
     ok(act(&d, &pkg, &["--no-state"]), "act --no-state");
-    std::fs::remove_dir_all(&d).unwrap();
-    std::fs::remove_dir_all(&pkg).unwrap();
+    clean((d, pkg));
 }
 
 /// Class 5: a statistics file the config names must exist; a package without any says so.
 #[test]
 fn missing_statistics_are_an_error_when_named_and_a_note_otherwise() {
-    let d = tmp("stats");
-    let pkg = package::package("cli-bad-stats");
-    let state = ["--state", "0.1,0.2,0.3,0.4,0.5"];
+    let (d, pkg) = scene("stats");
     std::fs::remove_file(pkg.join("dataset_statistics.json")).unwrap();
-    let (_, err) = ok(act(&d, &pkg, &state), "act without statistics");
+    let (_, err) = ok(act(&d, &pkg, &STATE), "act without statistics");
     assert!(err.contains("note:") && err.contains("returned normalized"), "{err}");
     let cfg = std::fs::read_to_string(pkg.join("policy_config.json")).unwrap();
     let named = cfg.replacen('{', r#"{"action_normalization": {"stats": "norm_stats.json"}, "#, 1);
     std::fs::write(pkg.join("policy_config.json"), named).unwrap();
-    fails(act(&d, &pkg, &state), "names the statistics file `norm_stats.json`");
-    std::fs::remove_dir_all(&d).unwrap();
-    std::fs::remove_dir_all(&pkg).unwrap();
+    fails(act(&d, &pkg, &STATE), "names the statistics file `norm_stats.json`");
+    clean((d, pkg));
 }
 
 /// Class 5: inspect checks sizes against the limits and the weights against the configs.
 #[test]
 fn inspect_refuses_impossible_configs() {
-    let d = tmp("inspect");
-    let pkg = package::package("cli-bad-inspect");
+    let (d, pkg) = scene("inspect");
     let w = |p: &Path| worldtokens(&d).arg("inspect").arg(p).output().unwrap();
     ok(w(&pkg), "inspect a good package");
     let cfg = std::fs::read_to_string(pkg.join("policy_config.json")).unwrap();
@@ -168,21 +163,18 @@ fn inspect_refuses_impossible_configs() {
     fails(w(&pkg), "missing tensor `action_model.model.transformer_blocks.4.");
     std::fs::write(pkg.join("policy_config.json"), cfg.replace("\"ffn_size\": 56", "\"ffn_size\": 64")).unwrap();
     fails(w(&pkg), "but the configs call for");
-    std::fs::remove_dir_all(&d).unwrap();
-    std::fs::remove_dir_all(&pkg).unwrap();
+    clean((d, pkg));
 }
 
 /// Class 6: --dump X and convert --out X never touch the user's X.partial, nor X itself.
 #[test]
 fn outputs_never_clobber_the_users_files() {
-    let d = tmp("clobber");
-    let pkg = package::package("cli-bad-clobber");
-    let state = ["--state", "0.1,0.2,0.3,0.4,0.5"];
+    let (d, pkg) = scene("clobber");
     for name in ["dump.safetensors.partial", "out.wt.safetensors.partial", "dump.partial"] {
         std::fs::write(d.join(name), format!("the user's {name}")).unwrap();
     }
-    ok(act(&d, &pkg, &[&state[..], &["--dump", "dump.safetensors"]].concat()), "act --dump");
-    ok(act(&d, &pkg, &[&state[..], &["--dump", "dump"]].concat()), "act --dump without an extension");
+    ok(act(&d, &pkg, &[&STATE[..], &["--dump", "dump.safetensors"]].concat()), "act --dump");
+    ok(act(&d, &pkg, &[&STATE[..], &["--dump", "dump"]].concat()), "act --dump without an extension");
     let o = worldtokens(&d).current_dir(&d).arg("convert").arg(&pkg).args(["--out", "out.wt.safetensors"]).output();
     ok(o.unwrap(), "convert");
     for name in ["dump.safetensors.partial", "out.wt.safetensors.partial", "dump.partial"] {
@@ -190,7 +182,7 @@ fn outputs_never_clobber_the_users_files() {
     }
     assert!(safetensors::SafeTensors::deserialize(&std::fs::read(d.join("dump.safetensors")).unwrap()).is_ok());
     assert!(safetensors::SafeTensors::deserialize(&std::fs::read(d.join("dump")).unwrap()).is_ok());
-    fails(act(&d, &pkg, &[&state[..], &["--dump", "dump.safetensors"]].concat()), "already exists");
+    fails(act(&d, &pkg, &[&STATE[..], &["--dump", "dump.safetensors"]].concat()), "already exists");
     // No temporary file is left behind.
     let left: Vec<String> = std::fs::read_dir(&d)
         .unwrap()
@@ -198,6 +190,5 @@ fn outputs_never_clobber_the_users_files() {
         .filter(|n| n.contains("wt-partial"))
         .collect();
     assert!(left.is_empty(), "{left:?}");
-    std::fs::remove_dir_all(&d).unwrap();
-    std::fs::remove_dir_all(&pkg).unwrap();
+    clean((d, pkg));
 }

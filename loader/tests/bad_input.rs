@@ -15,10 +15,7 @@ use worldtokens_loader::{
     files, limits, ActionStatistics, Checkpoint, FileDtype, PolicyConfig, PreprocessConfig, PtArchive, Qwen3VlConfig,
     Rgb8,
 };
-
-fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
-}
+use worldtokens_test_support::fixture;
 
 fn tmp(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("wt-bad-input-{tag}-{}", std::process::id()));
