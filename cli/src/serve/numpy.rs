@@ -145,7 +145,8 @@ mod tests {
             m[2].1 = Value::from("|O");
         }
         assert!(to_f32(&v).unwrap_err().contains("unsupported array dtype"));
-        assert!(decode(&[0xc1]).is_err());
+        assert!(decode(&[0x92, 0xc0]).is_err(), "a truncated message");
+        assert!(decode(&[0xc0, 0xc0]).unwrap_err().contains("after the msgpack value"));
         assert!(to_f32(&Value::from("text")).is_err());
     }
 }
