@@ -6,18 +6,20 @@
 #   PYTHON=/tmp/peer-venv/bin/python benches/peer/cpu_side_by_side.sh OUT
 #       [--presets "small full"] [--iters-small 10] [--iters-full 3] [--warmup-small 2] [--warmup-full 1]
 #       [--dtypes "bf16 f32"] [--no-fidelity] [--no-kernels] [--compile-small]
+#       [--sides "engine peer"] [--append]
 #
 # PYTHON: an interpreter with benches/peer/requirements.txt installed (default python3). Packages
 # are synthesized into OUT/pkgs (or taken from WT_PKGS=DIR with DIR/small, DIR/full). At full size
 # the engine in f32 holds about 20 GB while it loads (lavapipe keeps the weights twice until the
-# first submit): nothing else big should run beside it. About 40 minutes on the project's 2 cores.
+# first submit): nothing else big should run beside it. About 45 minutes on the project's 2 cores
+# when they are otherwise idle; several times that when other work shares them (contention.tsv).
 set -u
 usage() { sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; exit "${1:-0}"; }
 [ $# -ge 1 ] || usage 2
 case "$1" in -h|--help) usage 0 ;; esac
 OUT=$1; shift
 PRESETS="small full"; ITERS_SMALL=10; ITERS_FULL=3; WARM_SMALL=2; WARM_FULL=1; DTYPES="bf16 f32"
-FIDELITY=1; KERNELS=1; COMPILE_SMALL=0
+FIDELITY=1; KERNELS=1; COMPILE_SMALL=0; SIDES="engine peer"; APPEND=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --presets) PRESETS=$2; shift 2 ;;
@@ -29,6 +31,8 @@ while [ $# -gt 0 ]; do
     --no-fidelity) FIDELITY=0; shift ;;
     --no-kernels) KERNELS=0; shift ;;
     --compile-small) COMPILE_SMALL=1; shift ;;
+    --sides) SIDES=$2; shift 2 ;;          # rerun one side only
+    --append) APPEND=1; shift ;;           # keep OUT's earlier results, logs and contention rows
     *) echo "unknown argument $1" >&2; usage 2 ;;
   esac
 done
@@ -38,7 +42,7 @@ BIN=${WT_BIN:-$ROOT/target/release/worldtokens}
 PEER="$ROOT/benches/peer/peer.py"
 COMPARE="$ROOT/benches/peer/compare.py"
 mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
-LOG="$OUT/run.log"; : > "$LOG"
+LOG="$OUT/run.log"; [ "$APPEND" = 1 ] || { : > "$LOG"; rm -f "$OUT/setting.txt"; }
 say() { echo "== $(date +%H:%M:%S) $*" | tee -a "$LOG"; }
 
 export WGPU_BACKEND=vulkan
@@ -52,10 +56,11 @@ fi
 # The machine is shared (other builds and tests may run on the same 2 cores): before each
 # measurement wait until the CPUs are quiet (others busy < QUIET of all cores over 3 s, up to
 # MAX_WAIT s), and afterwards record how much CPU time others took during it (contention.tsv).
-# NICE (default -10 when run as root, else 0) raises the measured processes' priority, so that
-# such work interferes less; engine and peer get the same.
+# NICE (default 0) sets the measured processes' nice value; with the kernel's autogroup
+# scheduling (sched_autogroup_enabled) it only ranks them against this script's own session, not
+# against other sessions' work, so it does not shield a measurement from a busy machine.
 QUIET=${QUIET:-0.25}; MAX_WAIT=${MAX_WAIT:-120}; NCPU=$(nproc); HZ=$(getconf CLK_TCK)
-if [ "$(id -u)" = 0 ]; then NICE=${NICE:--10}; else NICE=${NICE:-0}; fi
+NICE=${NICE:-0}
 # The setting, once.
 {
   echo "commit: $(cd "$ROOT" && git rev-parse --short HEAD)$(cd "$ROOT" && git diff --quiet HEAD -- . 2>/dev/null || echo ' (working tree differs)')"
@@ -65,7 +70,7 @@ if [ "$(id -u)" = 0 ]; then NICE=${NICE:--10}; else NICE=${NICE:-0}; fi
   echo "python: $("$PY" -c 'import sys, torch, transformers; print(sys.version.split()[0], "torch", torch.__version__, "transformers", transformers.__version__, "threads", torch.get_num_threads())')"
   echo "engine: $("$BIN" --software devices 2>/dev/null | grep -i -m1 llvmpipe | sed 's/ *<- picked//' || echo '?')"
   echo "priority: nice $NICE for every measured step; quiet threshold $QUIET, wait at most $MAX_WAIT s"
-} | tee "$OUT/setting.txt" | tee -a "$LOG"
+} | tee -a "$OUT/setting.txt" | tee -a "$LOG"
 
 busy_jiffies() { awk '/^cpu /{print $2+$3+$4+$7+$8+$9}' /proc/stat; }
 wait_quiet() {
@@ -78,7 +83,7 @@ wait_quiet() {
     if [ "$waited" -ge "$MAX_WAIT" ]; then echo "$frac (gave up waiting)"; return; fi
   done
 }
-echo -e "step\twall_s\town_cpu_s\tothers_cpu_share" > "$OUT/contention.tsv"
+[ "$APPEND" = 1 ] && [ -f "$OUT/contention.tsv" ] || echo -e "step\twall_s\town_cpu_s\tothers_cpu_share" > "$OUT/contention.tsv"
 FAILED=()
 # run NAME CMD...: stdout to OUT/NAME, stderr to OUT/NAME.log.
 run() {
@@ -97,6 +102,7 @@ run() {
   if [ $rc -ne 0 ]; then FAILED+=("$name"); echo "   FAILED (exit $rc): $OUT/$name.log" | tee -a "$LOG"; tail -n 5 "$OUT/$name.log" | tee -a "$LOG"; fi
 }
 
+side() { echo " $SIDES " | grep -q " $1 "; }
 PKGS=${WT_PKGS:-$OUT/pkgs}
 mkdir -p "$PKGS"
 for p in $PRESETS; do
@@ -105,7 +111,7 @@ for p in $PRESETS; do
   fi
 done
 
-if [ "$KERNELS" = 1 ]; then
+if [ "$KERNELS" = 1 ] && side engine && side peer; then
   dt=$(echo "$DTYPES" | tr ' ' ',')
   run engine-kernels.json "$BIN" --software kernels --dtype "$dt" --iters 3 --json
   run peer-kernels.json "$PY" "$PEER" kernels --device cpu --dtype "$dt" --iters 5 --json
@@ -115,10 +121,10 @@ for p in $PRESETS; do
   if [ "$p" = full ]; then it=$ITERS_FULL; wu=$WARM_FULL; else it=$ITERS_SMALL; wu=$WARM_SMALL; fi
   for d in $DTYPES; do
     # Engine and peer back to back, with the same package, protocol and iteration counts.
-    run "engine-$p-$d.json" "$BIN" --software bench --model "$PKGS/$p" --dtype "$d" --iters "$it" --warmup "$wu" --json
-    run "peer-$p-$d.json" "$PY" "$PEER" bench --model "$PKGS/$p" --device cpu --dtype "$d" --iters "$it" --warmup "$wu" --json
+    side engine && run "engine-$p-$d.json" "$BIN" --software bench --model "$PKGS/$p" --dtype "$d" --iters "$it" --warmup "$wu" --json
+    side peer && run "peer-$p-$d.json" "$PY" "$PEER" bench --model "$PKGS/$p" --device cpu --dtype "$d" --iters "$it" --warmup "$wu" --json
   done
-  if [ "$p" = small ] && [ "$COMPILE_SMALL" = 1 ]; then
+  if [ "$p" = small ] && [ "$COMPILE_SMALL" = 1 ] && side peer; then
     run "peer-$p-bf16-compiled.json" "$PY" "$PEER" bench --model "$PKGS/$p" --device cpu --dtype bf16 --compile \
       --iters "$it" --warmup "$((wu + 3))" --json
   fi
