@@ -27,7 +27,7 @@ fn evict(files: &[PathBuf]) -> bool {
     for f in files {
         let file = std::fs::File::open(f).unwrap();
         file.sync_all().unwrap(); // dirty pages (a package just synthesized) cannot be dropped
-        // SAFETY: a valid open descriptor; offset 0 and length 0 mean the whole file.
+                                  // SAFETY: a valid open descriptor; offset 0 and length 0 mean the whole file.
         let rc = unsafe { libc::posix_fadvise(file.as_raw_fd(), 0, 0, libc::POSIX_FADV_DONTNEED) };
         assert_eq!(rc, 0, "posix_fadvise({}) failed: {rc}", f.display());
     }

@@ -31,7 +31,10 @@ fn norms_flag_non_finite_rows() {
             let flags = e.upload("flags", &[4], &[0.0; 4]).unwrap();
             let ys: Vec<_> = (0..3).map(|i| e.zeros(&format!("y{i}"), &[rows, cols]).unwrap()).collect();
             let plain = e.zeros("plain", &[rows, cols]).unwrap();
-            let modulation = Some(Modulation { scale: &scale.slice_cols(0, cols).unwrap(), shift: &scale.slice_cols(cols, cols).unwrap() });
+            let modulation = Some(Modulation {
+                scale: &scale.slice_cols(0, cols).unwrap(),
+                shift: &scale.slice_cols(cols, cols).unwrap(),
+            });
             let norms = [
                 Norm { kind: NormKind::Layer, eps: 1e-5, weight: Some(&w), bias: None, modulation: None },
                 Norm { kind: NormKind::Rms, eps: 1e-6, weight: Some(&w), bias: None, modulation: None },

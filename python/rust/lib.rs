@@ -3,7 +3,9 @@
 //! running. Inputs are NumPy arrays in NumPy's order: images (H, W, 3) uint8, state (S,), noise
 //! (H, A); actions come back as an (H, A) float32 array.
 
-use numpy::{AllowTypeChange, PyArray2, PyArrayLike1, PyArrayLike2, PyArrayMethods, PyReadonlyArray3, PyUntypedArrayMethods};
+use numpy::{
+    AllowTypeChange, PyArray2, PyArrayLike1, PyArrayLike2, PyArrayMethods, PyReadonlyArray3, PyUntypedArrayMethods,
+};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
@@ -111,8 +113,9 @@ impl Policy {
         };
         let runner = &self.runner;
         let reply = py.detach(|| runner.act(request)).map_err(runtime)?;
-        let out = PyArray2::from_vec2(py, &reply.actions.chunks(reply.action_dim).map(<[f32]>::to_vec).collect::<Vec<_>>())
-            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        let out =
+            PyArray2::from_vec2(py, &reply.actions.chunks(reply.action_dim).map(<[f32]>::to_vec).collect::<Vec<_>>())
+                .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
         self.last = Some(reply);
         Ok(out)
     }

@@ -115,8 +115,13 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
             match listener.accept() {
                 Ok((stream, peer)) => {
                     let _ = stream.set_nonblocking(false);
-                    let shared =
-                        connection::Shared { meta: &meta, keys: &keys, runner: runner.clone(), max_message, stop: &STOP };
+                    let shared = connection::Shared {
+                        meta: &meta,
+                        keys: &keys,
+                        runner: runner.clone(),
+                        max_message,
+                        stop: &STOP,
+                    };
                     scope.spawn(move || {
                         if let Err(e) = connection::handle(stream, shared) {
                             eprintln!("{peer}: {e}");
