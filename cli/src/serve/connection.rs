@@ -25,7 +25,6 @@ const MAX_HEAD: usize = 16 << 10;
 
 /// What a connection needs from the server.
 pub struct Shared<'a> {
-    pub meta: &'a Metadata,
     pub keys: &'a Keys,
     pub runner: Runner,
     pub max_message: usize,
@@ -80,7 +79,7 @@ pub fn handle(mut stream: TcpStream, s: Shared) -> Result<(), String> {
     let replay = Replay { head, at: 0, stream };
     let mut ws = tungstenite::accept_with_config(replay, Some(config)).map_err(|e| format!("handshake: {e}"))?;
     ws.get_mut().stream.set_read_timeout(Some(POLL)).map_err(|e| e.to_string())?;
-    ws.send(Message::binary(numpy::encode(&metadata(s.meta, s.keys)))).map_err(|e| e.to_string())?;
+    ws.send(Message::binary(numpy::encode(&metadata(&s.runner.metadata, s.keys)))).map_err(|e| e.to_string())?;
     serve(&mut ws, &s)
 }
 
@@ -230,7 +229,7 @@ fn openpi(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, obs: &Value) 
         None => return Err(format!("the observation has no `{}`", s.keys.prompt)),
     };
     let state = get(obs, &s.keys.state).map(|v| vector(v, &s.keys.state)).transpose()?;
-    let noise = get(obs, "noise").map(|v| noise(v, s.meta)).transpose()?;
+    let noise = get(obs, "noise").map(|v| noise(v, &s.runner.metadata)).transpose()?;
     let unnorm_key = get(obs, "unnorm_key").and_then(Value::as_str).map(str::to_string);
     let req = Request { images, instruction, state, noise, unnorm_key };
     run(ws, s, queued, req)

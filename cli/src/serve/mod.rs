@@ -72,7 +72,7 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
         max_instruction_tokens: a.max_instruction_tokens,
     };
     let runner = Runner::start(opts).map_err(|e| e.to_string())?;
-    let meta = runner.metadata.clone();
+    let meta = &runner.metadata;
     let cams = &meta.cameras;
     let images = if !a.image_keys.is_empty() {
         a.image_keys.clone()
@@ -115,13 +115,7 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
             match listener.accept() {
                 Ok((stream, peer)) => {
                     let _ = stream.set_nonblocking(false);
-                    let shared = connection::Shared {
-                        meta: &meta,
-                        keys: &keys,
-                        runner: runner.clone(),
-                        max_message,
-                        stop: &STOP,
-                    };
+                    let shared = connection::Shared { keys: &keys, runner: runner.clone(), max_message, stop: &STOP };
                     scope.spawn(move || {
                         if let Err(e) = connection::handle(stream, shared) {
                             eprintln!("{peer}: {e}");
