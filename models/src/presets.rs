@@ -165,6 +165,35 @@ pub fn preset(name: &str) -> Result<Preset> {
     })
 }
 
+/// `name`'s layer structure (vision depth and DeepStack taps, LM layers, adapter blocks, DiT
+/// blocks and flow steps) at `tiny`'s widths. A control step of the twin records the same
+/// dispatches as one of the preset, so tests can count a `full` step's dispatches without
+/// synthesizing gigabytes of weights.
+pub fn structure_twin(name: &str) -> Result<Preset> {
+    let big = preset(name)?;
+    let tiny = preset("tiny")?;
+    let mut vlm = tiny.vlm.clone();
+    vlm.vision.depth = big.vlm.vision.depth;
+    vlm.vision.deepstack_visual_indexes = big.vlm.vision.deepstack_visual_indexes.clone();
+    vlm.text.num_hidden_layers = big.vlm.text.num_hidden_layers;
+    let (a, h) = (&tiny.policy.world_adapter, &tiny.policy.action_head);
+    let json = policy_json(
+        [a.num_queries, big.policy.world_adapter.num_layers, a.hidden_size, a.num_heads, a.ffn_size],
+        [
+            h.hidden_size,
+            h.num_heads,
+            big.policy.action_head.num_layers,
+            h.output_dim,
+            h.mlp_hidden_size,
+            h.num_future_tokens,
+            h.max_seq_len,
+        ],
+        big.policy.action_head.state_dim,
+    );
+    let policy = PolicyConfig::parse(&json)?;
+    Ok(Preset { name: big.name, about: "a preset's layer structure at tiny widths", vlm, policy, policy_json: json })
+}
+
 /// Synthetic min/max statistics for the 7-D actions (gripper not normalized).
 const STATISTICS: &str = r#"{
   "synthetic": {
