@@ -4,7 +4,13 @@
 // vec4 of columns. The x reads are the same address across the workgroup (uniform), which software
 // rasterizers turn into one broadcast load; each W row is streamed once per ROWS rows.
 //
-// Defines: WG, ROWS, WDT (weight dtype), BIAS, ACT, ACCUM (add into y instead of overwriting),
+// GLU == 1 (gated linear unit, SwiGLU with ACT = SiLU): W holds 2N rows, the gate's N then the up
+// projection's N (two layers stacked at load), b holds 2N values, and
+//   y[:, j] = act(x·W[j]ᵀ + b[j]) · (x·W[N + j]ᵀ + b[N + j])
+// so each invocation accumulates its columns' gate and up rows side by side, and the MLP's product
+// never makes a round trip through memory.
+//
+// Defines: WG, ROWS, WDT (weight dtype), BIAS, ACT, ACCUM (add into y instead of overwriting), GLU,
 // SMALL (split-K path for M <= 8, below), XVEC (x offset and row stride are multiples of 4, so x is
 // read as vec4: on lavapipe this alone is 1.6× faster than scalar reads), W_BINDING (= 2).
 
@@ -87,15 +93,23 @@ fn dot8(a: mat2x4<f32>, b: mat2x4<f32>) -> f32 {
     return dot(a[0], b[0]) + dot(a[1], b[1]);
 }
 
-fn store(row: u32, col: u32, acc: f32) {
+fn biased(acc: f32, col: u32) -> f32 {
+#if BIAS
+    return acc + bias[p.b_off + col];
+#else
+    return acc;
+#endif
+}
+
+// The epilogue of one output element; `up` is the up projection's sum (GLU), else unused.
+fn store(row: u32, col: u32, acc: f32, up: f32) {
     if (row >= p.m || col >= p.n) {
         return;
     }
-    var v = acc;
-#if BIAS
-    v += bias[p.b_off + col];
+    var v = activate(biased(acc, col));
+#if GLU
+    v *= biased(up, p.n + col);
 #endif
-    v = activate(v);
     let i = p.y_off + row * p.y_stride + col;
 #if ACCUM
     y[i] += v;
@@ -104,15 +118,19 @@ fn store(row: u32, col: u32, acc: f32) {
 #endif
 }
 
-// Element offsets of the four W rows this invocation reads (clamped: columns past n are computed
-// from the last row and never stored).
-fn w_rows(n0: u32) -> vec4<u32> {
+// Element offsets of the four W rows this invocation reads, from row `first` on (clamped: columns
+// past n are computed from the last row and never stored).
+fn w_rows_from(n0: u32, first: u32) -> vec4<u32> {
     let last = p.n - 1u;
     return vec4<u32>(
-        p.w_off + min(n0, last) * p.w_stride,
-        p.w_off + min(n0 + 1u, last) * p.w_stride,
-        p.w_off + min(n0 + 2u, last) * p.w_stride,
-        p.w_off + min(n0 + 3u, last) * p.w_stride);
+        p.w_off + (first + min(n0, last)) * p.w_stride,
+        p.w_off + (first + min(n0 + 1u, last)) * p.w_stride,
+        p.w_off + (first + min(n0 + 2u, last)) * p.w_stride,
+        p.w_off + (first + min(n0 + 3u, last)) * p.w_stride);
+}
+
+fn w_rows(n0: u32) -> vec4<u32> {
+    return w_rows_from(n0, 0u);
 }
 
 #if SMALL == 0
@@ -143,9 +161,20 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     if (full * 8u < p.k) {
         chunk(&acc, m0, wr, full, true);
     }
+    var up: array<vec4<f32>, ROWS>;
+#if GLU
+    // The up projection's rows, a second sweep over the same x rows (still in cache).
+    let wu = w_rows_from(n0, p.n);
+    for (var c = 0u; c < full; c++) {
+        chunk(&up, m0, wu, c, false);
+    }
+    if (full * 8u < p.k) {
+        chunk(&up, m0, wu, full, true);
+    }
+#endif
     for (var r = 0u; r < ROWS; r++) {
         for (var j = 0u; j < 4u; j++) {
-            store(m0 + r, n0 + j, acc[r][j]);
+            store(m0 + r, n0 + j, acc[r][j], up[r][j]);
         }
     }
 }
@@ -156,18 +185,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
 const MAX_M: u32 = 8u;
 var<workgroup> part: array<vec4<f32>, WG * MAX_M>;
 
-@compute @workgroup_size(WG)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let n0 = wid.x * 4u;
-    let wr = w_rows(n0);
+// This invocation's partial sums of rows 0..m over its chunks of K, for the four W rows `wr`.
+fn partial(wr: vec4<u32>, m: u32, lid: u32) -> array<vec4<f32>, MAX_M> {
     let chunks = (p.k + 7u) / 8u;
     let full = p.k / 8u;
     var acc: array<vec4<f32>, MAX_M>;
-    // The row count as the loop bound, but not recognizably a uniform: Mesa 22.3's lavapipe inlines
-    // uniforms that bound loops and recompiles the shader for them at every dispatch, leaking the
-    // code (11 MiB and ~4 ms per control step of the tiny preset). `MAX_M + lid` is at least MAX_M
-    // >= p.m (the launcher's bound), so this is p.m; no compiler can fold it away.
-    let m = min(p.m, MAX_M + lid);
     for (var c = lid; c < chunks; c += WG) {
         let e = c * 8u;
         let b0 = load_w8(wr.x + e);
@@ -179,6 +201,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             acc[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
         }
     }
+    return acc;
+}
+
+// The workgroup's total of every invocation's `acc`, for invocation lid < m·4: row lid / 4,
+// column lid % 4. Uniform control flow (barriers).
+fn total(acc: array<vec4<f32>, MAX_M>, lid: u32) -> f32 {
     for (var r = 0u; r < MAX_M; r++) {
         part[r * WG + lid] = acc[r];
     }
@@ -191,10 +219,27 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         workgroupBarrier();
     }
+    let r = min(lid / 4u, MAX_M - 1u);
+    let t = part[r * WG][lid % 4u];
+    workgroupBarrier();
+    return t;
+}
+
+@compute @workgroup_size(WG)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let n0 = wid.x * 4u;
+    // The row count as the loop bound, but not recognizably a uniform: Mesa 22.3's lavapipe inlines
+    // uniforms that bound loops and recompiles the shader for them at every dispatch, leaking the
+    // code (11 MiB and ~4 ms per control step of the tiny preset). `MAX_M + lid` is at least MAX_M
+    // >= p.m (the launcher's bound), so this is p.m; no compiler can fold it away.
+    let m = min(p.m, MAX_M + lid);
+    let gate = total(partial(w_rows(n0), m, lid), lid);
+    var up = 0.0;
+#if GLU
+    up = total(partial(w_rows_from(n0, p.n), m, lid), lid);
+#endif
     if (lid < p.m * 4u) {
-        let r = lid / 4u;
-        let j = lid % 4u;
-        store(r, n0 + j, part[r * WG][j]);
+        store(lid / 4u, n0 + lid % 4u, gate, up);
     }
 }
 #endif

@@ -44,7 +44,18 @@ impl<M: Mode> Block<M> {
         let names = ["to_q", "to_k", "to_v", "to_out.0"];
         Ok(Block {
             norm1: AdaLayerNorm::new(&w.pp("norm1.linear"), d, d, ModulationOrder::ScaleShift, 1e-5)?,
-            attn1: MultiHeadAttention::new(&w.pp("attn1"), names, d, kv_in, Heads::split(d, c.num_heads), true)?,
+            attn1: if cross {
+                MultiHeadAttention::cross_attention(
+                    &w.pp("attn1"),
+                    names,
+                    d,
+                    kv_in,
+                    Heads::split(d, c.num_heads),
+                    true,
+                )?
+            } else {
+                MultiHeadAttention::self_attention(&w.pp("attn1"), names, d, Heads::split(d, c.num_heads), true)?
+            },
             norm3: LayerNorm::no_affine(1e-5),
             ff: Mlp::new(&w.pp("ff"), ["net.0.proj", "net.2"], d, c.ffn_size, d, Activation::GeluTanh)?,
             cross,
@@ -130,7 +141,7 @@ struct Scratch {
     output: Tensor,
     decoder_hidden: Tensor,
     /// Per cross-attention block, the encoder tokens' K and V.
-    encoder_kv: Vec<Option<(Tensor, Tensor)>>,
+    encoder_kv: Vec<Option<Tensor>>,
     /// Rows of `sequence` before the action rows.
     first_action: usize,
 }
@@ -194,7 +205,7 @@ impl Block<Live> {
         &self,
         rec: &mut Recorder,
         modulation: &Tensor,
-        encoder_kv: Option<&(Tensor, Tensor)>,
+        encoder_kv: Option<&Tensor>,
         encoder_mask: Option<&Tensor>,
         s: &Scratch,
         flag: Option<FiniteFlag>,
@@ -203,7 +214,7 @@ impl Block<Live> {
         self.norm1.record_flagged(rec, seq, modulation, n, flag)?;
         let (keys, mask) = match encoder_kv {
             // Cross-attention skips padded encoder rows (the baseline reads the right-padded prompt).
-            Some((k, v)) => (Keys::Projected { k, v }, Mask { key_mask: encoder_mask, ..Mask::default() }),
+            Some(kv) => (Keys::Projected { kv }, Mask { key_mask: encoder_mask, ..Mask::default() }),
             None => (Keys::SelfAttention, Mask::default()),
         };
         self.attn1.record(rec, n, keys, mask, &s.attention, seq)?;
@@ -222,10 +233,7 @@ impl Scratch {
             .iter()
             .enumerate()
             .map(|(i, b)| match b.cross {
-                true => Ok(Some((
-                    z(&format!("encoder_k.{i}"), &[encoder_rows, d])?,
-                    z(&format!("encoder_v.{i}"), &[encoder_rows, d])?,
-                ))),
+                true => Ok(Some(z(&format!("encoder_kv.{i}"), &[encoder_rows, 2 * d])?)),
                 false => Ok(None),
             })
             .collect::<Result<_>>()?;
@@ -397,8 +405,8 @@ impl ActionExpert {
     /// K and V of the encoder tokens for every cross-attention block.
     fn encoder_kv(&self, rec: &mut Recorder, encoder: &Tensor, s: &Scratch) -> Result<()> {
         for (b, kv) in self.transformer_blocks.iter().zip(&s.encoder_kv) {
-            if let Some((k, v)) = kv {
-                b.attn1.project_kv(rec, encoder, k, v)?;
+            if let Some(kv) = kv {
+                b.attn1.project_kv(rec, encoder, kv)?;
             }
         }
         Ok(())

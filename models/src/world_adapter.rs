@@ -35,8 +35,8 @@ impl<M: Mode> Block<M> {
             norm_context: LayerNorm::new(&w.pp("norm_context"), context, eps)?,
             norm_self: LayerNorm::new(&w.pp("norm_self"), d, eps)?,
             norm_ffn: LayerNorm::new(&w.pp("norm_ffn"), d, eps)?,
-            cross_attn: MultiHeadAttention::new(&w.pp("cross_attn"), PROJECTIONS, d, context, heads, true)?,
-            self_attn: MultiHeadAttention::new(&w.pp("self_attn"), PROJECTIONS, d, d, heads, true)?,
+            cross_attn: MultiHeadAttention::cross_attention(&w.pp("cross_attn"), PROJECTIONS, d, context, heads, true)?,
+            self_attn: MultiHeadAttention::self_attention(&w.pp("self_attn"), PROJECTIONS, d, heads, true)?,
             ffn: Mlp::new(&w.pp("ffn"), ["fc1", "fc2"], d, c.ffn_size, d, Activation::GeluErf)?,
         })
     }
@@ -49,8 +49,8 @@ struct Scratch {
     normed: Tensor,
     context_normed: Tensor,
     attention: AttentionScratch,
-    cross_k: Tensor,
-    cross_v: Tensor,
+    /// (context rows, k | v) of the cross-attention.
+    cross_kv: Tensor,
     ffn: Tensor,
 }
 
@@ -62,8 +62,7 @@ impl Scratch {
             normed: e.zeros("adapter.normed", &[k, d])?,
             context_normed: e.zeros("adapter.context_normed", &[context_rows, context_size])?,
             attention: AttentionScratch::new(e, "adapter", k, &Heads::split(d, c.num_heads))?,
-            cross_k: e.zeros("adapter.cross_k", &[context_rows, d])?,
-            cross_v: e.zeros("adapter.cross_v", &[context_rows, d])?,
+            cross_kv: e.zeros("adapter.cross_kv", &[context_rows, 2 * d])?,
             ffn: e.zeros("adapter.ffn", &[k, c.ffn_size])?,
         })
     }
@@ -81,7 +80,7 @@ impl Block<Live> {
         let q = &s.queries;
         self.norm_context.record_flagged(rec, context, &s.context_normed, flag)?;
         self.norm_query.record_flagged(rec, q, &s.normed, flag)?;
-        let keys = Keys::Context { context: &s.context_normed, k: &s.cross_k, v: &s.cross_v };
+        let keys = Keys::Context { context: &s.context_normed, kv: &s.cross_kv };
         let padded = Mask { key_mask, ..Mask::default() };
         self.cross_attn.record(rec, &s.normed, keys, padded, &s.attention, q)?;
         self.norm_self.record_flagged(rec, q, &s.normed, flag)?;

@@ -13,13 +13,18 @@ pub struct Epilogue {
     pub act: Activation,
     /// Add into y (a residual connection) instead of overwriting it.
     pub accumulate: bool,
+    /// Gated linear unit: W (and b) hold 2N rows, a gate's N then an up projection's N, and
+    /// `y = act(x·W_gateᵀ + b_gate) · (x·W_upᵀ + b_up)` (SwiGLU with `act` SiLU).
+    pub glu: bool,
 }
 
 impl Epilogue {
-    pub const NONE: Epilogue = Epilogue { act: Activation::None, accumulate: false };
-    pub const RESIDUAL: Epilogue = Epilogue { act: Activation::None, accumulate: true };
+    pub const NONE: Epilogue = Epilogue { act: Activation::None, accumulate: false, glu: false };
+    pub const RESIDUAL: Epilogue = Epilogue { act: Activation::None, accumulate: true, glu: false };
+    /// SwiGLU: `silu(gate) · up` of a gate | up stacked weight.
+    pub const SWIGLU: Epilogue = Epilogue { act: Activation::Silu, accumulate: false, glu: true };
     pub fn act(act: Activation) -> Epilogue {
-        Epilogue { act, accumulate: false }
+        Epilogue { act, accumulate: false, glu: false }
     }
 }
 
@@ -44,8 +49,7 @@ params! {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, act: Activation, accumulate: bool) -> KernelKey {
+fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, ep: Epilogue) -> KernelKey {
     let (wg, rows) = if small { (t.gemv_wg, 0) } else { (t.gemm_wg, t.gemm_rows) };
     KernelKey::new(
         "gemm.wgsl",
@@ -56,8 +60,9 @@ fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, act: Activatio
             ("XVEC", xvec as u32),
             ("WDT", wdt),
             ("BIAS", bias as u32),
-            ("ACT", act.id()),
-            ("ACCUM", accumulate as u32),
+            ("ACT", ep.act.id()),
+            ("ACCUM", ep.accumulate as u32),
+            ("GLU", ep.glu as u32),
             ("W_BINDING", 2),
         ],
     )
@@ -69,10 +74,16 @@ pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
         for wdt in 0..3 {
             for bias in [false, true] {
                 for act in Activation::ALL {
-                    for acc in [false, true] {
+                    for accumulate in [false, true] {
                         for xvec in [false, true] {
-                            v.push(key(t, small, xvec, wdt, bias, act, acc));
+                            v.push(key(t, small, xvec, wdt, bias, Epilogue { act, accumulate, glu: false }));
                         }
+                    }
+                }
+                // Gated units overwrite their output (an MLP's hidden layer).
+                for act in Activation::ALL {
+                    for xvec in [false, true] {
+                        v.push(key(t, small, xvec, wdt, bias, Epilogue { act, accumulate: false, glu: true }));
                     }
                 }
             }
@@ -82,7 +93,8 @@ pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
 }
 
 /// Record `y = act(x·Wᵀ + b)` (or `y +=` with `accumulate`). x: (M, K) f32 view, W: (N, K) weight
-/// in f32/f16/bf16 made by `Engine::upload_weight`, b: (N) f32, y: (M, N) f32 view.
+/// in f32/f16/bf16 made by `Engine::upload_weight`, b: (N) f32, y: (M, N) f32 view. With `glu`,
+/// W is (2N, K) and b (2N): see [`Epilogue::glu`].
 pub fn linear(
     rec: &mut Recorder,
     x: &Tensor,
@@ -93,7 +105,11 @@ pub fn linear(
 ) -> Result<()> {
     f32_only(&[(x, "input"), (y, "output")], "linear")?;
     let (m, k) = (x.rows(), x.cols());
-    let n = w.rows();
+    let rows_per_col = if ep.glu { 2 } else { 1 };
+    check(w.rows().is_multiple_of(rows_per_col), || {
+        format!("linear: a gated unit's weight `{}` needs an even row count (gate | up), has {}", w.name(), w.rows())
+    })?;
+    let n = w.rows() / rows_per_col;
     check(w.cols() == k, || {
         format!("linear: input `{}` has {k} columns but weight `{}` is {:?} (out, in)", x.name(), w.name(), w.shape())
     })?;
@@ -105,13 +121,15 @@ pub fn linear(
     })?;
     if let Some(b) = bias {
         b.expect_dtype(DType::F32, "linear bias")?;
-        check(b.len() == n, || format!("linear: bias `{}` has {} values, expected {n}", b.name(), b.len()))?;
+        let len = n * rows_per_col;
+        check(b.len() == len, || format!("linear: bias `{}` has {} values, expected {len}", b.name(), b.len()))?;
     }
     let small = m <= SMALL_M;
     let t = rec.engine().tuning;
     let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
     let xvec = xv.off % 4 == 0 && xv.stride % 4 == 0;
-    let key = key(&t, small, xvec, w.dtype().wdt()?, bias.is_some(), ep.act, ep.accumulate);
+    check(!(ep.glu && ep.accumulate), || "linear: a gated unit cannot accumulate into its output".into())?;
+    let key = key(&t, small, xvec, w.dtype().wdt()?, bias.is_some(), ep);
     let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
     let mut b_off = 0;
     if let Some(b) = bias {

@@ -44,29 +44,30 @@ impl Heads {
 
 /// Where the keys and values come from.
 pub enum Keys<'a> {
-    /// Projected from the queries' own (normed) input.
+    /// Projected from the queries' own (normed) input, with the queries (q | k | v in one GEMM).
     SelfAttention,
-    /// Projected from `context` (cross-attention) into `k` and `v` (context rows).
-    Context { context: &'a Tensor, k: &'a Tensor, v: &'a Tensor },
-    /// Already projected (by [`MultiHeadAttention::project_kv`]).
-    Projected { k: &'a Tensor, v: &'a Tensor },
+    /// Projected from `context` (cross-attention) into `kv` (context rows, k | v).
+    Context { context: &'a Tensor, kv: &'a Tensor },
+    /// Already projected (by [`MultiHeadAttention::project_kv`]): (context rows, k | v).
+    Projected { kv: &'a Tensor },
 }
 
-/// The four projections, named by the checkpoint's scopes (`q_proj`… or `to_q`…).
+/// The projections, named by the checkpoint's scopes (`q_proj`… or `to_q`…). Projections that
+/// read the same input are stacked into one matrix so one GEMM computes them: q | k | v for
+/// self-attention, k | v of the context for cross-attention.
 pub struct MultiHeadAttention<M: Mode = Live> {
+    /// Self-attention: q | k | v. Cross-attention: q.
     pub q: Linear<M>,
-    pub k: Linear<M>,
-    pub v: Linear<M>,
+    /// Cross-attention: k | v of the context. Self-attention: none (they are in `q`).
+    pub kv: Option<Linear<M>>,
     pub o: Linear<M>,
     pub heads: Heads,
 }
 
-/// Per-row scratch of one attention layer: the projected q, the self-attention's K/V (rows of
-/// the input) and the attention output before `o`.
+/// Per-row scratch of one attention layer: the projected q | k | v (cross-attention uses the q
+/// columns only) and the attention output before `o`.
 pub struct AttentionScratch {
-    pub q: Tensor,
-    pub k: Tensor,
-    pub v: Tensor,
+    pub qkv: Tensor,
     pub out: Tensor,
 }
 
@@ -74,18 +75,47 @@ impl AttentionScratch {
     pub fn new(e: &Engine, name: &str, rows: usize, heads: &Heads) -> Result<AttentionScratch> {
         let (qw, kvw) = (heads.q_width(), heads.kv_width());
         Ok(AttentionScratch {
-            q: e.zeros(&format!("{name}.q"), &[rows, qw])?,
-            k: e.zeros(&format!("{name}.k"), &[rows, kvw])?,
-            v: e.zeros(&format!("{name}.v"), &[rows, kvw])?,
+            qkv: e.zeros(&format!("{name}.qkv"), &[rows, qw + 2 * kvw])?,
             out: e.zeros(&format!("{name}.attention"), &[rows, qw])?,
         })
     }
 }
 
+impl Heads {
+    /// The (q, k, v) column views of a q | k | v tensor.
+    pub fn split_qkv(&self, qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (qw, kvw) = (self.q_width(), self.kv_width());
+        Ok((qkv.slice_cols(0, qw)?, qkv.slice_cols(qw, kvw)?, qkv.slice_cols(qw + kvw, kvw)?))
+    }
+
+    /// The (k, v) column views of a k | v tensor.
+    pub fn split_kv(&self, kv: &Tensor) -> Result<(Tensor, Tensor)> {
+        let kvw = self.kv_width();
+        Ok((kv.slice_cols(0, kvw)?, kv.slice_cols(kvw, kvw)?))
+    }
+}
+
 impl<M: Mode> MultiHeadAttention<M> {
-    /// Projections under the scopes `names` = [q, k, v, o] of `w`: queries from `width`, keys and
-    /// values from `kv_in` features, the output back to `width`.
-    pub fn new(
+    /// Self-attention under the scopes `names` = [q, k, v, o] of `w`, on `width` features.
+    pub fn self_attention(
+        w: &impl Weights<Mode = M>,
+        names: [&str; 4],
+        width: usize,
+        heads: Heads,
+        bias: bool,
+    ) -> Result<MultiHeadAttention<M>> {
+        let (qw, kvw) = (heads.q_width(), heads.kv_width());
+        Ok(MultiHeadAttention {
+            q: Linear::stacked(w, &names[..3], &[qw, kvw, kvw], width, bias)?,
+            kv: None,
+            o: Linear::new(&w.pp(names[3]), width, &[qw], bias)?,
+            heads,
+        })
+    }
+
+    /// Cross-attention under the scopes `names` = [q, k, v, o] of `w`: queries from `width`
+    /// features, keys and values from `kv_in`.
+    pub fn cross_attention(
         w: &impl Weights<Mode = M>,
         names: [&str; 4],
         width: usize,
@@ -96,8 +126,7 @@ impl<M: Mode> MultiHeadAttention<M> {
         let (qw, kvw) = (heads.q_width(), heads.kv_width());
         Ok(MultiHeadAttention {
             q: Linear::new(&w.pp(names[0]), qw, &[width], bias)?,
-            k: Linear::new(&w.pp(names[1]), kvw, &[kv_in], bias)?,
-            v: Linear::new(&w.pp(names[2]), kvw, &[kv_in], bias)?,
+            kv: Some(Linear::stacked(w, &names[1..3], &[kvw, kvw], kv_in, bias)?),
             o: Linear::new(&w.pp(names[3]), width, &[qw], bias)?,
             heads,
         })
@@ -105,10 +134,12 @@ impl<M: Mode> MultiHeadAttention<M> {
 }
 
 impl MultiHeadAttention {
-    /// K and V of `context`.
-    pub fn project_kv(&self, rec: &mut Recorder, context: &Tensor, k: &Tensor, v: &Tensor) -> Result<()> {
-        self.k.record(rec, context, k, Epilogue::NONE)?;
-        self.v.record(rec, context, v, Epilogue::NONE)
+    /// K | V of `context` into `kv` (context rows, 2·kv_width): cross-attention only.
+    pub fn project_kv(&self, rec: &mut Recorder, context: &Tensor, kv: &Tensor) -> Result<()> {
+        let proj = self.kv.as_ref().ok_or_else(|| {
+            crate::error::ModelError::Input("project_kv on a self-attention layer (its k and v are in q)".into())
+        })?;
+        proj.record(rec, context, kv, Epilogue::NONE)
     }
 
     /// `residual += o(attention(q(x), K, V))`, `x` already normed.
@@ -121,19 +152,26 @@ impl MultiHeadAttention {
         s: &AttentionScratch,
         residual: &Tensor,
     ) -> Result<()> {
-        self.q.record(rec, x, &s.q, Epilogue::NONE)?;
-        let (k, v) = match keys {
+        let (q, k, v) = match keys {
             Keys::SelfAttention => {
-                self.project_kv(rec, x, &s.k, &s.v)?;
-                (&s.k, &s.v)
+                self.q.record(rec, x, &s.qkv, Epilogue::NONE)?;
+                self.heads.split_qkv(&s.qkv)?
             }
-            Keys::Context { context, k, v } => {
-                self.project_kv(rec, context, k, v)?;
-                (k, v)
+            Keys::Context { context, kv } => {
+                let q = s.qkv.slice_cols(0, self.heads.q_width())?;
+                self.q.record(rec, x, &q, Epilogue::NONE)?;
+                self.project_kv(rec, context, kv)?;
+                let (k, v) = self.heads.split_kv(kv)?;
+                (q, k, v)
             }
-            Keys::Projected { k, v } => (k, v),
+            Keys::Projected { kv } => {
+                let q = s.qkv.slice_cols(0, self.heads.q_width())?;
+                self.q.record(rec, x, &q, Epilogue::NONE)?;
+                let (k, v) = self.heads.split_kv(kv)?;
+                (q, k, v)
+            }
         };
-        kernels::attention(rec, &self.heads.spec(mask), &s.q, k, v, &s.out)?;
+        kernels::attention(rec, &self.heads.spec(mask), &q, &k, &v, &s.out)?;
         self.o.record(rec, &s.out, residual, Epilogue::RESIDUAL)
     }
 }

@@ -24,6 +24,19 @@ impl<M: Mode> Linear<M> {
         Linear::new(w, out, &[inp], true)
     }
 
+    /// Layers under the scopes `names`, each `inp → outs[i]` (with its bias when `bias`), stacked
+    /// into one: y's columns are their outputs side by side, computed by one GEMM.
+    pub fn stacked(
+        w: &impl Weights<Mode = M>,
+        names: &[&str],
+        outs: &[usize],
+        inp: usize,
+        bias: bool,
+    ) -> Result<Linear<M>> {
+        let (weight, bias) = w.stacked(names, outs, inp, bias)?;
+        Ok(Linear { weight, bias })
+    }
+
     /// `in → out` without a bias.
     pub fn plain(w: &impl Weights<Mode = M>, out: usize, inp: usize) -> Result<Linear<M>> {
         Linear::new(w, out, &[inp], false)

@@ -3,7 +3,7 @@
 use super::linear::Linear;
 use super::weights::{Live, Mode, Weights};
 use crate::error::Result;
-use worldtokens_engine::kernels::{self, Activation, Epilogue};
+use worldtokens_engine::kernels::{Activation, Epilogue};
 use worldtokens_engine::{Recorder, Tensor};
 
 /// `y (+)= fc2(act(fc1(x)))`; the two layers keep the names their checkpoint scopes give them.
@@ -41,36 +41,28 @@ impl Mlp {
     }
 }
 
-/// `y += down(silu(gate(x)) · up(x))` (Qwen3's MLP, no biases).
+/// `y += down(silu(gate(x)) · up(x))` (Qwen3's MLP, no biases). Gate and up read the same input,
+/// so they are stacked into one matrix and the product is the GEMM's epilogue.
 pub struct SwiGlu<M: Mode = Live> {
-    pub gate_proj: Linear<M>,
-    pub up_proj: Linear<M>,
+    /// gate_proj | up_proj.
+    pub gate_up: Linear<M>,
     pub down_proj: Linear<M>,
-}
-
-/// The (rows, intermediate) scratch of a [`SwiGlu`].
-pub struct SwiGluScratch {
-    pub gate: Tensor,
-    pub up: Tensor,
-    pub product: Tensor,
 }
 
 impl<M: Mode> SwiGlu<M> {
     pub fn new(w: &impl Weights<Mode = M>, width: usize, intermediate: usize) -> Result<SwiGlu<M>> {
         Ok(SwiGlu {
-            gate_proj: Linear::plain(&w.pp("gate_proj"), intermediate, width)?,
-            up_proj: Linear::plain(&w.pp("up_proj"), intermediate, width)?,
+            gate_up: Linear::stacked(w, &["gate_proj", "up_proj"], &[intermediate, intermediate], width, false)?,
             down_proj: Linear::plain(&w.pp("down_proj"), width, intermediate)?,
         })
     }
 }
 
 impl SwiGlu {
-    /// Adds the MLP's output into the residual stream `y`.
-    pub fn record(&self, rec: &mut Recorder, x: &Tensor, s: &SwiGluScratch, y: &Tensor) -> Result<()> {
-        self.gate_proj.record(rec, x, &s.gate, Epilogue::NONE)?;
-        self.up_proj.record(rec, x, &s.up, Epilogue::NONE)?;
-        kernels::swiglu(rec, &s.gate, &s.up, &s.product)?;
-        self.down_proj.record(rec, &s.product, y, Epilogue::RESIDUAL)
+    /// Adds the MLP's output into the residual stream `y`; `product` is the (rows, intermediate)
+    /// scratch.
+    pub fn record(&self, rec: &mut Recorder, x: &Tensor, product: &Tensor, y: &Tensor) -> Result<()> {
+        self.gate_up.record(rec, x, product, Epilogue::SWIGLU)?;
+        self.down_proj.record(rec, product, y, Epilogue::RESIDUAL)
     }
 }

@@ -75,6 +75,18 @@ pub trait Weights: Sized {
     fn key(&self, name: &str) -> String;
     /// A linear layer's weight `(out, in…)`, flattened to `(out, Π in)`, in the runtime dtype.
     fn matrix(&self, name: &str, shape: &[usize]) -> Result<<Self::Mode as Mode>::Gpu>;
+    /// Linear layers under the scopes `names` (each `inputs → outs[i]`, with its `bias` when
+    /// asked) stacked along the output dimension into one `(Σ outs, inputs)` matrix and one bias,
+    /// so one GEMM computes them all (q | k | v, gate | up). Each part keeps its own keys in the
+    /// checkpoint, declared in the unstacked layers' order (weight, bias, next layer).
+    #[allow(clippy::type_complexity)]
+    fn stacked(
+        &self,
+        names: &[&str],
+        outs: &[usize],
+        inputs: usize,
+        bias: bool,
+    ) -> Result<(<Self::Mode as Mode>::Gpu, Option<<Self::Mode as Mode>::Gpu>)>;
     /// A vector or table in f32, viewed as rows × last dimension.
     fn f32(&self, name: &str, shape: &[usize]) -> Result<<Self::Mode as Mode>::Gpu>;
     /// A tensor left in the checkpoint, read on the host.
@@ -124,17 +136,43 @@ impl Weights for Load<'_> {
         let (rows, cols) = (shape[0], shape[1..].iter().product::<usize>());
         // Before any host conversion: a matrix too large for one buffer fails here, naming the limit.
         self.engine.check_fits(&key, &[rows, cols], self.dtype, Some(cols.div_ceil(8) * 8))?;
-        let stored = match t.dtype {
-            FileDtype::F32 => Some(DType::F32),
-            FileDtype::F16 => Some(DType::F16),
-            FileDtype::BF16 => Some(DType::BF16),
-            _ => None,
-        };
-        if stored == Some(self.dtype) {
+        if file_dtype(t.dtype) == Some(self.dtype) {
             // Already in the storage dtype (a converted file, or a bf16 checkpoint run in bf16).
             return Ok(self.engine.upload_weight_bytes(&key, &[rows, cols], self.dtype, t.bytes)?);
         }
         Ok(self.engine.upload_weight(&key, &[rows, cols], self.dtype, &t.to_f32()?)?)
+    }
+
+    fn stacked(&self, names: &[&str], outs: &[usize], inputs: usize, bias: bool) -> Result<(Tensor, Option<Tensor>)> {
+        let key = |n: &str, what: &str| self.key(&format!("{n}.{what}"));
+        let label = |what: &str| join(&self.prefix, &format!("{{{}}}.{what}", names.join(",")));
+        let rows: usize = outs.iter().sum();
+        self.engine.check_fits(&label("weight"), &[rows, inputs], self.dtype, Some(inputs.div_ceil(8) * 8))?;
+        let parts: Vec<TensorData> = names
+            .iter()
+            .zip(outs)
+            .map(|(n, &o)| self.ckpt.expect(&key(n, "weight"), &[o, inputs]))
+            .collect::<Result<_, _>>()?;
+        let weight = if parts.iter().all(|t| file_dtype(t.dtype) == Some(self.dtype)) {
+            let bytes: Vec<u8> = parts.iter().flat_map(|t| t.bytes.iter().copied()).collect();
+            self.engine.upload_weight_bytes(&label("weight"), &[rows, inputs], self.dtype, &bytes)?
+        } else {
+            let mut values = Vec::with_capacity(rows * inputs);
+            for t in &parts {
+                values.extend(t.to_f32()?);
+            }
+            self.engine.upload_weight(&label("weight"), &[rows, inputs], self.dtype, &values)?
+        };
+        let bias = if bias {
+            let mut values = Vec::with_capacity(rows);
+            for (n, &o) in names.iter().zip(outs) {
+                values.extend(self.ckpt.expect(&key(n, "bias"), &[o])?.to_f32()?);
+            }
+            Some(self.engine.upload_parameter(&label("bias"), &[rows], &values)?)
+        } else {
+            None
+        };
+        Ok((weight, bias))
     }
 
     fn f32(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
@@ -152,6 +190,16 @@ impl Weights for Load<'_> {
 
     fn shape_of(&self, name: &str) -> Option<Vec<usize>> {
         self.ckpt.get(&self.key(name)).map(|t| t.shape.to_vec())
+    }
+}
+
+/// The runtime dtype a file dtype is already in, if any.
+fn file_dtype(d: FileDtype) -> Option<DType> {
+    match d {
+        FileDtype::F32 => Some(DType::F32),
+        FileDtype::F16 => Some(DType::F16),
+        FileDtype::BF16 => Some(DType::BF16),
+        _ => None,
     }
 }
 
@@ -204,6 +252,16 @@ impl Weights for Manifest {
     fn matrix(&self, name: &str, shape: &[usize]) -> Result<()> {
         self.push(name, shape, Placement::Matrix);
         Ok(())
+    }
+
+    fn stacked(&self, names: &[&str], outs: &[usize], inputs: usize, bias: bool) -> Result<((), Option<()>)> {
+        for (n, &o) in names.iter().zip(outs) {
+            self.push(&format!("{n}.weight"), &[o, inputs], Placement::Matrix);
+            if bias {
+                self.push(&format!("{n}.bias"), &[o], Placement::F32);
+            }
+        }
+        Ok(((), bias.then_some(())))
     }
 
     fn f32(&self, name: &str, shape: &[usize]) -> Result<()> {

@@ -6,9 +6,7 @@
 //! checkpoint for each prompt (`embed`), so the 151936-row table never needs a GPU binding.
 
 use crate::error::{ModelError, Result};
-use crate::layers::{
-    AttentionScratch, Heads, Live, Load, Mode, MultiHeadAttention, RmsNorm, SwiGlu, SwiGluScratch, Weights,
-};
+use crate::layers::{AttentionScratch, Heads, Live, Load, Mode, MultiHeadAttention, RmsNorm, SwiGlu, Weights};
 use std::sync::Arc;
 use worldtokens_engine::kernels::{self, FiniteFlag, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
@@ -37,7 +35,13 @@ impl<M: Mode> Layer<M> {
         Ok(Layer {
             input_layernorm: RmsNorm::new(&w.pp("input_layernorm"), d, eps)?,
             self_attn: SelfAttn {
-                proj: MultiHeadAttention::new(&a, ["q_proj", "k_proj", "v_proj", "o_proj"], d, d, heads, false)?,
+                proj: MultiHeadAttention::self_attention(
+                    &a,
+                    ["q_proj", "k_proj", "v_proj", "o_proj"],
+                    d,
+                    heads,
+                    false,
+                )?,
                 q_norm: RmsNorm::new(&a.pp("q_norm"), hd, eps)?,
                 k_norm: RmsNorm::new(&a.pp("k_norm"), hd, eps)?,
             },
@@ -84,9 +88,8 @@ pub struct VisionFeatures<'a> {
 struct Scratch {
     normed: Tensor,
     attention: AttentionScratch,
-    q_normed: Tensor,
-    k_normed: Tensor,
-    mlp: SwiGluScratch,
+    /// (S, intermediate) the MLP's gated product.
+    mlp: Tensor,
 }
 
 impl Scratch {
@@ -96,13 +99,7 @@ impl Scratch {
         Ok(Scratch {
             normed: z("normed", c.hidden_size)?,
             attention: AttentionScratch::new(e, "text", s, &heads)?,
-            q_normed: z("q_normed", heads.q_width())?,
-            k_normed: z("k_normed", heads.kv_width())?,
-            mlp: SwiGluScratch {
-                gate: z("gate", c.intermediate_size)?,
-                up: z("up", c.intermediate_size)?,
-                product: z("mlp", c.intermediate_size)?,
-            },
+            mlp: z("mlp", c.intermediate_size)?,
         })
     }
 }
@@ -111,14 +108,15 @@ impl SelfAttn<Live> {
     fn record(&self, rec: &mut Recorder, x: &Tensor, io: &TextIo, s: &Scratch, residual: &Tensor) -> Result<()> {
         let (p, a) = (&self.proj, &s.attention);
         let Heads { heads, kv_heads, head_dim } = p.heads;
-        p.q.record(rec, x, &a.q, kernels::Epilogue::NONE)?;
-        p.project_kv(rec, x, &a.k, &a.v)?;
-        self.q_norm.record_per(rec, head_dim, &a.q, &s.q_normed)?;
-        self.k_norm.record_per(rec, head_dim, &a.k, &s.k_normed)?;
-        kernels::rope(rec, &s.q_normed, heads, head_dim, &io.rope_cos, &io.rope_sin)?;
-        kernels::rope(rec, &s.k_normed, kv_heads, head_dim, &io.rope_cos, &io.rope_sin)?;
+        p.q.record(rec, x, &a.qkv, kernels::Epilogue::NONE)?;
+        // q_norm, k_norm and MRoPE in one pass over the adjacent q and k heads.
+        let qk = a.qkv.slice_cols(0, (heads + kv_heads) * head_dim)?;
+        let norm =
+            kernels::HeadNorm { q: &self.q_norm.weight, k: &self.k_norm.weight, q_heads: heads, eps: self.q_norm.eps };
+        kernels::rope_normed(rec, &qk, heads + kv_heads, head_dim, &norm, &io.rope_cos, &io.rope_sin)?;
+        let (q, k, v) = p.heads.split_qkv(&a.qkv)?;
         let causal = Mask { causal: Some(0), ..Default::default() };
-        kernels::attention(rec, &p.heads.spec(causal), &s.q_normed, &s.k_normed, &a.v, &a.out)?;
+        kernels::attention(rec, &p.heads.spec(causal), &q, &k, &v, &a.out)?;
         p.o.record(rec, &a.out, residual, kernels::Epilogue::RESIDUAL)
     }
 }

@@ -151,8 +151,8 @@ impl Block<Live> {
         self.norm1.record_flagged(rec, x, h, flag)?;
         a.qkv.record(rec, h, &s.qkv, Epilogue::NONE)?;
         let (q, k, v) = (s.qkv.slice_cols(0, d)?, s.qkv.slice_cols(d, d)?, s.qkv.slice_cols(2 * d, d)?);
-        kernels::rope(rec, &q, heads, hd, &rope.cos, &rope.sin)?;
-        kernels::rope(rec, &k, heads, hd, &rope.cos, &rope.sin)?;
+        // q and k are adjacent columns of qkv: one rotation over their 2·heads heads.
+        kernels::rope(rec, &s.qkv.slice_cols(0, 2 * d)?, 2 * heads, hd, &rope.cos, &rope.sin)?;
         kernels::attention(rec, &a.heads.spec(mask), &q, &k, &v, &s.attention)?;
         a.proj.record(rec, &s.attention, x, Epilogue::RESIDUAL)?;
         self.norm2.record_flagged(rec, x, h, flag)?;
