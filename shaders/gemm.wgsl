@@ -10,7 +10,15 @@
 // so each invocation accumulates its columns' gate and up rows side by side, and the MLP's product
 // never makes a round trip through memory.
 //
+// NORM != 0 fuses the norm before the layer (1 LayerNorm, 2 RMSNorm): each x row is normalized as
+// it is read, x̂ = (x − mean)·inv [· nw] [+ nb] [· (1 + scale) + shift] (NAFFINE, NBIAS, NMOD: the
+// norm kernel's LayerNorm / RMSNorm / AdaLN, same two-pass statistics), so the normed rows never
+// make a round trip through memory and the norm costs no dispatch. A prologue computes each of the
+// workgroup's rows' mean and inverse deviation (all rows in one shared-memory tree). With FLAG it
+// raises flags[flag_slot] when a row's sum of squares is not finite, as the norm kernel does.
+//
 // Defines: WG, ROWS, WDT (weight dtype), BIAS, ACT, ACCUM (add into y instead of overwriting), GLU,
+// NORM, NAFFINE, NBIAS, NMOD, FLAG,
 // SMALL (split-K path for M <= 8, below), XVEC (x offset and row stride are multiples of 4, so x is
 // read as vec4: on lavapipe this alone is 1.6× faster than scalar reads), W_BINDING (= 2).
 
@@ -27,6 +35,16 @@ struct Params {
     y_off: u32,
     y_stride: u32,
     b_off: u32,
+    nw_off: u32,
+    nb_off: u32,
+    scale_off: u32,
+    shift_off: u32,
+    // Row stride of the modulation vectors; 0 broadcasts one (scale, shift) pair to every row.
+    mod_stride: u32,
+    // Rows sharing one modulation row; ignored when mod_stride = 0.
+    mod_group: u32,
+    eps: f32,
+    flag_slot: u32,
     pad0: u32,
     pad1: u32,
 }
@@ -68,6 +86,27 @@ fn load_x8_full(i: u32) -> mat2x4<f32> {
 #if BIAS
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 #endif
+#if NAFFINE
+@group(0) @binding(5) var<storage, read> nw: array<f32>;
+#endif
+#if NBIAS
+@group(0) @binding(6) var<storage, read> nb: array<f32>;
+#endif
+#if NMOD
+@group(0) @binding(7) var<storage, read> md: array<f32>;
+#endif
+#if FLAG
+@group(0) @binding(8) var<storage, read_write> flags: array<atomic<u32>>;
+#endif
+
+// Rows whose statistics a workgroup keeps (its ROWS, or all M <= MAX_M on the split-K path), in
+// groups of four (one vec4 per group through the reduction tree).
+#if SMALL
+const NROWS: u32 = 8u;
+#else
+const NROWS: u32 = ROWS;
+#endif
+const NR4: u32 = (NROWS + 3u) / 4u;
 
 // Eight x values of `row` from column 8·c. The last chunk of a row whose length is not a multiple
 // of 8 is zero-filled past k (W rows are zero-padded, but x may hold anything there, even NaN).
@@ -87,6 +126,35 @@ fn load_x8(row: u32, c: u32, tail: bool) -> mat2x4<f32> {
                        select(0.0, x_at(min(base + 6u, last)), k0 + 6u < p.k),
                        select(0.0, x_at(min(base + 7u, last)), k0 + 7u < p.k));
     return mat2x4<f32>(v0, v1);
+}
+
+// The eight values of `a` (row `row`, columns 8·c…) through the fused norm with this row's
+// statistics `st` = (mean, inv). Past k (the tail) the values stay zero: W is zero-padded there.
+fn normed(a: mat2x4<f32>, row: u32, st: vec2<f32>, c: u32, tail: bool) -> mat2x4<f32> {
+#if NORM
+    var out = a;
+    let k0 = c * 8u;
+#if NMOD
+    let mrow = select(0u, (row / max(p.mod_group, 1u)) * p.mod_stride, p.mod_stride != 0u);
+#endif
+    for (var i = 0u; i < 8u; i++) {
+        let k = min(k0 + i, p.k - 1u);
+        var v = (a[i / 4u][i % 4u] - st.x) * st.y;
+#if NAFFINE
+        v *= nw[p.nw_off + k];
+#endif
+#if NBIAS
+        v += nb[p.nb_off + k];
+#endif
+#if NMOD
+        v = v * (1.0 + md[p.scale_off + mrow + k]) + md[p.shift_off + mrow + k];
+#endif
+        out[i / 4u][i % 4u] = select(v, 0.0, tail && k0 + i >= p.k);
+    }
+    return out;
+#else
+    return a;
+#endif
 }
 
 fn dot8(a: mat2x4<f32>, b: mat2x4<f32>) -> f32 {
@@ -133,17 +201,96 @@ fn w_rows(n0: u32) -> vec4<u32> {
     return w_rows_from(n0, 0u);
 }
 
+#if NORM
+#if SMALL == 0
+var<workgroup> part: array<vec4<f32>, WG * NR4>;
+#else
+const MAX_M: u32 = 8u;
+var<workgroup> part: array<vec4<f32>, WG * MAX_M>;
+#endif
+
+// The workgroup's totals of every invocation's `v` (uniform control flow: barriers).
+fn reduce_rows(v: array<vec4<f32>, NR4>, lid: u32) -> array<vec4<f32>, NR4> {
+    for (var g = 0u; g < NR4; g++) {
+        part[g * WG + lid] = v[g];
+    }
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (lid < s) {
+            for (var g = 0u; g < NR4; g++) {
+                part[g * WG + lid] += part[g * WG + lid + s];
+            }
+        }
+        workgroupBarrier();
+    }
+    var out: array<vec4<f32>, NR4>;
+    for (var g = 0u; g < NR4; g++) {
+        out[g] = part[g * WG];
+    }
+    workgroupBarrier();
+    return out;
+}
+
+// (mean, inverse deviation) of rows m0 .. m0 + NROWS (clamped to the last row), two-pass like the
+// norm kernel: the mean first, then the centred squares.
+fn row_stats(m0: u32, lid: u32) -> array<vec2<f32>, NROWS> {
+    let n = f32(p.k);
+    var mean: array<vec4<f32>, NR4>;
+#if NORM == 1
+    var s: array<vec4<f32>, NR4>;
+    for (var c = lid; c < p.k; c += WG) {
+        for (var r = 0u; r < NROWS; r++) {
+            s[r / 4u][r % 4u] += x_at(p.x_off + min(m0 + r, p.m - 1u) * p.x_stride + c);
+        }
+    }
+    let sums = reduce_rows(s, lid);
+    for (var g = 0u; g < NR4; g++) {
+        mean[g] = sums[g] / n;
+    }
+#endif
+    var q: array<vec4<f32>, NR4>;
+    for (var c = lid; c < p.k; c += WG) {
+        for (var r = 0u; r < NROWS; r++) {
+            let d = x_at(p.x_off + min(m0 + r, p.m - 1u) * p.x_stride + c) - mean[r / 4u][r % 4u];
+            q[r / 4u][r % 4u] += d * d;
+        }
+    }
+    let squares = reduce_rows(q, lid);
+    var st: array<vec2<f32>, NROWS>;
+    var bad = false;
+    for (var r = 0u; r < NROWS; r++) {
+        let sq = squares[r / 4u][r % 4u];
+        // By the bits: an all-ones exponent is an infinity or a NaN.
+        bad = bad || (bitcast<u32>(sq) & 0x7f800000u) == 0x7f800000u;
+        st[r] = vec2<f32>(mean[r / 4u][r % 4u], inverseSqrt(sq / n + p.eps));
+    }
+#if FLAG
+    if (lid == 0u && bad) {
+        atomicOr(&flags[p.flag_slot], 0x3f800000u);
+    }
+#endif
+    return st;
+}
+#else
+fn row_stats(m0: u32, lid: u32) -> array<vec2<f32>, NROWS> {
+    var st: array<vec2<f32>, NROWS>;
+    return st;
+}
+#endif
+
 #if SMALL == 0
 // One 8-wide chunk of K for all ROWS rows. `tail` is a constant at each call site, so the main loop
 // carries no per-chunk branch.
-fn chunk(acc: ptr<function, array<vec4<f32>, ROWS>>, m0: u32, wr: vec4<u32>, c: u32, tail: bool) {
+fn chunk(acc: ptr<function, array<vec4<f32>, ROWS>>, st: array<vec2<f32>, NROWS>, m0: u32, wr: vec4<u32>, c: u32,
+         tail: bool) {
     let e = c * 8u;
     let b0 = load_w8(wr.x + e);
     let b1 = load_w8(wr.y + e);
     let b2 = load_w8(wr.z + e);
     let b3 = load_w8(wr.w + e);
     for (var r = 0u; r < ROWS; r++) {
-        let a = load_x8(min(m0 + r, p.m - 1u), c, tail);
+        let row = min(m0 + r, p.m - 1u);
+        let a = normed(load_x8(row, c, tail), row, st[r], c, tail);
         (*acc)[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
     }
 }
@@ -154,22 +301,23 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let m0 = wid.y * ROWS;
     let wr = w_rows(n0);
     let full = p.k / 8u;
+    let st = row_stats(m0, lid);
     var acc: array<vec4<f32>, ROWS>;
     for (var c = 0u; c < full; c++) {
-        chunk(&acc, m0, wr, c, false);
+        chunk(&acc, st, m0, wr, c, false);
     }
     if (full * 8u < p.k) {
-        chunk(&acc, m0, wr, full, true);
+        chunk(&acc, st, m0, wr, full, true);
     }
     var up: array<vec4<f32>, ROWS>;
 #if GLU
     // The up projection's rows, a second sweep over the same x rows (still in cache).
     let wu = w_rows_from(n0, p.n);
     for (var c = 0u; c < full; c++) {
-        chunk(&up, m0, wu, c, false);
+        chunk(&up, st, m0, wu, c, false);
     }
     if (full * 8u < p.k) {
-        chunk(&up, m0, wu, full, true);
+        chunk(&up, st, m0, wu, full, true);
     }
 #endif
     for (var r = 0u; r < ROWS; r++) {
@@ -182,11 +330,13 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
 // Split-K path for M <= 8 (GEMV and the action expert's short sequences): each workgroup owns four
 // output columns for all rows; its invocations stride over K (contiguous W reads across the
 // workgroup) and a shared-memory tree adds up the partial sums.
+#if NORM == 0
 const MAX_M: u32 = 8u;
 var<workgroup> part: array<vec4<f32>, WG * MAX_M>;
+#endif
 
 // This invocation's partial sums of rows 0..m over its chunks of K, for the four W rows `wr`.
-fn partial(wr: vec4<u32>, m: u32, lid: u32) -> array<vec4<f32>, MAX_M> {
+fn partial(wr: vec4<u32>, st: array<vec2<f32>, NROWS>, m: u32, lid: u32) -> array<vec4<f32>, MAX_M> {
     let chunks = (p.k + 7u) / 8u;
     let full = p.k / 8u;
     var acc: array<vec4<f32>, MAX_M>;
@@ -197,7 +347,7 @@ fn partial(wr: vec4<u32>, m: u32, lid: u32) -> array<vec4<f32>, MAX_M> {
         let b2 = load_w8(wr.z + e);
         let b3 = load_w8(wr.w + e);
         for (var r = 0u; r < m; r++) {
-            let a = load_x8(r, c, c >= full);
+            let a = normed(load_x8(r, c, c >= full), r, st[r], c, c >= full);
             acc[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
         }
     }
@@ -233,10 +383,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     // code (11 MiB and ~4 ms per control step of the tiny preset). `MAX_M + lid` is at least MAX_M
     // >= p.m (the launcher's bound), so this is p.m; no compiler can fold it away.
     let m = min(p.m, MAX_M + lid);
-    let gate = total(partial(w_rows(n0), m, lid), lid);
+    let st = row_stats(0u, lid);
+    let gate = total(partial(w_rows(n0), st, m, lid), lid);
     var up = 0.0;
 #if GLU
-    up = total(partial(w_rows_from(n0, p.n), m, lid), lid);
+    up = total(partial(w_rows_from(n0, p.n), st, m, lid), lid);
 #endif
     if (lid < p.m * 4u) {
         store(lid / 4u, n0 + lid % 4u, gate, up);

@@ -8,8 +8,8 @@
 
 use crate::error::{ModelError, Result};
 use crate::layers::{
-    AdaLayerNorm, AttentionScratch, Heads, Keys, LayerNorm, Linear, Live, Load, Manifest, Mlp, Mode, ModulationOrder,
-    MultiHeadAttention, WeightSpec, Weights,
+    AdaLayerNorm, AttentionScratch, Heads, Input, Keys, LayerNorm, Linear, Live, Load, Manifest, Mlp, Mode,
+    ModulationOrder, MultiHeadAttention, WeightSpec, Weights,
 };
 use std::sync::Arc;
 use worldtokens_engine::kernels::{self, Activation, Epilogue, FiniteFlag, Mask, Sinusoid};
@@ -132,12 +132,10 @@ struct Scratch {
     template: Tensor,
     /// (T, D) the DiT's residual stream: template rows, then the action rows.
     sequence: Tensor,
-    normed: Tensor,
     attention: AttentionScratch,
     ffn: Tensor,
     action_features: Tensor,
     action_hidden: Tensor,
-    output_normed: Tensor,
     output: Tensor,
     decoder_hidden: Tensor,
     /// Per cross-attention block, the encoder tokens' K and V.
@@ -210,16 +208,17 @@ impl Block<Live> {
         s: &Scratch,
         flag: Option<FiniteFlag>,
     ) -> Result<()> {
-        let (seq, n) = (&s.sequence, &s.normed);
-        self.norm1.record_flagged(rec, seq, modulation, n, flag)?;
+        let seq = &s.sequence;
         let (keys, mask) = match encoder_kv {
             // Cross-attention skips padded encoder rows (the baseline reads the right-padded prompt).
             Some(kv) => (Keys::Projected { kv }, Mask { key_mask: encoder_mask, ..Mask::default() }),
             None => (Keys::SelfAttention, Mask::default()),
         };
-        self.attn1.record(rec, n, keys, mask, &s.attention, seq)?;
-        self.norm3.record_flagged(rec, seq, n, flag)?;
-        self.ff.record(rec, n, &s.ffn, seq, Epilogue::RESIDUAL)
+        // Both norms are fused into the GEMMs that read them.
+        let (scale, shift) = self.norm1.scale_shift(modulation)?;
+        let x = Input::normed(seq, self.norm1.spec(&scale, &shift), flag);
+        self.attn1.record(rec, x, keys, mask, &s.attention, seq)?;
+        self.ff.record_input(rec, Input::normed(seq, self.norm3.spec(), flag), &s.ffn, seq, Epilogue::RESIDUAL)
     }
 }
 
@@ -241,12 +240,10 @@ impl Scratch {
             x: z("x", &[h, c.action_dim])?,
             template: z("template", &[t_len, d])?,
             sequence: z("sequence", &[t_len, d])?,
-            normed: z("normed", &[t_len, d])?,
             attention: AttentionScratch::new(e, "flow", t_len, &Heads::split(d, c.num_heads))?,
             ffn: z("ffn", &[t_len, c.ffn_size])?,
             action_features: z("action_features", &[h, 2 * d])?,
             action_hidden: z("action_hidden", &[h, d])?,
-            output_normed: z("output_normed", &[h, d])?,
             output: z("output", &[h, c.output_dim])?,
             decoder_hidden: z("decoder_hidden", &[h, c.mlp_hidden_size])?,
             encoder_kv,
@@ -406,7 +403,7 @@ impl ActionExpert {
     fn encoder_kv(&self, rec: &mut Recorder, encoder: &Tensor, s: &Scratch) -> Result<()> {
         for (b, kv) in self.transformer_blocks.iter().zip(&s.encoder_kv) {
             if let Some(kv) = kv {
-                b.attn1.project_kv(rec, encoder, kv)?;
+                b.attn1.project_kv(rec, Input::plain(encoder), kv)?;
             }
         }
         Ok(())
@@ -441,8 +438,9 @@ impl ActionExpert {
         }
         // Output AdaLN, projection and decoder, on the action rows only: the velocity is the last
         // H rows and everything after the blocks is row-wise.
-        self.norm_out.record_flagged(rec, &actions, &cond.out_mod.slice_rows(row, 1)?, &s.output_normed, flag)?;
-        self.proj_out_2.record(rec, &s.output_normed, &s.output, Epilogue::NONE)?;
+        let (scale, shift) = self.norm_out.scale_shift(&cond.out_mod.slice_rows(row, 1)?)?;
+        let x = Input::normed(&actions, self.norm_out.spec(&scale, &shift), flag);
+        self.proj_out_2.record_input(rec, x, &s.output, Epilogue::NONE)?;
         self.action_decoder.record(rec, &s.output, &s.decoder_hidden, velocity, Epilogue::NONE)
     }
 }

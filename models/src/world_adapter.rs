@@ -4,7 +4,8 @@
 
 use crate::error::{ModelError, Result};
 use crate::layers::{
-    AttentionScratch, Heads, Keys, LayerNorm, Live, Load, Manifest, Mlp, Mode, MultiHeadAttention, WeightSpec, Weights,
+    AttentionScratch, Heads, Input, Keys, LayerNorm, Live, Load, Manifest, Mlp, Mode, MultiHeadAttention, WeightSpec,
+    Weights,
 };
 use std::sync::Arc;
 use worldtokens_engine::kernels::{Activation, Epilogue, FiniteFlag, Mask};
@@ -46,8 +47,6 @@ impl<M: Mode> Block<M> {
 struct Scratch {
     /// (K, d) the queries' residual stream.
     queries: Tensor,
-    normed: Tensor,
-    context_normed: Tensor,
     attention: AttentionScratch,
     /// (context rows, k | v) of the cross-attention.
     cross_kv: Tensor,
@@ -55,12 +54,10 @@ struct Scratch {
 }
 
 impl Scratch {
-    fn new(e: &Engine, c: &AdapterSizes, context_rows: usize, context_size: usize) -> Result<Scratch> {
+    fn new(e: &Engine, c: &AdapterSizes, context_rows: usize) -> Result<Scratch> {
         let (k, d) = (c.num_queries, c.hidden_size);
         Ok(Scratch {
             queries: e.zeros("adapter.queries", &[k, d])?,
-            normed: e.zeros("adapter.normed", &[k, d])?,
-            context_normed: e.zeros("adapter.context_normed", &[context_rows, context_size])?,
             attention: AttentionScratch::new(e, "adapter", k, &Heads::split(d, c.num_heads))?,
             cross_kv: e.zeros("adapter.cross_kv", &[context_rows, 2 * d])?,
             ffn: e.zeros("adapter.ffn", &[k, c.ffn_size])?,
@@ -78,15 +75,16 @@ impl Block<Live> {
         flag: Option<FiniteFlag>,
     ) -> Result<()> {
         let q = &s.queries;
-        self.norm_context.record_flagged(rec, context, &s.context_normed, flag)?;
-        self.norm_query.record_flagged(rec, q, &s.normed, flag)?;
-        let keys = Keys::Context { context: &s.context_normed, kv: &s.cross_kv };
+        // Every norm is fused into the GEMM that reads it.
+        let context = Input::normed(context, self.norm_context.spec(), flag);
+        let keys = Keys::Context { context, kv: &s.cross_kv };
         let padded = Mask { key_mask, ..Mask::default() };
-        self.cross_attn.record(rec, &s.normed, keys, padded, &s.attention, q)?;
-        self.norm_self.record_flagged(rec, q, &s.normed, flag)?;
-        self.self_attn.record(rec, &s.normed, Keys::SelfAttention, Mask::default(), &s.attention, q)?;
-        self.norm_ffn.record_flagged(rec, q, &s.normed, flag)?;
-        self.ffn.record(rec, &s.normed, &s.ffn, q, Epilogue::RESIDUAL)
+        let x = Input::normed(q, self.norm_query.spec(), flag);
+        self.cross_attn.record(rec, x, keys, padded, &s.attention, q)?;
+        let x = Input::normed(q, self.norm_self.spec(), flag);
+        self.self_attn.record(rec, x, Keys::SelfAttention, Mask::default(), &s.attention, q)?;
+        let x = Input::normed(q, self.norm_ffn.spec(), flag);
+        self.ffn.record_input(rec, x, &s.ffn, q, Epilogue::RESIDUAL)
     }
 }
 
@@ -164,7 +162,7 @@ impl WorldAdapter {
                 context.shape()
             )));
         }
-        let s = Scratch::new(e, &self.cfg, context.rows(), self.context_size)?;
+        let s = Scratch::new(e, &self.cfg, context.rows())?;
         let world_tokens = e.zeros("adapter.world_tokens", &[self.cfg.num_queries, self.cfg.hidden_size])?;
         rec.region("adapter");
         worldtokens_engine::kernels::copy(rec, &self.queries, &s.queries)?;

@@ -1,5 +1,6 @@
 //! `y = act(x·Wᵀ + b)` or `y += act(x·Wᵀ + b)`, W in PyTorch (out, in) layout.
 
+use super::norm::{FiniteFlag, Norm, NormKind};
 use super::support::{check, f32_only, params, u32_of, Activation};
 use crate::engine::Tuning;
 use crate::error::Result;
@@ -44,12 +45,60 @@ params! {
         y_off: u32,
         y_stride: u32,
         b_off: u32,
+        nw_off: u32,
+        nb_off: u32,
+        scale_off: u32,
+        shift_off: u32,
+        mod_stride: u32,
+        mod_group: u32,
+        eps: f32,
+        flag_slot: u32,
         pad0: u32,
         pad1: u32,
     }
 }
 
-fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, ep: Epilogue) -> KernelKey {
+/// Which norm a GEMM fuses before itself (its parts, without the tensors).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+struct Prologue {
+    /// 0 none, 1 LayerNorm, 2 RMSNorm (the shader's NORM).
+    kind: u32,
+    affine: bool,
+    bias: bool,
+    modulate: bool,
+    flag: bool,
+}
+
+impl Prologue {
+    fn of(n: Option<(&Norm, Option<FiniteFlag>)>) -> Prologue {
+        match n {
+            None => Prologue::default(),
+            Some((n, flag)) => Prologue {
+                kind: if n.kind == NormKind::Layer { 1 } else { 2 },
+                affine: n.weight.is_some(),
+                bias: n.bias.is_some(),
+                modulate: n.modulation.is_some(),
+                flag: flag.is_some(),
+            },
+        }
+    }
+
+    /// The norms the models fuse: LayerNorm with weight and bias, RMSNorm with a weight, the
+    /// AdaLN-modulated and the plain LayerNorm, each with and without a finite flag.
+    fn all() -> Vec<Prologue> {
+        let mut v = vec![Prologue::default()];
+        for flag in [false, true] {
+            for (kind, affine, bias, modulate) in
+                [(1, true, true, false), (2, true, false, false), (1, false, false, true), (1, false, false, false)]
+            {
+                v.push(Prologue { kind, affine, bias, modulate, flag });
+            }
+        }
+        v
+    }
+}
+
+fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, ep: Epilogue, norm: Prologue) -> KernelKey {
     let (wg, rows) = if small { (t.gemv_wg, 0) } else { (t.gemm_wg, t.gemm_rows) };
     KernelKey::new(
         "gemm.wgsl",
@@ -63,6 +112,11 @@ fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, ep: Epilogue) 
             ("ACT", ep.act.id()),
             ("ACCUM", ep.accumulate as u32),
             ("GLU", ep.glu as u32),
+            ("NORM", norm.kind),
+            ("NAFFINE", norm.affine as u32),
+            ("NBIAS", norm.bias as u32),
+            ("NMOD", norm.modulate as u32),
+            ("FLAG", norm.flag as u32),
             ("W_BINDING", 2),
         ],
     )
@@ -73,17 +127,25 @@ pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
     for small in [false, true] {
         for wdt in 0..3 {
             for bias in [false, true] {
-                for act in Activation::ALL {
-                    for accumulate in [false, true] {
-                        for xvec in [false, true] {
-                            v.push(key(t, small, xvec, wdt, bias, Epilogue { act, accumulate, glu: false }));
+                for xvec in [false, true] {
+                    for norm in Prologue::all() {
+                        for act in Activation::ALL {
+                            // A layer after a norm starts a branch: it never accumulates.
+                            let accumulate: &[bool] = if norm.kind == 0 { &[false, true] } else { &[false] };
+                            for &accumulate in accumulate {
+                                v.push(key(t, small, xvec, wdt, bias, Epilogue { act, accumulate, glu: false }, norm));
+                            }
+                            // Gated units overwrite their output (an MLP's hidden layer).
+                            v.push(key(
+                                t,
+                                small,
+                                xvec,
+                                wdt,
+                                bias,
+                                Epilogue { act, accumulate: false, glu: true },
+                                norm,
+                            ));
                         }
-                    }
-                }
-                // Gated units overwrite their output (an MLP's hidden layer).
-                for act in Activation::ALL {
-                    for xvec in [false, true] {
-                        v.push(key(t, small, xvec, wdt, bias, Epilogue { act, accumulate: false, glu: true }));
                     }
                 }
             }
@@ -98,6 +160,35 @@ pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
 pub fn linear(
     rec: &mut Recorder,
     x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    ep: Epilogue,
+) -> Result<()> {
+    record(rec, x, None, w, bias, y, ep)
+}
+
+/// [`linear`] of `norm(x)`: the norm (LayerNorm, RMSNorm, AdaLN; see [`super::norm`]) is applied to
+/// each row of x as the GEMM reads it, so it costs no dispatch and no round trip of the normed
+/// rows through memory. With `flag`, a non-finite row raises it as [`super::norm_flagged`] would.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_normed(
+    rec: &mut Recorder,
+    norm: &Norm,
+    flag: Option<FiniteFlag>,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    ep: Epilogue,
+) -> Result<()> {
+    record(rec, x, Some((norm, flag)), w, bias, y, ep)
+}
+
+fn record(
+    rec: &mut Recorder,
+    x: &Tensor,
+    norm: Option<(&Norm, Option<FiniteFlag>)>,
     w: &Tensor,
     bias: Option<&Tensor>,
     y: &Tensor,
@@ -124,20 +215,16 @@ pub fn linear(
         let len = n * rows_per_col;
         check(b.len() == len, || format!("linear: bias `{}` has {} values, expected {len}", b.name(), b.len()))?;
     }
+    check(!(ep.glu && ep.accumulate), || "linear: a gated unit cannot accumulate into its output".into())?;
+    let prologue = Prologue::of(norm);
+    check(!(prologue.kind != 0 && ep.accumulate), || "linear: a fused norm's layer cannot accumulate".into())?;
     let small = m <= SMALL_M;
     let t = rec.engine().tuning;
     let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
     let xvec = xv.off % 4 == 0 && xv.stride % 4 == 0;
-    check(!(ep.glu && ep.accumulate), || "linear: a gated unit cannot accumulate into its output".into())?;
-    let key = key(&t, small, xvec, w.dtype().wdt()?, bias.is_some(), ep);
+    let key = key(&t, small, xvec, w.dtype().wdt()?, bias.is_some(), ep, prologue);
     let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
-    let mut b_off = 0;
-    if let Some(b) = bias {
-        let bv = rec.view(b)?;
-        b_off = bv.off;
-        bindings.push((4, bv));
-    }
-    let params = Params {
+    let mut params = Params {
         m: u32_of(m, "rows")?,
         n: u32_of(n, "out features")?,
         k: u32_of(k, "in features")?,
@@ -147,10 +234,34 @@ pub fn linear(
         w_stride: wv.stride,
         y_off: yv.off,
         y_stride: yv.stride,
-        b_off,
+        b_off: 0,
+        nw_off: 0,
+        nb_off: 0,
+        scale_off: 0,
+        shift_off: 0,
+        mod_stride: 0,
+        mod_group: 1,
+        eps: 0.0,
+        flag_slot: 0,
         pad0: 0,
         pad1: 0,
     };
+    if let Some(b) = bias {
+        let bv = rec.view(b)?;
+        params.b_off = bv.off;
+        bindings.push((4, bv));
+    }
+    if let Some((n, flag)) = norm {
+        let np = super::norm::bind(rec, n, flag, m, k, [5, 6, 7, 8], &mut bindings)?;
+        params.nw_off = np.w_off;
+        params.nb_off = np.b_off;
+        params.scale_off = np.scale_off;
+        params.shift_off = np.shift_off;
+        params.mod_stride = np.mod_stride;
+        params.mod_group = np.mod_group;
+        params.eps = n.eps;
+        params.flag_slot = np.flag_slot;
+    }
     let grid = if small {
         [u32_of(n.div_ceil(4), "linear workgroups")?, 1, 1]
     } else {

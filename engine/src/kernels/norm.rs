@@ -116,6 +116,65 @@ pub fn norm_flagged(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor, flag: 
     check(y.rows() == rows && y.cols() == cols, || {
         format!("norm: output `{}` is {:?}, input `{}` is {:?}", y.name(), y.shape(), x.name(), x.shape())
     })?;
+    let (xv, yv) = (rec.view(x)?, rec.view(y)?);
+    let mut bindings = vec![(1, xv.clone()), (2, yv.clone())];
+    let b = bind(rec, n, flag, rows, cols, [3, 4, 5, 6], &mut bindings)?;
+    let params = Params {
+        rows: u32_of(rows, "norm rows")?,
+        cols: u32_of(cols, "norm width")?,
+        x_off: xv.off,
+        x_stride: xv.stride,
+        y_off: yv.off,
+        y_stride: yv.stride,
+        w_off: b.w_off,
+        b_off: b.b_off,
+        scale_off: b.scale_off,
+        shift_off: b.shift_off,
+        mod_stride: b.mod_stride,
+        mod_group: b.mod_group,
+        eps: n.eps,
+        flag_slot: b.flag_slot,
+        pad1: 0,
+        pad2: 0,
+    };
+    let t = rec.engine().tuning;
+    let c = rec.engine().caps;
+    let variant = Variant {
+        kind: n.kind,
+        affine: n.weight.is_some(),
+        bias: n.bias.is_some(),
+        modulate: n.modulation.is_some(),
+        flag: flag.is_some(),
+    };
+    let key = key(&t, &c, variant);
+    let (gx, gy) = rows_grid(params.rows);
+    let label = format!("norm {}", x.name());
+    rec.dispatch(key, &label, &params, bindings, [gx, gy, 1])
+}
+
+/// Where a norm's parameters sit in their buffers, for a kernel's uniform block.
+pub(super) struct Bound {
+    pub w_off: u32,
+    pub b_off: u32,
+    pub scale_off: u32,
+    pub shift_off: u32,
+    pub mod_stride: u32,
+    pub mod_group: u32,
+    pub flag_slot: u32,
+}
+
+/// Check a norm over `rows` × `cols` inputs and append its weight, bias, modulation and flag
+/// buffers at the binding numbers `slots` (in that order): shared by the norm kernel and the
+/// GEMM that fuses a norm.
+pub(super) fn bind(
+    rec: &mut Recorder,
+    n: &Norm,
+    flag: Option<FiniteFlag>,
+    rows: usize,
+    cols: usize,
+    slots: [u32; 4],
+    bindings: &mut Vec<(u32, crate::graph::View)>,
+) -> Result<Bound> {
     for (p, what) in [(n.weight, "weight"), (n.bias, "bias")] {
         if let Some(p) = p {
             f32_only(&[(p, what)], "norm")?;
@@ -123,35 +182,16 @@ pub fn norm_flagged(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor, flag: 
         }
     }
     check(!(n.kind == NormKind::Rms && n.bias.is_some()), || "RMSNorm has no bias".to_string())?;
-    let (xv, yv) = (rec.view(x)?, rec.view(y)?);
-    let mut bindings = vec![(1, xv.clone()), (2, yv.clone())];
-    let mut params = Params {
-        rows: u32_of(rows, "norm rows")?,
-        cols: u32_of(cols, "norm width")?,
-        x_off: xv.off,
-        x_stride: xv.stride,
-        y_off: yv.off,
-        y_stride: yv.stride,
-        w_off: 0,
-        b_off: 0,
-        scale_off: 0,
-        shift_off: 0,
-        mod_stride: 0,
-        mod_group: 1,
-        eps: n.eps,
-        flag_slot: 0,
-        pad1: 0,
-        pad2: 0,
-    };
+    let mut b = Bound { w_off: 0, b_off: 0, scale_off: 0, shift_off: 0, mod_stride: 0, mod_group: 1, flag_slot: 0 };
     if let Some(w) = n.weight {
         let v = rec.view(w)?;
-        params.w_off = v.off;
-        bindings.push((3, v));
+        b.w_off = v.off;
+        bindings.push((slots[0], v));
     }
-    if let Some(b) = n.bias {
-        let v = rec.view(b)?;
-        params.b_off = v.off;
-        bindings.push((4, v));
+    if let Some(nb) = n.bias {
+        let v = rec.view(nb)?;
+        b.b_off = v.off;
+        bindings.push((slots[1], v));
     }
     if let Some(m) = n.modulation {
         f32_only(&[(m.scale, "scale"), (m.shift, "shift")], "modulation")?;
@@ -174,11 +214,11 @@ pub fn norm_flagged(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor, flag: 
                 m.shift.name()
             )));
         }
-        params.scale_off = sv.off;
-        params.shift_off = hv.off;
-        params.mod_stride = if g == 1 { 0 } else { sv.stride };
-        params.mod_group = u32_of(rows / g, "modulation group")?;
-        bindings.push((5, sv));
+        b.scale_off = sv.off;
+        b.shift_off = hv.off;
+        b.mod_stride = if g == 1 { 0 } else { sv.stride };
+        b.mod_group = u32_of(rows / g, "modulation group")?;
+        bindings.push((slots[2], sv));
     }
     if let Some(f) = flag {
         f32_only(&[(f.flags, "flags")], "norm")?;
@@ -186,22 +226,10 @@ pub fn norm_flagged(rec: &mut Recorder, n: &Norm, x: &Tensor, y: &Tensor, flag: 
             format!("flag slot {} is outside `{}` {:?}", f.slot, f.flags.name(), f.flags.shape())
         })?;
         let v = rec.view(f.flags)?;
-        params.flag_slot = v.off + u32_of(f.slot, "flag slot")?;
-        bindings.push((6, v));
+        b.flag_slot = v.off + u32_of(f.slot, "flag slot")?;
+        bindings.push((slots[3], v));
     }
-    let t = rec.engine().tuning;
-    let c = rec.engine().caps;
-    let variant = Variant {
-        kind: n.kind,
-        affine: n.weight.is_some(),
-        bias: n.bias.is_some(),
-        modulate: n.modulation.is_some(),
-        flag: flag.is_some(),
-    };
-    let key = key(&t, &c, variant);
-    let (gx, gy) = rows_grid(params.rows);
-    let label = format!("norm {}", x.name());
-    rec.dispatch(key, &label, &params, bindings, [gx, gy, 1])
+    Ok(b)
 }
 
 /// LayerNorm with optional affine weight and bias.

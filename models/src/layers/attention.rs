@@ -2,7 +2,7 @@
 //! to a context, or attention to K/V projected ahead of time (the DiT's cached encoder K/V).
 //! Grouped-query heads share K/V heads; the mask (causal, segments, padded keys) is the caller's.
 
-use super::linear::Linear;
+use super::linear::{Input, Linear};
 use super::weights::{Live, Mode, Weights};
 use crate::error::Result;
 use worldtokens_engine::kernels::{self, Epilogue, Mask};
@@ -46,8 +46,8 @@ impl Heads {
 pub enum Keys<'a> {
     /// Projected from the queries' own (normed) input, with the queries (q | k | v in one GEMM).
     SelfAttention,
-    /// Projected from `context` (cross-attention) into `kv` (context rows, k | v).
-    Context { context: &'a Tensor, kv: &'a Tensor },
+    /// Projected from `context` (cross-attention, its norm fused) into `kv` (context rows, k | v).
+    Context { context: Input<'a>, kv: &'a Tensor },
     /// Already projected (by [`MultiHeadAttention::project_kv`]): (context rows, k | v).
     Projected { kv: &'a Tensor },
 }
@@ -135,18 +135,18 @@ impl<M: Mode> MultiHeadAttention<M> {
 
 impl MultiHeadAttention {
     /// K | V of `context` into `kv` (context rows, 2·kv_width): cross-attention only.
-    pub fn project_kv(&self, rec: &mut Recorder, context: &Tensor, kv: &Tensor) -> Result<()> {
+    pub fn project_kv(&self, rec: &mut Recorder, context: Input, kv: &Tensor) -> Result<()> {
         let proj = self.kv.as_ref().ok_or_else(|| {
             crate::error::ModelError::Input("project_kv on a self-attention layer (its k and v are in q)".into())
         })?;
-        proj.record(rec, context, kv, Epilogue::NONE)
+        proj.record_input(rec, context, kv, Epilogue::NONE)
     }
 
-    /// `residual += o(attention(q(x), K, V))`, `x` already normed.
+    /// `residual += o(attention(q(x), K, V))`, x's norm fused into the q (or q | k | v) GEMM.
     pub fn record(
         &self,
         rec: &mut Recorder,
-        x: &Tensor,
+        x: Input,
         keys: Keys,
         mask: Mask,
         s: &AttentionScratch,
@@ -154,19 +154,19 @@ impl MultiHeadAttention {
     ) -> Result<()> {
         let (q, k, v) = match keys {
             Keys::SelfAttention => {
-                self.q.record(rec, x, &s.qkv, Epilogue::NONE)?;
+                self.q.record_input(rec, x, &s.qkv, Epilogue::NONE)?;
                 self.heads.split_qkv(&s.qkv)?
             }
             Keys::Context { context, kv } => {
                 let q = s.qkv.slice_cols(0, self.heads.q_width())?;
-                self.q.record(rec, x, &q, Epilogue::NONE)?;
+                self.q.record_input(rec, x, &q, Epilogue::NONE)?;
                 self.project_kv(rec, context, kv)?;
                 let (k, v) = self.heads.split_kv(kv)?;
                 (q, k, v)
             }
             Keys::Projected { kv } => {
                 let q = s.qkv.slice_cols(0, self.heads.q_width())?;
-                self.q.record(rec, x, &q, Epilogue::NONE)?;
+                self.q.record_input(rec, x, &q, Epilogue::NONE)?;
                 let (k, v) = self.heads.split_kv(kv)?;
                 (q, k, v)
             }

@@ -2,8 +2,30 @@
 
 use super::weights::{Live, Mode, Weights};
 use crate::error::Result;
-use worldtokens_engine::kernels::{self, Epilogue};
+use worldtokens_engine::kernels::{self, Epilogue, FiniteFlag, Norm};
 use worldtokens_engine::{Recorder, Tensor};
+
+/// A layer's input: rows of `x`, normalized by `norm` as the GEMM reads them when there is one
+/// (the norm before a layer fused into it: no dispatch, no normed copy), raising `flag` when a row
+/// is not finite.
+#[derive(Clone, Copy)]
+pub struct Input<'a> {
+    pub x: &'a Tensor,
+    pub norm: Option<Norm<'a>>,
+    pub flag: Option<FiniteFlag<'a>>,
+}
+
+impl<'a> Input<'a> {
+    /// `x` as it is.
+    pub fn plain(x: &'a Tensor) -> Input<'a> {
+        Input { x, norm: None, flag: None }
+    }
+
+    /// `norm(x)`, raising `flag` on a non-finite row.
+    pub fn normed(x: &'a Tensor, norm: Norm<'a>, flag: Option<FiniteFlag<'a>>) -> Input<'a> {
+        Input { x, norm: Some(norm), flag }
+    }
+}
 
 /// `weight` (out, in) and an optional `bias` (out), as checkpoints name them.
 pub struct Linear<M: Mode = Live> {
@@ -47,5 +69,15 @@ impl Linear {
     /// `y = epilogue(x·Wᵀ + b)`; with `Epilogue::RESIDUAL`, `y += x·Wᵀ + b`.
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, ep: Epilogue) -> Result<()> {
         Ok(kernels::linear(rec, x, &self.weight, self.bias.as_ref(), y, ep)?)
+    }
+
+    /// [`Self::record`] of an [`Input`], its norm fused into the GEMM.
+    pub fn record_input(&self, rec: &mut Recorder, input: Input, y: &Tensor, ep: Epilogue) -> Result<()> {
+        match &input.norm {
+            None => self.record(rec, input.x, y, ep),
+            Some(n) => {
+                Ok(kernels::linear_normed(rec, n, input.flag, input.x, &self.weight, self.bias.as_ref(), y, ep)?)
+            }
+        }
     }
 }

@@ -1,6 +1,6 @@
 //! Feed-forward blocks: the two-layer MLP with an activation between, and SwiGLU.
 
-use super::linear::Linear;
+use super::linear::{Input, Linear};
 use super::weights::{Live, Mode, Weights};
 use crate::error::Result;
 use worldtokens_engine::kernels::{Activation, Epilogue};
@@ -36,7 +36,12 @@ impl Mlp {
     /// `mid` is the (rows, hidden) scratch; `ep` is the second layer's epilogue (RESIDUAL adds
     /// the output into `y`).
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, mid: &Tensor, y: &Tensor, ep: Epilogue) -> Result<()> {
-        self.fc1.record(rec, x, mid, Epilogue::act(self.act))?;
+        self.record_input(rec, Input::plain(x), mid, y, ep)
+    }
+
+    /// [`Self::record`] of an [`Input`] (its norm fused into fc1).
+    pub fn record_input(&self, rec: &mut Recorder, x: Input, mid: &Tensor, y: &Tensor, ep: Epilogue) -> Result<()> {
+        self.fc1.record_input(rec, x, mid, Epilogue::act(self.act))?;
         self.fc2.record(rec, mid, y, ep)
     }
 }
@@ -61,8 +66,8 @@ impl<M: Mode> SwiGlu<M> {
 impl SwiGlu {
     /// Adds the MLP's output into the residual stream `y`; `product` is the (rows, intermediate)
     /// scratch.
-    pub fn record(&self, rec: &mut Recorder, x: &Tensor, product: &Tensor, y: &Tensor) -> Result<()> {
-        self.gate_up.record(rec, x, product, Epilogue::SWIGLU)?;
+    pub fn record(&self, rec: &mut Recorder, x: Input, product: &Tensor, y: &Tensor) -> Result<()> {
+        self.gate_up.record_input(rec, x, product, Epilogue::SWIGLU)?;
         self.down_proj.record(rec, product, y, Epilogue::RESIDUAL)
     }
 }

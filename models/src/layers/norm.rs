@@ -27,20 +27,24 @@ impl<M: Mode> LayerNorm<M> {
 }
 
 impl LayerNorm {
+    /// The norm as a kernel description (to fuse it into the next layer's GEMM).
+    pub fn spec(&self) -> Norm<'_> {
+        Norm {
+            kind: NormKind::Layer,
+            eps: self.eps,
+            weight: self.weight.as_ref(),
+            bias: self.bias.as_ref(),
+            modulation: None,
+        }
+    }
+
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor) -> Result<()> {
         self.record_flagged(rec, x, y, None)
     }
 
     /// [`Self::record`], raising `flag` when `x` holds a non-finite value.
     pub fn record_flagged(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, flag: Option<FiniteFlag>) -> Result<()> {
-        let n = Norm {
-            kind: NormKind::Layer,
-            eps: self.eps,
-            weight: self.weight.as_ref(),
-            bias: self.bias.as_ref(),
-            modulation: None,
-        };
-        Ok(kernels::norm_flagged(rec, &n, x, y, flag)?)
+        Ok(kernels::norm_flagged(rec, &self.spec(), x, y, flag)?)
     }
 }
 
@@ -57,14 +61,18 @@ impl<M: Mode> RmsNorm<M> {
 }
 
 impl RmsNorm {
+    /// The norm as a kernel description (to fuse it into the next layer's GEMM).
+    pub fn spec(&self) -> Norm<'_> {
+        Norm { kind: NormKind::Rms, eps: self.eps, weight: Some(&self.weight), bias: None, modulation: None }
+    }
+
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor) -> Result<()> {
         self.record_flagged(rec, x, y, None)
     }
 
     /// [`Self::record`], raising `flag` when `x` holds a non-finite value.
     pub fn record_flagged(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, flag: Option<FiniteFlag>) -> Result<()> {
-        let n = Norm { kind: NormKind::Rms, eps: self.eps, weight: Some(&self.weight), bias: None, modulation: None };
-        Ok(kernels::norm_flagged(rec, &n, x, y, flag)?)
+        Ok(kernels::norm_flagged(rec, &self.spec(), x, y, flag)?)
     }
 
     /// The norm applied to each `width`-wide slice of the rows (q_norm / k_norm per head).
@@ -110,6 +118,28 @@ impl AdaLayerNorm {
         self.linear.record(rec, cond, out, Epilogue::NONE)
     }
 
+    /// The (scale, shift) views of a modulation row (rows, 2·d), in this norm's order.
+    pub fn scale_shift(&self, modulation: &Tensor) -> Result<(Tensor, Tensor)> {
+        let d = modulation.cols() / 2;
+        let (first, second) = (modulation.slice_cols(0, d)?, modulation.slice_cols(d, d)?);
+        Ok(match self.order {
+            ModulationOrder::ScaleShift => (first, second),
+            ModulationOrder::ShiftScale => (second, first),
+        })
+    }
+
+    /// The norm with these (scale, shift) views, as a kernel description (to fuse it into the
+    /// next layer's GEMM).
+    pub fn spec<'a>(&self, scale: &'a Tensor, shift: &'a Tensor) -> Norm<'a> {
+        Norm {
+            kind: NormKind::Layer,
+            eps: self.eps,
+            weight: None,
+            bias: None,
+            modulation: Some(Modulation { scale, shift }),
+        }
+    }
+
     /// `y = norm(x)·(1 + scale) + shift` with `modulation` one row of [`Self::modulation`].
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, modulation: &Tensor, y: &Tensor) -> Result<()> {
         self.record_flagged(rec, x, modulation, y, None)
@@ -124,19 +154,7 @@ impl AdaLayerNorm {
         y: &Tensor,
         flag: Option<FiniteFlag>,
     ) -> Result<()> {
-        let d = modulation.cols() / 2;
-        let (first, second) = (modulation.slice_cols(0, d)?, modulation.slice_cols(d, d)?);
-        let (scale, shift) = match self.order {
-            ModulationOrder::ScaleShift => (&first, &second),
-            ModulationOrder::ShiftScale => (&second, &first),
-        };
-        let n = Norm {
-            kind: NormKind::Layer,
-            eps: self.eps,
-            weight: None,
-            bias: None,
-            modulation: Some(Modulation { scale, shift }),
-        };
-        Ok(kernels::norm_flagged(rec, &n, x, y, flag)?)
+        let (scale, shift) = self.scale_shift(modulation)?;
+        Ok(kernels::norm_flagged(rec, &self.spec(&scale, &shift), x, y, flag)?)
     }
 }

@@ -6,7 +6,7 @@
 //! checkpoint for each prompt (`embed`), so the 151936-row table never needs a GPU binding.
 
 use crate::error::{ModelError, Result};
-use crate::layers::{AttentionScratch, Heads, Live, Load, Mode, MultiHeadAttention, RmsNorm, SwiGlu, Weights};
+use crate::layers::{AttentionScratch, Heads, Input, Live, Load, Mode, MultiHeadAttention, RmsNorm, SwiGlu, Weights};
 use std::sync::Arc;
 use worldtokens_engine::kernels::{self, FiniteFlag, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
@@ -86,7 +86,6 @@ pub struct VisionFeatures<'a> {
 
 /// The prefill's intermediate tensors for S tokens.
 struct Scratch {
-    normed: Tensor,
     attention: AttentionScratch,
     /// (S, intermediate) the MLP's gated product.
     mlp: Tensor,
@@ -96,19 +95,15 @@ impl Scratch {
     fn new(e: &Engine, c: &TextConfig, s: usize) -> Result<Scratch> {
         let heads = Heads { heads: c.num_attention_heads, kv_heads: c.num_key_value_heads, head_dim: c.head_dim };
         let z = |name: &str, cols: usize| e.zeros(&format!("text.{name}"), &[s, cols]);
-        Ok(Scratch {
-            normed: z("normed", c.hidden_size)?,
-            attention: AttentionScratch::new(e, "text", s, &heads)?,
-            mlp: z("mlp", c.intermediate_size)?,
-        })
+        Ok(Scratch { attention: AttentionScratch::new(e, "text", s, &heads)?, mlp: z("mlp", c.intermediate_size)? })
     }
 }
 
 impl SelfAttn<Live> {
-    fn record(&self, rec: &mut Recorder, x: &Tensor, io: &TextIo, s: &Scratch, residual: &Tensor) -> Result<()> {
+    fn record(&self, rec: &mut Recorder, x: Input, io: &TextIo, s: &Scratch, residual: &Tensor) -> Result<()> {
         let (p, a) = (&self.proj, &s.attention);
         let Heads { heads, kv_heads, head_dim } = p.heads;
-        p.q.record(rec, x, &a.qkv, kernels::Epilogue::NONE)?;
+        p.q.record_input(rec, x, &a.qkv, kernels::Epilogue::NONE)?;
         // q_norm, k_norm and MRoPE in one pass over the adjacent q and k heads.
         let qk = a.qkv.slice_cols(0, (heads + kv_heads) * head_dim)?;
         let norm =
@@ -124,10 +119,9 @@ impl SelfAttn<Live> {
 impl Layer<Live> {
     fn record(&self, rec: &mut Recorder, io: &TextIo, s: &Scratch, flag: Option<FiniteFlag>) -> Result<()> {
         let x = &io.hidden_prenorm;
-        self.input_layernorm.record_flagged(rec, x, &s.normed, flag)?;
-        self.self_attn.record(rec, &s.normed, io, s, x)?;
-        self.post_attention_layernorm.record_flagged(rec, x, &s.normed, flag)?;
-        self.mlp.record(rec, &s.normed, &s.mlp, x)
+        // Both norms are fused into the GEMMs that read them.
+        self.self_attn.record(rec, Input::normed(x, self.input_layernorm.spec(), flag), io, s, x)?;
+        self.mlp.record(rec, Input::normed(x, self.post_attention_layernorm.spec(), flag), &s.mlp, x)
     }
 }
 

@@ -6,7 +6,7 @@
 //! computed on the host when the graph is recorded.
 
 use crate::error::{ModelError, Result};
-use crate::layers::{Heads, LayerNorm, Linear, Live, Load, Mlp, Mode, Weights};
+use crate::layers::{Heads, Input, LayerNorm, Linear, Live, Load, Mlp, Mode, Weights};
 use std::sync::Arc;
 use worldtokens_engine::kernels::{self, Activation, Epilogue, FiniteFlag, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
@@ -91,8 +91,7 @@ struct Scratch {
     qkv: Tensor,
     attention: Tensor,
     mlp: Tensor,
-    /// (N/4, 4·D) the merger's normed input and its hidden layer.
-    merged_normed: Tensor,
+    /// (N/4, 4·D) the merger's hidden layer.
     merged_hidden: Tensor,
 }
 
@@ -106,7 +105,6 @@ impl Scratch {
             qkv: z("qkv", &[n, 3 * d])?,
             attention: z("attention", &[n, d])?,
             mlp: z("mlp", &[n, c.intermediate_size])?,
-            merged_normed: z("merger.normed", &[n / m2, d * m2])?,
             merged_hidden: z("merger.hidden", &[n / m2, d * m2])?,
         })
     }
@@ -145,33 +143,37 @@ impl<M: Mode> Vision<M> {
 
 impl Block<Live> {
     fn record(&self, rec: &mut Recorder, mask: Mask, rope: &Rope, s: &Scratch, flag: Option<FiniteFlag>) -> Result<()> {
-        let (x, h) = (&s.hidden, &s.normed);
+        let x = &s.hidden;
         let a = &self.attn;
         let (d, heads, hd) = (a.heads.q_width(), a.heads.heads, a.heads.head_dim);
-        self.norm1.record_flagged(rec, x, h, flag)?;
-        a.qkv.record(rec, h, &s.qkv, Epilogue::NONE)?;
+        a.qkv.record_input(rec, Input::normed(x, self.norm1.spec(), flag), &s.qkv, Epilogue::NONE)?;
         let (q, k, v) = (s.qkv.slice_cols(0, d)?, s.qkv.slice_cols(d, d)?, s.qkv.slice_cols(2 * d, d)?);
         // q and k are adjacent columns of qkv: one rotation over their 2·heads heads.
         kernels::rope(rec, &s.qkv.slice_cols(0, 2 * d)?, 2 * heads, hd, &rope.cos, &rope.sin)?;
         kernels::attention(rec, &a.heads.spec(mask), &q, &k, &v, &s.attention)?;
         a.proj.record(rec, &s.attention, x, Epilogue::RESIDUAL)?;
-        self.norm2.record_flagged(rec, x, h, flag)?;
-        self.mlp.record(rec, h, &s.mlp, x, Epilogue::RESIDUAL)
+        self.mlp.record_input(rec, Input::normed(x, self.norm2.spec(), flag), &s.mlp, x, Epilogue::RESIDUAL)
     }
 }
 
 impl Merger<Live> {
     /// The shuffle is a view: rows are already in merge-block order.
     fn record(&self, rec: &mut Recorder, s: &Scratch, out: &Tensor, flag: Option<FiniteFlag>) -> Result<()> {
-        let wide = s.merged_normed.shape().to_vec();
-        let input = if self.post_shuffle {
-            self.norm.record_flagged(rec, &s.hidden.reshape(&wide)?, &s.merged_normed, flag)?;
-            s.merged_normed.clone()
-        } else {
-            self.norm.record_flagged(rec, &s.hidden, &s.normed, flag)?;
-            s.normed.reshape(&wide)?
-        };
-        self.mlp.record(rec, &input, &s.merged_hidden, out, Epilogue::NONE)
+        let wide = s.merged_hidden.shape().to_vec();
+        if self.post_shuffle {
+            // DeepStack mergers norm the shuffled rows: the norm fuses into fc1.
+            let shuffled = s.hidden.reshape(&wide)?;
+            return self.mlp.record_input(
+                rec,
+                Input::normed(&shuffled, self.norm.spec(), flag),
+                &s.merged_hidden,
+                out,
+                Epilogue::NONE,
+            );
+        }
+        // The final merger norms each patch before the shuffle, over D, not fc1's 4·D inputs.
+        self.norm.record_flagged(rec, &s.hidden, &s.normed, flag)?;
+        self.mlp.record(rec, &s.normed.reshape(&wide)?, &s.merged_hidden, out, Epilogue::NONE)
     }
 }
 
