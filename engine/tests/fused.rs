@@ -1,0 +1,239 @@
+//! The fused kernels against the f64 CPU reference, in every configuration, on awkward shapes
+//! (M on both sides of the split-K bound and of the row blocks, K not a multiple of 8, strided x
+//! on both read paths), outputs poisoned before each run:
+//! * the GEMM with a norm prologue (LayerNorm with weight and bias, RMSNorm, AdaLN broadcast and
+//!   per row, plain LayerNorm), and its finite flag;
+//! * the gated GEMM (SwiGLU and GELU gates, with and without bias, with a fused norm);
+//! * per-head RMSNorm + RoPE in one kernel (q and k heads with their own weights).
+//!
+//! Tolerance as kernels.rs's GEMM: |err| ≤ 1e-5·Σ|x̂·w| + 1e-5·|y| + 1e-6, where x̂ is the normed
+//! input (f32 statistics, as the norm kernel); norm + RoPE ≤ 1e-5 absolute + 1e-5 relative.
+
+mod common;
+
+use common::{assert_allclose, assert_close, each};
+use worldtokens_engine::kernels::{self, Activation, Epilogue, FiniteFlag, HeadNorm, Modulation, Norm, NormKind};
+use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::{reference, DType, Engine, Recorder};
+
+fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
+    let mut rec = e.recorder();
+    f(&mut rec);
+    rec.finish().expect("build graph").run().expect("run graph");
+}
+
+/// Which norm a case fuses.
+#[derive(Clone, Copy, Debug)]
+enum Pre {
+    None,
+    LayerAffine,
+    Rms,
+    /// AdaLN with this many modulation rows (1 broadcasts).
+    AdaLn(usize),
+    LayerPlain,
+}
+
+/// y = epilogue(norm(x)·Wᵀ + b) in f64: the normed rows, then each output column (GLU: the gate
+/// column times the up column).
+#[allow(clippy::too_many_arguments)]
+fn want(
+    xn: &[f64],
+    w: &[f32],
+    b: Option<&[f32]>,
+    (m, k, n): (usize, usize, usize),
+    ep: Epilogue,
+) -> (Vec<f64>, Vec<f64>) {
+    let dot = |r: usize, row: usize| -> (f64, f64) {
+        let (mut s, mut mag) = (0.0, 0.0);
+        for j in 0..k {
+            let t = xn[r * k + j] * w[row * k + j] as f64;
+            s += t;
+            mag += t.abs();
+        }
+        (s + b.map_or(0.0, |b| b[row] as f64), mag)
+    };
+    let (mut y, mut mags) = (vec![0.0; m * n], vec![0.0; m * n]);
+    for r in 0..m {
+        for c in 0..n {
+            let (g, mg) = dot(r, c);
+            let mut v = ep.act.apply(g);
+            let mut mag = mg;
+            if ep.glu {
+                let (u, mu) = dot(r, n + c);
+                mag = mg * u.abs().max(1.0) + mu * v.abs().max(1.0);
+                v *= u;
+            }
+            y[r * n + c] = v;
+            mags[r * n + c] = mag;
+        }
+    }
+    (y, mags)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn check(
+    e: &Engine,
+    rng: &mut SplitMix64,
+    (m, k, n): (usize, usize, usize),
+    dtype: DType,
+    pad: usize,
+    pre: Pre,
+    bias: bool,
+    ep: Epilogue,
+) {
+    let rows_w = if ep.glu { 2 * n } else { n };
+    // Large means so a one-pass variance would lose digits.
+    let x: Vec<f32> = rng.vec(m * k, 2.0).into_iter().map(|v| v + 3.0).collect();
+    let w: Vec<f32> = rng.vec(rows_w * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
+    let b = rng.vec(rows_w, 0.5);
+    let (nw, nb) = (rng.vec(k, 1.0), rng.vec(k, 1.0));
+    let groups = if let Pre::AdaLn(g) = pre { g } else { 1 };
+    let md = rng.vec(groups * 2 * k, 0.5);
+
+    let wide = e.zeros("x", &[m, k + 2 * pad]).unwrap();
+    e.poison(&wide).unwrap();
+    let xt = wide.slice_cols(pad, k).unwrap();
+    e.write(&xt, &x).unwrap();
+    let wt = e.upload_weight("w", &[rows_w, k], dtype, &w).unwrap();
+    let bt = e.upload("b", &[rows_w], &b).unwrap();
+    let (nwt, nbt) = (e.upload("nw", &[k], &nw).unwrap(), e.upload("nb", &[k], &nb).unwrap());
+    let mdt = e.upload("md", &[groups, 2 * k], &md).unwrap();
+    let (scale, shift) = (mdt.slice_cols(0, k).unwrap(), mdt.slice_cols(k, k).unwrap());
+    let flags = e.zeros("flags", &[1, 2]).unwrap();
+    let y = e.zeros("y", &[m, n]).unwrap();
+    e.poison(&y).unwrap();
+
+    let layer = |kind, weight, bias, modulation| Norm { kind, eps: 1e-5, weight, bias, modulation };
+    let norm = match pre {
+        Pre::None => None,
+        Pre::LayerAffine => Some(layer(NormKind::Layer, Some(&nwt), Some(&nbt), None)),
+        Pre::Rms => Some(layer(NormKind::Rms, Some(&nwt), None, None)),
+        Pre::AdaLn(_) => Some(layer(NormKind::Layer, None, None, Some(Modulation { scale: &scale, shift: &shift }))),
+        Pre::LayerPlain => Some(layer(NormKind::Layer, None, None, None)),
+    };
+    let what = format!("M={m} K={k} N={n} {} pad={pad} {pre:?} bias={bias} {ep:?}", dtype.name());
+    run(e, |r| {
+        let bias = bias.then_some(&bt);
+        match &norm {
+            None => kernels::linear(r, &xt, &wt, bias, &y, ep).unwrap(),
+            Some(nm) => {
+                let flag = Some(FiniteFlag { flags: &flags, slot: 1 });
+                kernels::linear_normed(r, nm, flag, &xt, &wt, bias, &y, ep).unwrap()
+            }
+        }
+    });
+    let sc: Vec<f32> = (0..groups).flat_map(|g| md[g * 2 * k..g * 2 * k + k].to_vec()).collect();
+    let sh: Vec<f32> = (0..groups).flat_map(|g| md[g * 2 * k + k..(g + 1) * 2 * k].to_vec()).collect();
+    let xn = match pre {
+        Pre::None => x.iter().map(|&v| v as f64).collect(),
+        Pre::LayerAffine => reference::norm(&x, k, false, 1e-5, Some(&nw), Some(&nb), None),
+        Pre::Rms => reference::norm(&x, k, true, 1e-5, Some(&nw), None, None),
+        Pre::AdaLn(g) => reference::norm(&x, k, false, 1e-5, None, None, Some((&sc, &sh, g))),
+        Pre::LayerPlain => reference::norm(&x, k, false, 1e-5, None, None, None),
+    };
+    let (want, mag) = want(&xn, &w, bias.then_some(&b[..]), (m, k, n), ep);
+    assert_close(&what, &e.read(&y).unwrap(), &want, |i| 1e-5 * mag[i] + 1e-5 * want[i].abs() + 1e-6);
+    assert_eq!(e.read(&flags).unwrap(), vec![0.0, 0.0], "{what}: finite input raised the flag");
+}
+
+const SHAPES: [(usize, usize, usize); 6] =
+    [(1, 7, 5), (5, 33, 17), (8, 100, 9), (9, 36, 300), (37, 129, 67), (41, 260, 70)];
+
+#[test]
+fn gemm_with_a_fused_norm_matches_reference() {
+    each(|e| {
+        let mut rng = SplitMix64::new(21);
+        let pres = [Pre::LayerAffine, Pre::Rms, Pre::AdaLn(1), Pre::LayerPlain, Pre::AdaLn(0)];
+        for (si, &(m, k, n)) in SHAPES.iter().enumerate() {
+            for (pi, &pre) in pres.iter().enumerate() {
+                // AdaLN with one modulation row per input row.
+                let pre = if let Pre::AdaLn(0) = pre { Pre::AdaLn(m) } else { pre };
+                let dtype = [DType::F32, DType::F16, DType::BF16][(si + pi) % 3];
+                let act = Activation::ALL[(si + pi) % 5];
+                let pad = if (si + pi) % 2 == 0 { 4 } else { 3 };
+                check(e, &mut rng, (m, k, n), dtype, pad, pre, (si + pi) % 3 != 0, Epilogue::act(act));
+            }
+        }
+    });
+}
+
+#[test]
+fn gated_gemm_matches_reference() {
+    each(|e| {
+        let mut rng = SplitMix64::new(22);
+        for (si, &shape) in SHAPES.iter().enumerate() {
+            let dtype = [DType::F32, DType::F16, DType::BF16][si % 3];
+            let act = [Activation::Silu, Activation::GeluTanh][si % 2];
+            let ep = Epilogue { act, accumulate: false, glu: true };
+            check(e, &mut rng, shape, dtype, 4, Pre::None, si % 2 == 1, ep);
+            check(e, &mut rng, shape, dtype, 3, Pre::Rms, false, ep);
+        }
+    });
+}
+
+#[test]
+fn a_fused_norm_flags_a_non_finite_row() {
+    each(|e| {
+        for m in [3, 20] {
+            let (k, n) = (24, 8);
+            let mut x = vec![1.0f32; m * k];
+            x[(m - 1) * k + 5] = f32::NAN;
+            let xt = e.upload("x", &[m, k], &x).unwrap();
+            let wt = e.upload_weight("w", &[n, k], DType::F32, &vec![0.1; n * k]).unwrap();
+            let y = e.zeros("y", &[m, n]).unwrap();
+            let flags = e.zeros("flags", &[1, 3]).unwrap();
+            let nm = Norm { kind: NormKind::Rms, eps: 1e-6, weight: None, bias: None, modulation: None };
+            run(e, |r| {
+                let flag = Some(FiniteFlag { flags: &flags, slot: 2 });
+                kernels::linear_normed(r, &nm, flag, &xt, &wt, None, &y, Epilogue::NONE).unwrap()
+            });
+            assert_eq!(e.read(&flags).unwrap(), vec![0.0, 0.0, 1.0], "M={m}: the NaN row did not raise slot 2 alone");
+        }
+    });
+}
+
+#[test]
+fn head_norm_and_rope_match_reference() {
+    // Qwen3's q_norm / k_norm then MRoPE on the q and k heads of a q | k | v row: 3 q heads and 2
+    // k heads of 12, inside a wider buffer whose v columns must stay untouched.
+    each(|e| {
+        let mut rng = SplitMix64::new(23);
+        let (s, qh, kh, d) = (7, 3, 2, 12);
+        let cols = (qh + 2 * kh) * d;
+        let x = rng.vec(s * cols, 3.0);
+        let (wq, wk) = (rng.vec(d, 1.0), rng.vec(d, 1.0));
+        let (cos, sin) = (rng.vec(s * d / 2, 1.0), rng.vec(s * d / 2, 1.0));
+        let xt = e.upload("qkv", &[s, cols], &x).unwrap();
+        let (wqt, wkt) = (e.upload("q_norm", &[d], &wq).unwrap(), e.upload("k_norm", &[d], &wk).unwrap());
+        let (ct, st) = (e.upload("cos", &[s, d / 2], &cos).unwrap(), e.upload("sin", &[s, d / 2], &sin).unwrap());
+        let qk = xt.slice_cols(0, (qh + kh) * d).unwrap();
+        run(e, |r| {
+            let norm = HeadNorm { q: &wqt, k: &wkt, q_heads: qh, eps: 1e-6 };
+            kernels::rope_normed(r, &qk, qh + kh, d, &norm, &ct, &st).unwrap()
+        });
+        let got = e.read(&xt).unwrap();
+        for row in 0..s {
+            let mut normed = Vec::new();
+            for h in 0..qh + kh {
+                let head = &x[row * cols + h * d..row * cols + (h + 1) * d];
+                let w = if h < qh { &wq } else { &wk };
+                normed.extend(reference::norm(head, d, true, 1e-6, Some(w), None, None).iter().map(|&v| v as f32));
+            }
+            let want = reference::rope(
+                &normed,
+                1,
+                qh + kh,
+                d,
+                &cos[row * d / 2..(row + 1) * d / 2],
+                &sin[row * d / 2..(row + 1) * d / 2],
+            );
+            let what = format!("head norm + rope, row {row}");
+            assert_allclose(&what, &got[row * cols..row * cols + (qh + kh) * d], &want, 1e-5, 1e-5);
+            assert_eq!(
+                &got[row * cols + (qh + kh) * d..(row + 1) * cols],
+                &x[row * cols + (qh + kh) * d..(row + 1) * cols],
+                "{what}: v changed"
+            );
+        }
+    });
+}
