@@ -134,7 +134,11 @@ struct Scratch {
     sequence: Tensor,
     attention: AttentionScratch,
     ffn: Tensor,
-    action_features: Tensor,
+    /// (H, 2·D) [layer1(x) | τ_k] per flow step: with cached conditioning τ_k is written once at
+    /// compile, so each step only writes layer1's half; without, one buffer, τ_k copied each step.
+    action_features: Vec<Tensor>,
+    /// Whether `action_features` hold their τ_k already (cached conditioning).
+    tau_written: bool,
     action_hidden: Tensor,
     output: Tensor,
     decoder_hidden: Tensor,
@@ -223,7 +227,16 @@ impl Block<Live> {
 }
 
 impl Scratch {
-    fn new(e: &Engine, head: &ActionExpert, t_len: usize, first_action: usize, encoder_rows: usize) -> Result<Scratch> {
+    fn new(
+        e: &Engine,
+        head: &ActionExpert,
+        t_len: usize,
+        first_action: usize,
+        encoder_rows: usize,
+        tau_written: bool,
+        steps: usize,
+    ) -> Result<Scratch> {
+        let feature_buffers = if tau_written { steps } else { 1 };
         let c = &head.cfg;
         let (d, h) = (c.hidden_size, c.action_horizon);
         let z = |name: &str, shape: &[usize]| e.zeros(&format!("flow.{name}"), shape);
@@ -242,7 +255,10 @@ impl Scratch {
             sequence: z("sequence", &[t_len, d])?,
             attention: AttentionScratch::new(e, "flow", t_len, &Heads::split(d, c.num_heads))?,
             ffn: z("ffn", &[t_len, c.ffn_size])?,
-            action_features: z("action_features", &[h, 2 * d])?,
+            action_features: (0..feature_buffers)
+                .map(|k| z(&format!("action_features.{k}"), &[h, 2 * d]))
+                .collect::<Result<_, _>>()?,
+            tau_written,
             action_hidden: z("action_hidden", &[h, d])?,
             output: z("output", &[h, c.output_dim])?,
             decoder_hidden: z("decoder_hidden", &[h, c.mlp_hidden_size])?,
@@ -363,11 +379,28 @@ impl ActionExpert {
                 .map(|k| e.zeros(&format!("flow.velocity.{k}"), &[h, a]))
                 .collect::<Result<_, _>>()?,
         };
-        let s = Scratch::new(e, self, first_action + h, first_action, encoder.rows())?;
+        let s = Scratch::new(e, self, first_action + h, first_action, encoder.rows(), cached.is_some(), steps)?;
+        // What no input changes, written once now: the template's future-token rows and the action
+        // rows' position embeddings (each flow step starts the sequence from the template and adds
+        // the action encoder's output), and with cached conditioning each step's τ_k features.
+        let mut pre = e.recorder();
+        let future = s.template.slice_rows(first_action - c.num_future_tokens, c.num_future_tokens)?;
+        kernels::copy(&mut pre, &self.future_tokens, &future)?;
+        kernels::copy(&mut pre, &self.position_embedding.slice_rows(0, h)?, &s.template.slice_rows(first_action, h)?)?;
+        if let Some(cond) = &cached {
+            for (k, features) in s.action_features.iter().enumerate() {
+                kernels::copy(
+                    &mut pre,
+                    &cond.tau.slice_rows(k * h, h)?,
+                    &features.slice_cols(c.hidden_size, c.hidden_size)?,
+                )?;
+            }
+        }
+        pre.finish()?.run()?;
 
         rec.region("head");
         kernels::copy(rec, &io.noise, &s.x)?;
-        self.tokens_before_actions(rec, &io, &s)?;
+        self.state_token(rec, &io, &s)?;
         if cached.is_some() {
             self.encoder_kv(rec, encoder, &s)?;
         }
@@ -387,16 +420,13 @@ impl ActionExpert {
         Ok(io)
     }
 
-    /// The template rows before the actions: the state token (when fed) and the future tokens.
-    fn tokens_before_actions(&self, rec: &mut Recorder, io: &FlowIo, s: &Scratch) -> Result<()> {
-        let e = rec.engine();
-        let rows_before = s.first_action - self.cfg.num_future_tokens;
+    /// The template's state token (when a state is fed), from this control step's state.
+    fn state_token(&self, rec: &mut Recorder, io: &FlowIo, s: &Scratch) -> Result<()> {
         if let (Some(state), Some(encoder)) = (&io.state, &self.state_encoder) {
-            let hidden = e.zeros("flow.state_hidden", &[1, self.cfg.mlp_hidden_size])?;
+            let hidden = rec.engine().zeros("flow.state_hidden", &[1, self.cfg.mlp_hidden_size])?;
             encoder.record(rec, state, &hidden, &s.template.slice_rows(0, 1)?, Epilogue::NONE)?;
         }
-        let future = s.template.slice_rows(rows_before, self.cfg.num_future_tokens)?;
-        Ok(kernels::copy(rec, &self.future_tokens, &future)?)
+        Ok(())
     }
 
     /// K and V of the encoder tokens for every cross-attention block.
@@ -425,14 +455,19 @@ impl ActionExpert {
         let actions = s.actions(h)?;
         // Action encoder: [layer1(x), τ_k] → swish(layer2) → layer3, + position rows 0..H.
         let enc = &self.action_encoder;
-        enc.layer1.record(rec, &s.x, &s.action_features.slice_cols(0, d)?, Epilogue::NONE)?;
-        kernels::copy(rec, &cond.tau.slice_rows(row * h, h)?, &s.action_features.slice_cols(d, d)?)?;
-        enc.layer2.record(rec, &s.action_features, &s.action_hidden, Epilogue::act(Activation::Silu))?;
-        if s.first_action > 0 {
-            kernels::copy(rec, &s.template.slice_rows(0, s.first_action)?, &s.sequence.slice_rows(0, s.first_action)?)?;
-        }
-        enc.layer3.record(rec, &s.action_hidden, &actions, Epilogue::NONE)?;
-        kernels::axpy(rec, 1.0, &self.position_embedding.slice_rows(0, h)?, &actions)?;
+        let features = if s.tau_written {
+            &s.action_features[row]
+        } else {
+            let f = &s.action_features[0];
+            kernels::copy(rec, &cond.tau.slice_rows(row * h, h)?, &f.slice_cols(d, d)?)?;
+            f
+        };
+        enc.layer1.record(rec, &s.x, &features.slice_cols(0, d)?, Epilogue::NONE)?;
+        enc.layer2.record(rec, features, &s.action_hidden, Epilogue::act(Activation::Silu))?;
+        // The sequence restarts from the template (state and future tokens, and the position
+        // embeddings in the action rows), and the action encoder's output is added into those rows.
+        kernels::copy(rec, &s.template, &s.sequence)?;
+        enc.layer3.record(rec, &s.action_hidden, &actions, Epilogue::RESIDUAL)?;
         for ((b, kv), m) in self.transformer_blocks.iter().zip(&s.encoder_kv).zip(&cond.mods) {
             b.record(rec, &m.slice_rows(row, 1)?, kv.as_ref(), encoder_mask, s, flag)?;
         }
