@@ -45,11 +45,37 @@ struct Params {
     mod_group: u32,
     eps: f32,
     flag_slot: u32,
+    // Batches (grid z): batch z reads x, W, b and the norm's weights that far on, in elements
+    // (W in rows), and writes y that far on. One dispatch for several layers of one shape, e.g.
+    // every block's cross-attention K/V of one shared context, each with its own context norm.
+    x_bs: u32,
+    w_bs: u32,
+    y_bs: u32,
+    b_bs: u32,
+    n_bs: u32,
     pad0: u32,
     pad1: u32,
+    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+// This invocation's batch's offsets (set first thing in main).
+var<private> xo: u32;
+var<private> wo: u32;
+var<private> yo: u32;
+var<private> bo: u32;
+var<private> nwo: u32;
+var<private> nbo: u32;
+
+fn set_batch(z: u32) {
+    xo = p.x_off + z * p.x_bs;
+    wo = p.w_off + z * p.w_bs * p.w_stride;
+    yo = p.y_off + z * p.y_bs;
+    bo = p.b_off + z * p.b_bs;
+    nwo = p.nw_off + z * p.n_bs;
+    nbo = p.nb_off + z * p.n_bs;
+}
 #if XVEC
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
 
@@ -111,7 +137,7 @@ const NR4: u32 = (NROWS + 3u) / 4u;
 // Eight x values of `row` from column 8·c. The last chunk of a row whose length is not a multiple
 // of 8 is zero-filled past k (W rows are zero-padded, but x may hold anything there, even NaN).
 fn load_x8(row: u32, c: u32, tail: bool) -> mat2x4<f32> {
-    let base = p.x_off + row * p.x_stride + c * 8u;
+    let base = xo + row * p.x_stride + c * 8u;
     if (!tail) {
         return load_x8_full(base);
     }
@@ -141,10 +167,10 @@ fn normed(a: mat2x4<f32>, row: u32, st: vec2<f32>, c: u32, tail: bool) -> mat2x4
         let k = min(k0 + i, p.k - 1u);
         var v = (a[i / 4u][i % 4u] - st.x) * st.y;
 #if NAFFINE
-        v *= nw[p.nw_off + k];
+        v *= nw[nwo + k];
 #endif
 #if NBIAS
-        v += nb[p.nb_off + k];
+        v += nb[nbo + k];
 #endif
 #if NMOD
         v = v * (1.0 + md[p.scale_off + mrow + k]) + md[p.shift_off + mrow + k];
@@ -163,7 +189,7 @@ fn dot8(a: mat2x4<f32>, b: mat2x4<f32>) -> f32 {
 
 fn biased(acc: f32, col: u32) -> f32 {
 #if BIAS
-    return acc + bias[p.b_off + col];
+    return acc + bias[bo + col];
 #else
     return acc;
 #endif
@@ -178,7 +204,7 @@ fn store(row: u32, col: u32, acc: f32, up: f32) {
 #if GLU
     v *= biased(up, p.n + col);
 #endif
-    let i = p.y_off + row * p.y_stride + col;
+    let i = yo + row * p.y_stride + col;
 #if ACCUM
     y[i] += v;
 #else
@@ -191,10 +217,10 @@ fn store(row: u32, col: u32, acc: f32, up: f32) {
 fn w_rows_from(n0: u32, first: u32) -> vec4<u32> {
     let last = p.n - 1u;
     return vec4<u32>(
-        p.w_off + (first + min(n0, last)) * p.w_stride,
-        p.w_off + (first + min(n0 + 1u, last)) * p.w_stride,
-        p.w_off + (first + min(n0 + 2u, last)) * p.w_stride,
-        p.w_off + (first + min(n0 + 3u, last)) * p.w_stride);
+        wo + (first + min(n0, last)) * p.w_stride,
+        wo + (first + min(n0 + 1u, last)) * p.w_stride,
+        wo + (first + min(n0 + 2u, last)) * p.w_stride,
+        wo + (first + min(n0 + 3u, last)) * p.w_stride);
 }
 
 fn w_rows(n0: u32) -> vec4<u32> {
@@ -240,7 +266,7 @@ fn row_stats(m0: u32, lid: u32) -> array<vec2<f32>, NROWS> {
     var s: array<vec4<f32>, NR4>;
     for (var c = lid; c < p.k; c += WG) {
         for (var r = 0u; r < NROWS; r++) {
-            s[r / 4u][r % 4u] += x_at(p.x_off + min(m0 + r, p.m - 1u) * p.x_stride + c);
+            s[r / 4u][r % 4u] += x_at(xo + min(m0 + r, p.m - 1u) * p.x_stride + c);
         }
     }
     let sums = reduce_rows(s, lid);
@@ -251,7 +277,7 @@ fn row_stats(m0: u32, lid: u32) -> array<vec2<f32>, NROWS> {
     var q: array<vec4<f32>, NR4>;
     for (var c = lid; c < p.k; c += WG) {
         for (var r = 0u; r < NROWS; r++) {
-            let d = x_at(p.x_off + min(m0 + r, p.m - 1u) * p.x_stride + c) - mean[r / 4u][r % 4u];
+            let d = x_at(xo + min(m0 + r, p.m - 1u) * p.x_stride + c) - mean[r / 4u][r % 4u];
             q[r / 4u][r % 4u] += d * d;
         }
     }
@@ -297,6 +323,7 @@ fn chunk(acc: ptr<function, array<vec4<f32>, ROWS>>, st: array<vec2<f32>, NROWS>
 
 @compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    set_batch(wid.z);
     let n0 = (wid.x * WG + lid) * 4u;
     let m0 = wid.y * ROWS;
     let wr = w_rows(n0);
@@ -377,6 +404,7 @@ fn total(acc: array<vec4<f32>, MAX_M>, lid: u32) -> f32 {
 
 @compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    set_batch(wid.z);
     let n0 = wid.x * 4u;
     // The row count as the loop bound, but not recognizably a uniform: Mesa 22.3's lavapipe inlines
     // uniforms that bound loops and recompiles the shader for them at every dispatch, leaking the

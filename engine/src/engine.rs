@@ -121,6 +121,15 @@ impl Tuning {
     }
 }
 
+/// Rows for [`Engine::write_weight_rows`].
+#[derive(Clone, Copy, Debug)]
+pub enum WeightRows<'a> {
+    /// f32 values, converted to the weight's dtype.
+    F32(&'a [f32]),
+    /// Little-endian bytes already in the weight's dtype.
+    Bytes(&'a [u8]),
+}
+
 pub struct Engine {
     pub gpu: Gpu,
     pub caps: Caps,
@@ -185,6 +194,12 @@ impl Engine {
             )));
         }
         Ok(())
+    }
+
+    /// Whether `t`'s whole buffer fits one storage binding on this adapter (so a kernel can reach
+    /// any part of it from one binding: batched GEMMs over stacked weights need that).
+    pub fn fits_one_binding(&self, t: &Tensor) -> bool {
+        t.buffer.size() <= self.gpu.limits.max_storage_buffer_binding_size
     }
 
     pub fn counters(&self) -> CounterSnapshot {
@@ -316,6 +331,55 @@ impl Engine {
         }
         self.gpu.queue.write_buffer(&t.buffer, 0, &dtype.encode(&padded));
         Ok(t)
+    }
+
+    /// A zero-filled weight matrix (rows × cols in `dtype`, rows padded as `upload_weight` pads
+    /// them) that several layers fill with [`Self::write_weight_rows`]: stacked layers of
+    /// different blocks in one buffer, so one (batched) GEMM computes them all.
+    pub fn weight_arena(&self, name: &str, shape: &[usize], dtype: DType) -> Result<Tensor> {
+        if dtype == DType::U32 {
+            return Err(Error::Shape(format!("weight `{name}`: u32 is not a weight dtype")));
+        }
+        let cols = shape.last().copied().unwrap_or(1);
+        Ok(Tensor { weight: true, ..self.tensor_in(name, shape, dtype, cols.div_ceil(8) * 8)? })
+    }
+
+    /// Write rows `row0..` of a weight made by [`Self::weight_arena`] (or `upload_weight`): `data`
+    /// holds whole rows of `t`'s width, as f32 values converted to its dtype, or (`bytes`) already
+    /// in it.
+    pub fn write_weight_rows(&self, t: &Tensor, row0: usize, data: WeightRows) -> Result<()> {
+        self.health.check(&self.gpu.device, false)?;
+        let (cols, stride, eb) = (t.cols(), t.row_stride, t.dtype.bytes());
+        let values = match data {
+            WeightRows::F32(v) => v.len(),
+            WeightRows::Bytes(b) => b.len() / eb.max(1),
+        };
+        let rows = values / cols.max(1);
+        if !t.weight || t.dtype == DType::U32 || values != rows * cols || row0 + rows > t.rows() {
+            return Err(Error::Shape(format!(
+                "writing {values} values as rows {row0}.. of weight `{}` {:?}",
+                t.name, t.shape
+            )));
+        }
+        let bytes = match data {
+            WeightRows::F32(v) => {
+                let mut padded = vec![0f32; rows * stride];
+                for r in 0..rows {
+                    padded[r * stride..r * stride + cols].copy_from_slice(&v[r * cols..(r + 1) * cols]);
+                }
+                t.dtype.encode(&padded)
+            }
+            WeightRows::Bytes(b) => {
+                let mut padded = vec![0u8; rows * stride * eb];
+                for (dst, src) in padded.chunks_exact_mut(stride * eb).zip(b.chunks_exact((cols * eb).max(1))) {
+                    dst[..cols * eb].copy_from_slice(src);
+                }
+                padded
+            }
+        };
+        let at = ((t.offset + row0 * stride) * eb) as u64;
+        self.gpu.queue.write_buffer(&t.buffer, at, &bytes);
+        Ok(())
     }
 
     /// Wait until every queued upload has reached the device (uploads are otherwise flushed by

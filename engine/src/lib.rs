@@ -13,7 +13,7 @@ pub mod shader;
 pub mod tensor;
 
 pub use device::{DeviceOptions, Gpu};
-pub use engine::{Caps, CounterSnapshot, Engine, Tuning};
+pub use engine::{Caps, CounterSnapshot, Engine, Tuning, WeightRows};
 pub use error::{Error, Result};
 pub use graph::{Graph, GraphStats, Recorder, RunReport, View};
 pub use shader::KernelKey;

@@ -9,7 +9,7 @@
 use crate::error::{ModelError, Result};
 use crate::layers::{
     AdaLayerNorm, AttentionScratch, Heads, Input, Keys, LayerNorm, Linear, Live, Load, Manifest, Mlp, Mode,
-    ModulationOrder, MultiHeadAttention, WeightSpec, Weights,
+    ModulationOrder, MultiHeadAttention, Stack, WeightSpec, Weights,
 };
 use std::sync::Arc;
 use worldtokens_engine::kernels::{self, Activation, Epilogue, FiniteFlag, Mask, Sinusoid};
@@ -28,9 +28,18 @@ struct Block<M: Mode> {
 }
 
 impl<M: Mode> Block<M> {
-    fn new(w: &impl Weights<Mode = M>, c: &HeadSizes, encoder_dim: usize, index: usize) -> Result<Block<M>> {
+    /// Block `index`; a cross-attention block's K/V projection goes into `encoder_kv` (the
+    /// stack every cross-attention block shares) from row `kv_row` on.
+    fn new(
+        w: &impl Weights<Mode = M>,
+        c: &HeadSizes,
+        encoder_dim: usize,
+        index: usize,
+        encoder_kv: &Stack<M>,
+        kv_row: usize,
+    ) -> Result<Block<M>> {
         let d = c.hidden_size;
-        let cross = !c.interleave_self_attention || index.is_multiple_of(2);
+        let cross = is_cross(c, index);
         let kv_in = if cross { encoder_dim } else { d };
         if let Some(shape) = w.shape_of("attn1.to_k.weight") {
             if shape != [d, kv_in] {
@@ -45,13 +54,16 @@ impl<M: Mode> Block<M> {
         Ok(Block {
             norm1: AdaLayerNorm::new(&w.pp("norm1.linear"), d, d, ModulationOrder::ScaleShift, 1e-5)?,
             attn1: if cross {
-                MultiHeadAttention::cross_attention(
+                let heads = Heads::split(d, c.num_heads);
+                MultiHeadAttention::cross_attention_in(
                     &w.pp("attn1"),
                     names,
                     d,
                     kv_in,
-                    Heads::split(d, c.num_heads),
+                    heads,
                     true,
+                    encoder_kv,
+                    kv_row,
                 )?
             } else {
                 MultiHeadAttention::self_attention(&w.pp("attn1"), names, d, Heads::split(d, c.num_heads), true)?
@@ -78,6 +90,8 @@ pub struct ActionExpert<M: Mode = Live> {
     pub encoder_dim: usize,
     timestep_embedder: Mlp<M>,
     transformer_blocks: Vec<Block<M>>,
+    /// Every cross-attention block's K | V projection, stacked (block order).
+    encoder_kv: Stack<M>,
     /// `norm_out` modulated by `proj_out_1` (shift first).
     norm_out: AdaLayerNorm<M>,
     proj_out_2: Linear<M>,
@@ -142,10 +156,18 @@ struct Scratch {
     action_hidden: Tensor,
     output: Tensor,
     decoder_hidden: Tensor,
-    /// Per cross-attention block, the encoder tokens' K and V.
+    /// (encoder rows, crosses·2D): every cross-attention block's K | V of the encoder tokens.
+    encoder_kv_all: Tensor,
+    /// Per block, its columns of `encoder_kv_all` (cross-attention blocks only).
     encoder_kv: Vec<Option<Tensor>>,
     /// Rows of `sequence` before the action rows.
     first_action: usize,
+}
+
+/// Whether DiT block `index` cross-attends to the encoder tokens (all do without interleaving,
+/// else the even ones).
+fn is_cross(c: &HeadSizes, index: usize) -> bool {
+    !c.interleave_self_attention || index.is_multiple_of(2)
 }
 
 impl<M: Mode> ActionExpert<M> {
@@ -163,13 +185,23 @@ impl<M: Mode> ActionExpert<M> {
         let m = w.pp("model");
         let t = m.pp("timestep_encoder.timestep_embedder");
         let layer = |name: &str, out: usize, inp: usize| Linear::biased(&w.pp(name), out, inp);
+        let timestep_embedder = Mlp::new(&t, ["linear_1", "linear_2"], 256, d, d, Activation::Silu)?;
+        // Every cross-attention block's K | V of the encoder tokens in one stack: one GEMM.
+        let crosses = (0..cfg.num_layers).filter(|&i| is_cross(cfg, i)).count();
+        let encoder_kv = Stack::new(&m, "transformer_blocks.attn1.kv", crosses * 2 * d, encoder_dim, true)?;
+        let mut kv_row = 0;
+        let mut transformer_blocks = Vec::with_capacity(cfg.num_layers);
+        for i in 0..cfg.num_layers {
+            let b = Block::new(&m.pp(format!("transformer_blocks.{i}")), cfg, encoder_dim, i, &encoder_kv, kv_row)?;
+            kv_row += if b.cross { 2 * d } else { 0 };
+            transformer_blocks.push(b);
+        }
         Ok(ActionExpert {
             cfg: cfg.clone(),
             encoder_dim,
-            timestep_embedder: Mlp::new(&t, ["linear_1", "linear_2"], 256, d, d, Activation::Silu)?,
-            transformer_blocks: (0..cfg.num_layers)
-                .map(|i| Block::new(&m.pp(format!("transformer_blocks.{i}")), cfg, encoder_dim, i))
-                .collect::<Result<_>>()?,
+            timestep_embedder,
+            transformer_blocks,
+            encoder_kv,
             norm_out: AdaLayerNorm::new(&m.pp("proj_out_1"), d, d, ModulationOrder::ShiftScale, 1e-6)?,
             proj_out_2: Linear::biased(&m.pp("proj_out_2"), cfg.output_dim, d)?,
             action_encoder: ActionEncoder {
@@ -240,15 +272,14 @@ impl Scratch {
         let c = &head.cfg;
         let (d, h) = (c.hidden_size, c.action_horizon);
         let z = |name: &str, shape: &[usize]| e.zeros(&format!("flow.{name}"), shape);
-        let encoder_kv = head
-            .transformer_blocks
-            .iter()
-            .enumerate()
-            .map(|(i, b)| match b.cross {
-                true => Ok(Some(z(&format!("encoder_kv.{i}"), &[encoder_rows, 2 * d])?)),
-                false => Ok(None),
-            })
-            .collect::<Result<_>>()?;
+        let crosses = head.transformer_blocks.iter().filter(|b| b.cross).count();
+        let encoder_kv_all = z("encoder_kv", &[encoder_rows, crosses * 2 * d])?;
+        let mut col = 0;
+        let mut encoder_kv = Vec::new();
+        for b in &head.transformer_blocks {
+            encoder_kv.push(if b.cross { Some(encoder_kv_all.slice_cols(col, 2 * d)?) } else { None });
+            col += if b.cross { 2 * d } else { 0 };
+        }
         Ok(Scratch {
             x: z("x", &[h, c.action_dim])?,
             template: z("template", &[t_len, d])?,
@@ -262,6 +293,7 @@ impl Scratch {
             action_hidden: z("action_hidden", &[h, d])?,
             output: z("output", &[h, c.output_dim])?,
             decoder_hidden: z("decoder_hidden", &[h, c.mlp_hidden_size])?,
+            encoder_kv_all,
             encoder_kv,
             first_action,
         })
@@ -429,8 +461,15 @@ impl ActionExpert {
         Ok(())
     }
 
-    /// K and V of the encoder tokens for every cross-attention block.
+    /// K and V of the encoder tokens for every cross-attention block: one GEMM over the stacked
+    /// projections where they fit one binding, else one per block.
     fn encoder_kv(&self, rec: &mut Recorder, encoder: &Tensor, s: &Scratch) -> Result<()> {
+        if s.encoder_kv_all.cols() == 0 {
+            return Ok(());
+        }
+        if rec.engine().fits_one_binding(&self.encoder_kv.weight) {
+            return self.encoder_kv.linear().record(rec, encoder, &s.encoder_kv_all, Epilogue::NONE);
+        }
         for (b, kv) in self.transformer_blocks.iter().zip(&s.encoder_kv) {
             if let Some(kv) = kv {
                 b.attn1.project_kv(rec, Input::plain(encoder), kv)?;

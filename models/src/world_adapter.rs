@@ -4,11 +4,11 @@
 
 use crate::error::{ModelError, Result};
 use crate::layers::{
-    AttentionScratch, Heads, Input, Keys, LayerNorm, Live, Load, Manifest, Mlp, Mode, MultiHeadAttention, WeightSpec,
-    Weights,
+    AttentionScratch, Heads, Input, Keys, LayerNorm, Live, Load, Manifest, Mlp, Mode, MultiHeadAttention, Stack,
+    WeightSpec, Weights,
 };
 use std::sync::Arc;
-use worldtokens_engine::kernels::{Activation, Epilogue, FiniteFlag, Mask};
+use worldtokens_engine::kernels::{self, Activation, Batch, Epilogue, FiniteFlag, Mask};
 use worldtokens_engine::{DType, Engine, Recorder, Tensor};
 use worldtokens_loader::policy::AdapterSizes;
 use worldtokens_loader::Checkpoint;
@@ -16,6 +16,7 @@ use worldtokens_loader::Checkpoint;
 /// One pre-norm block: cross-attention to the (normed) context, self-attention, FFN.
 struct Block<M: Mode> {
     norm_query: LayerNorm<M>,
+    /// Its weight and bias live in the adapter's `context_norms` stacks.
     norm_context: LayerNorm<M>,
     norm_self: LayerNorm<M>,
     norm_ffn: LayerNorm<M>,
@@ -27,20 +28,45 @@ struct Block<M: Mode> {
 const PROJECTIONS: [&str; 4] = ["q_proj", "k_proj", "v_proj", "o_proj"];
 
 impl<M: Mode> Block<M> {
-    fn new(w: &impl Weights<Mode = M>, c: &AdapterSizes, context: usize) -> Result<Block<M>> {
+    /// Block `j`: its context norm and cross-attention K/V go into the shared stacks.
+    fn new(
+        w: &impl Weights<Mode = M>,
+        c: &AdapterSizes,
+        context: usize,
+        shared: &Shared<M>,
+        j: usize,
+    ) -> Result<Block<M>> {
         let (d, eps) = (c.hidden_size, c.norm_eps);
         let heads = Heads::split(d, c.num_heads);
+        let (norm_at, kv_row) = (j * context, j * 2 * d);
         // Declared in the checkpoint's order (the norms, then the attentions, then the FFN).
         Ok(Block {
             norm_query: LayerNorm::new(&w.pp("norm_query"), d, eps)?,
-            norm_context: LayerNorm::new(&w.pp("norm_context"), context, eps)?,
+            norm_context: LayerNorm::new_in(&w.pp("norm_context"), context, eps, &shared.context_norms, norm_at)?,
             norm_self: LayerNorm::new(&w.pp("norm_self"), d, eps)?,
             norm_ffn: LayerNorm::new(&w.pp("norm_ffn"), d, eps)?,
-            cross_attn: MultiHeadAttention::cross_attention(&w.pp("cross_attn"), PROJECTIONS, d, context, heads, true)?,
+            cross_attn: MultiHeadAttention::cross_attention_in(
+                &w.pp("cross_attn"),
+                PROJECTIONS,
+                d,
+                context,
+                heads,
+                true,
+                &shared.cross_kv,
+                kv_row,
+            )?,
             self_attn: MultiHeadAttention::self_attention(&w.pp("self_attn"), PROJECTIONS, d, heads, true)?,
             ffn: Mlp::new(&w.pp("ffn"), ["fc1", "fc2"], d, c.ffn_size, d, Activation::GeluErf)?,
         })
     }
+}
+
+/// What every block's cross-attention reads of the one context, in buffers the blocks share so
+/// all of it is one batched GEMM: the context norms' weights and biases (block j's from element
+/// j·d_h) and the K | V projections (block j's from row j·2d).
+struct Shared<M: Mode> {
+    context_norms: (M::Gpu, M::Gpu),
+    cross_kv: Stack<M>,
 }
 
 /// The adapter's intermediate tensors for one context length.
@@ -48,7 +74,7 @@ struct Scratch {
     /// (K, d) the queries' residual stream.
     queries: Tensor,
     attention: AttentionScratch,
-    /// (context rows, k | v) of the cross-attention.
+    /// (context rows, L·2d): every block's k | v of the context, block j's from column j·2d.
     cross_kv: Tensor,
     ffn: Tensor,
 }
@@ -59,7 +85,7 @@ impl Scratch {
         Ok(Scratch {
             queries: e.zeros("adapter.queries", &[k, d])?,
             attention: AttentionScratch::new(e, "adapter", k, &Heads::split(d, c.num_heads))?,
-            cross_kv: e.zeros("adapter.cross_kv", &[context_rows, 2 * d])?,
+            cross_kv: e.zeros("adapter.cross_kv", &[context_rows, c.num_layers * 2 * d])?,
             ffn: e.zeros("adapter.ffn", &[k, c.ffn_size])?,
         })
     }
@@ -69,15 +95,14 @@ impl Block<Live> {
     fn record(
         &self,
         rec: &mut Recorder,
-        context: &Tensor,
+        cross_kv: &Tensor,
         key_mask: Option<&Tensor>,
         s: &Scratch,
         flag: Option<FiniteFlag>,
     ) -> Result<()> {
         let q = &s.queries;
-        // Every norm is fused into the GEMM that reads it.
-        let context = Input::normed(context, self.norm_context.spec(), flag);
-        let keys = Keys::Context { context, kv: &s.cross_kv };
+        // Every norm is fused into the GEMM that reads it; the context's K/V are projected already.
+        let keys = Keys::Projected { kv: cross_kv };
         let padded = Mask { key_mask, ..Mask::default() };
         let x = Input::normed(q, self.norm_query.spec(), flag);
         self.cross_attn.record(rec, x, keys, padded, &s.attention, q)?;
@@ -94,6 +119,7 @@ pub struct WorldAdapter<M: Mode = Live> {
     /// Width of the VLM features it reads (d_h).
     pub context_size: usize,
     queries: M::Gpu,
+    shared: Shared<M>,
     blocks: Vec<Block<M>>,
     norm_out: LayerNorm<M>,
 }
@@ -114,13 +140,24 @@ impl<M: Mode> WorldAdapter<M> {
                 cfg.num_heads
             )));
         }
+        let layers = cfg.num_layers;
+        let shared = Shared {
+            context_norms: (
+                w.arena("blocks.norm_context.weight", layers * context_size, None)?,
+                w.arena("blocks.norm_context.bias", layers * context_size, None)?,
+            ),
+            cross_kv: Stack::new(w, "blocks.cross_attn.kv", layers * 2 * d, context_size, true)?,
+        };
+        let queries = w.f32("queries", &[cfg.num_queries, d])?;
+        let blocks = (0..layers)
+            .map(|j| Block::new(&w.pp(format!("blocks.{j}")), cfg, context_size, &shared, j))
+            .collect::<Result<_>>()?;
         Ok(WorldAdapter {
             cfg: cfg.clone(),
             context_size,
-            queries: w.f32("queries", &[cfg.num_queries, d])?,
-            blocks: (0..cfg.num_layers)
-                .map(|j| Block::new(&w.pp(format!("blocks.{j}")), cfg, context_size))
-                .collect::<Result<_>>()?,
+            queries,
+            shared,
+            blocks,
             norm_out: LayerNorm::new(&w.pp("norm_out"), d, cfg.norm_eps)?,
         })
     }
@@ -166,11 +203,46 @@ impl WorldAdapter {
         let world_tokens = e.zeros("adapter.world_tokens", &[self.cfg.num_queries, self.cfg.hidden_size])?;
         rec.region("adapter");
         worldtokens_engine::kernels::copy(rec, &self.queries, &s.queries)?;
-        for b in &self.blocks {
-            b.record(rec, context, key_mask, &s, flag)?;
+        self.cross_kv(rec, context, &s.cross_kv, flag)?;
+        let width = 2 * self.cfg.hidden_size;
+        for (j, b) in self.blocks.iter().enumerate() {
+            b.record(rec, &s.cross_kv.slice_cols(j * width, width)?, key_mask, &s, flag)?;
         }
         self.norm_out.record_flagged(rec, &s.queries, &world_tokens, flag)?;
         Ok(AdapterIo { world_tokens })
+    }
+}
+
+impl WorldAdapter {
+    /// Every block's K | V of its normed context into `kv` (context rows, L·2d): one batched GEMM
+    /// (batch j reads block j's norm and projection) where the stacked weights fit one binding,
+    /// else one GEMM per block.
+    fn cross_kv(&self, rec: &mut Recorder, context: &Tensor, kv: &Tensor, flag: Option<FiniteFlag>) -> Result<()> {
+        let (width, layers) = (2 * self.cfg.hidden_size, self.blocks.len());
+        let e = rec.engine();
+        let fits = [&self.shared.cross_kv.weight].iter().all(|t| e.fits_one_binding(t));
+        if fits && layers > 0 {
+            let b0 = &self.blocks[0];
+            let proj = b0.cross_attn.kv.as_ref().expect("cross-attention has K/V");
+            let batch = Batch { count: layers, x: 0, w_rows: width, y: width, bias: width, norm: self.context_size };
+            let norm = b0.norm_context.spec();
+            kernels::linear_batched(
+                rec,
+                Some((&norm, flag)),
+                context,
+                &proj.weight,
+                proj.bias.as_ref(),
+                &kv.slice_cols(0, width)?,
+                Epilogue::NONE,
+                &batch,
+            )?;
+            return Ok(());
+        }
+        for (j, b) in self.blocks.iter().enumerate() {
+            let input = Input::normed(context, b.norm_context.spec(), flag);
+            b.cross_attn.project_kv(rec, input, &kv.slice_cols(j * width, width)?)?;
+        }
+        Ok(())
     }
 }
 

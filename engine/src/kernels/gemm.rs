@@ -53,9 +53,28 @@ params! {
         mod_group: u32,
         eps: f32,
         flag_slot: u32,
+        x_bs: u32,
+        w_bs: u32,
+        y_bs: u32,
+        b_bs: u32,
+        n_bs: u32,
         pad0: u32,
         pad1: u32,
+        pad2: u32,
     }
+}
+
+/// Several GEMMs of one shape in one dispatch: batch `i` of `count` reads x, W, b and the fused
+/// norm's weight and bias `i` strides on, and writes y `i·y` elements on. Strides are in elements
+/// of the views' buffers (W's in rows); 0 shares a tensor between batches.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Batch {
+    pub count: usize,
+    pub x: usize,
+    pub w_rows: usize,
+    pub y: usize,
+    pub bias: usize,
+    pub norm: usize,
 }
 
 /// Which norm a GEMM fuses before itself (its parts, without the tensors).
@@ -165,7 +184,7 @@ pub fn linear(
     y: &Tensor,
     ep: Epilogue,
 ) -> Result<()> {
-    record(rec, x, None, w, bias, y, ep)
+    record(rec, x, None, w, bias, y, ep, None)
 }
 
 /// [`linear`] of `norm(x)`: the norm (LayerNorm, RMSNorm, AdaLN; see [`super::norm`]) is applied to
@@ -182,9 +201,27 @@ pub fn linear_normed(
     y: &Tensor,
     ep: Epilogue,
 ) -> Result<()> {
-    record(rec, x, Some((norm, flag)), w, bias, y, ep)
+    record(rec, x, Some((norm, flag)), w, bias, y, ep, None)
 }
 
+/// [`linear_normed`] (or [`linear`] without a norm) for `batch.count` layers at once: x, W, b, y
+/// and the norm's parameters describe batch 0, `batch` says how far on each next one is (see
+/// [`Batch`]). The views must hold every batch: the launcher checks the last one fits.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_batched(
+    rec: &mut Recorder,
+    norm: Option<(&Norm, Option<FiniteFlag>)>,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    ep: Epilogue,
+    batch: &Batch,
+) -> Result<()> {
+    record(rec, x, norm, w, bias, y, ep, Some(batch))
+}
+
+#[allow(clippy::too_many_arguments)]
 fn record(
     rec: &mut Recorder,
     x: &Tensor,
@@ -193,6 +230,7 @@ fn record(
     bias: Option<&Tensor>,
     y: &Tensor,
     ep: Epilogue,
+    batch: Option<&Batch>,
 ) -> Result<()> {
     f32_only(&[(x, "input"), (y, "output")], "linear")?;
     let (m, k) = (x.rows(), x.cols());
@@ -243,8 +281,54 @@ fn record(
         mod_group: 1,
         eps: 0.0,
         flag_slot: 0,
+        x_bs: 0,
+        w_bs: 0,
+        y_bs: 0,
+        b_bs: 0,
+        n_bs: 0,
         pad0: 0,
         pad1: 0,
+        pad2: 0,
+    };
+    let batches = match batch {
+        None => 1,
+        Some(b) => {
+            check(b.count >= 1, || "linear: a batch of no GEMMs".into())?;
+            check(!xvec || b.x % 4 == 0, || {
+                "linear: a vec4-read x needs a batch stride that is a multiple of 4".into()
+            })?;
+            let last = b.count - 1;
+            // Every batch inside its tensors' bound windows: checked on the last one.
+            let fits = |view: &crate::graph::View, eb: u64, stride: usize, extent: usize| {
+                (view.off as u64 + (last * stride + extent) as u64) * eb <= view.window.1
+            };
+            let what = |t: &Tensor| format!("linear: batch {last} of `{}` lies outside its buffer", t.name());
+            check(fits(&xv, 4, b.x, (m - 1) * xv.stride as usize + k), || what(x))?;
+            let w_extent = (n * rows_per_col - 1) * wv.stride as usize + k;
+            check(fits(&wv, w.dtype().bytes() as u64, b.w_rows * wv.stride as usize, w_extent), || what(w))?;
+            check(fits(&yv, 4, b.y, (m - 1) * yv.stride as usize + n), || what(y))?;
+            if let Some(t) = bias {
+                check(fits(&rec.view(t)?, 4, b.bias, n * rows_per_col), || what(t))?;
+            }
+            if let Some((nm, _)) = norm {
+                for t in [nm.weight, nm.bias].into_iter().flatten() {
+                    check(fits(&rec.view(t)?, 4, b.norm, k), || what(t))?;
+                }
+                check(nm.modulation.is_none(), || "linear: a batched GEMM's norm cannot be modulated".into())?;
+            }
+            params.x_bs = u32_of(b.x, "x batch stride")?;
+            params.w_bs = u32_of(b.w_rows, "W batch stride")?;
+            params.y_bs = u32_of(b.y, "y batch stride")?;
+            params.b_bs = u32_of(b.bias, "bias batch stride")?;
+            params.n_bs = u32_of(b.norm, "norm batch stride")?;
+            // Every batch's weights are read: the step's weight traffic counts them all.
+            for (slot, v) in bindings.iter_mut() {
+                if *slot == 2 {
+                    v.weight_bytes *= b.count as u64;
+                }
+            }
+            u32_of(b.count, "batches")?
+        }
     };
     if let Some(b) = bias {
         let bv = rec.view(b)?;
@@ -263,13 +347,13 @@ fn record(
         params.flag_slot = np.flag_slot;
     }
     let grid = if small {
-        [u32_of(n.div_ceil(4), "linear workgroups")?, 1, 1]
+        [u32_of(n.div_ceil(4), "linear workgroups")?, 1, batches]
     } else {
         let cols = 4 * t.gemm_wg as usize;
         [
             u32_of(n.div_ceil(cols), "linear workgroups")?,
             u32_of(m.div_ceil(t.gemm_rows as usize), "linear row blocks")?,
-            1,
+            batches,
         ]
     };
     let label = format!("linear {}", w.name());

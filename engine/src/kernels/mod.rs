@@ -11,7 +11,7 @@ mod support;
 
 pub use attention::{attention, Attention, Mask};
 pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
-pub use gemm::{linear, linear_normed, Epilogue};
+pub use gemm::{linear, linear_batched, linear_normed, Batch, Epilogue};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};

@@ -2,7 +2,7 @@
 //! to a context, or attention to K/V projected ahead of time (the DiT's cached encoder K/V).
 //! Grouped-query heads share K/V heads; the mask (causal, segments, padded keys) is the caller's.
 
-use super::linear::{Input, Linear};
+use super::linear::{Input, Linear, Stack};
 use super::weights::{Live, Mode, Weights};
 use crate::error::Result;
 use worldtokens_engine::kernels::{self, Epilogue, Mask};
@@ -127,6 +127,30 @@ impl<M: Mode> MultiHeadAttention<M> {
         Ok(MultiHeadAttention {
             q: Linear::new(&w.pp(names[0]), qw, &[width], bias)?,
             kv: Some(Linear::stacked(w, &names[1..3], &[kvw, kvw], kv_in, bias)?),
+            o: Linear::new(&w.pp(names[3]), width, &[qw], bias)?,
+            heads,
+        })
+    }
+}
+
+impl<M: Mode> MultiHeadAttention<M> {
+    /// [`Self::cross_attention`] with k | v written into rows `row..` of `kv`, a stack several
+    /// blocks share, so every block's K/V of one context is one GEMM.
+    #[allow(clippy::too_many_arguments)]
+    pub fn cross_attention_in(
+        w: &impl Weights<Mode = M>,
+        names: [&str; 4],
+        width: usize,
+        kv_in: usize,
+        heads: Heads,
+        bias: bool,
+        kv: &Stack<M>,
+        row: usize,
+    ) -> Result<MultiHeadAttention<M>> {
+        let (qw, kvw) = (heads.q_width(), heads.kv_width());
+        Ok(MultiHeadAttention {
+            q: Linear::new(&w.pp(names[0]), qw, &[width], bias)?,
+            kv: Some(Linear::stacked_in(w, &names[1..3], &[kvw, kvw], kv_in, kv, row)?),
             o: Linear::new(&w.pp(names[3]), width, &[qw], bias)?,
             heads,
         })

@@ -27,6 +27,31 @@ impl<'a> Input<'a> {
     }
 }
 
+/// The shared buffers of layers stacked across blocks ([`Linear::stacked_in`]): a matrix arena and,
+/// for biased layers, a vector arena with one value per matrix row.
+pub struct Stack<M: Mode = Live> {
+    pub weight: M::Gpu,
+    pub bias: Option<M::Gpu>,
+}
+
+impl<M: Mode> Stack<M> {
+    /// Room for `rows` rows of `inputs`-wide layers (with their biases when `bias`).
+    pub fn new(w: &impl Weights<Mode = M>, label: &str, rows: usize, inputs: usize, bias: bool) -> Result<Stack<M>> {
+        Ok(Stack {
+            weight: w.arena(&format!("{label}.weight"), rows, Some(inputs))?,
+            bias: if bias { Some(w.arena(&format!("{label}.bias"), rows, None)?) } else { None },
+        })
+    }
+
+    /// The stack as one layer: every stacked layer's output side by side.
+    pub fn linear(&self) -> Linear<M>
+    where
+        M::Gpu: Clone,
+    {
+        Linear { weight: self.weight.clone(), bias: self.bias.clone() }
+    }
+}
+
 /// `weight` (out, in) and an optional `bias` (out), as checkpoints name them.
 pub struct Linear<M: Mode = Live> {
     pub weight: M::Gpu,
@@ -57,6 +82,33 @@ impl<M: Mode> Linear<M> {
     ) -> Result<Linear<M>> {
         let (weight, bias) = w.stacked(names, outs, inp, bias)?;
         Ok(Linear { weight, bias })
+    }
+
+    /// [`Self::stacked`] into rows `row..` of a shared [`Stack`] (several blocks' layers in one
+    /// buffer): the layer holds views of its rows.
+    pub fn stacked_in(
+        w: &impl Weights<Mode = M>,
+        names: &[&str],
+        outs: &[usize],
+        inp: usize,
+        stack: &Stack<M>,
+        row: usize,
+    ) -> Result<Linear<M>> {
+        // Declared part by part, weight then bias, as the unstacked layers are.
+        let mut at = row;
+        for (n, &o) in names.iter().zip(outs) {
+            w.matrix_in(&stack.weight, at, &format!("{n}.weight"), [o, inp])?;
+            if let Some(b) = &stack.bias {
+                w.f32_in(b, at, &format!("{n}.bias"), o)?;
+            }
+            at += o;
+        }
+        let rows = at - row;
+        let bias = match &stack.bias {
+            Some(b) => Some(M::elements(b, row, rows)?),
+            None => None,
+        };
+        Ok(Linear { weight: M::rows(&stack.weight, row, rows)?, bias })
     }
 
     /// `in → out` without a bias.

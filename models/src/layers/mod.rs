@@ -9,7 +9,7 @@ mod norm;
 pub mod weights;
 
 pub use attention::{AttentionScratch, Heads, Keys, MultiHeadAttention};
-pub use linear::{Input, Linear};
+pub use linear::{Input, Linear, Stack};
 pub use mlp::{Mlp, SwiGlu};
 pub use norm::{AdaLayerNorm, LayerNorm, ModulationOrder, RmsNorm};
 pub use weights::{HostTensor, Live, Load, Manifest, Mode, Placement, Spec, WeightSpec, Weights};

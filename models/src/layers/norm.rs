@@ -20,6 +20,22 @@ impl<M: Mode> LayerNorm<M> {
         Ok(LayerNorm { weight: Some(w.f32("weight", &[len])?), bias: Some(w.f32("bias", &[len])?), eps })
     }
 
+    /// [`Self::new`] with its weight and bias written into shared vector arenas (`stacks`: weight,
+    /// bias) from element `at` on, so several blocks' norms of one input can be batched.
+    pub fn new_in(
+        w: &impl Weights<Mode = M>,
+        len: usize,
+        eps: f32,
+        stacks: &(M::Gpu, M::Gpu),
+        at: usize,
+    ) -> Result<LayerNorm<M>> {
+        Ok(LayerNorm {
+            weight: Some(w.f32_in(&stacks.0, at, "weight", len)?),
+            bias: Some(w.f32_in(&stacks.1, at, "bias", len)?),
+            eps,
+        })
+    }
+
     /// A norm without weights (`elementwise_affine=False`).
     pub fn no_affine(eps: f32) -> LayerNorm<M> {
         LayerNorm { weight: None, bias: None, eps }

@@ -13,7 +13,7 @@ use std::cell::RefCell;
 use std::fmt::Display;
 use std::rc::Rc;
 use std::sync::Arc;
-use worldtokens_engine::{DType, Engine, Tensor};
+use worldtokens_engine::{DType, Engine, Tensor, WeightRows};
 use worldtokens_loader::{Checkpoint, FileDtype, TensorData};
 
 /// What a model holds for each weight: GPU tensors when loaded, nothing when only declared.
@@ -22,6 +22,10 @@ pub trait Mode {
     type Gpu;
     /// A tensor that stays in the (memory-mapped) checkpoint on the host.
     type Host;
+    /// Rows `start..start + count` of a matrix.
+    fn rows(t: &Self::Gpu, start: usize, count: usize) -> Result<Self::Gpu>;
+    /// Elements `start..start + count` of a vector.
+    fn elements(t: &Self::Gpu, start: usize, count: usize) -> Result<Self::Gpu>;
 }
 
 /// Weights loaded: models in this mode record graphs.
@@ -32,11 +36,23 @@ pub struct Spec;
 impl Mode for Live {
     type Gpu = Tensor;
     type Host = HostTensor;
+    fn rows(t: &Tensor, start: usize, count: usize) -> Result<Tensor> {
+        Ok(t.slice_rows(start, count)?)
+    }
+    fn elements(t: &Tensor, start: usize, count: usize) -> Result<Tensor> {
+        Ok(t.reshape(&[1, t.len()])?.slice_cols(start, count)?.reshape(&[count])?)
+    }
 }
 
 impl Mode for Spec {
     type Gpu = ();
     type Host = ();
+    fn rows(_: &(), _: usize, _: usize) -> Result<()> {
+        Ok(())
+    }
+    fn elements(_: &(), _: usize, _: usize) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// How the engine holds a tensor of a policy.
@@ -87,6 +103,27 @@ pub trait Weights: Sized {
         inputs: usize,
         bias: bool,
     ) -> Result<(<Self::Mode as Mode>::Gpu, Option<<Self::Mode as Mode>::Gpu>)>;
+    /// One buffer that layers of several blocks fill (`matrix_in`, `f32_in`), so that one GEMM, or
+    /// one batched GEMM, computes them all: `rows` rows of `inputs`-wide matrices in the runtime
+    /// dtype, or with `inputs = None` a vector of `rows` f32 values. `label` names it on the GPU.
+    fn arena(&self, label: &str, rows: usize, inputs: Option<usize>) -> Result<<Self::Mode as Mode>::Gpu>;
+    /// The matrix `name` `(out, inputs)` written into rows `row..row + out` of `arena`; the
+    /// layer holds that view.
+    fn matrix_in(
+        &self,
+        arena: &<Self::Mode as Mode>::Gpu,
+        row: usize,
+        name: &str,
+        shape: [usize; 2],
+    ) -> Result<<Self::Mode as Mode>::Gpu>;
+    /// The f32 vector `name` of `len` written into `arena` (a vector arena) from element `at` on.
+    fn f32_in(
+        &self,
+        arena: &<Self::Mode as Mode>::Gpu,
+        at: usize,
+        name: &str,
+        len: usize,
+    ) -> Result<<Self::Mode as Mode>::Gpu>;
     /// A vector or table in f32, viewed as rows × last dimension.
     fn f32(&self, name: &str, shape: &[usize]) -> Result<<Self::Mode as Mode>::Gpu>;
     /// A tensor left in the checkpoint, read on the host.
@@ -173,6 +210,43 @@ impl Weights for Load<'_> {
             None
         };
         Ok((weight, bias))
+    }
+
+    fn arena(&self, label: &str, rows: usize, inputs: Option<usize>) -> Result<Tensor> {
+        let label = self.key(label);
+        Ok(match inputs {
+            Some(cols) => {
+                self.engine.check_fits(&label, &[rows, cols], self.dtype, Some(cols.div_ceil(8) * 8))?;
+                self.engine.weight_arena(&label, &[rows, cols], self.dtype)?
+            }
+            None => self.engine.upload_parameter(&label, &[rows], &vec![0.0; rows])?,
+        })
+    }
+
+    fn matrix_in(&self, arena: &Tensor, row: usize, name: &str, shape: [usize; 2]) -> Result<Tensor> {
+        let key = self.key(name);
+        let t = self.ckpt.expect(&key, &shape)?;
+        if shape[1] != arena.cols() || row + shape[0] > arena.rows() {
+            return Err(ModelError::Input(format!(
+                "`{key}` {shape:?} does not fit rows {row}.. of `{}` {:?}",
+                arena.name(),
+                arena.shape()
+            )));
+        }
+        if file_dtype(t.dtype) == Some(self.dtype) {
+            self.engine.write_weight_rows(arena, row, WeightRows::Bytes(t.bytes))?;
+        } else {
+            self.engine.write_weight_rows(arena, row, WeightRows::F32(&t.to_f32()?))?;
+        }
+        Ok(arena.slice_rows(row, shape[0])?)
+    }
+
+    fn f32_in(&self, arena: &Tensor, at: usize, name: &str, len: usize) -> Result<Tensor> {
+        let key = self.key(name);
+        let t = self.ckpt.expect(&key, &[len])?;
+        let view = Live::elements(arena, at, len)?;
+        self.engine.write(&view, &t.to_f32()?)?;
+        Ok(view)
     }
 
     fn f32(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
@@ -262,6 +336,20 @@ impl Weights for Manifest {
             }
         }
         Ok(((), bias.then_some(())))
+    }
+
+    fn arena(&self, _label: &str, _rows: usize, _inputs: Option<usize>) -> Result<()> {
+        Ok(())
+    }
+
+    fn matrix_in(&self, _arena: &(), _row: usize, name: &str, shape: [usize; 2]) -> Result<()> {
+        self.push(name, &shape, Placement::Matrix);
+        Ok(())
+    }
+
+    fn f32_in(&self, _arena: &(), _at: usize, name: &str, len: usize) -> Result<()> {
+        self.push(name, &[len], Placement::F32);
+        Ok(())
     }
 
     fn f32(&self, name: &str, shape: &[usize]) -> Result<()> {
