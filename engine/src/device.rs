@@ -24,11 +24,14 @@ pub struct DeviceOptions {
     pub unchecked_shaders: bool,
 }
 
-/// Optional features the engine can use when the adapter has them.
+/// Optional features the engine can use when the adapter has them. Cooperative matrices are used
+/// only by the tiled GEMM's cooperative path (`kernels::GemmPath::Coop`), and only when the adapter
+/// also lists an f16 × f16 → f32 configuration (`Caps::coop_f16`).
 pub const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::SUBGROUP)
     .union(wgpu::Features::TIMESTAMP_QUERY)
-    .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
+    .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES)
+    .union(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX);
 
 /// An open device with what the engine learned about its adapter.
 pub struct Gpu {
@@ -40,6 +43,9 @@ pub struct Gpu {
     /// Features the adapter has, enabled or not (for reporting).
     pub adapter_features: wgpu::Features,
     pub limits: wgpu::Limits,
+    /// The cooperative matrix configurations the adapter lists (empty without
+    /// `EXPERIMENTAL_COOPERATIVE_MATRIX`), whether or not the feature was enabled.
+    pub coop_matrix: Vec<wgpu::CooperativeMatrixProperties>,
 }
 
 fn instance(backends: Option<wgpu::Backends>) -> wgpu::Instance {
@@ -122,20 +128,55 @@ impl Gpu {
         let features =
             if opts.no_optional_features { wgpu::Features::empty() } else { adapter_features & OPTIONAL_FEATURES };
         let limits = adapter.limits();
+        let coop_matrix = if adapter_features.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) {
+            adapter.cooperative_matrix_properties()
+        } else {
+            Vec::new()
+        };
+        // wgpu refuses an EXPERIMENTAL_* feature unless the experimental token is enabled, so it is
+        // enabled exactly when one is requested (only cooperative matrices, and only when the
+        // adapter has them).
+        let experimental_features = if features.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) {
+            // SAFETY: the token's contract is that experimental APIs may have bugs that cause
+            // undefined behaviour when used incorrectly. The engine's only experimental feature is
+            // cooperative matrices, used by one kernel (shaders/gemm_tiled.wgsl, COOP = 1) that is
+            // dispatched only when the adapter lists the configuration it uses
+            // (`Caps::coop_f16`), whose every cooperative load and store addresses a fixed-size
+            // workgroup array at offsets in bounds by construction (16-byte aligned, as Vulkan
+            // requires), whose cooperative operations run in workgroup-uniform control flow (naga
+            // checks it) with subgroup-uniform operands, and which naga validates with the
+            // COOPERATIVE_MATRIX capability like every other module. Other kernels do not use
+            // the feature, so enabling it changes nothing for them beyond what wgpu itself does.
+            unsafe { wgpu::ExperimentalFeatures::enabled() }
+        } else {
+            wgpu::ExperimentalFeatures::disabled()
+        };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("worldtokens"),
             required_features: features,
             required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            experimental_features,
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
         .map_err(|e| Error::Device(format!("{} ({:?}): {e}", info.name, info.backend)))?;
-        Ok(Gpu { device, queue, info, features, adapter_features, limits })
+        Ok(Gpu { device, queue, info, features, adapter_features, limits, coop_matrix })
     }
 
     pub fn has(&self, f: wgpu::Features) -> bool {
         self.features.contains(f)
+    }
+
+    /// The largest square size (16 or 8) of an f16 × f16 → f32 cooperative matrix configuration
+    /// (M = N = K, no saturation) the device may use: the feature must be enabled, and the tiled
+    /// GEMM's cooperative path also needs f16 and subgroups (for `subgroup_id`). None otherwise.
+    pub fn coop_f16_size(&self) -> Option<u32> {
+        let needed =
+            wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX | wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP;
+        if !self.has(needed) {
+            return None;
+        }
+        coop_f16_size(&self.coop_matrix)
     }
 
     /// One line naming the adapter, backend and driver, for reports.
@@ -143,4 +184,17 @@ impl Gpu {
         let i = &self.info;
         format!("{} ({:?}, {:?}, driver {} {})", i.name, i.backend, i.device_type, i.driver, i.driver_info)
     }
+}
+
+/// The largest square f16 × f16 → f32 configuration in `props` (16 before 8), if any.
+pub fn coop_f16_size(props: &[wgpu::CooperativeMatrixProperties]) -> Option<u32> {
+    use wgpu::CooperativeScalarType::{F16, F32};
+    [16, 8].into_iter().find(|&s| {
+        props.iter().any(|p| {
+            (p.m_size, p.n_size, p.k_size) == (s, s, s)
+                && p.ab_type == F16
+                && p.cr_type == F32
+                && !p.saturating_accumulation
+        })
+    })
 }

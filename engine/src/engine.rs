@@ -90,6 +90,12 @@ pub struct Caps {
     pub subgroups: bool,
     pub timestamps: bool,
     pub timestamps_in_passes: bool,
+    /// `SHADER_F16` is enabled: kernels may declare `enable f16;` (the tiled GEMM's f16 tiles).
+    pub f16: bool,
+    /// The size (16 or 8) of the square f16 × f16 → f32 cooperative matrix the tiled GEMM's
+    /// cooperative path uses, when the adapter has one and the feature, f16 and subgroups are
+    /// enabled (`Gpu::coop_f16_size`); None otherwise, and always with `no_optional_features`.
+    pub coop_f16: Option<u32>,
 }
 
 /// Kernel shape choices per adapter type.
@@ -141,6 +147,8 @@ impl Engine {
             timestamps: gpu.has(wgpu::Features::TIMESTAMP_QUERY),
             timestamps_in_passes: gpu
                 .has(wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),
+            f16: gpu.has(wgpu::Features::SHADER_F16),
+            coop_f16: gpu.coop_f16_size(),
         };
         let tuning = Tuning::for_device(gpu.info.device_type);
         let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);

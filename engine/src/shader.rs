@@ -14,6 +14,7 @@ pub const SOURCES: &[(&str, &str)] = &[
     ("weights.wgsl", include_str!("../../shaders/weights.wgsl")),
     ("reduce.wgsl", include_str!("../../shaders/reduce.wgsl")),
     ("gemm.wgsl", include_str!("../../shaders/gemm.wgsl")),
+    ("gemm_tiled.wgsl", include_str!("../../shaders/gemm_tiled.wgsl")),
     ("norm.wgsl", include_str!("../../shaders/norm.wgsl")),
     ("rope.wgsl", include_str!("../../shaders/rope.wgsl")),
     ("attention.wgsl", include_str!("../../shaders/attention.wgsl")),

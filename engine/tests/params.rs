@@ -73,8 +73,9 @@ fn rust_and_wgsl_parameter_blocks_agree() {
     let shaders: BTreeSet<&str> = PARAMS_LAYOUTS.iter().map(|l| l.shader).collect();
     assert_eq!(shaders.len(), PARAMS_LAYOUTS.len(), "two Rust parameter blocks name the same shader");
     let caps = [
-        Caps { subgroups: true, timestamps: true, timestamps_in_passes: true },
-        Caps { subgroups: false, timestamps: false, timestamps_in_passes: false },
+        Caps { subgroups: true, timestamps: true, timestamps_in_passes: true, f16: true, coop_f16: Some(16) },
+        Caps { subgroups: true, timestamps: true, timestamps_in_passes: true, f16: true, coop_f16: Some(8) },
+        Caps { subgroups: false, timestamps: false, timestamps_in_passes: false, f16: false, coop_f16: None },
     ];
     let keys = all_specializations(&[Tuning::SOFTWARE, Tuning::HARDWARE], &caps);
     // Failure message -> the specializations that show it (one message per layout, not per key).

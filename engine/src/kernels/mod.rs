@@ -4,6 +4,7 @@
 mod attention;
 mod elementwise;
 mod gemm;
+mod gemm_tiled;
 mod norm;
 mod rope;
 mod rows;
@@ -12,6 +13,7 @@ mod support;
 pub use attention::{attention, Attention, Mask};
 pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
 pub use gemm::{linear, Epilogue};
+pub use gemm_tiled::{linear_tiled, GemmPath, TileGeometry};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::rope;
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
@@ -27,6 +29,7 @@ pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> 
     for t in tunings {
         for c in caps {
             keys.extend(gemm::keys(t));
+            keys.extend(gemm_tiled::keys(c));
             keys.extend(norm::keys(t, c));
             keys.extend(attention::keys());
             keys.extend(rope::keys());
@@ -45,6 +48,7 @@ pub const PARAMS_LAYOUTS: &[ParamsLayout] = &[
     attention::Params::LAYOUT,
     elementwise::Params::LAYOUT,
     gemm::Params::LAYOUT,
+    gemm_tiled::TiledParams::LAYOUT,
     norm::Params::LAYOUT,
     rope::Params::LAYOUT,
     rows::RowParams::LAYOUT,

@@ -1,0 +1,245 @@
+//! The tiled GEMM (`kernels::linear_tiled`, shaders/gemm_tiled.wgsl) against the f64 CPU reference,
+//! in every configuration of `tests/common`, on shapes that are awkward for its tiles (M, N, K not
+//! multiples of the tile or of BK = 16, K below one step, one row), with x and y strided views
+//! whose padding holds NaN sentinels that must be neither read into a result nor written, and y
+//! poisoned with NaN before each run. Every specialization (WDT × BIAS × ACT × ACCUM) of every
+//! path the adapter can run is dispatched: the SIMT path, both geometries of the cooperative twin,
+//! and the cooperative path itself where the adapter has cooperative matrices (not lavapipe).
+//!
+//! Tolerances:
+//! * SIMT path: kernels.rs's GEMM bound, |err| ≤ 1e-5·Σ|x·w| + 1e-5·|y| + 1e-6 (f32 operands and
+//!   accumulation; the reference uses the weights as stored).
+//! * Cooperative path and its twin (f16 operands): the operands are rounded to f16, each by at most
+//!   one f16 ulp relative, 2^-10 (WGSL leaves the rounding direction of an f32 → f16 conversion to
+//!   the implementation, so not half an ulp), or by at most 2^-24 absolute below f16's normal range
+//!   (2^-14). x is always rounded; W is rounded when stored in f32, exact in f16, and exact in
+//!   bf16 within f16's normal range. So each product moves by at most
+//!   |x·w|·(2·2^-10 + 2^-20) + 2^-24·(|x| + |w|) (+ 2^-48), i.e. by 1.96e-3·|x·w| + 6e-8·(|x| + |w|),
+//!   plus the f32 accumulation's 1e-5 of Σ|x·w|; the activations' slopes are at most 1.13 (GELU's
+//!   largest, SiLU 1.10), so the bound is 2.3e-3·Σ|x·w| + 7e-8·Σ(|x| + |w|) + 1e-5·|y| + 1e-6.
+//!   A bug that skips the rounding passes that bound, so the half paths are also held to the f32
+//!   bound against a reference whose operands are rounded to f16 (to nearest even, as `half` and
+//!   the shader's own rounding do; lavapipe's f32 → f16 conversion does the same).
+
+mod common;
+
+use common::{assert_close, each, Setup};
+use worldtokens_engine::kernels::{self, Activation, Epilogue, GemmPath};
+use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::{reference, DType, Engine, Error, Recorder, Tensor};
+
+fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
+    let mut rec = e.recorder();
+    f(&mut rec);
+    rec.finish().expect("build graph").run().expect("run graph");
+}
+
+/// An f32 tensor inside a wider buffer (as in kernels.rs, which keeps its own copy): the view is
+/// columns `pad..pad + cols` of a (rows, cols + 2·pad) tensor whose other columns hold a signalling
+/// NaN with this tensor's own payload, so a read of them poisons a result and a write changes them.
+struct Strided {
+    view: Tensor,
+    wide: Tensor,
+    pad: usize,
+    sentinel: u32,
+}
+
+impl std::ops::Deref for Strided {
+    type Target = Tensor;
+    fn deref(&self) -> &Tensor {
+        &self.view
+    }
+}
+
+impl Strided {
+    fn new(e: &Engine, name: &str, rows: usize, cols: usize, pad: usize, data: &[f32]) -> Strided {
+        static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let sentinel = 0x7f80_0000 | (1 + n % 0x3f_fffe);
+        let wide = e.zeros(name, &[rows, cols + 2 * pad]).unwrap();
+        e.write(&wide, &vec![f32::from_bits(sentinel); rows * (cols + 2 * pad)]).unwrap();
+        let view = wide.slice_cols(pad, cols).unwrap();
+        e.write(&view, data).unwrap();
+        Strided { view, wide, pad, sentinel }
+    }
+
+    fn assert_padding_untouched(&self, e: &Engine, what: &str) {
+        let (wide, cols) = (self.wide.cols(), self.view.cols());
+        for (r, row) in e.read(&self.wide).unwrap().chunks(wide).enumerate() {
+            for c in (0..self.pad).chain(self.pad + cols..wide) {
+                assert_eq!(row[c].to_bits(), self.sentinel, "{what}: row {r}, column {c} beside the view was written");
+            }
+        }
+    }
+}
+
+fn f16_round(v: f32) -> f32 {
+    half::f16::from_f32(v).to_f32()
+}
+
+/// Every path this engine can run: the cooperative one only where the adapter has it.
+fn paths(e: &Engine) -> Vec<GemmPath> {
+    GemmPath::all_for(&e.caps)
+}
+
+/// One tiled GEMM against the reference. x is a view with `x_pad` NaN columns each side, y with 1.
+fn check(
+    e: &Engine,
+    rng: &mut SplitMix64,
+    path: GemmPath,
+    (m, k, n): (usize, usize, usize),
+    dtype: DType,
+    x_pad: usize,
+    (with_bias, ep): (bool, Epilogue),
+) {
+    let x = rng.vec(m * k, 1.0);
+    let w: Vec<f32> = rng.vec(n * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
+    let b = rng.vec(n, 0.5);
+    let y0 = rng.vec(m * n, 1.0);
+    let xt = Strided::new(e, "x", m, k, x_pad, &x);
+    let wt = e.upload_weight("w", &[n, k], dtype, &w).unwrap();
+    let bt = e.upload("b", &[n], &b).unwrap();
+    let yt = Strided::new(e, "y", m, n, 1, &y0);
+    if !ep.accumulate {
+        e.poison(&yt).unwrap();
+    }
+    let what = format!("{path:?} M={m} K={k} N={n} {} bias={with_bias} {ep:?} x_pad={x_pad}", dtype.name());
+    run(e, |r| kernels::linear_tiled(r, &xt, &wt, with_bias.then_some(&bt), &yt, ep, path).unwrap());
+    let got = e.read(&yt).unwrap();
+    let reference = |x: &[f32], w: &[f32]| {
+        let mut want = reference::linear(x, w, with_bias.then_some(&b[..]), m, k, n, ep.act);
+        if ep.accumulate {
+            want.iter_mut().zip(&y0).for_each(|(w, y)| *w += *y as f64);
+        }
+        want
+    };
+    // Σ|x·w| and Σ(|x| + |w|) per output.
+    let sums = |x: &[f32], w: &[f32]| -> Vec<(f64, f64)> {
+        (0..m * n)
+            .map(|i| {
+                let (r, c) = (i / n, i % n);
+                (0..k).fold((0.0, 0.0), |(p, s), j| {
+                    let (a, v) = (x[r * k + j] as f64, w[c * k + j] as f64);
+                    (p + (a * v).abs(), s + a.abs() + v.abs())
+                })
+            })
+            .collect()
+    };
+    let want = reference(&x, &w);
+    let s = sums(&x, &w);
+    if path == GemmPath::Simt {
+        assert_close(&what, &got, &want, |i| 1e-5 * s[i].0 + 1e-5 * want[i].abs() + 1e-6);
+    } else {
+        assert_close(&what, &got, &want, |i| 2.3e-3 * s[i].0 + 7e-8 * s[i].1 + 1e-5 * want[i].abs() + 1e-6);
+        let (x16, w16): (Vec<f32>, Vec<f32>) =
+            (x.iter().map(|&v| f16_round(v)).collect(), w.iter().map(|&v| f16_round(v)).collect());
+        let want16 = reference(&x16, &w16);
+        let s16 = sums(&x16, &w16);
+        assert_close(&format!("{what} (f16 operands)"), &got, &want16, |i| {
+            1e-5 * s16[i].0 + 1e-5 * want16[i].abs() + 1e-6
+        });
+    }
+    yt.assert_padding_untouched(e, &what);
+    xt.assert_padding_untouched(e, &what);
+}
+
+/// Shapes around the tiles (SIMT 128 × 64, twins 64 × 64 and 32 × 32, BK 16): M and N a little
+/// past a tile, below one, at one; K not a multiple of 16 or of 8, below one step, several steps.
+const SHAPES: [(usize, usize, usize); 8] = [
+    (67, 133, 75),
+    (130, 40, 257),
+    (129, 16, 64),
+    (1, 7, 3),
+    (64, 24, 65),
+    (33, 1030, 31),
+    (200, 9, 130),
+    (70, 100, 96),
+];
+
+const EPILOGUES: usize = 20;
+
+/// The (bias, epilogue) of each of the 20 BIAS × ACT × ACCUM specializations.
+fn epilogue(i: usize) -> (bool, Epilogue) {
+    let act = Activation::ALL[i % 5];
+    let bias = (i / 5) % 2 == 1;
+    let accumulate = i / 10 == 1;
+    (bias, Epilogue { act, accumulate })
+}
+
+#[test]
+fn every_specialization_matches_reference() {
+    each(|e| {
+        let mut rng = SplitMix64::new(31);
+        for path in paths(e) {
+            let mut case = 0;
+            for dtype in [DType::F32, DType::F16, DType::BF16] {
+                for i in 0..EPILOGUES {
+                    let shape = SHAPES[case % SHAPES.len()];
+                    // Pad 3 (x rows unaligned) and 4 alternate.
+                    check(e, &mut rng, path, shape, dtype, 3 + case % 2, epilogue(i));
+                    case += 1;
+                }
+            }
+        }
+    });
+}
+
+#[test]
+fn every_shape_on_every_path() {
+    // Each shape with each dtype on each path (one epilogue per case, cycling).
+    each(|e| {
+        let mut rng = SplitMix64::new(32);
+        for path in paths(e) {
+            for (si, &shape) in SHAPES.iter().enumerate() {
+                for dtype in [DType::F32, DType::F16, DType::BF16] {
+                    check(e, &mut rng, path, shape, dtype, 2, epilogue(7 * si + dtype as usize));
+                }
+            }
+        }
+    });
+}
+
+#[test]
+fn caps_describe_the_adapter() {
+    each(|e| {
+        let c = e.caps;
+        assert_eq!(c.f16, e.gpu.has(worldtokens_engine::wgpu::Features::SHADER_F16));
+        if let Some(cm) = c.coop_f16 {
+            assert!(cm == 16 || cm == 8, "coop size {cm}");
+            assert!(c.f16 && c.subgroups, "cooperative path without f16 or subgroups");
+        }
+        if e.gpu.features.is_empty() {
+            assert!(c.coop_f16.is_none() && !c.f16, "the fallback configuration kept {c:?}");
+        }
+        if e.gpu.info.driver.contains("llvmpipe") {
+            assert_eq!(c.coop_f16, None, "lavapipe has no cooperative matrices");
+        }
+    });
+    let fallback = common::engine(Setup::Fallback);
+    assert!(!fallback.gpu.has(worldtokens_engine::wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX));
+}
+
+#[test]
+fn refusals_are_errors() {
+    each(|e| {
+        let x = e.zeros("x", &[70, 20]).unwrap();
+        let w = e.upload_weight("w", &[9, 20], DType::F16, &[0.0; 180]).unwrap();
+        let y = e.zeros("y", &[70, 9]).unwrap();
+        let mut rec = e.recorder();
+        // A cooperative size the adapter does not list (lavapipe lists none).
+        let missing = if e.caps.coop_f16 == Some(16) { 8 } else { 16 };
+        let err = kernels::linear_tiled(&mut rec, &x, &w, None, &y, Epilogue::NONE, GemmPath::Coop { cm: missing })
+            .unwrap_err();
+        assert!(matches!(err, Error::Limit(_)) && err.to_string().contains("cooperative"), "{err}");
+        let err = kernels::linear_tiled(&mut rec, &x, &w, None, &y, Epilogue::NONE, GemmPath::CoopTwin { cm: 12 })
+            .unwrap_err();
+        assert!(err.to_string().contains("12"), "{err}");
+        let bad_y = e.zeros("y", &[70, 8]).unwrap();
+        let err = kernels::linear_tiled(&mut rec, &x, &w, None, &bad_y, Epilogue::NONE, GemmPath::Simt).unwrap_err();
+        assert!(err.to_string().contains("`y`"), "{err}");
+        let bad_x = e.zeros("x", &[70, 21]).unwrap();
+        let err = kernels::linear_tiled(&mut rec, &bad_x, &w, None, &y, Epilogue::NONE, GemmPath::Simt).unwrap_err();
+        assert!(err.to_string().contains("21 columns"), "{err}");
+        assert!(rec.is_empty());
+    });
+}
