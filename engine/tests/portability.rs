@@ -19,6 +19,20 @@ use naga::valid::{Capabilities, ValidationFlags, Validator};
 use worldtokens_engine::kernels::all_specializations;
 use worldtokens_engine::{Caps, Tuning};
 
+/// SPIR-V's OpCooperativeMatrixMulAddKHR (SPV_KHR_cooperative_matrix).
+const OP_COOP_MUL_ADD: u32 = 4459;
+
+/// How many instructions of `opcode` a SPIR-V module has (walking instructions, not raw words).
+fn count_op(words: &[u32], opcode: u32) -> usize {
+    let (mut i, mut n) = (5, 0);
+    while i < words.len() {
+        let len = (words[i] >> 16) as usize;
+        n += usize::from(words[i] & 0xffff == opcode);
+        i += len.max(1);
+    }
+    n
+}
+
 #[test]
 fn every_specialization_translates_to_every_backend() {
     let caps = [
@@ -66,15 +80,24 @@ fn every_specialization_translates_to_every_backend() {
                 continue;
             }
         };
-        if let Err(e) = naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None) {
-            failures.push(format!("{key}: SPIR-V: {e}"));
+        match naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None) {
+            Err(e) => failures.push(format!("{key}: SPIR-V: {e}")),
+            // The cooperative kernels must really multiply with matrix instructions (four
+            // accumulators per subgroup), not fall back to the twin's FMAs.
+            Ok(words) if coop && count_op(&words, OP_COOP_MUL_ADD) != 4 => failures.push(format!(
+                "{key}: SPIR-V has {} OpCooperativeMatrixMulAddKHR, expected 4",
+                count_op(&words, OP_COOP_MUL_ADD)
+            )),
+            Ok(_) => {}
         }
         let msl_opts =
             naga::back::msl::Options { lang_version: if coop { (2, 3) } else { (2, 1) }, ..Default::default() };
-        if let Err(e) =
-            naga::back::msl::write_string(&module, &info, &msl_opts, &naga::back::msl::PipelineOptions::default())
-        {
-            failures.push(format!("{key}: MSL: {e}"));
+        match naga::back::msl::write_string(&module, &info, &msl_opts, &naga::back::msl::PipelineOptions::default()) {
+            Err(e) => failures.push(format!("{key}: MSL: {e}")),
+            Ok((msl, _)) if coop && !msl.contains("simdgroup_multiply_accumulate") => {
+                failures.push(format!("{key}: MSL without simdgroup_multiply_accumulate"))
+            }
+            Ok(_) => {}
         }
         if coop {
             continue;
