@@ -146,7 +146,14 @@ impl Gpu {
             // requires), whose cooperative operations run in workgroup-uniform control flow (naga
             // checks it) with subgroup-uniform operands, and which naga validates with the
             // COOPERATIVE_MATRIX capability like every other module. Other kernels do not use
-            // the feature, so enabling it changes nothing for them beyond what wgpu itself does.
+            // the feature, and naga switches a SPIR-V module to the Vulkan memory model only when
+            // it uses cooperative types, so their code is unchanged. The one known defect is in
+            // that kernel's module: naga 30 does not mark its workgroup accesses non-private
+            // under the Vulkan memory model (gfx-rs/wgpu#8805), so the ordering its barriers give
+            // the staged tiles rests on drivers treating workgroup memory as coherent, as they do
+            // under the GLSL450 model; it is a wrong-result risk confined to that path (and
+            // checked by engine/tests/gemm_tiled.rs on such adapters), not a memory-safety one:
+            // every access stays inside its array.
             unsafe { wgpu::ExperimentalFeatures::enabled() }
         } else {
             wgpu::ExperimentalFeatures::disabled()
