@@ -163,7 +163,7 @@ fn epilogue(i: usize) -> (bool, Epilogue) {
     let act = Activation::ALL[i % 5];
     let bias = (i / 5) % 2 == 1;
     let accumulate = i / 10 == 1;
-    (bias, Epilogue { act, accumulate })
+    (bias, Epilogue { act, accumulate, glu: false })
 }
 
 #[test]

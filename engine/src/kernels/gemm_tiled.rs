@@ -169,6 +169,7 @@ pub fn linear_tiled(
     path: GemmPath,
 ) -> Result<()> {
     f32_only(&[(x, "input"), (y, "output")], "linear_tiled")?;
+    check(!ep.glu, || "linear_tiled: gated units (Epilogue::glu) are not implemented on the tiled GEMM yet".into())?;
     let (m, k) = (x.rows(), x.cols());
     let n = w.rows();
     check(w.cols() == k, || {
