@@ -51,8 +51,14 @@
 //   (lavapipe, CI) thereby test everything of the cooperative path but its matrix instructions and
 //   the block-to-subgroup assignment.
 //
-// Defines: BM, BN, BK, TM (tile geometry), WDT (weight dtype), BIAS, ACT, ACCUM, W_BINDING (= 2),
-// HALF, TILE16, COOP, CM (cooperative matrix size, 16 or 8; 0 without COOP).
+// GLU == 1 (gated linear unit, as in gemm.wgsl): W holds 2N rows, the gate's N then the up
+// projection's N, b holds 2N values, and y[:, j] = act(x·W[j]ᵀ + b[j]) · (x·W[N + j]ᵀ + b[N + j]).
+// The tile's BN columns then stand for BN / 2 outputs: each group of 4 tile columns holds the gate
+// rows of 2 outputs, then their up rows, so one invocation's vec4 of accumulators (and one
+// 4-column group of the C tile) holds both halves of its outputs and the matrix step is unchanged.
+//
+// Defines: BM, BN, BK, TM (tile geometry), WDT (weight dtype), BIAS, ACT, ACCUM, GLU,
+// W_BINDING (= 2), HALF, TILE16, COOP, CM (cooperative matrix size, 16 or 8; 0 without COOP).
 
 #if TILE16
 enable f16;
@@ -90,6 +96,12 @@ struct Params {
 const TN: u32 = 4u;
 const WG: u32 = (BM / TM) * (BN / TN);
 const COLS: u32 = BN / TN;
+// Output columns per workgroup.
+#if GLU
+const OUTN: u32 = BN / 2u;
+#else
+const OUTN: u32 = BN;
+#endif
 
 // Tile rows (one per k) are padded: 4 f32 keeps vec4 alignment for the SIMT path; 8 elements keep
 // the 16-byte alignment that cooperative loads require of row starts and strides.
@@ -221,6 +233,17 @@ fn chunk_val(q: vec4<u32>, i: u32) -> f32 {
 }
 #endif
 
+// The W row behind tile column c of the workgroup whose first output column is n0, and whether
+// that output exists.
+fn w_row(n0: u32, c: u32) -> vec2<u32> {
+#if GLU
+    let out = n0 + 2u * (c / 4u) + c % 2u;
+    return vec2<u32>(out + select(0u, p.n, c % 4u >= 2u), u32(out < p.n));
+#else
+    return vec2<u32>(n0 + c, u32(n0 + c < p.n));
+#endif
+}
+
 // Read the x and W values of the K step starting at k0 into registers (zero where masked).
 fn fetch(m0: u32, n0: u32, k0: u32, tid: u32) {
     for (var r = 0u; r < LX; r++) {
@@ -233,11 +256,11 @@ fn fetch(m0: u32, n0: u32, k0: u32, tid: u32) {
     }
     for (var r = 0u; r < LW; r++) {
         let c = r * WG + tid;
-        let n = n0 + c / (BK / CW);
+        let n = w_row(n0, c / (BK / CW));
         let k = k0 + (c % (BK / CW)) * CW;
         // k < p.k with k a multiple of CW (≤ 8) keeps the chunk inside the 8-padded row.
-        let ok = c < WCH && n < p.n && k < p.k;
-        let q = w[select(0u, (p.w_off + n * p.w_stride + k) / CW, ok)];
+        let ok = c < WCH && n.y != 0u && k < p.k;
+        let q = w[select(0u, (p.w_off + n.x * p.w_stride + k) / CW, ok)];
         wr[r] = select(vec4(0), q, ok);
     }
 }
@@ -261,15 +284,23 @@ fn commit(b: u32, k0: u32, tid: u32) {
     }
 }
 
-fn store(row: u32, col: u32, acc: f32) {
+fn biased(acc: f32, col: u32) -> f32 {
+#if BIAS
+    return acc + bias[p.b_off + col];
+#else
+    return acc;
+#endif
+}
+
+// The epilogue of one output element; `up` is the up projection's sum (GLU), else unused.
+fn store(row: u32, col: u32, acc: f32, up: f32) {
     if (row >= p.m || col >= p.n) {
         return;
     }
-    var v = acc;
-#if BIAS
-    v += bias[p.b_off + col];
+    var v = activate(biased(acc, col));
+#if GLU
+    v *= biased(up, p.n + col);
 #endif
-    v = activate(v);
     let i = p.y_off + row * p.y_stride + col;
 #if ACCUM
     y[i] += v;
@@ -282,11 +313,16 @@ fn store(row: u32, col: u32, acc: f32) {
 // The epilogue of the half paths: the whole C tile from cs, consecutive invocations on
 // consecutive columns (coalesced stores, conflict-free reads).
 fn epilogue_cs(m0: u32, n0: u32, tid: u32) {
-    for (var r = 0u; r < BM * BN / WG; r++) {
+    for (var r = 0u; r < BM * OUTN / WG; r++) {
         let e = r * WG + tid;
-        let i = e / BN;
-        let j = e % BN;
-        store(m0 + i, n0 + j, cs_get(i * CP + j));
+        let i = e / OUTN;
+        let j = e % OUTN;
+#if GLU
+        let c = 4u * (j / 2u) + j % 2u;
+        store(m0 + i, n0 + j, cs_get(i * CP + c), cs_get(i * CP + c + 2u));
+#else
+        store(m0 + i, n0 + j, cs_get(i * CP + j), 0.0);
+#endif
     }
 }
 #endif
@@ -315,7 +351,7 @@ fn simt_step(acc: ptr<function, array<vec4<f32>, TM>>, b: u32, tx: u32, ty: u32)
 
 @compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
-    let n0 = wid.x * BN;
+    let n0 = wid.x * OUTN;
     let m0 = wid.y * BM;
     let steps = (p.k + BK - 1u) / BK;
     let tx = tid % COLS;
@@ -338,9 +374,15 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     }
 #if HALF == 0
     for (var i = 0u; i < TM; i++) {
-        for (var j = 0u; j < TN; j++) {
-            store(m0 + ty * TM + i, n0 + tx * TN + j, acc[i][j]);
+#if GLU
+        for (var j = 0u; j < 2u; j++) {
+            store(m0 + ty * TM + i, n0 + tx * 2u + j, acc[i][j], acc[i][j + 2u]);
         }
+#else
+        for (var j = 0u; j < TN; j++) {
+            store(m0 + ty * TM + i, n0 + tx * TN + j, acc[i][j], 0.0);
+        }
+#endif
     }
 #else
     // The route the cooperative path takes: C through workgroup memory, then the shared epilogue.
@@ -375,7 +417,7 @@ var<workgroup> zc: array<f32, CM * CM>;
 @compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) tid: u32,
         @builtin(subgroup_id) sg: u32, @builtin(num_subgroups) nsg: u32) {
-    let n0 = wid.x * BN;
+    let n0 = wid.x * OUTN;
     let m0 = wid.y * BM;
     let steps = (p.k + BK - 1u) / BK;
     for (var i = tid; i < CM * CM; i += WG) {

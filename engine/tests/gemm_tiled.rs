@@ -2,7 +2,7 @@
 //! in every configuration of `tests/common`, on shapes that are awkward for its tiles (M, N, K not
 //! multiples of the tile or of BK = 16, K below one step, one row), with x and y strided views
 //! whose padding holds NaN sentinels that must be neither read into a result nor written, and y
-//! poisoned with NaN before each run. Every specialization (WDT × BIAS × ACT × ACCUM) of every
+//! poisoned with NaN before each run. Every specialization (WDT × BIAS × ACT × ACCUM / GLU) of every
 //! path the adapter can run is dispatched: the SIMT path, both geometries of the cooperative twin,
 //! and the cooperative path itself where the adapter has cooperative matrices (not lavapipe).
 //!
@@ -17,6 +17,8 @@
 //!   |x·w|·(2·2^-10 + 2^-20) + 2^-24·(|x| + |w|) (+ 2^-48), i.e. by 1.96e-3·|x·w| + 6e-8·(|x| + |w|),
 //!   plus the f32 accumulation's 1e-5 of Σ|x·w|; the activations' slopes are at most 1.13 (GELU's
 //!   largest, SiLU 1.10), so the bound is 2.3e-3·Σ|x·w| + 7e-8·Σ(|x| + |w|) + 1e-5·|y| + 1e-6.
+//!   A gated unit's product act(g)·u carries both halves' bounds, e_g and e_u:
+//!   1.13·e_g·|u| + |act(g)|·e_u + 1.13·e_g·e_u (+ 1e-5·|y|).
 //!   A bug that skips the rounding passes that bound, so the half paths are also held to the f32
 //!   bound against a reference whose operands are rounded to f16 (to nearest even, as `half` and
 //!   the shader's own rounding do; lavapipe's f32 → f16 conversion does the same).
@@ -83,6 +85,7 @@ fn paths(e: &Engine) -> Vec<GemmPath> {
 }
 
 /// One tiled GEMM against the reference. x is a view with `x_pad` NaN columns each side, y with 1.
+/// With `ep.glu`, W and b hold 2N rows (gate | up).
 fn check(
     e: &Engine,
     rng: &mut SplitMix64,
@@ -92,13 +95,14 @@ fn check(
     x_pad: usize,
     (with_bias, ep): (bool, Epilogue),
 ) {
+    let rows = if ep.glu { 2 * n } else { n };
     let x = rng.vec(m * k, 1.0);
-    let w: Vec<f32> = rng.vec(n * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
-    let b = rng.vec(n, 0.5);
+    let w: Vec<f32> = rng.vec(rows * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
+    let b = rng.vec(rows, 0.5);
     let y0 = rng.vec(m * n, 1.0);
     let xt = Strided::new(e, "x", m, k, x_pad, &x);
-    let wt = e.upload_weight("w", &[n, k], dtype, &w).unwrap();
-    let bt = e.upload("b", &[n], &b).unwrap();
+    let wt = e.upload_weight("w", &[rows, k], dtype, &w).unwrap();
+    let bt = e.upload("b", &[rows], &b).unwrap();
     let yt = Strided::new(e, "y", m, n, 1, &y0);
     if !ep.accumulate {
         e.poison(&yt).unwrap();
@@ -106,38 +110,56 @@ fn check(
     let what = format!("{path:?} M={m} K={k} N={n} {} bias={with_bias} {ep:?} x_pad={x_pad}", dtype.name());
     run(e, |r| kernels::linear_tiled(r, &xt, &wt, with_bias.then_some(&bt), &yt, ep, path).unwrap());
     let got = e.read(&yt).unwrap();
-    let reference = |x: &[f32], w: &[f32]| {
-        let mut want = reference::linear(x, w, with_bias.then_some(&b[..]), m, k, n, ep.act);
-        if ep.accumulate {
-            want.iter_mut().zip(&y0).for_each(|(w, y)| *w += *y as f64);
-        }
-        want
-    };
-    // Σ|x·w| and Σ(|x| + |w|) per output.
-    let sums = |x: &[f32], w: &[f32]| -> Vec<(f64, f64)> {
-        (0..m * n)
+    // One projection (weight rows `half` of W: 0 the layer or the gate, 1 the up projection):
+    // its values and, per output, the bound on the error of its pre-activation sum, from
+    // Σ|x·w| and Σ(|x| + |w|) (the module documentation).
+    let projection = |x: &[f32], w: &[f32], half: usize, act: Activation, f16_ops: bool| {
+        let (w, b) = (&w[half * n * k..(half + 1) * n * k], &b[half * n..(half + 1) * n]);
+        let v = reference::linear(x, w, with_bias.then_some(b), m, k, n, act);
+        let bound: Vec<f64> = (0..m * n)
             .map(|i| {
                 let (r, c) = (i / n, i % n);
-                (0..k).fold((0.0, 0.0), |(p, s), j| {
+                let (p, s) = (0..k).fold((0.0, 0.0), |(p, s), j| {
                     let (a, v) = (x[r * k + j] as f64, w[c * k + j] as f64);
                     (p + (a * v).abs(), s + a.abs() + v.abs())
-                })
+                });
+                if f16_ops {
+                    2.3e-3 * p + 7e-8 * s + 1e-6
+                } else {
+                    1e-5 * p + 1e-6
+                }
             })
-            .collect()
+            .collect();
+        (v, bound)
     };
-    let want = reference(&x, &w);
-    let s = sums(&x, &w);
-    if path == GemmPath::Simt {
-        assert_close(&what, &got, &want, |i| 1e-5 * s[i].0 + 1e-5 * want[i].abs() + 1e-6);
-    } else {
-        assert_close(&what, &got, &want, |i| 2.3e-3 * s[i].0 + 7e-8 * s[i].1 + 1e-5 * want[i].abs() + 1e-6);
+    // The reference and its bound for operands x, w whose rounding the bound must cover.
+    let reference = |x: &[f32], w: &[f32], f16_ops: bool| -> (Vec<f64>, Vec<f64>) {
+        if ep.glu {
+            let (g, eg) = projection(x, w, 0, ep.act, f16_ops);
+            let (u, eu) = projection(x, w, 1, Activation::None, f16_ops);
+            let want: Vec<f64> = g.iter().zip(&u).map(|(g, u)| g * u).collect();
+            // |act(g')·u' − act(g)·u| ≤ 1.13·e_g·|u| + |act(g)|·e_u + 1.13·e_g·e_u.
+            let bound = (0..m * n)
+                .map(|i| 1.13 * eg[i] * u[i].abs() + g[i].abs() * eu[i] + 1.13 * eg[i] * eu[i] + 1e-5 * want[i].abs())
+                .collect();
+            (want, bound)
+        } else {
+            let (mut want, e) = projection(x, w, 0, ep.act, f16_ops);
+            if ep.accumulate {
+                want.iter_mut().zip(&y0).for_each(|(w, y)| *w += *y as f64);
+            }
+            let bound = (0..m * n).map(|i| e[i] + 1e-5 * want[i].abs()).collect();
+            (want, bound)
+        }
+    };
+    let half = path != GemmPath::Simt;
+    let (want, bound) = reference(&x, &w, half);
+    assert_close(&what, &got, &want, |i| bound[i]);
+    if half {
         let (x16, w16): (Vec<f32>, Vec<f32>) =
             (x.iter().map(|&v| f16_round(v)).collect(), w.iter().map(|&v| f16_round(v)).collect());
-        let want16 = reference(&x16, &w16);
-        let s16 = sums(&x16, &w16);
-        assert_close(&format!("{what} (f16 operands)"), &got, &want16, |i| {
-            1e-5 * s16[i].0 + 1e-5 * want16[i].abs() + 1e-6
-        });
+        let (want16, bound16) = reference(&x16, &w16, false);
+        assert_close(&format!("{what} (f16 operands)"), &got, &want16, |i| bound16[i]);
     }
     yt.assert_padding_untouched(e, &what);
     xt.assert_padding_untouched(e, &what);
@@ -156,14 +178,14 @@ const SHAPES: [(usize, usize, usize); 8] = [
     (70, 100, 96),
 ];
 
-const EPILOGUES: usize = 20;
+const EPILOGUES: usize = 30;
 
-/// The (bias, epilogue) of each of the 20 BIAS × ACT × ACCUM specializations.
+/// The (bias, epilogue) of each of the 30 BIAS × ACT × (overwrite, ACCUM, GLU) specializations.
 fn epilogue(i: usize) -> (bool, Epilogue) {
     let act = Activation::ALL[i % 5];
     let bias = (i / 5) % 2 == 1;
-    let accumulate = i / 10 == 1;
-    (bias, Epilogue { act, accumulate, glu: false })
+    let (accumulate, glu) = [(false, false), (true, false), (false, true)][(i / 10) % 3];
+    (bias, Epilogue { act, accumulate, glu })
 }
 
 #[test]
@@ -240,6 +262,15 @@ fn refusals_are_errors() {
         let bad_x = e.zeros("x", &[70, 21]).unwrap();
         let err = kernels::linear_tiled(&mut rec, &bad_x, &w, None, &y, Epilogue::NONE, GemmPath::Simt).unwrap_err();
         assert!(err.to_string().contains("21 columns"), "{err}");
+        // A gated unit needs gate | up rows (9 is odd) and cannot accumulate.
+        let glu = Epilogue { act: Activation::Silu, accumulate: false, glu: true };
+        let err = kernels::linear_tiled(&mut rec, &x, &w, None, &y, glu, GemmPath::Simt).unwrap_err();
+        assert!(err.to_string().contains("even row count"), "{err}");
+        let w2 = e.upload_weight("w", &[18, 20], DType::F16, &[0.0; 360]).unwrap();
+        let err =
+            kernels::linear_tiled(&mut rec, &x, &w2, None, &y, Epilogue { accumulate: true, ..glu }, GemmPath::Simt)
+                .unwrap_err();
+        assert!(err.to_string().contains("cannot accumulate"), "{err}");
         assert!(rec.is_empty());
     });
 }

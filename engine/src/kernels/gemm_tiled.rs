@@ -113,7 +113,7 @@ params! {
 
 /// The specialization of one path. `tile16`: the twin stages f16 arrays (needs SHADER_F16);
 /// the cooperative path always does.
-fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, act: Activation, accumulate: bool) -> Result<KernelKey> {
+fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, ep: Epilogue) -> Result<KernelKey> {
     let g = path.geometry()?;
     let (coop, cm) = match path {
         GemmPath::Coop { cm } => (true, cm),
@@ -132,8 +132,9 @@ fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, act: Activation, accu
             ("CM", cm),
             ("WDT", wdt),
             ("BIAS", bias as u32),
-            ("ACT", act.id()),
-            ("ACCUM", accumulate as u32),
+            ("ACT", ep.act.id()),
+            ("ACCUM", ep.accumulate as u32),
+            ("GLU", ep.glu as u32),
             ("W_BINDING", 2),
         ],
     ))
@@ -145,8 +146,9 @@ pub(super) fn keys(c: &Caps) -> Vec<KernelKey> {
         for wdt in 0..3 {
             for bias in [false, true] {
                 for act in Activation::ALL {
-                    for acc in [false, true] {
-                        v.extend(key(path, c.f16, wdt, bias, act, acc));
+                    // Gated units overwrite their output (an MLP's hidden layer).
+                    for (accumulate, glu) in [(false, false), (true, false), (false, true)] {
+                        v.extend(key(path, c.f16, wdt, bias, Epilogue { act, accumulate, glu }));
                     }
                 }
             }
@@ -157,7 +159,8 @@ pub(super) fn keys(c: &Caps) -> Vec<KernelKey> {
 
 /// Record `y = act(x·Wᵀ + b)` (or `y +=` with `accumulate`) on the tiled GEMM. x: (M, K) f32 view,
 /// W: (N, K) weight in f32/f16/bf16 made by `Engine::upload_weight`, b: (N) f32, y: (M, N) f32
-/// view. Errors (never panics) on mismatched shapes, a cooperative path this device cannot run, or
+/// view. With `glu`, W is (2N, K) and b (2N), the gate's rows then the up projection's, and
+/// `y = act(x·W_gateᵀ + b_gate) · (x·W_upᵀ + b_up)` (as `linear`). Errors (never panics) on mismatched shapes, a cooperative path this device cannot run, or
 /// a geometry over the adapter's workgroup limits.
 pub fn linear_tiled(
     rec: &mut Recorder,
@@ -169,9 +172,17 @@ pub fn linear_tiled(
     path: GemmPath,
 ) -> Result<()> {
     f32_only(&[(x, "input"), (y, "output")], "linear_tiled")?;
-    check(!ep.glu, || "linear_tiled: gated units (Epilogue::glu) are not implemented on the tiled GEMM yet".into())?;
     let (m, k) = (x.rows(), x.cols());
-    let n = w.rows();
+    let rows_per_col = if ep.glu { 2 } else { 1 };
+    check(w.rows().is_multiple_of(rows_per_col), || {
+        format!(
+            "linear_tiled: a gated unit's weight `{}` needs an even row count (gate | up), has {}",
+            w.name(),
+            w.rows()
+        )
+    })?;
+    check(!(ep.glu && ep.accumulate), || "linear_tiled: a gated unit cannot accumulate into its output".into())?;
+    let n = w.rows() / rows_per_col;
     check(w.cols() == k, || {
         format!(
             "linear_tiled: input `{}` has {k} columns but weight `{}` is {:?} (out, in)",
@@ -188,7 +199,8 @@ pub fn linear_tiled(
     })?;
     if let Some(b) = bias {
         b.expect_dtype(DType::F32, "linear_tiled bias")?;
-        check(b.len() == n, || format!("linear_tiled: bias `{}` has {} values, expected {n}", b.name(), b.len()))?;
+        let len = n * rows_per_col;
+        check(b.len() == len, || format!("linear_tiled: bias `{}` has {} values, expected {len}", b.name(), b.len()))?;
     }
     let engine = rec.engine();
     let caps = engine.caps;
@@ -219,7 +231,7 @@ pub fn linear_tiled(
         )));
     }
     let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
-    let key = key(path, caps.f16, w.dtype().wdt()?, bias.is_some(), ep.act, ep.accumulate)?;
+    let key = key(path, caps.f16, w.dtype().wdt()?, bias.is_some(), ep)?;
     let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
     let mut b_off = 0;
     if let Some(b) = bias {
@@ -241,8 +253,10 @@ pub fn linear_tiled(
         pad0: 0,
         pad1: 0,
     };
+    // A gated unit's tile holds gate and up rows: half as many outputs.
+    let out_cols = (g.bn / rows_per_col as u32) as usize;
     let grid = [
-        u32_of(n.div_ceil(g.bn as usize), "linear_tiled column tiles")?,
+        u32_of(n.div_ceil(out_cols), "linear_tiled column tiles")?,
         u32_of(m.div_ceil(g.bm as usize), "linear_tiled row tiles")?,
         1,
     ];
