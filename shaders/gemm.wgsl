@@ -24,58 +24,8 @@
 
 #include "common.wgsl"
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    x_off: u32,
-    x_stride: u32,
-    w_off: u32,
-    w_stride: u32,
-    y_off: u32,
-    y_stride: u32,
-    b_off: u32,
-    nw_off: u32,
-    nb_off: u32,
-    scale_off: u32,
-    shift_off: u32,
-    // Row stride of the modulation vectors; 0 broadcasts one (scale, shift) pair to every row.
-    mod_stride: u32,
-    // Rows sharing one modulation row; ignored when mod_stride = 0.
-    mod_group: u32,
-    eps: f32,
-    flag_slot: u32,
-    // Batches (grid z): batch z reads x, W, b and the norm's weights that far on, in elements
-    // (W in rows), and writes y that far on. One dispatch for several layers of one shape, e.g.
-    // every block's cross-attention K/V of one shared context, each with its own context norm.
-    x_bs: u32,
-    w_bs: u32,
-    y_bs: u32,
-    b_bs: u32,
-    n_bs: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-}
+#include "gemm_params.wgsl"
 
-@group(0) @binding(0) var<uniform> p: Params;
-
-// This invocation's batch's offsets (set first thing in main).
-var<private> xo: u32;
-var<private> wo: u32;
-var<private> yo: u32;
-var<private> bo: u32;
-var<private> nwo: u32;
-var<private> nbo: u32;
-
-fn set_batch(z: u32) {
-    xo = p.x_off + z * p.x_bs;
-    wo = p.w_off + z * p.w_bs * p.w_stride;
-    yo = p.y_off + z * p.y_bs;
-    bo = p.b_off + z * p.b_bs;
-    nwo = p.nw_off + z * p.n_bs;
-    nbo = p.nb_off + z * p.n_bs;
-}
 #if XVEC
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
 
@@ -112,18 +62,7 @@ fn load_x8_full(i: u32) -> mat2x4<f32> {
 #if BIAS
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 #endif
-#if NAFFINE
-@group(0) @binding(5) var<storage, read> nw: array<f32>;
-#endif
-#if NBIAS
-@group(0) @binding(6) var<storage, read> nb: array<f32>;
-#endif
-#if NMOD
-@group(0) @binding(7) var<storage, read> md: array<f32>;
-#endif
-#if FLAG
-@group(0) @binding(8) var<storage, read_write> flags: array<atomic<u32>>;
-#endif
+#include "gemm_norm.wgsl"
 
 // Rows whose statistics a workgroup keeps (its ROWS, or all M <= MAX_M on the split-K path), in
 // groups of four (one vec4 per group through the reduction tree).
@@ -160,21 +99,8 @@ fn normed(a: mat2x4<f32>, row: u32, st: vec2<f32>, c: u32, tail: bool) -> mat2x4
 #if NORM
     var out = a;
     let k0 = c * 8u;
-#if NMOD
-    let mrow = select(0u, (row / max(p.mod_group, 1u)) * p.mod_stride, p.mod_stride != 0u);
-#endif
     for (var i = 0u; i < 8u; i++) {
-        let k = min(k0 + i, p.k - 1u);
-        var v = (a[i / 4u][i % 4u] - st.x) * st.y;
-#if NAFFINE
-        v *= nw[nwo + k];
-#endif
-#if NBIAS
-        v += nb[nbo + k];
-#endif
-#if NMOD
-        v = v * (1.0 + md[p.scale_off + mrow + k]) + md[p.shift_off + mrow + k];
-#endif
+        let v = norm_value(a[i / 4u][i % 4u], row, min(k0 + i, p.k - 1u), st);
         out[i / 4u][i % 4u] = select(v, 0.0, tail && k0 + i >= p.k);
     }
     return out;

@@ -57,7 +57,12 @@
 // rows of 2 outputs, then their up rows, so one invocation's vec4 of accumulators (and one
 // 4-column group of the C tile) holds both halves of its outputs and the matrix step is unchanged.
 //
-// Defines: BM, BN, BK, TM (tile geometry), WDT (weight dtype), BIAS, ACT, ACCUM, GLU,
+// NORM (and NAFFINE, NBIAS, NMOD, FLAG) fuses the norm before the layer as in gemm.wgsl: a
+// prologue computes the BM rows' statistics (WG / BM invocations per row, two passes), and
+// `fetch` normalizes each x value on its way into the tile. Batches (grid z) as in gemm.wgsl.
+//
+// Defines: BM, BN, BK, TM (tile geometry), WDT (weight dtype), BIAS, ACT, ACCUM, GLU, NORM, NAFFINE,
+// NBIAS, NMOD, FLAG,
 // W_BINDING (= 2), HALF, TILE16, COOP, CM (cooperative matrix size, 16 or 8; 0 without COOP).
 
 #if TILE16
@@ -69,28 +74,14 @@ enable wgpu_cooperative_matrix;
 
 #include "common.wgsl"
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    x_off: u32,
-    x_stride: u32,
-    w_off: u32,
-    w_stride: u32,
-    y_off: u32,
-    y_stride: u32,
-    b_off: u32,
-    pad0: u32,
-    pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+#include "gemm_params.wgsl"
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 #include "weights.wgsl"
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 #if BIAS
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 #endif
+#include "gemm_norm.wgsl"
 
 // Columns per invocation (one vec4), invocations per workgroup, invocations across a tile row.
 const TN: u32 = 4u;
@@ -217,6 +208,52 @@ fn get4(i: u32) -> vec4<f32> {
 }
 #endif
 
+#if NORM
+// (mean, inverse deviation) of the tile's rows, and the partial sums behind them.
+var<workgroup> nstat: array<vec2<f32>, BM>;
+var<workgroup> npart: array<f32, WG>;
+const LANES: u32 = WG / BM;
+
+// The sum over the LANES invocations of this invocation's row (uniform control flow: barriers).
+fn row_total(v: f32, tid: u32) -> f32 {
+    npart[tid] = v;
+    workgroupBarrier();
+    var t = 0.0;
+    let first = (tid / LANES) * LANES;
+    for (var i = 0u; i < LANES; i++) {
+        t += npart[first + i];
+    }
+    workgroupBarrier();
+    return t;
+}
+
+// The statistics of rows m0 .. m0 + BM (clamped to the last row), two-pass like the norm kernel.
+fn tile_stats(m0: u32, tid: u32) {
+    let lane = tid % LANES;
+    let base = xo + min(m0 + tid / LANES, p.m - 1u) * p.x_stride;
+    let n = f32(p.k);
+    var mean = 0.0;
+#if NORM == 1
+    var s = 0.0;
+    for (var c = lane; c < p.k; c += LANES) {
+        s += x[base + c];
+    }
+    mean = row_total(s, tid) / n;
+#endif
+    var q = 0.0;
+    for (var c = lane; c < p.k; c += LANES) {
+        let d = x[base + c] - mean;
+        q += d * d;
+    }
+    let sq = row_total(q, tid);
+    if (lane == 0u) {
+        nstat[tid / LANES] = vec2<f32>(mean, inverseSqrt(sq / n + p.eps));
+        flag_squares(sq);
+    }
+    workgroupBarrier();
+}
+#endif
+
 // Global values of the next K step, held in registers between `fetch` and `commit`.
 var<private> xr: array<f32, LX>;
 #if WDT == 0
@@ -251,8 +288,12 @@ fn fetch(m0: u32, n0: u32, k0: u32, tid: u32) {
         let m = m0 + e / BK;
         let k = k0 + e % BK;
         let ok = m < p.m && k < p.k;
-        let v = x[select(0u, p.x_off + m * p.x_stride + k, ok)];
+        let v = x[select(0u, xo + m * p.x_stride + k, ok)];
+#if NORM
+        xr[r] = select(0.0, norm_value(v, m, k, nstat[e / BK]), ok);
+#else
         xr[r] = select(0.0, v, ok);
+#endif
     }
     for (var r = 0u; r < LW; r++) {
         let c = r * WG + tid;
@@ -260,7 +301,7 @@ fn fetch(m0: u32, n0: u32, k0: u32, tid: u32) {
         let k = k0 + (c % (BK / CW)) * CW;
         // k < p.k with k a multiple of CW (≤ 8) keeps the chunk inside the 8-padded row.
         let ok = c < WCH && n.y != 0u && k < p.k;
-        let q = w[select(0u, (p.w_off + n.x * p.w_stride + k) / CW, ok)];
+        let q = w[select(0u, (wo + n.x * p.w_stride + k) / CW, ok)];
         wr[r] = select(vec4(0), q, ok);
     }
 }
@@ -286,7 +327,7 @@ fn commit(b: u32, k0: u32, tid: u32) {
 
 fn biased(acc: f32, col: u32) -> f32 {
 #if BIAS
-    return acc + bias[p.b_off + col];
+    return acc + bias[bo + col];
 #else
     return acc;
 #endif
@@ -301,7 +342,7 @@ fn store(row: u32, col: u32, acc: f32, up: f32) {
 #if GLU
     v *= biased(up, p.n + col);
 #endif
-    let i = p.y_off + row * p.y_stride + col;
+    let i = yo + row * p.y_stride + col;
 #if ACCUM
     y[i] += v;
 #else
@@ -353,6 +394,10 @@ fn simt_step(acc: ptr<function, array<vec4<f32>, TM>>, b: u32, tx: u32, ty: u32)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let n0 = wid.x * OUTN;
     let m0 = wid.y * BM;
+    set_batch(wid.z);
+#if NORM
+    tile_stats(m0, tid);
+#endif
     let steps = (p.k + BK - 1u) / BK;
     let tx = tid % COLS;
     let ty = tid / COLS;
@@ -419,6 +464,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         @builtin(subgroup_id) sg: u32, @builtin(num_subgroups) nsg: u32) {
     let n0 = wid.x * OUTN;
     let m0 = wid.y * BM;
+    set_batch(wid.z);
+#if NORM
+    tile_stats(m0, tid);
+#endif
     let steps = (p.k + BK - 1u) / BK;
     for (var i = tid; i < CM * CM; i += WG) {
         zc[i] = 0.0;

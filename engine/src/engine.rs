@@ -109,14 +109,29 @@ pub struct Tuning {
     pub gemv_wg: u32,
     /// Invocations per workgroup of row reductions (norms) and attention.
     pub reduce_wg: u32,
+    /// The workgroup-tiled GEMM (`kernels::GemmPath`) for GEMMs of more than `tiled_min_rows`
+    /// rows; `None` keeps every GEMM on the register kernel (gemm.wgsl).
+    pub tiled: Option<crate::kernels::GemmPath>,
+    pub tiled_min_rows: u32,
 }
 
 impl Tuning {
     /// Software rasterizers (lavapipe, llvmpipe, WARP) run a workgroup on one thread with SIMD
-    /// lanes: uniform row loads and few large workgroups win there (docs/BENCHMARKS.md).
-    pub const SOFTWARE: Tuning = Tuning { gemm_rows: 8, gemm_wg: 64, gemv_wg: 64, reduce_wg: 64 };
-    /// Hardware GPUs: more, smaller workgroups to fill the machine.
-    pub const HARDWARE: Tuning = Tuning { gemm_rows: 4, gemm_wg: 64, gemv_wg: 128, reduce_wg: 128 };
+    /// lanes: uniform row loads and few large workgroups win there, and shared-memory tiling
+    /// loses (docs/BENCHMARKS.md).
+    pub const SOFTWARE: Tuning =
+        Tuning { gemm_rows: 8, gemm_wg: 64, gemv_wg: 64, reduce_wg: 64, tiled: None, tiled_min_rows: 0 };
+    /// Hardware GPUs: more, smaller workgroups to fill the machine, and the tiled GEMM (SIMT;
+    /// its cooperative-matrix path is opted into with `WORLDTOKENS_GEMM=coop` until it has been
+    /// validated on hardware) above 64 rows.
+    pub const HARDWARE: Tuning = Tuning {
+        gemm_rows: 4,
+        gemm_wg: 64,
+        gemv_wg: 128,
+        reduce_wg: 128,
+        tiled: Some(crate::kernels::GemmPath::Simt),
+        tiled_min_rows: 64,
+    };
 
     pub fn for_device(t: wgpu::DeviceType) -> Tuning {
         if t == wgpu::DeviceType::Cpu {
@@ -124,6 +139,27 @@ impl Tuning {
         } else {
             Tuning::HARDWARE
         }
+    }
+
+    /// The tuning for this device, with the GEMM choice `WORLDTOKENS_GEMM` may override:
+    /// `register` (gemm.wgsl everywhere), `simt` (the tiled SIMT path), `coop` (cooperative
+    /// matrices where the device has them, else SIMT). An unknown value is an error.
+    pub fn select(t: wgpu::DeviceType, caps: &Caps) -> Result<Tuning> {
+        use crate::kernels::GemmPath;
+        let mut tuning = Tuning::for_device(t);
+        match std::env::var("WORLDTOKENS_GEMM").ok().as_deref() {
+            None | Some("") => {}
+            Some("register") => tuning.tiled = None,
+            Some("simt") => tuning.tiled = Some(GemmPath::Simt),
+            Some("coop") => tuning.tiled = Some(GemmPath::coop_for(caps).unwrap_or(GemmPath::Simt)),
+            Some(other) => {
+                return Err(Error::Device(format!("WORLDTOKENS_GEMM={other}: expected `register`, `simt` or `coop`")))
+            }
+        }
+        if tuning.tiled.is_some() && tuning.tiled_min_rows == 0 {
+            tuning.tiled_min_rows = 64;
+        }
+        Ok(tuning)
     }
 }
 
@@ -159,7 +195,7 @@ impl Engine {
             f16: gpu.has(wgpu::Features::SHADER_F16),
             coop_f16: gpu.coop_f16_size(),
         };
-        let tuning = Tuning::for_device(gpu.info.device_type);
+        let tuning = Tuning::select(gpu.info.device_type, &caps)?;
         let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);
         let health = Arc::new(Health::default());
         health.watch(&gpu.device);

@@ -13,6 +13,8 @@ pub const SOURCES: &[(&str, &str)] = &[
     ("common.wgsl", include_str!("../../shaders/common.wgsl")),
     ("weights.wgsl", include_str!("../../shaders/weights.wgsl")),
     ("reduce.wgsl", include_str!("../../shaders/reduce.wgsl")),
+    ("gemm_params.wgsl", include_str!("../../shaders/gemm_params.wgsl")),
+    ("gemm_norm.wgsl", include_str!("../../shaders/gemm_norm.wgsl")),
     ("gemm.wgsl", include_str!("../../shaders/gemm.wgsl")),
     ("gemm_tiled.wgsl", include_str!("../../shaders/gemm_tiled.wgsl")),
     ("norm.wgsl", include_str!("../../shaders/norm.wgsl")),

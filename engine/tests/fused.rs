@@ -12,7 +12,9 @@
 mod common;
 
 use common::{assert_allclose, assert_close, each};
-use worldtokens_engine::kernels::{self, Activation, Epilogue, FiniteFlag, HeadNorm, Modulation, Norm, NormKind};
+use worldtokens_engine::kernels::{
+    self, Activation, Epilogue, FiniteFlag, GemmPath, HeadNorm, Modulation, Norm, NormKind,
+};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{reference, DType, Engine, Recorder};
 
@@ -81,6 +83,22 @@ fn check(
     bias: bool,
     ep: Epilogue,
 ) {
+    check_on(e, rng, (m, k, n), dtype, pad, pre, bias, ep, None)
+}
+
+/// [`check`] on the engine's GEMM, or with `path` on the tiled kernel's.
+#[allow(clippy::too_many_arguments)]
+fn check_on(
+    e: &Engine,
+    rng: &mut SplitMix64,
+    (m, k, n): (usize, usize, usize),
+    dtype: DType,
+    pad: usize,
+    pre: Pre,
+    bias: bool,
+    ep: Epilogue,
+    path: Option<GemmPath>,
+) {
     let rows_w = if ep.glu { 2 * n } else { n };
     // Large means so a one-pass variance would lose digits.
     let x: Vec<f32> = rng.vec(m * k, 2.0).into_iter().map(|v| v + 3.0).collect();
@@ -111,15 +129,15 @@ fn check(
         Pre::AdaLn(_) => Some(layer(NormKind::Layer, None, None, Some(Modulation { scale: &scale, shift: &shift }))),
         Pre::LayerPlain => Some(layer(NormKind::Layer, None, None, None)),
     };
-    let what = format!("M={m} K={k} N={n} {} pad={pad} {pre:?} bias={bias} {ep:?}", dtype.name());
+    let what = format!("M={m} K={k} N={n} {} pad={pad} {pre:?} bias={bias} {ep:?} {path:?}", dtype.name());
     run(e, |r| {
         let bias = bias.then_some(&bt);
-        match &norm {
-            None => kernels::linear(r, &xt, &wt, bias, &y, ep).unwrap(),
-            Some(nm) => {
-                let flag = Some(FiniteFlag { flags: &flags, slot: 1 });
-                kernels::linear_normed(r, nm, flag, &xt, &wt, bias, &y, ep).unwrap()
-            }
+        let flag = Some(FiniteFlag { flags: &flags, slot: 1 });
+        match (&norm, path) {
+            (None, None) => kernels::linear(r, &xt, &wt, bias, &y, ep).unwrap(),
+            (Some(nm), None) => kernels::linear_normed(r, nm, flag, &xt, &wt, bias, &y, ep).unwrap(),
+            (None, Some(p)) => kernels::linear_tiled(r, &xt, &wt, bias, &y, ep, p).unwrap(),
+            (Some(nm), Some(p)) => kernels::linear_tiled_normed(r, nm, flag, &xt, &wt, bias, &y, ep, p).unwrap(),
         }
     });
     let sc: Vec<f32> = (0..groups).flat_map(|g| md[g * 2 * k..g * 2 * k + k].to_vec()).collect();
@@ -132,7 +150,9 @@ fn check(
         Pre::LayerPlain => reference::norm(&x, k, false, 1e-5, None, None, None),
     };
     let (want, mag) = want(&xn, &w, bias.then_some(&b[..]), (m, k, n), ep);
-    assert_close(&what, &e.read(&y).unwrap(), &want, |i| 1e-5 * mag[i] + 1e-5 * want[i].abs() + 1e-6);
+    // The f16-operand paths round x̂ and W to f16 (engine/tests/gemm_tiled.rs states the bound).
+    let rel = if path.is_some_and(|p| p != GemmPath::Simt) { 2.5e-3 } else { 1e-5 };
+    assert_close(&what, &e.read(&y).unwrap(), &want, |i| rel * mag[i] + 1e-5 * want[i].abs() + 1e-6);
     assert_eq!(e.read(&flags).unwrap(), vec![0.0, 0.0], "{what}: finite input raised the flag");
 }
 
@@ -152,6 +172,25 @@ fn gemm_with_a_fused_norm_matches_reference() {
                 let act = Activation::ALL[(si + pi) % 5];
                 let pad = if (si + pi) % 2 == 0 { 4 } else { 3 };
                 check(e, &mut rng, (m, k, n), dtype, pad, pre, (si + pi) % 3 != 0, Epilogue::act(act));
+            }
+        }
+    });
+}
+
+#[test]
+fn tiled_gemm_with_a_fused_norm_matches_reference() {
+    // The hardware GEMM's norm prologue (its SIMT path and the cooperative path's twin): rows on
+    // both sides of its 128- and 64-row tiles, K past several 16-wide steps and ragged.
+    each(|e| {
+        let mut rng = SplitMix64::new(24);
+        let shapes = [(3, 37, 20), (70, 100, 65), (130, 33, 9)];
+        let pres = [Pre::LayerAffine, Pre::Rms, Pre::AdaLn(1), Pre::LayerPlain];
+        for (si, &shape) in shapes.iter().enumerate() {
+            for (pi, &pre) in pres.iter().enumerate() {
+                let path = [GemmPath::Simt, GemmPath::CoopTwin { cm: 16 }, GemmPath::CoopTwin { cm: 8 }][(si + pi) % 3];
+                let dtype = [DType::F32, DType::BF16][(si + pi) % 2];
+                let ep = if pi == 1 { Epilogue::SWIGLU } else { Epilogue::act(Activation::ALL[(si + pi) % 5]) };
+                check_on(e, &mut rng, shape, dtype, 3, pre, pi % 2 == 0, ep, Some(path));
             }
         }
     });

@@ -64,6 +64,10 @@ params! {
     }
 }
 
+/// The tiled kernel binds the same parameter block (both include gemm_params.wgsl).
+pub(super) const TILED_LAYOUT: super::support::ParamsLayout =
+    super::support::ParamsLayout { shader: "gemm_tiled.wgsl", ..Params::LAYOUT };
+
 /// Several GEMMs of one shape in one dispatch: batch `i` of `count` reads x, W, b and the fused
 /// norm's weight and bias `i` strides on, and writes y `i·y` elements on. Strides are in elements
 /// of the views' buffers (W's in rows); 0 shares a tensor between batches.
@@ -79,13 +83,13 @@ pub struct Batch {
 
 /// Which norm a GEMM fuses before itself (its parts, without the tensors).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
-struct Prologue {
+pub(super) struct Prologue {
     /// 0 none, 1 LayerNorm, 2 RMSNorm (the shader's NORM).
-    kind: u32,
-    affine: bool,
-    bias: bool,
-    modulate: bool,
-    flag: bool,
+    pub kind: u32,
+    pub affine: bool,
+    pub bias: bool,
+    pub modulate: bool,
+    pub flag: bool,
 }
 
 impl Prologue {
@@ -104,7 +108,18 @@ impl Prologue {
 
     /// The norms the models fuse: LayerNorm with weight and bias, RMSNorm with a weight, the
     /// AdaLN-modulated and the plain LayerNorm, each with and without a finite flag.
-    fn all() -> Vec<Prologue> {
+    /// Its shader defines.
+    pub(super) fn defines(self) -> [(&'static str, u32); 5] {
+        [
+            ("NORM", self.kind),
+            ("NAFFINE", self.affine as u32),
+            ("NBIAS", self.bias as u32),
+            ("NMOD", self.modulate as u32),
+            ("FLAG", self.flag as u32),
+        ]
+    }
+
+    pub(super) fn all() -> Vec<Prologue> {
         let mut v = vec![Prologue::default()];
         for flag in [false, true] {
             for (kind, affine, bias, modulate) in
@@ -131,13 +146,11 @@ fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, ep: Epilogue, 
             ("ACT", ep.act.id()),
             ("ACCUM", ep.accumulate as u32),
             ("GLU", ep.glu as u32),
-            ("NORM", norm.kind),
-            ("NAFFINE", norm.affine as u32),
-            ("NBIAS", norm.bias as u32),
-            ("NMOD", norm.modulate as u32),
-            ("FLAG", norm.flag as u32),
             ("W_BINDING", 2),
-        ],
+        ]
+        .into_iter()
+        .chain(norm.defines())
+        .collect::<Vec<_>>(),
     )
 }
 
@@ -232,6 +245,32 @@ fn record(
     ep: Epilogue,
     batch: Option<&Batch>,
 ) -> Result<()> {
+    record_on(rec, x, norm, w, bias, y, ep, batch, Route::Tuned)
+}
+
+/// Which GEMM kernel records a layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Route {
+    /// The engine's tuning: the tiled kernel above its row threshold, else the register kernel.
+    Tuned,
+    /// The tiled kernel on this path, whatever the shape (tests, benchmarks).
+    Tiled(super::gemm_tiled::GemmPath),
+}
+
+/// The shared launcher of both GEMM kernels: the checks, the parameters and the bindings are the
+/// same; only the specialization and the grid differ.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn record_on(
+    rec: &mut Recorder,
+    x: &Tensor,
+    norm: Option<(&Norm, Option<FiniteFlag>)>,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    ep: Epilogue,
+    batch: Option<&Batch>,
+    route: Route,
+) -> Result<()> {
     f32_only(&[(x, "input"), (y, "output")], "linear")?;
     let (m, k) = (x.rows(), x.cols());
     let rows_per_col = if ep.glu { 2 } else { 1 };
@@ -258,9 +297,14 @@ fn record(
     check(!(prologue.kind != 0 && ep.accumulate), || "linear: a fused norm's layer cannot accumulate".into())?;
     let small = m <= SMALL_M;
     let t = rec.engine().tuning;
+    let tiled = match route {
+        Route::Tiled(path) => Some(path),
+        Route::Tuned => t.tiled.filter(|_| m > t.tiled_min_rows as usize),
+    };
     let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
-    let xvec = xv.off % 4 == 0 && xv.stride % 4 == 0;
-    let key = key(&t, small, xvec, w.dtype().wdt()?, bias.is_some(), ep, prologue);
+    // The register kernel reads x as vec4 where it can; the tiled kernel stages it element-wise.
+    let xvec = tiled.is_none() && xv.off % 4 == 0 && xv.stride % 4 == 0;
+    let wdt = w.dtype().wdt()?;
     let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
     let mut params = Params {
         m: u32_of(m, "rows")?,
@@ -346,6 +390,13 @@ fn record(
         params.eps = n.eps;
         params.flag_slot = np.flag_slot;
     }
+    if let Some(path) = tiled {
+        let (key, grid) =
+            super::gemm_tiled::plan(rec.engine(), path, wdt, bias.is_some(), ep, prologue, (m, n), batches)?;
+        let label = format!("linear_tiled {}", w.name());
+        return rec.dispatch(key, &label, &params, bindings, grid);
+    }
+    let key = key(&t, small, xvec, wdt, bias.is_some(), ep, prologue);
     let grid = if small {
         [u32_of(n.div_ceil(4), "linear workgroups")?, 1, batches]
     } else {

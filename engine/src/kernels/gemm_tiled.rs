@@ -4,13 +4,14 @@
 //! (hardware adapters → here, software adapters → `linear`) is not made here; callers pick a
 //! [`GemmPath`].
 
-use super::gemm::Epilogue;
-use super::support::{check, f32_only, params, u32_of, Activation};
-use crate::engine::Caps;
+use super::gemm::{Epilogue, Prologue, Route};
+use super::norm::{FiniteFlag, Norm};
+use super::support::{u32_of, Activation};
+use crate::engine::{Caps, Engine};
 use crate::error::{Error, Result};
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
-use crate::tensor::{DType, Tensor};
+use crate::tensor::Tensor;
 
 /// How the staged tiles are multiplied.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -93,51 +94,34 @@ impl GemmPath {
     }
 }
 
-params! {
-    "gemm_tiled.wgsl",
-    struct TiledParams {
-        m: u32,
-        n: u32,
-        k: u32,
-        x_off: u32,
-        x_stride: u32,
-        w_off: u32,
-        w_stride: u32,
-        y_off: u32,
-        y_stride: u32,
-        b_off: u32,
-        pad0: u32,
-        pad1: u32,
-    }
-}
-
 /// The specialization of one path. `tile16`: the twin stages f16 arrays (needs SHADER_F16);
 /// the cooperative path always does.
-fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, ep: Epilogue) -> Result<KernelKey> {
+fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, ep: Epilogue, norm: Prologue) -> Result<KernelKey> {
     let g = path.geometry()?;
     let (coop, cm) = match path {
         GemmPath::Coop { cm } => (true, cm),
         _ => (false, 0),
     };
-    Ok(KernelKey::new(
-        "gemm_tiled.wgsl",
-        &[
-            ("BM", g.bm),
-            ("BN", g.bn),
-            ("BK", g.bk),
-            ("TM", g.tm),
-            ("HALF", path.half() as u32),
-            ("TILE16", (coop || (path.half() && tile16)) as u32),
-            ("COOP", coop as u32),
-            ("CM", cm),
-            ("WDT", wdt),
-            ("BIAS", bias as u32),
-            ("ACT", ep.act.id()),
-            ("ACCUM", ep.accumulate as u32),
-            ("GLU", ep.glu as u32),
-            ("W_BINDING", 2),
-        ],
-    ))
+    let defines: Vec<(&str, u32)> = [
+        ("BM", g.bm),
+        ("BN", g.bn),
+        ("BK", g.bk),
+        ("TM", g.tm),
+        ("HALF", path.half() as u32),
+        ("TILE16", (coop || (path.half() && tile16)) as u32),
+        ("COOP", coop as u32),
+        ("CM", cm),
+        ("WDT", wdt),
+        ("BIAS", bias as u32),
+        ("ACT", ep.act.id()),
+        ("ACCUM", ep.accumulate as u32),
+        ("GLU", ep.glu as u32),
+        ("W_BINDING", 2),
+    ]
+    .into_iter()
+    .chain(norm.defines())
+    .collect();
+    Ok(KernelKey::new("gemm_tiled.wgsl", &defines))
 }
 
 pub(super) fn keys(c: &Caps) -> Vec<KernelKey> {
@@ -145,10 +129,15 @@ pub(super) fn keys(c: &Caps) -> Vec<KernelKey> {
     for path in GemmPath::all_for(c) {
         for wdt in 0..3 {
             for bias in [false, true] {
-                for act in Activation::ALL {
-                    // Gated units overwrite their output (an MLP's hidden layer).
-                    for (accumulate, glu) in [(false, false), (true, false), (false, true)] {
-                        v.extend(key(path, c.f16, wdt, bias, Epilogue { act, accumulate, glu }));
+                for norm in Prologue::all() {
+                    for act in Activation::ALL {
+                        // Gated units overwrite their output; a layer after a norm never accumulates.
+                        for (accumulate, glu) in [(false, false), (true, false), (false, true)] {
+                            if accumulate && norm.kind != 0 {
+                                continue;
+                            }
+                            v.extend(key(path, c.f16, wdt, bias, Epilogue { act, accumulate, glu }, norm));
+                        }
                     }
                 }
             }
@@ -157,52 +146,19 @@ pub(super) fn keys(c: &Caps) -> Vec<KernelKey> {
     v
 }
 
-/// Record `y = act(x·Wᵀ + b)` (or `y +=` with `accumulate`) on the tiled GEMM. x: (M, K) f32 view,
-/// W: (N, K) weight in f32/f16/bf16 made by `Engine::upload_weight`, b: (N) f32, y: (M, N) f32
-/// view. With `glu`, W is (2N, K) and b (2N), the gate's rows then the up projection's, and
-/// `y = act(x·W_gateᵀ + b_gate) · (x·W_upᵀ + b_up)` (as `linear`). Errors (never panics) on mismatched shapes, a cooperative path this device cannot run, or
-/// a geometry over the adapter's workgroup limits.
-pub fn linear_tiled(
-    rec: &mut Recorder,
-    x: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    y: &Tensor,
-    ep: Epilogue,
+/// The specialization and grid of a tiled GEMM of `m` × `n` outputs (`batches` of them), after
+/// checking that this device can run `path`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn plan(
+    engine: &Engine,
     path: GemmPath,
-) -> Result<()> {
-    f32_only(&[(x, "input"), (y, "output")], "linear_tiled")?;
-    let (m, k) = (x.rows(), x.cols());
-    let rows_per_col = if ep.glu { 2 } else { 1 };
-    check(w.rows().is_multiple_of(rows_per_col), || {
-        format!(
-            "linear_tiled: a gated unit's weight `{}` needs an even row count (gate | up), has {}",
-            w.name(),
-            w.rows()
-        )
-    })?;
-    check(!(ep.glu && ep.accumulate), || "linear_tiled: a gated unit cannot accumulate into its output".into())?;
-    let n = w.rows() / rows_per_col;
-    check(w.cols() == k, || {
-        format!(
-            "linear_tiled: input `{}` has {k} columns but weight `{}` is {:?} (out, in)",
-            x.name(),
-            w.name(),
-            w.shape()
-        )
-    })?;
-    check(y.rows() == m && y.cols() == n, || {
-        format!("linear_tiled: output `{}` is {:?}, expected ({m}, {n})", y.name(), y.shape())
-    })?;
-    check(w.row_stride().is_multiple_of(8) && w.offset().is_multiple_of(8), || {
-        format!("linear_tiled: weight `{}` rows are not 8-aligned; upload it with Engine::upload_weight", w.name())
-    })?;
-    if let Some(b) = bias {
-        b.expect_dtype(DType::F32, "linear_tiled bias")?;
-        let len = n * rows_per_col;
-        check(b.len() == len, || format!("linear_tiled: bias `{}` has {} values, expected {len}", b.name(), b.len()))?;
-    }
-    let engine = rec.engine();
+    wdt: u32,
+    bias: bool,
+    ep: Epilogue,
+    norm: Prologue,
+    (m, n): (usize, usize),
+    batches: u32,
+) -> Result<(KernelKey, [u32; 3])> {
     let caps = engine.caps;
     if let GemmPath::Coop { cm } = path {
         if caps.coop_f16 != Some(cm) {
@@ -217,7 +173,7 @@ pub fn linear_tiled(
     }
     let g = path.geometry()?;
     let limits = engine.limits();
-    let bytes = path.workgroup_bytes(g, caps.f16);
+    let bytes = path.workgroup_bytes(g, caps.f16) + if norm.kind != 0 { 8 * g.bm + 4 * g.invocations() } else { 0 };
     if g.invocations() > limits.max_compute_invocations_per_workgroup
         || g.invocations() > limits.max_compute_workgroup_size_x
         || bytes > limits.max_compute_workgroup_storage_size
@@ -230,36 +186,45 @@ pub fn linear_tiled(
             limits.max_compute_workgroup_storage_size
         )));
     }
-    let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
-    let key = key(path, caps.f16, w.dtype().wdt()?, bias.is_some(), ep)?;
-    let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
-    let mut b_off = 0;
-    if let Some(b) = bias {
-        let bv = rec.view(b)?;
-        b_off = bv.off;
-        bindings.push((4, bv));
-    }
-    let params = TiledParams {
-        m: u32_of(m, "rows")?,
-        n: u32_of(n, "out features")?,
-        k: u32_of(k, "in features")?,
-        x_off: xv.off,
-        x_stride: xv.stride,
-        w_off: wv.off,
-        w_stride: wv.stride,
-        y_off: yv.off,
-        y_stride: yv.stride,
-        b_off,
-        pad0: 0,
-        pad1: 0,
-    };
+    let key = key(path, caps.f16, wdt, bias, ep, norm)?;
     // A gated unit's tile holds gate and up rows: half as many outputs.
-    let out_cols = (g.bn / rows_per_col as u32) as usize;
+    let out_cols = (g.bn / if ep.glu { 2 } else { 1 }) as usize;
     let grid = [
         u32_of(n.div_ceil(out_cols), "linear_tiled column tiles")?,
         u32_of(m.div_ceil(g.bm as usize), "linear_tiled row tiles")?,
-        1,
+        batches,
     ];
-    let label = format!("linear_tiled {}", w.name());
-    rec.dispatch(key, &label, &params, bindings, grid)
+    Ok((key, grid))
+}
+
+/// Record `y = act(x·Wᵀ + b)` (or `y +=` with `accumulate`) on the tiled GEMM's `path`, whatever
+/// the engine's tuning would choose: [`linear`](super::linear)'s arguments and checks (with
+/// `glu`, W is (2N, K) and b (2N)). Errors (never panics) on mismatched shapes, a cooperative
+/// path this device cannot run, or a geometry over the adapter's workgroup limits.
+pub fn linear_tiled(
+    rec: &mut Recorder,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    ep: Epilogue,
+    path: GemmPath,
+) -> Result<()> {
+    super::gemm::record_on(rec, x, None, w, bias, y, ep, None, Route::Tiled(path))
+}
+
+/// [`linear_tiled`] of `norm(x)` (see [`linear_normed`](super::linear_normed)).
+#[allow(clippy::too_many_arguments)]
+pub fn linear_tiled_normed(
+    rec: &mut Recorder,
+    norm: &Norm,
+    flag: Option<FiniteFlag>,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    ep: Epilogue,
+    path: GemmPath,
+) -> Result<()> {
+    super::gemm::record_on(rec, x, Some((norm, flag)), w, bias, y, ep, None, Route::Tiled(path))
 }

@@ -13,7 +13,7 @@ mod support;
 pub use attention::{attention, Attention, Mask};
 pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
 pub use gemm::{linear, linear_batched, linear_normed, Batch, Epilogue};
-pub use gemm_tiled::{linear_tiled, GemmPath, TileGeometry};
+pub use gemm_tiled::{linear_tiled, linear_tiled_normed, GemmPath, TileGeometry};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
@@ -48,7 +48,7 @@ pub const PARAMS_LAYOUTS: &[ParamsLayout] = &[
     attention::Params::LAYOUT,
     elementwise::Params::LAYOUT,
     gemm::Params::LAYOUT,
-    gemm_tiled::TiledParams::LAYOUT,
+    gemm::TILED_LAYOUT,
     norm::Params::LAYOUT,
     rope::Params::LAYOUT,
     rows::RowParams::LAYOUT,

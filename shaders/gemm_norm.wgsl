@@ -1,0 +1,46 @@
+// The norm a GEMM fuses before itself (NORM: 1 LayerNorm, 2 RMSNorm; NAFFINE, NBIAS, NMOD; FLAG):
+// its bindings, and one x value through it given its row's statistics (mean, inverse deviation).
+// Included by both GEMM kernels after gemm_params.wgsl; each computes the statistics of its rows
+// in its own prologue.
+
+#if NAFFINE
+@group(0) @binding(5) var<storage, read> nw: array<f32>;
+#endif
+#if NBIAS
+@group(0) @binding(6) var<storage, read> nb: array<f32>;
+#endif
+#if NMOD
+@group(0) @binding(7) var<storage, read> md: array<f32>;
+#endif
+#if FLAG
+@group(0) @binding(8) var<storage, read_write> flags: array<atomic<u32>>;
+#endif
+
+fn norm_value(x: f32, row: u32, k: u32, st: vec2<f32>) -> f32 {
+#if NORM
+    var v = (x - st.x) * st.y;
+#if NAFFINE
+    v *= nw[nwo + k];
+#endif
+#if NBIAS
+    v += nb[nbo + k];
+#endif
+#if NMOD
+    let mrow = select(0u, (row / max(p.mod_group, 1u)) * p.mod_stride, p.mod_stride != 0u);
+    v = v * (1.0 + md[p.scale_off + mrow + k]) + md[p.shift_off + mrow + k];
+#endif
+    return v;
+#else
+    return x;
+#endif
+}
+
+// Raise the flag when a row's sum of squares is not finite (by the bits: an all-ones exponent is
+// an infinity or a NaN).
+fn flag_squares(sq: f32) {
+#if FLAG
+    if ((bitcast<u32>(sq) & 0x7f800000u) == 0x7f800000u) {
+        atomicOr(&flags[p.flag_slot], 0x3f800000u);
+    }
+#endif
+}
