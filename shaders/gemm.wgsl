@@ -136,6 +136,7 @@ fn store(row: u32, col: u32, acc: f32, up: f32) {
 #else
     y[i] = v;
 #endif
+    euler_step(row, col, v);
 }
 
 // Element offsets of the four W rows this invocation reads, from row `first` on (clamped: columns

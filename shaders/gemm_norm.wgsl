@@ -1,5 +1,6 @@
 // The norm a GEMM fuses before itself (NORM: 1 LayerNorm, 2 RMSNorm; NAFFINE, NBIAS, NMOD; FLAG):
-// its bindings, and one x value through it given its row's statistics (mean, inverse deviation).
+// its bindings, and one x value through it given its row's statistics (mean, inverse deviation);
+// and the EULER epilogue's second output.
 // Included by both GEMM kernels after gemm_params.wgsl; each computes the statistics of its rows
 // in its own prologue.
 
@@ -15,6 +16,18 @@
 #if FLAG
 @group(0) @binding(8) var<storage, read_write> flags: array<atomic<u32>>;
 #endif
+
+#if EULER
+@group(0) @binding(9) var<storage, read_write> ex: array<f32>;
+#endif
+
+// The EULER epilogue's second output for element (row, col) of value v.
+fn euler_step(row: u32, col: u32, v: f32) {
+#if EULER
+    let i = p.e_off + row * p.e_stride + col;
+    ex[i] += p.e_scale * v;
+#endif
+}
 
 fn norm_value(x: f32, row: u32, k: u32, st: vec2<f32>) -> f32 {
 #if NORM

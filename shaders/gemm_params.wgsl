@@ -30,9 +30,11 @@ struct Params {
     y_bs: u32,
     b_bs: u32,
     n_bs: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
+    // EULER: the second output x += e_scale · y (an Euler step of the flow in the GEMM that
+    // computes its velocity), at element e_off, row stride e_stride.
+    e_off: u32,
+    e_stride: u32,
+    e_scale: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

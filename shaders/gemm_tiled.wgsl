@@ -348,6 +348,7 @@ fn store(row: u32, col: u32, acc: f32, up: f32) {
 #else
     y[i] = v;
 #endif
+    euler_step(row, col, v);
 }
 
 #if HALF

@@ -113,6 +113,9 @@ pub struct Tuning {
     /// rows; `None` keeps every GEMM on the register kernel (gemm.wgsl).
     pub tiled: Option<crate::kernels::GemmPath>,
     pub tiled_min_rows: u32,
+    /// Attention on the flash kernel (flash.wgsl, q/k norm and RoPE fused) instead of
+    /// attention.wgsl (one query row per invocation, which suits software rasterizers).
+    pub flash: bool,
 }
 
 impl Tuning {
@@ -120,7 +123,7 @@ impl Tuning {
     /// lanes: uniform row loads and few large workgroups win there, and shared-memory tiling
     /// loses (docs/BENCHMARKS.md).
     pub const SOFTWARE: Tuning =
-        Tuning { gemm_rows: 8, gemm_wg: 64, gemv_wg: 64, reduce_wg: 64, tiled: None, tiled_min_rows: 0 };
+        Tuning { gemm_rows: 8, gemm_wg: 64, gemv_wg: 64, reduce_wg: 64, tiled: None, tiled_min_rows: 0, flash: false };
     /// Hardware GPUs: more, smaller workgroups to fill the machine, and the tiled GEMM (SIMT;
     /// its cooperative-matrix path is opted into with `WORLDTOKENS_GEMM=coop` until it has been
     /// validated on hardware) above 64 rows.
@@ -131,6 +134,7 @@ impl Tuning {
         reduce_wg: 128,
         tiled: Some(crate::kernels::GemmPath::Simt),
         tiled_min_rows: 64,
+        flash: true,
     };
 
     pub fn for_device(t: wgpu::DeviceType) -> Tuning {

@@ -41,6 +41,7 @@ pub fn attention_graph(e: &Engine, case: &AttentionCase) -> Result<Graph> {
         head_dim: d,
         scale: 1.0 / (d as f32).sqrt(),
         mask: Mask { causal: causal.then_some(0), ranges: ranges.as_deref(), key_mask: None },
+        prep: None,
     };
     let mut rec = e.recorder();
     kernels::attention(&mut rec, &spec, &q, &k, &v, &o)?;

@@ -20,6 +20,7 @@ pub const SOURCES: &[(&str, &str)] = &[
     ("norm.wgsl", include_str!("../../shaders/norm.wgsl")),
     ("rope.wgsl", include_str!("../../shaders/rope.wgsl")),
     ("attention.wgsl", include_str!("../../shaders/attention.wgsl")),
+    ("flash.wgsl", include_str!("../../shaders/flash.wgsl")),
     ("elementwise.wgsl", include_str!("../../shaders/elementwise.wgsl")),
     ("rows.wgsl", include_str!("../../shaders/rows.wgsl")),
     ("sinusoid.wgsl", include_str!("../../shaders/sinusoid.wgsl")),

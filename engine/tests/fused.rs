@@ -4,7 +4,8 @@
 //! * the GEMM with a norm prologue (LayerNorm with weight and bias, RMSNorm, AdaLN broadcast and
 //!   per row, plain LayerNorm), and its finite flag;
 //! * the gated GEMM (SwiGLU and GELU gates, with and without bias, with a fused norm);
-//! * per-head RMSNorm + RoPE in one kernel (q and k heads with their own weights).
+//! * per-head RMSNorm + RoPE in one kernel (q and k heads with their own weights), and fused into
+//!   attention (both routes: the flash kernel's staging, and rope-then-attention).
 //!
 //! Tolerance as kernels.rs's GEMM: |err| ≤ 1e-5·Σ|x̂·w| + 1e-5·|y| + 1e-6, where x̂ is the normed
 //! input (f32 statistics, as the norm kernel); norm + RoPE ≤ 1e-5 absolute + 1e-5 relative.
@@ -13,7 +14,8 @@ mod common;
 
 use common::{assert_allclose, assert_close, each};
 use worldtokens_engine::kernels::{
-    self, Activation, Epilogue, FiniteFlag, GemmPath, HeadNorm, Modulation, Norm, NormKind,
+    self, Activation, Attention, Epilogue, FiniteFlag, GemmPath, HeadNorm, Mask, Modulation, Norm, NormKind, QProj,
+    QkPrep,
 };
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{reference, DType, Engine, Recorder};
@@ -273,6 +275,153 @@ fn head_norm_and_rope_match_reference() {
                 &x[row * cols + (qh + kh) * d..(row + 1) * cols],
                 "{what}: v changed"
             );
+        }
+    });
+}
+
+#[test]
+fn attention_with_qk_norm_and_rope_matches_reference() {
+    // The text model's attention (q_norm, k_norm, MRoPE, causal GQA) and the vision tower's (2-D
+    // RoPE, one image per segment) on q | k | v columns, through both routes: the flash kernel
+    // with the preparation fused, and the engine's choice (on a software adapter: one rope
+    // dispatch in place, then attention.wgsl).
+    each(|e| {
+        let mut rng = SplitMix64::new(25);
+        // (rows, q heads, kv heads, head_dim, q/k norm, segments)
+        let cases: [(usize, usize, usize, usize, bool, Option<Vec<usize>>); 3] =
+            [(37, 4, 2, 16, true, None), (20, 2, 2, 64, false, Some(vec![12, 8])), (9, 2, 1, 128, true, None)];
+        for (s, qh, kh, d, with_norm, segments) in cases {
+            let cols = (qh + 2 * kh) * d;
+            let x = rng.vec(s * cols, 2.0);
+            let (wq, wk) = (rng.vec(d, 1.0), rng.vec(d, 1.0));
+            let (cos, sin) = (rng.vec(s * d / 2, 1.0), rng.vec(s * d / 2, 1.0));
+            let (wqt, wkt) = (e.upload("q_norm", &[d], &wq).unwrap(), e.upload("k_norm", &[d], &wk).unwrap());
+            let (ct, st) = (e.upload("cos", &[s, d / 2], &cos).unwrap(), e.upload("sin", &[s, d / 2], &sin).unwrap());
+            // Reference: each q and k head normed, then rotated, then attention.
+            let mut qk = Vec::new();
+            for row in 0..s {
+                let mut normed = Vec::new();
+                for h in 0..qh + kh {
+                    let head = &x[row * cols + h * d..row * cols + (h + 1) * d];
+                    let w = if h < qh { &wq } else { &wk };
+                    let n: Vec<f64> = match with_norm {
+                        true => reference::norm(head, d, true, 1e-6, Some(w), None, None),
+                        false => head.iter().map(|&v| v as f64).collect(),
+                    };
+                    normed.extend(n.iter().map(|&v| v as f32));
+                }
+                let (c, sn) = (&cos[row * d / 2..(row + 1) * d / 2], &sin[row * d / 2..(row + 1) * d / 2]);
+                qk.extend(reference::rope(&normed, 1, qh + kh, d, c, sn).iter().map(|&v| v as f32));
+            }
+            let take = |from: usize, heads: usize, src: &[f32], width: usize| -> Vec<f32> {
+                (0..s).flat_map(|r| src[r * width + from * d..r * width + (from + heads) * d].to_vec()).collect()
+            };
+            let (q, k) = (take(0, qh, &qk, (qh + kh) * d), take(qh, kh, &qk, (qh + kh) * d));
+            let v = take(qh + kh, kh, &x, cols);
+            let ranges = segments.as_ref().map(|l| Mask::segments(l));
+            let visible = |i: usize, j: usize| match &ranges {
+                Some(r) => j >= r[i].0 && j < r[i].1,
+                None => j <= i,
+            };
+            let want = reference::attention(&q, &k, &v, s, s, qh, kh, d, 1.0 / (d as f32).sqrt(), visible);
+            for flash in [false, true] {
+                let xt = e.upload("qkv", &[s, cols], &x).unwrap();
+                let o = e.zeros("o", &[s, qh * d]).unwrap();
+                e.poison(&o).unwrap();
+                let qkt = xt.slice_cols(0, (qh + kh) * d).unwrap();
+                let norm = with_norm.then_some(HeadNorm { q: &wqt, k: &wkt, q_heads: qh, eps: 1e-6 });
+                let spec = Attention {
+                    heads: qh,
+                    kv_heads: kh,
+                    head_dim: d,
+                    scale: 1.0 / (d as f32).sqrt(),
+                    mask: Mask { causal: ranges.is_none().then_some(0), ranges: ranges.as_deref(), key_mask: None },
+                    prep: Some(QkPrep { qk: &qkt, cos: &ct, sin: &st, norm }),
+                };
+                let (qv, kv, vv) = (
+                    xt.slice_cols(0, qh * d).unwrap(),
+                    xt.slice_cols(qh * d, kh * d).unwrap(),
+                    xt.slice_cols((qh + kh) * d, kh * d).unwrap(),
+                );
+                run(e, |r| match flash {
+                    false => kernels::attention(r, &spec, &qv, &kv, &vv, &o).unwrap(),
+                    true => kernels::attention_flash(r, &spec, &qv, &kv, &vv, &o).unwrap(),
+                });
+                let what = format!("attention with prep s={s} h={qh}/{kh} d={d} norm={with_norm} flash={flash}");
+                assert_allclose(&what, &e.read(&o).unwrap(), &want, 2e-5, 1e-4);
+            }
+        }
+    });
+}
+
+#[test]
+fn attention_with_projected_queries_matches_reference() {
+    // The DiT's cross-attention: q = AdaLN(x)·W_qᵀ + b_q projected inside the attention (flash),
+    // or by a GEMM first (the engine's route on a software adapter), over cached K/V with padded
+    // keys; the norm's flag stays down on finite input.
+    each(|e| {
+        let mut rng = SplitMix64::new(26);
+        for (s, kin, heads, d, skv, dtype) in [(41, 48, 3, 16, 33, DType::BF16), (5, 37, 2, 64, 20, DType::F32)] {
+            let x = rng.vec(s * kin, 2.0);
+            let md = rng.vec(2 * kin, 0.5);
+            let w: Vec<f32> = rng.vec(heads * d * kin, 0.3).into_iter().map(|v| dtype.round(v)).collect();
+            let b = rng.vec(heads * d, 0.5);
+            let (k, v) = (rng.vec(skv * heads * d, 1.0), rng.vec(skv * heads * d, 1.0));
+            let keep: Vec<u32> = (0..skv).map(|j| u32::from(j % 5 != 2)).collect();
+            let xt = e.upload("x", &[s, kin], &x).unwrap();
+            let mdt = e.upload("modulation", &[1, 2 * kin], &md).unwrap();
+            let (scale, shift) = (mdt.slice_cols(0, kin).unwrap(), mdt.slice_cols(kin, kin).unwrap());
+            let wt = e.upload_weight("to_q", &[heads * d, kin], dtype, &w).unwrap();
+            let bt = e.upload("to_q.bias", &[heads * d], &b).unwrap();
+            let (kt, vt) =
+                (e.upload("k", &[skv, heads * d], &k).unwrap(), e.upload("v", &[skv, heads * d], &v).unwrap());
+            let mask = e.upload_u32("keep", &keep).unwrap();
+            let xn = reference::norm(&x, kin, false, 1e-5, None, None, Some((&md[..kin], &md[kin..], 1)));
+            let q: Vec<f32> = (0..s * heads * d)
+                .map(|i| {
+                    let (r, c) = (i / (heads * d), i % (heads * d));
+                    ((0..kin).map(|j| xn[r * kin + j] * w[c * kin + j] as f64).sum::<f64>() + b[c] as f64) as f32
+                })
+                .collect();
+            let want =
+                reference::attention(&q, &k, &v, s, skv, heads, heads, d, 1.0 / (d as f32).sqrt(), |_, j| keep[j] != 0);
+            for flash in [false, true] {
+                let qs = e.zeros("q", &[s, heads * d]).unwrap();
+                let o = e.zeros("o", &[s, heads * d]).unwrap();
+                e.poison(&o).unwrap();
+                let flags = e.zeros("flags", &[1, 2]).unwrap();
+                let norm = Norm {
+                    kind: NormKind::Layer,
+                    eps: 1e-5,
+                    weight: None,
+                    bias: None,
+                    modulation: Some(Modulation { scale: &scale, shift: &shift }),
+                };
+                let proj = QProj {
+                    x: &xt,
+                    norm: Some(norm),
+                    flag: Some(FiniteFlag { flags: &flags, slot: 1 }),
+                    weight: &wt,
+                    bias: &bt,
+                    q: &qs,
+                };
+                let spec = Attention {
+                    heads,
+                    kv_heads: heads,
+                    head_dim: d,
+                    scale: 1.0 / (d as f32).sqrt(),
+                    mask: Mask { key_mask: Some(&mask), ..Mask::default() },
+                    prep: None,
+                };
+                run(e, |r| match flash {
+                    false => kernels::attention_projected(r, &spec, &proj, &kt, &vt, &o).unwrap(),
+                    true => kernels::attention_projected_flash(r, &spec, &proj, &kt, &vt, &o).unwrap(),
+                });
+                let what =
+                    format!("projected-q attention s={s} K={kin} h={heads} d={d} {} flash={flash}", dtype.name());
+                assert_allclose(&what, &e.read(&o).unwrap(), &want, 2e-5, 1e-4);
+                assert_eq!(e.read(&flags).unwrap(), vec![0.0, 0.0], "{what}: finite input raised the flag");
+            }
         }
     });
 }

@@ -36,8 +36,14 @@ fn replay_is_identical_and_creates_nothing() {
         rec.region("attention");
         kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
         kernels::linear(&mut rec, &h, &wqkv_t, None, &qkv, Epilogue::NONE).unwrap();
-        let spec =
-            Attention { heads, kv_heads: heads, head_dim: hd, scale: 1.0 / (hd as f32).sqrt(), mask: Mask::default() };
+        let spec = Attention {
+            heads,
+            kv_heads: heads,
+            head_dim: hd,
+            scale: 1.0 / (hd as f32).sqrt(),
+            mask: Mask::default(),
+            prep: None,
+        };
         let (q, k, v) =
             (qkv.slice_cols(0, d).unwrap(), qkv.slice_cols(d, d).unwrap(), qkv.slice_cols(2 * d, d).unwrap());
         kernels::attention(&mut rec, &spec, &q, &k, &v, &att).unwrap();

@@ -360,8 +360,8 @@ fn attention_matches_reference() {
                 head_dim: a.d,
                 scale: 1.0 / (a.d as f32).sqrt(),
                 mask: Mask { causal: a.causal.then_some(0), ranges: ranges.as_deref(), key_mask: mask.as_ref() },
+                prep: None,
             };
-            run(e, |r| kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap());
             let want = reference::attention(&q, &k, &v, a.sq, a.skv, a.heads, a.kv_heads, a.d, spec.scale, |i, j| {
                 let seg_ok = a.segments.is_none() || {
                     let (lo, hi) = seg_of(i);
@@ -369,12 +369,20 @@ fn attention_matches_reference() {
                 };
                 seg_ok && (!a.causal || j <= i) && keep[j] != 0
             });
-            let what = format!(
-                "attention sq={} skv={} h={}/{} d={} causal={} seg={:?} pad={}",
-                a.sq, a.skv, a.heads, a.kv_heads, a.d, a.causal, a.segments, a.key_pad
-            );
-            assert_allclose(&what, &e.read(&ot).unwrap(), &want, 2e-5, 1e-4);
-            ot.assert_padding_untouched(e, &what);
+            // Both kernels: the engine's choice for this adapter, and the flash kernel.
+            for flash in [false, true] {
+                e.poison(&ot).unwrap();
+                run(e, |r| match flash {
+                    false => kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap(),
+                    true => kernels::attention_flash(r, &spec, &qt, &kt, &vt, &ot).unwrap(),
+                });
+                let what = format!(
+                    "attention sq={} skv={} h={}/{} d={} causal={} seg={:?} pad={} flash={flash}",
+                    a.sq, a.skv, a.heads, a.kv_heads, a.d, a.causal, a.segments, a.key_pad
+                );
+                assert_allclose(&what, &e.read(&ot).unwrap(), &want, 2e-5, 1e-4);
+                ot.assert_padding_untouched(e, &what);
+            }
         }
     });
 }
@@ -387,7 +395,7 @@ fn attention_refuses_what_llvmpipe_would_cut_short() {
     let e = engine(Setup::Features);
     let (q, k) = (e.zeros("q", &[1, 256]).unwrap(), e.zeros("k", &[1200, 256]).unwrap());
     let o = e.zeros("o", &[1, 256]).unwrap();
-    let spec = Attention { heads: 1, kv_heads: 1, head_dim: 256, scale: 1.0, mask: Mask::default() };
+    let spec = Attention { heads: 1, kv_heads: 1, head_dim: 256, scale: 1.0, mask: Mask::default(), prep: None };
     let r = kernels::attention(&mut e.recorder(), &spec, &q, &k, &k, &o);
     if e.gpu.info.driver.contains("llvmpipe") {
         let err = r.unwrap_err().to_string();
@@ -454,6 +462,7 @@ fn attention_row_without_keys_is_zero() {
             head_dim: 8,
             scale: 1.0,
             mask: Mask { key_mask: Some(&mask), ..Default::default() },
+            prep: None,
         };
         run(e, |r| kernels::attention(r, &spec, &q, &k, &k, &o).unwrap());
         assert_eq!(e.read(&o).unwrap(), vec![0.0; 16]);

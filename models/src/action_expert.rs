@@ -445,8 +445,9 @@ impl ActionExpert {
                 }
             };
             let flag = flags.map(|flags| FiniteFlag { flags, slot: k });
-            self.velocity(rec, &cond, row, opts.encoder_mask, &s, velocity, flag)?;
-            kernels::euler_step(rec, 1.0 / steps as f32, velocity, &s.x)?;
+            // The velocity's last GEMM also takes the Euler step x += v / steps.
+            let euler = kernels::Euler { target: &s.x, dt: 1.0 / steps as f32 };
+            self.velocity(rec, &cond, row, opts.encoder_mask, &s, velocity, euler, flag)?;
         }
         kernels::copy(rec, &s.x, &io.actions)?;
         Ok(io)
@@ -478,7 +479,8 @@ impl ActionExpert {
         Ok(())
     }
 
-    /// One flow step's velocity from the sample `s.x`, conditioning row `row`.
+    /// One flow step's velocity from the sample `s.x`, conditioning row `row`, and the step's
+    /// `euler` update of `s.x` by it.
     #[allow(clippy::too_many_arguments)]
     fn velocity(
         &self,
@@ -488,6 +490,7 @@ impl ActionExpert {
         encoder_mask: Option<&Tensor>,
         s: &Scratch,
         velocity: &Tensor,
+        euler: kernels::Euler,
         flag: Option<FiniteFlag>,
     ) -> Result<()> {
         let (d, h) = (self.cfg.hidden_size, self.cfg.action_horizon);
@@ -515,6 +518,8 @@ impl ActionExpert {
         let (scale, shift) = self.norm_out.scale_shift(&cond.out_mod.slice_rows(row, 1)?)?;
         let x = Input::normed(&actions, self.norm_out.spec(&scale, &shift), flag);
         self.proj_out_2.record_input(rec, x, &s.output, Epilogue::NONE)?;
-        self.action_decoder.record(rec, &s.output, &s.decoder_hidden, velocity, Epilogue::NONE)
+        let dec = &self.action_decoder;
+        dec.fc1.record(rec, &s.output, &s.decoder_hidden, Epilogue::act(dec.act))?;
+        dec.fc2.record_euler(rec, &s.decoder_hidden, velocity, euler)
     }
 }

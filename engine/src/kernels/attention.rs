@@ -42,6 +42,23 @@ pub struct Attention<'a> {
     /// Usually 1/√head_dim.
     pub scale: f32,
     pub mask: Mask<'a>,
+    /// What q and k go through before the scores, if anything.
+    pub prep: Option<QkPrep<'a>>,
+}
+
+/// The per-head norm and rotary embedding of q and k before the scores (the text model's q_norm,
+/// k_norm and MRoPE; the vision tower's 2-D RoPE), for self-attention (query row i and key row i
+/// are the same position, row i of the tables). The flash kernel applies them as it stages q and
+/// k; otherwise they are recorded first, in place, as one [`super::rope_normed`] (or
+/// [`super::rope`]) dispatch over `qk`, the adjacent q | k columns the q and k views lie in.
+#[derive(Clone, Copy, Debug)]
+pub struct QkPrep<'a> {
+    pub qk: &'a Tensor,
+    /// (rows, head_dim / 2) angle tables.
+    pub cos: &'a Tensor,
+    pub sin: &'a Tensor,
+    /// Per-head RMSNorm weights (q heads, then k heads), when there is one.
+    pub norm: Option<super::rope::HeadNorm<'a>>,
 }
 
 params! {
@@ -70,12 +87,18 @@ params! {
 const WG: u32 = 64;
 /// Loop iterations llvmpipe allows one invocation (Mesa's `LP_MAX_TGSI_LOOP_ITERATIONS`).
 pub const LLVMPIPE_LOOP_LIMIT: usize = 65535;
+
+/// Whether the engine runs on llvmpipe (whose loop limit the launchers respect).
+pub(super) fn on_llvmpipe(rec: &Recorder) -> bool {
+    let info = &rec.engine().gpu.info;
+    info.device_type == wgpu::DeviceType::Cpu && info.driver.contains("llvmpipe")
+}
 /// Keys per tile: the running maximum (and the accumulator rescale) is updated once per tile.
 const BK: u32 = 16;
 /// head_dim buckets: private arrays are sized by the bucket, not by the largest head_dim.
-const D_BUCKETS: [u32; 3] = [64, 128, 256];
+pub(super) const D_BUCKETS: [u32; 3] = [64, 128, 256];
 
-fn bucket(head_dim: usize) -> u32 {
+pub(super) fn bucket(head_dim: usize) -> u32 {
     D_BUCKETS.into_iter().find(|&b| head_dim as u32 <= b).unwrap_or(MAX_HEAD_DIM as u32)
 }
 
@@ -108,8 +131,60 @@ pub(super) fn keys() -> Vec<KernelKey> {
 }
 
 /// Record `o = softmax(q·kᵀ·scale + mask)·v` per head. q: (Sq, heads·D), k and v: (Skv, kv_heads·D),
-/// o: (Sq, heads·D); any may be column views of fused projections.
+/// o: (Sq, heads·D); any may be column views of fused projections. The engine's tuning picks the
+/// kernel: the flash kernel on hardware adapters, attention.wgsl on software ones.
 pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
+    check_args(a, q, k, v, o)?;
+    if rec.engine().tuning.flash {
+        return super::flash::record(rec, a, q, k, v, o);
+    }
+    if let Some(prep) = &a.prep {
+        let heads = a.heads + a.kv_heads;
+        match &prep.norm {
+            Some(n) => super::rope::rope_normed(rec, prep.qk, heads, a.head_dim, n, prep.cos, prep.sin)?,
+            None => super::rope::rope(rec, prep.qk, heads, a.head_dim, prep.cos, prep.sin)?,
+        }
+    }
+    record(rec, a, q, k, v, o)
+}
+
+/// Bind the mask's key ranges (per row, then the union per block of `block` query rows: the loop
+/// bounds of that block's workgroup) at 5 and its key mask at 6, after checking them.
+pub(super) fn bind_masks(
+    rec: &mut Recorder,
+    a: &Attention,
+    q: &Tensor,
+    sq: usize,
+    skv: usize,
+    block: usize,
+    bindings: &mut Vec<(u32, crate::graph::View)>,
+) -> Result<()> {
+    if let Some(r) = a.mask.ranges {
+        check(r.len() == sq, || format!("attention: {} key ranges for {sq} query rows", r.len()))?;
+        check(r.iter().all(|&(lo, hi)| lo <= hi && hi <= skv), || {
+            format!("attention: a key range exceeds {skv} keys")
+        })?;
+        let mut words: Vec<u32> = r.iter().flat_map(|&(lo, hi)| [lo as u32, hi as u32]).collect();
+        for chunk in r.chunks(block) {
+            let lo = chunk.iter().map(|x| x.0).min().unwrap_or(0);
+            let hi = chunk.iter().map(|x| x.1).max().unwrap_or(0);
+            words.extend([lo as u32, hi as u32]);
+        }
+        let t = rec.engine().upload_u32(&format!("{} key ranges", q.name()), &words)?;
+        bindings.push((5, rec.view(&t)?));
+    }
+    if let Some(m) = a.mask.key_mask {
+        m.expect_dtype(DType::U32, "attention key mask")?;
+        check(m.len() == skv, || format!("attention: key mask `{}` has {} values, expected {skv}", m.name(), m.len()))?;
+        let mv = rec.view(m)?;
+        check(mv.off == 0, || "attention: key mask must start its buffer".into())?;
+        bindings.push((6, mv));
+    }
+    Ok(())
+}
+
+/// The checks every attention kernel makes of its arguments.
+pub(super) fn check_args(a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
     f32_only(&[(q, "q"), (k, "k"), (v, "v"), (o, "output")], "attention")?;
     let (sq, skv, d) = (q.rows(), k.rows(), a.head_dim);
     check(d > 0 && d <= MAX_HEAD_DIM && d % 4 == 0, || {
@@ -139,6 +214,26 @@ pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &
         )
     })?;
     check(skv > 0, || "attention: no keys".into())?;
+    if let Some(p) = &a.prep {
+        check(sq == skv && p.cos.rows() == sq, || {
+            format!("attention: q/k preparation needs self-attention with one table row per position ({sq} × {skv})")
+        })?;
+        check(p.qk.rows() == sq && p.qk.cols() == (a.heads + a.kv_heads) * d, || {
+            format!(
+                "attention: q | k view `{}` {:?} must be ({sq}, ({} + {})·{d})",
+                p.qk.name(),
+                p.qk.shape(),
+                a.heads,
+                a.kv_heads
+            )
+        })?;
+    }
+    Ok(())
+}
+
+fn record(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
+    check_args(a, q, k, v, o)?;
+    let (sq, skv, d) = (q.rows(), k.rows(), a.head_dim);
     // llvmpipe (Mesa's software rasterizer) ends every loop of an invocation once the invocation
     // has run 65535 loop iterations in total, silently; refuse shapes that would get there rather
     // than return wrong numbers.
@@ -174,28 +269,7 @@ pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &
         pad0: 0,
     };
     let mut bindings: Vec<_> = views.into_iter().enumerate().map(|(i, v)| (i as u32 + 1, v)).collect();
-    if let Some(r) = a.mask.ranges {
-        check(r.len() == sq, || format!("attention: {} key ranges for {sq} query rows", r.len()))?;
-        check(r.iter().all(|&(lo, hi)| lo <= hi && hi <= skv), || {
-            format!("attention: a key range exceeds {skv} keys")
-        })?;
-        // Per row, then the union per block of WG rows (the loop bounds of that workgroup).
-        let mut words: Vec<u32> = r.iter().flat_map(|&(lo, hi)| [lo as u32, hi as u32]).collect();
-        for block in r.chunks(WG as usize) {
-            let lo = block.iter().map(|x| x.0).min().unwrap_or(0);
-            let hi = block.iter().map(|x| x.1).max().unwrap_or(0);
-            words.extend([lo as u32, hi as u32]);
-        }
-        let t = rec.engine().upload_u32(&format!("{} key ranges", q.name()), &words)?;
-        bindings.push((5, rec.view(&t)?));
-    }
-    if let Some(m) = a.mask.key_mask {
-        m.expect_dtype(DType::U32, "attention key mask")?;
-        check(m.len() == skv, || format!("attention: key mask `{}` has {} values, expected {skv}", m.name(), m.len()))?;
-        let mv = rec.view(m)?;
-        check(mv.off == 0, || "attention: key mask must start its buffer".into())?;
-        bindings.push((6, mv));
-    }
+    bind_masks(rec, a, q, sq, skv, WG as usize, &mut bindings)?;
     let key = key(bucket(d), a.mask.causal.is_some(), a.mask.ranges.is_some(), a.mask.key_mask.is_some());
     let label = format!("attention {}", q.name());
     rec.dispatch(key, &label, &params, bindings, [params.sq.div_ceil(WG), params.heads, 1])

@@ -58,10 +58,18 @@ params! {
         y_bs: u32,
         b_bs: u32,
         n_bs: u32,
-        pad0: u32,
-        pad1: u32,
-        pad2: u32,
+        e_off: u32,
+        e_stride: u32,
+        e_scale: f32,
     }
+}
+
+/// A second output of a GEMM: `target += dt · y` once y is stored (an Euler step of a flow whose
+/// velocity the GEMM computes), target shaped as y.
+#[derive(Clone, Copy, Debug)]
+pub struct Euler<'a> {
+    pub target: &'a Tensor,
+    pub dt: f32,
 }
 
 /// The tiled kernel binds the same parameter block (both include gemm_params.wgsl).
@@ -81,7 +89,8 @@ pub struct Batch {
     pub norm: usize,
 }
 
-/// Which norm a GEMM fuses before itself (its parts, without the tensors).
+/// What a GEMM fuses beside its epilogue (its parts, without the tensors): the norm before it and
+/// the Euler output after it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub(super) struct Prologue {
     /// 0 none, 1 LayerNorm, 2 RMSNorm (the shader's NORM).
@@ -90,6 +99,8 @@ pub(super) struct Prologue {
     pub bias: bool,
     pub modulate: bool,
     pub flag: bool,
+    /// The EULER second output.
+    pub euler: bool,
 }
 
 impl Prologue {
@@ -102,33 +113,42 @@ impl Prologue {
                 bias: n.bias.is_some(),
                 modulate: n.modulation.is_some(),
                 flag: flag.is_some(),
+                euler: false,
             },
         }
     }
 
-    /// The norms the models fuse: LayerNorm with weight and bias, RMSNorm with a weight, the
-    /// AdaLN-modulated and the plain LayerNorm, each with and without a finite flag.
     /// Its shader defines.
-    pub(super) fn defines(self) -> [(&'static str, u32); 5] {
+    pub(super) fn defines(self) -> [(&'static str, u32); 6] {
         [
             ("NORM", self.kind),
             ("NAFFINE", self.affine as u32),
             ("NBIAS", self.bias as u32),
             ("NMOD", self.modulate as u32),
             ("FLAG", self.flag as u32),
+            ("EULER", self.euler as u32),
         ]
     }
 
+    /// What the models fuse: LayerNorm with weight and bias, RMSNorm with a weight, the
+    /// AdaLN-modulated and the plain LayerNorm, each with and without a finite flag; or the
+    /// Euler output without a norm.
     pub(super) fn all() -> Vec<Prologue> {
-        let mut v = vec![Prologue::default()];
+        let mut v = vec![Prologue::default(), Prologue { euler: true, ..Prologue::default() }];
         for flag in [false, true] {
             for (kind, affine, bias, modulate) in
                 [(1, true, true, false), (2, true, false, false), (1, false, false, true), (1, false, false, false)]
             {
-                v.push(Prologue { kind, affine, bias, modulate, flag });
+                v.push(Prologue { kind, affine, bias, modulate, flag, euler: false });
             }
         }
         v
+    }
+
+    /// Whether an epilogue goes with these parts: a layer after a norm, or with an Euler output,
+    /// overwrites its output and is not gated.
+    pub(super) fn admits(self, ep: Epilogue) -> bool {
+        (self.kind == 0 || !ep.accumulate) && (!self.euler || (!ep.accumulate && !ep.glu))
     }
 }
 
@@ -162,21 +182,12 @@ pub(super) fn keys(t: &Tuning) -> Vec<KernelKey> {
                 for xvec in [false, true] {
                     for norm in Prologue::all() {
                         for act in Activation::ALL {
-                            // A layer after a norm starts a branch: it never accumulates.
-                            let accumulate: &[bool] = if norm.kind == 0 { &[false, true] } else { &[false] };
-                            for &accumulate in accumulate {
-                                v.push(key(t, small, xvec, wdt, bias, Epilogue { act, accumulate, glu: false }, norm));
+                            for (accumulate, glu) in [(false, false), (true, false), (false, true)] {
+                                let ep = Epilogue { act, accumulate, glu };
+                                if norm.admits(ep) {
+                                    v.push(key(t, small, xvec, wdt, bias, ep, norm));
+                                }
                             }
-                            // Gated units overwrite their output (an MLP's hidden layer).
-                            v.push(key(
-                                t,
-                                small,
-                                xvec,
-                                wdt,
-                                bias,
-                                Epilogue { act, accumulate: false, glu: true },
-                                norm,
-                            ));
                         }
                     }
                 }
@@ -245,7 +256,23 @@ fn record(
     ep: Epilogue,
     batch: Option<&Batch>,
 ) -> Result<()> {
-    record_on(rec, x, norm, w, bias, y, ep, batch, Route::Tuned)
+    record_on(rec, x, norm, w, bias, y, ep, batch, None, Route::Tuned)
+}
+
+/// [`linear`] (of `norm(x)` with a norm) that also adds `dt · y` into `euler.target` (see
+/// [`Euler`]): the flow's last GEMM of a step and its Euler update in one dispatch.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_euler(
+    rec: &mut Recorder,
+    norm: Option<(&Norm, Option<FiniteFlag>)>,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    y: &Tensor,
+    ep: Epilogue,
+    euler: Euler,
+) -> Result<()> {
+    record_on(rec, x, norm, w, bias, y, ep, None, Some(euler), Route::Tuned)
 }
 
 /// Which GEMM kernel records a layer.
@@ -269,6 +296,7 @@ pub(super) fn record_on(
     y: &Tensor,
     ep: Epilogue,
     batch: Option<&Batch>,
+    euler: Option<Euler>,
     route: Route,
 ) -> Result<()> {
     f32_only(&[(x, "input"), (y, "output")], "linear")?;
@@ -293,7 +321,8 @@ pub(super) fn record_on(
         check(b.len() == len, || format!("linear: bias `{}` has {} values, expected {len}", b.name(), b.len()))?;
     }
     check(!(ep.glu && ep.accumulate), || "linear: a gated unit cannot accumulate into its output".into())?;
-    let prologue = Prologue::of(norm);
+    let prologue = Prologue { euler: euler.is_some(), ..Prologue::of(norm) };
+    check(prologue.admits(ep), || format!("linear: {ep:?} cannot go with a fused norm or Euler output"))?;
     check(!(prologue.kind != 0 && ep.accumulate), || "linear: a fused norm's layer cannot accumulate".into())?;
     let small = m <= SMALL_M;
     let t = rec.engine().tuning;
@@ -330,9 +359,9 @@ pub(super) fn record_on(
         y_bs: 0,
         b_bs: 0,
         n_bs: 0,
-        pad0: 0,
-        pad1: 0,
-        pad2: 0,
+        e_off: 0,
+        e_stride: 0,
+        e_scale: 0.0,
     };
     let batches = match batch {
         None => 1,
@@ -389,6 +418,21 @@ pub(super) fn record_on(
         params.mod_group = np.mod_group;
         params.eps = n.eps;
         params.flag_slot = np.flag_slot;
+    }
+    if let Some(eu) = euler {
+        f32_only(&[(eu.target, "Euler target")], "linear")?;
+        check(eu.target.rows() == m && eu.target.cols() == n && batch.is_none(), || {
+            format!(
+                "linear: Euler target `{}` is {:?}, expected ({m}, {n}) (and no batch)",
+                eu.target.name(),
+                eu.target.shape()
+            )
+        })?;
+        let ev = rec.view(eu.target)?;
+        params.e_off = ev.off;
+        params.e_stride = ev.stride;
+        params.e_scale = eu.dt;
+        bindings.push((9, ev));
     }
     if let Some(path) = tiled {
         let (key, grid) =

@@ -133,10 +133,10 @@ pub(super) fn keys(c: &Caps) -> Vec<KernelKey> {
                     for act in Activation::ALL {
                         // Gated units overwrite their output; a layer after a norm never accumulates.
                         for (accumulate, glu) in [(false, false), (true, false), (false, true)] {
-                            if accumulate && norm.kind != 0 {
-                                continue;
+                            let ep = Epilogue { act, accumulate, glu };
+                            if norm.admits(ep) {
+                                v.extend(key(path, c.f16, wdt, bias, ep, norm));
                             }
-                            v.extend(key(path, c.f16, wdt, bias, Epilogue { act, accumulate, glu }, norm));
                         }
                     }
                 }
@@ -210,7 +210,7 @@ pub fn linear_tiled(
     ep: Epilogue,
     path: GemmPath,
 ) -> Result<()> {
-    super::gemm::record_on(rec, x, None, w, bias, y, ep, None, Route::Tiled(path))
+    super::gemm::record_on(rec, x, None, w, bias, y, ep, None, None, Route::Tiled(path))
 }
 
 /// [`linear_tiled`] of `norm(x)` (see [`linear_normed`](super::linear_normed)).
@@ -226,5 +226,5 @@ pub fn linear_tiled_normed(
     ep: Epilogue,
     path: GemmPath,
 ) -> Result<()> {
-    super::gemm::record_on(rec, x, Some((norm, flag)), w, bias, y, ep, None, Route::Tiled(path))
+    super::gemm::record_on(rec, x, Some((norm, flag)), w, bias, y, ep, None, None, Route::Tiled(path))
 }

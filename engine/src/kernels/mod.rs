@@ -3,6 +3,7 @@
 
 mod attention;
 mod elementwise;
+mod flash;
 mod gemm;
 mod gemm_tiled;
 mod norm;
@@ -10,9 +11,10 @@ mod rope;
 mod rows;
 mod support;
 
-pub use attention::{attention, Attention, Mask};
+pub use attention::{attention, Attention, Mask, QkPrep};
 pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
-pub use gemm::{linear, linear_batched, linear_normed, Batch, Epilogue};
+pub use flash::{attention_flash, attention_projected, attention_projected_flash, QProj, FUSED_Q_ROWS};
+pub use gemm::{linear, linear_batched, linear_euler, linear_normed, Batch, Epilogue, Euler};
 pub use gemm_tiled::{linear_tiled, linear_tiled_normed, GemmPath, TileGeometry};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
@@ -32,6 +34,7 @@ pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> 
             keys.extend(gemm_tiled::keys(c));
             keys.extend(norm::keys(t, c));
             keys.extend(attention::keys());
+            keys.extend(flash::keys());
             keys.extend(rope::keys());
             keys.extend(elementwise::keys());
             keys.extend(rows::keys());
@@ -46,6 +49,7 @@ pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> 
 /// struct at binding 0 of its shader, in every specialization.
 pub const PARAMS_LAYOUTS: &[ParamsLayout] = &[
     attention::Params::LAYOUT,
+    flash::Params::LAYOUT,
     elementwise::Params::LAYOUT,
     gemm::Params::LAYOUT,
     gemm::TILED_LAYOUT,

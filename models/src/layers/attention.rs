@@ -30,6 +30,7 @@ impl Heads {
             head_dim: self.head_dim,
             scale: 1.0 / (self.head_dim as f32).sqrt(),
             mask,
+            prep: None,
         }
     }
 
@@ -189,9 +190,17 @@ impl MultiHeadAttention {
                 (q, k, v)
             }
             Keys::Projected { kv } => {
+                // K/V are ready: the engine may project the queries inside the attention kernel.
                 let q = s.qkv.slice_cols(0, self.heads.q_width())?;
-                self.q.record_input(rec, x, &q, Epilogue::NONE)?;
                 let (k, v) = self.heads.split_kv(kv)?;
+                let bias = self.q.bias.as_ref();
+                if let Some(bias) = bias {
+                    let proj =
+                        kernels::QProj { x: x.x, norm: x.norm, flag: x.flag, weight: &self.q.weight, bias, q: &q };
+                    kernels::attention_projected(rec, &self.heads.spec(mask), &proj, &k, &v, &s.out)?;
+                    return self.o.record(rec, &s.out, residual, Epilogue::RESIDUAL);
+                }
+                self.q.record_input(rec, x, &q, Epilogue::NONE)?;
                 (q, k, v)
             }
         };

@@ -123,6 +123,12 @@ impl Linear {
         Ok(kernels::linear(rec, x, &self.weight, self.bias.as_ref(), y, ep)?)
     }
 
+    /// [`Self::record`] that also adds `euler.dt · y` into `euler.target` (one flow step's Euler
+    /// update in the GEMM that computes its velocity).
+    pub fn record_euler(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, euler: kernels::Euler) -> Result<()> {
+        Ok(kernels::linear_euler(rec, None, x, &self.weight, self.bias.as_ref(), y, Epilogue::NONE, euler)?)
+    }
+
     /// [`Self::record`] of an [`Input`], its norm fused into the GEMM.
     pub fn record_input(&self, rec: &mut Recorder, input: Input, y: &Tensor, ep: Epilogue) -> Result<()> {
         match &input.norm {

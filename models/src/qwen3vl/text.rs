@@ -104,14 +104,16 @@ impl SelfAttn<Live> {
         let (p, a) = (&self.proj, &s.attention);
         let Heads { heads, kv_heads, head_dim } = p.heads;
         p.q.record_input(rec, x, &a.qkv, kernels::Epilogue::NONE)?;
-        // q_norm, k_norm and MRoPE in one pass over the adjacent q and k heads.
+        // q_norm, k_norm and MRoPE on the adjacent q and k heads: fused into the attention kernel
+        // where it can (flash), else one pass before it.
         let qk = a.qkv.slice_cols(0, (heads + kv_heads) * head_dim)?;
         let norm =
             kernels::HeadNorm { q: &self.q_norm.weight, k: &self.k_norm.weight, q_heads: heads, eps: self.q_norm.eps };
-        kernels::rope_normed(rec, &qk, heads + kv_heads, head_dim, &norm, &io.rope_cos, &io.rope_sin)?;
+        let prep = kernels::QkPrep { qk: &qk, cos: &io.rope_cos, sin: &io.rope_sin, norm: Some(norm) };
         let (q, k, v) = p.heads.split_qkv(&a.qkv)?;
         let causal = Mask { causal: Some(0), ..Default::default() };
-        kernels::attention(rec, &p.heads.spec(causal), &q, &k, &v, &a.out)?;
+        let spec = kernels::Attention { prep: Some(prep), ..p.heads.spec(causal) };
+        kernels::attention(rec, &spec, &q, &k, &v, &a.out)?;
         p.o.record(rec, &a.out, residual, kernels::Epilogue::RESIDUAL)
     }
 }

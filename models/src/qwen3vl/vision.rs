@@ -145,12 +145,15 @@ impl Block<Live> {
     fn record(&self, rec: &mut Recorder, mask: Mask, rope: &Rope, s: &Scratch, flag: Option<FiniteFlag>) -> Result<()> {
         let x = &s.hidden;
         let a = &self.attn;
-        let (d, heads, hd) = (a.heads.q_width(), a.heads.heads, a.heads.head_dim);
+        let d = a.heads.q_width();
         a.qkv.record_input(rec, Input::normed(x, self.norm1.spec(), flag), &s.qkv, Epilogue::NONE)?;
         let (q, k, v) = (s.qkv.slice_cols(0, d)?, s.qkv.slice_cols(d, d)?, s.qkv.slice_cols(2 * d, d)?);
-        // q and k are adjacent columns of qkv: one rotation over their 2·heads heads.
-        kernels::rope(rec, &s.qkv.slice_cols(0, 2 * d)?, 2 * heads, hd, &rope.cos, &rope.sin)?;
-        kernels::attention(rec, &a.heads.spec(mask), &q, &k, &v, &s.attention)?;
+        // 2-D RoPE on the adjacent q and k columns: fused into the attention kernel where it can
+        // (flash), else one rotation over their 2·heads heads before it.
+        let qk = s.qkv.slice_cols(0, 2 * d)?;
+        let prep = kernels::QkPrep { qk: &qk, cos: &rope.cos, sin: &rope.sin, norm: None };
+        let spec = kernels::Attention { prep: Some(prep), ..a.heads.spec(mask) };
+        kernels::attention(rec, &spec, &q, &k, &v, &s.attention)?;
         a.proj.record(rec, &s.attention, x, Epilogue::RESIDUAL)?;
         self.mlp.record_input(rec, Input::normed(x, self.norm2.spec(), flag), &s.mlp, x, Epilogue::RESIDUAL)
     }
