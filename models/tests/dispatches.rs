@@ -31,11 +31,15 @@ fn dispatches(name: &str, tuning: Tuning) -> usize {
 
 #[test]
 fn a_full_control_step_fits_the_dispatch_budget() {
-    // Issue 11 asks for at most 700 on a GPU; the fusions so far reach the numbers below
-    // (docs/BENCHMARKS.md lists what remains). The bounds hold what is reached.
+    // At most 700 on a GPU (issue 11; 1,425 before the fusions). The software tuning keeps RoPE
+    // and the DiT's q projections as dispatches of their own (its attention kernel suits lavapipe);
+    // its bound holds what it reaches.
     let gpu = dispatches("full", Tuning::HARDWARE);
-    assert!(gpu <= 731, "a control step of `full` with the hardware tuning records {gpu} dispatches");
+    assert!(
+        gpu <= 700,
+        "a control step of `full` with the hardware tuning records {gpu} dispatches; the budget is 700"
+    );
     let software = dispatches("full", Tuning::SOFTWARE);
-    assert!(software <= 783, "a control step of `full` with the software tuning records {software} dispatches");
+    assert!(software <= 779, "a control step of `full` with the software tuning records {software} dispatches");
     assert!(gpu < software, "the hardware tuning's fused attention saves no dispatch ({gpu} vs {software})");
 }

@@ -1,9 +1,12 @@
-//! The engines the GPU tests run on: one adapter, in the three configurations the README promises.
+//! The engines the GPU tests run on: one adapter, in the four configurations the README promises.
 //!
 //! * `features`: the adapter's optional features on (on lavapipe: f16, subgroups, timestamps);
 //! * `fallback`: every optional feature forced off, so each fallback runs;
 //! * `unchecked`: features on, shader modules created without wgpu's runtime checks, the path a
-//!   release build takes (`DeviceOptions::unchecked_shaders`; tests are debug builds).
+//!   release build takes (`DeviceOptions::unchecked_shaders`; tests are debug builds);
+//! * `hardware kernels`: features on, with the kernels hardware GPUs get (`Tuning::HARDWARE`:
+//!   the tiled GEMM, flash attention and the fusions only they have), so a software adapter
+//!   tests the GPU path's numbers too.
 //!
 //! The adapter: `WORLDTOKENS_TEST_ADAPTER` (a name substring) if set; else the default adapter if
 //! `WORLDTOKENS_TEST_HARDWARE` is set; else the software adapter when one exists (CI: lavapipe),
@@ -12,17 +15,18 @@
 
 use std::sync::OnceLock;
 use worldtokens_engine::device::{select_adapter, OPTIONAL_FEATURES};
-use worldtokens_engine::{wgpu, DeviceOptions, Engine};
+use worldtokens_engine::{wgpu, DeviceOptions, Engine, Tuning};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Setup {
     Features,
     Fallback,
     Unchecked,
+    Hardware,
 }
 
 impl Setup {
-    pub const ALL: [Setup; 3] = [Setup::Features, Setup::Fallback, Setup::Unchecked];
+    pub const ALL: [Setup; 4] = [Setup::Features, Setup::Fallback, Setup::Unchecked, Setup::Hardware];
     /// What the CLI binary can select with its flags (a debug binary has no unchecked path).
     pub const CLI: [Setup; 2] = [Setup::Features, Setup::Fallback];
 
@@ -31,6 +35,7 @@ impl Setup {
             Setup::Features => "features",
             Setup::Fallback => "fallback",
             Setup::Unchecked => "unchecked shaders",
+            Setup::Hardware => "hardware kernels",
         }
     }
 
@@ -44,7 +49,10 @@ impl Setup {
 
     /// The `worldtokens` flags that select the same adapter and configuration.
     pub fn cli_args(self) -> Vec<String> {
-        assert!(self != Setup::Unchecked, "the CLI tests run a debug binary: no unchecked shader path");
+        assert!(
+            !matches!(self, Setup::Unchecked | Setup::Hardware),
+            "the CLI tests run a debug binary with its adapter's tuning: no unchecked shader path, no other kernels"
+        );
         let a = adapter();
         let mut args = Vec::new();
         if a.software {
@@ -101,7 +109,10 @@ impl Config {
 /// and timestamps (or the subgroup kernels would silently never run). Panics (failing the test)
 /// with install instructions when no adapter exists.
 pub fn open(setup: Setup) -> Config {
-    let engine = Engine::new(&setup.options()).unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"));
+    let mut engine = Engine::new(&setup.options()).unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"));
+    if setup == Setup::Hardware {
+        engine.tuning = Tuning::HARDWARE;
+    }
     let gpu = &engine.gpu;
     if setup == Setup::Fallback {
         assert!(gpu.features.is_empty(), "the fallback configuration enabled {:?}", gpu.features);
@@ -118,7 +129,7 @@ pub fn open(setup: Setup) -> Config {
     Config { setup, engine }
 }
 
-/// The three configurations, shared by every test of the binary.
+/// The four configurations, shared by every test of the binary.
 pub fn configs() -> &'static [Config] {
     static CONFIGS: OnceLock<Vec<Config>> = OnceLock::new();
     CONFIGS.get_or_init(|| Setup::ALL.iter().map(|&s| open(s)).collect())
@@ -146,7 +157,9 @@ pub fn each(f: impl Fn(&Engine)) {
 
 /// Which configuration an engine was opened in, from what it enabled (for messages).
 pub fn config_name(e: &Engine) -> &'static str {
-    if e.gpu.features.is_empty() && !(e.gpu.adapter_features & OPTIONAL_FEATURES).is_empty() {
+    if e.tuning.flash && e.gpu.info.device_type == wgpu::DeviceType::Cpu {
+        Setup::Hardware.name()
+    } else if e.gpu.features.is_empty() && !(e.gpu.adapter_features & OPTIONAL_FEATURES).is_empty() {
         Setup::Fallback.name()
     } else if e.unchecked_shaders && cfg!(debug_assertions) {
         Setup::Unchecked.name()
