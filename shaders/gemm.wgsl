@@ -17,7 +17,8 @@
 // workgroup's rows' mean and inverse deviation (all rows in one shared-memory tree). With FLAG it
 // raises flags[flag_slot] when a row's sum of squares is not finite, as the norm kernel does.
 //
-// Defines: WG, ROWS, WDT (weight dtype), BIAS, ACT, ACCUM (add into y instead of overwriting), GLU,
+// Defines: WG, ROWS, RG (row groups of the split-K path), WDT (weight dtype), BIAS, ACT, ACCUM (add
+// into y instead of overwriting), GLU,
 // NORM, NAFFINE, NBIAS, NMOD, FLAG,
 // SMALL (split-K path for M <= 8, below), XVEC (x offset and row stride are multiples of 4, so x is
 // read as vec4: on lavapipe this alone is 1.6× faster than scalar reads), W_BINDING (= 2).
@@ -64,12 +65,15 @@ fn load_x8_full(i: u32) -> mat2x4<f32> {
 #endif
 #include "gemm_norm.wgsl"
 
-// Rows whose statistics a workgroup keeps (its ROWS, or all M <= MAX_M on the split-K path), in
-// groups of four (one vec4 per group through the reduction tree).
+// Rows whose statistics an invocation keeps (its workgroup's ROWS, or its row group's 8 on the
+// split-K path), in groups of four (one vec4 per group through the reduction tree), and the lanes
+// that share them: KS invocations per row group split K between them.
 #if SMALL
 const NROWS: u32 = 8u;
+const KS: u32 = WG / RG;
 #else
 const NROWS: u32 = ROWS;
+const KS: u32 = WG;
 #endif
 const NR4: u32 = (NROWS + 3u) / 4u;
 
@@ -162,14 +166,16 @@ const MAX_M: u32 = 8u;
 var<workgroup> part: array<vec4<f32>, WG * MAX_M>;
 #endif
 
-// The workgroup's totals of every invocation's `v` (uniform control flow: barriers).
+// The totals of `v` over the KS lanes of this invocation's row group, for every lane (uniform
+// control flow: barriers).
 fn reduce_rows(v: array<vec4<f32>, NR4>, lid: u32) -> array<vec4<f32>, NR4> {
+    let lane = lid % KS;
     for (var g = 0u; g < NR4; g++) {
         part[g * WG + lid] = v[g];
     }
     workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) {
+    for (var s = KS / 2u; s > 0u; s >>= 1u) {
+        if (lane < s) {
             for (var g = 0u; g < NR4; g++) {
                 part[g * WG + lid] += part[g * WG + lid + s];
             }
@@ -178,7 +184,7 @@ fn reduce_rows(v: array<vec4<f32>, NR4>, lid: u32) -> array<vec4<f32>, NR4> {
     }
     var out: array<vec4<f32>, NR4>;
     for (var g = 0u; g < NR4; g++) {
-        out[g] = part[g * WG];
+        out[g] = part[g * WG + lid - lane];
     }
     workgroupBarrier();
     return out;
@@ -188,10 +194,11 @@ fn reduce_rows(v: array<vec4<f32>, NR4>, lid: u32) -> array<vec4<f32>, NR4> {
 // norm kernel: the mean first, then the centred squares.
 fn row_stats(m0: u32, lid: u32) -> array<vec2<f32>, NROWS> {
     let n = f32(p.k);
+    let lane = lid % KS;
     var mean: array<vec4<f32>, NR4>;
 #if NORM == 1
     var s: array<vec4<f32>, NR4>;
-    for (var c = lid; c < p.k; c += WG) {
+    for (var c = lane; c < p.k; c += KS) {
         for (var r = 0u; r < NROWS; r++) {
             s[r / 4u][r % 4u] += x_at(xo + min(m0 + r, p.m - 1u) * p.x_stride + c);
         }
@@ -202,7 +209,7 @@ fn row_stats(m0: u32, lid: u32) -> array<vec2<f32>, NROWS> {
     }
 #endif
     var q: array<vec4<f32>, NR4>;
-    for (var c = lid; c < p.k; c += WG) {
+    for (var c = lane; c < p.k; c += KS) {
         for (var r = 0u; r < NROWS; r++) {
             let d = x_at(xo + min(m0 + r, p.m - 1u) * p.x_stride + c) - mean[r / 4u][r % 4u];
             q[r / 4u][r % 4u] += d * d;
@@ -218,7 +225,7 @@ fn row_stats(m0: u32, lid: u32) -> array<vec2<f32>, NROWS> {
         st[r] = vec2<f32>(mean[r / 4u][r % 4u], inverseSqrt(sq / n + p.eps));
     }
 #if FLAG
-    if (lid == 0u && bad) {
+    if (lane == 0u && bad) {
         atomicOr(&flags[p.flag_slot], 0x3f800000u);
     }
 #endif
@@ -281,52 +288,63 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     }
 }
 #else
-// Split-K path for M <= 8 (GEMV and the action expert's short sequences): each workgroup owns four
-// output columns for all rows; its invocations stride over K (contiguous W reads across the
-// workgroup) and a shared-memory tree adds up the partial sums.
+// Split-K path for few rows (M <= 8·RG: GEMV and the action expert's short sequences): each
+// workgroup owns four output columns for all rows, so every W element is read from memory once
+// per dispatch and N / 4 workgroups fill a large GPU. Its invocations form RG row groups of 8
+// rows; the KS = WG / RG lanes of a group stride over K (contiguous W reads across the lanes, the
+// same W chunk for every group: one cached load) and a shared-memory tree per group adds up their
+// partial sums. RG = 1 is the GEMV shape (lavapipe), RG = 8 with 128 invocations covers 64 rows.
 #if NORM == 0
 const MAX_M: u32 = 8u;
 var<workgroup> part: array<vec4<f32>, WG * MAX_M>;
 #endif
+// Outputs each invocation stores: 8·RG rows × 4 columns over WG invocations.
+const NOUT: u32 = (32u * RG + WG - 1u) / WG;
 
-// This invocation's partial sums of rows 0..m over its chunks of K, for the four W rows `wr`.
-fn partial(wr: vec4<u32>, st: array<vec2<f32>, NROWS>, m: u32, lid: u32) -> array<vec4<f32>, MAX_M> {
+// This invocation's partial sums of its group's rows g0 .. g0 + m over its chunks of K, for the
+// four W rows `wr`.
+fn partial(wr: vec4<u32>, st: array<vec2<f32>, NROWS>, g0: u32, m: u32, lid: u32) -> array<vec4<f32>, MAX_M> {
     let chunks = (p.k + 7u) / 8u;
     let full = p.k / 8u;
     var acc: array<vec4<f32>, MAX_M>;
-    for (var c = lid; c < chunks; c += WG) {
+    for (var c = lid % KS; c < chunks; c += KS) {
         let e = c * 8u;
         let b0 = load_w8(wr.x + e);
         let b1 = load_w8(wr.y + e);
         let b2 = load_w8(wr.z + e);
         let b3 = load_w8(wr.w + e);
         for (var r = 0u; r < m; r++) {
-            let a = normed(load_x8(r, c, c >= full), r, st[r], c, c >= full);
+            let a = normed(load_x8(g0 + r, c, c >= full), g0 + r, st[r], c, c >= full);
             acc[r] += vec4<f32>(dot8(a, b0), dot8(a, b1), dot8(a, b2), dot8(a, b3));
         }
     }
     return acc;
 }
 
-// The workgroup's total of every invocation's `acc`, for invocation lid < m·4: row lid / 4,
-// column lid % 4. Uniform control flow (barriers).
-fn total(acc: array<vec4<f32>, MAX_M>, lid: u32) -> f32 {
+// Every row group's totals of its lanes' `acc`, then this invocation's NOUT outputs (output e =
+// lid + i·WG: row e / 4, column e % 4). Uniform control flow (barriers).
+fn totals(acc: array<vec4<f32>, MAX_M>, lid: u32) -> array<f32, NOUT> {
+    let lane = lid % KS;
     for (var r = 0u; r < MAX_M; r++) {
         part[r * WG + lid] = acc[r];
     }
     workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) {
+    for (var s = KS / 2u; s > 0u; s >>= 1u) {
+        if (lane < s) {
             for (var r = 0u; r < MAX_M; r++) {
                 part[r * WG + lid] += part[r * WG + lid + s];
             }
         }
         workgroupBarrier();
     }
-    let r = min(lid / 4u, MAX_M - 1u);
-    let t = part[r * WG][lid % 4u];
+    var out: array<f32, NOUT>;
+    for (var i = 0u; i < NOUT; i++) {
+        let e = min(lid + i * WG, 32u * RG - 1u);
+        let row = e / 4u;
+        out[i] = part[(row % MAX_M) * WG + (row / MAX_M) * KS][e % 4u];
+    }
     workgroupBarrier();
-    return t;
+    return out;
 }
 
 @compute @workgroup_size(WG)
@@ -335,17 +353,23 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let n0 = wid.x * 4u;
     // The row count as the loop bound, but not recognizably a uniform: Mesa 22.3's lavapipe inlines
     // uniforms that bound loops and recompiles the shader for them at every dispatch, leaking the
-    // code (11 MiB and ~4 ms per control step of the tiny preset). `MAX_M + lid` is at least MAX_M
-    // >= p.m (the launcher's bound), so this is p.m; no compiler can fold it away.
-    let m = min(p.m, MAX_M + lid);
-    let st = row_stats(0u, lid);
-    let gate = total(partial(w_rows(n0), st, m, lid), lid);
-    var up = 0.0;
+    // code (11 MiB and ~4 ms per control step of the tiny preset). `8·RG + lid` is at least
+    // 8·RG >= p.m (the launcher's bound), so this is p.m; no compiler can fold it away.
+    let m = min(p.m, MAX_M * RG + lid);
+    // This invocation's row group: rows g0 .. g0 + mg.
+    let g0 = (lid / KS) * MAX_M;
+    let mg = min(m - min(m, g0), MAX_M);
+    let st = row_stats(g0, lid);
+    let gate = totals(partial(w_rows(n0), st, g0, mg, lid), lid);
+    var up: array<f32, NOUT>;
 #if GLU
-    up = total(partial(w_rows_from(n0, p.n), st, m, lid), lid);
+    up = totals(partial(w_rows_from(n0, p.n), st, g0, mg, lid), lid);
 #endif
-    if (lid < p.m * 4u) {
-        store(lid / 4u, n0 + lid % 4u, gate, up);
+    for (var i = 0u; i < NOUT; i++) {
+        let e = lid + i * WG;
+        if (e < p.m * 4u) {
+            store(e / 4u, n0 + e % 4u, gate[i], up[i]);
+        }
     }
 }
 #endif

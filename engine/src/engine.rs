@@ -105,8 +105,11 @@ pub struct Tuning {
     pub gemm_rows: u32,
     /// Invocations per workgroup in the tiled GEMM (each computes four columns).
     pub gemm_wg: u32,
-    /// Invocations per workgroup in the split-K GEMM (M <= 8).
+    /// Invocations per workgroup in the split-K GEMM (few rows).
     pub gemv_wg: u32,
+    /// Row groups of 8 in the split-K GEMM: it takes up to 8 · gemv_groups rows, each group's
+    /// gemv_wg / gemv_groups invocations splitting K.
+    pub gemv_groups: u32,
     /// Invocations per workgroup of row reductions (norms) and attention.
     pub reduce_wg: u32,
     /// The workgroup-tiled GEMM (`kernels::GemmPath`) for GEMMs of more than `tiled_min_rows`
@@ -122,15 +125,25 @@ impl Tuning {
     /// Software rasterizers (lavapipe, llvmpipe, WARP) run a workgroup on one thread with SIMD
     /// lanes: uniform row loads and few large workgroups win there, and shared-memory tiling
     /// loses (docs/BENCHMARKS.md).
-    pub const SOFTWARE: Tuning =
-        Tuning { gemm_rows: 8, gemm_wg: 64, gemv_wg: 64, reduce_wg: 64, tiled: None, tiled_min_rows: 0, flash: false };
-    /// Hardware GPUs: more, smaller workgroups to fill the machine, and the tiled GEMM (SIMT;
-    /// its cooperative-matrix path is opted into with `WORLDTOKENS_GEMM=coop` until it has been
-    /// validated on hardware) above 64 rows.
+    pub const SOFTWARE: Tuning = Tuning {
+        gemm_rows: 8,
+        gemm_wg: 64,
+        gemv_wg: 64,
+        gemv_groups: 1,
+        reduce_wg: 64,
+        tiled: None,
+        tiled_min_rows: 0,
+        flash: false,
+    };
+    /// Hardware GPUs: more, smaller workgroups to fill the machine; up to 64 rows the split-K
+    /// GEMM (every weight read once, N / 4 workgroups), above them the tiled GEMM (SIMT; its
+    /// cooperative-matrix path is opted into with `WORLDTOKENS_GEMM=coop` until it has been
+    /// validated on hardware).
     pub const HARDWARE: Tuning = Tuning {
         gemm_rows: 4,
         gemm_wg: 64,
         gemv_wg: 128,
+        gemv_groups: 8,
         reduce_wg: 128,
         tiled: Some(crate::kernels::GemmPath::Simt),
         tiled_min_rows: 64,

@@ -29,7 +29,7 @@ impl Epilogue {
     }
 }
 
-/// Rows up to which the split-K path is used.
+/// Rows per row group of the split-K path: it takes up to `SMALL_M · Tuning::gemv_groups` rows.
 pub const SMALL_M: usize = 8;
 
 params! {
@@ -153,12 +153,13 @@ impl Prologue {
 }
 
 fn key(t: &Tuning, small: bool, xvec: bool, wdt: u32, bias: bool, ep: Epilogue, norm: Prologue) -> KernelKey {
-    let (wg, rows) = if small { (t.gemv_wg, 0) } else { (t.gemm_wg, t.gemm_rows) };
+    let (wg, rows, groups) = if small { (t.gemv_wg, 0, t.gemv_groups) } else { (t.gemm_wg, t.gemm_rows, 1) };
     KernelKey::new(
         "gemm.wgsl",
         &[
             ("WG", wg),
             ("ROWS", rows),
+            ("RG", groups),
             ("SMALL", small as u32),
             ("XVEC", xvec as u32),
             ("WDT", wdt),
@@ -324,8 +325,8 @@ pub(super) fn record_on(
     let prologue = Prologue { euler: euler.is_some(), ..Prologue::of(norm) };
     check(prologue.admits(ep), || format!("linear: {ep:?} cannot go with a fused norm or Euler output"))?;
     check(!(prologue.kind != 0 && ep.accumulate), || "linear: a fused norm's layer cannot accumulate".into())?;
-    let small = m <= SMALL_M;
     let t = rec.engine().tuning;
+    let small = m <= SMALL_M * t.gemv_groups as usize;
     let tiled = match route {
         Route::Tiled(path) => Some(path),
         Route::Tuned => t.tiled.filter(|_| m > t.tiled_min_rows as usize),
