@@ -25,7 +25,7 @@
 
 mod common;
 
-use common::{assert_close, each, Setup};
+use common::{assert_close, each, each_device, Setup};
 use worldtokens_engine::kernels::{self, Activation, Epilogue, GemmPath};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{reference, DType, Engine, Error, Recorder, Tensor};
@@ -190,7 +190,8 @@ fn epilogue(i: usize) -> (bool, Epilogue) {
 
 #[test]
 fn every_specialization_matches_reference() {
-    each(|e| {
+    // Paths are forced here: the hardware-kernels configuration would only repeat `features`.
+    each_device(|e| {
         let mut rng = SplitMix64::new(31);
         for path in paths(e) {
             let mut case = 0;

@@ -155,6 +155,15 @@ pub fn each(f: impl Fn(&Engine)) {
     }
 }
 
+/// Run `f` once per configuration that differs in its device, not its tuning (all but `hardware
+/// kernels`): for tests that pick every kernel path themselves, which that configuration would
+/// only repeat.
+pub fn each_device(f: impl Fn(&Engine)) {
+    for c in configs().iter().filter(|c| c.setup != Setup::Hardware) {
+        run_in(c, &f);
+    }
+}
+
 /// Which configuration an engine was opened in, from what it enabled (for messages).
 pub fn config_name(e: &Engine) -> &'static str {
     if e.tuning.flash && e.gpu.info.device_type == wgpu::DeviceType::Cpu {
