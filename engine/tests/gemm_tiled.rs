@@ -209,8 +209,9 @@ fn every_specialization_matches_reference() {
 
 #[test]
 fn every_shape_on_every_path() {
-    // Each shape with each dtype on each path (one epilogue per case, cycling).
-    each(|e| {
+    // Each shape with each dtype on each path (one epilogue per case, cycling); paths are forced,
+    // so the hardware-kernels configuration would only repeat `features`.
+    each_device(|e| {
         let mut rng = SplitMix64::new(32);
         for path in paths(e) {
             for (si, &shape) in SHAPES.iter().enumerate() {
