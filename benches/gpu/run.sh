@@ -97,6 +97,33 @@ fi
 run kernels.json "${WT[@]}" kernels --dtype bf16,f16 --iters 5 --json
 run bench.json "${WT[@]}" bench --model "$PKG" --iters "$ITERS" --warmup 3 --json
 
+# --- 3b. the GEMM paths against each other (the cooperative-matrix path has never run on a GPU
+# before this script): the same observation and seed through WORLDTOKENS_GEMM=register, simt and
+# coop; the actions must agree (coop rounds operands to f16: a few 1e-3 of the action scale), and
+# each path's bench says what it is worth.
+for path in register simt coop; do
+  run "act-$path.json" env WORLDTOKENS_GEMM=$path "${WT[@]}" act --model "$PKG" --seed 7 --json \
+    --image "$ROOT/models/assets/primary_224x224.png" --image "$ROOT/models/assets/wrist_300x200.png"
+  run "bench-$path.json" env WORLDTOKENS_GEMM=$path "${WT[@]}" bench --model "$PKG" --iters 5 --warmup 1 --json
+done
+python3 - "$OUT" <<'PY' 2>&1 | tee -a "$OUT/summary.txt"
+import json, os, sys
+out = sys.argv[1]
+load = lambda n: json.load(open(os.path.join(out, n)))
+try:
+    ref = load("act-register.json")["actions"]
+    scale = max(abs(a) for r in ref for a in r)
+    for path in ("simt", "coop"):
+        got = load(f"act-{path}.json")["actions"]
+        diff = max(abs(a - b) for ra, rb in zip(ref, got) for a, b in zip(ra, rb))
+        print(f"actions {path} vs register: max |diff| {diff:.3g} (max |action| {scale:.3g})")
+    for path in ("register", "simt", "coop"):
+        b = load(f"bench-{path}.json")
+        print(f"bench {path}: median {b['step_ms']['median']:.2f} ms, {b['per_step']['dispatches']} dispatches")
+except Exception as e:  # a failed step is reported above; keep going
+    print(f"GEMM path comparison incomplete: {e}")
+PY
+
 # --- 4. the PyTorch peer ---------------------------------------------------------------------
 PEER="$ROOT/benches/peer/peer.py"
 if [ "$SKIP_PEER" = 0 ]; then
