@@ -1,8 +1,8 @@
 //! The GEMM for hardware GPUs (`shaders/gemm_tiled.wgsl`): `y = act(x·Wᵀ + b)` or `y += …`, the
 //! same computation as [`linear`](super::linear), with workgroup tiles staged through workgroup
-//! memory, register tiles, and optionally cooperative matrices. The engine's path selection
-//! (hardware adapters → here, software adapters → `linear`) is not made here; callers pick a
-//! [`GemmPath`].
+//! memory, register tiles, and optionally cooperative matrices. One launcher serves both GEMM
+//! kernels (`gemm::record_on`): the engine's `Tuning` sends GEMMs of more than `tiled_min_rows`
+//! rows here on hardware adapters; [`linear_tiled`] forces a [`GemmPath`] (tests, benchmarks).
 
 use super::gemm::{Epilogue, Prologue, Route};
 use super::norm::{FiniteFlag, Norm};
