@@ -119,6 +119,11 @@ pub struct Tuning {
     /// Attention on the flash kernel (flash.wgsl, q/k norm and RoPE fused) instead of
     /// attention.wgsl (one query row per invocation, which suits software rasterizers).
     pub flash: bool,
+    /// Norms before a layer computed inside its GEMM (`linear_normed`). Off, they are a norm
+    /// dispatch into scratch then the plain GEMM: on software rasterizers, which normalize each x
+    /// value once per column block (N / 256 times) at full cost, that is faster; on GPUs the
+    /// normalization rides on the staging and saves a dispatch and a round trip.
+    pub fuse_norms: bool,
 }
 
 impl Tuning {
@@ -134,6 +139,7 @@ impl Tuning {
         tiled: None,
         tiled_min_rows: 0,
         flash: false,
+        fuse_norms: false,
     };
     /// Hardware GPUs: more, smaller workgroups to fill the machine; up to 64 rows the split-K
     /// GEMM (every weight read once, N / 4 workgroups), above them the tiled GEMM (SIMT; its
@@ -148,6 +154,7 @@ impl Tuning {
         tiled: Some(crate::kernels::GemmPath::Simt),
         tiled_min_rows: 64,
         flash: true,
+        fuse_norms: true,
     };
 
     pub fn for_device(t: wgpu::DeviceType) -> Tuning {

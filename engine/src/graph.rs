@@ -41,13 +41,15 @@ pub struct Recorder<'e> {
     /// (name, first step) of each timed region, in order.
     regions: Vec<(String, usize)>,
     outputs: Vec<Tensor>,
+    /// Scratch tensors by shape (see `scratch`).
+    scratch: HashMap<Vec<usize>, Tensor>,
 }
 
 // Defined here, beside the recorder, so that graphs depend on the engine and not the reverse.
 impl Engine {
     /// Start recording a graph.
     pub fn recorder(&self) -> Recorder<'_> {
-        Recorder { engine: self, steps: Vec::new(), regions: Vec::new(), outputs: Vec::new() }
+        Recorder { engine: self, steps: Vec::new(), regions: Vec::new(), outputs: Vec::new(), scratch: HashMap::new() }
     }
 }
 
@@ -60,6 +62,18 @@ impl<'e> Recorder<'e> {
     /// timestamps where the adapter has them.
     pub fn region(&mut self, name: &str) {
         self.regions.push((name.to_string(), self.steps.len()));
+    }
+
+    /// An f32 tensor of `shape` for an intermediate that the very next dispatch consumes (a
+    /// launcher splitting a fused operation in two): one per shape per graph, reused, since a
+    /// graph's dispatches run in order, each behind the one before.
+    pub(crate) fn scratch(&mut self, shape: &[usize]) -> Result<Tensor> {
+        if let Some(t) = self.scratch.get(shape) {
+            return Ok(t.clone());
+        }
+        let t = self.engine.zeros(&format!("scratch {shape:?}"), shape)?;
+        self.scratch.insert(shape.to_vec(), t.clone());
+        Ok(t)
     }
 
     /// Mark a tensor to be read back after every run; returns its index in `RunReport::outputs`.

@@ -31,15 +31,16 @@ fn dispatches(name: &str, tuning: Tuning) -> usize {
 
 #[test]
 fn a_full_control_step_fits_the_dispatch_budget() {
-    // At most 700 on a GPU (issue 11; 1,425 before the fusions). The software tuning keeps RoPE
-    // and the DiT's q projections as dispatches of their own (its attention kernel suits lavapipe);
-    // its bound holds what it reaches.
+    // At most 700 on a GPU (issue 11; 1,425 before the fusions). The software tuning keeps the
+    // pre-layer norms, RoPE and the DiT's q projections as dispatches of their own (on lavapipe
+    // they are faster that way: `Tuning::fuse_norms`, `Tuning::flash`); its bound holds what it
+    // reaches.
     let gpu = dispatches("full", Tuning::HARDWARE);
     assert!(
         gpu <= 700,
         "a control step of `full` with the hardware tuning records {gpu} dispatches; the budget is 700"
     );
     let software = dispatches("full", Tuning::SOFTWARE);
-    assert!(software <= 779, "a control step of `full` with the software tuning records {software} dispatches");
+    assert!(software <= 1054, "a control step of `full` with the software tuning records {software} dispatches");
     assert!(gpu < software, "the hardware tuning's fused attention saves no dispatch ({gpu} vs {software})");
 }

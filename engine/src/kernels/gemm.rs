@@ -301,6 +301,14 @@ pub(super) fn record_on(
     route: Route,
 ) -> Result<()> {
     f32_only(&[(x, "input"), (y, "output")], "linear")?;
+    // Without fused norms (the tuning's choice), the norm is its own dispatch into scratch.
+    if let (Some((n, flag)), None, Route::Tuned) = (norm, batch, route) {
+        if !rec.engine().tuning.fuse_norms {
+            let normed = rec.scratch(&[x.rows(), x.cols()])?;
+            super::norm::norm_flagged(rec, n, x, &normed, flag)?;
+            return record_on(rec, &normed, None, w, bias, y, ep, None, euler, route);
+        }
+    }
     let (m, k) = (x.rows(), x.cols());
     let rows_per_col = if ep.glu { 2 } else { 1 };
     check(w.rows().is_multiple_of(rows_per_col), || {
