@@ -7,12 +7,7 @@
 // its own row, rescales its accumulator once per tile by the change of its running maximum, and
 // accumulates p·V. No barriers, no workgroup memory, no S_kv-sized buffers.
 //
-// Masking: query row i attends to keys [lo, hi) where
-//   lo, hi = 0, S_kv                          by default (bidirectional / cross-attention),
-//   lo, hi = ranges[2i], ranges[2i+1]         with RANGES (segments: one image per segment),
-//   hi = min(hi, i + causal_shift + 1)        with CAUSAL,
-// and with KEYMASK only keys whose keymask[j] != 0 (key padding). A row with no key outputs zeros.
-// With RANGES, ranges[2·sq + 2b], ranges[2·sq + 2b + 1] is the union for query block b.
+// Masks (RANGES, CAUSAL, KEYMASK): attention_mask.wgsl. A row with no key outputs zeros.
 // GQA: query head h reads KV head h / (heads / kv_heads). head_dim is a multiple of 4: rows are
 // processed as vec4, which also keeps the loop count per invocation low (llvmpipe stops every loop
 // of an invocation after 65535 iterations in total; the launcher refuses shapes beyond that).
@@ -42,12 +37,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> k: array<f32>;
 @group(0) @binding(3) var<storage, read> v: array<f32>;
 @group(0) @binding(4) var<storage, read_write> o: array<f32>;
-#if RANGES
-@group(0) @binding(5) var<storage, read> ranges: array<u32>;
-#endif
-#if KEYMASK
-@group(0) @binding(6) var<storage, read> keymask: array<u32>;
-#endif
+#include "attention_mask.wgsl"
 
 const NEG: f32 = -3.0e38; // finite "minus infinity": no inf arithmetic on any backend
 const D4: u32 = MAX_D / 4u;
@@ -70,20 +60,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let d = p.d;
 
     // This row's key range and the block's union (the loop bounds, the same for the workgroup).
-    var lo = 0u;
-    var hi = p.skv;
-    var span_lo = 0u;
-    var span_hi = p.skv;
-#if RANGES
-    lo = ranges[2u * r];
-    hi = min(ranges[2u * r + 1u], p.skv);
-    span_lo = ranges[2u * p.sq + 2u * wid.x];
-    span_hi = min(ranges[2u * p.sq + 2u * wid.x + 1u], p.skv);
-#endif
-#if CAUSAL
-    hi = min(hi, r + p.causal_shift + 1u);
-    span_hi = min(span_hi, min(wid.x * WG + WG, p.sq) - 1u + p.causal_shift + 1u);
-#endif
+    let span = key_span(r, wid.x, wid.x * WG, WG);
+    let lo = span.x;
+    let hi = span.y;
+    let span_lo = span.z;
+    let span_hi = span.w;
 
     let d4 = d / 4u;
     var qr: array<vec4<f32>, D4>;
@@ -105,9 +86,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         for (var t = 0u; t < n; t++) {
             let j = base + t;
             var visible = j >= lo && j < hi;
-#if KEYMASK
-            visible = visible && keymask[j] != 0u;
-#endif
+            visible = visible && key_kept(j);
             let kr = kb + j * p.k_stride;
             var dot4 = vec4<f32>(0.0);
             for (var c = 0u; c < d4; c++) {

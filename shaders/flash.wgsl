@@ -24,9 +24,8 @@
 //   flag with FLAG, as the GEMM prologue does) and W_q (rows h·d.., stored as WDT) + b_q: each
 //   workgroup computes its own head's q columns, so the q GEMM costs no dispatch (the DiT's
 //   cross-attention, whose K/V are projected once per control step).
-// Masks as attention.wgsl: key range per query row (RANGES, with the union per block of BQ rows
-// from the host), CAUSAL (key j visible to row i when j <= i + causal_shift), KEYMASK (padded
-// keys); GQA: query head h reads KV head h / (heads / kv_heads). A row with no key outputs zeros.
+// Masks as attention.wgsl (attention_mask.wgsl; the host's unions are per block of BQ rows); GQA:
+// query head h reads KV head h / (heads / kv_heads). A row with no key outputs zeros.
 // Defines: DB, BQ, BK, WG, CAUSAL, RANGES, KEYMASK, QKNORM, ROPE, QPROJ (with WDT, NMOD, FLAG).
 
 struct Params {
@@ -70,12 +69,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> k: array<f32>;
 @group(0) @binding(3) var<storage, read> v: array<f32>;
 @group(0) @binding(4) var<storage, read_write> o: array<f32>;
-#if RANGES
-@group(0) @binding(5) var<storage, read> ranges: array<u32>;
-#endif
-#if KEYMASK
-@group(0) @binding(6) var<storage, read> keymask: array<u32>;
-#endif
+#include "attention_mask.wgsl"
 #if ROPE
 @group(0) @binding(7) var<storage, read> cos_t: array<f32>;
 @group(0) @binding(8) var<storage, read> sin_t: array<f32>;
@@ -283,20 +277,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let r = min(row, p.sq - 1u);
 
     // This row's key range and the block's union (the loop bounds, the same for the workgroup).
-    var lo = 0u;
-    var hi = p.skv;
-    var span_lo = 0u;
-    var span_hi = p.skv;
-#if RANGES
-    lo = ranges[2u * r];
-    hi = min(ranges[2u * r + 1u], p.skv);
-    span_lo = ranges[2u * p.sq + 2u * wid.x];
-    span_hi = min(ranges[2u * p.sq + 2u * wid.x + 1u], p.skv);
-#endif
-#if CAUSAL
-    hi = min(hi, r + p.causal_shift + 1u);
-    span_hi = min(span_hi, min(r0 + BQ, p.sq) - 1u + p.causal_shift + 1u);
-#endif
+    let span = key_span(r, wid.x, r0, BQ);
+    let lo = span.x;
+    let hi = span.y;
+    let span_lo = span.z;
+    let span_hi = span.w;
 
     // The block's q rows (clamped past sq: computed, never stored), then their norm / rotation.
 #if QPROJ
@@ -330,9 +315,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         for (var t = lane; t < BK; t += LANES) {
             let j = base + t;
             var visible = t < count && j >= lo && j < hi;
-#if KEYMASK
-            visible = visible && keymask[min(j, p.skv - 1u)] != 0u;
-#endif
+            visible = visible && key_kept(j);
             var d4 = vec4<f32>(0.0);
             for (var c = 0u; c < D4; c++) {
                 d4 += qs[lr * D4 + c] * ks[t * D4 + c];

@@ -59,11 +59,7 @@ fn load_x8_full(i: u32) -> mat2x4<f32> {
 }
 #endif
 #include "weights.wgsl"
-@group(0) @binding(3) var<storage, read_write> y: array<f32>;
-#if BIAS
-@group(0) @binding(4) var<storage, read> bias: array<f32>;
-#endif
-#include "gemm_norm.wgsl"
+#include "gemm_epilogue.wgsl"
 
 // Rows whose statistics an invocation keeps (its workgroup's ROWS, or its row group's 8 on the
 // split-K path), in groups of four (one vec4 per group through the reduction tree), and the lanes
@@ -115,32 +111,6 @@ fn normed(a: mat2x4<f32>, row: u32, st: vec2<f32>, c: u32, tail: bool) -> mat2x4
 
 fn dot8(a: mat2x4<f32>, b: mat2x4<f32>) -> f32 {
     return dot(a[0], b[0]) + dot(a[1], b[1]);
-}
-
-fn biased(acc: f32, col: u32) -> f32 {
-#if BIAS
-    return acc + bias[bo + col];
-#else
-    return acc;
-#endif
-}
-
-// The epilogue of one output element; `up` is the up projection's sum (GLU), else unused.
-fn store(row: u32, col: u32, acc: f32, up: f32) {
-    if (row >= p.m || col >= p.n) {
-        return;
-    }
-    var v = activate(biased(acc, col));
-#if GLU
-    v *= biased(up, p.n + col);
-#endif
-    let i = yo + row * p.y_stride + col;
-#if ACCUM
-    y[i] += v;
-#else
-    y[i] = v;
-#endif
-    euler_step(row, col, v);
 }
 
 // Element offsets of the four W rows this invocation reads, from row `first` on (clamped: columns

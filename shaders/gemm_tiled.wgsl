@@ -77,11 +77,7 @@ enable wgpu_cooperative_matrix;
 #include "gemm_params.wgsl"
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 #include "weights.wgsl"
-@group(0) @binding(3) var<storage, read_write> y: array<f32>;
-#if BIAS
-@group(0) @binding(4) var<storage, read> bias: array<f32>;
-#endif
-#include "gemm_norm.wgsl"
+#include "gemm_epilogue.wgsl"
 
 // Columns per invocation (one vec4), invocations per workgroup, invocations across a tile row.
 const TN: u32 = 4u;
@@ -323,32 +319,6 @@ fn commit(b: u32, k0: u32, tid: u32) {
             }
         }
     }
-}
-
-fn biased(acc: f32, col: u32) -> f32 {
-#if BIAS
-    return acc + bias[bo + col];
-#else
-    return acc;
-#endif
-}
-
-// The epilogue of one output element; `up` is the up projection's sum (GLU), else unused.
-fn store(row: u32, col: u32, acc: f32, up: f32) {
-    if (row >= p.m || col >= p.n) {
-        return;
-    }
-    var v = activate(biased(acc, col));
-#if GLU
-    v *= biased(up, p.n + col);
-#endif
-    let i = yo + row * p.y_stride + col;
-#if ACCUM
-    y[i] += v;
-#else
-    y[i] = v;
-#endif
-    euler_step(row, col, v);
 }
 
 #if HALF

@@ -29,50 +29,12 @@ use common::{assert_close, each, each_device, Setup};
 use worldtokens_engine::kernels::{self, Activation, Epilogue, GemmPath};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{reference, DType, Engine, Error, Recorder, Tensor};
+use worldtokens_test_support::strided::Strided;
 
 fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
     let mut rec = e.recorder();
     f(&mut rec);
     rec.finish().expect("build graph").run().expect("run graph");
-}
-
-/// An f32 tensor inside a wider buffer (as in kernels.rs, which keeps its own copy): the view is
-/// columns `pad..pad + cols` of a (rows, cols + 2·pad) tensor whose other columns hold a signalling
-/// NaN with this tensor's own payload, so a read of them poisons a result and a write changes them.
-struct Strided {
-    view: Tensor,
-    wide: Tensor,
-    pad: usize,
-    sentinel: u32,
-}
-
-impl std::ops::Deref for Strided {
-    type Target = Tensor;
-    fn deref(&self) -> &Tensor {
-        &self.view
-    }
-}
-
-impl Strided {
-    fn new(e: &Engine, name: &str, rows: usize, cols: usize, pad: usize, data: &[f32]) -> Strided {
-        static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let sentinel = 0x7f80_0000 | (1 + n % 0x3f_fffe);
-        let wide = e.zeros(name, &[rows, cols + 2 * pad]).unwrap();
-        e.write(&wide, &vec![f32::from_bits(sentinel); rows * (cols + 2 * pad)]).unwrap();
-        let view = wide.slice_cols(pad, cols).unwrap();
-        e.write(&view, data).unwrap();
-        Strided { view, wide, pad, sentinel }
-    }
-
-    fn assert_padding_untouched(&self, e: &Engine, what: &str) {
-        let (wide, cols) = (self.wide.cols(), self.view.cols());
-        for (r, row) in e.read(&self.wide).unwrap().chunks(wide).enumerate() {
-            for c in (0..self.pad).chain(self.pad + cols..wide) {
-                assert_eq!(row[c].to_bits(), self.sentinel, "{what}: row {r}, column {c} beside the view was written");
-            }
-        }
-    }
 }
 
 fn f16_round(v: f32) -> f32 {

@@ -1,12 +1,13 @@
 //! Test-only helpers shared by the crates' integration tests (a dev-dependency, never a
 //! dependency): the engines the GPU tests run on (`engines`), the one way tests compare numbers
-//! (`compare`), the fuzz driver (`fuzz`), where the committed fixtures are, and tiny policy packages
+//! (`compare`), the fuzz driver (`fuzz`), strided test tensors (`strided`), where the committed fixtures are, and tiny policy packages
 //! built from them.
 
 pub mod compare;
 pub mod engines;
 pub mod fuzz;
 pub mod package;
+pub mod strided;
 
 use std::path::PathBuf;
 

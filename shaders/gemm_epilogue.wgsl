@@ -1,9 +1,13 @@
-// The norm a GEMM fuses before itself (NORM: 1 LayerNorm, 2 RMSNorm; NAFFINE, NBIAS, NMOD; FLAG):
-// its bindings, and one x value through it given its row's statistics (mean, inverse deviation);
-// and the EULER epilogue's second output.
-// Included by both GEMM kernels after gemm_params.wgsl; each computes the statistics of its rows
-// in its own prologue.
+// What both GEMM kernels share after their x and W bindings: y and the bias, the fused norm
+// (NORM: 1 LayerNorm, 2 RMSNorm; NAFFINE, NBIAS, NMOD; FLAG) with one x value through it given its
+// row's statistics (mean, inverse deviation), and the epilogue of one output element (bias,
+// activation, GLU, ACCUM, the EULER second output). Included after gemm_params.wgsl; each kernel
+// computes the statistics of its rows in its own prologue.
 
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+#if BIAS
+@group(0) @binding(4) var<storage, read> bias: array<f32>;
+#endif
 #if NAFFINE
 @group(0) @binding(5) var<storage, read> nw: array<f32>;
 #endif
@@ -56,4 +60,30 @@ fn flag_squares(sq: f32) {
         atomicOr(&flags[p.flag_slot], 0x3f800000u);
     }
 #endif
+}
+
+fn biased(acc: f32, col: u32) -> f32 {
+#if BIAS
+    return acc + bias[bo + col];
+#else
+    return acc;
+#endif
+}
+
+// The epilogue of one output element; `up` is the up projection's sum (GLU), else unused.
+fn store(row: u32, col: u32, acc: f32, up: f32) {
+    if (row >= p.m || col >= p.n) {
+        return;
+    }
+    var v = activate(biased(acc, col));
+#if GLU
+    v *= biased(up, p.n + col);
+#endif
+    let i = yo + row * p.y_stride + col;
+#if ACCUM
+    y[i] += v;
+#else
+    y[i] = v;
+#endif
+    euler_step(row, col, v);
 }
