@@ -30,15 +30,17 @@ done
 OUT="$ROOT/target/compare"
 mkdir -p "$OUT"
 
+# One worktree and target folder per side (base, head): a later comparison rebuilds incrementally.
 build() {
-  local rev=$1 dir="$OUT/src-$1"
+  local rev=$1 side=$2 dir="$OUT/src-$2"
   if [ ! -d "$dir" ]; then git -C "$ROOT" worktree add --detach "$dir" "$rev" >/dev/null; fi
-  echo "== building $rev" >&2
-  (cd "$dir" && CARGO_TARGET_DIR="$OUT/target-$rev" cargo build --release -q -p worldtokens-cli)
-  echo "$OUT/target-$rev/release/worldtokens"
+  git -C "$dir" checkout -q --detach "$rev"
+  echo "== building $rev ($side)" >&2
+  (cd "$dir" && CARGO_TARGET_DIR="$OUT/target-$side" cargo build --release -q -p worldtokens-cli)
+  echo "$OUT/target-$side/release/worldtokens"
 }
-BIN_BASE=$(build "$BASE")
-BIN_HEAD=$(build "$HEAD")
+BIN_BASE=$(build "$BASE" base)
+BIN_HEAD=$(build "$HEAD" head)
 
 median() { python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["step_ms"]["median"])' "$1"; }
 run_bench() { # bin rev preset round
