@@ -28,7 +28,7 @@ mod common;
 use common::{assert_close, each, each_device, Setup};
 use worldtokens_engine::kernels::{self, Activation, Epilogue, GemmPath};
 use worldtokens_engine::rng::SplitMix64;
-use worldtokens_engine::{reference, DType, Engine, Error, Recorder, Tensor};
+use worldtokens_engine::{reference, DType, Engine, Error, Recorder};
 use worldtokens_test_support::strided::Strided;
 
 fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
