@@ -288,7 +288,8 @@ fn attention_with_qk_norm_and_rope_matches_reference() {
     each(|e| {
         let mut rng = SplitMix64::new(25);
         // (rows, q heads, kv heads, head_dim, q/k norm, segments)
-        let cases: [(usize, usize, usize, usize, bool, Option<Vec<usize>>); 3] =
+        type Case = (usize, usize, usize, usize, bool, Option<Vec<usize>>);
+        let cases: [Case; 3] =
             [(37, 4, 2, 16, true, None), (20, 2, 2, 64, false, Some(vec![12, 8])), (9, 2, 1, 128, true, None)];
         for (s, qh, kh, d, with_norm, segments) in cases {
             let cols = (qh + 2 * kh) * d;

@@ -205,7 +205,9 @@ pub(super) fn bind(
                 m.shift.shape()
             )
         })?;
-        check(g >= 1 && rows % g == 0, || format!("modulation has {g} rows, which does not divide {rows} rows"))?;
+        check(g >= 1 && rows.is_multiple_of(g), || {
+            format!("modulation has {g} rows, which does not divide {rows} rows")
+        })?;
         let (sv, hv) = (rec.view(m.scale)?, rec.view(m.shift)?);
         if sv.buffer != hv.buffer || sv.window != hv.window || sv.stride != hv.stride {
             return Err(Error::Shape(format!(
