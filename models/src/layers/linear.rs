@@ -80,8 +80,9 @@ impl<M: Mode> Linear<M> {
         inp: usize,
         bias: bool,
     ) -> Result<Linear<M>> {
-        let (weight, bias) = w.stacked(names, outs, inp, bias)?;
-        Ok(Linear { weight, bias })
+        // A stack of its own: the same arena and per-part writes as the cross-block stacks.
+        let stack = Stack::new(w, &format!("{{{}}}", names.join(",")), outs.iter().sum(), inp, bias)?;
+        Linear::stacked_in(w, names, outs, inp, &stack, 0)
     }
 
     /// [`Self::stacked`] into rows `row..` of a shared [`Stack`] (several blocks' layers in one

@@ -91,18 +91,6 @@ pub trait Weights: Sized {
     fn key(&self, name: &str) -> String;
     /// A linear layer's weight `(out, in…)`, flattened to `(out, Π in)`, in the runtime dtype.
     fn matrix(&self, name: &str, shape: &[usize]) -> Result<<Self::Mode as Mode>::Gpu>;
-    /// Linear layers under the scopes `names` (each `inputs → outs[i]`, with its `bias` when
-    /// asked) stacked along the output dimension into one `(Σ outs, inputs)` matrix and one bias,
-    /// so one GEMM computes them all (q | k | v, gate | up). Each part keeps its own keys in the
-    /// checkpoint, declared in the unstacked layers' order (weight, bias, next layer).
-    #[allow(clippy::type_complexity)]
-    fn stacked(
-        &self,
-        names: &[&str],
-        outs: &[usize],
-        inputs: usize,
-        bias: bool,
-    ) -> Result<(<Self::Mode as Mode>::Gpu, Option<<Self::Mode as Mode>::Gpu>)>;
     /// One buffer that layers of several blocks fill (`matrix_in`, `f32_in`), so that one GEMM, or
     /// one batched GEMM, computes them all: `rows` rows of `inputs`-wide matrices in the runtime
     /// dtype, or with `inputs = None` a vector of `rows` f32 values. `label` names it on the GPU.
@@ -178,38 +166,6 @@ impl Weights for Load<'_> {
             return Ok(self.engine.upload_weight_bytes(&key, &[rows, cols], self.dtype, t.bytes)?);
         }
         Ok(self.engine.upload_weight(&key, &[rows, cols], self.dtype, &t.to_f32()?)?)
-    }
-
-    fn stacked(&self, names: &[&str], outs: &[usize], inputs: usize, bias: bool) -> Result<(Tensor, Option<Tensor>)> {
-        let key = |n: &str, what: &str| self.key(&format!("{n}.{what}"));
-        let label = |what: &str| join(&self.prefix, &format!("{{{}}}.{what}", names.join(",")));
-        let rows: usize = outs.iter().sum();
-        self.engine.check_fits(&label("weight"), &[rows, inputs], self.dtype, Some(inputs.div_ceil(8) * 8))?;
-        let parts: Vec<TensorData> = names
-            .iter()
-            .zip(outs)
-            .map(|(n, &o)| self.ckpt.expect(&key(n, "weight"), &[o, inputs]))
-            .collect::<Result<_, _>>()?;
-        let weight = if parts.iter().all(|t| file_dtype(t.dtype) == Some(self.dtype)) {
-            let bytes: Vec<u8> = parts.iter().flat_map(|t| t.bytes.iter().copied()).collect();
-            self.engine.upload_weight_bytes(&label("weight"), &[rows, inputs], self.dtype, &bytes)?
-        } else {
-            let mut values = Vec::with_capacity(rows * inputs);
-            for t in &parts {
-                values.extend(t.to_f32()?);
-            }
-            self.engine.upload_weight(&label("weight"), &[rows, inputs], self.dtype, &values)?
-        };
-        let bias = if bias {
-            let mut values = Vec::with_capacity(rows);
-            for (n, &o) in names.iter().zip(outs) {
-                values.extend(self.ckpt.expect(&key(n, "bias"), &[o])?.to_f32()?);
-            }
-            Some(self.engine.upload_parameter(&label("bias"), &[rows], &values)?)
-        } else {
-            None
-        };
-        Ok((weight, bias))
     }
 
     fn arena(&self, label: &str, rows: usize, inputs: Option<usize>) -> Result<Tensor> {
@@ -326,16 +282,6 @@ impl Weights for Manifest {
     fn matrix(&self, name: &str, shape: &[usize]) -> Result<()> {
         self.push(name, shape, Placement::Matrix);
         Ok(())
-    }
-
-    fn stacked(&self, names: &[&str], outs: &[usize], inputs: usize, bias: bool) -> Result<((), Option<()>)> {
-        for (n, &o) in names.iter().zip(outs) {
-            self.push(&format!("{n}.weight"), &[o, inputs], Placement::Matrix);
-            if bias {
-                self.push(&format!("{n}.bias"), &[o], Placement::F32);
-            }
-        }
-        Ok(((), bias.then_some(())))
     }
 
     fn arena(&self, _label: &str, _rows: usize, _inputs: Option<usize>) -> Result<()> {
