@@ -116,18 +116,16 @@ fn key(max_d: u32, causal: bool, ranges: bool, key_mask: bool) -> KernelKey {
     )
 }
 
+/// Every (head_dim bucket, causal, key ranges, key mask) an attention kernel is specialized for.
+pub(super) fn mask_variants() -> impl Iterator<Item = (u32, bool, bool, bool)> {
+    let flags = [false, true];
+    D_BUCKETS.into_iter().flat_map(move |d| {
+        flags.into_iter().flat_map(move |c| flags.into_iter().flat_map(move |r| flags.map(move |m| (d, c, r, m))))
+    })
+}
+
 pub(super) fn keys() -> Vec<KernelKey> {
-    let mut v = Vec::new();
-    for d in D_BUCKETS {
-        for c in [false, true] {
-            for r in [false, true] {
-                for m in [false, true] {
-                    v.push(key(d, c, r, m));
-                }
-            }
-        }
-    }
-    v
+    mask_variants().map(|(d, c, r, m)| key(d, c, r, m)).collect()
 }
 
 /// Record `o = softmax(q·kᵀ·scale + mask)·v` per head. q: (Sq, heads·D), k and v: (Skv, kv_heads·D),

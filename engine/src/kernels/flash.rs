@@ -2,7 +2,7 @@
 //! [`attention`](super::attention), with q and K/V tiles staged in workgroup memory and the
 //! q/k norm and rotary embedding ([`QkPrep`](super::attention::QkPrep)) fused into the staging.
 
-use super::attention::{bind_masks, bucket, check_args, on_llvmpipe, Attention, D_BUCKETS, LLVMPIPE_LOOP_LIMIT};
+use super::attention::{bind_masks, bucket, check_args, mask_variants, on_llvmpipe, Attention, LLVMPIPE_LOOP_LIMIT};
 use super::norm::{FiniteFlag, Norm, NormKind};
 use super::support::{check, params, u32_of};
 use crate::error::Result;
@@ -106,23 +106,15 @@ fn key(db: u32, causal: bool, ranges: bool, key_mask: bool, norm: bool, rope: bo
 
 pub(super) fn keys() -> Vec<KernelKey> {
     let mut v = Vec::new();
-    for d in D_BUCKETS {
-        for c in [false, true] {
-            for r in [false, true] {
-                for m in [false, true] {
-                    for (norm, rope) in [(false, false), (false, true), (true, true)] {
-                        v.push(key(d, c, r, m, norm, rope, None));
-                    }
-                    // Projected queries (cross-attention: no causal mask, no rotation).
-                    if !c {
-                        for wdt in 0..3 {
-                            for modulate in [false, true] {
-                                for flag in [false, true] {
-                                    v.push(key(d, c, r, m, false, false, Some((wdt, modulate, flag))));
-                                }
-                            }
-                        }
-                    }
+    for (d, c, r, m) in mask_variants() {
+        for (norm, rope) in [(false, false), (false, true), (true, true)] {
+            v.push(key(d, c, r, m, norm, rope, None));
+        }
+        // Projected queries (cross-attention: no causal mask, no rotation).
+        if !c {
+            for wdt in 0..3 {
+                for (modulate, flag) in [(false, false), (false, true), (true, false), (true, true)] {
+                    v.push(key(d, c, r, m, false, false, Some((wdt, modulate, flag))));
                 }
             }
         }

@@ -209,7 +209,7 @@ pub fn linear(
     y: &Tensor,
     ep: Epilogue,
 ) -> Result<()> {
-    record(rec, x, None, w, bias, y, ep, None)
+    record_on(rec, x, None, w, bias, y, ep, None, None, Route::Tuned)
 }
 
 /// [`linear`] of `norm(x)`: the norm (LayerNorm, RMSNorm, AdaLN; see [`super::norm`]) is applied to
@@ -226,7 +226,7 @@ pub fn linear_normed(
     y: &Tensor,
     ep: Epilogue,
 ) -> Result<()> {
-    record(rec, x, Some((norm, flag)), w, bias, y, ep, None)
+    record_on(rec, x, Some((norm, flag)), w, bias, y, ep, None, None, Route::Tuned)
 }
 
 /// [`linear_normed`] (or [`linear`] without a norm) for `batch.count` layers at once: x, W, b, y
@@ -243,21 +243,7 @@ pub fn linear_batched(
     ep: Epilogue,
     batch: &Batch,
 ) -> Result<()> {
-    record(rec, x, norm, w, bias, y, ep, Some(batch))
-}
-
-#[allow(clippy::too_many_arguments)]
-fn record(
-    rec: &mut Recorder,
-    x: &Tensor,
-    norm: Option<(&Norm, Option<FiniteFlag>)>,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    y: &Tensor,
-    ep: Epilogue,
-    batch: Option<&Batch>,
-) -> Result<()> {
-    record_on(rec, x, norm, w, bias, y, ep, batch, None, Route::Tuned)
+    record_on(rec, x, norm, w, bias, y, ep, Some(batch), None, Route::Tuned)
 }
 
 /// [`linear`] (of `norm(x)` with a norm) that also adds `dt · y` into `euler.target` (see
@@ -332,7 +318,6 @@ pub(super) fn record_on(
     check(!(ep.glu && ep.accumulate), || "linear: a gated unit cannot accumulate into its output".into())?;
     let prologue = Prologue { euler: euler.is_some(), ..Prologue::of(norm) };
     check(prologue.admits(ep), || format!("linear: {ep:?} cannot go with a fused norm or Euler output"))?;
-    check(!(prologue.kind != 0 && ep.accumulate), || "linear: a fused norm's layer cannot accumulate".into())?;
     let t = rec.engine().tuning;
     let small = m <= SMALL_M * t.gemv_groups as usize;
     let tiled = match route {
