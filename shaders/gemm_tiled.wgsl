@@ -61,9 +61,16 @@
 // prologue computes the BM rows' statistics (WG / BM invocations per row, two passes), and
 // `fetch` normalizes each x value on its way into the tile. Batches (grid z) as in gemm.wgsl.
 //
+// * F16MUL = 1 (with HALF = 1, TILE16 = 1, COOP = 0): the f16-arithmetic SIMT path. The SIMT
+//   geometry on f16 tiles (13 KiB of workgroup memory instead of 25), each k's 4 W values and
+//   each x value multiplied as f16 (a vec4<f16> product: packed f16 multiplies where the GPU has
+//   them), the products added into the f32 register tile, the epilogue from registers as for
+//   HALF = 0 (no C tile: it would not fit 32 KiB beside the tiles).
+//
 // Defines: BM, BN, BK, TM (tile geometry), WDT (weight dtype), BIAS, ACT, ACCUM, GLU, NORM, NAFFINE,
 // NBIAS, NMOD, FLAG,
-// W_BINDING (= 2), HALF, TILE16, COOP, CM (cooperative matrix size, 16 or 8; 0 without COOP).
+// W_BINDING (= 2), HALF, TILE16, COOP, CM (cooperative matrix size, 16 or 8; 0 without COOP),
+// F16MUL.
 
 #if TILE16
 enable f16;
@@ -144,7 +151,9 @@ const CP: u32 = BN + 4u;
 const CS: u32 = BM * CP;
 #if TILE16
 var<workgroup> tiles: array<f16, TILES>;
+#if F16MUL == 0
 var<workgroup> cs: array<f32, CS>;
+#endif
 
 fn put(i: u32, v: f32) {
     tiles[i] = f16(v);
@@ -154,12 +163,19 @@ fn get1(i: u32) -> f32 {
     return f32(tiles[i]);
 }
 
+#if F16MUL == 0
 fn cs_put(i: u32, v: f32) {
     cs[i] = v;
 }
 
 fn cs_get(i: u32) -> f32 {
     return cs[i];
+}
+#endif
+
+// Four staged f16 values from i (a multiple of 4) on, as f16.
+fn get4h(i: u32) -> vec4<f16> {
+    return vec4<f16>(tiles[i], tiles[i + 1u], tiles[i + 2u], tiles[i + 3u]);
 }
 #else
 // Without f16 the staged values are f16-rounded f32, and the C tile reuses the tiles' storage:
@@ -321,7 +337,7 @@ fn commit(b: u32, k0: u32, tid: u32) {
     }
 }
 
-#if HALF
+#if HALF && F16MUL == 0
 // The epilogue of the half paths: the whole C tile from cs, consecutive invocations on
 // consecutive columns (coalesced stores, conflict-free reads).
 fn epilogue_cs(m0: u32, n0: u32, tid: u32) {
@@ -344,8 +360,17 @@ fn epilogue_cs(m0: u32, n0: u32, tid: u32) {
 // TM x values (its rows).
 fn simt_step(acc: ptr<function, array<vec4<f32>, TM>>, b: u32, tx: u32, ty: u32) {
     for (var kk = 0u; kk < BK; kk++) {
+#if F16MUL
+        // Products in f16, sums in f32.
+        let bh = get4h(wi(b, kk, tx * TN));
+        for (var i = 0u; i < TM; i++) {
+            (*acc)[i] += vec4<f32>(tiles[xi(b, kk, ty * TM + i)] * bh);
+        }
+#else
         let bv = get4(wi(b, kk, tx * TN));
-#if HALF == 0
+#endif
+#if F16MUL
+#elif HALF == 0
         for (var q = 0u; q < TM / 4u; q++) {
             let a = get4(xi(b, kk, ty * TM + 4u * q));
             (*acc)[4u * q] += a.x * bv;
@@ -388,7 +413,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         workgroupBarrier();
     }
-#if HALF == 0
+#if HALF == 0 || F16MUL
     for (var i = 0u; i < TM; i++) {
 #if GLU
         for (var j = 0u; j < 2u; j++) {

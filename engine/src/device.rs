@@ -22,6 +22,14 @@ pub struct DeviceOptions {
     /// builds too. Release builds always do (docs/DESIGN.md, "Release shaders"); this lets the
     /// tests, which are debug builds, run the shader path that users run.
     pub unchecked_shaders: bool,
+    /// When kernels are measured on this adapter (`tuner::Autotune`). `None`: `WORLDTOKENS_TUNE`,
+    /// else `Auto` (hardware adapters measure the shapes they meet, software ones keep the fixed
+    /// table).
+    pub autotune: Option<crate::tuner::Autotune>,
+    /// The folder whose `kernels/` subfolder caches the measured choices per adapter, driver and
+    /// engine build (the CLI passes the built-in policy's cache folder). `None`: choices live only
+    /// as long as the engine.
+    pub tuning_cache: Option<std::path::PathBuf>,
 }
 
 /// Optional features the engine can use when the adapter has them. Cooperative matrices are used

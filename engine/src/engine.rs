@@ -4,7 +4,7 @@
 use crate::device::{DeviceOptions, Gpu};
 use crate::error::{Error, Result};
 use crate::shader::KernelKey;
-use crate::tensor::{DType, Tensor};
+use crate::tensor::{DType, RangeCounts, Tensor};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -124,6 +124,8 @@ pub struct Tuning {
     /// value once per column block (N / 256 times) at full cost, that is faster; on GPUs the
     /// normalization rides on the staging and saves a dispatch and a round trip.
     pub fuse_norms: bool,
+    /// `WORLDTOKENS_GEMM` named the GEMM path: it is used for every shape, untuned.
+    pub gemm_forced: bool,
 }
 
 impl Tuning {
@@ -140,6 +142,7 @@ impl Tuning {
         tiled_min_rows: 0,
         flash: false,
         fuse_norms: false,
+        gemm_forced: false,
     };
     /// Hardware GPUs: more, smaller workgroups to fill the machine; up to 64 rows the split-K
     /// GEMM (every weight read once, N / 4 workgroups), above them the tiled GEMM (SIMT; its
@@ -155,6 +158,7 @@ impl Tuning {
         tiled_min_rows: 64,
         flash: true,
         fuse_norms: true,
+        gemm_forced: false,
     };
 
     pub fn for_device(t: wgpu::DeviceType) -> Tuning {
@@ -166,8 +170,10 @@ impl Tuning {
     }
 
     /// The tuning for this device, with the GEMM choice `WORLDTOKENS_GEMM` may override:
-    /// `register` (gemm.wgsl everywhere), `simt` (the tiled SIMT path), `coop` (cooperative
-    /// matrices where the device has them, else SIMT). An unknown value is an error.
+    /// `register` (gemm.wgsl everywhere), `simt` (the tiled SIMT path), `simt16` (its f16-operand
+    /// twin where the device has f16, else SIMT), `coop` (cooperative matrices where the device
+    /// has them, else SIMT). A named path is used for every shape, untuned (`crate::tuner`). An
+    /// unknown value is an error.
     pub fn select(t: wgpu::DeviceType, caps: &Caps) -> Result<Tuning> {
         use crate::kernels::GemmPath;
         let mut tuning = Tuning::for_device(t);
@@ -175,11 +181,15 @@ impl Tuning {
             None | Some("") => {}
             Some("register") => tuning.tiled = None,
             Some("simt") => tuning.tiled = Some(GemmPath::Simt),
+            Some("simt16") => tuning.tiled = Some(if caps.f16 { GemmPath::SimtHalf } else { GemmPath::Simt }),
             Some("coop") => tuning.tiled = Some(GemmPath::coop_for(caps).unwrap_or(GemmPath::Simt)),
             Some(other) => {
-                return Err(Error::Device(format!("WORLDTOKENS_GEMM={other}: expected `register`, `simt` or `coop`")))
+                return Err(Error::Device(format!(
+                    "WORLDTOKENS_GEMM={other}: expected `register`, `simt`, `simt16` or `coop`"
+                )))
             }
         }
+        tuning.gemm_forced = !matches!(std::env::var("WORLDTOKENS_GEMM").ok().as_deref(), None | Some(""));
         if tuning.tiled.is_some() && tuning.tiled_min_rows == 0 {
             tuning.tiled_min_rows = 64;
         }
@@ -206,6 +216,7 @@ pub struct Engine {
     pub(crate) counters: Arc<Counters>,
     pub(crate) health: Arc<Health>,
     pipelines: Mutex<HashMap<KernelKey, wgpu::ComputePipeline>>,
+    pub(crate) tuner: Mutex<crate::tuner::Tuner>,
 }
 
 impl Engine {
@@ -220,6 +231,21 @@ impl Engine {
             coop_f16: gpu.coop_f16_size(),
         };
         let tuning = Tuning::select(gpu.info.device_type, &caps)?;
+        let mode = crate::tuner::Autotune::resolve(opts.autotune)?;
+        // Measuring needs timestamps; by default only hardware adapters measure (software ones
+        // keep the fixed table unless told to, or unless a cache file says otherwise).
+        let can_measure = caps.timestamps
+            && match mode {
+                crate::tuner::Autotune::Auto => gpu.info.device_type != wgpu::DeviceType::Cpu,
+                crate::tuner::Autotune::On | crate::tuner::Autotune::Force => true,
+                crate::tuner::Autotune::Off => false,
+            };
+        let features = format!(
+            "f16={} subgroups={} coop_f16={:?} tuning={:?}",
+            caps.f16, caps.subgroups, caps.coop_f16, tuning
+        );
+        let identity = crate::tuner::identity(&gpu.info, &features);
+        let tuner = crate::tuner::Tuner::new(identity, mode, opts.tuning_cache.as_deref(), can_measure);
         let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);
         let health = Arc::new(Health::default());
         health.watch(&gpu.device);
@@ -231,6 +257,7 @@ impl Engine {
             counters: Arc::new(Counters::default()),
             health,
             pipelines: Mutex::new(HashMap::new()),
+            tuner: Mutex::new(tuner),
         })
     }
 
@@ -350,7 +377,21 @@ impl Engine {
             offset: 0,
             row_stride,
             weight: false,
+            range: None,
         })
+    }
+
+    fn weight_tensor(&self, name: &str, shape: &[usize], dtype: DType, row_stride: usize) -> Result<Tensor> {
+        let range = Some(Arc::new(RangeCounts::default()));
+        Ok(Tensor { weight: true, range, ..self.tensor_in(name, shape, dtype, row_stride)? })
+    }
+
+    /// Count a weight's values against f16's range as they are uploaded, where a GEMM path with
+    /// f16 operands exists on this device (elsewhere nobody asks, and the pass is skipped).
+    fn count_range(&self, t: &Tensor, bytes: &[u8]) {
+        if let (Some(r), true) = (&t.range, self.caps.f16 || self.caps.coop_f16.is_some()) {
+            r.count_bytes(t.dtype, bytes);
+        }
     }
 
     /// A zero-filled f32 activation tensor.
@@ -392,12 +433,14 @@ impl Engine {
         let cols = shape.last().copied().unwrap_or(1);
         let stride = cols.div_ceil(8) * 8;
         let rows = n / cols.max(1);
-        let t = Tensor { weight: true, ..self.tensor_in(name, shape, dtype, stride)? };
+        let t = self.weight_tensor(name, shape, dtype, stride)?;
         let mut padded = vec![0f32; rows * stride];
         for r in 0..rows {
             padded[r * stride..r * stride + cols].copy_from_slice(&data[r * cols..(r + 1) * cols]);
         }
-        self.gpu.queue.write_buffer(&t.buffer, 0, &dtype.encode(&padded));
+        let bytes = dtype.encode(&padded);
+        self.count_range(&t, &bytes);
+        self.gpu.queue.write_buffer(&t.buffer, 0, &bytes);
         Ok(t)
     }
 
@@ -409,7 +452,7 @@ impl Engine {
             return Err(Error::Shape(format!("weight `{name}`: u32 is not a weight dtype")));
         }
         let cols = shape.last().copied().unwrap_or(1);
-        Ok(Tensor { weight: true, ..self.tensor_in(name, shape, dtype, cols.div_ceil(8) * 8)? })
+        self.weight_tensor(name, shape, dtype, cols.div_ceil(8) * 8)
     }
 
     /// Write rows `row0..` of a weight made by [`Self::weight_arena`] (or `upload_weight`): `data`
@@ -446,6 +489,7 @@ impl Engine {
             }
         };
         let at = ((t.offset + row0 * stride) * eb) as u64;
+        self.count_range(t, &bytes);
         self.gpu.queue.write_buffer(&t.buffer, at, &bytes);
         Ok(())
     }
@@ -479,7 +523,8 @@ impl Engine {
         }
         let cols = shape.last().copied().unwrap_or(1);
         let stride = cols.div_ceil(8) * 8;
-        let t = Tensor { weight: true, ..self.tensor_in(name, shape, dtype, stride)? };
+        let t = self.weight_tensor(name, shape, dtype, stride)?;
+        self.count_range(&t, bytes);
         if stride == cols {
             self.gpu.queue.write_buffer(&t.buffer, 0, bytes);
         } else {

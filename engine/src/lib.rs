@@ -11,11 +11,13 @@ pub mod reference;
 pub mod rng;
 pub mod shader;
 pub mod tensor;
+pub mod tuner;
 
 pub use device::{DeviceOptions, Gpu};
 pub use engine::{Caps, CounterSnapshot, Engine, Tuning, WeightRows};
 pub use error::{Error, Result};
 pub use graph::{Graph, GraphStats, Recorder, RunReport, View};
 pub use shader::KernelKey;
-pub use tensor::{DType, Tensor};
+pub use tensor::{DType, F16Range, Tensor};
+pub use tuner::{Autotune, TuningReport};
 pub use wgpu;

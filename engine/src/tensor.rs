@@ -6,6 +6,7 @@
 //! shaders, so no `shader-f16` feature is required.
 
 use crate::error::{Error, Result};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -86,6 +87,66 @@ pub struct Tensor {
     /// A model parameter (uploaded with `upload_weight*` or `upload_parameter`): graphs count the
     /// bytes their dispatches read from such tensors.
     pub(crate) weight: bool,
+    /// How the values of a weight fare in f16 (counted as they are uploaded), shared by its views.
+    pub(crate) range: Option<Arc<RangeCounts>>,
+}
+
+/// Counts of a weight's values that f16 cannot hold: what the f16-operand GEMM paths would do to
+/// them (docs/DESIGN.md, "Tuning per adapter").
+#[derive(Debug, Default)]
+pub(crate) struct RangeCounts {
+    values: AtomicU64,
+    beyond: AtomicU64,
+    subnormal: AtomicU64,
+}
+
+/// A weight's values against f16's range.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct F16Range {
+    /// Values counted (those written so far).
+    pub values: u64,
+    /// Values of magnitude 65520 or more: f16 rounds them to infinity.
+    pub beyond: u64,
+    /// Non-zero values below 2⁻¹⁴, f16's smallest normal: f16 keeps them with less precision (an
+    /// absolute error of at most 2⁻²⁵) or, below 2⁻²⁵, flushes them to zero.
+    pub subnormal: u64,
+}
+
+impl RangeCounts {
+    /// Count `bytes` of `dtype` values (f16 values are counted, and never beyond).
+    pub(crate) fn count_bytes(&self, dtype: DType, bytes: &[u8]) {
+        let (mut beyond, mut subnormal) = (0u64, 0u64);
+        let values = match dtype {
+            DType::F32 => {
+                for c in bytes.chunks_exact(4) {
+                    let a = u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & 0x7fff_ffff;
+                    beyond += (a >= 0x477f_f000) as u64; // 65520.0
+                    subnormal += (a != 0 && a < 0x3880_0000) as u64; // 2^-14
+                }
+                bytes.len() / 4
+            }
+            DType::BF16 => {
+                for c in bytes.chunks_exact(2) {
+                    let a = u16::from_le_bytes([c[0], c[1]]) & 0x7fff;
+                    beyond += (a >= 0x4780) as u64; // 65536, the first bf16 value f16 cannot hold
+                    subnormal += (a != 0 && a < 0x3880) as u64;
+                }
+                bytes.len() / 2
+            }
+            DType::F16 | DType::U32 => bytes.len() / dtype.bytes(),
+        };
+        self.values.fetch_add(values as u64, Ordering::Relaxed);
+        self.beyond.fetch_add(beyond, Ordering::Relaxed);
+        self.subnormal.fetch_add(subnormal, Ordering::Relaxed);
+    }
+
+    fn snapshot(&self) -> F16Range {
+        F16Range {
+            values: self.values.load(Ordering::Relaxed),
+            beyond: self.beyond.load(Ordering::Relaxed),
+            subnormal: self.subnormal.load(Ordering::Relaxed),
+        }
+    }
 }
 
 impl Tensor {
@@ -119,6 +180,16 @@ impl Tensor {
     /// Whether this is a model parameter (see `Engine::upload_parameter`).
     pub fn is_weight(&self) -> bool {
         self.weight
+    }
+    /// For a weight: how its values (all of the buffer's, for a view) fare in f16.
+    pub fn f16_range(&self) -> Option<F16Range> {
+        self.range.as_ref().map(|r| r.snapshot())
+    }
+    /// Whether every value of this weight survives rounding to f16 (no value beyond its range):
+    /// the condition for the f16-operand GEMM paths. f16 weights always do; activations never
+    /// count as weights.
+    pub fn fits_f16(&self) -> bool {
+        self.dtype == DType::F16 || self.range.as_ref().is_some_and(|r| r.snapshot().beyond == 0)
     }
     pub fn is_contiguous(&self) -> bool {
         self.row_stride == self.cols()

@@ -19,6 +19,8 @@
 //!   largest, SiLU 1.10), so the bound is 2.3e-3·Σ|x·w| + 7e-8·Σ(|x| + |w|) + 1e-5·|y| + 1e-6.
 //!   A gated unit's product act(g)·u carries both halves' bounds, e_g and e_u:
 //!   1.13·e_g·|u| + |act(g)|·e_u + 1.13·e_g·e_u (+ 1e-5·|y|).
+//! * The f16 SIMT path (`SimtHalf`) rounds the operands as above and also each product to f16:
+//!   see `Rounding::OperandsAndProducts` for its bound.
 //!   A bug that skips the rounding passes that bound, so the half paths are also held to the f32
 //!   bound against a reference whose operands are rounded to f16 (to nearest even, as `half` and
 //!   the shader's own rounding do; lavapipe's f32 → f16 conversion does the same).
@@ -30,6 +32,19 @@ use worldtokens_engine::kernels::{self, Activation, Epilogue, GemmPath};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{reference, DType, Engine, Error, Recorder};
 use worldtokens_test_support::strided::Strided;
+
+/// What a path rounds, and so which bound of the module documentation holds it.
+#[derive(Clone, Copy, Debug)]
+enum Rounding {
+    None,
+    Operands,
+    /// The f16 SIMT path also forms each product in f16: one more rounding of 2^-10 relative (so
+    /// 3.4e-3·Σ|x·w| in all, with the activations' slope), and products below f16's range flushed
+    /// (at most 2^-25 each: 3e-8·K).
+    OperandsAndProducts,
+    /// Against f16-rounded operands, only the products' rounding: 1.2e-3·Σ|x·w| + 3e-8·K.
+    Products,
+}
 
 fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
     let mut rec = e.recorder();
@@ -75,7 +90,7 @@ fn check(
     // One projection (weight rows `half` of W: 0 the layer or the gate, 1 the up projection):
     // its values and, per output, the bound on the error of its pre-activation sum, from
     // Σ|x·w| and Σ(|x| + |w|) (the module documentation).
-    let projection = |x: &[f32], w: &[f32], half: usize, act: Activation, f16_ops: bool| {
+    let projection = |x: &[f32], w: &[f32], half: usize, act: Activation, r: Rounding| {
         let (w, b) = (&w[half * n * k..(half + 1) * n * k], &b[half * n..(half + 1) * n]);
         let v = reference::linear(x, w, with_bias.then_some(b), m, k, n, act);
         let bound: Vec<f64> = (0..m * n)
@@ -85,20 +100,21 @@ fn check(
                     let (a, v) = (x[r * k + j] as f64, w[c * k + j] as f64);
                     (p + (a * v).abs(), s + a.abs() + v.abs())
                 });
-                if f16_ops {
-                    2.3e-3 * p + 7e-8 * s + 1e-6
-                } else {
-                    1e-5 * p + 1e-6
+                match r {
+                    Rounding::None => 1e-5 * p + 1e-6,
+                    Rounding::Operands => 2.3e-3 * p + 7e-8 * s + 1e-6,
+                    Rounding::OperandsAndProducts => 3.4e-3 * p + 7e-8 * s + 3e-8 * k as f64 + 1e-6,
+                    Rounding::Products => 1.2e-3 * p + 3e-8 * k as f64 + 1e-6,
                 }
             })
             .collect();
         (v, bound)
     };
     // The reference and its bound for operands x, w whose rounding the bound must cover.
-    let reference = |x: &[f32], w: &[f32], f16_ops: bool| -> (Vec<f64>, Vec<f64>) {
+    let reference = |x: &[f32], w: &[f32], r: Rounding| -> (Vec<f64>, Vec<f64>) {
         if ep.glu {
-            let (g, eg) = projection(x, w, 0, ep.act, f16_ops);
-            let (u, eu) = projection(x, w, 1, Activation::None, f16_ops);
+            let (g, eg) = projection(x, w, 0, ep.act, r);
+            let (u, eu) = projection(x, w, 1, Activation::None, r);
             let want: Vec<f64> = g.iter().zip(&u).map(|(g, u)| g * u).collect();
             // |act(g')·u' − act(g)·u| ≤ 1.13·e_g·|u| + |act(g)|·e_u + 1.13·e_g·e_u.
             let bound = (0..m * n)
@@ -106,7 +122,7 @@ fn check(
                 .collect();
             (want, bound)
         } else {
-            let (mut want, e) = projection(x, w, 0, ep.act, f16_ops);
+            let (mut want, e) = projection(x, w, 0, ep.act, r);
             if ep.accumulate {
                 want.iter_mut().zip(&y0).for_each(|(w, y)| *w += *y as f64);
             }
@@ -115,12 +131,19 @@ fn check(
         }
     };
     let half = path != GemmPath::Simt;
-    let (want, bound) = reference(&x, &w, half);
+    let products = path == GemmPath::SimtHalf;
+    let rounding = match (half, products) {
+        (false, _) => Rounding::None,
+        (true, false) => Rounding::Operands,
+        (true, true) => Rounding::OperandsAndProducts,
+    };
+    let (want, bound) = reference(&x, &w, rounding);
     assert_close(&what, &got, &want, |i| bound[i]);
     if half {
         let (x16, w16): (Vec<f32>, Vec<f32>) =
             (x.iter().map(|&v| f16_round(v)).collect(), w.iter().map(|&v| f16_round(v)).collect());
-        let (want16, bound16) = reference(&x16, &w16, false);
+        let exact = if products { Rounding::Products } else { Rounding::None };
+        let (want16, bound16) = reference(&x16, &w16, exact);
         assert_close(&format!("{what} (f16 operands)"), &got, &want16, |i| bound16[i]);
     }
     yt.assert_padding_untouched(e, &what);

@@ -5,6 +5,7 @@ use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
 use crate::tensor::{DType, Tensor};
+use crate::tuner::{AttentionKernel, AttentionShape};
 
 /// The largest head_dim the kernel accepts (the World Adapter's 2048 / 8 heads).
 pub const MAX_HEAD_DIM: usize = 256;
@@ -133,9 +134,46 @@ pub(super) fn keys() -> Vec<KernelKey> {
 /// kernel: the flash kernel on hardware adapters, attention.wgsl on software ones.
 pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
     check_args(a, q, k, v, o)?;
-    if rec.engine().tuning.flash {
+    if use_flash(rec, a, q, k)? {
         return super::flash::record(rec, a, q, k, v, o);
     }
+    record_rows(rec, a, q, k, v, o)
+}
+
+/// Whether the engine records this attention on the flash kernel: the tuner's choice for its
+/// shape, else the fixed table's (`Tuning::flash`).
+pub(super) fn use_flash(rec: &Recorder, a: &Attention, q: &Tensor, k: &Tensor) -> Result<bool> {
+    let fixed = if rec.engine().tuning.flash { AttentionKernel::Flash } else { AttentionKernel::Rows };
+    let shape = AttentionShape {
+        sq: q.rows(),
+        skv: k.rows(),
+        heads: a.heads,
+        kv_heads: a.kv_heads,
+        head_dim: a.head_dim,
+        causal: a.mask.causal.is_some(),
+    };
+    Ok(rec.engine().attention_kernel(shape, fixed)? == AttentionKernel::Flash)
+}
+
+/// Record an attention on `kernel`, untuned: what the tuner times.
+pub(crate) fn record_attention_on(
+    rec: &mut Recorder,
+    a: &Attention,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    o: &Tensor,
+    kernel: AttentionKernel,
+) -> Result<()> {
+    check_args(a, q, k, v, o)?;
+    match kernel {
+        AttentionKernel::Flash => super::flash::record(rec, a, q, k, v, o),
+        AttentionKernel::Rows => record_rows(rec, a, q, k, v, o),
+    }
+}
+
+/// attention.wgsl, after the q/k prep as its own dispatch.
+fn record_rows(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
     if let Some(prep) = &a.prep {
         let heads = a.heads + a.kv_heads;
         match &prep.norm {

@@ -173,7 +173,11 @@ pub fn attention_projected(
             )
         },
     )?;
-    if !rec.engine().tuning.flash || !fusable(proj) || a.prep.is_some() || a.mask.causal.is_some() {
+    let flash = fusable(proj)
+        && a.prep.is_none()
+        && a.mask.causal.is_none()
+        && super::attention::use_flash(rec, a, proj.q, k)?;
+    if !flash {
         let (x, w, b, q, ep) = (proj.x, proj.weight, Some(proj.bias), proj.q, super::Epilogue::NONE);
         match &proj.norm {
             Some(n) => super::gemm::linear_normed(rec, n, proj.flag, x, w, b, q, ep)?,

@@ -7,6 +7,8 @@ use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
 use crate::tensor::{DType, Tensor};
+use crate::tuner::{GemmKernel, GemmShape};
+use super::gemm_tiled::GemmPath;
 
 /// What happens to `x·Wᵀ + b` before it is stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -267,8 +269,27 @@ pub fn linear_euler(
 pub(super) enum Route {
     /// The engine's tuning: the tiled kernel above its row threshold, else the register kernel.
     Tuned,
-    /// The tiled kernel on this path, whatever the shape (tests, benchmarks).
+    /// The tiled kernel on this path, whatever the shape (tests, benchmarks, the tuner).
     Tiled(super::gemm_tiled::GemmPath),
+    /// The register kernel, whatever the shape (the tuner's reference).
+    Register,
+}
+
+/// Record `y = x·Wᵀ` (gated with `ep.glu`) on `kernel`, untuned: what the tuner times.
+pub(crate) fn record_gemm_on(
+    rec: &mut Recorder,
+    x: &Tensor,
+    w: &Tensor,
+    y: &Tensor,
+    ep: Epilogue,
+    batch: Option<&Batch>,
+    kernel: GemmKernel,
+) -> Result<()> {
+    let route = match kernel {
+        GemmKernel::Register => Route::Register,
+        GemmKernel::Tiled(p) => Route::Tiled(p),
+    };
+    record_on(rec, x, None, w, None, y, ep, batch, None, route)
 }
 
 /// The shared launcher of both GEMM kernels: the checks, the parameters and the bindings are the
@@ -322,7 +343,31 @@ pub(super) fn record_on(
     let small = m <= SMALL_M * t.gemv_groups as usize;
     let tiled = match route {
         Route::Tiled(path) => Some(path),
-        Route::Tuned => t.tiled.filter(|_| m > t.tiled_min_rows as usize),
+        Route::Register => None,
+        Route::Tuned => {
+            let shape = GemmShape {
+                m,
+                n,
+                k,
+                wdt: w.dtype(),
+                glu: ep.glu,
+                batches: batch.map_or(1, |b| b.count),
+                // f32 weights ask for f32 arithmetic: the tuner offers the f16 paths only to
+                // weights stored in 16 bits, and only when f16 holds every value.
+                half_ok: w.dtype() != DType::F32 && w.fits_f16(),
+            };
+            // The fixed table's choice (WORLDTOKENS_GEMM's, if set); a weight beyond f16's range
+            // stays off the f16 paths even there.
+            let fixed = match t.tiled.filter(|_| m > t.tiled_min_rows as usize) {
+                None => GemmKernel::Register,
+                Some(p) if p != GemmPath::Simt && !w.fits_f16() => GemmKernel::Tiled(GemmPath::Simt),
+                Some(p) => GemmKernel::Tiled(p),
+            };
+            match rec.engine().gemm_kernel(shape, fixed)? {
+                GemmKernel::Register => None,
+                GemmKernel::Tiled(p) => Some(p),
+            }
+        }
     };
     let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
     // The register kernel reads x as vec4 where it can; the tiled kernel stages it element-wise.

@@ -19,6 +19,13 @@ pub enum GemmPath {
     /// f32 operands and SIMT FMAs: 128 × 64 tiles, 256 invocations of 8 × 4 outputs. Results agree
     /// with `linear` to f32 rounding.
     Simt,
+    /// The SIMT path's tiles and register tile with f16 operands: x rounded to f16 and W
+    /// converted while staging, tiles in f16 (half the workgroup memory of `Simt`), products
+    /// formed in f16 (`vec4<f16>` multiplies, packed on GPUs with fast f16) and accumulated in
+    /// f32. Needs `Caps::f16`. Results carry the f16 rounding of operands and products (about
+    /// 1e-3 of Σ|x·w|); values of |x| > 65504 become infinite, so the launcher keeps weights
+    /// beyond f16's range off it (`Tensor::fits_f16`).
+    SimtHalf,
     /// f16 operands (x rounded to f16 while staging, W converted from its storage dtype), f32
     /// accumulation in `cm` × `cm` cooperative matrices (tensor cores), `cm` = 16 (64 × 64 tiles)
     /// or 8 (32 × 32 tiles), 128 invocations. Needs `Caps::coop_f16 == Some(cm)`. Values of x
@@ -55,6 +62,9 @@ impl GemmPath {
     /// Every path a device with these capabilities can run (for tests and the portability check).
     pub fn all_for(caps: &Caps) -> Vec<GemmPath> {
         let mut v = vec![GemmPath::Simt, GemmPath::CoopTwin { cm: 16 }, GemmPath::CoopTwin { cm: 8 }];
+        if caps.f16 {
+            v.push(GemmPath::SimtHalf);
+        }
         v.extend(GemmPath::coop_for(caps));
         v
     }
@@ -62,7 +72,7 @@ impl GemmPath {
     /// The geometry of this path; an error for a cooperative size other than 16 or 8.
     pub fn geometry(self) -> Result<TileGeometry> {
         match self {
-            GemmPath::Simt => Ok(TileGeometry { bm: 128, bn: 64, bk: 16, tm: 8 }),
+            GemmPath::Simt | GemmPath::SimtHalf => Ok(TileGeometry { bm: 128, bn: 64, bk: 16, tm: 8 }),
             // Four subgroups of 32 each own a (2·cm)² block; TM follows from 128 invocations.
             GemmPath::Coop { cm: 16 } | GemmPath::CoopTwin { cm: 16 } => {
                 Ok(TileGeometry { bm: 64, bn: 64, bk: 16, tm: 8 })
@@ -87,6 +97,7 @@ impl GemmPath {
         let cs = g.bm * (g.bn + 4);
         match self {
             GemmPath::Simt => 4 * tiles,
+            GemmPath::SimtHalf => 2 * tiles,
             GemmPath::Coop { cm } => 2 * tiles + 4 * cs + 4 * cm * cm,
             GemmPath::CoopTwin { .. } if tile16 => 2 * tiles + 4 * cs,
             GemmPath::CoopTwin { .. } => 4 * tiles.max(cs),
@@ -111,6 +122,7 @@ fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, ep: Epilogue, norm: P
         ("TILE16", (coop || (path.half() && tile16)) as u32),
         ("COOP", coop as u32),
         ("CM", cm),
+        ("F16MUL", (path == GemmPath::SimtHalf) as u32),
         ("WDT", wdt),
         ("BIAS", bias as u32),
         ("ACT", ep.act.id()),
@@ -170,6 +182,12 @@ pub(super) fn plan(
                 caps.coop_f16
             )));
         }
+    }
+    if path == GemmPath::SimtHalf && !caps.f16 {
+        return Err(Error::Limit(format!(
+            "linear_tiled: the f16 SIMT path needs SHADER_F16, which this device ({}) does not have enabled",
+            engine.gpu.describe()
+        )));
     }
     let g = path.geometry()?;
     let limits = engine.limits();

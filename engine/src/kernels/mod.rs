@@ -21,6 +21,9 @@ pub use rope::{rope, rope_normed, HeadNorm};
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
 pub use support::{Activation, ParamsLayout};
 
+pub(crate) use attention::record_attention_on;
+pub(crate) use gemm::record_gemm_on;
+
 use crate::engine::{Caps, Tuning};
 use crate::shader::KernelKey;
 

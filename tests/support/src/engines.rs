@@ -15,7 +15,7 @@
 
 use std::sync::OnceLock;
 use worldtokens_engine::device::{select_adapter, OPTIONAL_FEATURES};
-use worldtokens_engine::{wgpu, DeviceOptions, Engine, Tuning};
+use worldtokens_engine::{wgpu, Autotune, DeviceOptions, Engine, Tuning};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Setup {
@@ -43,6 +43,9 @@ impl Setup {
         DeviceOptions {
             no_optional_features: self == Setup::Fallback,
             unchecked_shaders: self == Setup::Unchecked,
+            // The fixed table, whatever WORLDTOKENS_TUNE says: each configuration's kernels are
+            // the ones it names (engine/tests/tuner.rs tests the tuner).
+            autotune: Some(Autotune::Off),
             ..adapter()
         }
     }
