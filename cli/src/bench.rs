@@ -69,7 +69,8 @@ fn median(v: &mut [f64]) -> f64 {
     quantile(v, 0.5)
 }
 
-pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
+/// Bench a policy; with `detail` (`worldtokens tune`), the kernel choice of every shape too.
+pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), String> {
     let err = |e: &dyn std::fmt::Display| e.to_string();
     if a.iters == 0 {
         return Err("--iters must be at least 1".into());
@@ -173,6 +174,7 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
     let split = [("vlm", region(&["vision", "text"])), ("adapter", region(&["adapter"])), ("head", region(&["head"]))];
     let [prepare, encode, submit] = host.map(|mut v| median(&mut v));
     let stats = compiled.stats();
+    let choices = e.tuning_report();
     let info = &e.gpu.info;
     let arch = format!("{:?}", policy.config().architecture);
     if a.json {
@@ -239,6 +241,7 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
             per_step: GraphShape,
             actions_per_second: f64,
             chunks_per_second: f64,
+            kernel_choices: crate::tune::ChoicesJson,
         }
         let gpu_split_ms = if regions.is_empty() {
             Split::Unavailable("unavailable (the adapter has no timestamp queries)")
@@ -288,10 +291,15 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs) -> Result<(), String> {
             },
             actions_per_second: horizon as f64 / (med / 1e3),
             chunks_per_second: 1e3 / med,
+            kernel_choices: crate::tune::json(&choices),
         });
     }
     println!("worldtokens bench — {label}{}", if random { " (RANDOM weights)" } else { "" });
     println!("adapter      {}", e.gpu.describe());
+    println!("kernels      {}", crate::tune::summary(&choices));
+    if detail {
+        crate::tune::table(&choices).iter().for_each(|l| println!("{l}"));
+    }
     println!(
         "protocol     {} view(s) {}×{}, batch 1, {horizon} actions × {action_dim}, {steps} Euler steps, weights {}, conditioning {}",
         a.views,

@@ -13,11 +13,12 @@ mod kernels;
 mod progress;
 mod serve;
 mod synth;
+mod tune;
 
 use clap::{Args, Parser, Subcommand};
 use std::process::ExitCode;
 use worldtokens_engine::wgpu;
-use worldtokens_engine::DeviceOptions;
+use worldtokens_engine::{Autotune, DeviceOptions};
 
 #[derive(Parser)]
 #[command(
@@ -59,6 +60,11 @@ struct DeviceArgs {
     /// Leave optional features (f16, subgroups, timestamps) off, to check the fallbacks
     #[arg(long, global = true)]
     no_optional_features: bool,
+    /// When kernels are measured on this adapter: auto (hardware adapters measure each new shape
+    /// once; choices cached in the cache folder's kernels/), on (any adapter with timestamps),
+    /// force (measure again), off (the fixed table). Default: WORLDTOKENS_TUNE, else auto
+    #[arg(long, global = true, value_parser = parse_tune)]
+    tune: Option<Autotune>,
 }
 
 impl DeviceArgs {
@@ -68,9 +74,15 @@ impl DeviceArgs {
             adapter_name: self.adapter.clone(),
             software: self.software,
             no_optional_features: self.no_optional_features,
+            autotune: self.tune,
+            tuning_cache: Some(worldtokens_models::presets::cache_dir()),
             ..Default::default()
         }
     }
+}
+
+fn parse_tune(s: &str) -> Result<Autotune, String> {
+    Autotune::parse(s).map_err(|_| format!("unknown tuning mode `{s}`; use auto, on, force or off"))
 }
 
 fn parse_backend(s: &str) -> Result<wgpu::Backends, String> {
@@ -119,6 +131,15 @@ enum Command {
                       worldtokens bench --no-cache-conditioning            the cost of recomputing the conditioning"
     )]
     Bench(bench::BenchArgs),
+    /// Measure the candidate kernels (register, tiled SIMT, f16 SIMT, cooperative-matrix GEMMs;
+    /// row and flash attention) at every shape of a policy on this adapter, cache the fastest per
+    /// adapter, driver and engine build, then bench the result. `act`, `bench` and `serve` read
+    /// the cache; on hardware adapters they measure shapes it lacks on their own
+    #[command(after_help = "Examples:\n  worldtokens tune                                   the built-in small policy\n  \
+                      worldtokens tune --preset full --iters 3\n  \
+                      worldtokens tune --model policy.wt.safetensors --force   measure again\n  \
+                      worldtokens --software tune --preset tiny           software adapters tune only when asked")]
+    Tune(tune::TuneArgs),
     /// Convert a source package or a starVLA framework checkpoint (.safetensors or PyTorch .pt) to
     /// the engine's self-contained format: one memory-mappable file, matrices in the storage dtype
     #[command(after_help = "Examples:\n  worldtokens convert ./my-policy --out my-policy.wt.safetensors\n  \
@@ -155,7 +176,8 @@ fn main() -> ExitCode {
         Command::Kernels(args) => kernels::run(&cli.device.options(), args),
         Command::Encode(args) => encode::run(&cli.device.options(), args),
         Command::Act(args) => act::run(&cli.device.options(), args),
-        Command::Bench(args) => bench::run(&cli.device.options(), args),
+        Command::Bench(args) => bench::run(&cli.device.options(), args, false),
+        Command::Tune(args) => tune::run(cli.device.options(), args),
         Command::Convert(args) => convert::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Synth(args) => synth::run(args),
