@@ -135,10 +135,12 @@ enum Command {
     /// row and flash attention) at every shape of a policy on this adapter, cache the fastest per
     /// adapter, driver and engine build, then bench the result. `act`, `bench` and `serve` read
     /// the cache; on hardware adapters they measure shapes it lacks on their own
-    #[command(after_help = "Examples:\n  worldtokens tune                                   the built-in small policy\n  \
+    #[command(
+        after_help = "Examples:\n  worldtokens tune                                   the built-in small policy\n  \
                       worldtokens tune --preset full --iters 3\n  \
                       worldtokens tune --model policy.wt.safetensors --force   measure again\n  \
-                      worldtokens --software tune --preset tiny           software adapters tune only when asked")]
+                      worldtokens --software tune --preset tiny           software adapters tune only when asked"
+    )]
     Tune(tune::TuneArgs),
     /// Convert a source package or a starVLA framework checkpoint (.safetensors or PyTorch .pt) to
     /// the engine's self-contained format: one memory-mappable file, matrices in the storage dtype

@@ -307,3 +307,36 @@ fn framework_checkpoint_converts_like_its_source_package() {
     std::fs::remove_dir_all(&d).unwrap();
     std::fs::remove_dir_all(&pkg).unwrap();
 }
+
+/// `tune` measures every shape of the policy (on an adapter with timestamps), writes the choices
+/// into the cache folder's kernels/, and a later `bench` reads them instead of measuring; every
+/// choice is a candidate that ran. Without timestamps, the fixed table, and nothing written.
+#[test]
+fn tune_caches_the_choices_that_bench_then_reads() {
+    let d = tmp("tune");
+    let quick = ["--preset", "tiny", "--iters", "1", "--warmup", "0", "--json"];
+    let tune = ok(worldtokens(&d).arg("tune").args(quick).output().unwrap(), "tune");
+    let k = json(&tune)["kernel_choices"].clone();
+    assert_eq!(k["mode"], "on", "{k}");
+    let shapes = k["shapes"].as_array().unwrap();
+    assert!(shapes.iter().any(|s| s["op"] == "gemm") && shapes.iter().any(|s| s["op"] == "attention"), "{k}");
+    assert_eq!(k["measured"].as_u64().unwrap() as usize, shapes.len(), "{k}");
+    for s in shapes {
+        let chosen = s["kernel"].as_str().unwrap();
+        assert!(s["candidates_us"][chosen].as_f64().is_some_and(|us| us > 0.0), "{s}");
+        assert_eq!(s["cached"], false);
+    }
+    let file = PathBuf::from(k["file"].as_str().unwrap());
+    assert!(file.starts_with(d.join("kernels")) && file.is_file(), "{file:?}");
+    let bench = ok(worldtokens(&d).arg("bench").args(quick).output().unwrap(), "bench");
+    let b = json(&bench)["kernel_choices"].clone();
+    assert_eq!((b["mode"].as_str(), b["measured"].as_u64()), (Some("auto"), Some(0)), "{b}");
+    assert_eq!(b["shapes"].as_array().unwrap().len(), shapes.len(), "{b}");
+    assert!(b["shapes"].as_array().unwrap().iter().all(|s| s["cached"] == true), "{b}");
+    // No timestamps (optional features off): nothing measured, the fixed table.
+    let plain = ok(in_setup(&d, Setup::Fallback).arg("tune").args(quick).output().unwrap(), "tune (fallback)");
+    let p = json(&plain)["kernel_choices"].clone();
+    assert_eq!((p["measured"].as_u64(), p["shapes"].as_array().map(Vec::len)), (Some(0), Some(0)), "{p}");
+    fails(worldtokens(&d).args(["--tune", "sometimes", "devices"]).output().unwrap(), "unknown tuning mode");
+    std::fs::remove_dir_all(&d).unwrap();
+}

@@ -240,10 +240,8 @@ impl Engine {
                 crate::tuner::Autotune::On | crate::tuner::Autotune::Force => true,
                 crate::tuner::Autotune::Off => false,
             };
-        let features = format!(
-            "f16={} subgroups={} coop_f16={:?} tuning={:?}",
-            caps.f16, caps.subgroups, caps.coop_f16, tuning
-        );
+        let features =
+            format!("f16={} subgroups={} coop_f16={:?} tuning={:?}", caps.f16, caps.subgroups, caps.coop_f16, tuning);
         let identity = crate::tuner::identity(&gpu.info, &features);
         let tuner = crate::tuner::Tuner::new(identity, mode, opts.tuning_cache.as_deref(), can_measure);
         let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);

@@ -191,6 +191,9 @@ pub(crate) struct Tuner {
     attention: HashMap<AttentionShape, Choice<AttentionKernel>>,
     measured: usize,
     save_error: Option<String>,
+    /// Shapes launchers asked about in this process (the report lists these, not the whole file).
+    asked_gemms: std::collections::HashSet<GemmShape>,
+    asked_attention: std::collections::HashSet<AttentionShape>,
 }
 
 /// The first line of a cache file; its format version follows.
@@ -213,10 +216,10 @@ impl Tuner {
         }
         if let Some(dir) = folder {
             let file = dir.join("kernels").join(format!("{:016x}.txt", fnv(t.identity.as_bytes())));
-            if mode != Autotune::Force {
-                if let Err(note) = t.load(&file) {
-                    t.note = Some(format!("{}: {note}; measuring again", file.display()));
-                }
+            // Force reads the file too: the shapes it measures again replace their lines, the
+            // others (another policy's) are kept.
+            if let Err(note) = t.load(&file) {
+                t.note = Some(format!("{}: {note}; measuring again", file.display()));
             }
             t.file = Some(file);
         }
@@ -393,7 +396,8 @@ fn timings_text(t: &[Timing]) -> String {
 
 fn parse_timing(w: &str) -> Option<Timing> {
     let (kernel, v) = w.split_once('=')?;
-    let result = if v == "-" { Err("not eligible".into()) } else { Ok(v.parse::<f64>().ok().filter(|v| v.is_finite())?) };
+    let result =
+        if v == "-" { Err("not eligible".into()) } else { Ok(v.parse::<f64>().ok().filter(|v| v.is_finite())?) };
     Some(Timing { kernel: kernel.to_string(), result })
 }
 
@@ -498,12 +502,15 @@ fn pick<K: Copy + PartialEq>(
 }
 
 impl Engine {
-    /// What this engine chose for every shape it has seen, and where the choices are cached.
+    /// What this engine chose for every shape its launchers asked about (measured, or read from
+    /// the cache), and where the choices are cached.
     pub fn tuning_report(&self) -> TuningReport {
         let t = self.tuner.lock().unwrap_or_else(|p| p.into_inner());
-        let mut gemms: Vec<_> = t.gemms.iter().map(|(s, c)| (*s, c.clone())).collect();
+        let mut gemms: Vec<_> =
+            t.gemms.iter().filter(|(s, _)| t.asked_gemms.contains(s)).map(|(s, c)| (*s, c.clone())).collect();
         gemms.sort_by_key(|(g, _)| (g.m, g.n, g.k, g.batches, g.glu, g.half_ok, g.wdt.name()));
-        let mut attention: Vec<_> = t.attention.iter().map(|(s, c)| (*s, c.clone())).collect();
+        let mut attention: Vec<_> =
+            t.attention.iter().filter(|(s, _)| t.asked_attention.contains(s)).map(|(s, c)| (*s, c.clone())).collect();
         attention.sort_by_key(|(a, _)| (a.sq, a.skv, a.heads, a.kv_heads, a.head_dim, a.causal));
         TuningReport {
             mode: t.mode,
@@ -522,9 +529,11 @@ impl Engine {
             return Ok(fixed);
         }
         {
-            let t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
-            if let Some(c) = t.gemms.get(&shape) {
-                return Ok(c.kernel);
+            let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
+            if let Some(c) = t.gemms.get(&shape).filter(|c| !(t.mode == Autotune::Force && c.cached)) {
+                let kernel = c.kernel;
+                t.asked_gemms.insert(shape);
+                return Ok(kernel);
             }
             if !t.measure {
                 return Ok(fixed);
@@ -534,6 +543,7 @@ impl Engine {
         let kernel = choice.kernel;
         let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
         t.gemms.insert(shape, choice);
+        t.asked_gemms.insert(shape);
         t.measured += 1;
         t.save();
         Ok(kernel)
@@ -542,9 +552,11 @@ impl Engine {
     /// The attention kernel for `shape`: tuned, cached, or `fixed`.
     pub(crate) fn attention_kernel(&self, shape: AttentionShape, fixed: AttentionKernel) -> Result<AttentionKernel> {
         {
-            let t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
-            if let Some(c) = t.attention.get(&shape) {
-                return Ok(c.kernel);
+            let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
+            if let Some(c) = t.attention.get(&shape).filter(|c| !(t.mode == Autotune::Force && c.cached)) {
+                let kernel = c.kernel;
+                t.asked_attention.insert(shape);
+                return Ok(kernel);
             }
             if !t.measure {
                 return Ok(fixed);
@@ -554,6 +566,7 @@ impl Engine {
         let kernel = choice.kernel;
         let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
         t.attention.insert(shape, choice);
+        t.asked_attention.insert(shape);
         t.measured += 1;
         t.save();
         Ok(kernel)
@@ -568,8 +581,7 @@ impl Engine {
             }
             kernels.extend(GemmPath::coop_for(&self.caps).map(GemmKernel::Tiled));
         }
-        let candidates: Vec<_> =
-            kernels.iter().map(|&k| (k, k.name(), if k.half() { 2e-2 } else { 1e-4 })).collect();
+        let candidates: Vec<_> = kernels.iter().map(|&k| (k, k.name(), if k.half() { 2e-2 } else { 1e-4 })).collect();
         let mut rng = SplitMix64::new(0x7475_6e65 ^ (s.m * 31 + s.n * 7 + s.k) as u64);
         let w_rows = s.n * if s.glu { 2 } else { 1 };
         let x = self.upload("tuning x", &[s.m, s.k], &rng.vec(s.m * s.k, 1.0))?;
@@ -591,7 +603,8 @@ impl Engine {
     }
 
     fn measure_attention(&self, s: AttentionShape, fixed: AttentionKernel) -> Result<Choice<AttentionKernel>> {
-        let candidates = [(AttentionKernel::Rows, "rows".to_string(), 1e-4), (AttentionKernel::Flash, "flash".into(), 1e-4)];
+        let candidates =
+            [(AttentionKernel::Rows, "rows".to_string(), 1e-4), (AttentionKernel::Flash, "flash".into(), 1e-4)];
         let mut rng = SplitMix64::new(0x6174_746e ^ (s.sq * 31 + s.skv) as u64);
         let d = s.head_dim;
         let q = self.upload("tuning q", &[s.sq, s.heads * d], &rng.vec(s.sq * s.heads * d, 1.0))?;

@@ -173,10 +173,8 @@ pub fn attention_projected(
             )
         },
     )?;
-    let flash = fusable(proj)
-        && a.prep.is_none()
-        && a.mask.causal.is_none()
-        && super::attention::use_flash(rec, a, proj.q, k)?;
+    let flash =
+        fusable(proj) && a.prep.is_none() && a.mask.causal.is_none() && super::attention::use_flash(rec, a, proj.q, k)?;
     if !flash {
         let (x, w, b, q, ep) = (proj.x, proj.weight, Some(proj.bias), proj.q, super::Epilogue::NONE);
         match &proj.norm {

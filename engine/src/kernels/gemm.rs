@@ -1,5 +1,6 @@
 //! `y = act(x·Wᵀ + b)` or `y += act(x·Wᵀ + b)`, W in PyTorch (out, in) layout.
 
+use super::gemm_tiled::GemmPath;
 use super::norm::{FiniteFlag, Norm, NormKind};
 use super::support::{check, f32_only, params, u32_of, Activation};
 use crate::engine::Tuning;
@@ -8,7 +9,6 @@ use crate::graph::Recorder;
 use crate::shader::KernelKey;
 use crate::tensor::{DType, Tensor};
 use crate::tuner::{GemmKernel, GemmShape};
-use super::gemm_tiled::GemmPath;
 
 /// What happens to `x·Wᵀ + b` before it is stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
