@@ -93,15 +93,20 @@ if [ ! -f "$PKG/policy.safetensors" ]; then
   run synth.txt "${WT[@]}" synth --preset "$PRESET" --out "$PKG"
 fi
 
-# --- 3. worldtokens kernels and bench ----------------------------------------------------------
+# --- 3. worldtokens kernels, tune and bench ----------------------------------------------------
+# The kernel choices are cached under OUT (so they come back with the results): tune measures
+# every candidate at every shape and says what it picked; bench then reads the cache.
+export WORLDTOKENS_CACHE=${WORLDTOKENS_CACHE:-$OUT/cache}
 run kernels.json "${WT[@]}" kernels --dtype bf16,f16 --iters 5 --json
+run tune.txt "${WT[@]}" tune --model "$PKG" --iters 5 --warmup 1
 run bench.json "${WT[@]}" bench --model "$PKG" --iters "$ITERS" --warmup 3 --json
+run bench-fixed.json "${WT[@]}" --tune off bench --model "$PKG" --iters "$ITERS" --warmup 3 --json
 
 # --- 3b. the GEMM paths against each other (the cooperative-matrix path has never run on a GPU
 # before this script): the same observation and seed through WORLDTOKENS_GEMM=register, simt and
 # coop; the actions must agree (coop rounds operands to f16: a few 1e-3 of the action scale), and
 # each path's bench says what it is worth.
-for path in register simt coop; do
+for path in register simt simt16 coop; do
   run "act-$path.json" env WORLDTOKENS_GEMM=$path "${WT[@]}" act --model "$PKG" --seed 7 --json \
     --image "$ROOT/models/assets/primary_224x224.png" --image "$ROOT/models/assets/wrist_300x200.png"
   run "bench-$path.json" env WORLDTOKENS_GEMM=$path "${WT[@]}" bench --model "$PKG" --iters 5 --warmup 1 --json
@@ -113,13 +118,17 @@ load = lambda n: json.load(open(os.path.join(out, n)))
 try:
     ref = load("act-register.json")["actions"]
     scale = max(abs(a) for r in ref for a in r)
-    for path in ("simt", "coop"):
+    for path in ("simt", "simt16", "coop"):
         got = load(f"act-{path}.json")["actions"]
         diff = max(abs(a - b) for ra, rb in zip(ref, got) for a, b in zip(ra, rb))
         print(f"actions {path} vs register: max |diff| {diff:.3g} (max |action| {scale:.3g})")
-    for path in ("register", "simt", "coop"):
+    for path in ("register", "simt", "simt16", "coop"):
         b = load(f"bench-{path}.json")
         print(f"bench {path}: median {b['step_ms']['median']:.2f} ms, {b['per_step']['dispatches']} dispatches")
+    tuned, fixed = load("bench.json"), load("bench-fixed.json")
+    k = tuned.get("kernel_choices", {})
+    print(f"bench tuned: median {tuned['step_ms']['median']:.2f} ms ({len(k.get('shapes', []))} shapes from "
+          f"{k.get('file')}); fixed table: {fixed['step_ms']['median']:.2f} ms")
 except Exception as e:  # a failed step is reported above; keep going
     print(f"GEMM path comparison incomplete: {e}")
 PY
