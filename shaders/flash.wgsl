@@ -26,7 +26,14 @@
 //   cross-attention, whose K/V are projected once per control step).
 // Masks as attention.wgsl (attention_mask.wgsl; the host's unions are per block of BQ rows); GQA:
 // query head h reads KV head h / (heads / kv_heads). A row with no key outputs zeros.
-// Defines: DB, BQ, BK, WG, CAUSAL, RANGES, KEYMASK, QKNORM, ROPE, QPROJ (with WDT, NMOD, FLAG).
+// SPLIT ≥ 2 (split-KV, for shapes whose query blocks × heads cannot fill the GPU, the DiT's; 0: none):
+//   workgroup z of the grid's SPLIT walks only the z-th of SPLIT consecutive runs of key tiles
+//   of the block's span, and writes its unnormalized accumulators with the row's running
+//   maximum and sum to `part` (d + 2 values per (z, row, head)) instead of o; the COMBINE entry
+//   (COMBINE = 1, a second dispatch) rescales the SPLIT partials to their common maximum and
+//   writes o = Σ acc_z·e^(m_z − m) / Σ l_z·e^(m_z − m).
+// Defines: DB, BQ, BK, WG, CAUSAL, RANGES, KEYMASK, QKNORM, ROPE, QPROJ (with WDT, NMOD, FLAG),
+// SPLIT, COMBINE.
 
 struct Params {
     sq: u32,
@@ -65,10 +72,48 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+#if COMBINE
+@group(0) @binding(4) var<storage, read_write> o: array<f32>;
+@group(0) @binding(16) var<storage, read> part: array<f32>;
+
+const NEG: f32 = -3.0e38;
+
+// One invocation per (row, head, dimension) of o.
+@compute @workgroup_size(WG)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let e = gid.x;
+    let d = p.d;
+    if (e >= p.sq * p.heads * d) {
+        return;
+    }
+    let c = e % d;
+    let rh = e / d;
+    let stride = p.sq * p.heads * (d + 2u);
+    var m = NEG;
+    for (var z = 0u; z < SPLIT; z++) {
+        m = max(m, part[z * stride + rh * (d + 2u) + d]);
+    }
+    var l = 0.0;
+    var acc = 0.0;
+    for (var z = 0u; z < SPLIT; z++) {
+        let b = z * stride + rh * (d + 2u);
+        let w = select(0.0, exp(part[b + d] - m), part[b + d] > NEG);
+        l += part[b + d + 1u] * w;
+        acc += part[b + c] * w;
+    }
+    let row = rh / p.heads;
+    let h = rh % p.heads;
+    o[p.o_off + row * p.o_stride + h * d + c] = select(0.0, acc / l, l > 0.0);
+}
+#else
 @group(0) @binding(1) var<storage, read> q: array<f32>;
 @group(0) @binding(2) var<storage, read> k: array<f32>;
 @group(0) @binding(3) var<storage, read> v: array<f32>;
+#if SPLIT
+@group(0) @binding(16) var<storage, read_write> part: array<f32>;
+#else
 @group(0) @binding(4) var<storage, read_write> o: array<f32>;
+#endif
 #include "attention_mask.wgsl"
 #if ROPE
 @group(0) @binding(7) var<storage, read> cos_t: array<f32>;
@@ -303,8 +348,18 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     var acc: array<f32, DL>;
     let kb = p.k_off + kvh * p.d;
     let vb = p.v_off + kvh * p.d;
-    for (var base = span_lo; base < span_hi; base += BK) {
-        let count = min(BK, span_hi - base);
+#if SPLIT
+    // This workgroup's run of key tiles of the span.
+    let tiles_all = (span_hi - min(span_lo, span_hi) + BK - 1u) / BK;
+    let per = (tiles_all + SPLIT - 1u) / SPLIT;
+    let run_lo = min(span_lo + wid.z * per * BK, span_hi);
+    let run_hi = min(run_lo + per * BK, span_hi);
+#else
+    let run_lo = span_lo;
+    let run_hi = span_hi;
+#endif
+    for (var base = run_lo; base < run_hi; base += BK) {
+        let count = min(BK, run_hi - base);
         stage(0u, base, count, kb, p.k_stride, tid);
         stage(1u, base, count, vb, p.v_stride, tid);
         workgroupBarrier();
@@ -346,6 +401,21 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         workgroupBarrier();
     }
+#if SPLIT
+    if (live_row) {
+        let pb = ((wid.z * p.sq + row) * p.heads + h) * (p.d + 2u);
+        for (var c = 0u; c < DL; c++) {
+            let col = lane * DL + c;
+            if (col < p.d) {
+                part[pb + col] = acc[c];
+            }
+        }
+        if (lane == 0u) {
+            part[pb + p.d] = m;
+            part[pb + p.d + 1u] = l;
+        }
+    }
+#else
     if (live_row) {
         let inv = select(0.0, 1.0 / l, l > 0.0);
         let ob = p.o_off + row * p.o_stride + h * p.d;
@@ -356,4 +426,6 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             }
         }
     }
+#endif
 }
+#endif

@@ -149,7 +149,7 @@ pub fn json(r: &TuningReport) -> ChoicesJson {
             "sq={} skv={} heads={} kv_heads={} d={} causal={}",
             s.sq, s.skv, s.heads, s.kv_heads, s.head_dim, s.causal as u8
         );
-        shapes.push(shape_json("attention", shape, c, c.kernel.name().to_string()));
+        shapes.push(shape_json("attention", shape, c, c.kernel.name()));
     }
     ChoicesJson {
         mode: format!("{:?}", r.mode).to_lowercase(),

@@ -124,23 +124,28 @@ pub struct AttentionShape {
 pub enum AttentionKernel {
     /// attention.wgsl: one query row per invocation.
     Rows,
-    /// flash.wgsl: a block of query rows per workgroup, K/V tiles in workgroup memory.
-    Flash,
+    /// flash.wgsl: a block of query rows per workgroup, K/V tiles in workgroup memory; with
+    /// `split` ≥ 2, the keys in that many runs and a combine pass (split-KV).
+    Flash { split: u32 },
 }
 
 impl AttentionKernel {
-    pub fn name(self) -> &'static str {
+    pub fn name(self) -> String {
         match self {
-            AttentionKernel::Rows => "rows",
-            AttentionKernel::Flash => "flash",
+            AttentionKernel::Rows => "rows".into(),
+            AttentionKernel::Flash { split: 0 } => "flash".into(),
+            AttentionKernel::Flash { split } => format!("flash{split}"),
         }
     }
 
     fn parse(s: &str) -> Option<AttentionKernel> {
         match s {
             "rows" => Some(AttentionKernel::Rows),
-            "flash" => Some(AttentionKernel::Flash),
-            _ => None,
+            "flash" => Some(AttentionKernel::Flash { split: 0 }),
+            _ => {
+                let split = s.strip_prefix("flash")?.parse().ok()?;
+                crate::kernels::SPLITS.contains(&split).then_some(AttentionKernel::Flash { split })
+            }
         }
     }
 }
@@ -603,8 +608,13 @@ impl Engine {
     }
 
     fn measure_attention(&self, s: AttentionShape, fixed: AttentionKernel) -> Result<Choice<AttentionKernel>> {
-        let candidates =
-            [(AttentionKernel::Rows, "rows".to_string(), 1e-4), (AttentionKernel::Flash, "flash".into(), 1e-4)];
+        let mut kernels = vec![AttentionKernel::Rows, AttentionKernel::Flash { split: 0 }];
+        kernels.extend(
+            crate::kernels::split_candidates(s.sq, s.skv, s.heads, s.head_dim)
+                .into_iter()
+                .map(|split| AttentionKernel::Flash { split }),
+        );
+        let candidates: Vec<_> = kernels.iter().map(|&k| (k, k.name(), 1e-4)).collect();
         let mut rng = SplitMix64::new(0x6174_746e ^ (s.sq * 31 + s.skv) as u64);
         let d = s.head_dim;
         let q = self.upload("tuning q", &[s.sq, s.heads * d], &rng.vec(s.sq * s.heads * d, 1.0))?;
@@ -667,7 +677,7 @@ mod tests {
         ];
         t.gemms.insert(g, Choice { kernel: GemmKernel::Register, timings: timings.clone(), cached: false });
         let a = AttentionShape { sq: 41, skv: 256, heads: 12, kv_heads: 12, head_dim: 64, causal: false };
-        t.attention.insert(a, Choice { kernel: AttentionKernel::Flash, timings: vec![], cached: false });
+        t.attention.insert(a, Choice { kernel: AttentionKernel::Flash { split: 4 }, timings: vec![], cached: false });
         let text = t.text();
         let dir = std::env::temp_dir().join(format!("wt-tuner-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -679,7 +689,7 @@ mod tests {
         assert!(u.gemms[&g].cached);
         assert_eq!(u.gemms[&g].timings[0], timings[0]);
         assert!(u.gemms[&g].timings[1].result.is_err());
-        assert_eq!(u.attention[&a].kernel, AttentionKernel::Flash);
+        assert_eq!(u.attention[&a].kernel, AttentionKernel::Flash { split: 4 });
         // Another identity, a malformed line, a foreign file: refused with a reason.
         let mut other = Tuner { identity: "adapter y\n".into(), ..tuner() };
         assert!(other.load(&file).unwrap_err().contains("another adapter"));

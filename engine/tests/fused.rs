@@ -5,7 +5,8 @@
 //!   per row, plain LayerNorm), and its finite flag;
 //! * the gated GEMM (SwiGLU and GELU gates, with and without bias, with a fused norm);
 //! * per-head RMSNorm + RoPE in one kernel (q and k heads with their own weights), and fused into
-//!   attention (both routes: the flash kernel's staging, and rope-then-attention).
+//!   attention (both routes: the flash kernel's staging, unsplit and with split keys, and
+//!   rope-then-attention).
 //!
 //! Tolerance as kernels.rs's GEMM: |err| ≤ 1e-5·Σ|x̂·w| + 1e-5·|y| + 1e-6, where x̂ is the normed
 //! input (f32 statistics, as the norm kernel); norm + RoPE ≤ 1e-5 absolute + 1e-5 relative.
@@ -325,7 +326,7 @@ fn attention_with_qk_norm_and_rope_matches_reference() {
                 None => j <= i,
             };
             let want = reference::attention(&q, &k, &v, s, s, qh, kh, d, 1.0 / (d as f32).sqrt(), visible);
-            for flash in [false, true] {
+            for flash in [None, Some(0), Some(2)] {
                 let xt = e.upload("qkv", &[s, cols], &x).unwrap();
                 let o = e.zeros("o", &[s, qh * d]).unwrap();
                 e.poison(&o).unwrap();
@@ -345,10 +346,11 @@ fn attention_with_qk_norm_and_rope_matches_reference() {
                     xt.slice_cols((qh + kh) * d, kh * d).unwrap(),
                 );
                 run(e, |r| match flash {
-                    false => kernels::attention(r, &spec, &qv, &kv, &vv, &o).unwrap(),
-                    true => kernels::attention_flash(r, &spec, &qv, &kv, &vv, &o).unwrap(),
+                    None => kernels::attention(r, &spec, &qv, &kv, &vv, &o).unwrap(),
+                    Some(0) => kernels::attention_flash(r, &spec, &qv, &kv, &vv, &o).unwrap(),
+                    Some(split) => kernels::attention_flash_split(r, &spec, &qv, &kv, &vv, &o, split).unwrap(),
                 });
-                let what = format!("attention with prep s={s} h={qh}/{kh} d={d} norm={with_norm} flash={flash}");
+                let what = format!("attention with prep s={s} h={qh}/{kh} d={d} norm={with_norm} flash={flash:?}");
                 assert_allclose(&what, &e.read(&o).unwrap(), &want, 2e-5, 1e-4);
             }
         }
@@ -386,7 +388,7 @@ fn attention_with_projected_queries_matches_reference() {
                 .collect();
             let want =
                 reference::attention(&q, &k, &v, s, skv, heads, heads, d, 1.0 / (d as f32).sqrt(), |_, j| keep[j] != 0);
-            for flash in [false, true] {
+            for flash in [None, Some(0), Some(4)] {
                 let qs = e.zeros("q", &[s, heads * d]).unwrap();
                 let o = e.zeros("o", &[s, heads * d]).unwrap();
                 e.poison(&o).unwrap();
@@ -415,11 +417,11 @@ fn attention_with_projected_queries_matches_reference() {
                     prep: None,
                 };
                 run(e, |r| match flash {
-                    false => kernels::attention_projected(r, &spec, &proj, &kt, &vt, &o).unwrap(),
-                    true => kernels::attention_projected_flash(r, &spec, &proj, &kt, &vt, &o).unwrap(),
+                    None => kernels::attention_projected(r, &spec, &proj, &kt, &vt, &o).unwrap(),
+                    Some(split) => kernels::attention_projected_flash(r, &spec, &proj, &kt, &vt, &o, split).unwrap(),
                 });
                 let what =
-                    format!("projected-q attention s={s} K={kin} h={heads} d={d} {} flash={flash}", dtype.name());
+                    format!("projected-q attention s={s} K={kin} h={heads} d={d} {} flash={flash:?}", dtype.name());
                 assert_allclose(&what, &e.read(&o).unwrap(), &want, 2e-5, 1e-4);
                 assert_eq!(e.read(&flags).unwrap(), vec![0.0, 0.0], "{what}: finite input raised the flag");
             }

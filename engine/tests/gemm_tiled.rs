@@ -90,7 +90,7 @@ fn check(
     // One projection (weight rows `half` of W: 0 the layer or the gate, 1 the up projection):
     // its values and, per output, the bound on the error of its pre-activation sum, from
     // Σ|x·w| and Σ(|x| + |w|) (the module documentation).
-    let projection = |x: &[f32], w: &[f32], half: usize, act: Activation, r: Rounding| {
+    let projection = |x: &[f32], w: &[f32], half: usize, act: Activation, rounding: Rounding| {
         let (w, b) = (&w[half * n * k..(half + 1) * n * k], &b[half * n..(half + 1) * n]);
         let v = reference::linear(x, w, with_bias.then_some(b), m, k, n, act);
         let bound: Vec<f64> = (0..m * n)
@@ -100,7 +100,7 @@ fn check(
                     let (a, v) = (x[r * k + j] as f64, w[c * k + j] as f64);
                     (p + (a * v).abs(), s + a.abs() + v.abs())
                 });
-                match r {
+                match rounding {
                     Rounding::None => 1e-5 * p + 1e-6,
                     Rounding::Operands => 2.3e-3 * p + 7e-8 * s + 1e-6,
                     Rounding::OperandsAndProducts => 3.4e-3 * p + 7e-8 * s + 3e-8 * k as f64 + 1e-6,

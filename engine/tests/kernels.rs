@@ -326,15 +326,17 @@ fn attention_matches_reference() {
                 };
                 seg_ok && (!a.causal || j <= i) && keep[j] != 0
             });
-            // Both kernels: the engine's choice for this adapter, and the flash kernel.
-            for flash in [false, true] {
+            // Both kernels: the engine's choice for this adapter, and the flash kernel, unsplit and
+            // with its keys split 2 and 8 ways (8 leaves some runs without keys in most cases).
+            for flash in [None, Some(0), Some(2), Some(8)] {
                 e.poison(&ot).unwrap();
                 run(e, |r| match flash {
-                    false => kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap(),
-                    true => kernels::attention_flash(r, &spec, &qt, &kt, &vt, &ot).unwrap(),
+                    None => kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap(),
+                    Some(0) => kernels::attention_flash(r, &spec, &qt, &kt, &vt, &ot).unwrap(),
+                    Some(s) => kernels::attention_flash_split(r, &spec, &qt, &kt, &vt, &ot, s).unwrap(),
                 });
                 let what = format!(
-                    "attention sq={} skv={} h={}/{} d={} causal={} seg={:?} pad={} flash={flash}",
+                    "attention sq={} skv={} h={}/{} d={} causal={} seg={:?} pad={} flash={flash:?}",
                     a.sq, a.skv, a.heads, a.kv_heads, a.d, a.causal, a.segments, a.key_pad
                 );
                 assert_allclose(&what, &e.read(&ot).unwrap(), &want, 2e-5, 1e-4);

@@ -134,16 +134,16 @@ pub(super) fn keys() -> Vec<KernelKey> {
 /// kernel: the flash kernel on hardware adapters, attention.wgsl on software ones.
 pub fn attention(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
     check_args(a, q, k, v, o)?;
-    if use_flash(rec, a, q, k)? {
-        return super::flash::record(rec, a, q, k, v, o);
+    if let Some(split) = use_flash(rec, a, q, k)? {
+        return super::flash::record(rec, a, q, k, v, o, split);
     }
     record_rows(rec, a, q, k, v, o)
 }
 
-/// Whether the engine records this attention on the flash kernel: the tuner's choice for its
-/// shape, else the fixed table's (`Tuning::flash`).
-pub(super) fn use_flash(rec: &Recorder, a: &Attention, q: &Tensor, k: &Tensor) -> Result<bool> {
-    let fixed = if rec.engine().tuning.flash { AttentionKernel::Flash } else { AttentionKernel::Rows };
+/// Whether the engine records this attention on the flash kernel, and with which key split (0:
+/// none): the tuner's choice for its shape, else the fixed table's (`Tuning::flash`, unsplit).
+pub(super) fn use_flash(rec: &Recorder, a: &Attention, q: &Tensor, k: &Tensor) -> Result<Option<u32>> {
+    let fixed = if rec.engine().tuning.flash { AttentionKernel::Flash { split: 0 } } else { AttentionKernel::Rows };
     let shape = AttentionShape {
         sq: q.rows(),
         skv: k.rows(),
@@ -152,7 +152,10 @@ pub(super) fn use_flash(rec: &Recorder, a: &Attention, q: &Tensor, k: &Tensor) -
         head_dim: a.head_dim,
         causal: a.mask.causal.is_some(),
     };
-    Ok(rec.engine().attention_kernel(shape, fixed)? == AttentionKernel::Flash)
+    Ok(match rec.engine().attention_kernel(shape, fixed)? {
+        AttentionKernel::Flash { split } => Some(split),
+        AttentionKernel::Rows => None,
+    })
 }
 
 /// Record an attention on `kernel`, untuned: what the tuner times.
@@ -167,7 +170,7 @@ pub(crate) fn record_attention_on(
 ) -> Result<()> {
     check_args(a, q, k, v, o)?;
     match kernel {
-        AttentionKernel::Flash => super::flash::record(rec, a, q, k, v, o),
+        AttentionKernel::Flash { split } => super::flash::record(rec, a, q, k, v, o, split),
         AttentionKernel::Rows => record_rows(rec, a, q, k, v, o),
     }
 }

@@ -80,12 +80,38 @@ fn tiles(db: u32) -> (u32, u32) {
 /// The q projection's part of a specialization: (weight dtype, modulated, flagged).
 type QKey = Option<(u32, bool, bool)>;
 
-fn key(db: u32, causal: bool, ranges: bool, key_mask: bool, norm: bool, rope: bool, qproj: QKey) -> KernelKey {
+/// Key splits the tuner may try (`SPLIT`): each one more dispatch (the combine pass).
+pub(crate) const SPLITS: [u32; 3] = [2, 4, 8];
+
+/// The splits worth measuring for a shape: where its query blocks × heads leave a large GPU
+/// (over 100 compute units) mostly idle, and each split would still walk at least two key tiles.
+pub(crate) fn split_candidates(sq: usize, skv: usize, heads: usize, head_dim: usize) -> Vec<u32> {
+    let (bq, bk) = tiles(bucket(head_dim));
+    let workgroups = sq.div_ceil(bq as usize) * heads;
+    if workgroups >= 128 {
+        return Vec::new();
+    }
+    SPLITS.into_iter().filter(|&s| skv >= 2 * s as usize * bk as usize).collect()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn key(
+    db: u32,
+    causal: bool,
+    ranges: bool,
+    key_mask: bool,
+    norm: bool,
+    rope: bool,
+    qproj: QKey,
+    split: u32,
+) -> KernelKey {
     let (bq, bk) = tiles(db);
     let (wdt, modulate, flag) = qproj.unwrap_or((0, false, false));
     KernelKey::new(
         "flash.wgsl",
         &[
+            ("COMBINE", 0),
+            ("SPLIT", split),
             ("QPROJ", qproj.is_some() as u32),
             ("WDT", wdt),
             ("NMOD", modulate as u32),
@@ -104,21 +130,30 @@ fn key(db: u32, causal: bool, ranges: bool, key_mask: bool, norm: bool, rope: bo
     )
 }
 
+/// The combine pass of a split: the partials of `split` key runs into o.
+fn combine_key(split: u32) -> KernelKey {
+    KernelKey::new("flash.wgsl", &[("COMBINE", 1), ("SPLIT", split), ("WG", WG)])
+}
+
 pub(super) fn keys() -> Vec<KernelKey> {
     let mut v = Vec::new();
-    for (d, c, r, m) in mask_variants() {
-        for (norm, rope) in [(false, false), (false, true), (true, true)] {
-            v.push(key(d, c, r, m, norm, rope, None));
-        }
-        // Projected queries (cross-attention: no causal mask, no rotation).
-        if !c {
-            for wdt in 0..3 {
-                for (modulate, flag) in [(false, false), (false, true), (true, false), (true, true)] {
-                    v.push(key(d, c, r, m, false, false, Some((wdt, modulate, flag))));
+    // Every variant unsplit and split in 4 (the split count is only a loop constant).
+    for split in [0, 4] {
+        for (d, c, r, m) in mask_variants() {
+            for (norm, rope) in [(false, false), (false, true), (true, true)] {
+                v.push(key(d, c, r, m, norm, rope, None, split));
+            }
+            // Projected queries (cross-attention: no causal mask, no rotation).
+            if !c {
+                for wdt in 0..3 {
+                    for (modulate, flag) in [(false, false), (false, true), (true, false), (true, true)] {
+                        v.push(key(d, c, r, m, false, false, Some((wdt, modulate, flag)), split));
+                    }
                 }
             }
         }
     }
+    v.extend(SPLITS.map(combine_key));
     v
 }
 
@@ -133,7 +168,24 @@ pub fn attention_flash(
     o: &Tensor,
 ) -> Result<()> {
     check_args(a, q, k, v, o)?;
-    record(rec, a, q, k, v, o)
+    record(rec, a, q, k, v, o, 0)
+}
+
+/// [`attention_flash`] with the keys split `split` ways (2, 4 or 8): `split` workgroups per
+/// (query block, head) each walk one run of the key tiles, and a combine pass merges their
+/// partial softmax sums (tests, benchmarks; the tuner tries it where the grid is small).
+pub fn attention_flash_split(
+    rec: &mut Recorder,
+    a: &Attention,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    o: &Tensor,
+    split: u32,
+) -> Result<()> {
+    check_args(a, q, k, v, o)?;
+    check(SPLITS.contains(&split), || format!("attention: a key split of {split}; use one of {SPLITS:?}"))?;
+    record(rec, a, q, k, v, o, split)
 }
 
 /// Query rows up to which the flash kernel projects the queries itself.
@@ -173,20 +225,24 @@ pub fn attention_projected(
             )
         },
     )?;
-    let flash =
-        fusable(proj) && a.prep.is_none() && a.mask.causal.is_none() && super::attention::use_flash(rec, a, proj.q, k)?;
-    if !flash {
+    let flash = if fusable(proj) && a.prep.is_none() && a.mask.causal.is_none() {
+        super::attention::use_flash(rec, a, proj.q, k)?
+    } else {
+        None
+    };
+    let Some(split) = flash else {
         let (x, w, b, q, ep) = (proj.x, proj.weight, Some(proj.bias), proj.q, super::Epilogue::NONE);
         match &proj.norm {
             Some(n) => super::gemm::linear_normed(rec, n, proj.flag, x, w, b, q, ep)?,
             None => super::gemm::linear(rec, x, w, b, q, ep)?,
         }
         return super::attention::attention(rec, a, q, k, v, o);
-    }
-    record_with(rec, a, proj.q, k, v, o, Some(proj))
+    };
+    record_with(rec, a, proj.q, k, v, o, Some(proj), split)
 }
 
-/// [`attention_projected`] on the flash kernel, whatever the engine's tuning (tests).
+/// [`attention_projected`] on the flash kernel (keys split `split` ways, 0 for none), whatever
+/// the engine's tuning (tests).
 pub fn attention_projected_flash(
     rec: &mut Recorder,
     a: &Attention,
@@ -194,15 +250,26 @@ pub fn attention_projected_flash(
     k: &Tensor,
     v: &Tensor,
     o: &Tensor,
+    split: u32,
 ) -> Result<()> {
     check_args(a, proj.q, k, v, o)?;
-    record_with(rec, a, proj.q, k, v, o, Some(proj))
+    check(split == 0 || SPLITS.contains(&split), || format!("attention: a key split of {split}"))?;
+    record_with(rec, a, proj.q, k, v, o, Some(proj), split)
 }
 
-pub(super) fn record(rec: &mut Recorder, a: &Attention, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor) -> Result<()> {
-    record_with(rec, a, q, k, v, o, None)
+pub(super) fn record(
+    rec: &mut Recorder,
+    a: &Attention,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    o: &Tensor,
+    split: u32,
+) -> Result<()> {
+    record_with(rec, a, q, k, v, o, None, split)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn record_with(
     rec: &mut Recorder,
     a: &Attention,
@@ -211,6 +278,7 @@ fn record_with(
     v: &Tensor,
     o: &Tensor,
     proj: Option<&QProj>,
+    split: u32,
 ) -> Result<()> {
     let (sq, skv, d) = (q.rows(), k.rows(), a.head_dim);
     let db = bucket(d);
@@ -348,7 +416,28 @@ fn record_with(
         prep.is_some_and(|p| p.norm.is_some()),
         prep.is_some(),
         qkey,
+        split,
     );
     let label = format!("flash attention {}", q.name());
-    rec.dispatch(key, &label, &params, bindings, [params.sq.div_ceil(bq), params.heads, 1])
+    let grid = [params.sq.div_ceil(bq), params.heads, split.max(1)];
+    if split == 0 {
+        return rec.dispatch(key, &label, &params, bindings, grid);
+    }
+    // Split: the partials into scratch (the combine, the very next dispatch, reads them), o
+    // written by the combine.
+    let part = rec.scratch(&[split as usize * sq * a.heads, d + 2])?;
+    let pv = rec.view(&part)?;
+    check(pv.off == 0, || "attention: split partials must start their buffer".into())?;
+    let o_view = bindings.iter().find(|(slot, _)| *slot == 4).map(|(_, v)| v.clone()).expect("o is bound");
+    bindings.retain(|(slot, _)| *slot != 4);
+    bindings.push((16, pv.clone()));
+    rec.dispatch(key, &label, &params, bindings, grid)?;
+    let total = u32_of(sq * a.heads * d, "attention outputs")?;
+    rec.dispatch(
+        combine_key(split),
+        &format!("flash combine {}", q.name()),
+        &params,
+        vec![(4, o_view), (16, pv)],
+        [total.div_ceil(WG), 1, 1],
+    )
 }

@@ -13,7 +13,9 @@ mod support;
 
 pub use attention::{attention, Attention, Mask, QkPrep};
 pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
-pub use flash::{attention_flash, attention_projected, attention_projected_flash, QProj, FUSED_Q_ROWS};
+pub use flash::{
+    attention_flash, attention_flash_split, attention_projected, attention_projected_flash, QProj, FUSED_Q_ROWS,
+};
 pub use gemm::{linear, linear_batched, linear_euler, linear_normed, Batch, Epilogue, Euler};
 pub use gemm_tiled::{linear_tiled, linear_tiled_normed, GemmPath, TileGeometry};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
@@ -22,6 +24,7 @@ pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
 pub use support::{Activation, ParamsLayout};
 
 pub(crate) use attention::record_attention_on;
+pub(crate) use flash::{split_candidates, SPLITS};
 pub(crate) use gemm::record_gemm_on;
 
 use crate::engine::{Caps, Tuning};
