@@ -68,7 +68,13 @@ impl Policy {
                 Some(p) => p,
                 None => worldtokens_models::presets::cached_package("small", &mut |_, _| {})?,
             };
-            let device = DeviceOptions { adapter_name: adapter, software, ..Default::default() };
+            // Kernel choices cached where the CLI caches them (`worldtokens tune` fills it).
+            let device = DeviceOptions {
+                adapter_name: adapter,
+                software,
+                tuning_cache: Some(worldtokens_models::presets::cache_dir()),
+                ..Default::default()
+            };
             Runner::start(Options { device, model, dtype, seed, max_instruction_tokens: 64 })
         });
         Ok(Policy { runner: runner.map_err(runtime)?, last: None })
