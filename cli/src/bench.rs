@@ -291,7 +291,7 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), Stri
             },
             actions_per_second: horizon as f64 / (med / 1e3),
             chunks_per_second: 1e3 / med,
-            kernel_choices: crate::tune::json(&choices),
+            kernel_choices: crate::tune::json(&choices, &e.weights_f16_range()),
         });
     }
     println!("worldtokens bench — {label}{}", if random { " (RANDOM weights)" } else { "" });
@@ -299,6 +299,9 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), Stri
     println!("kernels      {}", crate::tune::summary(&choices));
     if detail {
         crate::tune::table(&choices).iter().for_each(|l| println!("{l}"));
+        if let Some(w) = crate::tune::weights_line(&e.weights_f16_range()) {
+            println!("weights      {w}");
+        }
     }
     println!(
         "protocol     {} view(s) {}×{}, batch 1, {horizon} actions × {action_dim}, {steps} Euler steps, weights {}, conditioning {}",

@@ -7,7 +7,7 @@ use crate::bench::{self, BenchArgs};
 use clap::Args;
 use serde::Serialize;
 use worldtokens_engine::tuner::{Choice, Timing};
-use worldtokens_engine::{Autotune, DeviceOptions, TuningReport};
+use worldtokens_engine::{Autotune, DeviceOptions, F16Range, TuningReport};
 
 #[derive(Args)]
 pub struct TuneArgs {
@@ -22,6 +22,19 @@ pub fn run(mut opts: DeviceOptions, a: &TuneArgs) -> Result<(), String> {
     // Explicitly asked, so any adapter with timestamps measures (software ones too).
     opts.autotune = Some(if a.force { Autotune::Force } else { Autotune::On });
     bench::run(&opts, &a.bench, true)
+}
+
+/// One line on the weights against f16's range, where the device has f16 paths to offer.
+pub fn weights_line(w: &F16Range) -> Option<String> {
+    (w.values > 0).then(|| {
+        format!(
+            "{} of {} f32/bf16 weight values beyond f16's range (their GEMMs stay off the f16 paths), {:.3}% below \
+             f16's normal range (kept with ≤ 2⁻²⁵ error)",
+            w.beyond,
+            w.values,
+            100.0 * w.subnormal as f64 / w.values as f64
+        )
+    })
 }
 
 /// One line on where the kernel choices came from.
@@ -105,6 +118,15 @@ pub struct ChoicesJson {
     note: Option<String>,
     measured: usize,
     shapes: Vec<ShapeJson>,
+    weights_f16: WeightsJson,
+}
+
+/// The f32/bf16 weight values against f16's range (all zero where the device has no f16 path).
+#[derive(Serialize)]
+struct WeightsJson {
+    values: u64,
+    beyond: u64,
+    subnormal: u64,
 }
 
 #[derive(Serialize)]
@@ -129,7 +151,7 @@ fn shape_json<K>(op: &'static str, shape: String, c: &Choice<K>, kernel: String)
     }
 }
 
-pub fn json(r: &TuningReport) -> ChoicesJson {
+pub fn json(r: &TuningReport, w: &F16Range) -> ChoicesJson {
     let mut shapes = Vec::new();
     for (s, c) in &r.gemms {
         let shape = format!(
@@ -157,5 +179,6 @@ pub fn json(r: &TuningReport) -> ChoicesJson {
         note: r.note.clone(),
         measured: r.measured,
         shapes,
+        weights_f16: WeightsJson { values: w.values, beyond: w.beyond, subnormal: w.subnormal },
     }
 }

@@ -326,6 +326,10 @@ fn tune_caches_the_choices_that_bench_then_reads() {
         assert!(s["candidates_us"][chosen].as_f64().is_some_and(|us| us > 0.0), "{s}");
         assert_eq!(s["cached"], false);
     }
+    // Counted where the adapter has f16 (lavapipe does): none of the preset's weights is beyond
+    // f16's range.
+    let w = &k["weights_f16"];
+    assert!(w["values"].as_u64().is_some() && w["beyond"] == 0, "{w}");
     let file = PathBuf::from(k["file"].as_str().unwrap());
     assert!(file.starts_with(d.join("kernels")) && file.is_file(), "{file:?}");
     let bench = ok(worldtokens(&d).arg("bench").args(quick).output().unwrap(), "bench");

@@ -217,6 +217,8 @@ pub struct Engine {
     pub(crate) health: Arc<Health>,
     pipelines: Mutex<HashMap<KernelKey, wgpu::ComputePipeline>>,
     pub(crate) tuner: Mutex<crate::tuner::Tuner>,
+    /// The f16 range counts of all weights (`weights_f16_range`).
+    weight_range: RangeCounts,
 }
 
 impl Engine {
@@ -256,6 +258,7 @@ impl Engine {
             health,
             pipelines: Mutex::new(HashMap::new()),
             tuner: Mutex::new(tuner),
+            weight_range: RangeCounts::default(),
         })
     }
 
@@ -389,7 +392,16 @@ impl Engine {
     fn count_range(&self, t: &Tensor, bytes: &[u8]) {
         if let (Some(r), true) = (&t.range, self.caps.f16 || self.caps.coop_f16.is_some()) {
             r.count_bytes(t.dtype, bytes);
+            if t.dtype != DType::F16 {
+                self.weight_range.count_bytes(t.dtype, bytes);
+            }
         }
+    }
+
+    /// Every f32 and bf16 weight value uploaded so far against f16's range (counted where the
+    /// device has an f16 GEMM path; all zero elsewhere): what the f16 paths would do to them.
+    pub fn weights_f16_range(&self) -> crate::tensor::F16Range {
+        self.weight_range.snapshot()
     }
 
     /// A zero-filled f32 activation tensor.
@@ -421,6 +433,19 @@ impl Engine {
     /// A weight matrix (rows × cols, row-major, e.g. PyTorch (out, in)) stored in `dtype`, each row
     /// zero-padded to a multiple of 8 elements so kernels read it in aligned 8-element chunks.
     pub fn upload_weight(&self, name: &str, shape: &[usize], dtype: DType, data: &[f32]) -> Result<Tensor> {
+        self.upload_weight_counted(name, shape, dtype, data, true)
+    }
+
+    /// [`Self::upload_weight`]; `in_totals`: whether its values join `weights_f16_range` (not for
+    /// the tuner's random weights).
+    pub(crate) fn upload_weight_counted(
+        &self,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        data: &[f32],
+        in_totals: bool,
+    ) -> Result<Tensor> {
         let n: usize = shape.iter().product();
         if data.len() != n {
             return Err(Error::Shape(format!("weight `{name}`: {} values for shape {shape:?}", data.len())));
@@ -437,7 +462,11 @@ impl Engine {
             padded[r * stride..r * stride + cols].copy_from_slice(&data[r * cols..(r + 1) * cols]);
         }
         let bytes = dtype.encode(&padded);
-        self.count_range(&t, &bytes);
+        if in_totals {
+            self.count_range(&t, &bytes);
+        } else if let Some(r) = &t.range {
+            r.count_bytes(t.dtype, &bytes);
+        }
         self.gpu.queue.write_buffer(&t.buffer, 0, &bytes);
         Ok(t)
     }

@@ -140,7 +140,7 @@ impl RangeCounts {
         self.subnormal.fetch_add(subnormal, Ordering::Relaxed);
     }
 
-    fn snapshot(&self) -> F16Range {
+    pub(crate) fn snapshot(&self) -> F16Range {
         F16Range {
             values: self.values.load(Ordering::Relaxed),
             beyond: self.beyond.load(Ordering::Relaxed),

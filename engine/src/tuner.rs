@@ -590,11 +590,12 @@ impl Engine {
         let mut rng = SplitMix64::new(0x7475_6e65 ^ (s.m * 31 + s.n * 7 + s.k) as u64);
         let w_rows = s.n * if s.glu { 2 } else { 1 };
         let x = self.upload("tuning x", &[s.m, s.k], &rng.vec(s.m * s.k, 1.0))?;
-        let w = self.upload_weight(
+        let w = self.upload_weight_counted(
             "tuning W",
             &[s.batches * w_rows, s.k],
             s.wdt,
             &rng.vec(s.batches * w_rows * s.k, 1.0 / (s.k as f32).sqrt()),
+            false,
         )?;
         let ep = if s.glu { Epilogue::SWIGLU } else { Epilogue::NONE };
         let batch = Batch { count: s.batches, x: 0, w_rows, y: s.m * s.n, bias: 0, norm: 0 };
