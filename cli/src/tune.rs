@@ -39,7 +39,7 @@ pub fn weights_line(w: &F16Range) -> Option<String> {
 
 /// One line on where the kernel choices came from.
 pub fn summary(r: &TuningReport) -> String {
-    let (cached, measured) = (r.gemms.len() + r.attention.len() - r.measured, r.measured);
+    let (cached, measured) = ((r.gemms.len() + r.attention.len()).saturating_sub(r.measured), r.measured);
     let mut s = if r.gemms.is_empty() && r.attention.is_empty() {
         match r.mode {
             Autotune::Off => "fixed table (tuning off)".to_string(),

@@ -181,7 +181,8 @@ impl Tensor {
     pub fn is_weight(&self) -> bool {
         self.weight
     }
-    /// For a weight: how its values (all of the buffer's, for a view) fare in f16.
+    /// For a weight: how its values fare in f16: all of its buffer's (a view or a part of a
+    /// stacked arena is judged with the whole buffer), row padding included.
     pub fn f16_range(&self) -> Option<F16Range> {
         self.range.as_ref().map(|r| r.snapshot())
     }
@@ -189,7 +190,9 @@ impl Tensor {
     /// the condition for the f16-operand GEMM paths. f16 weights always do; activations never
     /// count as weights.
     pub fn fits_f16(&self) -> bool {
-        self.dtype == DType::F16 || self.range.as_ref().is_some_and(|r| r.snapshot().beyond == 0)
+        // Uncounted (no f16 path on the device, nothing written yet) is not "fits".
+        self.dtype == DType::F16
+            || self.range.as_ref().is_some_and(|r| r.snapshot().values > 0 && r.snapshot().beyond == 0)
     }
     pub fn is_contiguous(&self) -> bool {
         self.row_stride == self.cols()

@@ -177,7 +177,7 @@ pub struct TuningReport {
     pub note: Option<String>,
     pub gemms: Vec<(GemmShape, Choice<GemmKernel>)>,
     pub attention: Vec<(AttentionShape, Choice<AttentionKernel>)>,
-    /// Shapes measured by this process (the rest came from the cache).
+    /// Shapes measured by this process (the others came from the cache).
     pub measured: usize,
     /// Why a measured choice could not be written to the cache, if it could not.
     pub save_error: Option<String>,
@@ -194,7 +194,6 @@ pub(crate) struct Tuner {
     note: Option<String>,
     gemms: HashMap<GemmShape, Choice<GemmKernel>>,
     attention: HashMap<AttentionShape, Choice<AttentionKernel>>,
-    measured: usize,
     save_error: Option<String>,
     /// Shapes launchers asked about in this process (the report lists these, not the whole file).
     asked_gemms: std::collections::HashSet<GemmShape>,
@@ -259,11 +258,15 @@ impl Tuner {
         if identity != self.identity {
             return Err("written for another adapter, driver or engine build".into());
         }
+        // All or nothing: a file with one bad line is not half used.
+        let mut staged = Tuner { identity: self.identity.clone(), ..Tuner::default() };
         for (i, line) in entries.into_iter().enumerate() {
-            if !self.parse_entry(line) {
+            if !staged.parse_entry(line) {
                 return Err(format!("line {} is malformed", i + 2 + self.identity.lines().count()));
             }
         }
+        self.gemms.extend(staged.gemms);
+        self.attention.extend(staged.attention);
         Ok(())
     }
 
@@ -297,6 +300,10 @@ impl Tuner {
                 ) else {
                     return false;
                 };
+                // An f16 path for a weight f16 cannot hold is never a valid choice.
+                if kernel.half() && !half_ok {
+                    return false;
+                }
                 let shape = GemmShape { m, n, k, wdt, glu, batches, half_ok };
                 self.gemms.insert(shape, Choice { kernel, timings, cached: true });
                 true
@@ -521,9 +528,10 @@ impl Engine {
             mode: t.mode,
             file: t.file.clone(),
             note: t.note.clone(),
+            measured: gemms.iter().filter(|(_, c)| !c.cached).count()
+                + attention.iter().filter(|(_, c)| !c.cached).count(),
             gemms,
             attention,
-            measured: t.measured,
             save_error: t.save_error.clone(),
         }
     }
@@ -535,7 +543,9 @@ impl Engine {
         }
         {
             let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
-            if let Some(c) = t.gemms.get(&shape).filter(|c| !(t.mode == Autotune::Force && c.cached)) {
+            // A cached choice this device cannot run (another file's, edited by hand) is ignored.
+            let usable = |c: &&Choice<GemmKernel>| !(t.mode == Autotune::Force && c.cached) && self.can_run(c.kernel);
+            if let Some(c) = t.gemms.get(&shape).filter(usable) {
                 let kernel = c.kernel;
                 t.asked_gemms.insert(shape);
                 return Ok(kernel);
@@ -549,9 +559,18 @@ impl Engine {
         let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
         t.gemms.insert(shape, choice);
         t.asked_gemms.insert(shape);
-        t.measured += 1;
         t.save();
         Ok(kernel)
+    }
+
+    /// Whether this device can run a GEMM kernel (what a cached choice must pass).
+    fn can_run(&self, k: GemmKernel) -> bool {
+        match k {
+            GemmKernel::Register | GemmKernel::Tiled(GemmPath::Simt) => true,
+            GemmKernel::Tiled(GemmPath::SimtHalf) => self.caps.f16,
+            GemmKernel::Tiled(GemmPath::Coop { cm }) => self.caps.coop_f16 == Some(cm),
+            GemmKernel::Tiled(GemmPath::CoopTwin { .. }) => false,
+        }
     }
 
     /// The attention kernel for `shape`: tuned, cached, or `fixed`.
@@ -572,7 +591,6 @@ impl Engine {
         let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
         t.attention.insert(shape, choice);
         t.asked_attention.insert(shape);
-        t.measured += 1;
         t.save();
         Ok(kernel)
     }
@@ -695,6 +713,11 @@ mod tests {
         let mut other = Tuner { identity: "adapter y\n".into(), ..tuner() };
         assert!(other.load(&file).unwrap_err().contains("another adapter"));
         std::fs::write(&file, text.replace("-> register", "-> warp")).unwrap();
+        let mut bad = tuner();
+        assert!(bad.load(&file).unwrap_err().contains("malformed"));
+        assert!(bad.gemms.is_empty() && bad.attention.is_empty(), "a bad file is not half loaded");
+        // An f16 path for a weight that f16 cannot hold is no valid line.
+        std::fs::write(&file, text.replace("half=1 -> register", "half=0 -> simt16")).unwrap();
         assert!(tuner().load(&file).unwrap_err().contains("malformed"));
         std::fs::write(&file, "hello").unwrap();
         assert!(tuner().load(&file).is_err());

@@ -225,8 +225,10 @@ pub fn attention_projected(
             )
         },
     )?;
+    // Unsplit: every split's workgroups would project the queries again (the tuner measured the
+    // split on attention alone, where it costs nothing of the kind).
     let flash = if fusable(proj) && a.prep.is_none() && a.mask.causal.is_none() {
-        super::attention::use_flash(rec, a, proj.q, k)?
+        super::attention::use_flash(rec, a, proj.q, k)?.map(|_| 0)
     } else {
         None
     };

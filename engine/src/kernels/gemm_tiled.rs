@@ -24,7 +24,10 @@ pub enum GemmPath {
     /// formed in f16 (`vec4<f16>` multiplies, packed on GPUs with fast f16) and accumulated in
     /// f32. Needs `Caps::f16`. Results carry the f16 rounding of operands and products (about
     /// 1e-3 of Σ|x·w|); values of |x| > 65504 become infinite, so the launcher keeps weights
-    /// beyond f16's range off it (`Tensor::fits_f16`).
+    /// beyond f16's range off it (`Tensor::fits_f16`). Products below 2⁻¹⁴ are f16 subnormals
+    /// (flushed to zero, an error below 2⁻¹⁴ each, on drivers that do not preserve f16
+    /// denormals) and products beyond 65504 overflow: fine for normed activations times trained
+    /// weights, and what the tuner's check on unit-scale inputs cannot see.
     SimtHalf,
     /// f16 operands (x rounded to f16 while staging, W converted from its storage dtype), f32
     /// accumulation in `cm` × `cm` cooperative matrices (tensor cores), `cm` = 16 (64 × 64 tiles)
