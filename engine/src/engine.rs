@@ -197,6 +197,20 @@ impl Tuning {
     }
 }
 
+/// Whether kernels on this adapter read their parameters from a storage binding. llvmpipe (Mesa
+/// 22) inlines the uniform values that bound a kernel's loops and compiles a new variant of the
+/// kernel for them at every dispatch whose bindings changed, neither caching nor freeing it: a
+/// graph of many dispatches of one kernel with different parameters compiled code at every replay
+/// (memory grew without bound, and each compile cost time). Values read from a storage buffer are
+/// never inlined. `WORLDTOKENS_PARAMS=uniform|storage` overrides (measurements).
+fn params_in_storage(info: &wgpu::AdapterInfo) -> bool {
+    match std::env::var("WORLDTOKENS_PARAMS").ok().as_deref() {
+        Some("uniform") => false,
+        Some("storage") => true,
+        _ => info.device_type == wgpu::DeviceType::Cpu && info.driver.contains("llvmpipe"),
+    }
+}
+
 /// Rows for [`Engine::write_weight_rows`].
 #[derive(Clone, Copy, Debug)]
 pub enum WeightRows<'a> {
@@ -217,6 +231,9 @@ pub struct Engine {
     pub(crate) health: Arc<Health>,
     pipelines: Mutex<HashMap<KernelKey, wgpu::ComputePipeline>>,
     pub(crate) tuner: Mutex<crate::tuner::Tuner>,
+    /// Kernels read their parameter block from a read-only storage binding instead of a uniform
+    /// one (llvmpipe; see `params_in_storage`).
+    params_in_storage: bool,
     /// The f16 range counts of all weights (`weights_f16_range`).
     weight_range: RangeCounts,
 }
@@ -247,6 +264,7 @@ impl Engine {
         let identity = crate::tuner::identity(&gpu.info, &features);
         let tuner = crate::tuner::Tuner::new(identity, mode, opts.tuning_cache.as_deref(), can_measure);
         let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);
+        let params_in_storage = params_in_storage(&gpu.info);
         let health = Arc::new(Health::default());
         health.watch(&gpu.device);
         Ok(Engine {
@@ -258,6 +276,7 @@ impl Engine {
             health,
             pipelines: Mutex::new(HashMap::new()),
             tuner: Mutex::new(tuner),
+            params_in_storage,
             weight_range: RangeCounts::default(),
         })
     }
@@ -313,7 +332,10 @@ impl Engine {
         if let Some(p) = cache.get(key) {
             return Ok(p.clone());
         }
-        let source = key.source()?;
+        let mut source = key.source()?;
+        if self.params_in_storage {
+            source = source.replace("var<uniform> p: Params;", "var<storage, read> p: Params;");
+        }
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let desc =

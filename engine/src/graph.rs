@@ -174,7 +174,8 @@ impl<'e> Recorder<'e> {
         let arena = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("graph parameters"),
             size: arena_size,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            // Uniform, or read-only storage where the engine binds parameters so (llvmpipe).
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
         Counters::add(&counters.buffers);

@@ -88,16 +88,13 @@ fn soak_control_steps_stay_identical_and_flat() {
         e.counters()
     );
     assert_eq!(e.counters(), counters, "control steps created GPU objects");
-    // Mesa 22's lavapipe recompiles, at every dispatch, shaders whose loops it can bound by inlining
-    // a uniform, and never frees the code (Mesa 23 caches the variants): the split-K GEMM's row loop
-    // did that (11 MiB a step of this preset in release) until shaders/gemm.wgsl hid the bound; what
-    // remains of it on that driver (about 2 MiB a step, docs/RELIABILITY.md) is the driver's, so
-    // there the bound is per step and catches a regression of that size, elsewhere the memory must
-    // be flat.
+    // Flat on every driver: Mesa 22's lavapipe compiled a new variant of a kernel, never freed, at
+    // every dispatch whose uniforms bound its loops (about 1.8 MiB a step of this preset) until the
+    // engine bound the parameters as read-only storage there (`Engine::pipeline`,
+    // docs/RELIABILITY.md), which it does not inline.
     let info = &e.gpu.info;
-    let leaky_driver = info.driver == "llvmpipe" && info.driver_info.starts_with("Mesa 22.");
     let measured = (steps - steps / 10) as u64;
-    let allowed = if leaky_driver { (4 << 20) * measured } else { 16 << 20 };
+    let allowed = 16u64 << 20;
     assert!(
         rss_end <= rss_warm + allowed,
         "resident memory grew from {rss_warm} to {rss_end} bytes over {measured} steps (allowed {allowed}; {})",
