@@ -154,24 +154,10 @@ fn shape_json<K>(op: &'static str, shape: String, c: &Choice<K>, kernel: String)
 pub fn json(r: &TuningReport, w: &F16Range) -> ChoicesJson {
     let mut shapes = Vec::new();
     for (s, c) in &r.gemms {
-        let shape = format!(
-            "m={} n={} k={} wdt={} glu={} batches={} half={}",
-            s.m,
-            s.n,
-            s.k,
-            s.wdt.name(),
-            s.glu as u8,
-            s.batches,
-            s.half_ok as u8
-        );
-        shapes.push(shape_json("gemm", shape, c, c.kernel.name()));
+        shapes.push(shape_json("gemm", s.to_string(), c, c.kernel.name()));
     }
     for (s, c) in &r.attention {
-        let shape = format!(
-            "sq={} skv={} heads={} kv_heads={} d={} causal={}",
-            s.sq, s.skv, s.heads, s.kv_heads, s.head_dim, s.causal as u8
-        );
-        shapes.push(shape_json("attention", shape, c, c.kernel.name()));
+        shapes.push(shape_json("attention", s.to_string(), c, c.kernel.name()));
     }
     ChoicesJson {
         mode: format!("{:?}", r.mode).to_lowercase(),

@@ -72,6 +72,30 @@ pub struct GemmShape {
     pub half_ok: bool,
 }
 
+impl GemmShape {
+    /// The order of the cache file's lines and of reports.
+    fn order(&self) -> (usize, usize, usize, usize, bool, bool, &'static str) {
+        (self.m, self.n, self.k, self.batches, self.glu, self.half_ok, self.wdt.name())
+    }
+}
+
+/// As the cache file writes it (after `gemm `), and reports show it.
+impl std::fmt::Display for GemmShape {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "m={} n={} k={} wdt={} glu={} batches={} half={}",
+            self.m,
+            self.n,
+            self.k,
+            self.wdt.name(),
+            self.glu as u8,
+            self.batches,
+            self.half_ok as u8
+        )
+    }
+}
+
 /// A GEMM kernel.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GemmKernel {
@@ -117,6 +141,23 @@ pub struct AttentionShape {
     pub kv_heads: usize,
     pub head_dim: usize,
     pub causal: bool,
+}
+
+impl AttentionShape {
+    fn order(&self) -> (usize, usize, usize, usize, usize, bool) {
+        (self.sq, self.skv, self.heads, self.kv_heads, self.head_dim, self.causal)
+    }
+}
+
+/// As the cache file writes it (after `attention `), and reports show it.
+impl std::fmt::Display for AttentionShape {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "sq={} skv={} heads={} kv_heads={} d={} causal={}",
+            self.sq, self.skv, self.heads, self.kv_heads, self.head_dim, self.causal as u8
+        )
+    }
 }
 
 /// An attention kernel.
@@ -334,37 +375,14 @@ impl Tuner {
             let _ = writeln!(s, "# {line}");
         }
         let mut gemms: Vec<_> = self.gemms.iter().collect();
-        gemms.sort_by_key(|(g, _)| (g.m, g.n, g.k, g.batches, g.glu, g.half_ok, g.wdt.name()));
+        gemms.sort_by_key(|(g, _)| g.order());
         for (g, c) in gemms {
-            let _ = writeln!(
-                s,
-                "gemm m={} n={} k={} wdt={} glu={} batches={} half={} -> {}{}",
-                g.m,
-                g.n,
-                g.k,
-                g.wdt.name(),
-                g.glu as u8,
-                g.batches,
-                g.half_ok as u8,
-                c.kernel.name(),
-                timings_text(&c.timings)
-            );
+            let _ = writeln!(s, "gemm {g} -> {}{}", c.kernel.name(), timings_text(&c.timings));
         }
         let mut att: Vec<_> = self.attention.iter().collect();
-        att.sort_by_key(|(a, _)| (a.sq, a.skv, a.heads, a.kv_heads, a.head_dim, a.causal));
+        att.sort_by_key(|(a, _)| a.order());
         for (a, c) in att {
-            let _ = writeln!(
-                s,
-                "attention sq={} skv={} heads={} kv_heads={} d={} causal={} -> {}{}",
-                a.sq,
-                a.skv,
-                a.heads,
-                a.kv_heads,
-                a.head_dim,
-                a.causal as u8,
-                c.kernel.name(),
-                timings_text(&c.timings)
-            );
+            let _ = writeln!(s, "attention {a} -> {}{}", c.kernel.name(), timings_text(&c.timings));
         }
         s
     }
@@ -520,10 +538,10 @@ impl Engine {
         let t = self.tuner.lock().unwrap_or_else(|p| p.into_inner());
         let mut gemms: Vec<_> =
             t.gemms.iter().filter(|(s, _)| t.asked_gemms.contains(s)).map(|(s, c)| (*s, c.clone())).collect();
-        gemms.sort_by_key(|(g, _)| (g.m, g.n, g.k, g.batches, g.glu, g.half_ok, g.wdt.name()));
+        gemms.sort_by_key(|(g, _)| g.order());
         let mut attention: Vec<_> =
             t.attention.iter().filter(|(s, _)| t.asked_attention.contains(s)).map(|(s, c)| (*s, c.clone())).collect();
-        attention.sort_by_key(|(a, _)| (a.sq, a.skv, a.heads, a.kv_heads, a.head_dim, a.causal));
+        attention.sort_by_key(|(a, _)| a.order());
         TuningReport {
             mode: t.mode,
             file: t.file.clone(),
