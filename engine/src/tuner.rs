@@ -16,7 +16,7 @@ use crate::error::{Error, Result};
 use crate::kernels::GemmPath;
 use crate::rng::SplitMix64;
 use crate::tensor::{DType, Tensor};
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -72,10 +72,17 @@ pub struct GemmShape {
     pub half_ok: bool,
 }
 
-impl GemmShape {
-    /// The order of the cache file's lines and of reports.
-    fn order(&self) -> (usize, usize, usize, usize, bool, bool, &'static str) {
+impl Shape for GemmShape {
+    type Kernel = GemmKernel;
+    const OP: &'static str = "gemm";
+    fn order(&self) -> impl Ord {
         (self.m, self.n, self.k, self.batches, self.glu, self.half_ok, self.wdt.name())
+    }
+    fn kernel_name(k: GemmKernel) -> String {
+        k.name()
+    }
+    fn table(t: &mut Tuner) -> &mut Table<Self> {
+        &mut t.gemms
     }
 }
 
@@ -143,9 +150,17 @@ pub struct AttentionShape {
     pub causal: bool,
 }
 
-impl AttentionShape {
-    fn order(&self) -> (usize, usize, usize, usize, usize, bool) {
+impl Shape for AttentionShape {
+    type Kernel = AttentionKernel;
+    const OP: &'static str = "attention";
+    fn order(&self) -> impl Ord {
         (self.sq, self.skv, self.heads, self.kv_heads, self.head_dim, self.causal)
+    }
+    fn kernel_name(k: AttentionKernel) -> String {
+        k.name()
+    }
+    fn table(t: &mut Tuner) -> &mut Table<Self> {
+        &mut t.attention
     }
 }
 
@@ -224,6 +239,51 @@ pub struct TuningReport {
     pub save_error: Option<String>,
 }
 
+/// A kind of shape the tuner keeps choices for, and the kernels it chooses among.
+pub(crate) trait Shape: Copy + Eq + std::hash::Hash + std::fmt::Display + std::fmt::Debug {
+    type Kernel: Copy + std::fmt::Debug;
+    /// The first word of its lines in the cache file.
+    const OP: &'static str;
+    /// The order of the cache file's lines and of reports.
+    fn order(&self) -> impl Ord;
+    fn kernel_name(k: Self::Kernel) -> String;
+    fn table(t: &mut Tuner) -> &mut Table<Self>;
+}
+
+/// The choices for one kind of shape.
+#[derive(Debug)]
+pub(crate) struct Table<S: Shape> {
+    choices: HashMap<S, Choice<S::Kernel>>,
+    /// Shapes launchers asked about in this process (the report lists these, not the whole file).
+    asked: HashSet<S>,
+}
+
+impl<S: Shape> Default for Table<S> {
+    fn default() -> Self {
+        Table { choices: HashMap::new(), asked: HashSet::new() }
+    }
+}
+
+impl<S: Shape> Table<S> {
+    fn sorted(&self) -> Vec<(&S, &Choice<S::Kernel>)> {
+        let mut all: Vec<_> = self.choices.iter().collect();
+        all.sort_by_key(|(s, _)| s.order());
+        all
+    }
+
+    /// The choices asked about in this process, in order.
+    fn asked(&self) -> Vec<(S, Choice<S::Kernel>)> {
+        self.sorted().into_iter().filter(|(s, _)| self.asked.contains(s)).map(|(s, c)| (*s, c.clone())).collect()
+    }
+
+    /// Its lines of the cache file.
+    fn write(&self, text: &mut String) {
+        for (shape, c) in self.sorted() {
+            let _ = writeln!(text, "{} {shape} -> {}{}", S::OP, S::kernel_name(c.kernel), timings_text(&c.timings));
+        }
+    }
+}
+
 /// The engine's tuning state.
 #[derive(Debug, Default)]
 pub(crate) struct Tuner {
@@ -233,12 +293,9 @@ pub(crate) struct Tuner {
     file: Option<PathBuf>,
     identity: String,
     note: Option<String>,
-    gemms: HashMap<GemmShape, Choice<GemmKernel>>,
-    attention: HashMap<AttentionShape, Choice<AttentionKernel>>,
+    gemms: Table<GemmShape>,
+    attention: Table<AttentionShape>,
     save_error: Option<String>,
-    /// Shapes launchers asked about in this process (the report lists these, not the whole file).
-    asked_gemms: std::collections::HashSet<GemmShape>,
-    asked_attention: std::collections::HashSet<AttentionShape>,
 }
 
 /// The first line of a cache file; its format version follows.
@@ -306,8 +363,8 @@ impl Tuner {
                 return Err(format!("line {} is malformed", i + 2 + self.identity.lines().count()));
             }
         }
-        self.gemms.extend(staged.gemms);
-        self.attention.extend(staged.attention);
+        self.gemms.choices.extend(staged.gemms.choices);
+        self.attention.choices.extend(staged.attention.choices);
         Ok(())
     }
 
@@ -346,7 +403,7 @@ impl Tuner {
                     return false;
                 }
                 let shape = GemmShape { m, n, k, wdt, glu, batches, half_ok };
-                self.gemms.insert(shape, Choice { kernel, timings, cached: true });
+                self.gemms.choices.insert(shape, Choice { kernel, timings, cached: true });
                 true
             }
             Some("attention") => {
@@ -362,7 +419,7 @@ impl Tuner {
                     return false;
                 };
                 let shape = AttentionShape { sq, skv, heads, kv_heads, head_dim, causal };
-                self.attention.insert(shape, Choice { kernel, timings, cached: true });
+                self.attention.choices.insert(shape, Choice { kernel, timings, cached: true });
                 true
             }
             _ => false,
@@ -374,16 +431,8 @@ impl Tuner {
         for line in self.identity.lines() {
             let _ = writeln!(s, "# {line}");
         }
-        let mut gemms: Vec<_> = self.gemms.iter().collect();
-        gemms.sort_by_key(|(g, _)| g.order());
-        for (g, c) in gemms {
-            let _ = writeln!(s, "gemm {g} -> {}{}", c.kernel.name(), timings_text(&c.timings));
-        }
-        let mut att: Vec<_> = self.attention.iter().collect();
-        att.sort_by_key(|(a, _)| a.order());
-        for (a, c) in att {
-            let _ = writeln!(s, "attention {a} -> {}{}", c.kernel.name(), timings_text(&c.timings));
-        }
+        self.gemms.write(&mut s);
+        self.attention.write(&mut s);
         s
     }
 
@@ -536,12 +585,8 @@ impl Engine {
     /// the cache), and where the choices are cached.
     pub fn tuning_report(&self) -> TuningReport {
         let t = self.tuner.lock().unwrap_or_else(|p| p.into_inner());
-        let mut gemms: Vec<_> =
-            t.gemms.iter().filter(|(s, _)| t.asked_gemms.contains(s)).map(|(s, c)| (*s, c.clone())).collect();
-        gemms.sort_by_key(|(g, _)| g.order());
-        let mut attention: Vec<_> =
-            t.attention.iter().filter(|(s, _)| t.asked_attention.contains(s)).map(|(s, c)| (*s, c.clone())).collect();
-        attention.sort_by_key(|(a, _)| a.order());
+        let gemms = t.gemms.asked();
+        let attention = t.attention.asked();
         TuningReport {
             mode: t.mode,
             file: t.file.clone(),
@@ -559,26 +604,8 @@ impl Engine {
         if self.tuning.gemm_forced {
             return Ok(fixed);
         }
-        {
-            let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
-            // A cached choice this device cannot run (another file's, edited by hand) is ignored.
-            let usable = |c: &&Choice<GemmKernel>| !(t.mode == Autotune::Force && c.cached) && self.can_run(c.kernel);
-            if let Some(c) = t.gemms.get(&shape).filter(usable) {
-                let kernel = c.kernel;
-                t.asked_gemms.insert(shape);
-                return Ok(kernel);
-            }
-            if !t.measure {
-                return Ok(fixed);
-            }
-        }
-        let choice = self.measure_gemm(shape, fixed)?;
-        let kernel = choice.kernel;
-        let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
-        t.gemms.insert(shape, choice);
-        t.asked_gemms.insert(shape);
-        t.save();
-        Ok(kernel)
+        // A cached choice this device cannot run (another file's, edited by hand) is ignored.
+        self.choose(shape, fixed, |k| self.can_run(k), || self.measure_gemm(shape, fixed))
     }
 
     /// Whether this device can run a GEMM kernel (what a cached choice must pass).
@@ -593,22 +620,39 @@ impl Engine {
 
     /// The attention kernel for `shape`: tuned, cached, or `fixed`.
     pub(crate) fn attention_kernel(&self, shape: AttentionShape, fixed: AttentionKernel) -> Result<AttentionKernel> {
+        self.choose(shape, fixed, |_| true, || self.measure_attention(shape, fixed))
+    }
+
+    /// The kernel for `shape`: this process's or the cache's choice where `usable` accepts it
+    /// (unless forced to measure again), else a measurement where one may be made, else `fixed`.
+    fn choose<S: Shape>(
+        &self,
+        shape: S,
+        fixed: S::Kernel,
+        usable: impl Fn(S::Kernel) -> bool,
+        measure: impl FnOnce() -> Result<Choice<S::Kernel>>,
+    ) -> Result<S::Kernel> {
+        let lock = || self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()));
         {
-            let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
-            if let Some(c) = t.attention.get(&shape).filter(|c| !(t.mode == Autotune::Force && c.cached)) {
+            let mut t = lock()?;
+            let force = t.mode == Autotune::Force;
+            let table = S::table(&mut t);
+            if let Some(c) = table.choices.get(&shape).filter(|c| !(force && c.cached) && usable(c.kernel)) {
                 let kernel = c.kernel;
-                t.asked_attention.insert(shape);
+                table.asked.insert(shape);
                 return Ok(kernel);
             }
             if !t.measure {
                 return Ok(fixed);
             }
         }
-        let choice = self.measure_attention(shape, fixed)?;
+        // Measured without the lock: a measurement records and runs graphs of its own.
+        let choice = measure()?;
         let kernel = choice.kernel;
-        let mut t = self.tuner.lock().map_err(|_| Error::Gpu("tuning state poisoned".into()))?;
-        t.attention.insert(shape, choice);
-        t.asked_attention.insert(shape);
+        let mut t = lock()?;
+        let table = S::table(&mut t);
+        table.choices.insert(shape, choice);
+        table.asked.insert(shape);
         t.save();
         Ok(kernel)
     }
@@ -712,9 +756,11 @@ mod tests {
             Timing { kernel: "register".into(), result: Ok(12.5) },
             Timing { kernel: "coop16".into(), result: Err("x".into()) },
         ];
-        t.gemms.insert(g, Choice { kernel: GemmKernel::Register, timings: timings.clone(), cached: false });
+        t.gemms.choices.insert(g, Choice { kernel: GemmKernel::Register, timings: timings.clone(), cached: false });
         let a = AttentionShape { sq: 41, skv: 256, heads: 12, kv_heads: 12, head_dim: 64, causal: false };
-        t.attention.insert(a, Choice { kernel: AttentionKernel::Flash { split: 4 }, timings: vec![], cached: false });
+        t.attention
+            .choices
+            .insert(a, Choice { kernel: AttentionKernel::Flash { split: 4 }, timings: vec![], cached: false });
         let text = t.text();
         let dir = std::env::temp_dir().join(format!("wt-tuner-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -722,18 +768,18 @@ mod tests {
         std::fs::write(&file, &text).unwrap();
         let mut u = tuner();
         u.load(&file).unwrap();
-        assert_eq!(u.gemms[&g].kernel, GemmKernel::Register);
-        assert!(u.gemms[&g].cached);
-        assert_eq!(u.gemms[&g].timings[0], timings[0]);
-        assert!(u.gemms[&g].timings[1].result.is_err());
-        assert_eq!(u.attention[&a].kernel, AttentionKernel::Flash { split: 4 });
+        assert_eq!(u.gemms.choices[&g].kernel, GemmKernel::Register);
+        assert!(u.gemms.choices[&g].cached);
+        assert_eq!(u.gemms.choices[&g].timings[0], timings[0]);
+        assert!(u.gemms.choices[&g].timings[1].result.is_err());
+        assert_eq!(u.attention.choices[&a].kernel, AttentionKernel::Flash { split: 4 });
         // Another identity, a malformed line, a foreign file: refused with a reason.
         let mut other = Tuner { identity: "adapter y\n".into(), ..tuner() };
         assert!(other.load(&file).unwrap_err().contains("another adapter"));
         std::fs::write(&file, text.replace("-> register", "-> warp")).unwrap();
         let mut bad = tuner();
         assert!(bad.load(&file).unwrap_err().contains("malformed"));
-        assert!(bad.gemms.is_empty() && bad.attention.is_empty(), "a bad file is not half loaded");
+        assert!(bad.gemms.choices.is_empty() && bad.attention.choices.is_empty(), "a bad file is not half loaded");
         // An f16 path for a weight that f16 cannot hold is no valid line.
         std::fs::write(&file, text.replace("half=1 -> register", "half=0 -> simt16")).unwrap();
         assert!(tuner().load(&file).unwrap_err().contains("malformed"));

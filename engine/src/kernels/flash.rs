@@ -171,7 +171,7 @@ pub fn attention_flash(
     record(rec, a, q, k, v, o, 0)
 }
 
-/// [`attention_flash`] with the keys split `split` ways (2, 4 or 8): `split` workgroups per
+/// [`attention_flash`] with the keys split `split` ways (2, 4 or 8; 0 for none): `split` workgroups per
 /// (query block, head) each walk one run of the key tiles, and a combine pass merges their
 /// partial softmax sums (tests, benchmarks; the tuner tries it where the grid is small).
 pub fn attention_flash_split(
@@ -184,8 +184,15 @@ pub fn attention_flash_split(
     split: u32,
 ) -> Result<()> {
     check_args(a, q, k, v, o)?;
-    check(SPLITS.contains(&split), || format!("attention: a key split of {split}; use one of {SPLITS:?}"))?;
+    check_split(split)?;
     record(rec, a, q, k, v, o, split)
+}
+
+/// A split a caller names: 0 (none) or one of [`SPLITS`].
+fn check_split(split: u32) -> Result<()> {
+    check(split == 0 || SPLITS.contains(&split), || {
+        format!("attention: a key split of {split}; use 0 (none) or one of {SPLITS:?}")
+    })
 }
 
 /// Query rows up to which the flash kernel projects the queries itself.
@@ -255,7 +262,7 @@ pub fn attention_projected_flash(
     split: u32,
 ) -> Result<()> {
     check_args(a, proj.q, k, v, o)?;
-    check(split == 0 || SPLITS.contains(&split), || format!("attention: a key split of {split}"))?;
+    check_split(split)?;
     record_with(rec, a, proj.q, k, v, o, Some(proj), split)
 }
 
