@@ -72,8 +72,16 @@ for p in presets:
 print()
 print(f"| GEMM (bf16) | {base} GFLOPS | {head} GFLOPS | {head} / {base} |")
 print("|---|---:|---:|---:|")
-g = {c: [load(f"kernels-{c}-r{r}.json")["gemm"] for r in range(1, rounds + 1)] for c in (base, head)}
-for i, row in enumerate(g[head][0]):
-    val = {c: statistics.median(run[i]["gflops"] for run in g[c]) for c in (base, head)}
-    print(f"| {row['label']} | {val[base]:.1f} | {val[head]:.1f} | {val[head] / val[base]:.2f} |")
+# Rows matched by shape and dtype (the two commits' lists and labels may differ); only shared shapes compare.
+key = lambda row: (row.get("m"), row.get("k"), row.get("n"), row.get("dtype"))
+label = {k: row["label"] for k, row in ((key(r), r) for side in (base, head) for r in load(f"kernels-{side}-r1.json")["gemm"])}
+g = {c: [{key(row): row for row in load(f"kernels-{c}-r{r}.json")["gemm"]} for r in range(1, rounds + 1)] for c in (base, head)}
+shared = [k for k in g[head][0] if k in g[base][0]]
+for k in shared:
+    val = {c: statistics.median(run[k]["gflops"] for run in g[c]) for c in (base, head)}
+    print(f"| {label[k]} {k[0]}x{k[1]}x{k[2]} | {val[base]:.1f} | {val[head]:.1f} | {val[head] / val[base]:.2f} |")
+for c in (base, head):
+    only = [f"{label[k]} {k[0]}x{k[1]}x{k[2]}" for k in g[c][0] if k not in g[base if c == head else head][0]]
+    if only:
+        print(f"\nonly in {c}'s shape list: {', '.join(only)}")
 EOF

@@ -98,7 +98,7 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
             let weight_gbps = (m <= FEW_ROWS).then(|| weight_bytes / (ms * 1e6));
             let bw = weight_gbps.map(|g| format!("  {g:>7.2} GB/s of weights")).unwrap_or_default();
             say(format!(
-                "gemm {label:<16} {m:>4}x{k:<5}x{n:<5} {:<4} {ms:>9.2} ms  {gflops:>7.2} GFLOPS{bw} ({source})",
+                "gemm {label:<28} {m:>4}x{k:<5}x{n:<5} {:<4} {ms:>9.2} ms  {gflops:>7.2} GFLOPS{bw} ({source})",
                 dtype.name()
             ));
             gemms.push(Gemm {

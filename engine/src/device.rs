@@ -30,6 +30,9 @@ pub struct DeviceOptions {
     /// engine build (the CLI passes the built-in policy's cache folder). `None`: choices live only
     /// as long as the engine.
     pub tuning_cache: Option<std::path::PathBuf>,
+    /// How kernels receive their parameters (`engine::ParamsBinding`). `None`: `WORLDTOKENS_PARAMS`,
+    /// else the adapter's default (inlined on llvmpipe, a uniform binding elsewhere).
+    pub params: Option<crate::engine::ParamsBinding>,
 }
 
 /// Optional features the engine can use when the adapter has them. Cooperative matrices are used

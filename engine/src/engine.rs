@@ -197,17 +197,53 @@ impl Tuning {
     }
 }
 
-/// Whether kernels on this adapter read their parameters from a storage binding. llvmpipe (Mesa
-/// 22) inlines the uniform values that bound a kernel's loops and compiles a new variant of the
-/// kernel for them at every dispatch whose bindings changed, neither caching nor freeing it: a
-/// graph of many dispatches of one kernel with different parameters compiled code at every replay
-/// (memory grew without bound, and each compile cost time). Values read from a storage buffer are
-/// never inlined. `WORLDTOKENS_PARAMS=uniform|storage` overrides (measurements).
-fn params_in_storage(info: &wgpu::AdapterInfo) -> bool {
-    match std::env::var("WORLDTOKENS_PARAMS").ok().as_deref() {
-        Some("uniform") => false,
-        Some("storage") => true,
-        _ => info.device_type == wgpu::DeviceType::Cpu && info.driver.contains("llvmpipe"),
+/// How kernels receive their parameter block (`var p: Params` in every shader).
+///
+/// llvmpipe (Mesa 22) inlines the uniform values that bound a kernel's loops and compiles a new
+/// variant of the kernel for them at every dispatch whose bindings changed, neither caching nor
+/// freeing it: with uniform parameters, a graph of many dispatches of one kernel compiled code at
+/// every replay, and memory grew without bound. Values read from storage are never inlined, but
+/// then its compiler no longer sees constant loop bounds, which cost large dispatches speed
+/// (`full` was about 15% slower). So on llvmpipe the engine does that specialization itself, once:
+/// each distinct parameter block of a graph gets a pipeline with the values as a constant
+/// (`Inline`), cached with the others.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ParamsBinding {
+    /// A uniform buffer binding (hardware adapters).
+    Uniform,
+    /// A read-only storage buffer binding.
+    Storage,
+    /// A constant in the shader, one pipeline per distinct block; where the values cannot be
+    /// written as one (a non-finite f32) or the shader does not compile with them, the kernel
+    /// reads them from storage instead.
+    Inline,
+}
+
+/// The kernels whose parameters `ParamsBinding::Inline` inlines: those with loops over the
+/// parameters' extents (GEMM, attention), where constant bounds pay. The others (norms, RoPE,
+/// element-wise, gathers) read them from storage: their pipelines would cost compile time
+/// without making a step faster.
+const INLINED_SHADERS: &[&str] = &["gemm.wgsl", "gemm_tiled.wgsl", "attention.wgsl", "flash.wgsl"];
+
+impl ParamsBinding {
+    /// `DeviceOptions::params`, else `WORLDTOKENS_PARAMS` (`uniform`, `storage`, `inline`), else
+    /// the adapter's default.
+    fn resolve(option: Option<ParamsBinding>, info: &wgpu::AdapterInfo) -> Result<ParamsBinding> {
+        if let Some(b) = option {
+            return Ok(b);
+        }
+        match std::env::var("WORLDTOKENS_PARAMS").ok().as_deref() {
+            Some("uniform") => Ok(ParamsBinding::Uniform),
+            Some("storage") => Ok(ParamsBinding::Storage),
+            Some("inline") => Ok(ParamsBinding::Inline),
+            None | Some("") if info.device_type == wgpu::DeviceType::Cpu && info.driver.contains("llvmpipe") => {
+                Ok(ParamsBinding::Inline)
+            }
+            None | Some("") => Ok(ParamsBinding::Uniform),
+            Some(other) => Err(Error::Device(format!(
+                "WORLDTOKENS_PARAMS={other:?}: use uniform, storage or inline (or unset it for the adapter's default)"
+            ))),
+        }
     }
 }
 
@@ -230,10 +266,11 @@ pub struct Engine {
     pub(crate) counters: Arc<Counters>,
     pub(crate) health: Arc<Health>,
     pipelines: Mutex<HashMap<KernelKey, wgpu::ComputePipeline>>,
+    /// Pipelines with a parameter block inlined (`ParamsBinding::Inline`), by kernel and block;
+    /// None where that block could not be inlined (the kernel's bound pipeline serves it).
+    inlined: Mutex<HashMap<(KernelKey, Vec<u8>), Option<wgpu::ComputePipeline>>>,
     pub(crate) tuner: Mutex<crate::tuner::Tuner>,
-    /// Kernels read their parameter block from a read-only storage binding instead of a uniform
-    /// one (llvmpipe; see `params_in_storage`).
-    params_in_storage: bool,
+    pub params: ParamsBinding,
     /// The f16 range counts of all weights (`weights_f16_range`).
     weight_range: RangeCounts,
 }
@@ -264,7 +301,7 @@ impl Engine {
         let identity = crate::tuner::identity(&gpu.info, &features);
         let tuner = crate::tuner::Tuner::new(identity, mode, opts.tuning_cache.as_deref(), can_measure);
         let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);
-        let params_in_storage = params_in_storage(&gpu.info);
+        let params = ParamsBinding::resolve(opts.params, &gpu.info)?;
         let health = Arc::new(Health::default());
         health.watch(&gpu.device);
         Ok(Engine {
@@ -275,8 +312,9 @@ impl Engine {
             counters: Arc::new(Counters::default()),
             health,
             pipelines: Mutex::new(HashMap::new()),
+            inlined: Mutex::new(HashMap::new()),
             tuner: Mutex::new(tuner),
-            params_in_storage,
+            params,
             weight_range: RangeCounts::default(),
         })
     }
@@ -325,17 +363,44 @@ impl Engine {
         &self.gpu.limits
     }
 
-    /// The compiled pipeline for a specialization, compiling it on first use.
-    pub(crate) fn pipeline(&self, key: &KernelKey) -> Result<wgpu::ComputePipeline> {
-        self.health.check(&self.gpu.device, false)?;
+    /// The compiled pipeline for a specialization and one dispatch's parameter block, compiling
+    /// it on first use, and whether it reads the block from binding 0 (false: inlined).
+    pub(crate) fn pipeline(&self, key: &KernelKey, params: &[u8]) -> Result<(wgpu::ComputePipeline, bool)> {
+        if self.params == ParamsBinding::Inline && INLINED_SHADERS.contains(&key.shader) {
+            let mut cache = self.inlined.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
+            let entry = (key.clone(), params.to_vec());
+            if let Some(p) = cache.get(&entry) {
+                if let Some(p) = p {
+                    return Ok((p.clone(), false));
+                }
+            } else {
+                let source = crate::shader::inline_params(&key.source()?, params);
+                // A block the shader cannot take as a constant (its compiler folds the constant
+                // expressions, and one may overflow or divide by zero for these values) is bound.
+                let compiled = source.and_then(|s| self.compile(key, s).ok());
+                cache.insert(entry, compiled.clone());
+                if let Some(p) = compiled {
+                    return Ok((p, false));
+                }
+            }
+        }
         let mut cache = self.pipelines.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
         if let Some(p) = cache.get(key) {
-            return Ok(p.clone());
+            return Ok((p.clone(), true));
         }
         let mut source = key.source()?;
-        if self.params_in_storage {
-            source = source.replace("var<uniform> p: Params;", "var<storage, read> p: Params;");
+        if self.params != ParamsBinding::Uniform {
+            source = source
+                .replace(crate::shader::PARAMS_DECLARATION, "@group(0) @binding(0) var<storage, read> p: Params;");
         }
+        let pipeline = self.compile(key, source)?;
+        cache.insert(key.clone(), pipeline.clone());
+        Ok((pipeline, true))
+    }
+
+    /// A compute pipeline of `source` (the specialization `key`'s text).
+    fn compile(&self, key: &KernelKey, source: String) -> Result<wgpu::ComputePipeline> {
+        self.health.check(&self.gpu.device, false)?;
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let desc =
@@ -362,7 +427,6 @@ impl Engine {
             return Err(Error::Shader { kernel: key.to_string(), message: err.to_string() });
         }
         Counters::add(&self.counters.pipelines);
-        cache.insert(key.clone(), pipeline.clone());
         Ok(pipeline)
     }
 

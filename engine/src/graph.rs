@@ -195,21 +195,24 @@ impl<'e> Recorder<'e> {
         let mut steps = Vec::with_capacity(self.steps.len());
         let weight_bytes = self.steps.iter().flat_map(|s| &s.bindings).map(|(_, v)| v.weight_bytes).sum();
         for (s, &si) in self.steps.iter().zip(&step_slot) {
-            let pipeline = engine.pipeline(&s.key)?;
+            let (pipeline, binds_params) = engine.pipeline(&s.key, &s.params)?;
             let gkey: GroupKey =
                 (&s.key, si, s.bindings.iter().map(|(b, v)| (*b, v.buffer.clone(), v.window)).collect());
             let group = match groups.get(&gkey) {
                 Some(&g) => g,
                 None => {
                     let layout = pipeline.get_bind_group_layout(0);
-                    let mut entries = vec![wgpu::BindGroupEntry {
-                        binding: 0,
-                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                            buffer: &arena,
-                            offset: si * slot,
-                            size: wgpu::BufferSize::new(s.params.len() as u64),
-                        }),
-                    }];
+                    let mut entries = Vec::with_capacity(s.bindings.len() + 1);
+                    if binds_params {
+                        entries.push(wgpu::BindGroupEntry {
+                            binding: 0,
+                            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                                buffer: &arena,
+                                offset: si * slot,
+                                size: wgpu::BufferSize::new(s.params.len() as u64),
+                            }),
+                        });
+                    }
                     for (b, v) in &s.bindings {
                         entries.push(wgpu::BindGroupEntry {
                             binding: *b,

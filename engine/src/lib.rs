@@ -14,7 +14,7 @@ pub mod tensor;
 pub mod tuner;
 
 pub use device::{DeviceOptions, Gpu};
-pub use engine::{Caps, CounterSnapshot, Engine, Tuning, WeightRows};
+pub use engine::{Caps, CounterSnapshot, Engine, ParamsBinding, Tuning, WeightRows};
 pub use error::{Error, Result};
 pub use graph::{Graph, GraphStats, Recorder, RunReport, View};
 pub use shader::KernelKey;

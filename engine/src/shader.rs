@@ -175,9 +175,60 @@ fn substitute(line: &str, defines: &[(&str, u32)], out: &mut String) {
     }
 }
 
+/// The declaration of a kernel's parameter block, as every shader writes it.
+pub const PARAMS_DECLARATION: &str = "@group(0) @binding(0) var<uniform> p: Params;";
+
+/// `source` with its parameter block replaced by a constant of these values (`params`: the
+/// block's bytes, scalar fields of 4 bytes in the order of `struct Params`), so the driver's
+/// compiler sees the loop bounds and offsets of one dispatch as constants (llvmpipe: see
+/// `Engine::pipeline`). None where that cannot be written: no such block, a field that is not a
+/// u32, i32 or f32, fewer bytes than fields, or a value WGSL has no literal for (a non-finite
+/// f32, i32::MIN).
+pub fn inline_params(source: &str, params: &[u8]) -> Option<String> {
+    let start = source.find("struct Params {")?;
+    let body = &source[start + "struct Params {".len()..];
+    let body = &body[..body.find('}')?];
+    let mut values = Vec::new();
+    let fields = body.lines().map(|l| l.split("//").next().unwrap_or("")).flat_map(|l| l.split(','));
+    for field in fields.map(str::trim).filter(|f| !f.is_empty()) {
+        let (_, ty) = field.split_once(':')?;
+        let at = 4 * values.len();
+        let word = u32::from_le_bytes(params.get(at..at + 4)?.try_into().ok()?);
+        values.push(match ty.trim() {
+            "u32" => format!("{word}u"),
+            "i32" if word as i32 != i32::MIN => format!("{}i", word as i32),
+            "f32" if f32::from_bits(word).is_finite() => format!("{:?}f", f32::from_bits(word)),
+            _ => return None,
+        });
+    }
+    if !source.contains(PARAMS_DECLARATION) {
+        return None;
+    }
+    Some(source.replacen(PARAMS_DECLARATION, &format!("const p = Params({});", values.join(", ")), 1))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn parameters_inline_as_a_constant_of_their_exact_values() {
+        let src =
+            "struct Params {\n    n: u32,\n    // a comment, with a comma\n    d: i32,\n    eps: f32, s: f32,\n}\n\
+                   @group(0) @binding(0) var<uniform> p: Params;\nfn f() -> u32 { return p.n; }\n";
+        let bytes: Vec<u8> =
+            [7u32, (-3i32) as u32, 1e-6f32.to_bits(), 0.1f32.to_bits()].iter().flat_map(|w| w.to_le_bytes()).collect();
+        let out = inline_params(src, &bytes).unwrap();
+        assert!(out.contains("const p = Params(7u, -3i, 1e-6f, 0.1f);"), "{out}");
+        assert!(!out.contains("var<uniform>"));
+        // What WGSL cannot write as a literal, or too few bytes: the block stays bound.
+        let nan: Vec<u8> = [7u32, 0, f32::NAN.to_bits(), 0].iter().flat_map(|w| w.to_le_bytes()).collect();
+        assert!(inline_params(src, &nan).is_none());
+        let min: Vec<u8> = [7u32, i32::MIN as u32, 0, 0].iter().flat_map(|w| w.to_le_bytes()).collect();
+        assert!(inline_params(src, &min).is_none());
+        assert!(inline_params(src, &bytes[..12]).is_none());
+        assert!(inline_params(&src.replace("eps: f32", "eps: vec2<f32>"), &bytes).is_none());
+    }
 
     #[test]
     fn conditionals_and_substitution() {

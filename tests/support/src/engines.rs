@@ -1,7 +1,8 @@
 //! The engines the GPU tests run on: one adapter, in the four configurations the README promises.
 //!
 //! * `features`: the adapter's optional features on (on lavapipe: f16, subgroups, timestamps);
-//! * `fallback`: every optional feature forced off, so each fallback runs;
+//! * `fallback`: every optional feature forced off, so each fallback runs, and the parameters read
+//!   from a storage binding (`ParamsBinding::Storage`);
 //! * `unchecked`: features on, shader modules created without wgpu's runtime checks, the path a
 //!   release build takes (`DeviceOptions::unchecked_shaders`; tests are debug builds);
 //! * `hardware kernels`: features on, with the kernels hardware GPUs get (`Tuning::HARDWARE`:
@@ -15,7 +16,7 @@
 
 use std::sync::OnceLock;
 use worldtokens_engine::device::{select_adapter, OPTIONAL_FEATURES};
-use worldtokens_engine::{wgpu, Autotune, DeviceOptions, Engine, Tuning};
+use worldtokens_engine::{wgpu, Autotune, DeviceOptions, Engine, ParamsBinding, Tuning};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Setup {
@@ -46,6 +47,9 @@ impl Setup {
             // The fixed table, whatever WORLDTOKENS_TUNE says: each configuration's kernels are
             // the ones it names (engine/tests/tuner.rs tests the tuner).
             autotune: Some(Autotune::Off),
+            // The fallback configuration reads the parameters from storage, so both forms run
+            // where the others inline them (llvmpipe) or bind them as uniforms (hardware).
+            params: (self == Setup::Fallback).then_some(ParamsBinding::Storage),
             ..adapter()
         }
     }
