@@ -1,13 +1,16 @@
 //! The engines the GPU tests run on: one adapter, in the four configurations the README promises.
 //!
 //! * `features`: the adapter's optional features on (on lavapipe: f16, subgroups, timestamps);
-//! * `fallback`: every optional feature forced off, so each fallback runs, and the parameters read
-//!   from a storage binding (`ParamsBinding::Storage`);
+//! * `fallback`: every optional feature forced off, so each fallback runs;
 //! * `unchecked`: features on, shader modules created without wgpu's runtime checks, the path a
 //!   release build takes (`DeviceOptions::unchecked_shaders`; tests are debug builds);
 //! * `hardware kernels`: features on, with the kernels hardware GPUs get (`Tuning::HARDWARE`:
 //!   the tiled GEMM, flash attention and the fusions only they have), so a software adapter
 //!   tests the GPU path's numbers too.
+//!
+//! All but `features` read the kernels' parameters from a storage binding
+//! (`ParamsBinding::Storage`); `features` binds them as the adapter's default does (inlined as
+//! constants on llvmpipe).
 //!
 //! The adapter: `WORLDTOKENS_TEST_ADAPTER` (a name substring) if set; else the default adapter if
 //! `WORLDTOKENS_TEST_HARDWARE` is set; else the software adapter when one exists (CI: lavapipe),
@@ -47,9 +50,11 @@ impl Setup {
             // The fixed table, whatever WORLDTOKENS_TUNE says: each configuration's kernels are
             // the ones it names (engine/tests/tuner.rs tests the tuner).
             autotune: Some(Autotune::Off),
-            // The fallback configuration reads the parameters from storage, so both forms run
-            // where the others inline them (llvmpipe) or bind them as uniforms (hardware).
-            params: (self == Setup::Fallback).then_some(ParamsBinding::Storage),
+            // Only `features` binds the parameters the adapter's way (inlined per dispatch on
+            // llvmpipe, uniform on hardware); the others read them from storage. Both forms are
+            // tested, and the per-shape compiles of inlining (each test shape is a new pipeline)
+            // are paid once, not four times.
+            params: (self != Setup::Features).then_some(ParamsBinding::Storage),
             ..adapter()
         }
     }
