@@ -74,7 +74,7 @@ print(f"| GEMM (bf16) | {base} GFLOPS | {head} GFLOPS | {head} / {base} |")
 print("|---|---:|---:|---:|")
 # Rows matched by shape and dtype (the two commits' lists and labels may differ); only shared shapes compare.
 key = lambda row: (row.get("m"), row.get("k"), row.get("n"), row.get("dtype"))
-label = {k: row["label"] for k, row in ((key(r), r) for side in (base, head) for r in load(f"kernels-{side}-r1.json")["gemm"])}
+label = {k: row["label"].replace("|", "\\|") for k, row in ((key(r), r) for side in (base, head) for r in load(f"kernels-{side}-r1.json")["gemm"])}
 g = {c: [{key(row): row for row in load(f"kernels-{c}-r{r}.json")["gemm"]} for r in range(1, rounds + 1)] for c in (base, head)}
 shared = [k for k in g[head][0] if k in g[base][0]]
 for k in shared:
