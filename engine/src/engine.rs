@@ -256,6 +256,9 @@ pub enum WeightRows<'a> {
     Bytes(&'a [u8]),
 }
 
+/// A specialization and the parameter block inlined into it.
+type InlinedKey = (KernelKey, Vec<u8>);
+
 pub struct Engine {
     pub gpu: Gpu,
     pub caps: Caps,
@@ -268,7 +271,7 @@ pub struct Engine {
     pipelines: Mutex<HashMap<KernelKey, wgpu::ComputePipeline>>,
     /// Pipelines with a parameter block inlined (`ParamsBinding::Inline`), by kernel and block;
     /// None where that block could not be inlined (the kernel's bound pipeline serves it).
-    inlined: Mutex<HashMap<(KernelKey, Vec<u8>), Option<wgpu::ComputePipeline>>>,
+    inlined: Mutex<HashMap<InlinedKey, Option<wgpu::ComputePipeline>>>,
     pub(crate) tuner: Mutex<crate::tuner::Tuner>,
     pub params: ParamsBinding,
     /// The f16 range counts of all weights (`weights_f16_range`).
