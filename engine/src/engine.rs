@@ -204,7 +204,7 @@ impl Tuning {
 /// freeing it: with uniform parameters, a graph of many dispatches of one kernel compiled code at
 /// every replay, and memory grew without bound. Values read from storage are never inlined, but
 /// then its compiler no longer sees constant loop bounds, which cost large dispatches speed
-/// (`full` was about 15% slower). So on llvmpipe the engine does that specialization itself, once:
+/// (`full` was about 11% slower). So on llvmpipe the engine does that specialization itself, once:
 /// each distinct parameter block of a graph gets a pipeline with the values as a constant
 /// (`Inline`), cached with the others.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -372,19 +372,20 @@ impl Engine {
         if self.params == ParamsBinding::Inline && INLINED_SHADERS.contains(&key.shader) {
             let mut cache = self.inlined.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
             let entry = (key.clone(), params.to_vec());
-            if let Some(p) = cache.get(&entry) {
-                if let Some(p) = p {
-                    return Ok((p.clone(), false));
+            let inlined = match cache.get(&entry) {
+                Some(p) => p.clone(),
+                None => {
+                    let source = crate::shader::inline_params(&key.source()?, params);
+                    // A block the shader cannot take as a constant (its compiler folds the
+                    // constant expressions, and one may overflow or divide by zero for these
+                    // values) is bound.
+                    let compiled = source.and_then(|s| self.compile(key, s).ok());
+                    cache.insert(entry, compiled.clone());
+                    compiled
                 }
-            } else {
-                let source = crate::shader::inline_params(&key.source()?, params);
-                // A block the shader cannot take as a constant (its compiler folds the constant
-                // expressions, and one may overflow or divide by zero for these values) is bound.
-                let compiled = source.and_then(|s| self.compile(key, s).ok());
-                cache.insert(entry, compiled.clone());
-                if let Some(p) = compiled {
-                    return Ok((p, false));
-                }
+            };
+            if let Some(p) = inlined {
+                return Ok((p, false));
             }
         }
         let mut cache = self.pipelines.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
