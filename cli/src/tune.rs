@@ -6,7 +6,7 @@
 use crate::bench::{self, BenchArgs};
 use clap::Args;
 use serde::Serialize;
-use worldtokens_engine::tuner::{Choice, Timing};
+use worldtokens_engine::choices::{Choice, Timing};
 use worldtokens_engine::{Autotune, DeviceOptions, F16Range, TuningReport};
 
 #[derive(Args)]

@@ -5,9 +5,12 @@
 //! forces the fallbacks so they stay tested on hardware that has the features.
 
 use crate::error::{Error, Result};
+use crate::tuning::{Autotune, Environment, GemmChoice, ParamsBinding};
 
-/// How to pick an adapter. Unset fields fall back to the usual wgpu environment variables
-/// (`WGPU_BACKEND`, `WGPU_ADAPTER_NAME`, `WGPU_POWER_PREF`).
+/// How to pick an adapter and its kernels. Unset fields fall back to the environment
+/// ([`Environment`]: `WGPU_ADAPTER_NAME` and the `WORLDTOKENS_*` variables, read in one place
+/// by [`DeviceOptions::with_environment`]; wgpu itself reads `WGPU_BACKEND` and
+/// `WGPU_POWER_PREF`).
 #[derive(Debug, Clone, Default)]
 pub struct DeviceOptions {
     /// Backends to search, e.g. `wgpu::Backends::VULKAN`. `None`: `WGPU_BACKEND` or all backends.
@@ -22,21 +25,40 @@ pub struct DeviceOptions {
     /// builds too. Release builds always do (docs/DESIGN.md, "Release shaders"); this lets the
     /// tests, which are debug builds, run the shader path that users run.
     pub unchecked_shaders: bool,
-    /// When kernels are measured on this adapter (`tuner::Autotune`). `None`: `WORLDTOKENS_TUNE`,
+    /// When kernels are measured on this adapter ([`Autotune`]). `None`: `WORLDTOKENS_TUNE`,
     /// else `Auto` (hardware adapters measure the shapes they meet, software ones keep the fixed
     /// table).
-    pub autotune: Option<crate::tuner::Autotune>,
+    pub autotune: Option<Autotune>,
     /// The folder whose `kernels/` subfolder caches the measured choices per adapter, driver and
     /// engine build (the CLI passes the built-in policy's cache folder). `None`: choices live only
     /// as long as the engine.
     pub tuning_cache: Option<std::path::PathBuf>,
-    /// How kernels receive their parameters (`engine::ParamsBinding`). `None`: `WORLDTOKENS_PARAMS`,
+    /// How kernels receive their parameters ([`ParamsBinding`]). `None`: `WORLDTOKENS_PARAMS`,
     /// else the adapter's default (inlined on llvmpipe, a uniform binding elsewhere).
-    pub params: Option<crate::engine::ParamsBinding>,
+    pub params: Option<ParamsBinding>,
+    /// The GEMM path for every shape, untuned ([`GemmChoice`]). `None`: `WORLDTOKENS_GEMM`, else
+    /// the fixed table or the tuner per shape.
+    pub gemm: Option<GemmChoice>,
+}
+
+impl DeviceOptions {
+    /// These options with every unset field that has an environment variable filled from it
+    /// (an error for a variable with a value it does not take). The engine calls this once, in
+    /// `Engine::new`; nothing else in the library reads the environment.
+    pub fn with_environment(&self) -> Result<DeviceOptions> {
+        let env = Environment::read()?;
+        Ok(DeviceOptions {
+            adapter_name: self.adapter_name.clone().or(env.adapter_name),
+            autotune: self.autotune.or(env.autotune),
+            params: self.params.or(env.params),
+            gemm: self.gemm.or(env.gemm),
+            ..self.clone()
+        })
+    }
 }
 
 /// Optional features the engine can use when the adapter has them. Cooperative matrices are used
-/// only by the tiled GEMM's cooperative path (`kernels::GemmPath::Coop`), and only when the adapter
+/// only by the tiled GEMM's cooperative path (`tuning::GemmPath::Coop`), and only when the adapter
 /// also lists an f16 × f16 → f32 configuration (`Caps::coop_f16`).
 pub const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::SUBGROUP)
@@ -88,8 +110,9 @@ fn type_rank(t: wgpu::DeviceType, software: bool) -> u32 {
 
 /// The adapter the engine would pick for these options, without opening it.
 pub fn select_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
+    let opts = &opts.with_environment()?;
     let adapters = enumerate(opts.backends);
-    let name = opts.adapter_name.clone().or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok()).map(|s| s.to_lowercase());
+    let name = opts.adapter_name.clone().map(|s| s.to_lowercase());
     let seen: Vec<String> = adapters
         .iter()
         .map(|a| {

@@ -5,6 +5,7 @@ use crate::device::{DeviceOptions, Gpu};
 use crate::error::{Error, Result};
 use crate::shader::KernelKey;
 use crate::tensor::{DType, RangeCounts, Tensor};
+use crate::tuning::{Autotune, Caps, ParamsBinding, Tuning};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -84,168 +85,11 @@ impl Health {
     }
 }
 
-/// What the kernels may use on this device, after `DeviceOptions::no_optional_features`.
-#[derive(Debug, Clone, Copy)]
-pub struct Caps {
-    pub subgroups: bool,
-    pub timestamps: bool,
-    pub timestamps_in_passes: bool,
-    /// `SHADER_F16` is enabled: kernels may declare `enable f16;` (the tiled GEMM's f16 tiles).
-    pub f16: bool,
-    /// The size (16 or 8) of the square f16 × f16 → f32 cooperative matrix the tiled GEMM's
-    /// cooperative path uses, when the adapter has one and the feature, f16 and subgroups are
-    /// enabled (`Gpu::coop_f16_size`); None otherwise, and always with `no_optional_features`.
-    pub coop_f16: Option<u32>,
-}
-
-/// Kernel shape choices per adapter type.
-#[derive(Debug, Clone, Copy)]
-pub struct Tuning {
-    /// Rows of x per workgroup in the tiled GEMM.
-    pub gemm_rows: u32,
-    /// Invocations per workgroup in the tiled GEMM (each computes four columns).
-    pub gemm_wg: u32,
-    /// Invocations per workgroup in the split-K GEMM (few rows).
-    pub gemv_wg: u32,
-    /// Row groups of 8 in the split-K GEMM: it takes up to 8 · gemv_groups rows, each group's
-    /// gemv_wg / gemv_groups invocations splitting K.
-    pub gemv_groups: u32,
-    /// Invocations per workgroup of row reductions (norms) and attention.
-    pub reduce_wg: u32,
-    /// The workgroup-tiled GEMM (`kernels::GemmPath`) for GEMMs of more than `tiled_min_rows`
-    /// rows; `None` keeps every GEMM on the register kernel (gemm.wgsl).
-    pub tiled: Option<crate::kernels::GemmPath>,
-    pub tiled_min_rows: u32,
-    /// Attention on the flash kernel (flash.wgsl, q/k norm and RoPE fused) instead of
-    /// attention.wgsl (one query row per invocation, which suits software rasterizers).
-    pub flash: bool,
-    /// Norms before a layer computed inside its GEMM (`linear_normed`). Off, they are a norm
-    /// dispatch into scratch then the plain GEMM: on software rasterizers, which normalize each x
-    /// value once per column block (N / 256 times) at full cost, that is faster; on GPUs the
-    /// normalization rides on the staging and saves a dispatch and a round trip.
-    pub fuse_norms: bool,
-    /// `WORLDTOKENS_GEMM` named the GEMM path: it is used for every shape, untuned.
-    pub gemm_forced: bool,
-}
-
-impl Tuning {
-    /// Software rasterizers (lavapipe, llvmpipe, WARP) run a workgroup on one thread with SIMD
-    /// lanes: uniform row loads and few large workgroups win there, and shared-memory tiling
-    /// loses (docs/BENCHMARKS.md).
-    pub const SOFTWARE: Tuning = Tuning {
-        gemm_rows: 8,
-        gemm_wg: 64,
-        gemv_wg: 64,
-        gemv_groups: 1,
-        reduce_wg: 64,
-        tiled: None,
-        tiled_min_rows: 0,
-        flash: false,
-        fuse_norms: false,
-        gemm_forced: false,
-    };
-    /// Hardware GPUs: more, smaller workgroups to fill the machine; up to 64 rows the split-K
-    /// GEMM (every weight read once, N / 4 workgroups), above them the tiled GEMM (SIMT; its
-    /// cooperative-matrix path is opted into with `WORLDTOKENS_GEMM=coop` until it has been
-    /// validated on hardware).
-    pub const HARDWARE: Tuning = Tuning {
-        gemm_rows: 4,
-        gemm_wg: 64,
-        gemv_wg: 128,
-        gemv_groups: 8,
-        reduce_wg: 128,
-        tiled: Some(crate::kernels::GemmPath::Simt),
-        tiled_min_rows: 64,
-        flash: true,
-        fuse_norms: true,
-        gemm_forced: false,
-    };
-
-    pub fn for_device(t: wgpu::DeviceType) -> Tuning {
-        if t == wgpu::DeviceType::Cpu {
-            Tuning::SOFTWARE
-        } else {
-            Tuning::HARDWARE
-        }
-    }
-
-    /// The tuning for this device, with the GEMM choice `WORLDTOKENS_GEMM` may override:
-    /// `register` (gemm.wgsl everywhere), `simt` (the tiled SIMT path), `simt16` (its f16-operand
-    /// twin where the device has f16, else SIMT), `coop` (cooperative matrices where the device
-    /// has them, else SIMT). A named path is used for every shape, untuned (`crate::tuner`). An
-    /// unknown value is an error.
-    pub fn select(t: wgpu::DeviceType, caps: &Caps) -> Result<Tuning> {
-        use crate::kernels::GemmPath;
-        let mut tuning = Tuning::for_device(t);
-        match std::env::var("WORLDTOKENS_GEMM").ok().as_deref() {
-            None | Some("") => {}
-            Some("register") => tuning.tiled = None,
-            Some("simt") => tuning.tiled = Some(GemmPath::Simt),
-            Some("simt16") => tuning.tiled = Some(if caps.f16 { GemmPath::SimtHalf } else { GemmPath::Simt }),
-            Some("coop") => tuning.tiled = Some(GemmPath::coop_for(caps).unwrap_or(GemmPath::Simt)),
-            Some(other) => {
-                return Err(Error::Device(format!(
-                    "WORLDTOKENS_GEMM={other}: expected `register`, `simt`, `simt16` or `coop`"
-                )))
-            }
-        }
-        tuning.gemm_forced = !matches!(std::env::var("WORLDTOKENS_GEMM").ok().as_deref(), None | Some(""));
-        if tuning.tiled.is_some() && tuning.tiled_min_rows == 0 {
-            tuning.tiled_min_rows = 64;
-        }
-        Ok(tuning)
-    }
-}
-
-/// How kernels receive their parameter block (`var p: Params` in every shader).
-///
-/// llvmpipe (Mesa 22) inlines the uniform values that bound a kernel's loops and compiles a new
-/// variant of the kernel for them at every dispatch whose bindings changed, neither caching nor
-/// freeing it: with uniform parameters, a graph of many dispatches of one kernel compiled code at
-/// every replay, and memory grew without bound. Values read from storage are never inlined, but
-/// then its compiler no longer sees constant loop bounds, which cost large dispatches speed
-/// (`full` was about 11% slower). So on llvmpipe the engine does that specialization itself, once:
-/// each distinct parameter block of a graph gets a pipeline with the values as a constant
-/// (`Inline`), cached with the others.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ParamsBinding {
-    /// A uniform buffer binding (hardware adapters).
-    Uniform,
-    /// A read-only storage buffer binding.
-    Storage,
-    /// A constant in the shader, one pipeline per distinct block; where the values cannot be
-    /// written as one (a non-finite f32) or the shader does not compile with them, the kernel
-    /// reads them from storage instead.
-    Inline,
-}
-
 /// The kernels whose parameters `ParamsBinding::Inline` inlines: those with loops over the
 /// parameters' extents (GEMM, attention), where constant bounds pay. The others (norms, RoPE,
 /// element-wise, gathers) read them from storage: their pipelines would cost compile time
 /// without making a step faster.
 const INLINED_SHADERS: &[&str] = &["gemm.wgsl", "gemm_tiled.wgsl", "attention.wgsl", "flash.wgsl"];
-
-impl ParamsBinding {
-    /// `DeviceOptions::params`, else `WORLDTOKENS_PARAMS` (`uniform`, `storage`, `inline`), else
-    /// the adapter's default.
-    fn resolve(option: Option<ParamsBinding>, info: &wgpu::AdapterInfo) -> Result<ParamsBinding> {
-        if let Some(b) = option {
-            return Ok(b);
-        }
-        match std::env::var("WORLDTOKENS_PARAMS").ok().as_deref() {
-            Some("uniform") => Ok(ParamsBinding::Uniform),
-            Some("storage") => Ok(ParamsBinding::Storage),
-            Some("inline") => Ok(ParamsBinding::Inline),
-            None | Some("") if info.device_type == wgpu::DeviceType::Cpu && info.driver.contains("llvmpipe") => {
-                Ok(ParamsBinding::Inline)
-            }
-            None | Some("") => Ok(ParamsBinding::Uniform),
-            Some(other) => Err(Error::Device(format!(
-                "WORLDTOKENS_PARAMS={other:?}: use uniform, storage or inline (or unset it for the adapter's default)"
-            ))),
-        }
-    }
-}
 
 /// Rows for [`Engine::write_weight_rows`].
 #[derive(Clone, Copy, Debug)]
@@ -272,7 +116,7 @@ pub struct Engine {
     /// Pipelines with a parameter block inlined (`ParamsBinding::Inline`), by kernel and block;
     /// None where that block could not be inlined (the kernel's bound pipeline serves it).
     inlined: Mutex<HashMap<InlinedKey, Option<wgpu::ComputePipeline>>>,
-    pub(crate) tuner: Mutex<crate::tuner::Tuner>,
+    pub(crate) choices: Mutex<crate::choices::Choices>,
     pub params: ParamsBinding,
     /// The f16 range counts of all weights (`weights_f16_range`).
     weight_range: RangeCounts,
@@ -280,6 +124,7 @@ pub struct Engine {
 
 impl Engine {
     pub fn new(opts: &DeviceOptions) -> Result<Engine> {
+        let opts = &opts.with_environment()?;
         let gpu = Gpu::new(opts)?;
         let caps = Caps {
             subgroups: gpu.has(wgpu::Features::SUBGROUP),
@@ -289,22 +134,22 @@ impl Engine {
             f16: gpu.has(wgpu::Features::SHADER_F16),
             coop_f16: gpu.coop_f16_size(),
         };
-        let tuning = Tuning::select(gpu.info.device_type, &caps)?;
-        let mode = crate::tuner::Autotune::resolve(opts.autotune)?;
+        let tuning = Tuning::select(gpu.info.device_type, &caps, opts.gemm);
+        let mode = opts.autotune.unwrap_or_default();
         // Measuring needs timestamps; by default only hardware adapters measure (software ones
         // keep the fixed table unless told to, or unless a cache file says otherwise).
         let can_measure = caps.timestamps
             && match mode {
-                crate::tuner::Autotune::Auto => gpu.info.device_type != wgpu::DeviceType::Cpu,
-                crate::tuner::Autotune::On | crate::tuner::Autotune::Force => true,
-                crate::tuner::Autotune::Off => false,
+                Autotune::Auto => gpu.info.device_type != wgpu::DeviceType::Cpu,
+                Autotune::On | Autotune::Force => true,
+                Autotune::Off => false,
             };
         let features =
             format!("f16={} subgroups={} coop_f16={:?} tuning={:?}", caps.f16, caps.subgroups, caps.coop_f16, tuning);
-        let identity = crate::tuner::identity(&gpu.info, &features);
-        let tuner = crate::tuner::Tuner::new(identity, mode, opts.tuning_cache.as_deref(), can_measure);
+        let identity = crate::choices::identity(&gpu.info, &features);
+        let choices = crate::choices::Choices::new(identity, mode, opts.tuning_cache.as_deref(), can_measure);
         let unchecked_shaders = opts.unchecked_shaders || !cfg!(debug_assertions);
-        let params = ParamsBinding::resolve(opts.params, &gpu.info)?;
+        let params = opts.params.unwrap_or_else(|| ParamsBinding::default_for(&gpu.info));
         let health = Arc::new(Health::default());
         health.watch(&gpu.device);
         Ok(Engine {
@@ -316,7 +161,7 @@ impl Engine {
             health,
             pipelines: Mutex::new(HashMap::new()),
             inlined: Mutex::new(HashMap::new()),
-            tuner: Mutex::new(tuner),
+            choices: Mutex::new(choices),
             params,
             weight_range: RangeCounts::default(),
         })

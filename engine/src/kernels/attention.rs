@@ -1,11 +1,14 @@
 //! Multi-head attention (self, causal, segmented, cross, grouped-query) with an online softmax.
 
 use super::support::{check, f32_only, params, u32_of};
+use crate::choices::Choice;
+use crate::engine::Engine;
 use crate::error::Result;
 use crate::graph::Recorder;
+use crate::rng::SplitMix64;
 use crate::shader::KernelKey;
 use crate::tensor::{DType, Tensor};
-use crate::tuner::{AttentionKernel, AttentionShape};
+use crate::tuning::{AttentionKernel, AttentionShape};
 
 /// The largest head_dim the kernel accepts (the World Adapter's 2048 / 8 heads).
 pub const MAX_HEAD_DIM: usize = 256;
@@ -152,7 +155,8 @@ pub(super) fn use_flash(rec: &Recorder, a: &Attention, q: &Tensor, k: &Tensor) -
         head_dim: a.head_dim,
         causal: a.mask.causal.is_some(),
     };
-    Ok(match rec.engine().attention_kernel(shape, fixed)? {
+    let engine = rec.engine();
+    Ok(match crate::tuner::choose(engine, shape, fixed, |_| true, || measure(engine, shape, fixed))? {
         AttentionKernel::Flash { split } => Some(split),
         AttentionKernel::Rows => None,
     })
@@ -173,6 +177,34 @@ pub(crate) fn record_attention_on(
         AttentionKernel::Flash { split } => super::flash::record(rec, a, q, k, v, o, split),
         AttentionKernel::Rows => record_rows(rec, a, q, k, v, o),
     }
+}
+
+/// Every attention kernel (and key split worth trying) timed at `s` on random inputs and checked
+/// against the row kernel to 1e-4 of the largest output.
+fn measure(engine: &Engine, s: AttentionShape, fixed: AttentionKernel) -> Result<Choice<AttentionKernel>> {
+    let mut kernels = vec![AttentionKernel::Rows, AttentionKernel::Flash { split: 0 }];
+    kernels.extend(
+        super::flash::split_candidates(s.sq, s.skv, s.heads, s.head_dim)
+            .into_iter()
+            .map(|split| AttentionKernel::Flash { split }),
+    );
+    let candidates: Vec<_> = kernels.iter().map(|&k| (k, k.name(), 1e-4)).collect();
+    let mut rng = SplitMix64::new(0x6174_746e ^ (s.sq * 31 + s.skv) as u64);
+    let d = s.head_dim;
+    let q = engine.upload("tuning q", &[s.sq, s.heads * d], &rng.vec(s.sq * s.heads * d, 1.0))?;
+    let k = engine.upload("tuning k", &[s.skv, s.kv_heads * d], &rng.vec(s.skv * s.kv_heads * d, 1.0))?;
+    let v = engine.upload("tuning v", &[s.skv, s.kv_heads * d], &rng.vec(s.skv * s.kv_heads * d, 1.0))?;
+    let a = Attention {
+        heads: s.heads,
+        kv_heads: s.kv_heads,
+        head_dim: d,
+        scale: 1.0 / (d as f32).sqrt(),
+        mask: Mask { causal: s.causal.then_some(s.skv.saturating_sub(s.sq)), ..Default::default() },
+        prep: None,
+    };
+    let record =
+        |rec: &mut Recorder, kernel: AttentionKernel, o: &Tensor| record_attention_on(rec, &a, &q, &k, &v, o, kernel);
+    crate::tuner::pick(engine, &candidates, fixed, &record, &[s.sq, s.heads * d])
 }
 
 /// attention.wgsl, after the q/k prep as its own dispatch.

@@ -9,6 +9,7 @@ use crate::error::Result;
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
 use crate::tensor::Tensor;
+use crate::tuning::SPLITS;
 
 /// Invocations per workgroup.
 const WG: u32 = 64;
@@ -81,11 +82,10 @@ fn tiles(db: u32) -> (u32, u32) {
 type QKey = Option<(u32, bool, bool)>;
 
 /// Key splits the tuner may try (`SPLIT`): each one more dispatch (the combine pass).
-pub(crate) const SPLITS: [u32; 3] = [2, 4, 8];
 
 /// The splits worth measuring for a shape: where its query blocks × heads leave a large GPU
 /// (over 100 compute units) mostly idle, and each split would still walk at least two key tiles.
-pub(crate) fn split_candidates(sq: usize, skv: usize, heads: usize, head_dim: usize) -> Vec<u32> {
+pub(super) fn split_candidates(sq: usize, skv: usize, heads: usize, head_dim: usize) -> Vec<u32> {
     let (bq, bk) = tiles(bucket(head_dim));
     let workgroups = sq.div_ceil(bq as usize) * heads;
     if workgroups >= 128 {

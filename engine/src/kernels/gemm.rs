@@ -1,14 +1,15 @@
 //! `y = act(x·Wᵀ + b)` or `y += act(x·Wᵀ + b)`, W in PyTorch (out, in) layout.
 
-use super::gemm_tiled::GemmPath;
 use super::norm::{FiniteFlag, Norm, NormKind};
 use super::support::{check, f32_only, params, u32_of, Activation};
-use crate::engine::Tuning;
+use crate::choices::Choice;
+use crate::engine::Engine;
 use crate::error::Result;
 use crate::graph::Recorder;
+use crate::rng::SplitMix64;
 use crate::shader::KernelKey;
 use crate::tensor::{DType, Tensor};
-use crate::tuner::{GemmKernel, GemmShape};
+use crate::tuning::{GemmKernel, GemmPath, GemmShape, Tuning};
 
 /// What happens to `x·Wᵀ + b` before it is stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -270,7 +271,7 @@ pub(super) enum Route {
     /// The engine's tuning: the tiled kernel above its row threshold, else the register kernel.
     Tuned,
     /// The tiled kernel on this path, whatever the shape (tests, benchmarks, the tuner).
-    Tiled(super::gemm_tiled::GemmPath),
+    Tiled(GemmPath),
     /// The register kernel, whatever the shape (the tuner's reference).
     Register,
 }
@@ -363,7 +364,7 @@ pub(super) fn record_on(
                 Some(p) if p != GemmPath::Simt && !w.fits_f16() => GemmKernel::Tiled(GemmPath::Simt),
                 Some(p) => GemmKernel::Tiled(p),
             };
-            match rec.engine().gemm_kernel(shape, fixed)? {
+            match choose_kernel(rec.engine(), shape, fixed)? {
                 GemmKernel::Register => None,
                 GemmKernel::Tiled(p) => Some(p),
             }
@@ -492,4 +493,46 @@ pub(super) fn record_on(
     };
     let label = format!("linear {}", w.name());
     rec.dispatch(key, &label, &params, bindings, grid)
+}
+
+/// The GEMM kernel for `shape`: the user's, tuned, cached, or `fixed` (`crate::tuner`). A cached
+/// choice this device cannot run (another file's, edited by hand) is ignored.
+fn choose_kernel(engine: &Engine, shape: GemmShape, fixed: GemmKernel) -> Result<GemmKernel> {
+    if engine.tuning.gemm_forced {
+        return Ok(fixed);
+    }
+    let usable = |k: GemmKernel| k.runs_on(&engine.caps);
+    crate::tuner::choose(engine, shape, fixed, usable, || measure(engine, shape, fixed))
+}
+
+/// Every GEMM kernel this device runs, timed at `s` on random inputs and checked against the
+/// register kernel (f32 paths to 1e-4, the f16 paths to 2e-2 of the largest output).
+fn measure(engine: &Engine, s: GemmShape, fixed: GemmKernel) -> Result<Choice<GemmKernel>> {
+    let mut kernels = vec![GemmKernel::Register, GemmKernel::Tiled(GemmPath::Simt)];
+    if s.half_ok {
+        if engine.caps.f16 {
+            kernels.push(GemmKernel::Tiled(GemmPath::SimtHalf));
+        }
+        kernels.extend(GemmPath::coop_for(&engine.caps).map(GemmKernel::Tiled));
+    }
+    let candidates: Vec<_> = kernels.iter().map(|&k| (k, k.name(), if k.half() { 2e-2 } else { 1e-4 })).collect();
+    let mut rng = SplitMix64::new(0x7475_6e65 ^ (s.m * 31 + s.n * 7 + s.k) as u64);
+    let w_rows = s.n * if s.glu { 2 } else { 1 };
+    let x = engine.upload("tuning x", &[s.m, s.k], &rng.vec(s.m * s.k, 1.0))?;
+    let w = engine.upload_weight_counted(
+        "tuning W",
+        &[s.batches * w_rows, s.k],
+        s.wdt,
+        &rng.vec(s.batches * w_rows * s.k, 1.0 / (s.k as f32).sqrt()),
+        false,
+    )?;
+    let ep = if s.glu { Epilogue::SWIGLU } else { Epilogue::NONE };
+    let batch = Batch { count: s.batches, x: 0, w_rows, y: s.m * s.n, bias: 0, norm: 0 };
+    let record = |rec: &mut Recorder, k: GemmKernel, y: &Tensor| -> Result<()> {
+        let w0 = w.slice_rows(0, w_rows)?;
+        let y0 = y.slice_rows(0, s.m)?;
+        let b = (s.batches > 1).then_some(&batch);
+        record_gemm_on(rec, &x, &w0, &y0, ep, b, k)
+    };
+    crate::tuner::pick(engine, &candidates, fixed, &record, &[s.batches * s.m, s.n])
 }

@@ -7,38 +7,12 @@
 use super::gemm::{Epilogue, Prologue, Route};
 use super::norm::{FiniteFlag, Norm};
 use super::support::{u32_of, Activation};
-use crate::engine::{Caps, Engine};
+use crate::engine::Engine;
 use crate::error::{Error, Result};
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
 use crate::tensor::Tensor;
-
-/// How the staged tiles are multiplied.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum GemmPath {
-    /// f32 operands and SIMT FMAs: 128 × 64 tiles, 256 invocations of 8 × 4 outputs. Results agree
-    /// with `linear` to f32 rounding.
-    Simt,
-    /// The SIMT path's tiles and register tile with f16 operands: x rounded to f16 and W
-    /// converted while staging, tiles in f16 (half the workgroup memory of `Simt`), products
-    /// formed in f16 (`vec4<f16>` multiplies, packed on GPUs with fast f16) and accumulated in
-    /// f32. Needs `Caps::f16`. Results carry the f16 rounding of operands and products (about
-    /// 1e-3 of Σ|x·w|); values of |x| > 65504 become infinite, so the launcher keeps weights
-    /// beyond f16's range off it (`Tensor::fits_f16`). Products below 2⁻¹⁴ are f16 subnormals
-    /// (flushed to zero, an error below 2⁻¹⁴ each, on drivers that do not preserve f16
-    /// denormals) and products beyond 65504 overflow: fine for normed activations times trained
-    /// weights, and what the tuner's check on unit-scale inputs cannot see.
-    SimtHalf,
-    /// f16 operands (x rounded to f16 while staging, W converted from its storage dtype), f32
-    /// accumulation in `cm` × `cm` cooperative matrices (tensor cores), `cm` = 16 (64 × 64 tiles)
-    /// or 8 (32 × 32 tiles), 128 invocations. Needs `Caps::coop_f16 == Some(cm)`. Values of x
-    /// outside f16's range (|x| > 65504) become infinite; results carry f16 operand rounding
-    /// (about 1e-3 of Σ|x·w|, see `engine/tests/gemm_tiled.rs`).
-    Coop { cm: u32 },
-    /// The cooperative path with its matrix step done by SIMT FMAs on the same f16-rounded tiles:
-    /// what adapters without cooperative matrices (lavapipe, CI) can test of it. Not a fast path.
-    CoopTwin { cm: u32 },
-}
+use crate::tuning::{Caps, GemmPath};
 
 /// The tile geometry of a path: a workgroup computes `bm` × `bn` outputs in K steps of `bk`, each
 /// of its invocations `tm` rows × 4 columns.
@@ -56,22 +30,8 @@ impl TileGeometry {
     }
 }
 
+/// The kernel's side of a path (`tuning::GemmPath` names them).
 impl GemmPath {
-    /// The cooperative path this device can run, if any.
-    pub fn coop_for(caps: &Caps) -> Option<GemmPath> {
-        caps.coop_f16.map(|cm| GemmPath::Coop { cm })
-    }
-
-    /// Every path a device with these capabilities can run (for tests and the portability check).
-    pub fn all_for(caps: &Caps) -> Vec<GemmPath> {
-        let mut v = vec![GemmPath::Simt, GemmPath::CoopTwin { cm: 16 }, GemmPath::CoopTwin { cm: 8 }];
-        if caps.f16 {
-            v.push(GemmPath::SimtHalf);
-        }
-        v.extend(GemmPath::coop_for(caps));
-        v
-    }
-
     /// The geometry of this path; an error for a cooperative size other than 16 or 8.
     pub fn geometry(self) -> Result<TileGeometry> {
         match self {
@@ -87,10 +47,6 @@ impl GemmPath {
                 Err(Error::Shape(format!("tiled GEMM: cooperative matrix size {cm} is not 16 or 8")))
             }
         }
-    }
-
-    fn half(self) -> bool {
-        self != GemmPath::Simt
     }
 
     /// Bytes of workgroup memory the kernel declares (mirrors the WGSL constants).

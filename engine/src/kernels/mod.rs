@@ -17,18 +17,17 @@ pub use flash::{
     attention_flash, attention_flash_split, attention_projected, attention_projected_flash, QProj, FUSED_Q_ROWS,
 };
 pub use gemm::{linear, linear_batched, linear_euler, linear_normed, Batch, Epilogue, Euler};
-pub use gemm_tiled::{linear_tiled, linear_tiled_normed, GemmPath, TileGeometry};
+pub use gemm_tiled::{linear_tiled, linear_tiled_normed, TileGeometry};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
 pub use support::{Activation, ParamsLayout};
 
-pub(crate) use attention::record_attention_on;
-pub(crate) use flash::{split_candidates, SPLITS};
-pub(crate) use gemm::record_gemm_on;
+/// The tiled GEMM's paths are part of the engine's kernel vocabulary.
+pub use crate::tuning::GemmPath;
 
-use crate::engine::{Caps, Tuning};
 use crate::shader::KernelKey;
+use crate::tuning::{Caps, Tuning};
 
 /// Every specialization the launchers can produce for these tunings and capabilities: the
 /// portability test translates each one to every backend's shading language.

@@ -1,11 +1,11 @@
 //! LayerNorm, RMSNorm (per row or per head) and the AdaLN modulation `norm(x)·(1 + scale) + shift`.
 
 use super::support::{check, f32_only, params, rows_grid, u32_of};
-use crate::engine::{Caps, Tuning};
 use crate::error::{Error, Result};
 use crate::graph::Recorder;
 use crate::shader::KernelKey;
 use crate::tensor::Tensor;
+use crate::tuning::{Caps, Tuning};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NormKind {
