@@ -21,7 +21,8 @@ pub fn gemm_graph(e: &Engine, m: usize, k: usize, n: usize, dtype: DType) -> Res
     let b = e.upload("b", &[n], &pseudo_random(n, 3))?;
     let y = e.zeros("y", &[m, n])?;
     let mut rec = e.recorder();
-    kernels::linear(&mut rec, &x, &w, Some(&b), &y, Epilogue::act(Activation::GeluTanh))?;
+    let gelu = Epilogue::act(Activation::GeluTanh);
+    kernels::Linear { bias: Some(&b), epilogue: gelu, ..kernels::Linear::new(&x, &w, &y) }.record(&mut rec)?;
     rec.finish()
 }
 

@@ -19,6 +19,7 @@ use worldtokens_engine::kernels::{
     QkPrep,
 };
 use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::tuning::GemmKernel;
 use worldtokens_engine::{reference, DType, Engine, Recorder};
 
 fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
@@ -137,10 +138,34 @@ fn check_on(
         let bias = bias.then_some(&bt);
         let flag = Some(FiniteFlag { flags: &flags, slot: 1 });
         match (&norm, path) {
-            (None, None) => kernels::linear(r, &xt, &wt, bias, &y, ep).unwrap(),
-            (Some(nm), None) => kernels::linear_normed(r, nm, flag, &xt, &wt, bias, &y, ep).unwrap(),
-            (None, Some(p)) => kernels::linear_tiled(r, &xt, &wt, bias, &y, ep, p).unwrap(),
-            (Some(nm), Some(p)) => kernels::linear_tiled_normed(r, nm, flag, &xt, &wt, bias, &y, ep, p).unwrap(),
+            (None, None) => {
+                kernels::Linear { bias: bias, epilogue: ep, ..kernels::Linear::new(&xt, &wt, &y) }.record(r).unwrap()
+            }
+            (Some(nm), None) => kernels::Linear {
+                bias: bias,
+                norm: Some((nm, flag)),
+                epilogue: ep,
+                ..kernels::Linear::new(&xt, &wt, &y)
+            }
+            .record(r)
+            .unwrap(),
+            (None, Some(p)) => kernels::Linear {
+                bias: bias,
+                epilogue: ep,
+                kernel: Some(GemmKernel::Tiled(p)),
+                ..kernels::Linear::new(&xt, &wt, &y)
+            }
+            .record(r)
+            .unwrap(),
+            (Some(nm), Some(p)) => kernels::Linear {
+                bias: bias,
+                norm: Some((nm, flag)),
+                epilogue: ep,
+                kernel: Some(GemmKernel::Tiled(p)),
+                ..kernels::Linear::new(&xt, &wt, &y)
+            }
+            .record(r)
+            .unwrap(),
         }
     });
     let sc: Vec<f32> = (0..groups).flat_map(|g| md[g * 2 * k..g * 2 * k + k].to_vec()).collect();
@@ -227,7 +252,7 @@ fn a_fused_norm_flags_a_non_finite_row() {
             let nm = Norm { kind: NormKind::Rms, eps: 1e-6, weight: None, bias: None, modulation: None };
             run(e, |r| {
                 let flag = Some(FiniteFlag { flags: &flags, slot: 2 });
-                kernels::linear_normed(r, &nm, flag, &xt, &wt, None, &y, Epilogue::NONE).unwrap()
+                kernels::Linear { norm: Some((&nm, flag)), ..kernels::Linear::new(&xt, &wt, &y) }.record(r).unwrap()
             });
             assert_eq!(e.read(&flags).unwrap(), vec![0.0, 0.0, 1.0], "M={m}: the NaN row did not raise slot 2 alone");
         }

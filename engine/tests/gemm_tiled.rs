@@ -30,6 +30,7 @@ mod common;
 use common::{assert_close, each, each_device, Setup};
 use worldtokens_engine::kernels::{self, Activation, Epilogue, GemmPath};
 use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::tuning::GemmKernel;
 use worldtokens_engine::{reference, DType, Engine, Error, Recorder};
 use worldtokens_test_support::strided::Strided;
 
@@ -85,7 +86,16 @@ fn check(
         e.poison(&yt).unwrap();
     }
     let what = format!("{path:?} M={m} K={k} N={n} {} bias={with_bias} {ep:?} x_pad={x_pad}", dtype.name());
-    run(e, |r| kernels::linear_tiled(r, &xt, &wt, with_bias.then_some(&bt), &yt, ep, path).unwrap());
+    run(e, |r| {
+        kernels::Linear {
+            bias: with_bias.then_some(&bt),
+            epilogue: ep,
+            kernel: Some(GemmKernel::Tiled(path)),
+            ..kernels::Linear::new(&xt, &wt, &yt)
+        }
+        .record(r)
+        .unwrap()
+    });
     let got = e.read(&yt).unwrap();
     // One projection (weight rows `half` of W: 0 the layer or the gate, 1 the up projection):
     // its values and, per output, the bound on the error of its pre-activation sum, from
@@ -237,26 +247,50 @@ fn refusals_are_errors() {
         let mut rec = e.recorder();
         // A cooperative size the adapter does not list (lavapipe lists none).
         let missing = if e.caps.coop_f16 == Some(16) { 8 } else { 16 };
-        let err = kernels::linear_tiled(&mut rec, &x, &w, None, &y, Epilogue::NONE, GemmPath::Coop { cm: missing })
-            .unwrap_err();
+        let err = kernels::Linear {
+            kernel: Some(GemmKernel::Tiled(GemmPath::Coop { cm: missing })),
+            ..kernels::Linear::new(&x, &w, &y)
+        }
+        .record(&mut rec)
+        .unwrap_err();
         assert!(matches!(err, Error::Limit(_)) && err.to_string().contains("cooperative"), "{err}");
-        let err = kernels::linear_tiled(&mut rec, &x, &w, None, &y, Epilogue::NONE, GemmPath::CoopTwin { cm: 12 })
-            .unwrap_err();
+        let err = kernels::Linear {
+            kernel: Some(GemmKernel::Tiled(GemmPath::CoopTwin { cm: 12 })),
+            ..kernels::Linear::new(&x, &w, &y)
+        }
+        .record(&mut rec)
+        .unwrap_err();
         assert!(err.to_string().contains("12"), "{err}");
         let bad_y = e.zeros("y", &[70, 8]).unwrap();
-        let err = kernels::linear_tiled(&mut rec, &x, &w, None, &bad_y, Epilogue::NONE, GemmPath::Simt).unwrap_err();
+        let err =
+            kernels::Linear { kernel: Some(GemmKernel::Tiled(GemmPath::Simt)), ..kernels::Linear::new(&x, &w, &bad_y) }
+                .record(&mut rec)
+                .unwrap_err();
         assert!(err.to_string().contains("`y`"), "{err}");
         let bad_x = e.zeros("x", &[70, 21]).unwrap();
-        let err = kernels::linear_tiled(&mut rec, &bad_x, &w, None, &y, Epilogue::NONE, GemmPath::Simt).unwrap_err();
+        let err =
+            kernels::Linear { kernel: Some(GemmKernel::Tiled(GemmPath::Simt)), ..kernels::Linear::new(&bad_x, &w, &y) }
+                .record(&mut rec)
+                .unwrap_err();
         assert!(err.to_string().contains("21 columns"), "{err}");
         // A gated unit needs gate | up rows (9 is odd) and cannot accumulate.
         let glu = Epilogue { act: Activation::Silu, accumulate: false, glu: true };
-        let err = kernels::linear_tiled(&mut rec, &x, &w, None, &y, glu, GemmPath::Simt).unwrap_err();
+        let err = kernels::Linear {
+            epilogue: glu,
+            kernel: Some(GemmKernel::Tiled(GemmPath::Simt)),
+            ..kernels::Linear::new(&x, &w, &y)
+        }
+        .record(&mut rec)
+        .unwrap_err();
         assert!(err.to_string().contains("even row count"), "{err}");
         let w2 = e.upload_weight("w", &[18, 20], DType::F16, &[0.0; 360]).unwrap();
-        let err =
-            kernels::linear_tiled(&mut rec, &x, &w2, None, &y, Epilogue { accumulate: true, ..glu }, GemmPath::Simt)
-                .unwrap_err();
+        let err = kernels::Linear {
+            epilogue: Epilogue { accumulate: true, ..glu },
+            kernel: Some(GemmKernel::Tiled(GemmPath::Simt)),
+            ..kernels::Linear::new(&x, &w2, &y)
+        }
+        .record(&mut rec)
+        .unwrap_err();
         assert!(err.to_string().contains("cannot accumulate"), "{err}");
         assert!(rec.is_empty());
     });

@@ -35,7 +35,7 @@ fn replay_is_identical_and_creates_nothing() {
         let mut rec = e.recorder();
         rec.region("attention");
         kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
-        kernels::linear(&mut rec, &h, &wqkv_t, None, &qkv, Epilogue::NONE).unwrap();
+        kernels::Linear::new(&h, &wqkv_t, &qkv).record(&mut rec).unwrap();
         let spec = Attention {
             heads,
             kv_heads: heads,
@@ -47,11 +47,21 @@ fn replay_is_identical_and_creates_nothing() {
         let (q, k, v) =
             (qkv.slice_cols(0, d).unwrap(), qkv.slice_cols(d, d).unwrap(), qkv.slice_cols(2 * d, d).unwrap());
         kernels::attention(&mut rec, &spec, &q, &k, &v, &att).unwrap();
-        kernels::linear(&mut rec, &att, &wo_t, None, &x, Epilogue::RESIDUAL).unwrap();
+        kernels::Linear { epilogue: Epilogue::RESIDUAL, ..kernels::Linear::new(&att, &wo_t, &x) }
+            .record(&mut rec)
+            .unwrap();
         rec.region("mlp");
         kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
-        kernels::linear(&mut rec, &h, &w1_t, Some(&b1_t), &mid, Epilogue::act(Activation::GeluErf)).unwrap();
-        kernels::linear(&mut rec, &mid, &w2_t, None, &x, Epilogue::RESIDUAL).unwrap();
+        kernels::Linear {
+            bias: Some(&b1_t),
+            epilogue: Epilogue::act(Activation::GeluErf),
+            ..kernels::Linear::new(&h, &w1_t, &mid)
+        }
+        .record(&mut rec)
+        .unwrap();
+        kernels::Linear { epilogue: Epilogue::RESIDUAL, ..kernels::Linear::new(&mid, &w2_t, &x) }
+            .record(&mut rec)
+            .unwrap();
         let out = rec.output(&x).unwrap();
         let graph = rec.finish().unwrap();
         assert_eq!(graph.len(), 7);
@@ -123,7 +133,7 @@ fn pipelines_are_cached_across_graphs() {
         let y = e.zeros("y", &[5, 9]).unwrap();
         let build = || {
             let mut rec = e.recorder();
-            kernels::linear(&mut rec, &x, &w, None, &y, Epilogue::NONE).unwrap();
+            kernels::Linear::new(&x, &w, &y).record(&mut rec).unwrap();
             rec.finish().unwrap()
         };
         let g1 = build();

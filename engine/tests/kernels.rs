@@ -64,7 +64,9 @@ fn check_linear(
     run(e, |r| {
         let v = r.view(&xt).unwrap();
         assert_eq!(v.off % 4 == 0 && v.stride % 4 == 0, xvec, "{what}: not the intended x read path");
-        kernels::linear(r, &xt, &wt, with_bias.then_some(&bt), &yt, ep).unwrap()
+        kernels::Linear { bias: with_bias.then_some(&bt), epilogue: ep, ..kernels::Linear::new(&xt, &wt, &yt) }
+            .record(r)
+            .unwrap()
     });
     let got = e.read(&yt).unwrap();
     let mut want = reference::linear(&x, &w, with_bias.then_some(&b[..]), m, k, n, ep.act);
@@ -401,7 +403,7 @@ fn half_and_bfloat_decode_every_bit_pattern() {
             let x = e.upload("identity", &[cols, cols], &eye).unwrap();
             let yt = e.zeros("Wᵀ", &[cols, n]).unwrap();
             e.poison(&yt).unwrap();
-            run(e, |r| kernels::linear(r, &x, &w, None, &yt, Epilogue::NONE).unwrap());
+            run(e, |r| kernels::Linear::new(&x, &w, &yt).record(r).unwrap());
             let want: Vec<f32> = (0..cols * n).map(|i| decode(finite[(i % n) * cols + i / n])).collect();
             assert_allclose(&format!("{} decode (GEMM)", dtype.name()), &e.read(&yt).unwrap(), &want, 0.0, 0.0);
         }
@@ -586,7 +588,7 @@ fn shape_errors_name_the_tensors() {
     let w = e.upload_weight("blocks.0.fc1.weight", &[8, 12], DType::BF16, &[0.0; 96]).unwrap();
     let y = e.zeros("out", &[4, 8]).unwrap();
     let mut rec = e.recorder();
-    let err = kernels::linear(&mut rec, &x, &w, None, &y, Epilogue::NONE).unwrap_err().to_string();
+    let err = kernels::Linear::new(&x, &w, &y).record(&mut rec).unwrap_err().to_string();
     assert!(err.contains("activations") && err.contains("blocks.0.fc1.weight") && err.contains("[8, 12]"), "{err}");
     let err = e.upload_weight("w", &[3, 3], DType::F32, &[0.0; 8]).unwrap_err().to_string();
     assert!(err.contains("8 values for shape [3, 3]"), "{err}");

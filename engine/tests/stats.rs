@@ -4,7 +4,7 @@
 mod common;
 
 use common::each;
-use worldtokens_engine::kernels::{self, Epilogue};
+use worldtokens_engine::kernels;
 use worldtokens_engine::DType;
 
 #[test]
@@ -18,8 +18,8 @@ fn stats_count_dispatches_and_weight_bytes() {
         let z = e.zeros("z", &[4, 8]).unwrap();
         assert!(w.is_weight() && b.is_weight() && !x.is_weight() && !y.is_weight());
         let mut rec = e.recorder();
-        kernels::linear(&mut rec, &x, &w, Some(&b), &y, Epilogue::NONE).unwrap();
-        kernels::linear(&mut rec, &x, &w, None, &z, Epilogue::NONE).unwrap();
+        kernels::Linear { bias: Some(&b), ..kernels::Linear::new(&x, &w, &y) }.record(&mut rec).unwrap();
+        kernels::Linear::new(&x, &w, &z).record(&mut rec).unwrap();
         kernels::copy(&mut rec, &y, &z).unwrap();
         let g = rec.finish().unwrap();
         let s = g.stats();

@@ -9,7 +9,7 @@ mod common;
 
 use common::{assert_close, Setup};
 use std::path::{Path, PathBuf};
-use worldtokens_engine::kernels::{self, Attention, Epilogue, Mask};
+use worldtokens_engine::kernels::{self, Attention, Mask};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{reference, Autotune, DType, Engine, TuningReport};
 
@@ -42,7 +42,7 @@ fn gemm(e: &Engine, (m, k, n): (usize, usize, usize), wdt: DType, big: Option<f3
     let yt = e.zeros("y", &[m, n]).unwrap();
     e.poison(&yt).unwrap();
     let mut rec = e.recorder();
-    kernels::linear(&mut rec, &xt, &wt, None, &yt, Epilogue::NONE).unwrap();
+    kernels::Linear::new(&xt, &wt, &yt).record(&mut rec).unwrap();
     rec.finish().unwrap().run().unwrap();
     let got = e.read(&yt).unwrap();
     let want = reference::linear(&x, &w, None, m, k, n, kernels::Activation::None);

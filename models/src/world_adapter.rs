@@ -226,16 +226,14 @@ impl WorldAdapter {
             let proj = b0.cross_attn.kv.as_ref().expect("cross-attention has K/V");
             let batch = Batch { count: layers, x: 0, w_rows: width, y: width, bias: width, norm: self.context_size };
             let norm = b0.norm_context.spec();
-            kernels::linear_batched(
-                rec,
-                Some((&norm, flag)),
-                context,
-                &proj.weight,
-                proj.bias.as_ref(),
-                &kv.slice_cols(0, width)?,
-                Epilogue::NONE,
-                &batch,
-            )?;
+            let kv = kv.slice_cols(0, width)?;
+            kernels::Linear {
+                bias: proj.bias.as_ref(),
+                norm: Some((&norm, flag)),
+                batch: Some(batch),
+                ..kernels::Linear::new(context, &proj.weight, &kv)
+            }
+            .record(rec)?;
             return Ok(());
         }
         for (j, b) in self.blocks.iter().enumerate() {

@@ -240,12 +240,9 @@ pub fn attention_projected(
         None
     };
     let Some(split) = flash else {
-        let (x, w, b, q, ep) = (proj.x, proj.weight, Some(proj.bias), proj.q, super::Epilogue::NONE);
-        match &proj.norm {
-            Some(n) => super::gemm::linear_normed(rec, n, proj.flag, x, w, b, q, ep)?,
-            None => super::gemm::linear(rec, x, w, b, q, ep)?,
-        }
-        return super::attention::attention(rec, a, q, k, v, o);
+        let norm = proj.norm.as_ref().map(|n| (n, proj.flag));
+        super::Linear { bias: Some(proj.bias), norm, ..super::Linear::new(proj.x, proj.weight, proj.q) }.record(rec)?;
+        return super::attention::attention(rec, a, proj.q, k, v, o);
     };
     record_with(rec, a, proj.q, k, v, o, Some(proj), split)
 }

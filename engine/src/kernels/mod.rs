@@ -5,7 +5,6 @@ mod attention;
 mod elementwise;
 mod flash;
 mod gemm;
-mod gemm_tiled;
 mod norm;
 mod rope;
 mod rows;
@@ -16,8 +15,7 @@ pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swigl
 pub use flash::{
     attention_flash, attention_flash_split, attention_projected, attention_projected_flash, QProj, FUSED_Q_ROWS,
 };
-pub use gemm::{linear, linear_batched, linear_euler, linear_normed, Batch, Epilogue, Euler};
-pub use gemm_tiled::{linear_tiled, linear_tiled_normed, TileGeometry};
+pub use gemm::{Batch, Epilogue, Euler, Linear, TileGeometry, SMALL_M};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
@@ -35,8 +33,8 @@ pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> 
     let mut keys = Vec::new();
     for t in tunings {
         for c in caps {
-            keys.extend(gemm::keys(t));
-            keys.extend(gemm_tiled::keys(c));
+            keys.extend(gemm::register_keys(t, c));
+            keys.extend(gemm::tiled_keys(t, c));
             keys.extend(norm::keys(t, c));
             keys.extend(attention::keys());
             keys.extend(flash::keys());

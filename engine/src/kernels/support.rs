@@ -76,12 +76,12 @@ macro_rules! params {
     ($shader:literal, struct $name:ident { $($field:ident: $ty:ident,)* }) => {
         #[repr(C)]
         #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-        pub(super) struct $name {
-            $($field: $ty,)*
+        pub(crate) struct $name {
+            $(pub(crate) $field: $ty,)*
         }
 
         impl $name {
-            pub(super) const LAYOUT: super::support::ParamsLayout = super::support::ParamsLayout {
+            pub(crate) const LAYOUT: $crate::kernels::support::ParamsLayout = $crate::kernels::support::ParamsLayout {
                 shader: $shader,
                 name: stringify!($name),
                 size: std::mem::size_of::<$name>(),
@@ -90,4 +90,4 @@ macro_rules! params {
         }
     };
 }
-pub(super) use params;
+pub(crate) use params;

@@ -121,22 +121,23 @@ impl<M: Mode> Linear<M> {
 impl Linear {
     /// `y = epilogue(x·Wᵀ + b)`; with `Epilogue::RESIDUAL`, `y += x·Wᵀ + b`.
     pub fn record(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, ep: Epilogue) -> Result<()> {
-        Ok(kernels::linear(rec, x, &self.weight, self.bias.as_ref(), y, ep)?)
+        Ok(self.gemm(x, y, ep).record(rec)?)
     }
 
     /// [`Self::record`] that also adds `euler.dt · y` into `euler.target` (one flow step's Euler
     /// update in the GEMM that computes its velocity).
     pub fn record_euler(&self, rec: &mut Recorder, x: &Tensor, y: &Tensor, euler: kernels::Euler) -> Result<()> {
-        Ok(kernels::linear_euler(rec, None, x, &self.weight, self.bias.as_ref(), y, Epilogue::NONE, euler)?)
+        Ok(kernels::Linear { euler: Some(euler), ..self.gemm(x, y, Epilogue::NONE) }.record(rec)?)
     }
 
     /// [`Self::record`] of an [`Input`], its norm fused into the GEMM.
     pub fn record_input(&self, rec: &mut Recorder, input: Input, y: &Tensor, ep: Epilogue) -> Result<()> {
-        match &input.norm {
-            None => self.record(rec, input.x, y, ep),
-            Some(n) => {
-                Ok(kernels::linear_normed(rec, n, input.flag, input.x, &self.weight, self.bias.as_ref(), y, ep)?)
-            }
-        }
+        let norm = input.norm.as_ref().map(|n| (n, input.flag));
+        Ok(kernels::Linear { norm, ..self.gemm(input.x, y, ep) }.record(rec)?)
+    }
+
+    /// The engine's description of this layer's GEMM of `x` into `y`.
+    fn gemm<'a>(&'a self, x: &'a Tensor, y: &'a Tensor, ep: Epilogue) -> kernels::Linear<'a> {
+        kernels::Linear { bias: self.bias.as_ref(), epilogue: ep, ..kernels::Linear::new(x, &self.weight, y) }
     }
 }

@@ -1,18 +1,14 @@
-//! The GEMM for hardware GPUs (`shaders/gemm_tiled.wgsl`): `y = act(x·Wᵀ + b)` or `y += …`, the
-//! same computation as [`linear`](super::linear), with workgroup tiles staged through workgroup
-//! memory, register tiles, and optionally cooperative matrices. One launcher serves both GEMM
-//! kernels (`gemm::record_on`): the engine's `Tuning` sends GEMMs of more than `tiled_min_rows`
-//! rows here on hardware adapters; [`linear_tiled`] forces a [`GemmPath`] (tests, benchmarks).
+//! The GEMM for hardware GPUs (`shaders/gemm_tiled.wgsl`): the computation of the register
+//! kernel, with workgroup tiles staged through workgroup memory, register tiles, and optionally
+//! cooperative matrices. The engine's `Tuning` sends GEMMs of more than `tiled_min_rows` rows here
+//! on hardware adapters; `Linear::kernel` forces a path (tests, benchmarks, the tuner).
 
-use super::gemm::{Epilogue, Prologue, Route};
-use super::norm::{FiniteFlag, Norm};
-use super::support::{u32_of, Activation};
+use super::spec::{Epilogue, Prologue};
 use crate::engine::Engine;
 use crate::error::{Error, Result};
-use crate::graph::Recorder;
+use crate::kernels::support::{u32_of, Activation};
 use crate::shader::KernelKey;
-use crate::tensor::Tensor;
-use crate::tuning::{Caps, GemmPath};
+use crate::tuning::{Caps, GemmPath, Tuning};
 
 /// The tile geometry of a path: a workgroup computes `bm` × `bn` outputs in K steps of `bk`, each
 /// of its invocations `tm` rows × 4 columns.
@@ -95,7 +91,7 @@ fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, ep: Epilogue, norm: P
     Ok(KernelKey::new("gemm_tiled.wgsl", &defines))
 }
 
-pub(super) fn keys(c: &Caps) -> Vec<KernelKey> {
+pub(crate) fn keys(_: &Tuning, c: &Caps) -> Vec<KernelKey> {
     let mut v = Vec::new();
     for path in GemmPath::all_for(c) {
         for wdt in 0..3 {
@@ -172,36 +168,4 @@ pub(super) fn plan(
         batches,
     ];
     Ok((key, grid))
-}
-
-/// Record `y = act(x·Wᵀ + b)` (or `y +=` with `accumulate`) on the tiled GEMM's `path`, whatever
-/// the engine's tuning would choose: [`linear`](super::linear)'s arguments and checks (with
-/// `glu`, W is (2N, K) and b (2N)). Errors (never panics) on mismatched shapes, a cooperative
-/// path this device cannot run, or a geometry over the adapter's workgroup limits.
-pub fn linear_tiled(
-    rec: &mut Recorder,
-    x: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    y: &Tensor,
-    ep: Epilogue,
-    path: GemmPath,
-) -> Result<()> {
-    super::gemm::record_on(rec, x, None, w, bias, y, ep, None, None, Route::Tiled(path))
-}
-
-/// [`linear_tiled`] of `norm(x)` (see [`linear_normed`](super::linear_normed)).
-#[allow(clippy::too_many_arguments)]
-pub fn linear_tiled_normed(
-    rec: &mut Recorder,
-    norm: &Norm,
-    flag: Option<FiniteFlag>,
-    x: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    y: &Tensor,
-    ep: Epilogue,
-    path: GemmPath,
-) -> Result<()> {
-    super::gemm::record_on(rec, x, Some((norm, flag)), w, bias, y, ep, None, None, Route::Tiled(path))
 }

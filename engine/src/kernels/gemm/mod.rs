@@ -1,0 +1,300 @@
+//! `y = act(x·Wᵀ + b)` or `y += act(x·Wᵀ + b)`, W in PyTorch (out, in) layout: one descriptor,
+//! [`Linear`], for every GEMM the models record, and its two kernels: the register kernel
+//! (`register`, shaders/gemm.wgsl) and the workgroup-tiled one (`tiled`, shaders/gemm_tiled.wgsl)
+//! for hardware GPUs. Which one records a layer is the tuning's choice, measured per shape where
+//! the adapter allows (`crate::tuner`); the checks, parameters and bindings are the same for both.
+
+mod register;
+mod spec;
+mod tiled;
+
+pub use register::SMALL_M;
+pub use spec::{Batch, Epilogue, Euler};
+pub use tiled::TileGeometry;
+
+pub(crate) use register::keys as register_keys;
+pub(crate) use spec::{Params, Prologue, TILED_LAYOUT};
+pub(crate) use tiled::keys as tiled_keys;
+
+use super::norm::{FiniteFlag, Norm};
+use super::support::{check, f32_only, u32_of};
+use crate::choices::Choice;
+use crate::engine::Engine;
+use crate::error::Result;
+use crate::graph::Recorder;
+use crate::rng::SplitMix64;
+use crate::tensor::{DType, Tensor};
+use crate::tuning::{GemmKernel, GemmPath, GemmShape};
+
+/// One GEMM, `y = act(norm(x)·Wᵀ + b)` (or `y +=` with `epilogue.accumulate`), described once
+/// and recorded with [`Linear::record`]. Start from [`Linear::new`] and set what the layer
+/// fuses with struct update syntax:
+///
+/// ```ignore
+/// Linear { bias: Some(&b), epilogue: Epilogue::SWIGLU, ..Linear::new(&x, &w, &y) }.record(rec)?;
+/// ```
+///
+/// x: (M, K) f32 view; W: (N, K) weight in f32/f16/bf16 made by `Engine::upload_weight` (with a
+/// gated epilogue, (2N, K) and b (2N): see [`Epilogue::glu`]); b: (N) f32; y: (M, N) f32 view.
+#[derive(Clone, Copy, Debug)]
+pub struct Linear<'a> {
+    pub x: &'a Tensor,
+    pub w: &'a Tensor,
+    pub y: &'a Tensor,
+    pub bias: Option<&'a Tensor>,
+    /// A norm (LayerNorm, RMSNorm, AdaLN; see [`super::norm`]) applied to each row of x as the
+    /// GEMM reads it, so it costs no dispatch and no round trip of the normed rows through
+    /// memory; with a flag, a non-finite row raises it as [`super::norm_flagged`] would.
+    pub norm: Option<(&'a Norm<'a>, Option<FiniteFlag<'a>>)>,
+    pub epilogue: Epilogue,
+    /// `count` layers of one shape at once: x, W, b, y and the norm's parameters describe batch
+    /// 0, the batch says how far on each next one is. The views must hold every batch: the
+    /// launcher checks the last one fits.
+    pub batch: Option<Batch>,
+    /// Also add `dt · y` into the target (the flow's last GEMM of a step and its Euler update in
+    /// one dispatch).
+    pub euler: Option<Euler<'a>>,
+    /// The kernel, whatever the tuning would choose (tests, benchmarks, the tuner); `None`: the
+    /// engine's choice for the shape.
+    pub kernel: Option<GemmKernel>,
+}
+
+impl<'a> Linear<'a> {
+    /// `y = x·Wᵀ`: no bias, norm, activation, batch or Euler output; the tuned kernel.
+    pub fn new(x: &'a Tensor, w: &'a Tensor, y: &'a Tensor) -> Linear<'a> {
+        Linear { x, w, y, bias: None, norm: None, epilogue: Epilogue::NONE, batch: None, euler: None, kernel: None }
+    }
+
+    /// Check the description against its tensors and this device and record one dispatch (two
+    /// where the tuning keeps norms out of GEMMs). Errors (never panics) on mismatched shapes,
+    /// a kernel this device cannot run, or a geometry over the adapter's limits.
+    pub fn record(&self, rec: &mut Recorder) -> Result<()> {
+        let Linear { x, w, y, bias, norm, epilogue: ep, batch, euler, kernel } = *self;
+        let batch = batch.as_ref();
+        f32_only(&[(x, "input"), (y, "output")], "linear")?;
+        // Without fused norms (the tuning's choice), the norm is its own dispatch into scratch.
+        if let (Some((n, flag)), None, None) = (norm, batch, kernel) {
+            if !rec.engine().tuning.fuse_norms {
+                let normed = rec.scratch(&[x.rows(), x.cols()])?;
+                super::norm::norm_flagged(rec, n, x, &normed, flag)?;
+                return Linear { x: &normed, norm: None, ..*self }.record(rec);
+            }
+        }
+        let (m, k) = (x.rows(), x.cols());
+        let rows_per_col = if ep.glu { 2 } else { 1 };
+        check(w.rows().is_multiple_of(rows_per_col), || {
+            format!(
+                "linear: a gated unit's weight `{}` needs an even row count (gate | up), has {}",
+                w.name(),
+                w.rows()
+            )
+        })?;
+        let n = w.rows() / rows_per_col;
+        check(w.cols() == k, || {
+            format!(
+                "linear: input `{}` has {k} columns but weight `{}` is {:?} (out, in)",
+                x.name(),
+                w.name(),
+                w.shape()
+            )
+        })?;
+        check(y.rows() == m && y.cols() == n, || {
+            format!("linear: output `{}` is {:?}, expected ({m}, {n})", y.name(), y.shape())
+        })?;
+        check(w.row_stride().is_multiple_of(8) && w.offset().is_multiple_of(8), || {
+            format!("linear: weight `{}` rows are not 8-aligned; upload it with Engine::upload_weight", w.name())
+        })?;
+        if let Some(b) = bias {
+            b.expect_dtype(DType::F32, "linear bias")?;
+            let len = n * rows_per_col;
+            check(b.len() == len, || format!("linear: bias `{}` has {} values, expected {len}", b.name(), b.len()))?;
+        }
+        check(!(ep.glu && ep.accumulate), || "linear: a gated unit cannot accumulate into its output".into())?;
+        let prologue = Prologue { euler: euler.is_some(), ..Prologue::of(norm) };
+        check(prologue.admits(ep), || format!("linear: {ep:?} cannot go with a fused norm or Euler output"))?;
+        let t = rec.engine().tuning;
+        let small = register::small(&t, m);
+        let chosen = match kernel {
+            Some(k) => k,
+            None => {
+                let shape = GemmShape {
+                    m,
+                    n,
+                    k,
+                    wdt: w.dtype(),
+                    glu: ep.glu,
+                    batches: batch.map_or(1, |b| b.count),
+                    // f32 weights ask for f32 arithmetic: the tuner offers the f16 paths only to
+                    // weights stored in 16 bits, and only when f16 holds every value.
+                    half_ok: w.dtype() != DType::F32 && w.fits_f16(),
+                };
+                // The fixed table's choice (WORLDTOKENS_GEMM's, if set); a weight beyond f16's range
+                // stays off the f16 paths even there.
+                let fixed = match t.tiled.filter(|_| m > t.tiled_min_rows as usize) {
+                    None => GemmKernel::Register,
+                    Some(p) if p != GemmPath::Simt && !w.fits_f16() => GemmKernel::Tiled(GemmPath::Simt),
+                    Some(p) => GemmKernel::Tiled(p),
+                };
+                choose_kernel(rec.engine(), shape, fixed)?
+            }
+        };
+        let tiled = match chosen {
+            GemmKernel::Register => None,
+            GemmKernel::Tiled(p) => Some(p),
+        };
+        let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
+        // The register kernel reads x as vec4 where it can; the tiled kernel stages it element-wise.
+        let xvec = tiled.is_none() && xv.off % 4 == 0 && xv.stride % 4 == 0;
+        let wdt = w.dtype().wdt()?;
+        let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
+        let mut params = Params {
+            m: u32_of(m, "rows")?,
+            n: u32_of(n, "out features")?,
+            k: u32_of(k, "in features")?,
+            x_off: xv.off,
+            x_stride: xv.stride,
+            w_off: wv.off,
+            w_stride: wv.stride,
+            y_off: yv.off,
+            y_stride: yv.stride,
+            b_off: 0,
+            nw_off: 0,
+            nb_off: 0,
+            scale_off: 0,
+            shift_off: 0,
+            mod_stride: 0,
+            mod_group: 1,
+            eps: 0.0,
+            flag_slot: 0,
+            x_bs: 0,
+            w_bs: 0,
+            y_bs: 0,
+            b_bs: 0,
+            n_bs: 0,
+            e_off: 0,
+            e_stride: 0,
+            e_scale: 0.0,
+        };
+        let batches = match batch {
+            None => 1,
+            Some(b) => {
+                check(b.count >= 1, || "linear: a batch of no GEMMs".into())?;
+                check(!xvec || b.x % 4 == 0, || {
+                    "linear: a vec4-read x needs a batch stride that is a multiple of 4".into()
+                })?;
+                let last = b.count - 1;
+                // Every batch inside its tensors' bound windows: checked on the last one.
+                let fits = |view: &crate::graph::View, eb: u64, stride: usize, extent: usize| {
+                    (view.off as u64 + (last * stride + extent) as u64) * eb <= view.window.1
+                };
+                let what = |t: &Tensor| format!("linear: batch {last} of `{}` lies outside its buffer", t.name());
+                check(fits(&xv, 4, b.x, (m - 1) * xv.stride as usize + k), || what(x))?;
+                let w_extent = (n * rows_per_col - 1) * wv.stride as usize + k;
+                check(fits(&wv, w.dtype().bytes() as u64, b.w_rows * wv.stride as usize, w_extent), || what(w))?;
+                check(fits(&yv, 4, b.y, (m - 1) * yv.stride as usize + n), || what(y))?;
+                if let Some(t) = bias {
+                    check(fits(&rec.view(t)?, 4, b.bias, n * rows_per_col), || what(t))?;
+                }
+                if let Some((nm, _)) = norm {
+                    for t in [nm.weight, nm.bias].into_iter().flatten() {
+                        check(fits(&rec.view(t)?, 4, b.norm, k), || what(t))?;
+                    }
+                    check(nm.modulation.is_none(), || "linear: a batched GEMM's norm cannot be modulated".into())?;
+                }
+                params.x_bs = u32_of(b.x, "x batch stride")?;
+                params.w_bs = u32_of(b.w_rows, "W batch stride")?;
+                params.y_bs = u32_of(b.y, "y batch stride")?;
+                params.b_bs = u32_of(b.bias, "bias batch stride")?;
+                params.n_bs = u32_of(b.norm, "norm batch stride")?;
+                // Every batch's weights are read: the step's weight traffic counts them all.
+                for (slot, v) in bindings.iter_mut() {
+                    if *slot == 2 {
+                        v.weight_bytes *= b.count as u64;
+                    }
+                }
+                u32_of(b.count, "batches")?
+            }
+        };
+        if let Some(b) = bias {
+            let bv = rec.view(b)?;
+            params.b_off = bv.off;
+            bindings.push((4, bv));
+        }
+        if let Some((n, flag)) = norm {
+            let np = super::norm::bind(rec, n, flag, m, k, [5, 6, 7, 8], &mut bindings)?;
+            params.nw_off = np.w_off;
+            params.nb_off = np.b_off;
+            params.scale_off = np.scale_off;
+            params.shift_off = np.shift_off;
+            params.mod_stride = np.mod_stride;
+            params.mod_group = np.mod_group;
+            params.eps = n.eps;
+            params.flag_slot = np.flag_slot;
+        }
+        if let Some(eu) = euler {
+            f32_only(&[(eu.target, "Euler target")], "linear")?;
+            check(eu.target.rows() == m && eu.target.cols() == n && batch.is_none(), || {
+                format!(
+                    "linear: Euler target `{}` is {:?}, expected ({m}, {n}) (and no batch)",
+                    eu.target.name(),
+                    eu.target.shape()
+                )
+            })?;
+            let ev = rec.view(eu.target)?;
+            params.e_off = ev.off;
+            params.e_stride = ev.stride;
+            params.e_scale = eu.dt;
+            bindings.push((9, ev));
+        }
+        if let Some(path) = tiled {
+            let (key, grid) = tiled::plan(rec.engine(), path, wdt, bias.is_some(), ep, prologue, (m, n), batches)?;
+            let label = format!("linear_tiled {}", w.name());
+            return rec.dispatch(key, &label, &params, bindings, grid);
+        }
+        let key = register::key(&t, small, xvec, wdt, bias.is_some(), ep, prologue);
+        let grid = register::grid(&t, small, (m, n), batches)?;
+        let label = format!("linear {}", w.name());
+        rec.dispatch(key, &label, &params, bindings, grid)
+    }
+}
+/// The GEMM kernel for `shape`: the user's, tuned, cached, or `fixed` (`crate::tuner`). A cached
+/// choice this device cannot run (another file's, edited by hand) is ignored.
+fn choose_kernel(engine: &Engine, shape: GemmShape, fixed: GemmKernel) -> Result<GemmKernel> {
+    if engine.tuning.gemm_forced {
+        return Ok(fixed);
+    }
+    let usable = |k: GemmKernel| k.runs_on(&engine.caps);
+    crate::tuner::choose(engine, shape, fixed, usable, || measure(engine, shape, fixed))
+}
+
+/// Every GEMM kernel this device runs, timed at `s` on random inputs and checked against the
+/// register kernel (f32 paths to 1e-4, the f16 paths to 2e-2 of the largest output).
+fn measure(engine: &Engine, s: GemmShape, fixed: GemmKernel) -> Result<Choice<GemmKernel>> {
+    let mut kernels = vec![GemmKernel::Register, GemmKernel::Tiled(GemmPath::Simt)];
+    if s.half_ok {
+        if engine.caps.f16 {
+            kernels.push(GemmKernel::Tiled(GemmPath::SimtHalf));
+        }
+        kernels.extend(GemmPath::coop_for(&engine.caps).map(GemmKernel::Tiled));
+    }
+    let candidates: Vec<_> = kernels.iter().map(|&k| (k, k.name(), if k.half() { 2e-2 } else { 1e-4 })).collect();
+    let mut rng = SplitMix64::new(0x7475_6e65 ^ (s.m * 31 + s.n * 7 + s.k) as u64);
+    let w_rows = s.n * if s.glu { 2 } else { 1 };
+    let x = engine.upload("tuning x", &[s.m, s.k], &rng.vec(s.m * s.k, 1.0))?;
+    let w = engine.upload_weight_counted(
+        "tuning W",
+        &[s.batches * w_rows, s.k],
+        s.wdt,
+        &rng.vec(s.batches * w_rows * s.k, 1.0 / (s.k as f32).sqrt()),
+        false,
+    )?;
+    let ep = if s.glu { Epilogue::SWIGLU } else { Epilogue::NONE };
+    let batch = Batch { count: s.batches, x: 0, w_rows, y: s.m * s.n, bias: 0, norm: 0 };
+    let record = |rec: &mut Recorder, k: GemmKernel, y: &Tensor| -> Result<()> {
+        let w0 = w.slice_rows(0, w_rows)?;
+        let y0 = y.slice_rows(0, s.m)?;
+        let b = (s.batches > 1).then_some(&batch);
+        Linear { epilogue: ep, batch: b.copied(), kernel: Some(k), ..Linear::new(&x, &w0, &y0) }.record(rec)
+    };
+    crate::tuner::pick(engine, &candidates, fixed, &record, &[s.batches * s.m, s.n])
+}
