@@ -37,6 +37,7 @@ pub fn attention_graph(e: &Engine, case: &AttentionCase) -> Result<Graph> {
     let o = e.zeros("o", &[sq, h * d])?;
     let ranges = seg.map(|len| Mask::segments(&vec![len; sq / len]));
     let spec = Attention {
+        kernel: None,
         heads: h,
         kv_heads: hkv,
         head_dim: d,

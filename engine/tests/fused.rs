@@ -19,6 +19,7 @@ use worldtokens_engine::kernels::{
     QkPrep,
 };
 use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::tuning::AttentionKernel;
 use worldtokens_engine::tuning::GemmKernel;
 use worldtokens_engine::{reference, DType, Engine, Recorder};
 
@@ -364,16 +365,16 @@ fn attention_with_qk_norm_and_rope_matches_reference() {
                     scale: 1.0 / (d as f32).sqrt(),
                     mask: Mask { causal: ranges.is_none().then_some(0), ranges: ranges.as_deref(), key_mask: None },
                     prep: Some(QkPrep { qk: &qkt, cos: &ct, sin: &st, norm }),
+                    kernel: None,
                 };
                 let (qv, kv, vv) = (
                     xt.slice_cols(0, qh * d).unwrap(),
                     xt.slice_cols(qh * d, kh * d).unwrap(),
                     xt.slice_cols((qh + kh) * d, kh * d).unwrap(),
                 );
-                run(e, |r| match flash {
-                    None => kernels::attention(r, &spec, &qv, &kv, &vv, &o).unwrap(),
-                    Some(0) => kernels::attention_flash(r, &spec, &qv, &kv, &vv, &o).unwrap(),
-                    Some(split) => kernels::attention_flash_split(r, &spec, &qv, &kv, &vv, &o, split).unwrap(),
+                run(e, |r| {
+                    let spec = Attention { kernel: flash.map(|split| AttentionKernel::Flash { split }), ..spec };
+                    kernels::attention(r, &spec, &qv, &kv, &vv, &o).unwrap()
                 });
                 let what = format!("attention with prep s={s} h={qh}/{kh} d={d} norm={with_norm} flash={flash:?}");
                 assert_allclose(&what, &e.read(&o).unwrap(), &want, 2e-5, 1e-4);
@@ -440,10 +441,11 @@ fn attention_with_projected_queries_matches_reference() {
                     scale: 1.0 / (d as f32).sqrt(),
                     mask: Mask { key_mask: Some(&mask), ..Mask::default() },
                     prep: None,
+                    kernel: None,
                 };
-                run(e, |r| match flash {
-                    None => kernels::attention_projected(r, &spec, &proj, &kt, &vt, &o).unwrap(),
-                    Some(split) => kernels::attention_projected_flash(r, &spec, &proj, &kt, &vt, &o, split).unwrap(),
+                run(e, |r| {
+                    let spec = Attention { kernel: flash.map(|split| AttentionKernel::Flash { split }), ..spec };
+                    kernels::attention_projected(r, &spec, &proj, &kt, &vt, &o).unwrap()
                 });
                 let what =
                     format!("projected-q attention s={s} K={kin} h={heads} d={d} {} flash={flash:?}", dtype.name());

@@ -43,6 +43,7 @@ fn replay_is_identical_and_creates_nothing() {
             scale: 1.0 / (hd as f32).sqrt(),
             mask: Mask::default(),
             prep: None,
+            kernel: None,
         };
         let (q, k, v) =
             (qkv.slice_cols(0, d).unwrap(), qkv.slice_cols(d, d).unwrap(), qkv.slice_cols(2 * d, d).unwrap());

@@ -10,6 +10,7 @@ mod common;
 use common::{assert_allclose, assert_close, each, engine, Setup};
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
 use worldtokens_engine::rng::SplitMix64;
+use worldtokens_engine::tuning::AttentionKernel;
 use worldtokens_engine::{reference, DType, Engine, Recorder, Tensor};
 use worldtokens_test_support::strided::Strided;
 
@@ -320,6 +321,7 @@ fn attention_matches_reference() {
                 scale: 1.0 / (a.d as f32).sqrt(),
                 mask: Mask { causal: a.causal.then_some(0), ranges: ranges.as_deref(), key_mask: mask.as_ref() },
                 prep: None,
+                kernel: None,
             };
             let want = reference::attention(&q, &k, &v, a.sq, a.skv, a.heads, a.kv_heads, a.d, spec.scale, |i, j| {
                 let seg_ok = a.segments.is_none() || {
@@ -332,10 +334,9 @@ fn attention_matches_reference() {
             // with its keys split 2 and 8 ways (8 leaves some runs without keys in most cases).
             for flash in [None, Some(0), Some(2), Some(8)] {
                 e.poison(&ot).unwrap();
-                run(e, |r| match flash {
-                    None => kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap(),
-                    Some(0) => kernels::attention_flash(r, &spec, &qt, &kt, &vt, &ot).unwrap(),
-                    Some(s) => kernels::attention_flash_split(r, &spec, &qt, &kt, &vt, &ot, s).unwrap(),
+                run(e, |r| {
+                    let spec = Attention { kernel: flash.map(|split| AttentionKernel::Flash { split }), ..spec };
+                    kernels::attention(r, &spec, &qt, &kt, &vt, &ot).unwrap()
                 });
                 let what = format!(
                     "attention sq={} skv={} h={}/{} d={} causal={} seg={:?} pad={} flash={flash:?}",
@@ -356,7 +357,8 @@ fn attention_refuses_what_llvmpipe_would_cut_short() {
     let e = engine(Setup::Features);
     let (q, k) = (e.zeros("q", &[1, 256]).unwrap(), e.zeros("k", &[1200, 256]).unwrap());
     let o = e.zeros("o", &[1, 256]).unwrap();
-    let spec = Attention { heads: 1, kv_heads: 1, head_dim: 256, scale: 1.0, mask: Mask::default(), prep: None };
+    let spec =
+        Attention { heads: 1, kv_heads: 1, head_dim: 256, scale: 1.0, mask: Mask::default(), prep: None, kernel: None };
     let r = kernels::attention(&mut e.recorder(), &spec, &q, &k, &k, &o);
     if e.gpu.info.driver.contains("llvmpipe") {
         let err = r.unwrap_err().to_string();
@@ -424,6 +426,7 @@ fn attention_row_without_keys_is_zero() {
             scale: 1.0,
             mask: Mask { key_mask: Some(&mask), ..Default::default() },
             prep: None,
+            kernel: None,
         };
         run(e, |r| kernels::attention(r, &spec, &q, &k, &k, &o).unwrap());
         assert_eq!(e.read(&o).unwrap(), vec![0.0; 16]);

@@ -165,7 +165,7 @@ fn attention_shapes_are_measured_and_the_choice_is_exact() {
     );
     let ot = e.zeros("o", &[sq, heads * d]).unwrap();
     e.poison(&ot).unwrap();
-    let a = Attention { heads, kv_heads, head_dim: d, scale: 0.3, mask: Mask::default(), prep: None };
+    let a = Attention { heads, kv_heads, head_dim: d, scale: 0.3, mask: Mask::default(), prep: None, kernel: None };
     let mut rec = e.recorder();
     kernels::attention(&mut rec, &a, &qt, &kt, &vt, &ot).unwrap();
     rec.finish().unwrap().run().unwrap();

@@ -3,18 +3,16 @@
 
 mod attention;
 mod elementwise;
-mod flash;
 mod gemm;
 mod norm;
 mod rope;
 mod rows;
 mod support;
 
-pub use attention::{attention, Attention, Mask, QkPrep};
-pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
-pub use flash::{
-    attention_flash, attention_flash_split, attention_projected, attention_projected_flash, QProj, FUSED_Q_ROWS,
+pub use attention::{
+    attention, attention_projected, Attention, Mask, QProj, QkPrep, FUSED_Q_ROWS, LLVMPIPE_LOOP_LIMIT, MAX_HEAD_DIM,
 };
+pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
 pub use gemm::{Batch, Epilogue, Euler, Linear, TileGeometry, SMALL_M};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
@@ -36,8 +34,8 @@ pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> 
             keys.extend(gemm::register_keys(t, c));
             keys.extend(gemm::tiled_keys(t, c));
             keys.extend(norm::keys(t, c));
-            keys.extend(attention::keys());
-            keys.extend(flash::keys());
+            keys.extend(attention::rows_keys(t, c));
+            keys.extend(attention::flash_keys(t, c));
             keys.extend(rope::keys());
             keys.extend(elementwise::keys());
             keys.extend(rows::keys());
@@ -51,8 +49,8 @@ pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> 
 /// Every launcher's parameter block as Rust lays it out: the layout test holds each to the WGSL
 /// struct at binding 0 of its shader, in every specialization.
 pub const PARAMS_LAYOUTS: &[ParamsLayout] = &[
-    attention::Params::LAYOUT,
-    flash::Params::LAYOUT,
+    attention::RowsParams::LAYOUT,
+    attention::FlashParams::LAYOUT,
     elementwise::Params::LAYOUT,
     gemm::Params::LAYOUT,
     gemm::TILED_LAYOUT,

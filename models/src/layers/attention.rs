@@ -31,6 +31,7 @@ impl Heads {
             scale: 1.0 / (self.head_dim as f32).sqrt(),
             mask,
             prep: None,
+            kernel: None,
         }
     }
 

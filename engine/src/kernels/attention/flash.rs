@@ -1,15 +1,17 @@
-//! Flash attention for hardware GPUs (`shaders/flash.wgsl`): the computation and masks of
-//! [`attention`](super::attention), with q and K/V tiles staged in workgroup memory and the
-//! q/k norm and rotary embedding ([`QkPrep`](super::attention::QkPrep)) fused into the staging.
+//! Flash attention for hardware GPUs (`shaders/flash.wgsl`): the computation and masks of the row
+//! kernel, with q and K/V tiles staged in workgroup memory and the q/k norm and rotary embedding
+//! ([`QkPrep`](super::QkPrep)) fused into the staging; with few query rows under a weightless
+//! LayerNorm, the q projection too ([`QProj`]); optionally the keys split in runs and a combine
+//! pass (split-KV).
 
-use super::attention::{bind_masks, bucket, check_args, mask_variants, on_llvmpipe, Attention, LLVMPIPE_LOOP_LIMIT};
-use super::norm::{FiniteFlag, Norm, NormKind};
-use super::support::{check, params, u32_of};
+use super::spec::{bind_masks, bucket, mask_variants, on_llvmpipe, Attention, QProj, LLVMPIPE_LOOP_LIMIT};
 use crate::error::Result;
 use crate::graph::Recorder;
+use crate::kernels::norm::NormKind;
+use crate::kernels::support::{check, params, u32_of};
 use crate::shader::KernelKey;
 use crate::tensor::Tensor;
-use crate::tuning::SPLITS;
+use crate::tuning::{Caps, Tuning, SPLITS};
 
 /// Invocations per workgroup.
 const WG: u32 = 64;
@@ -50,22 +52,6 @@ params! {
         n_eps: f32,
         flag_slot: u32,
     }
-}
-
-/// Queries projected inside the attention kernel: `q = norm(x)·W_qᵀ + b_q`, `norm` raising `flag`
-/// on a non-finite row. The flash kernel fuses the projection when there are few query rows (at
-/// most [`FUSED_Q_ROWS`]: the DiT's cross-attention; with more, each query block would re-read
-/// W_q) and the norm is a LayerNorm without weights (AdaLN-modulated or not); otherwise the
-/// projection is one GEMM (its norm fused) into `q` first.
-#[derive(Clone, Copy, Debug)]
-pub struct QProj<'a> {
-    pub x: &'a Tensor,
-    pub norm: Option<Norm<'a>>,
-    pub flag: Option<FiniteFlag<'a>>,
-    pub weight: &'a Tensor,
-    pub bias: &'a Tensor,
-    /// (rows, heads·D) scratch for the unfused route.
-    pub q: &'a Tensor,
 }
 
 /// (query rows, keys) per tile for a head_dim bucket: about 24 KiB of workgroup memory for q, K, V
@@ -135,7 +121,7 @@ fn combine_key(split: u32) -> KernelKey {
     KernelKey::new("flash.wgsl", &[("COMBINE", 1), ("SPLIT", split), ("WG", WG)])
 }
 
-pub(super) fn keys() -> Vec<KernelKey> {
+pub(crate) fn keys(_: &Tuning, _: &Caps) -> Vec<KernelKey> {
     let mut v = Vec::new();
     // Every variant unsplit and split in 4 (the split count is only a loop constant).
     for split in [0, 4] {
@@ -157,110 +143,13 @@ pub(super) fn keys() -> Vec<KernelKey> {
     v
 }
 
-/// Record attention on the flash kernel, whatever the engine's tuning (tests, benchmarks);
-/// [`attention`](super::attention) picks it on hardware adapters.
-pub fn attention_flash(
-    rec: &mut Recorder,
-    a: &Attention,
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    o: &Tensor,
-) -> Result<()> {
-    check_args(a, q, k, v, o)?;
-    record(rec, a, q, k, v, o, 0)
-}
-
-/// [`attention_flash`] with the keys split `split` ways (2, 4 or 8; 0 for none): `split` workgroups per
-/// (query block, head) each walk one run of the key tiles, and a combine pass merges their
-/// partial softmax sums (tests, benchmarks; the tuner tries it where the grid is small).
-pub fn attention_flash_split(
-    rec: &mut Recorder,
-    a: &Attention,
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    o: &Tensor,
-    split: u32,
-) -> Result<()> {
-    check_args(a, q, k, v, o)?;
-    check_split(split)?;
-    record(rec, a, q, k, v, o, split)
-}
-
-/// A split a caller names: 0 (none) or one of [`SPLITS`].
-fn check_split(split: u32) -> Result<()> {
-    check(split == 0 || SPLITS.contains(&split), || {
-        format!("attention: a key split of {split}; use 0 (none) or one of {SPLITS:?}")
-    })
-}
-
 /// Query rows up to which the flash kernel projects the queries itself.
 pub const FUSED_Q_ROWS: usize = 64;
 
 /// Whether the flash kernel can project these queries itself.
-fn fusable(proj: &QProj) -> bool {
+pub(super) fn fusable(proj: &QProj) -> bool {
     proj.x.rows() <= FUSED_Q_ROWS
         && proj.norm.is_some_and(|n| n.kind == NormKind::Layer && n.weight.is_none() && n.bias.is_none())
-}
-
-/// Record attention whose queries are projected from `proj.x` (see [`QProj`]): inside the flash
-/// kernel on hardware adapters where it can, else as a GEMM (its norm fused) into `proj.q`, then
-/// attention.
-pub fn attention_projected(
-    rec: &mut Recorder,
-    a: &Attention,
-    proj: &QProj,
-    k: &Tensor,
-    v: &Tensor,
-    o: &Tensor,
-) -> Result<()> {
-    check_args(a, proj.q, k, v, o)?;
-    check(
-        proj.weight.rows() == a.heads * a.head_dim
-            && proj.weight.cols() == proj.x.cols()
-            && proj.x.rows() == proj.q.rows(),
-        || {
-            format!(
-                "attention: q projection `{}` {:?} must map `{}` {:?} to {}·{} columns",
-                proj.weight.name(),
-                proj.weight.shape(),
-                proj.x.name(),
-                proj.x.shape(),
-                a.heads,
-                a.head_dim
-            )
-        },
-    )?;
-    // Unsplit: every split's workgroups would project the queries again (the tuner measured the
-    // split on attention alone, where it costs nothing of the kind).
-    let flash = if fusable(proj) && a.prep.is_none() && a.mask.causal.is_none() {
-        super::attention::use_flash(rec, a, proj.q, k)?.map(|_| 0)
-    } else {
-        None
-    };
-    let Some(split) = flash else {
-        let norm = proj.norm.as_ref().map(|n| (n, proj.flag));
-        super::Linear { bias: Some(proj.bias), norm, ..super::Linear::new(proj.x, proj.weight, proj.q) }.record(rec)?;
-        return super::attention::attention(rec, a, proj.q, k, v, o);
-    };
-    record_with(rec, a, proj.q, k, v, o, Some(proj), split)
-}
-
-/// [`attention_projected`] on the flash kernel (keys split `split` ways, 0 for none), whatever
-/// the engine's tuning (tests).
-pub fn attention_projected_flash(
-    rec: &mut Recorder,
-    a: &Attention,
-    proj: &QProj,
-    k: &Tensor,
-    v: &Tensor,
-    o: &Tensor,
-    split: u32,
-) -> Result<()> {
-    check_args(a, proj.q, k, v, o)?;
-    check_split(split)?;
-    record_with(rec, a, proj.q, k, v, o, Some(proj), split)
 }
 
 pub(super) fn record(
@@ -273,6 +162,19 @@ pub(super) fn record(
     split: u32,
 ) -> Result<()> {
     record_with(rec, a, q, k, v, o, None, split)
+}
+
+/// The flash kernel with the queries projected inside it (after `attention_projected`'s checks).
+pub(super) fn record_projected(
+    rec: &mut Recorder,
+    a: &Attention,
+    proj: &QProj,
+    k: &Tensor,
+    v: &Tensor,
+    o: &Tensor,
+    split: u32,
+) -> Result<()> {
+    record_with(rec, a, proj.q, k, v, o, Some(proj), split)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -404,7 +306,7 @@ fn record_with(
         bindings.push((12, wv));
         bindings.push((13, bv));
         let mut nb = Vec::new();
-        let bound = super::norm::bind(rec, n, pj.flag, sq, pj.x.cols(), [0, 0, 14, 15], &mut nb)?;
+        let bound = crate::kernels::norm::bind(rec, n, pj.flag, sq, pj.x.cols(), [0, 0, 14, 15], &mut nb)?;
         bindings.extend(nb);
         params.scale_off = bound.scale_off;
         params.shift_off = bound.shift_off;
