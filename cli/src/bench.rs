@@ -241,7 +241,7 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), Stri
             per_step: GraphShape,
             actions_per_second: f64,
             chunks_per_second: f64,
-            kernel_choices: crate::tune::ChoicesJson,
+            kernel_choices: crate::kernel_report::ChoicesJson,
         }
         let gpu_split_ms = if regions.is_empty() {
             Split::Unavailable("unavailable (the adapter has no timestamp queries)")
@@ -291,15 +291,15 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), Stri
             },
             actions_per_second: horizon as f64 / (med / 1e3),
             chunks_per_second: 1e3 / med,
-            kernel_choices: crate::tune::json(&choices, &e.weights_f16_range()),
+            kernel_choices: crate::kernel_report::json(&choices, &e.weights_f16_range()),
         });
     }
     println!("worldtokens bench — {label}{}", if random { " (RANDOM weights)" } else { "" });
     println!("adapter      {}", e.gpu.describe());
-    println!("kernels      {}", crate::tune::summary(&choices));
+    println!("kernels      {}", crate::kernel_report::summary(&choices));
     if detail {
-        crate::tune::table(&choices).iter().for_each(|l| println!("{l}"));
-        if let Some(w) = crate::tune::weights_line(&e.weights_f16_range()) {
+        crate::kernel_report::table(&choices).iter().for_each(|l| println!("{l}"));
+        if let Some(w) = crate::kernel_report::weights_line(&e.weights_f16_range()) {
             println!("weights      {w}");
         }
     }

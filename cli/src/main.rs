@@ -9,6 +9,7 @@ mod encode;
 mod flags;
 mod inspect;
 mod json;
+mod kernel_report;
 mod kernels;
 mod progress;
 mod serve;
