@@ -3,7 +3,7 @@
 
 use crate::device::{DeviceOptions, Gpu};
 use crate::error::{Error, Result};
-use crate::shader::KernelKey;
+use crate::shader::{KernelKey, ParamsDecl};
 use crate::tensor::{DType, RangeCounts, Tensor};
 use crate::tuning::{Autotune, Caps, ParamsBinding, Tuning};
 use std::collections::HashMap;
@@ -84,12 +84,6 @@ impl Health {
         Ok(())
     }
 }
-
-/// The kernels whose parameters `ParamsBinding::Inline` inlines: those with loops over the
-/// parameters' extents (GEMM, attention), where constant bounds pay. The others (norms, RoPE,
-/// element-wise, gathers) read them from storage: their pipelines would cost compile time
-/// without making a step faster.
-const INLINED_SHADERS: &[&str] = &["gemm.wgsl", "gemm_tiled.wgsl", "attention.wgsl", "flash.wgsl"];
 
 /// Rows for [`Engine::write_weight_rows`].
 #[derive(Clone, Copy, Debug)]
@@ -214,16 +208,16 @@ impl Engine {
     /// The compiled pipeline for a specialization and one dispatch's parameter block, compiling
     /// it on first use, and whether it reads the block from binding 0 (false: inlined).
     pub(crate) fn pipeline(&self, key: &KernelKey, params: &[u8]) -> Result<(wgpu::ComputePipeline, bool)> {
-        if self.params == ParamsBinding::Inline && INLINED_SHADERS.contains(&key.shader) {
+        if self.params == ParamsBinding::Inline && key.kernel.inline_params {
             let mut cache = self.inlined.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?;
             let entry = (key.clone(), params.to_vec());
             let inlined = match cache.get(&entry) {
                 Some(p) => p.clone(),
                 None => {
-                    let source = crate::shader::inline_params(&key.source()?, params);
-                    // A block the shader cannot take as a constant (its compiler folds the
-                    // constant expressions, and one may overflow or divide by zero for these
-                    // values) is bound.
+                    // A block the shader cannot take as a constant (no WGSL literal for a value, or
+                    // its compiler folds the constant expressions and one overflows or divides by
+                    // zero for these values) is bound.
+                    let source = key.source_with(ParamsDecl::Inline(params))?;
                     let compiled = source.and_then(|s| self.compile(key, s).ok());
                     cache.insert(entry, compiled.clone());
                     compiled
@@ -237,11 +231,11 @@ impl Engine {
         if let Some(p) = cache.get(key) {
             return Ok((p.clone(), true));
         }
-        let mut source = key.source()?;
-        if self.params != ParamsBinding::Uniform {
-            source = source
-                .replace(crate::shader::PARAMS_DECLARATION, "@group(0) @binding(0) var<storage, read> p: Params;");
-        }
+        let decl = if self.params == ParamsBinding::Uniform { ParamsDecl::Uniform } else { ParamsDecl::Storage };
+        let source = key.source_with(decl)?.ok_or_else(|| Error::Shader {
+            kernel: key.to_string(),
+            message: "a bound parameter block always has a declaration".into(),
+        })?;
         let pipeline = self.compile(key, source)?;
         cache.insert(key.clone(), pipeline.clone());
         Ok((pipeline, true))

@@ -1,55 +1,152 @@
-//! WGSL sources and the small preprocessor that specializes them.
+//! WGSL sources, the kernels' definitions and the small preprocessor that specializes them.
 //!
-//! Kernels are plain `.wgsl` files in `shaders/`. A specialization is a set of integer defines; the
-//! preprocessor resolves `#include "file"`, `#if / #elif / #else / #endif` over expressions of the
-//! form `NAME`, `NAME == N`, `NAME != N` joined by `||` or `&&`, and substitutes each define as a
-//! whole-word integer literal. The (shader, defines) pair is the pipeline cache key.
+//! Kernels are plain `.wgsl` files in `engine/shaders/` (all embedded at build time, by build.rs).
+//! A specialization is a set of integer defines; the preprocessor resolves `#include "file"`,
+//! `#if / #elif / #else / #endif` over expressions of the form `NAME`, `NAME == N`, `NAME != N`
+//! joined by `||` or `&&`, substitutes each define as a whole-word integer literal, and writes the
+//! kernel's parameter block where a file says `#params`: the WGSL struct generated from the
+//! launcher's Rust declaration (`params!`), bound as the engine binds it ([`ParamsDecl`]). The
+//! (kernel, defines) pair is the pipeline cache key.
 
 use crate::error::{Error, Result};
+use crate::tuning::{Caps, Tuning};
 use std::fmt;
 
-/// Every shader file, embedded at build time.
-pub const SOURCES: &[(&str, &str)] = &[
-    ("common.wgsl", include_str!("../../shaders/common.wgsl")),
-    ("weights.wgsl", include_str!("../../shaders/weights.wgsl")),
-    ("reduce.wgsl", include_str!("../../shaders/reduce.wgsl")),
-    ("gemm_params.wgsl", include_str!("../../shaders/gemm_params.wgsl")),
-    ("gemm_epilogue.wgsl", include_str!("../../shaders/gemm_epilogue.wgsl")),
-    ("gemm.wgsl", include_str!("../../shaders/gemm.wgsl")),
-    ("gemm_tiled.wgsl", include_str!("../../shaders/gemm_tiled.wgsl")),
-    ("norm.wgsl", include_str!("../../shaders/norm.wgsl")),
-    ("rope.wgsl", include_str!("../../shaders/rope.wgsl")),
-    ("attention_mask.wgsl", include_str!("../../shaders/attention_mask.wgsl")),
-    ("attention.wgsl", include_str!("../../shaders/attention.wgsl")),
-    ("flash.wgsl", include_str!("../../shaders/flash.wgsl")),
-    ("elementwise.wgsl", include_str!("../../shaders/elementwise.wgsl")),
-    ("rows.wgsl", include_str!("../../shaders/rows.wgsl")),
-    ("sinusoid.wgsl", include_str!("../../shaders/sinusoid.wgsl")),
-];
+include!(concat!(env!("OUT_DIR"), "/shader_sources.rs"));
 
-/// A shader file plus the defines that specialize it. Defines are kept sorted so equal
-/// specializations compare and hash equal.
-#[derive(Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+/// A launcher's parameter block as Rust lays it out (declared with `params!`): the WGSL struct
+/// every specialization of its kernel binds at `@group(0) @binding(0)` is generated from it, and
+/// a naga test holds the generated layout to this one (`engine/tests/params.rs`).
+#[derive(Clone, Copy, Debug)]
+pub struct ParamsLayout {
+    /// The Rust struct's name.
+    pub name: &'static str,
+    /// `size_of` the struct, in bytes.
+    pub size: usize,
+    /// Every field in declaration order: (name, type, byte offset); types are u32, i32 or f32.
+    pub fields: &'static [(&'static str, &'static str, usize)],
+}
+
+impl ParamsLayout {
+    /// The WGSL struct `Params` of these fields.
+    pub fn wgsl_struct(&self) -> String {
+        let fields: String = self.fields.iter().map(|(n, t, _)| format!("    {n}: {t},\n")).collect();
+        format!("struct Params {{\n{fields}}}\n")
+    }
+
+    /// The fields' values in `bytes` (4 each, in order) as WGSL literals; None where a value has
+    /// no literal (a non-finite f32, i32::MIN) or the bytes are too few.
+    fn literals(&self, bytes: &[u8]) -> Option<Vec<String>> {
+        self.fields
+            .iter()
+            .enumerate()
+            .map(|(i, (_, ty, _))| {
+                let word = u32::from_le_bytes(bytes.get(4 * i..4 * i + 4)?.try_into().ok()?);
+                match *ty {
+                    "u32" => Some(format!("{word}u")),
+                    "i32" if word as i32 != i32::MIN => Some(format!("{}i", word as i32)),
+                    "f32" if f32::from_bits(word).is_finite() => Some(format!("{:?}f", f32::from_bits(word))),
+                    _ => None,
+                }
+            })
+            .collect()
+    }
+}
+
+/// One kernel: a shader file that launchers dispatch (not one that is only included), with what
+/// the engine and the tests need to know of it. Each launcher file defines its kernels' and the
+/// table `kernels::KERNELS` lists them all.
+#[derive(Debug)]
+pub struct Kernel {
+    /// The shader file (in `engine/shaders/`).
+    pub file: &'static str,
+    /// The parameter block its launcher writes.
+    pub params: ParamsLayout,
+    /// Whether `ParamsBinding::Inline` inlines its parameters (kernels with loops over the
+    /// parameters' extents, where constant bounds pay: GEMM, attention); the others read them
+    /// from storage there, as their pipelines would cost compile time without making a step
+    /// faster.
+    pub inline_params: bool,
+    /// Every specialization its launcher can produce for a tuning and capabilities (the
+    /// portability and layout tests translate each one).
+    pub specializations: fn(&Tuning, &Caps) -> Vec<KernelKey>,
+}
+
+/// How a specialization's source declares its parameter block.
+#[derive(Clone, Copy, Debug)]
+pub enum ParamsDecl<'a> {
+    /// `var<uniform> p: Params` at binding 0.
+    Uniform,
+    /// `var<storage, read> p: Params` at binding 0.
+    Storage,
+    /// `const p = Params(..)` of these bytes' values: nothing is bound at 0.
+    Inline(&'a [u8]),
+}
+
+/// A kernel plus the defines that specialize it. Defines are kept sorted so equal
+/// specializations compare and hash equal (by the kernel's file and the defines).
+#[derive(Clone, Debug)]
 pub struct KernelKey {
+    pub kernel: &'static Kernel,
+    /// The kernel's file (`kernel.file`).
     pub shader: &'static str,
     pub defines: Vec<(&'static str, u32)>,
 }
 
+impl PartialEq for KernelKey {
+    fn eq(&self, other: &Self) -> bool {
+        (self.shader, &self.defines) == (other.shader, &other.defines)
+    }
+}
+impl Eq for KernelKey {}
+impl std::hash::Hash for KernelKey {
+    fn hash<H: std::hash::Hasher>(&self, h: &mut H) {
+        (self.shader, &self.defines).hash(h)
+    }
+}
+impl PartialOrd for KernelKey {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for KernelKey {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        (self.shader, &self.defines).cmp(&(other.shader, &other.defines))
+    }
+}
+
 impl KernelKey {
-    pub fn new(shader: &'static str, defines: &[(&'static str, u32)]) -> KernelKey {
+    pub fn new(kernel: &'static Kernel, defines: &[(&'static str, u32)]) -> KernelKey {
         let mut defines = defines.to_vec();
         defines.sort();
         defines.dedup_by(|a, b| a.0 == b.0);
-        KernelKey { shader, defines }
+        KernelKey { kernel, shader: kernel.file, defines }
     }
 
     pub fn get(&self, name: &str) -> Option<u32> {
         self.defines.iter().find(|(n, _)| *n == name).map(|(_, v)| *v)
     }
 
-    /// The specialized WGSL text.
+    /// The specialized WGSL text, its parameter block a uniform binding.
     pub fn source(&self) -> Result<String> {
-        preprocess(self.shader, &self.defines).map_err(|message| Error::Shader { kernel: self.to_string(), message })
+        self.source_with(ParamsDecl::Uniform)?.ok_or_else(|| unreachable_inline(self))
+    }
+
+    /// The specialized WGSL text with its parameter block declared as `decl` says; None where
+    /// `ParamsDecl::Inline`'s values cannot be written as WGSL literals.
+    pub fn source_with(&self, decl: ParamsDecl) -> Result<Option<String>> {
+        let block = match decl {
+            ParamsDecl::Uniform => Some("@group(0) @binding(0) var<uniform> p: Params;".to_string()),
+            ParamsDecl::Storage => Some("@group(0) @binding(0) var<storage, read> p: Params;".to_string()),
+            ParamsDecl::Inline(bytes) => {
+                self.kernel.params.literals(bytes).map(|v| format!("const p = Params({});", v.join(", ")))
+            }
+        };
+        let Some(block) = block else { return Ok(None) };
+        let params = format!("{}{block}\n", self.kernel.params.wgsl_struct());
+        preprocess(self.shader, &self.defines, &params)
+            .map(Some)
+            .map_err(|message| Error::Shader { kernel: self.to_string(), message })
     }
 }
 
@@ -64,14 +161,15 @@ fn source_of(name: &str) -> Result<&'static str, String> {
     SOURCES.iter().find(|(n, _)| *n == name).map(|(_, s)| *s).ok_or_else(|| format!("unknown shader file `{name}`"))
 }
 
-/// Expand `shader` with `defines`. Errors name the file and line.
-pub fn preprocess(shader: &str, defines: &[(&str, u32)]) -> Result<String, String> {
+/// Expand `shader` with `defines`, writing `params` (the parameter block's declarations) where a
+/// file says `#params`. Errors name the file and line.
+pub fn preprocess(shader: &str, defines: &[(&str, u32)], params: &str) -> Result<String, String> {
     let mut out = String::new();
-    expand(shader, defines, &mut out, 0)?;
+    expand(shader, defines, params, &mut out, 0)?;
     Ok(out)
 }
 
-fn expand(file: &str, defines: &[(&str, u32)], out: &mut String, depth: usize) -> Result<(), String> {
+fn expand(file: &str, defines: &[(&str, u32)], params: &str, out: &mut String, depth: usize) -> Result<(), String> {
     if depth > 8 {
         return Err(format!("include nesting too deep at `{file}`"));
     }
@@ -85,7 +183,11 @@ fn expand(file: &str, defines: &[(&str, u32)], out: &mut String, depth: usize) -
         if let Some(rest) = t.strip_prefix("#include") {
             if active(&stack) {
                 let name = rest.trim().trim_matches('"');
-                expand(name, defines, out, depth + 1).map_err(|e| format!("{e} (included from {})", at()))?;
+                expand(name, defines, params, out, depth + 1).map_err(|e| format!("{e} (included from {})", at()))?;
+            }
+        } else if t.starts_with("#params") {
+            if active(&stack) {
+                out.push_str(params);
             }
         } else if let Some(expr) = t.strip_prefix("#if ") {
             let parent = active(&stack);
@@ -175,76 +277,47 @@ fn substitute(line: &str, defines: &[(&str, u32)], out: &mut String) {
     }
 }
 
-/// The declaration of a kernel's parameter block, as every shader writes it.
-pub const PARAMS_DECLARATION: &str = "@group(0) @binding(0) var<uniform> p: Params;";
-
-/// `source` with its parameter block replaced by a constant of these values (`params`: the
-/// block's bytes, scalar fields of 4 bytes in the order of `struct Params`), so the driver's
-/// compiler sees the loop bounds and offsets of one dispatch as constants (llvmpipe: see
-/// `Engine::pipeline`). None where that cannot be written: no such block, a field that is not a
-/// u32, i32 or f32, fewer bytes than fields, or a value WGSL has no literal for (a non-finite
-/// f32, i32::MIN).
-pub fn inline_params(source: &str, params: &[u8]) -> Option<String> {
-    let start = source.find("struct Params {")?;
-    let body = &source[start + "struct Params {".len()..];
-    let body = &body[..body.find('}')?];
-    let mut values = Vec::new();
-    let fields = body.lines().map(|l| l.split("//").next().unwrap_or("")).flat_map(|l| l.split(','));
-    for field in fields.map(str::trim).filter(|f| !f.is_empty()) {
-        let (_, ty) = field.split_once(':')?;
-        let at = 4 * values.len();
-        let word = u32::from_le_bytes(params.get(at..at + 4)?.try_into().ok()?);
-        values.push(match ty.trim() {
-            "u32" => format!("{word}u"),
-            "i32" if word as i32 != i32::MIN => format!("{}i", word as i32),
-            "f32" if f32::from_bits(word).is_finite() => format!("{:?}f", f32::from_bits(word)),
-            _ => return None,
-        });
-    }
-    if !source.contains(PARAMS_DECLARATION) {
-        return None;
-    }
-    Some(source.replacen(PARAMS_DECLARATION, &format!("const p = Params({});", values.join(", ")), 1))
+fn unreachable_inline(key: &KernelKey) -> Error {
+    Error::Shader { kernel: key.to_string(), message: "a uniform parameter block always has a declaration".into() }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    const LAYOUT: ParamsLayout = ParamsLayout {
+        name: "P",
+        size: 16,
+        fields: &[("n", "u32", 0), ("d", "i32", 4), ("eps", "f32", 8), ("s", "f32", 12)],
+    };
+
     #[test]
     fn parameters_inline_as_a_constant_of_their_exact_values() {
-        let src =
-            "struct Params {\n    n: u32,\n    // a comment, with a comma\n    d: i32,\n    eps: f32, s: f32,\n}\n\
-                   @group(0) @binding(0) var<uniform> p: Params;\nfn f() -> u32 { return p.n; }\n";
-        let bytes: Vec<u8> =
-            [7u32, (-3i32) as u32, 1e-6f32.to_bits(), 0.1f32.to_bits()].iter().flat_map(|w| w.to_le_bytes()).collect();
-        let out = inline_params(src, &bytes).unwrap();
-        assert!(out.contains("const p = Params(7u, -3i, 1e-6f, 0.1f);"), "{out}");
-        assert!(!out.contains("var<uniform>"));
+        assert_eq!(LAYOUT.wgsl_struct(), "struct Params {\n    n: u32,\n    d: i32,\n    eps: f32,\n    s: f32,\n}\n");
+        let words = |w: [u32; 4]| -> Vec<u8> { w.iter().flat_map(|w| w.to_le_bytes()).collect() };
+        let bytes = words([7, (-3i32) as u32, 1e-6f32.to_bits(), 0.1f32.to_bits()]);
+        assert_eq!(LAYOUT.literals(&bytes).unwrap().join(", "), "7u, -3i, 1e-6f, 0.1f");
         // What WGSL cannot write as a literal, or too few bytes: the block stays bound.
-        let nan: Vec<u8> = [7u32, 0, f32::NAN.to_bits(), 0].iter().flat_map(|w| w.to_le_bytes()).collect();
-        assert!(inline_params(src, &nan).is_none());
-        let min: Vec<u8> = [7u32, i32::MIN as u32, 0, 0].iter().flat_map(|w| w.to_le_bytes()).collect();
-        assert!(inline_params(src, &min).is_none());
-        assert!(inline_params(src, &bytes[..12]).is_none());
-        assert!(inline_params(&src.replace("eps: f32", "eps: vec2<f32>"), &bytes).is_none());
+        assert!(LAYOUT.literals(&words([7, 0, f32::NAN.to_bits(), 0])).is_none());
+        assert!(LAYOUT.literals(&words([7, i32::MIN as u32, 0, 0])).is_none());
+        assert!(LAYOUT.literals(&bytes[..12]).is_none());
     }
 
     #[test]
     fn conditionals_and_substitution() {
-        let s = preprocess("elementwise.wgsl", &[("WG", 64), ("OP", 4), ("ACT", 0)]).unwrap();
+        let s = preprocess("elementwise.wgsl", &[("WG", 64), ("OP", 4), ("ACT", 0)], "").unwrap();
         assert!(s.contains("@workgroup_size(64)"));
         assert!(s.contains("silu(av) * bv"));
         assert!(!s.contains("p.alpha * av;"));
         assert!(s.contains("var<storage, read> b"));
-        let s = preprocess("elementwise.wgsl", &[("WG", 64), ("OP", 2), ("ACT", 0)]).unwrap();
+        let s = preprocess("elementwise.wgsl", &[("WG", 64), ("OP", 2), ("ACT", 0)], "").unwrap();
         assert!(!s.contains("var<storage, read> b"));
         assert!(s.contains("y[yi] + p.alpha * av"));
     }
 
     #[test]
     fn undefined_name_is_an_error() {
-        let e = preprocess("elementwise.wgsl", &[("WG", 64), ("ACT", 0)]).unwrap_err();
+        let e = preprocess("elementwise.wgsl", &[("WG", 64), ("ACT", 0)], "").unwrap_err();
         assert!(e.contains("`OP` is not defined"), "{e}");
     }
 }

@@ -1,11 +1,14 @@
-//! Each launcher's parameter block exists twice: as a Rust struct (`engine/src/kernels`, declared
-//! with `params!`) and as the WGSL struct its shader binds at `@group(0) @binding(0)`. The bytes
-//! one writes are the bytes the other reads, so the two must agree to the byte: for every
-//! specialization the engine can dispatch, the WGSL struct (laid out by naga from the preprocessed
-//! source) has the Rust struct's size and, in order, its field names, types and offsets.
+//! Each launcher's parameter block is declared once, as a Rust struct (`engine/src/kernels`,
+//! `params!`); the WGSL struct its kernel binds at `@group(0) @binding(0)` is generated from that
+//! declaration where the shader says `#params`. The bytes one writes are the bytes the other
+//! reads, so the two must agree to the byte: for every specialization the engine can dispatch,
+//! the WGSL struct (laid out by naga from the preprocessed source) has the Rust struct's size
+//! and, in order, its field names, types and offsets. And every kernel of the table is a shader
+//! file the engine embeds.
 
 use std::collections::{BTreeMap, BTreeSet};
-use worldtokens_engine::kernels::{all_specializations, ParamsLayout, PARAMS_LAYOUTS};
+use worldtokens_engine::kernels::{all_specializations, KERNELS};
+use worldtokens_engine::shader::{ParamsLayout, SOURCES};
 use worldtokens_engine::{Caps, Tuning};
 
 /// (name, type, byte offset) per field, as `ParamsLayout::fields` has them.
@@ -47,7 +50,7 @@ fn render(fields: &Fields) -> String {
 }
 
 /// Why the WGSL struct differs from the Rust one, or None.
-fn mismatch(rust: &ParamsLayout, wgsl: &(String, usize, Fields)) -> Option<String> {
+fn mismatch(shader: &str, rust: &ParamsLayout, wgsl: &(String, usize, Fields)) -> Option<String> {
     let (name, size, fields) = wgsl;
     let want: Fields = rust.fields.iter().map(|&(n, t, o)| (n.to_string(), t.to_string(), o)).collect();
     if *size == rust.size && *fields == want {
@@ -59,8 +62,7 @@ fn mismatch(rust: &ParamsLayout, wgsl: &(String, usize, Fields)) -> Option<Strin
         .position(|(r, w)| r != w)
         .map_or("the field count".to_string(), |i| format!("field {i}"));
     Some(format!(
-        "{}: WGSL `{name}` ({size} bytes) and Rust `{}` ({} bytes) differ first at {first}\n  WGSL: {}\n  Rust: {}",
-        rust.shader,
+        "{shader}: WGSL `{name}` ({size} bytes) and Rust `{}` ({} bytes) differ first at {first}\n  WGSL: {}\n  Rust: {}",
         rust.name,
         rust.size,
         render(fields),
@@ -70,8 +72,6 @@ fn mismatch(rust: &ParamsLayout, wgsl: &(String, usize, Fields)) -> Option<Strin
 
 #[test]
 fn rust_and_wgsl_parameter_blocks_agree() {
-    let shaders: BTreeSet<&str> = PARAMS_LAYOUTS.iter().map(|l| l.shader).collect();
-    assert_eq!(shaders.len(), PARAMS_LAYOUTS.len(), "two Rust parameter blocks name the same shader");
     let caps = [
         Caps { subgroups: true, timestamps: true, timestamps_in_passes: true, f16: true, coop_f16: Some(16) },
         Caps { subgroups: true, timestamps: true, timestamps_in_passes: true, f16: true, coop_f16: Some(8) },
@@ -82,15 +82,11 @@ fn rust_and_wgsl_parameter_blocks_agree() {
     let mut failures: BTreeMap<String, Vec<String>> = BTreeMap::new();
     let mut checked = BTreeSet::new();
     for key in &keys {
-        let Some(rust) = PARAMS_LAYOUTS.iter().find(|l| l.shader == key.shader) else {
-            failures.entry(format!("{}: no Rust parameter block declares this shader", key.shader)).or_default();
-            continue;
-        };
         let source = key.source().unwrap_or_else(|e| panic!("{e}"));
         let module = naga::front::wgsl::parse_str(&source)
             .unwrap_or_else(|e| panic!("{key}: WGSL parse: {}", e.emit_to_string(&source)));
         let problem = match wgsl_params(&module) {
-            Ok(wgsl) => mismatch(rust, &wgsl),
+            Ok(wgsl) => mismatch(key.shader, &key.kernel.params, &wgsl),
             Err(e) => Some(format!("{}: {e}", key.shader)),
         };
         if let Some(p) = problem {
@@ -98,11 +94,14 @@ fn rust_and_wgsl_parameter_blocks_agree() {
         }
         checked.insert(key.shader);
     }
-    for l in PARAMS_LAYOUTS {
-        if !checked.contains(l.shader) {
-            failures
-                .entry(format!("{}: Rust `{}` names a shader no launcher dispatches", l.shader, l.name))
-                .or_default();
+    let files: BTreeSet<&str> = KERNELS.iter().map(|k| k.file).collect();
+    assert_eq!(files.len(), KERNELS.len(), "two kernels of the table name the same file");
+    for k in KERNELS {
+        if !SOURCES.iter().any(|(name, _)| *name == k.file) {
+            failures.entry(format!("{}: the table names a shader file the engine does not embed", k.file)).or_default();
+        }
+        if !checked.contains(k.file) {
+            failures.entry(format!("{}: a kernel of the table with no specialization", k.file)).or_default();
         }
     }
     let report: Vec<String> = failures

@@ -3,13 +3,13 @@
 use super::support::{check, f32_only, params, rows_grid, u32_of, Activation};
 use crate::error::Result;
 use crate::graph::Recorder;
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tensor::Tensor;
+use crate::tuning::{Caps, Tuning};
 
 const WG: u32 = 64;
 
 params! {
-    "elementwise.wgsl",
     struct Params {
         rows: u32,
         cols: u32,
@@ -26,6 +26,10 @@ params! {
     }
 }
 
+/// The element-wise kernel.
+pub(crate) const KERNEL: Kernel =
+    Kernel { file: "elementwise.wgsl", params: Params::LAYOUT, inline_params: false, specializations: keys };
+
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Op {
     Copy = 0,
@@ -39,10 +43,10 @@ enum Op {
 
 fn key(op: Op, act: Activation) -> KernelKey {
     let act = if op == Op::Act { act.id() } else { 0 };
-    KernelKey::new("elementwise.wgsl", &[("WG", WG), ("OP", op as u32), ("ACT", act)])
+    KernelKey::new(&KERNEL, &[("WG", WG), ("OP", op as u32), ("ACT", act)])
 }
 
-pub(super) fn keys() -> Vec<KernelKey> {
+pub(crate) fn keys(_: &Tuning, _: &Caps) -> Vec<KernelKey> {
     let mut v: Vec<KernelKey> = [Op::Copy, Op::Add, Op::Axpy, Op::Scale, Op::SwiGlu, Op::Mul]
         .iter()
         .map(|&o| key(o, Activation::None))

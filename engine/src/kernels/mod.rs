@@ -17,45 +17,38 @@ pub use gemm::{Batch, Epilogue, Euler, Linear, TileGeometry, SMALL_M};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
-pub use support::{Activation, ParamsLayout};
+pub use support::Activation;
 
 /// The tiled GEMM's paths are part of the engine's kernel vocabulary.
 pub use crate::tuning::GemmPath;
 
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tuning::{Caps, Tuning};
+
+/// Every kernel the engine dispatches, one line each: the registration point. Each launcher file
+/// defines its kernels (`Kernel`: file, parameter block, whether its parameters inline, its
+/// specializations); adding a kernel is its WGSL file in `engine/shaders/`, its launcher file and
+/// its line here (docs/DESIGN.md, "Adding a kernel").
+pub const KERNELS: &[&Kernel] = &[
+    &gemm::REGISTER,
+    &gemm::TILED,
+    &attention::ROWS,
+    &attention::FLASH,
+    &norm::KERNEL,
+    &rope::KERNEL,
+    &elementwise::KERNEL,
+    &rows::GATHER,
+    &rows::SINUSOID,
+];
 
 /// Every specialization the launchers can produce for these tunings and capabilities: the
 /// portability test translates each one to every backend's shading language.
 pub fn all_specializations(tunings: &[Tuning], caps: &[Caps]) -> Vec<KernelKey> {
-    let mut keys = Vec::new();
-    for t in tunings {
-        for c in caps {
-            keys.extend(gemm::register_keys(t, c));
-            keys.extend(gemm::tiled_keys(t, c));
-            keys.extend(norm::keys(t, c));
-            keys.extend(attention::rows_keys(t, c));
-            keys.extend(attention::flash_keys(t, c));
-            keys.extend(rope::keys());
-            keys.extend(elementwise::keys());
-            keys.extend(rows::keys());
-        }
-    }
+    let mut keys: Vec<KernelKey> = KERNELS
+        .iter()
+        .flat_map(|k| tunings.iter().flat_map(move |t| caps.iter().flat_map(move |c| (k.specializations)(t, c))))
+        .collect();
     keys.sort();
     keys.dedup();
     keys
 }
-
-/// Every launcher's parameter block as Rust lays it out: the layout test holds each to the WGSL
-/// struct at binding 0 of its shader, in every specialization.
-pub const PARAMS_LAYOUTS: &[ParamsLayout] = &[
-    attention::RowsParams::LAYOUT,
-    attention::FlashParams::LAYOUT,
-    elementwise::Params::LAYOUT,
-    gemm::Params::LAYOUT,
-    gemm::TILED_LAYOUT,
-    norm::Params::LAYOUT,
-    rope::Params::LAYOUT,
-    rows::RowParams::LAYOUT,
-    rows::SinParams::LAYOUT,
-];

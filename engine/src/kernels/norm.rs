@@ -3,7 +3,7 @@
 use super::support::{check, f32_only, params, rows_grid, u32_of};
 use crate::error::{Error, Result};
 use crate::graph::Recorder;
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tensor::Tensor;
 use crate::tuning::{Caps, Tuning};
 
@@ -32,7 +32,6 @@ pub struct Norm<'a> {
 }
 
 params! {
-    "norm.wgsl",
     struct Params {
         rows: u32,
         cols: u32,
@@ -44,14 +43,21 @@ params! {
         b_off: u32,
         scale_off: u32,
         shift_off: u32,
+        /// Row stride of the modulation vectors; 0 broadcasts one (scale, shift) pair to every row.
         mod_stride: u32,
+        /// Rows sharing one modulation row (e.g. all tokens of a sequence); ignored when mod_stride = 0.
         mod_group: u32,
         eps: f32,
+        /// Element of `flags` raised by FLAG.
         flag_slot: u32,
         pad1: u32,
         pad2: u32,
     }
 }
+
+/// The row-norm kernel (LayerNorm, RMSNorm, AdaLN).
+pub(crate) const KERNEL: Kernel =
+    Kernel { file: "norm.wgsl", params: Params::LAYOUT, inline_params: false, specializations: keys };
 
 /// Where a norm reports a non-finite input: element `slot` of `flags` (an f32 tensor the caller
 /// zeroes before each run) becomes 1.0 when any row it normalizes holds a NaN or an infinity, or
@@ -75,7 +81,7 @@ struct Variant {
 
 fn key(t: &Tuning, c: &Caps, v: Variant) -> KernelKey {
     KernelKey::new(
-        "norm.wgsl",
+        &KERNEL,
         &[
             ("WG", t.reduce_wg),
             ("RMS", (v.kind == NormKind::Rms) as u32),
@@ -88,7 +94,7 @@ fn key(t: &Tuning, c: &Caps, v: Variant) -> KernelKey {
     )
 }
 
-pub(super) fn keys(t: &Tuning, c: &Caps) -> Vec<KernelKey> {
+pub(crate) fn keys(t: &Tuning, c: &Caps) -> Vec<KernelKey> {
     let mut v = Vec::new();
     for kind in [NormKind::Layer, NormKind::Rms] {
         for affine in [false, true] {

@@ -3,13 +3,13 @@
 use super::support::{check, f32_only, params, rows_grid, u32_of};
 use crate::error::Result;
 use crate::graph::Recorder;
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tensor::Tensor;
+use crate::tuning::{Caps, Tuning};
 
 const WG: u32 = 64;
 
 params! {
-    "rope.wgsl",
     struct Params {
         rows: u32,
         heads: u32,
@@ -26,11 +26,15 @@ params! {
     }
 }
 
+/// The rotary-embedding kernel (with the per-head RMSNorm before it).
+pub(crate) const KERNEL: Kernel =
+    Kernel { file: "rope.wgsl", params: Params::LAYOUT, inline_params: false, specializations: keys };
+
 fn key(norm: bool) -> KernelKey {
-    KernelKey::new("rope.wgsl", &[("WG", WG), ("NORM", norm as u32)])
+    KernelKey::new(&KERNEL, &[("WG", WG), ("NORM", norm as u32)])
 }
 
-pub(super) fn keys() -> Vec<KernelKey> {
+pub(crate) fn keys(_: &Tuning, _: &Caps) -> Vec<KernelKey> {
     vec![key(false), key(true)]
 }
 

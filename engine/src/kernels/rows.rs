@@ -3,13 +3,13 @@
 use super::support::{check, f32_only, params, rows_grid, u32_of};
 use crate::error::Result;
 use crate::graph::Recorder;
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tensor::{DType, Tensor};
+use crate::tuning::{Caps, Tuning};
 
 const WG: u32 = 64;
 
 params! {
-    "rows.wgsl",
     struct RowParams {
         n: u32,
         cols: u32,
@@ -22,24 +22,30 @@ params! {
     }
 }
 
+/// The row gather/scatter kernel.
+pub(crate) const GATHER: Kernel =
+    Kernel { file: "rows.wgsl", params: RowParams::LAYOUT, inline_params: false, specializations: row_keys };
+
 fn row_key(scatter: bool, accumulate: bool, wdt: u32) -> KernelKey {
     KernelKey::new(
-        "rows.wgsl",
+        &GATHER,
         &[("WG", WG), ("SCATTER", scatter as u32), ("ACCUM", accumulate as u32), ("WDT", wdt), ("W_BINDING", 1)],
     )
 }
 
 fn sin_key(cos_first: bool) -> KernelKey {
-    KernelKey::new("sinusoid.wgsl", &[("WG", WG), ("COS_FIRST", cos_first as u32)])
+    KernelKey::new(&SINUSOID, &[("WG", WG), ("COS_FIRST", cos_first as u32)])
 }
 
-pub(super) fn keys() -> Vec<KernelKey> {
+fn row_keys(_: &Tuning, _: &Caps) -> Vec<KernelKey> {
     let mut v: Vec<KernelKey> = (0..3).map(|w| row_key(false, false, w)).collect();
     v.push(row_key(true, false, 0));
     v.push(row_key(true, true, 0));
-    v.push(sin_key(false));
-    v.push(sin_key(true));
     v
+}
+
+fn sin_keys(_: &Tuning, _: &Caps) -> Vec<KernelKey> {
+    vec![sin_key(false), sin_key(true)]
 }
 
 fn indices(idx: &Tensor, n: usize, op: &str) -> Result<()> {
@@ -123,7 +129,6 @@ impl Sinusoid {
 }
 
 params! {
-    "sinusoid.wgsl",
     struct SinParams {
         rows: u32,
         half: u32,
@@ -135,6 +140,10 @@ params! {
         pad1: u32,
     }
 }
+
+/// The sinusoidal-features kernel.
+pub(crate) const SINUSOID: Kernel =
+    Kernel { file: "sinusoid.wgsl", params: SinParams::LAYOUT, inline_params: false, specializations: sin_keys };
 
 /// `y[r] = features(t[r])`: t is (rows) f32, y a (rows, 2·half) view.
 pub fn sinusoidal(rec: &mut Recorder, s: &Sinusoid, t: &Tensor, y: &Tensor) -> Result<()> {

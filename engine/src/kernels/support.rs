@@ -55,34 +55,20 @@ pub(crate) fn rows_grid(rows: u32) -> (u32, u32) {
     }
 }
 
-/// A launcher's uniform parameter block as Rust lays it out, for the test that holds it to the
-/// WGSL struct its shader binds at `@group(0) @binding(0)` (`engine/tests/params.rs`).
-#[derive(Clone, Copy, Debug)]
-pub struct ParamsLayout {
-    /// The shader file that declares the WGSL side.
-    pub shader: &'static str,
-    /// The Rust struct's name.
-    pub name: &'static str,
-    /// `size_of` the struct, in bytes.
-    pub size: usize,
-    /// Every field in declaration order: (name, type, byte offset).
-    pub fields: &'static [(&'static str, &'static str, usize)],
-}
-
-/// Declares a launcher's parameter block, the Rust twin of the WGSL `struct Params` in `$shader`:
-/// a `#[repr(C)]` plain-old-data struct of scalar fields and, from the same declaration, its
-/// `LAYOUT`, so the Rust side is written once and the layout test sees every field.
+/// Declares a launcher's parameter block: a `#[repr(C)]` plain-old-data struct of scalar fields
+/// (u32, i32, f32; doc comments allowed) and, from the same declaration, its `LAYOUT`, from
+/// which the preprocessor generates the WGSL `struct Params` its kernel binds (`#params` in the
+/// shader): the block is written once.
 macro_rules! params {
-    ($shader:literal, struct $name:ident { $($field:ident: $ty:ident,)* }) => {
+    (struct $name:ident { $($(#[$meta:meta])* $field:ident: $ty:ident,)* }) => {
         #[repr(C)]
         #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
         pub(crate) struct $name {
-            $(pub(crate) $field: $ty,)*
+            $($(#[$meta])* pub(crate) $field: $ty,)*
         }
 
         impl $name {
-            pub(crate) const LAYOUT: $crate::kernels::support::ParamsLayout = $crate::kernels::support::ParamsLayout {
-                shader: $shader,
+            pub(crate) const LAYOUT: $crate::shader::ParamsLayout = $crate::shader::ParamsLayout {
                 name: stringify!($name),
                 size: std::mem::size_of::<$name>(),
                 fields: &[$((stringify!($field), stringify!($ty), std::mem::offset_of!($name, $field))),*],

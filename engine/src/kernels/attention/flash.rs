@@ -9,7 +9,7 @@ use crate::error::Result;
 use crate::graph::Recorder;
 use crate::kernels::norm::NormKind;
 use crate::kernels::support::{check, params, u32_of};
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tensor::Tensor;
 use crate::tuning::{Caps, Tuning, SPLITS};
 
@@ -17,7 +17,6 @@ use crate::tuning::{Caps, Tuning, SPLITS};
 const WG: u32 = 64;
 
 params! {
-    "flash.wgsl",
     struct Params {
         sq: u32,
         skv: u32,
@@ -39,6 +38,7 @@ params! {
         t_stride: u32,
         nq_off: u32,
         nk_off: u32,
+        /// QPROJ: the input rows, W_q and b_q, the norm's modulation and flag.
         x_off: u32,
         x_stride: u32,
         k_in: u32,
@@ -53,6 +53,10 @@ params! {
         flag_slot: u32,
     }
 }
+
+/// The flash attention kernel (and its split-KV combine pass).
+pub(crate) const KERNEL: Kernel =
+    Kernel { file: "flash.wgsl", params: Params::LAYOUT, inline_params: true, specializations: keys };
 
 /// (query rows, keys) per tile for a head_dim bucket: about 24 KiB of workgroup memory for q, K, V
 /// and the probabilities, inside every adapter's 32 KiB (lavapipe, Metal) with room to spare.
@@ -94,7 +98,7 @@ fn key(
     let (bq, bk) = tiles(db);
     let (wdt, modulate, flag) = qproj.unwrap_or((0, false, false));
     KernelKey::new(
-        "flash.wgsl",
+        &KERNEL,
         &[
             ("COMBINE", 0),
             ("SPLIT", split),
@@ -118,7 +122,7 @@ fn key(
 
 /// The combine pass of a split: the partials of `split` key runs into o.
 fn combine_key(split: u32) -> KernelKey {
-    KernelKey::new("flash.wgsl", &[("COMBINE", 1), ("SPLIT", split), ("WG", WG)])
+    KernelKey::new(&KERNEL, &[("COMBINE", 1), ("SPLIT", split), ("WG", WG)])
 }
 
 pub(crate) fn keys(_: &Tuning, _: &Caps) -> Vec<KernelKey> {

@@ -12,8 +12,8 @@ mod spec;
 pub use flash::FUSED_Q_ROWS;
 pub use spec::{Attention, Mask, QProj, QkPrep, LLVMPIPE_LOOP_LIMIT, MAX_HEAD_DIM};
 
-pub(crate) use flash::{keys as flash_keys, Params as FlashParams};
-pub(crate) use rows::{keys as rows_keys, Params as RowsParams};
+pub(crate) use flash::KERNEL as FLASH;
+pub(crate) use rows::KERNEL as ROWS;
 
 use crate::choices::Choice;
 use crate::engine::Engine;

@@ -5,12 +5,11 @@ use super::spec::{bind_masks, bucket, check_args, mask_variants, Attention, LLVM
 use crate::error::Result;
 use crate::graph::Recorder;
 use crate::kernels::support::{check, params, u32_of};
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tensor::Tensor;
 use crate::tuning::{Caps, Tuning};
 
 params! {
-    "attention.wgsl",
     struct Params {
         sq: u32,
         skv: u32,
@@ -31,13 +30,17 @@ params! {
     }
 }
 
+/// The row attention kernel.
+pub(crate) const KERNEL: Kernel =
+    Kernel { file: "attention.wgsl", params: Params::LAYOUT, inline_params: true, specializations: keys };
+
 /// Query rows per workgroup (one invocation each).
 const WG: u32 = 64;
 /// Keys per tile: the running maximum (and the accumulator rescale) is updated once per tile.
 const BK: u32 = 16;
 fn key(max_d: u32, causal: bool, ranges: bool, key_mask: bool) -> KernelKey {
     KernelKey::new(
-        "attention.wgsl",
+        &KERNEL,
         &[
             ("WG", WG),
             ("MAX_D", max_d),

@@ -12,9 +12,8 @@ pub use register::SMALL_M;
 pub use spec::{Batch, Epilogue, Euler};
 pub use tiled::TileGeometry;
 
-pub(crate) use register::keys as register_keys;
-pub(crate) use spec::{Params, Prologue, TILED_LAYOUT};
-pub(crate) use tiled::keys as tiled_keys;
+pub(crate) use register::KERNEL as REGISTER;
+pub(crate) use tiled::KERNEL as TILED;
 
 use super::norm::{FiniteFlag, Norm};
 use super::support::{check, f32_only, u32_of};
@@ -25,6 +24,7 @@ use crate::graph::Recorder;
 use crate::rng::SplitMix64;
 use crate::tensor::{DType, Tensor};
 use crate::tuning::{GemmKernel, GemmPath, GemmShape};
+use spec::{Params, Prologue};
 
 /// One GEMM, `y = act(norm(x)·Wᵀ + b)` (or `y +=` with `epilogue.accumulate`), described once
 /// and recorded with [`Linear::record`]. Start from [`Linear::new`] and set what the layer

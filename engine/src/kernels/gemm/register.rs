@@ -6,11 +6,15 @@
 use super::spec::{Epilogue, Prologue};
 use crate::error::Result;
 use crate::kernels::support::{u32_of, Activation};
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tuning::{Caps, Tuning};
 
 /// Rows per row group of the split-K path: it takes up to `SMALL_M · Tuning::gemv_groups` rows.
 pub const SMALL_M: usize = 8;
+
+/// The register GEMM kernel.
+pub(crate) const KERNEL: Kernel =
+    Kernel { file: "gemm.wgsl", params: super::spec::Params::LAYOUT, inline_params: true, specializations: keys };
 
 /// Whether `m` rows take the split-K form.
 pub(super) fn small(t: &Tuning, m: usize) -> bool {
@@ -28,7 +32,7 @@ pub(super) fn key(
 ) -> KernelKey {
     let (wg, rows, groups) = if small { (t.gemv_wg, 0, t.gemv_groups) } else { (t.gemm_wg, t.gemm_rows, 1) };
     KernelKey::new(
-        "gemm.wgsl",
+        &KERNEL,
         &[
             ("WG", wg),
             ("ROWS", rows),

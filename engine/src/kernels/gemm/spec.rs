@@ -27,7 +27,6 @@ impl Epilogue {
 }
 
 params! {
-    "gemm.wgsl",
     struct Params {
         m: u32,
         n: u32,
@@ -43,15 +42,22 @@ params! {
         nb_off: u32,
         scale_off: u32,
         shift_off: u32,
+        /// Row stride of the modulation vectors; 0 broadcasts one (scale, shift) pair to every row.
         mod_stride: u32,
+        /// Rows sharing one modulation row; ignored when mod_stride = 0.
         mod_group: u32,
         eps: f32,
         flag_slot: u32,
+        /// Batches (grid z): batch z reads x, W, b and the norm's weights that far on, in elements
+        /// (W in rows), and writes y that far on. One dispatch for several layers of one shape, e.g.
+        /// every block's cross-attention K/V of one shared context, each with its own context norm.
         x_bs: u32,
         w_bs: u32,
         y_bs: u32,
         b_bs: u32,
         n_bs: u32,
+        /// EULER: the second output x += e_scale · y (an Euler step of the flow in the GEMM that
+        /// computes its velocity), at element e_off, row stride e_stride.
         e_off: u32,
         e_stride: u32,
         e_scale: f32,
@@ -65,10 +71,6 @@ pub struct Euler<'a> {
     pub target: &'a Tensor,
     pub dt: f32,
 }
-
-/// The tiled kernel binds the same parameter block (both include gemm_params.wgsl).
-pub(crate) const TILED_LAYOUT: super::super::support::ParamsLayout =
-    super::super::support::ParamsLayout { shader: "gemm_tiled.wgsl", ..Params::LAYOUT };
 
 /// Several GEMMs of one shape in one dispatch: batch `i` of `count` reads x, W, b and the fused
 /// norm's weight and bias `i` strides on, and writes y `i·y` elements on. Strides are in elements

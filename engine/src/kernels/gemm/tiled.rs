@@ -7,8 +7,12 @@ use super::spec::{Epilogue, Prologue};
 use crate::engine::Engine;
 use crate::error::{Error, Result};
 use crate::kernels::support::{u32_of, Activation};
-use crate::shader::KernelKey;
+use crate::shader::{Kernel, KernelKey};
 use crate::tuning::{Caps, GemmPath, Tuning};
+
+/// The tiled GEMM kernel (the register kernel's parameter block).
+pub(crate) const KERNEL: Kernel =
+    Kernel { file: "gemm_tiled.wgsl", params: super::spec::Params::LAYOUT, inline_params: true, specializations: keys };
 
 /// The tile geometry of a path: a workgroup computes `bm` × `bn` outputs in K steps of `bk`, each
 /// of its invocations `tm` rows × 4 columns.
@@ -88,7 +92,7 @@ fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, ep: Epilogue, norm: P
     .into_iter()
     .chain(norm.defines())
     .collect();
-    Ok(KernelKey::new("gemm_tiled.wgsl", &defines))
+    Ok(KernelKey::new(&KERNEL, &defines))
 }
 
 pub(crate) fn keys(_: &Tuning, c: &Caps) -> Vec<KernelKey> {

@@ -5,18 +5,8 @@
 // an f32 product, as in the PyTorch references; the angle is then reduced to [−π, π] before sin/cos.
 // Defines: WG, COS_FIRST.
 
-struct Params {
-    rows: u32,
-    half: u32,
-    t_off: u32,
-    y_off: u32,
-    y_stride: u32,
-    f_off: u32,
-    pad0: u32,
-    pad1: u32,
-}
+#params
 
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> t: array<f32>;
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
 @group(0) @binding(3) var<storage, read> freq: array<f32>;

@@ -13,26 +13,8 @@
 // of an invocation after 65535 iterations in total; the launcher refuses shapes beyond that).
 // Defines: WG, MAX_D (>= head_dim, multiple of 4), BK (keys per tile), CAUSAL, RANGES, KEYMASK.
 
-struct Params {
-    sq: u32,
-    skv: u32,
-    heads: u32,
-    kv_heads: u32,
-    d: u32,
-    q_off: u32,
-    q_stride: u32,
-    k_off: u32,
-    k_stride: u32,
-    v_off: u32,
-    v_stride: u32,
-    o_off: u32,
-    o_stride: u32,
-    causal_shift: u32,
-    scale: f32,
-    pad0: u32,
-}
+#params
 
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<f32>;
 @group(0) @binding(2) var<storage, read> k: array<f32>;
 @group(0) @binding(3) var<storage, read> v: array<f32>;

@@ -35,43 +35,8 @@
 // Defines: DB, BQ, BK, WG, CAUSAL, RANGES, KEYMASK, QKNORM, ROPE, QPROJ (with WDT, NMOD, FLAG),
 // SPLIT, COMBINE.
 
-struct Params {
-    sq: u32,
-    skv: u32,
-    heads: u32,
-    kv_heads: u32,
-    d: u32,
-    q_off: u32,
-    q_stride: u32,
-    k_off: u32,
-    k_stride: u32,
-    v_off: u32,
-    v_stride: u32,
-    o_off: u32,
-    o_stride: u32,
-    causal_shift: u32,
-    scale: f32,
-    eps: f32,
-    t_off: u32,
-    t_stride: u32,
-    nq_off: u32,
-    nk_off: u32,
-    // QPROJ: the input rows, W_q and b_q, the norm's modulation and flag.
-    x_off: u32,
-    x_stride: u32,
-    k_in: u32,
-    w_off: u32,
-    w_stride: u32,
-    b_off: u32,
-    scale_off: u32,
-    shift_off: u32,
-    mod_stride: u32,
-    mod_group: u32,
-    n_eps: f32,
-    flag_slot: u32,
-}
+#params
 
-@group(0) @binding(0) var<uniform> p: Params;
 #if COMBINE
 @group(0) @binding(4) var<storage, read_write> o: array<f32>;
 @group(0) @binding(16) var<storage, read> part: array<f32>;

@@ -6,18 +6,8 @@
 // y's row count (scatter) is skipped rather than read or written out of bounds.
 // Defines: WG, SCATTER, ACCUM, WDT (gather only), W_BINDING (= 1).
 
-struct Params {
-    n: u32,
-    cols: u32,
-    src_off: u32,
-    src_stride: u32,
-    src_rows: u32,
-    y_off: u32,
-    y_stride: u32,
-    y_rows: u32,
-}
+#params
 
-@group(0) @binding(0) var<uniform> p: Params;
 #if SCATTER == 0
 #include "weights.wgsl"
 #else

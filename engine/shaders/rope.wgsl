@@ -9,22 +9,8 @@
 // head): it reads the head once for its sum of squares and once to rotate, with no barrier.
 // Defines: WG, NORM.
 
-struct Params {
-    rows: u32,
-    heads: u32,
-    half: u32,
-    x_off: u32,
-    x_stride: u32,
-    head_stride: u32,
-    t_off: u32,
-    t_stride: u32,
-    q_heads: u32,
-    nq_off: u32,
-    nk_off: u32,
-    eps: f32,
-}
+#params
 
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read_write> x: array<f32>;
 @group(0) @binding(2) var<storage, read> cos_t: array<f32>;
 @group(0) @binding(3) var<storage, read> sin_t: array<f32>;

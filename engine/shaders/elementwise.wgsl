@@ -11,22 +11,8 @@
 
 #include "common.wgsl"
 
-struct Params {
-    rows: u32,
-    cols: u32,
-    a_off: u32,
-    a_stride: u32,
-    b_off: u32,
-    b_stride: u32,
-    y_off: u32,
-    y_stride: u32,
-    alpha: f32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-}
+#params
 
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 #if OP == 1 || OP == 4 || OP == 6
 @group(0) @binding(2) var<storage, read> b: array<f32>;

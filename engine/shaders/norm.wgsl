@@ -11,29 +11,8 @@
 
 #include "reduce.wgsl"
 
-struct Params {
-    rows: u32,
-    cols: u32,
-    x_off: u32,
-    x_stride: u32,
-    y_off: u32,
-    y_stride: u32,
-    w_off: u32,
-    b_off: u32,
-    scale_off: u32,
-    shift_off: u32,
-    // Row stride of the modulation vectors; 0 broadcasts one (scale, shift) pair to every row.
-    mod_stride: u32,
-    // Rows sharing one modulation row (e.g. all tokens of a sequence); ignored when mod_stride = 0.
-    mod_group: u32,
-    eps: f32,
-    // Element of `flags` raised by FLAG.
-    flag_slot: u32,
-    pad1: u32,
-    pad2: u32,
-}
+#params
 
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
 #if AFFINE
