@@ -55,8 +55,14 @@ params! {
 }
 
 /// The flash attention kernel (and its split-KV combine pass).
-pub(crate) const KERNEL: Kernel =
-    Kernel { file: "flash.wgsl", params: Params::LAYOUT, inline_params: true, specializations: keys };
+pub(crate) const KERNEL: Kernel = Kernel {
+    file: "flash.wgsl",
+    params: Params::LAYOUT,
+    // Not inlined: llvmpipe, the one adapter that inlines, never takes this kernel from its fixed
+    // table, and a pipeline per test shape made a cold CI run minutes longer.
+    inline_params: false,
+    specializations: keys,
+};
 
 /// (query rows, keys) per tile for a head_dim bucket: about 24 KiB of workgroup memory for q, K, V
 /// and the probabilities, inside every adapter's 32 KiB (lavapipe, Metal) with room to spare.

@@ -11,8 +11,14 @@ use crate::shader::{Kernel, KernelKey};
 use crate::tuning::{Caps, GemmPath, Tuning};
 
 /// The tiled GEMM kernel (the register kernel's parameter block).
-pub(crate) const KERNEL: Kernel =
-    Kernel { file: "gemm_tiled.wgsl", params: super::spec::Params::LAYOUT, inline_params: true, specializations: keys };
+pub(crate) const KERNEL: Kernel = Kernel {
+    file: "gemm_tiled.wgsl",
+    params: super::spec::Params::LAYOUT,
+    // Not inlined: llvmpipe, the one adapter that inlines, never takes this kernel from its fixed
+    // table, and a pipeline per test shape made a cold CI run minutes longer.
+    inline_params: false,
+    specializations: keys,
+};
 
 /// The tile geometry of a path: a workgroup computes `bm` × `bn` outputs in K steps of `bk`, each
 /// of its invocations `tm` rows × 4 columns.
