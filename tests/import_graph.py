@@ -83,15 +83,20 @@ def modules(src_dir):
     return mods
 
 
-def use_paths(src):
-    """Every absolute-ish path the source names: `crate::a::b`, `super::a`, `self::a`, with
-    `use` groups (`use crate::a::{b, c::D}`) expanded."""
+def use_paths(src, children):
+    """Every path the source names into its crate: `crate::a::b`, `super::a`, `self::a`, and a
+    path that starts with one of the module's `children` (`gemm::Linear`, relative since Rust
+    2018), with `use` groups (`use crate::a::{b, c::D}`) expanded."""
     paths = []
     for m in re.finditer(r"\buse\s+([^;]+);", src):
         paths.extend(expand_group(m.group(1).strip()))
     for m in re.finditer(r"(?<![\w:])((?:crate|super|self)(?:::(?:super|\w+))+)", src):
         paths.append(m.group(1))
-    return paths
+    for c in children:
+        for m in re.finditer(r"(?<![\w:])(" + re.escape(c) + r"(?:::\w+)+)", src):
+            paths.append(m.group(1))
+    return [p if p.split("::")[0] in ("crate", "super", "self") or p.split("::")[0] not in children else "self::" + p
+            for p in paths]
 
 
 def expand_group(tree):
@@ -165,17 +170,11 @@ def graph(crate):
     exports = {m: reexports(t) for m, t in texts.items()}
     edges = set()
     for m, t in texts.items():
-        for p in use_paths(t):
+        children = {k[-1] for k in mods if len(k) == len(m) + 1 and k[: len(m)] == m}
+        for p in use_paths(t, children):
             target = resolve(p, m, mods, exports)
             if target is not None and target != m and target in mods:
-                # A parent naming its own child's item is containment, not an import, when it
-                # only re-exports it; a parent that calls into a child (mod.rs using child::f)
-                # is a real edge and kept.
                 edges.add((m, target))
-    # Re-export lines are not edges (they were followed above).
-    for m, t in texts.items():
-        for name, child in exports[m].items():
-            pass
     names = {m: "/".join(m) if m else "lib" for m in mods}
     return names, edges
 

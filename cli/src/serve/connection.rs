@@ -4,7 +4,6 @@
 //! this thread keeps reading, so pings are answered during long steps.
 
 use super::numpy::{self, get};
-use super::Keys;
 use rmpv::Value;
 use std::collections::VecDeque;
 use std::io::{Read, Write};
@@ -17,6 +16,14 @@ use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::{Message, WebSocket};
 use worldtokens_loader::Rgb8;
 use worldtokens_models::runner::{Metadata, Reply, Request, Runner};
+
+/// Which observation keys feed which input.
+pub struct Keys {
+    /// One per camera, in the package's camera order.
+    pub images: Vec<String>,
+    pub state: String,
+    pub prompt: String,
+}
 
 /// How often a waiting connection looks at its socket (pings) and the shutdown flag.
 const POLL: Duration = Duration::from_millis(20);

@@ -49,14 +49,6 @@ pub struct ServeArgs {
     max_instruction_tokens: usize,
 }
 
-/// Which observation keys feed which input.
-pub struct Keys {
-    /// One per camera, in the package's camera order.
-    pub images: Vec<String>,
-    pub state: String,
-    pub prompt: String,
-}
-
 static STOP: AtomicBool = AtomicBool::new(false);
 
 pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
@@ -91,7 +83,7 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
     if images.len() != cams.len() {
         return Err(format!("{} --image-key given for {} cameras ({})", images.len(), cams.len(), cams.join(", ")));
     }
-    let keys = Keys { images, state: a.state_key.clone(), prompt: a.prompt_key.clone() };
+    let keys = connection::Keys { images, state: a.state_key.clone(), prompt: a.prompt_key.clone() };
     let listener = TcpListener::bind((a.host.as_str(), a.port))
         .map_err(|e| format!("cannot listen on {}:{}: {e}", a.host, a.port))?;
     listener.set_nonblocking(true).map_err(|e| e.to_string())?;
