@@ -4,10 +4,13 @@
 //! pipelines come from the engine's cache, bind groups and the parameter arena are made at build,
 //! and outputs are copied into persistent staging buffers in the same submit.
 
-use crate::engine::{map_read, staging_buffer, Counters, Engine, Health};
+use crate::counters::Counters;
+use crate::engine::Engine;
 use crate::error::{Error, Result};
+use crate::health::Health;
 use crate::shader::KernelKey;
 use crate::tensor::Tensor;
+use crate::transfer::{map_read, staging_buffer};
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Instant;

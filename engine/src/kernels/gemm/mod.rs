@@ -20,7 +20,7 @@ use super::support::{check, f32_only, u32_of};
 use crate::choices::Choice;
 use crate::engine::Engine;
 use crate::error::Result;
-use crate::graph::Recorder;
+use crate::graph::{Recorder, View};
 use crate::rng::SplitMix64;
 use crate::tensor::{DType, Tensor};
 use crate::tuning::{GemmKernel, GemmPath, GemmShape};
@@ -69,17 +69,44 @@ impl<'a> Linear<'a> {
     /// where the tuning keeps norms out of GEMMs). Errors (never panics) on mismatched shapes,
     /// a kernel this device cannot run, or a geometry over the adapter's limits.
     pub fn record(&self, rec: &mut Recorder) -> Result<()> {
-        let Linear { x, w, y, bias, norm, epilogue: ep, batch, euler, kernel } = *self;
-        let batch = batch.as_ref();
-        f32_only(&[(x, "input"), (y, "output")], "linear")?;
         // Without fused norms (the tuning's choice), the norm is its own dispatch into scratch.
-        if let (Some((n, flag)), None, None) = (norm, batch, kernel) {
+        if let (Some((n, flag)), None, None) = (self.norm, self.batch, self.kernel) {
             if !rec.engine().tuning.fuse_norms {
-                let normed = rec.scratch(&[x.rows(), x.cols()])?;
-                super::norm::norm_flagged(rec, n, x, &normed, flag)?;
+                let normed = rec.scratch(&[self.x.rows(), self.x.cols()])?;
+                super::norm::norm_flagged(rec, n, self.x, &normed, flag)?;
                 return Linear { x: &normed, norm: None, ..*self }.record(rec);
             }
         }
+        let dims = self.dims()?;
+        let (m, n, _) = dims;
+        let (ep, w) = (self.epilogue, self.w);
+        let prologue = Prologue { euler: self.euler.is_some(), ..Prologue::of(self.norm) };
+        check(prologue.admits(ep), || format!("linear: {ep:?} cannot go with a fused norm or Euler output"))?;
+        let kernel = self.route(rec.engine(), dims)?;
+        let t = rec.engine().tuning;
+        let xv = rec.view(self.x)?;
+        // The register kernel reads x as vec4 where it can; the tiled kernel stages it element-wise.
+        let xvec = kernel == GemmKernel::Register && xv.off % 4 == 0 && xv.stride % 4 == 0;
+        let (params, bindings, batches) = self.block(rec, dims, xvec)?;
+        let (wdt, bias) = (w.dtype().wdt()?, self.bias.is_some());
+        match kernel {
+            GemmKernel::Tiled(path) => {
+                let (key, grid) = tiled::plan(rec.engine(), path, wdt, bias, ep, prologue, (m, n), batches)?;
+                rec.dispatch(key, &format!("linear_tiled {}", w.name()), &params, bindings, grid)
+            }
+            GemmKernel::Register => {
+                let small = register::small(&t, m);
+                let key = register::key(&t, small, xvec, wdt, bias, ep, prologue);
+                let grid = register::grid(&t, small, (m, n), batches)?;
+                rec.dispatch(key, &format!("linear {}", w.name()), &params, bindings, grid)
+            }
+        }
+    }
+
+    /// (M, N, K) after checking x, W, y, the bias and the epilogue against each other.
+    fn dims(&self) -> Result<(usize, usize, usize)> {
+        let Linear { x, w, y, bias, epilogue: ep, .. } = *self;
+        f32_only(&[(x, "input"), (y, "output")], "linear")?;
         let (m, k) = (x.rows(), x.cols());
         let rows_per_col = if ep.glu { 2 } else { 1 };
         check(w.rows().is_multiple_of(rows_per_col), || {
@@ -110,42 +137,47 @@ impl<'a> Linear<'a> {
             check(b.len() == len, || format!("linear: bias `{}` has {} values, expected {len}", b.name(), b.len()))?;
         }
         check(!(ep.glu && ep.accumulate), || "linear: a gated unit cannot accumulate into its output".into())?;
-        let prologue = Prologue { euler: euler.is_some(), ..Prologue::of(norm) };
-        check(prologue.admits(ep), || format!("linear: {ep:?} cannot go with a fused norm or Euler output"))?;
-        let t = rec.engine().tuning;
-        let small = register::small(&t, m);
-        let chosen = match kernel {
-            Some(k) => k,
-            None => {
-                let shape = GemmShape {
-                    m,
-                    n,
-                    k,
-                    wdt: w.dtype(),
-                    glu: ep.glu,
-                    batches: batch.map_or(1, |b| b.count),
-                    // f32 weights ask for f32 arithmetic: the tuner offers the f16 paths only to
-                    // weights stored in 16 bits, and only when f16 holds every value.
-                    half_ok: w.dtype() != DType::F32 && w.fits_f16(),
-                };
-                // The fixed table's choice (WORLDTOKENS_GEMM's, if set); a weight beyond f16's range
-                // stays off the f16 paths even there.
-                let fixed = match t.tiled.filter(|_| m > t.tiled_min_rows as usize) {
-                    None => GemmKernel::Register,
-                    Some(p) if p != GemmPath::Simt && !w.fits_f16() => GemmKernel::Tiled(GemmPath::Simt),
-                    Some(p) => GemmKernel::Tiled(p),
-                };
-                choose_kernel(rec.engine(), shape, fixed)?
-            }
+        Ok((m, n, k))
+    }
+
+    /// The kernel that records this GEMM: the one it names, else the tuner's choice for its
+    /// shape, else the fixed table's.
+    fn route(&self, engine: &Engine, (m, n, k): (usize, usize, usize)) -> Result<GemmKernel> {
+        if let Some(kernel) = self.kernel {
+            return Ok(kernel);
+        }
+        let (w, t) = (self.w, engine.tuning);
+        let shape = GemmShape {
+            m,
+            n,
+            k,
+            wdt: w.dtype(),
+            glu: self.epilogue.glu,
+            batches: self.batch.map_or(1, |b| b.count),
+            // f32 weights ask for f32 arithmetic: the tuner offers the f16 paths only to weights
+            // stored in 16 bits, and only when f16 holds every value.
+            half_ok: w.dtype() != DType::F32 && w.fits_f16(),
         };
-        let tiled = match chosen {
-            GemmKernel::Register => None,
-            GemmKernel::Tiled(p) => Some(p),
+        // The fixed table's choice (the user's, if named); a weight beyond f16's range stays off
+        // the f16 paths even there.
+        let fixed = match t.tiled.filter(|_| m > t.tiled_min_rows as usize) {
+            None => GemmKernel::Register,
+            Some(p) if p != GemmPath::Simt && !w.fits_f16() => GemmKernel::Tiled(GemmPath::Simt),
+            Some(p) => GemmKernel::Tiled(p),
         };
+        choose_kernel(engine, shape, fixed)
+    }
+
+    /// The parameter block (`gemm_params.wgsl`) and the bindings of this GEMM, and its batch
+    /// count, after checking that every batch, the norm and the Euler target fit.
+    fn block(
+        &self,
+        rec: &mut Recorder,
+        (m, n, k): (usize, usize, usize),
+        xvec: bool,
+    ) -> Result<(Params, Vec<(u32, View)>, u32)> {
+        let Linear { x, w, y, bias, norm, epilogue: ep, batch, euler, .. } = *self;
         let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
-        // The register kernel reads x as vec4 where it can; the tiled kernel stages it element-wise.
-        let xvec = tiled.is_none() && xv.off % 4 == 0 && xv.stride % 4 == 0;
-        let wdt = w.dtype().wdt()?;
         let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
         let mut params = Params {
             m: u32_of(m, "rows")?,
@@ -157,23 +189,8 @@ impl<'a> Linear<'a> {
             w_stride: wv.stride,
             y_off: yv.off,
             y_stride: yv.stride,
-            b_off: 0,
-            nw_off: 0,
-            nb_off: 0,
-            scale_off: 0,
-            shift_off: 0,
-            mod_stride: 0,
             mod_group: 1,
-            eps: 0.0,
-            flag_slot: 0,
-            x_bs: 0,
-            w_bs: 0,
-            y_bs: 0,
-            b_bs: 0,
-            n_bs: 0,
-            e_off: 0,
-            e_stride: 0,
-            e_scale: 0.0,
+            ..bytemuck::Zeroable::zeroed()
         };
         let batches = match batch {
             None => 1,
@@ -183,8 +200,9 @@ impl<'a> Linear<'a> {
                     "linear: a vec4-read x needs a batch stride that is a multiple of 4".into()
                 })?;
                 let last = b.count - 1;
+                let rows_per_col = if ep.glu { 2 } else { 1 };
                 // Every batch inside its tensors' bound windows: checked on the last one.
-                let fits = |view: &crate::graph::View, eb: u64, stride: usize, extent: usize| {
+                let fits = |view: &View, eb: u64, stride: usize, extent: usize| {
                     (view.off as u64 + (last * stride + extent) as u64) * eb <= view.window.1
                 };
                 let what = |t: &Tensor| format!("linear: batch {last} of `{}` lies outside its buffer", t.name());
@@ -207,11 +225,7 @@ impl<'a> Linear<'a> {
                 params.b_bs = u32_of(b.bias, "bias batch stride")?;
                 params.n_bs = u32_of(b.norm, "norm batch stride")?;
                 // Every batch's weights are read: the step's weight traffic counts them all.
-                for (slot, v) in bindings.iter_mut() {
-                    if *slot == 2 {
-                        v.weight_bytes *= b.count as u64;
-                    }
-                }
+                bindings[1].1.weight_bytes *= b.count as u64;
                 u32_of(b.count, "batches")?
             }
         };
@@ -246,17 +260,10 @@ impl<'a> Linear<'a> {
             params.e_scale = eu.dt;
             bindings.push((9, ev));
         }
-        if let Some(path) = tiled {
-            let (key, grid) = tiled::plan(rec.engine(), path, wdt, bias.is_some(), ep, prologue, (m, n), batches)?;
-            let label = format!("linear_tiled {}", w.name());
-            return rec.dispatch(key, &label, &params, bindings, grid);
-        }
-        let key = register::key(&t, small, xvec, wdt, bias.is_some(), ep, prologue);
-        let grid = register::grid(&t, small, (m, n), batches)?;
-        let label = format!("linear {}", w.name());
-        rec.dispatch(key, &label, &params, bindings, grid)
+        Ok((params, bindings, batches))
     }
 }
+
 /// The GEMM kernel for `shape`: the user's, tuned, cached, or `fixed` (`crate::tuner`). A cached
 /// choice this device cannot run (another file's, edited by hand) is ignored.
 fn choose_kernel(engine: &Engine, shape: GemmShape, fixed: GemmKernel) -> Result<GemmKernel> {
