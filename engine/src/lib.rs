@@ -11,6 +11,7 @@ mod health;
 pub mod kernels;
 mod pipelines;
 pub mod probe;
+#[cfg(feature = "testing")]
 pub mod reference;
 pub mod rng;
 pub mod shader;

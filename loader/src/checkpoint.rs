@@ -102,7 +102,7 @@ struct Mapped {
 pub struct Checkpoint {
     files: Vec<Mapped>,
     tensors: HashMap<String, Entry>,
-    /// Refuse non-finite values in [`Checkpoint::expect`] (source packages; see
+    /// Refuse non-finite values in [`Checkpoint::require`] (source packages; see
     /// [`Checkpoint::check_finite`]).
     finite: bool,
 }
@@ -219,7 +219,7 @@ impl Checkpoint {
         Ok(Checkpoint { files, tensors, finite: false })
     }
 
-    /// From now on [`Checkpoint::expect`] (what the models load through) refuses a tensor holding
+    /// From now on [`Checkpoint::require`] (what the models load through) refuses a tensor holding
     /// a NaN or infinity, naming the key and the element. For the weights of source packages, which
     /// nothing has checked before (a converted file was checked by `convert`): the scan reads each
     /// tensor once more, from the page cache the upload has just filled.
@@ -278,7 +278,7 @@ impl Checkpoint {
     }
 
     /// A tensor that must exist with this shape; the error names the key and both shapes.
-    pub fn expect(&self, name: &str, shape: &[usize]) -> Result<TensorData<'_>> {
+    pub fn require(&self, name: &str, shape: &[usize]) -> Result<TensorData<'_>> {
         let t = self
             .get(name)
             .ok_or_else(|| LoadError::Checkpoint(format!("missing tensor `{name}` (expected shape {shape:?})")))?;

@@ -481,9 +481,9 @@ fn checked_checkpoints_refuse_non_finite_tensors_by_key_and_element() {
     let file = dir.join("w.safetensors");
     write_safetensors(&file, "layer.weight", &[1.0, 2.0, f32::NAN, 4.0]);
     let mut ck = Checkpoint::open(&file).unwrap();
-    assert!(ck.expect("layer.weight", &[4]).is_ok(), "unchecked checkpoints (converted files) read as they are");
+    assert!(ck.require("layer.weight", &[4]).is_ok(), "unchecked checkpoints (converted files) read as they are");
     ck.check_finite();
-    let e = ck.expect("layer.weight", &[4]).map(|_| ()).unwrap_err().to_string();
+    let e = ck.require("layer.weight", &[4]).map(|_| ()).unwrap_err().to_string();
     assert!(e.contains("`layer.weight`") && e.contains("at element 2") && e.contains("w.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

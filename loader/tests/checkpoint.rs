@@ -38,14 +38,14 @@ fn single_file_and_folder() {
     );
     for ck in [Checkpoint::open(&dir).unwrap(), Checkpoint::open(&dir.join("model.safetensors")).unwrap()] {
         assert_eq!(ck.names(), ["half", "model.language_model.norm.weight", "model.visual.pos_embed.weight"]);
-        let t = ck.expect("model.visual.pos_embed.weight", &[2, 2]).unwrap();
+        let t = ck.require("model.visual.pos_embed.weight", &[2, 2]).unwrap();
         assert_eq!((t.dtype, t.to_f32().unwrap()), (FileDtype::F32, vec![1.0, 2.0, 3.0, 4.0]));
         assert_eq!(ck.get("model.language_model.norm.weight").unwrap().to_f32().unwrap(), vec![1.5, -2.0, 0.25]);
         assert_eq!(ck.get("half").unwrap().to_f32().unwrap(), vec![3.0, 65504.0]);
 
-        let e = ck.expect("model.visual.blocks.0.attn.qkv.weight", &[3072, 1024]).unwrap_err().to_string();
+        let e = ck.require("model.visual.blocks.0.attn.qkv.weight", &[3072, 1024]).unwrap_err().to_string();
         assert!(e.contains("model.visual.blocks.0.attn.qkv.weight") && e.contains("[3072, 1024]"), "{e}");
-        let e = ck.expect("model.visual.pos_embed.weight", &[2304, 1024]).unwrap_err().to_string();
+        let e = ck.require("model.visual.pos_embed.weight", &[2304, 1024]).unwrap_err().to_string();
         assert!(e.contains("[2, 2]") && e.contains("[2304, 1024]"), "{e}");
     }
 }

@@ -45,7 +45,7 @@ pub fn fuzz_safetensors(data: &[u8]) {
         for name in ck.names() {
             let t = ck.get(name).unwrap();
             let _ = first_non_finite(t.dtype, t.bytes);
-            let _ = ck.expect(name, t.shape);
+            let _ = ck.require(name, t.shape);
             if t.bytes.len() <= 1 << 24 {
                 let _ = t.to_f32();
             }

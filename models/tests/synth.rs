@@ -20,7 +20,7 @@ fn synthesized_checkpoint_loads_and_runs() {
     random_checkpoint(&path, &m, StoreDtype::BF16, 7, &mut |_| {}).unwrap();
     let ck = Arc::new(Checkpoint::open(&path).unwrap());
     for w in &m {
-        let t = ck.expect(&w.key, &w.shape).unwrap();
+        let t = ck.require(&w.key, &w.shape).unwrap();
         assert_eq!(t.dtype, FileDtype::BF16, "{}", w.key);
     }
     each(|e| {

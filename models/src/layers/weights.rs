@@ -157,7 +157,7 @@ impl Weights for Load<'_> {
 
     fn matrix(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
         let key = self.key(name);
-        let t = self.ckpt.expect(&key, shape)?;
+        let t = self.ckpt.require(&key, shape)?;
         let (rows, cols) = (shape[0], shape[1..].iter().product::<usize>());
         // Before any host conversion: a matrix too large for one buffer fails here, naming the limit.
         self.engine.check_fits(&key, &[rows, cols], self.dtype, Some(cols.div_ceil(8) * 8))?;
@@ -181,7 +181,7 @@ impl Weights for Load<'_> {
 
     fn matrix_in(&self, arena: &Tensor, row: usize, name: &str, shape: [usize; 2]) -> Result<Tensor> {
         let key = self.key(name);
-        let t = self.ckpt.expect(&key, &shape)?;
+        let t = self.ckpt.require(&key, &shape)?;
         if shape[1] != arena.cols() || row + shape[0] > arena.rows() {
             return Err(ModelError::Input(format!(
                 "`{key}` {shape:?} does not fit rows {row}.. of `{}` {:?}",
@@ -199,7 +199,7 @@ impl Weights for Load<'_> {
 
     fn f32_in(&self, arena: &Tensor, at: usize, name: &str, len: usize) -> Result<Tensor> {
         let key = self.key(name);
-        let t = self.ckpt.expect(&key, &[len])?;
+        let t = self.ckpt.require(&key, &[len])?;
         let view = Live::elements(arena, at, len)?;
         self.engine.write(&view, &t.to_f32()?)?;
         Ok(view)
@@ -207,14 +207,14 @@ impl Weights for Load<'_> {
 
     fn f32(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
         let key = self.key(name);
-        let t = self.ckpt.expect(&key, shape)?;
+        let t = self.ckpt.require(&key, shape)?;
         self.engine.check_fits(&key, shape, DType::F32, None)?;
         Ok(self.engine.upload_parameter(&key, shape, &t.to_f32()?)?)
     }
 
     fn host(&self, name: &str, shape: &[usize]) -> Result<HostTensor> {
         let key = self.key(name);
-        self.ckpt.expect(&key, shape)?;
+        self.ckpt.require(&key, shape)?;
         Ok(HostTensor { ckpt: self.ckpt.clone(), key })
     }
 
