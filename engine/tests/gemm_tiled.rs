@@ -1,4 +1,4 @@
-//! The tiled GEMM (`kernels::linear_tiled`, shaders/gemm_tiled.wgsl) against the f64 CPU reference,
+//! The tiled GEMM (`kernels::Linear` with a tiled `kernel`, engine/shaders/gemm_tiled.wgsl) against the f64 CPU reference,
 //! in every configuration of `tests/common`, on shapes that are awkward for its tiles (M, N, K not
 //! multiples of the tile or of BK = 16, K below one step, one row), with x and y strided views
 //! whose padding holds NaN sentinels that must be neither read into a result nor written, and y
@@ -27,7 +27,7 @@
 
 mod common;
 
-use common::{assert_close, each, each_device, Setup};
+use common::{assert_close, config_name, each, each_device, Setup};
 use worldtokens_engine::kernels::{self, Activation, Epilogue, GemmPath};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::tuning::GemmKernel;
@@ -186,15 +186,22 @@ fn epilogue(i: usize) -> (bool, Epilogue) {
 #[test]
 fn every_specialization_matches_reference() {
     // Paths are forced here: the hardware-kernels configuration would only repeat `features`.
+    // Every (path, dtype, epilogue) in `features`; in the other configurations every (path,
+    // epilogue) with one dtype each, cycling, so each of them still runs every epilogue and
+    // every dtype of every path (a tiled specialization is a slow compile on llvmpipe: the full
+    // product in all three took 5 of a cold CI's minutes).
     each_device(|e| {
+        let all = config_name(e) == Setup::Features.name();
         let mut rng = SplitMix64::new(31);
         for path in paths(e) {
             let mut case = 0;
-            for dtype in [DType::F32, DType::F16, DType::BF16] {
+            for (di, dtype) in [DType::F32, DType::F16, DType::BF16].into_iter().enumerate() {
                 for i in 0..EPILOGUES {
-                    let shape = SHAPES[case % SHAPES.len()];
-                    // Pad 3 (x rows unaligned) and 4 alternate.
-                    check(e, &mut rng, path, shape, dtype, 3 + case % 2, epilogue(i));
+                    if all || i % 3 == di {
+                        let shape = SHAPES[case % SHAPES.len()];
+                        // Pad 3 (x rows unaligned) and 4 alternate.
+                        check(e, &mut rng, path, shape, dtype, 3 + case % 2, epilogue(i));
+                    }
                     case += 1;
                 }
             }

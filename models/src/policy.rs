@@ -28,12 +28,20 @@ pub struct Policy {
     head: ActionExpert,
 }
 
+/// The initial noise a `seed` means everywhere (`act --seed`, a `seed` in a `runner::Request`,
+/// Python's `seed=`): the first `len` standard normal samples of splitmix64 seeded with it, which
+/// is also the noise the first step of a policy compiled with that seed starts from.
+pub fn seeded_noise(seed: u64, len: usize) -> Vec<f32> {
+    SplitMix64::new(seed).gaussians(len)
+}
+
 /// One observation: the camera views in the package's camera order, the instruction, the state.
 pub struct Observation<'a> {
     pub images: &'a [Rgb8],
     pub instruction: &'a str,
     pub state: Option<&'a [f32]>,
-    /// (H × A) initial noise; `None` draws it from the compiled policy's seeded generator.
+    /// (H × A) initial noise; `None` draws it from the compiled policy's seeded generator (its
+    /// first step's noise is [`seeded_noise`] of `CompileOptions::seed`; each later step draws on).
     pub noise: Option<&'a [f32]>,
 }
 
@@ -486,7 +494,7 @@ impl CompiledPolicy<'_> {
                 Err(ModelError::Input("noise contains NaN or infinity".into()))
             }
             Some(v) => Ok(v.to_vec()),
-            None => Ok((0..n).map(|_| self.rng.gaussian()).collect()),
+            None => Ok(self.rng.gaussians(n)),
         }
     }
 

@@ -5,7 +5,7 @@
 //! Python GIL).
 
 use crate::error::{ModelError, Result};
-use crate::policy::{CompileOptions, CompiledPolicy, Observation, Policy};
+use crate::policy::{seeded_noise, CompileOptions, CompiledPolicy, Observation, Policy};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::mpsc;
@@ -21,8 +21,11 @@ pub struct Request {
     pub images: Vec<Rgb8>,
     pub instruction: String,
     pub state: Option<Vec<f32>>,
-    /// (H × A) explicit initial noise; `None` draws it from the step's seeded generator.
+    /// (H × A) explicit initial noise; `None`: [`seeded_noise`] of `seed` where there is one,
+    /// else the step's own seeded generator.
     pub noise: Option<Vec<f32>>,
+    /// The seed of this request's noise when it brings none (see [`seeded_noise`]).
+    pub seed: Option<u64>,
     /// The dataset whose statistics un-normalize the actions (`None`: the package's default).
     pub unnorm_key: Option<String>,
 }
@@ -207,7 +210,12 @@ fn step<'p>(
         }
     };
     let state = if with_state { req.state.as_deref() } else { None };
-    let obs = Observation { images: &req.images, instruction: &req.instruction, state, noise: req.noise.as_deref() };
+    let seeded = match (&req.noise, req.seed) {
+        (None, Some(seed)) => Some(seeded_noise(seed, head.action_horizon * head.action_dim)),
+        _ => None,
+    };
+    let noise = req.noise.as_deref().or(seeded.as_deref());
+    let obs = Observation { images: &req.images, instruction: &req.instruction, state, noise };
     let chunk = compiled[index].1.act(e, &obs)?;
     let actions = match &req.unnorm_key {
         None => chunk.actions,

@@ -10,7 +10,6 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use std::path::PathBuf;
-use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::DeviceOptions;
 use worldtokens_loader::Rgb8;
 use worldtokens_models::runner::{Options, Reply, Request, Runner};
@@ -97,24 +96,19 @@ impl Policy {
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let m = &self.runner.metadata;
         let (h, a) = (m.action_horizon, m.action_dim);
-        let noise = match (noise, seed) {
-            (Some(n), _) => {
-                if n.shape() != [h, a] {
-                    return Err(PyValueError::new_err(format!("noise must be ({h}, {a}), got {:?}", n.shape())));
-                }
-                Some(n.as_array().iter().copied().collect())
+        let noise = match noise {
+            Some(n) if n.shape() != [h, a] => {
+                return Err(PyValueError::new_err(format!("noise must be ({h}, {a}), got {:?}", n.shape())));
             }
-            (None, Some(s)) => {
-                let mut rng = SplitMix64::new(s);
-                Some((0..h * a).map(|_| rng.gaussian()).collect())
-            }
-            (None, None) => None,
+            Some(n) => Some(n.as_array().iter().copied().collect()),
+            None => None,
         };
         let request = Request {
             images: self::images(images)?,
             instruction,
             state: state.map(|s| s.as_array().to_vec()),
             noise,
+            seed,
             unnorm_key,
         };
         let runner = &self.runner;

@@ -238,7 +238,7 @@ fn openpi(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, obs: &Value) 
     let state = get(obs, &s.keys.state).map(|v| vector(v, &s.keys.state)).transpose()?;
     let noise = get(obs, "noise").map(|v| noise(v, &s.runner.metadata)).transpose()?;
     let unnorm_key = get(obs, "unnorm_key").and_then(Value::as_str).map(str::to_string);
-    let req = Request { images, instruction, state, noise, unnorm_key };
+    let req = Request { images, instruction, state, noise, seed: None, unnorm_key };
     run(ws, s, queued, req)
 }
 
@@ -301,6 +301,7 @@ fn starvla_infer(
             instruction: instruction.to_string(),
             state,
             noise: None,
+            seed: None,
             unnorm_key: unnorm_key.clone(),
         };
         let r = run(ws, s, queued, req)?;
