@@ -12,7 +12,7 @@ use clap::Args;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
-use worldtokens_engine::{DeviceOptions, Engine};
+use worldtokens_engine::{DeviceOptions, Engine, F16Range, GraphStats, TuningReport};
 use worldtokens_loader::limits;
 use worldtokens_loader::package::read_through;
 use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
@@ -71,6 +71,62 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// Bench a policy; with `detail` (`worldtokens tune`), the kernel choice of every shape too.
 pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), String> {
+    let m = measure(opts, a)?;
+    if a.json {
+        return print_json(&m, a);
+    }
+    print_text(&m, a, detail);
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct ColdStart {
+    device: f64,
+    load: f64,
+    compile: f64,
+    first_step: f64,
+    total: f64,
+    read_weights: f64,
+}
+
+#[derive(Serialize)]
+struct Host {
+    prepare: f64,
+    encode: f64,
+    submit: f64,
+}
+
+/// What one bench run measured, for either report.
+struct Measured {
+    label: String,
+    random: bool,
+    architecture: String,
+    /// `Gpu::describe`'s line, and the adapter's parts for JSON.
+    adapter: String,
+    adapter_name: String,
+    backend: String,
+    device_type: String,
+    driver: String,
+    dtype: &'static str,
+    steps: usize,
+    horizon: usize,
+    action_dim: usize,
+    cold: ColdStart,
+    weight_bytes: u64,
+    /// Each timed step's milliseconds, in order and sorted, and their median.
+    totals: Vec<f64>,
+    sorted: Vec<f64>,
+    median: f64,
+    /// The GPU split's medians (VLM, adapter, head), where the adapter has timestamps.
+    split: Option<[(&'static str, Option<f64>); 3]>,
+    host: Host,
+    stats: GraphStats,
+    choices: TuningReport,
+    weights: F16Range,
+}
+
+/// Load, compile and time the policy by the protocol.
+fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
     let err = |e: &dyn std::fmt::Display| e.to_string();
     if a.iters == 0 {
         return Err("--iters must be at least 1".into());
@@ -173,133 +229,147 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), Stri
     };
     let split = [("vlm", region(&["vision", "text"])), ("adapter", region(&["adapter"])), ("head", region(&["head"]))];
     let [prepare, encode, submit] = host.map(|mut v| median(&mut v));
-    let stats = compiled.stats();
-    let choices = e.tuning_report();
     let info = &e.gpu.info;
-    let arch = format!("{:?}", policy.config().architecture);
-    if a.json {
-        #[derive(Serialize)]
-        struct ColdStart {
-            device: f64,
-            load: f64,
-            compile: f64,
-            first_step: f64,
-            total: f64,
-            read_weights: f64,
-        }
-        #[derive(Serialize)]
-        struct Steps<'a> {
-            median: f64,
-            p10: f64,
-            p90: f64,
-            max: f64,
-            samples: &'a [f64],
-        }
-        #[derive(Serialize)]
-        struct Host {
-            prepare: f64,
-            encode: f64,
-            submit: f64,
-        }
-        #[derive(Serialize)]
-        struct GraphShape {
-            dispatches: usize,
-            compute_passes: usize,
-            submits: usize,
-            weight_bytes: u64,
-        }
-        /// The GPU split's medians, or why there is none.
-        #[derive(Serialize)]
-        #[serde(untagged)]
-        enum Split {
-            Unavailable(&'static str),
-            Medians(Fields<&'static str, f64>),
-        }
-        #[derive(Serialize)]
-        struct Out<'a> {
-            model: &'a str,
-            random_weights: bool,
-            architecture: String,
-            adapter: &'a str,
-            backend: String,
-            device_type: String,
-            driver: String,
-            dtype: &'a str,
-            views: usize,
-            image_size: [usize; 2],
-            steps: usize,
-            action_horizon: usize,
-            action_dim: usize,
-            cache_conditioning: bool,
-            warmup: usize,
-            iters: usize,
-            cold_start_ms: ColdStart,
-            weight_file_bytes: u64,
-            step_ms: Steps<'a>,
-            gpu_split_ms: Split,
-            host_ms: Host,
-            per_step: GraphShape,
-            actions_per_second: f64,
-            chunks_per_second: f64,
-            kernel_choices: crate::kernel_report::ChoicesJson,
-        }
-        let gpu_split_ms = if regions.is_empty() {
-            Split::Unavailable("unavailable (the adapter has no timestamp queries)")
-        } else {
-            Split::Medians(Fields(split.iter().filter_map(|(n, v)| v.map(|v| (*n, v))).collect()))
-        };
-        return json::print(&Out {
-            model: &label,
-            random_weights: random,
-            architecture: arch,
-            adapter: &info.name,
-            backend: format!("{:?}", info.backend),
-            device_type: format!("{:?}", info.device_type),
-            driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
-            dtype: dtype.name(),
-            views: a.views,
-            image_size: [a.image_size.0, a.image_size.1],
-            steps,
-            action_horizon: horizon,
-            action_dim,
-            cache_conditioning: !a.no_cache_conditioning,
-            warmup: a.warmup,
-            iters: a.iters,
-            cold_start_ms: ColdStart {
-                device: device_ms,
-                load: load_ms,
-                compile: compile_ms,
-                first_step: first_ms,
-                total: device_ms + load_ms + compile_ms + first_ms,
-                read_weights: read_ms,
-            },
-            weight_file_bytes: weight_bytes,
-            step_ms: Steps {
-                median: med,
-                p10: quantile(&sorted, 0.1),
-                p90: quantile(&sorted, 0.9),
-                max: *sorted.last().expect("iters ≥ 1"),
-                samples: &totals,
-            },
-            gpu_split_ms,
-            host_ms: Host { prepare, encode, submit },
-            per_step: GraphShape {
-                dispatches: stats.dispatches,
-                compute_passes: stats.compute_passes,
-                submits: stats.submits,
-                weight_bytes: stats.weight_bytes,
-            },
-            actions_per_second: horizon as f64 / (med / 1e3),
-            chunks_per_second: 1e3 / med,
-            kernel_choices: crate::kernel_report::json(&choices, &e.weights_f16_range()),
-        });
+    Ok(Measured {
+        label,
+        random,
+        architecture: format!("{:?}", policy.config().architecture),
+        adapter: e.gpu.describe(),
+        adapter_name: info.name.clone(),
+        backend: format!("{:?}", info.backend),
+        device_type: format!("{:?}", info.device_type),
+        driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
+        dtype: dtype.name(),
+        steps,
+        horizon,
+        action_dim,
+        cold: ColdStart {
+            device: device_ms,
+            load: load_ms,
+            compile: compile_ms,
+            first_step: first_ms,
+            total: device_ms + load_ms + compile_ms + first_ms,
+            read_weights: read_ms,
+        },
+        weight_bytes,
+        totals,
+        sorted,
+        median: med,
+        split: (!regions.is_empty()).then_some(split),
+        host: Host { prepare, encode, submit },
+        stats: compiled.stats(),
+        choices: e.tuning_report(),
+        weights: e.weights_f16_range(),
+    })
+}
+
+/// The JSON report (fields documented in docs/CLI.md).
+fn print_json(m: &Measured, a: &BenchArgs) -> Result<(), String> {
+    #[derive(Serialize)]
+    struct Steps<'a> {
+        median: f64,
+        p10: f64,
+        p90: f64,
+        max: f64,
+        samples: &'a [f64],
     }
-    println!("worldtokens bench — {label}{}", if random { " (RANDOM weights)" } else { "" });
-    println!("adapter      {}", e.gpu.describe());
-    println!("kernels      {}", crate::kernel_report::summary(&choices));
+    #[derive(Serialize)]
+    struct GraphShape {
+        dispatches: usize,
+        compute_passes: usize,
+        submits: usize,
+        weight_bytes: u64,
+    }
+    /// The GPU split's medians, or why there is none.
+    #[derive(Serialize)]
+    #[serde(untagged)]
+    enum Split {
+        Unavailable(&'static str),
+        Medians(Fields<&'static str, f64>),
+    }
+    #[derive(Serialize)]
+    struct Out<'a> {
+        model: &'a str,
+        random_weights: bool,
+        architecture: String,
+        adapter: &'a str,
+        backend: String,
+        device_type: String,
+        driver: String,
+        dtype: &'a str,
+        views: usize,
+        image_size: [usize; 2],
+        steps: usize,
+        action_horizon: usize,
+        action_dim: usize,
+        cache_conditioning: bool,
+        warmup: usize,
+        iters: usize,
+        cold_start_ms: &'a ColdStart,
+        weight_file_bytes: u64,
+        step_ms: Steps<'a>,
+        gpu_split_ms: Split,
+        host_ms: &'a Host,
+        per_step: GraphShape,
+        actions_per_second: f64,
+        chunks_per_second: f64,
+        kernel_choices: crate::kernel_report::ChoicesJson,
+    }
+    let gpu_split_ms = match &m.split {
+        None => Split::Unavailable("unavailable (the adapter has no timestamp queries)"),
+        Some(split) => Split::Medians(Fields(split.iter().filter_map(|(n, v)| v.map(|v| (*n, v))).collect())),
+    };
+    let (sorted, med, horizon, stats) = (&m.sorted, m.median, m.horizon, &m.stats);
+    json::print(&Out {
+        model: &m.label,
+        random_weights: m.random,
+        architecture: m.architecture.clone(),
+        adapter: &m.adapter_name,
+        backend: m.backend.clone(),
+        device_type: m.device_type.clone(),
+        driver: m.driver.clone(),
+        dtype: m.dtype,
+        views: a.views,
+        image_size: [a.image_size.0, a.image_size.1],
+        steps: m.steps,
+        action_horizon: horizon,
+        action_dim: m.action_dim,
+        cache_conditioning: !a.no_cache_conditioning,
+        warmup: a.warmup,
+        iters: a.iters,
+        cold_start_ms: &m.cold,
+        weight_file_bytes: m.weight_bytes,
+        step_ms: Steps {
+            median: med,
+            p10: quantile(sorted, 0.1),
+            p90: quantile(sorted, 0.9),
+            max: *sorted.last().expect("iters ≥ 1"),
+            samples: &m.totals,
+        },
+        gpu_split_ms,
+        host_ms: &m.host,
+        per_step: GraphShape {
+            dispatches: stats.dispatches,
+            compute_passes: stats.compute_passes,
+            submits: stats.submits,
+            weight_bytes: stats.weight_bytes,
+        },
+        actions_per_second: horizon as f64 / (med / 1e3),
+        chunks_per_second: 1e3 / med,
+        kernel_choices: crate::kernel_report::json(&m.choices, &m.weights),
+    })
+}
+
+/// The text report.
+fn print_text(m: &Measured, a: &BenchArgs, detail: bool) {
+    let (sorted, med, c, stats) = (&m.sorted, m.median, &m.cold, &m.stats);
+    let (horizon, action_dim, steps) = (m.horizon, m.action_dim, m.steps);
+    println!("worldtokens bench — {}{}", m.label, if m.random { " (RANDOM weights)" } else { "" });
+    println!("adapter      {}", m.adapter);
+    println!("kernels      {}", crate::kernel_report::summary(&m.choices));
     if detail {
-        crate::kernel_report::table(&choices).iter().for_each(|l| println!("{l}"));
-        if let Some(w) = crate::kernel_report::weights_line(&e.weights_f16_range()) {
+        crate::kernel_report::table(&m.choices).iter().for_each(|l| println!("{l}"));
+        if let Some(w) = crate::kernel_report::weights_line(&m.weights) {
             println!("weights      {w}");
         }
     }
@@ -308,32 +378,39 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), Stri
         a.views,
         a.image_size.0,
         a.image_size.1,
-        dtype.name(),
+        m.dtype,
         if a.no_cache_conditioning { "recomputed every step" } else { "cached" }
     );
     println!(
-        "cold start   device {device_ms:.0} ms, load + upload {load_ms:.0} ms, compile {compile_ms:.0} ms, first step {first_ms:.0} ms"
+        "cold start   device {:.0} ms, load + upload {:.0} ms, compile {:.0} ms, first step {:.0} ms",
+        c.device, c.load, c.compile, c.first_step
     );
     println!(
-        "load         {:.2}× the time to read the {:.1} MB of weight files ({read_ms:.0} ms, page cache warm for both)",
-        load_ms / read_ms.max(1e-3),
-        weight_bytes as f64 / 1e6
+        "load         {:.2}× the time to read the {:.1} MB of weight files ({:.0} ms, page cache warm for both)",
+        c.load / c.read_weights.max(1e-3),
+        m.weight_bytes as f64 / 1e6,
+        c.read_weights
     );
     println!(
         "steady state median {med:.1} ms  p10 {:.1}  p90 {:.1}  max {:.1}  ({} iterations after {} warm-up)",
-        quantile(&sorted, 0.1),
-        quantile(&sorted, 0.9),
+        quantile(sorted, 0.1),
+        quantile(sorted, 0.9),
         sorted.last().expect("iters ≥ 1"),
         a.iters,
         a.warmup
     );
-    if regions.is_empty() {
-        println!("split        unavailable (the adapter has no timestamp queries)");
-    } else {
-        let parts: Vec<String> = split.iter().filter_map(|(n, v)| v.map(|v| format!("{n} {v:.1} ms"))).collect();
-        println!("split (GPU)  {}", parts.join(", "));
+    match &m.split {
+        None => println!("split        unavailable (the adapter has no timestamp queries)"),
+        Some(split) => {
+            let parts: Vec<String> = split.iter().filter_map(|(n, v)| v.map(|v| format!("{n} {v:.1} ms"))).collect();
+            println!("split (GPU)  {}", parts.join(", "));
+        }
     }
-    println!("host (CPU)   prepare inputs {prepare:.2} ms, encode {encode:.2} ms, submit {submit:.2} ms (medians)");
+    let h = &m.host;
+    println!(
+        "host (CPU)   prepare inputs {:.2} ms, encode {:.2} ms, submit {:.2} ms (medians)",
+        h.prepare, h.encode, h.submit
+    );
     println!(
         "per step     {} dispatches, {} compute pass(es), {} submit; {:.1} MB of weights read",
         stats.dispatches,
@@ -342,7 +419,6 @@ pub fn run(opts: &DeviceOptions, a: &BenchArgs, detail: bool) -> Result<(), Stri
         stats.weight_bytes as f64 / 1e6
     );
     println!("throughput   {:.1} actions/s ({:.2} chunks/s)", horizon as f64 / (med / 1e3), 1e3 / med);
-    Ok(())
 }
 
 #[cfg(test)]
