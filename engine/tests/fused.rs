@@ -13,7 +13,7 @@
 
 mod common;
 
-use common::{assert_allclose, assert_close, each};
+use common::{assert_allclose, assert_close, each, each_device};
 use worldtokens_engine::kernels::{
     self, Activation, Attention, Epilogue, FiniteFlag, GemmPath, HeadNorm, Mask, Modulation, Norm, NormKind, QProj,
     QkPrep,
@@ -209,8 +209,9 @@ fn gemm_with_a_fused_norm_matches_reference() {
 #[test]
 fn tiled_gemm_with_a_fused_norm_matches_reference() {
     // The hardware GEMM's norm prologue (its SIMT path and the cooperative path's twin): rows on
-    // both sides of its 128- and 64-row tiles, K past several 16-wide steps and ragged.
-    each(|e| {
+    // both sides of its 128- and 64-row tiles, K past several 16-wide steps and ragged. Paths are
+    // forced, so the hardware-kernels configuration would only repeat `features`.
+    each_device(|e| {
         let mut rng = SplitMix64::new(24);
         let shapes = [(3, 37, 20), (70, 100, 65), (130, 33, 9)];
         let pres = [Pre::LayerAffine, Pre::Rms, Pre::AdaLn(1), Pre::LayerPlain];
