@@ -140,18 +140,15 @@ fn check_on(
         let flag = Some(FiniteFlag { flags: &flags, slot: 1 });
         match (&norm, path) {
             (None, None) => {
-                kernels::Linear { bias: bias, epilogue: ep, ..kernels::Linear::new(&xt, &wt, &y) }.record(r).unwrap()
+                kernels::Linear { bias, epilogue: ep, ..kernels::Linear::new(&xt, &wt, &y) }.record(r).unwrap()
             }
-            (Some(nm), None) => kernels::Linear {
-                bias: bias,
-                norm: Some((nm, flag)),
-                epilogue: ep,
-                ..kernels::Linear::new(&xt, &wt, &y)
+            (Some(nm), None) => {
+                kernels::Linear { bias, norm: Some((nm, flag)), epilogue: ep, ..kernels::Linear::new(&xt, &wt, &y) }
+                    .record(r)
+                    .unwrap()
             }
-            .record(r)
-            .unwrap(),
             (None, Some(p)) => kernels::Linear {
-                bias: bias,
+                bias,
                 epilogue: ep,
                 kernel: Some(GemmKernel::Tiled(p)),
                 ..kernels::Linear::new(&xt, &wt, &y)
@@ -159,7 +156,7 @@ fn check_on(
             .record(r)
             .unwrap(),
             (Some(nm), Some(p)) => kernels::Linear {
-                bias: bias,
+                bias,
                 norm: Some((nm, flag)),
                 epilogue: ep,
                 kernel: Some(GemmKernel::Tiled(p)),

@@ -77,10 +77,9 @@ fn tiles(db: u32) -> (u32, u32) {
 /// The q projection's part of a specialization: (weight dtype, modulated, flagged).
 type QKey = Option<(u32, bool, bool)>;
 
-/// Key splits the tuner may try (`SPLIT`): each one more dispatch (the combine pass).
-
-/// The splits worth measuring for a shape: where its query blocks × heads leave a large GPU
-/// (over 100 compute units) mostly idle, and each split would still walk at least two key tiles.
+/// The key splits (`SPLIT`; each costs one more dispatch, the combine pass) worth measuring for
+/// a shape: where its query blocks × heads leave a large GPU (over 100 compute units) mostly
+/// idle, and each split would still walk at least two key tiles.
 pub(super) fn split_candidates(sq: usize, skv: usize, heads: usize, head_dim: usize) -> Vec<u32> {
     let (bq, bk) = tiles(bucket(head_dim));
     let workgroups = sq.div_ceil(bq as usize) * heads;

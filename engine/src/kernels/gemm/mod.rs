@@ -26,6 +26,9 @@ use crate::tensor::{DType, Tensor};
 use crate::tuning::{GemmKernel, GemmPath, GemmShape};
 use spec::{Params, Prologue};
 
+/// A dispatch's bindings: (slot, view).
+type Bindings = Vec<(u32, View)>;
+
 /// One GEMM, `y = act(norm(x)·Wᵀ + b)` (or `y +=` with `epilogue.accumulate`), described once
 /// and recorded with [`Linear::record`]. Start from [`Linear::new`] and set what the layer
 /// fuses with struct update syntax:
@@ -175,7 +178,7 @@ impl<'a> Linear<'a> {
         rec: &mut Recorder,
         (m, n, k): (usize, usize, usize),
         xvec: bool,
-    ) -> Result<(Params, Vec<(u32, View)>, u32)> {
+    ) -> Result<(Params, Bindings, u32)> {
         let Linear { x, w, y, bias, norm, epilogue: ep, batch, euler, .. } = *self;
         let (xv, wv, yv) = (rec.view(x)?, rec.view(w)?, rec.view(y)?);
         let mut bindings = vec![(1, xv.clone()), (2, wv.clone()), (3, yv.clone())];
