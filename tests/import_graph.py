@@ -3,7 +3,7 @@
 paths; fails (exit 1) when files of one crate import each other in a circle.
 
     python3 tests/import_graph.py                 # check every crate, print each one's layer order
-    python3 tests/import_graph.py --dot engine    # the engine's graph in Graphviz (docs/imports.svg)
+    python3 tests/import_graph.py --dot engine | tred | dot -Tsvg > docs/engine-imports.svg
 
 A file is a node. An edge a -> b means a names an item of b: `use crate::b::X`, `crate::b::X` in
 code, or `super::X` / `self::X` resolved from a's module. A path that ends at a module which only
