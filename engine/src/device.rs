@@ -108,9 +108,14 @@ fn type_rank(t: wgpu::DeviceType, software: bool) -> u32 {
     }
 }
 
-/// The adapter the engine would pick for these options, without opening it.
+/// The adapter the engine would pick for these options (unset fields from the environment), without
+/// opening it.
 pub fn select_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
-    let opts = &opts.with_environment()?;
+    pick_adapter(&opts.with_environment()?)
+}
+
+/// [`select_adapter`] for options whose environment is already applied.
+fn pick_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
     let adapters = enumerate(opts.backends);
     let name = opts.adapter_name.clone().map(|s| s.to_lowercase());
     let seen: Vec<String> = adapters
@@ -154,9 +159,15 @@ pub fn select_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
 }
 
 impl Gpu {
-    /// Select an adapter and open a device with its real limits.
+    /// Select an adapter and open a device with its real limits (unset options from the
+    /// environment).
     pub fn new(opts: &DeviceOptions) -> Result<Gpu> {
-        let adapter = select_adapter(opts)?;
+        Gpu::open(&opts.with_environment()?)
+    }
+
+    /// [`Gpu::new`] for options whose environment is already applied (`Engine::new`).
+    pub(crate) fn open(opts: &DeviceOptions) -> Result<Gpu> {
+        let adapter = pick_adapter(opts)?;
         let info = adapter.get_info();
         let adapter_features = adapter.features();
         let features =

@@ -34,7 +34,7 @@ pub struct Engine {
 impl Engine {
     pub fn new(opts: &DeviceOptions) -> Result<Engine> {
         let opts = &opts.with_environment()?;
-        let gpu = Gpu::new(opts)?;
+        let gpu = Gpu::open(opts)?;
         let caps = Caps {
             subgroups: gpu.has(wgpu::Features::SUBGROUP),
             timestamps: gpu.has(wgpu::Features::TIMESTAMP_QUERY),

@@ -51,7 +51,7 @@ impl PipelineCache {
                     // A block the shader cannot take as a constant (no WGSL literal for a value, or
                     // its compiler folds the constant expressions and one overflows or divides by
                     // zero for these values) is bound.
-                    let source = key.source_with(ParamsDecl::Inline(params))?;
+                    let source = key.source_inlined(params)?;
                     let compiled = source.and_then(|s| compile(c, key, s).ok());
                     cache.insert(entry, compiled.clone());
                     compiled
@@ -66,10 +66,7 @@ impl PipelineCache {
             return Ok((p.clone(), true));
         }
         let decl = if binding == ParamsBinding::Uniform { ParamsDecl::Uniform } else { ParamsDecl::Storage };
-        let source = key.source_with(decl)?.ok_or_else(|| Error::Shader {
-            kernel: key.to_string(),
-            message: "a bound parameter block always has a declaration".into(),
-        })?;
+        let source = key.source_with(decl)?;
         let pipeline = compile(c, key, source)?;
         cache.insert(key.clone(), pipeline.clone());
         Ok((pipeline, true))

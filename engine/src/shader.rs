@@ -5,7 +5,7 @@
 //! `#if / #elif / #else / #endif` over expressions of the form `NAME`, `NAME == N`, `NAME != N`
 //! joined by `||` or `&&`, substitutes each define as a whole-word integer literal, and writes the
 //! kernel's parameter block where a file says `#params`: the WGSL struct generated from the
-//! launcher's Rust declaration (`params!`), bound as the engine binds it ([`ParamsDecl`]). The
+//! launcher's Rust declaration (`params!`), bound as the engine binds it ([`ParamsDecl`], or a constant). The
 //! (kernel, defines) pair is the pipeline cache key.
 
 use crate::error::{Error, Result};
@@ -72,15 +72,14 @@ pub struct Kernel {
     pub specializations: fn(&Tuning, &Caps) -> Vec<KernelKey>,
 }
 
-/// How a specialization's source declares its parameter block.
-#[derive(Clone, Copy, Debug)]
-pub enum ParamsDecl<'a> {
-    /// `var<uniform> p: Params` at binding 0.
+/// How a specialization's source binds its parameter block at `@group(0) @binding(0)` (the third
+/// way, a constant, is [`KernelKey::source_inlined`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ParamsDecl {
+    /// `var<uniform> p: Params`.
     Uniform,
-    /// `var<storage, read> p: Params` at binding 0.
+    /// `var<storage, read> p: Params`.
     Storage,
-    /// `const p = Params(..)` of these bytes' values: nothing is bound at 0.
-    Inline(&'a [u8]),
 }
 
 /// A kernel plus the defines that specialize it. Defines are kept sorted so equal
@@ -129,23 +128,28 @@ impl KernelKey {
 
     /// The specialized WGSL text, its parameter block a uniform binding.
     pub fn source(&self) -> Result<String> {
-        self.source_with(ParamsDecl::Uniform)?.ok_or_else(|| unreachable_inline(self))
+        self.source_with(ParamsDecl::Uniform)
     }
 
-    /// The specialized WGSL text with its parameter block declared as `decl` says; None where
-    /// `ParamsDecl::Inline`'s values cannot be written as WGSL literals.
-    pub fn source_with(&self, decl: ParamsDecl) -> Result<Option<String>> {
-        let block = match decl {
-            ParamsDecl::Uniform => Some("@group(0) @binding(0) var<uniform> p: Params;".to_string()),
-            ParamsDecl::Storage => Some("@group(0) @binding(0) var<storage, read> p: Params;".to_string()),
-            ParamsDecl::Inline(bytes) => {
-                self.kernel.params.literals(bytes).map(|v| format!("const p = Params({});", v.join(", ")))
-            }
-        };
-        let Some(block) = block else { return Ok(None) };
-        let params = format!("{}{block}\n", self.kernel.params.wgsl_struct());
+    /// The specialized WGSL text with its parameter block bound as `decl` says.
+    pub fn source_with(&self, decl: ParamsDecl) -> Result<String> {
+        self.expand(match decl {
+            ParamsDecl::Uniform => "@group(0) @binding(0) var<uniform> p: Params;",
+            ParamsDecl::Storage => "@group(0) @binding(0) var<storage, read> p: Params;",
+        })
+    }
+
+    /// The specialized WGSL text with its parameter block the constant `p` of these bytes'
+    /// values (nothing bound at 0); None where a value has no WGSL literal.
+    pub fn source_inlined(&self, params: &[u8]) -> Result<Option<String>> {
+        let Some(values) = self.kernel.params.literals(params) else { return Ok(None) };
+        self.expand(&format!("const p = Params({});", values.join(", "))).map(Some)
+    }
+
+    /// The preprocessed text, `#params` being the generated struct and then `declaration`.
+    fn expand(&self, declaration: &str) -> Result<String> {
+        let params = format!("{}{declaration}\n", self.kernel.params.wgsl_struct());
         preprocess(self.shader, &self.defines, &params)
-            .map(Some)
             .map_err(|message| Error::Shader { kernel: self.to_string(), message })
     }
 }
@@ -275,10 +279,6 @@ fn substitute(line: &str, defines: &[(&str, u32)], out: &mut String) {
             i += ch.len_utf8();
         }
     }
-}
-
-fn unreachable_inline(key: &KernelKey) -> Error {
-    Error::Shader { kernel: key.to_string(), message: "a uniform parameter block always has a declaration".into() }
 }
 
 #[cfg(test)]

@@ -24,7 +24,7 @@ use crate::graph::{Recorder, View};
 use crate::rng::SplitMix64;
 use crate::tensor::{DType, Tensor};
 use crate::tuning::{GemmKernel, GemmPath, GemmShape};
-use spec::{Params, Prologue};
+use spec::{Params, Prologue, Variant};
 
 /// A dispatch's bindings: (slot, view).
 type Bindings = Vec<(u32, View)>;
@@ -91,15 +91,15 @@ impl<'a> Linear<'a> {
         // The register kernel reads x as vec4 where it can; the tiled kernel stages it element-wise.
         let xvec = kernel == GemmKernel::Register && xv.off % 4 == 0 && xv.stride % 4 == 0;
         let (params, bindings, batches) = self.block(rec, dims, xvec)?;
-        let (wdt, bias) = (w.dtype().wdt()?, self.bias.is_some());
+        let variant = Variant { wdt: w.dtype().wdt()?, bias: self.bias.is_some(), norm: prologue, ep };
         match kernel {
             GemmKernel::Tiled(path) => {
-                let (key, grid) = tiled::plan(rec.engine(), path, wdt, bias, ep, prologue, (m, n), batches)?;
+                let (key, grid) = tiled::plan(rec.engine(), path, variant, (m, n), batches)?;
                 rec.dispatch(key, &format!("linear_tiled {}", w.name()), &params, bindings, grid)
             }
             GemmKernel::Register => {
                 let small = register::small(&t, m);
-                let key = register::key(&t, small, xvec, wdt, bias, ep, prologue);
+                let key = register::key(&t, small, xvec, variant);
                 let grid = register::grid(&t, small, (m, n), batches)?;
                 rec.dispatch(key, &format!("linear {}", w.name()), &params, bindings, grid)
             }

@@ -3,9 +3,9 @@
 //! split-K form (row groups of 8, each group's invocations splitting K), which reads every weight
 //! once per dispatch.
 
-use super::spec::{Epilogue, Prologue};
+use super::spec::Variant;
 use crate::error::Result;
-use crate::kernels::support::{u32_of, Activation};
+use crate::kernels::support::u32_of;
 use crate::shader::{Kernel, KernelKey};
 use crate::tuning::{Caps, Tuning};
 
@@ -21,58 +21,24 @@ pub(super) fn small(t: &Tuning, m: usize) -> bool {
     m <= SMALL_M * t.gemv_groups as usize
 }
 
-pub(super) fn key(
-    t: &Tuning,
-    small: bool,
-    xvec: bool,
-    wdt: u32,
-    bias: bool,
-    ep: Epilogue,
-    norm: Prologue,
-) -> KernelKey {
+pub(super) fn key(t: &Tuning, small: bool, xvec: bool, v: Variant) -> KernelKey {
     let (wg, rows, groups) = if small { (t.gemv_wg, 0, t.gemv_groups) } else { (t.gemm_wg, t.gemm_rows, 1) };
-    KernelKey::new(
-        &KERNEL,
-        &[
-            ("WG", wg),
-            ("ROWS", rows),
-            ("RG", groups),
-            ("SMALL", small as u32),
-            ("XVEC", xvec as u32),
-            ("WDT", wdt),
-            ("BIAS", bias as u32),
-            ("ACT", ep.act.id()),
-            ("ACCUM", ep.accumulate as u32),
-            ("GLU", ep.glu as u32),
-            ("W_BINDING", 2),
-        ]
-        .into_iter()
-        .chain(norm.defines())
-        .collect::<Vec<_>>(),
-    )
+    let defines: Vec<(&str, u32)> =
+        [("WG", wg), ("ROWS", rows), ("RG", groups), ("SMALL", small as u32), ("XVEC", xvec as u32)]
+            .into_iter()
+            .chain(v.defines())
+            .collect();
+    KernelKey::new(&KERNEL, &defines)
 }
 
 pub(crate) fn keys(t: &Tuning, _: &Caps) -> Vec<KernelKey> {
-    let mut v = Vec::new();
+    let mut keys = Vec::new();
     for small in [false, true] {
-        for wdt in 0..3 {
-            for bias in [false, true] {
-                for xvec in [false, true] {
-                    for norm in Prologue::all() {
-                        for act in Activation::ALL {
-                            for (accumulate, glu) in [(false, false), (true, false), (false, true)] {
-                                let ep = Epilogue { act, accumulate, glu };
-                                if norm.admits(ep) {
-                                    v.push(key(t, small, xvec, wdt, bias, ep, norm));
-                                }
-                            }
-                        }
-                    }
-                }
-            }
+        for xvec in [false, true] {
+            keys.extend(Variant::all().into_iter().map(|v| key(t, small, xvec, v)));
         }
     }
-    v
+    keys
 }
 
 /// The grid of `m` × `n` outputs, `batches` of them.

@@ -147,3 +147,52 @@ impl Prologue {
         (self.kind == 0 || !ep.accumulate) && (!self.euler || (!ep.accumulate && !ep.glu))
     }
 }
+
+/// What a GEMM specialization fuses, whichever kernel runs it: the weight's storage dtype, a
+/// bias, the prologue (norm, Euler output) and the epilogue.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Variant {
+    /// The shader's WDT (0 f32, 1 f16, 2 bf16).
+    pub wdt: u32,
+    pub bias: bool,
+    pub norm: Prologue,
+    pub ep: Epilogue,
+}
+
+impl Variant {
+    /// Every variant the models can record: each dtype, with and without a bias, each prologue
+    /// of [`Prologue::all`] with each epilogue it admits (a gated unit overwrites its output, a
+    /// layer after a norm never accumulates).
+    pub(crate) fn all() -> Vec<Variant> {
+        let mut v = Vec::new();
+        for wdt in 0..3 {
+            for bias in [false, true] {
+                for norm in Prologue::all() {
+                    for act in Activation::ALL {
+                        for (accumulate, glu) in [(false, false), (true, false), (false, true)] {
+                            let ep = Epilogue { act, accumulate, glu };
+                            if norm.admits(ep) {
+                                v.push(Variant { wdt, bias, norm, ep });
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    /// Its shader defines, the same for both GEMM kernels (W bound at 2).
+    pub(crate) fn defines(self) -> impl Iterator<Item = (&'static str, u32)> {
+        [
+            ("WDT", self.wdt),
+            ("BIAS", self.bias as u32),
+            ("ACT", self.ep.act.id()),
+            ("ACCUM", self.ep.accumulate as u32),
+            ("GLU", self.ep.glu as u32),
+            ("W_BINDING", 2),
+        ]
+        .into_iter()
+        .chain(self.norm.defines())
+    }
+}

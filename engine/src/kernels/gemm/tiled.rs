@@ -3,10 +3,10 @@
 //! cooperative matrices. The engine's `Tuning` sends GEMMs of more than `tiled_min_rows` rows here
 //! on hardware adapters; `Linear::kernel` forces a path (tests, benchmarks, the tuner).
 
-use super::spec::{Epilogue, Prologue};
+use super::spec::Variant;
 use crate::engine::Engine;
 use crate::error::{Error, Result};
-use crate::kernels::support::{u32_of, Activation};
+use crate::kernels::support::u32_of;
 use crate::shader::{Kernel, KernelKey};
 use crate::tuning::{Caps, GemmPath, Tuning};
 
@@ -72,7 +72,7 @@ impl GemmPath {
 
 /// The specialization of one path. `tile16`: the twin stages f16 arrays (needs SHADER_F16);
 /// the cooperative path always does.
-fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, ep: Epilogue, norm: Prologue) -> Result<KernelKey> {
+fn key(path: GemmPath, tile16: bool, v: Variant) -> Result<KernelKey> {
     let g = path.geometry()?;
     let (coop, cm) = match path {
         GemmPath::Coop { cm } => (true, cm),
@@ -88,51 +88,27 @@ fn key(path: GemmPath, tile16: bool, wdt: u32, bias: bool, ep: Epilogue, norm: P
         ("COOP", coop as u32),
         ("CM", cm),
         ("F16MUL", (path == GemmPath::SimtHalf) as u32),
-        ("WDT", wdt),
-        ("BIAS", bias as u32),
-        ("ACT", ep.act.id()),
-        ("ACCUM", ep.accumulate as u32),
-        ("GLU", ep.glu as u32),
-        ("W_BINDING", 2),
     ]
     .into_iter()
-    .chain(norm.defines())
+    .chain(v.defines())
     .collect();
     Ok(KernelKey::new(&KERNEL, &defines))
 }
 
 pub(crate) fn keys(_: &Tuning, c: &Caps) -> Vec<KernelKey> {
-    let mut v = Vec::new();
-    for path in GemmPath::all_for(c) {
-        for wdt in 0..3 {
-            for bias in [false, true] {
-                for norm in Prologue::all() {
-                    for act in Activation::ALL {
-                        // Gated units overwrite their output; a layer after a norm never accumulates.
-                        for (accumulate, glu) in [(false, false), (true, false), (false, true)] {
-                            let ep = Epilogue { act, accumulate, glu };
-                            if norm.admits(ep) {
-                                v.extend(key(path, c.f16, wdt, bias, ep, norm));
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-    v
+    let paths = GemmPath::all_for(c);
+    paths
+        .into_iter()
+        .flat_map(|path| Variant::all().into_iter().filter_map(move |v| key(path, c.f16, v).ok()))
+        .collect()
 }
 
 /// The specialization and grid of a tiled GEMM of `m` × `n` outputs (`batches` of them), after
 /// checking that this device can run `path`.
-#[allow(clippy::too_many_arguments)]
 pub(super) fn plan(
     engine: &Engine,
     path: GemmPath,
-    wdt: u32,
-    bias: bool,
-    ep: Epilogue,
-    norm: Prologue,
+    v: Variant,
     (m, n): (usize, usize),
     batches: u32,
 ) -> Result<(KernelKey, [u32; 3])> {
@@ -156,7 +132,7 @@ pub(super) fn plan(
     }
     let g = path.geometry()?;
     let limits = engine.limits();
-    let bytes = path.workgroup_bytes(g, caps.f16) + if norm.kind != 0 { 8 * g.bm + 4 * g.invocations() } else { 0 };
+    let bytes = path.workgroup_bytes(g, caps.f16) + if v.norm.kind != 0 { 8 * g.bm + 4 * g.invocations() } else { 0 };
     if g.invocations() > limits.max_compute_invocations_per_workgroup
         || g.invocations() > limits.max_compute_workgroup_size_x
         || bytes > limits.max_compute_workgroup_storage_size
@@ -169,9 +145,9 @@ pub(super) fn plan(
             limits.max_compute_workgroup_storage_size
         )));
     }
-    let key = key(path, caps.f16, wdt, bias, ep, norm)?;
+    let key = key(path, caps.f16, v)?;
     // A gated unit's tile holds gate and up rows: half as many outputs.
-    let out_cols = (g.bn / if ep.glu { 2 } else { 1 }) as usize;
+    let out_cols = (g.bn / if v.ep.glu { 2 } else { 1 }) as usize;
     let grid = [
         u32_of(n.div_ceil(out_cols), "linear_tiled column tiles")?,
         u32_of(m.div_ceil(g.bm as usize), "linear_tiled row tiles")?,
