@@ -7,7 +7,7 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use std::time::Duration;
 use worldtokens::engine::{probe, DType, DeviceOptions, Engine};
-use worldtokens::models::shapes::{POLICY_ATTENTION, POLICY_GEMM_SHAPES};
+use worldtokens::models::tools::shapes::{POLICY_ATTENTION, POLICY_GEMM_SHAPES};
 
 fn engine() -> Engine {
     let software = std::env::var("WORLDTOKENS_BENCH_SOFTWARE").is_ok_and(|v| v != "0");

@@ -18,7 +18,7 @@ use worldtokens::loader::package::read_through;
 use worldtokens::loader::writer::StoreDtype;
 use worldtokens::loader::Package;
 use worldtokens::models::policy::Policy;
-use worldtokens::models::presets::{preset, synth_package};
+use worldtokens::models::tools::presets::{preset, synth_package};
 
 /// Flush `files` and ask the kernel to drop their pages from the page cache.
 #[cfg(target_os = "linux")]

@@ -5,4 +5,4 @@
 # CI runs the same test with 200 steps. Usage: benches/soak.sh [STEPS]
 set -eu
 cd "$(dirname "$0")/.."
-SOAK_STEPS="${1:-10000}" exec cargo test --release -p worldtokens-models --test soak -- --nocapture
+SOAK_STEPS="${1:-10000}" exec cargo test --release -p worldtokens-runtime --test soak -- --nocapture

@@ -12,7 +12,7 @@ use worldtokens::engine::{DType, DeviceOptions, Engine};
 use worldtokens::loader::writer::StoreDtype;
 use worldtokens::loader::{Checkpoint, Qwen3VlConfig};
 use worldtokens::models::qwen3vl::{manifest::manifest, positions, Text, Vision, VisionFeatures};
-use worldtokens::models::synth::random_checkpoint;
+use worldtokens::models::tools::synth::random_checkpoint;
 
 fn main() {
     let cfg = Qwen3VlConfig::qwen3_vl_2b();

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use worldtokens::engine::{DType, DeviceOptions, Engine};
 use worldtokens::loader::writer::StoreDtype;
 use worldtokens::models::policy::{CompileOptions, Observation, Policy};
-use worldtokens::models::presets::{preset, sample_views, synth_package, SAMPLE_INSTRUCTION};
+use worldtokens::models::tools::presets::{preset, sample_views, synth_package, SAMPLE_INSTRUCTION};
 
 fn arg(name: &str) -> Option<String> {
     let args: Vec<String> = std::env::args().collect();

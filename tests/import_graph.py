@@ -22,6 +22,7 @@ CRATES = {
     "engine": "engine/src",
     "loader": "loader/src",
     "models": "models/src",
+    "runtime": "runtime/src",
     "cli": "cli/src",
     "python": "python/rust",
     "test-support": "tests/support/src",

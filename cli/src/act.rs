@@ -4,10 +4,10 @@
 use crate::encode::{dump, Data};
 use crate::json::{self, Fields};
 use clap::Args;
-use std::path::PathBuf;
-use worldtokens_engine::{DeviceOptions, Engine};
-use worldtokens_loader::{Package, Rgb8};
-use worldtokens_models::policy::{CompileOptions, Observation, Policy};
+use std::path::{Path, PathBuf};
+use worldtokens_engine::DeviceOptions;
+use worldtokens_loader::Rgb8;
+use worldtokens_runtime::{Error, Field, Noise, Options, Request, Session, State, Steps};
 
 #[derive(Args)]
 pub struct ActArgs {
@@ -53,8 +53,9 @@ pub struct ActArgs {
     json: bool,
 }
 
-/// The `noise` tensor of a safetensors file (f32), with its shape; the file is read capped.
-fn read_noise(path: &std::path::Path) -> Result<(Vec<f32>, Vec<usize>), String> {
+/// The `noise` tensor of a safetensors file (f32) as given (its shape is checked with the rest of
+/// the request); the file is read capped.
+fn read_noise(path: &std::path::Path) -> Result<Noise, String> {
     use worldtokens_loader::{files, limits};
     let bytes = files::read_capped(path, limits::MAX_NOISE_FILE_BYTES)
         .map_err(|e| format!("cannot read {}: {e} (--noise)", path.display()))?;
@@ -65,26 +66,29 @@ fn read_noise(path: &std::path::Path) -> Result<(Vec<f32>, Vec<usize>), String> 
         return Err(format!("{}: `noise` must be f32, is {:?}", path.display(), t.dtype()));
     }
     let values = t.data().chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-    Ok((values, t.shape().to_vec()))
+    Ok(Noise { values, shape: t.shape().to_vec() })
 }
 
-/// The noise must have the chunk's shape exactly: [H, A] (or [1, H, A]). A transposed [A, H]
-/// tensor has the same number of values and would silently be read in the wrong order.
-fn check_noise_shape(path: &std::path::Path, shape: &[usize], horizon: usize, dim: usize) -> Result<(), String> {
-    if shape == [horizon, dim] || shape == [1, horizon, dim] {
-        return Ok(());
+/// A request's problem in this command's words: the flag that carries the field first.
+fn flagged(e: Error, a: &ActArgs) -> String {
+    let Error::Invalid(i) = &e else { return e.to_string() };
+    match i.field {
+        Field::Images => format!("--image: {}", i.problem),
+        Field::Instruction => format!("--instruction: {}", i.problem),
+        Field::Noise => format!("--noise {}: {}", a.noise.as_deref().unwrap_or(Path::new("")).display(), i.problem),
+        Field::UnnormKey => i.problem.clone(),
+        Field::State if a.state.is_some() => format!("--state: {}", i.problem),
+        Field::State => format!(
+            "{}; give --state with comma-separated values, or --no-state to run it without its state token \
+             (only meaningful if it was trained that way)",
+            i.problem
+        ),
     }
-    let hint = if shape == [dim, horizon] { " (it looks transposed)" } else { "" };
-    Err(format!(
-        "--noise {}: tensor `noise` has shape {shape:?} but the policy's chunk is [{horizon}, {dim}] \
-         (action_horizon × action_dim; [1, {horizon}, {dim}] is accepted too){hint}",
-        path.display()
-    ))
 }
 
 pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
     let err = |e: &dyn std::fmt::Display| e.to_string();
-    let state: Option<Vec<f32>> = match &a.state {
+    let given: Option<Vec<f32>> = match &a.state {
         Some(s) => Some(
             s.split(',')
                 .map(|v| v.trim().parse::<f32>().map_err(|_| format!("--state: `{v}` is not a number")))
@@ -92,7 +96,7 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         ),
         None => None,
     };
-    let noise_file = a.noise.as_deref().map(read_noise).transpose()?;
+    let noise = a.noise.as_deref().map(read_noise).transpose()?;
     let builtin = a.model.is_none();
     let images: Vec<Rgb8> = match (a.images.is_empty(), builtin) {
         (true, true) => crate::builtin::sample_views(),
@@ -101,7 +105,7 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         }
         (false, _) => a.images.iter().map(|p| Rgb8::open(p).map_err(|e| err(&e))).collect::<Result<_, _>>()?,
     };
-    let path = match &a.model {
+    let model = match &a.model {
         Some(m) => m.clone(),
         None => crate::builtin::preset_package("small")?,
     };
@@ -110,59 +114,42 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
             return Err(format!("--dump {} already exists; act never overwrites", d.display()));
         }
     }
-    let e = Engine::new(opts).map_err(|e| err(&e))?;
-    let package = Package::open(&path).map_err(|e| err(&e))?;
-    package.notes.iter().for_each(|n| eprintln!("note: {n}"));
-    let dtype = Policy::runtime_dtype(&package, a.dtype.as_deref()).map_err(|e| err(&e))?;
-    let head = &package.policy.action_head;
-    if let (Some((_, shape)), Some(path)) = (&noise_file, &a.noise) {
-        check_noise_shape(path, shape, head.action_horizon, head.action_dim)?;
-    }
-    let noise = noise_file.map(|(values, _)| values);
-    if state.is_some() && head.state_dim == 0 {
-        return Err("--state given but the policy has no state encoder (action_head.state_dim = 0)".into());
-    }
-    // A policy with a state encoder run without its state gives plausible but wrong actions: the
-    // step is compiled with the state unless --no-state says otherwise, and a missing --state is
-    // an error below (the built-in random policy takes a zero state).
-    let with_state = state.is_some() || (head.state_dim > 0 && !a.no_state);
-    let state_dim = head.state_dim;
-    let policy = Policy::from_package(&e, package, dtype).map_err(|e| err(&e))?;
-    let sizes: Vec<(usize, usize)> = images.iter().map(|i| (i.width, i.height)).collect();
-    let copts = CompileOptions {
+    let session = Session::open(&Options {
+        dtype: a.dtype.clone(),
         max_instruction_tokens: a.max_instruction_tokens,
-        with_state,
-        seed: a.seed,
-        capture: a.dump.is_some(),
-        ..CompileOptions::new(&sizes)
-    };
-    let mut compiled = policy.compile(&e, &copts).map_err(|e| err(&e))?;
-    let state = match state {
-        None if with_state && builtin => {
+        ..Options::new(opts.clone(), model)
+    })
+    .map_err(|e| err(&e))?;
+    let state_dim = session.metadata.state_dim;
+    // A policy with a state encoder run without its state gives plausible but wrong actions: a
+    // missing --state is an error unless --no-state says otherwise (the built-in random policy
+    // takes a zero state).
+    let state = match given {
+        Some(v) => State::Given(v),
+        None if a.no_state => State::Skipped,
+        None if builtin && state_dim > 0 => {
             eprintln!("note: the built-in policy's {state_dim}-D state is all zeros (give --state to set it)");
-            Some(vec![0.0; state_dim])
+            State::Given(vec![0.0; state_dim])
         }
-        None if with_state => {
-            return Err(format!(
-                "the policy has a {state_dim}-D state encoder (policy_config.json action_head.state_dim); give \
-                 --state with {state_dim} comma-separated values, or --no-state to run it without its state \
-                 token (only meaningful if it was trained that way)"
-            ))
-        }
-        s => s,
+        None => State::Absent,
     };
-    let obs =
-        Observation { images: &images, instruction: &a.instruction, state: state.as_deref(), noise: noise.as_deref() };
-    let chunk = compiled.act(&e, &obs).map_err(|e| err(&e))?;
-    if let (Some(path), Some(c)) = (&a.dump, &chunk.capture) {
+    let request = Request {
+        state,
+        noise,
+        seed: Some(a.seed),
+        capture: a.dump.is_some(),
+        ..Request::new(images, a.instruction.clone())
+    };
+    let reply = Steps::new(&session).act(&request).map_err(|e| flagged(e, a))?;
+    if let (Some(path), Some(c)) = (&a.dump, &reply.capture) {
         let ids: Vec<i64> = c.input_ids.iter().map(|&i| i as i64).collect();
-        let hw = vec![chunk.horizon, chunk.action_dim];
+        let hw = vec![reply.horizon, reply.action_dim];
         let mut tensors = vec![
             ("vision.pixel_values", Data::F32(&c.pixel_values), c.pixel_shape.to_vec()),
             ("vlm.input_ids", Data::I64(&ids), vec![ids.len()]),
             ("vlm.features", Data::F32(&c.features), c.feature_shape.to_vec()),
-            ("actions.normalized", Data::F32(&chunk.normalized), hw.clone()),
-            ("actions", Data::F32(&chunk.actions), hw),
+            ("actions.normalized", Data::F32(&reply.normalized), hw.clone()),
+            ("actions", Data::F32(&reply.actions), hw),
         ];
         if let Some((w, shape)) = &c.world_tokens {
             tensors.push(("adapter.world_tokens", Data::F32(w), shape.to_vec()));
@@ -173,27 +160,27 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         let views = if a.images.is_empty() { " with the bundled sample views" } else { "" };
         println!("policy: the built-in `small` preset (RANDOM weights: the actions mean nothing){views}");
     }
-    let rows: Vec<&[f32]> = chunk.actions.chunks(chunk.action_dim).collect();
+    let rows: Vec<&[f32]> = reply.actions.chunks(reply.action_dim).collect();
     if a.json {
         #[derive(serde::Serialize)]
         struct Out<'a> {
             actions: &'a [&'a [f32]],
             timing_ms: Fields<&'a str, f64>,
         }
-        let mut timing = vec![("total", chunk.total_ms)];
-        timing.extend(chunk.gpu_ms.iter().map(|(n, v)| (n.as_str(), *v)));
+        let mut timing = vec![("total", reply.step_ms)];
+        timing.extend(reply.gpu_ms.iter().map(|(n, v)| (n.as_str(), *v)));
         json::print(&Out { actions: &rows, timing_ms: Fields(timing) })?;
     } else {
-        println!("adapter: {}", e.gpu.describe());
-        println!("{} actions × {} dims (weights {}):", chunk.horizon, chunk.action_dim, dtype.name());
+        println!("adapter: {}", session.metadata.adapter);
+        println!("{} actions × {} dims (weights {}):", reply.horizon, reply.action_dim, session.policy.dtype.name());
         for r in rows {
             let cells: Vec<String> = r.iter().map(|v| format!("{v:>9.4}")).collect();
             println!("  {}", cells.join(" "));
         }
-        let parts: Vec<String> = chunk.gpu_ms.iter().map(|(n, v)| format!("{n} {v:.1} ms")).collect();
+        let parts: Vec<String> = reply.gpu_ms.iter().map(|(n, v)| format!("{n} {v:.1} ms")).collect();
         println!(
             "step: {:.1} ms{}",
-            chunk.total_ms,
+            reply.step_ms,
             if parts.is_empty() { String::new() } else { format!(" (GPU: {})", parts.join(", ")) }
         );
     }

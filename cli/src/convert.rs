@@ -31,10 +31,11 @@ pub fn run(a: &ConvertArgs) -> Result<(), String> {
         ));
     }
     let mut bar: Option<Progress> = None;
-    let report = worldtokens_models::convert::convert(&a.src, a.configs.as_deref(), &a.out, dtype, &mut |d, t| {
-        bar.get_or_insert_with(|| Progress::new("convert", t, Unit::Bytes)).set(d)
-    })
-    .map_err(|e| e.to_string())?;
+    let report =
+        worldtokens_models::tools::convert::convert(&a.src, a.configs.as_deref(), &a.out, dtype, &mut |d, t| {
+            bar.get_or_insert_with(|| Progress::new("convert", t, Unit::Bytes)).set(d)
+        })
+        .map_err(|e| e.to_string())?;
     println!("converted {}", report.source);
     println!("  kept {} tensors ({:.1} MB, matrices in {})", report.kept, report.bytes as f64 / 1e6, a.dtype);
     if report.dropped.is_empty() {

@@ -9,7 +9,7 @@ use worldtokens_loader::pt::PtArchive;
 use worldtokens_loader::{Checkpoint, FileDtype, Package, PackageFormat};
 use worldtokens_models::layers::Placement;
 use worldtokens_models::policy::Policy;
-use worldtokens_models::presets::package_manifest;
+use worldtokens_models::tools::presets::package_manifest;
 
 #[derive(Args)]
 pub struct InspectArgs {
@@ -136,7 +136,7 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
     p.notes.iter().for_each(|n| eprintln!("note: {n}"));
     // The sizes were checked against the limits when the configs were parsed; the weights must be
     // what the configs call for, or the package would not load.
-    worldtokens_models::convert::check_weights(&p).map_err(|e| e.to_string())?;
+    worldtokens_models::tools::convert::check_weights(&p).map_err(|e| e.to_string())?;
     let cks: Vec<&Checkpoint> = match p.format {
         PackageFormat::Source => vec![&p.vlm_weights, &p.policy_weights],
         PackageFormat::Converted => vec![&p.vlm_weights],

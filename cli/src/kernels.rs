@@ -4,7 +4,7 @@ use crate::json;
 use clap::Args;
 use serde::Serialize;
 use worldtokens_engine::{probe, DType, DeviceOptions, Engine};
-use worldtokens_models::shapes::{POLICY_ATTENTION, POLICY_GEMM_SHAPES};
+use worldtokens_models::tools::shapes::{POLICY_ATTENTION, POLICY_GEMM_SHAPES};
 
 #[derive(Args)]
 pub struct KernelsArgs {

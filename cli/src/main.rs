@@ -76,7 +76,7 @@ impl DeviceArgs {
             software: self.software,
             no_optional_features: self.no_optional_features,
             autotune: self.tune,
-            tuning_cache: Some(worldtokens_models::presets::cache_dir()),
+            tuning_cache: Some(worldtokens_runtime::cache::folder()),
             ..Default::default()
         }
     }

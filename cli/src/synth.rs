@@ -4,7 +4,7 @@ use crate::progress::{Progress, Unit};
 use clap::Args;
 use std::path::PathBuf;
 use worldtokens_loader::writer::StoreDtype;
-use worldtokens_models::presets::{package_bytes, preset, synth_package};
+use worldtokens_models::tools::presets::{package_bytes, preset, synth_package};
 
 #[derive(Args)]
 pub struct SynthArgs {

@@ -1,6 +1,6 @@
 //! Ready-made graphs of one kernel at a given shape, for measuring an adapter: shared by the
 //! criterion benches, `worldtokens kernels` and the `gemm_probe` example so they all time the same
-//! thing. The policy's shapes themselves are the models crate's (`models::shapes`).
+//! thing. The policy's shapes themselves are the models crate's (`models::tools::shapes`).
 
 use crate::engine::Engine;
 use crate::error::Result;

@@ -28,7 +28,7 @@ pub struct Policy {
     head: ActionExpert,
 }
 
-/// The initial noise a `seed` means everywhere (`act --seed`, a `seed` in a `runner::Request`,
+/// The initial noise a `seed` means everywhere (`act --seed`, a `seed` in a runtime `Request`,
 /// Python's `seed=`): the first `len` standard normal samples of splitmix64 seeded with it, which
 /// is also the noise the first step of a policy compiled with that seed starts from.
 pub fn seeded_noise(seed: u64, len: usize) -> Vec<f32> {

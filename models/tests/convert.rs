@@ -11,8 +11,8 @@ use safetensors::tensor::{Dtype, TensorView};
 use std::path::{Path, PathBuf};
 use worldtokens_engine::DType;
 use worldtokens_loader::writer::StoreDtype;
-use worldtokens_models::convert::convert;
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
+use worldtokens_models::tools::convert::convert;
 
 type Tensor = (String, Dtype, Vec<usize>, Vec<u8>);
 

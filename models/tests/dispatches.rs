@@ -8,7 +8,7 @@
 use worldtokens_engine::{DType, Engine, Tuning};
 use worldtokens_loader::writer::StoreDtype;
 use worldtokens_models::policy::{CompileOptions, Policy};
-use worldtokens_models::presets::{structure_twin, synth_package};
+use worldtokens_models::tools::presets::{structure_twin, synth_package};
 use worldtokens_test_support::engines::Setup;
 
 /// Dispatches per control step of preset `name` (two 224×224 views, cached conditioning) on an

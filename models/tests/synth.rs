@@ -10,7 +10,7 @@ use worldtokens_loader::writer::StoreDtype;
 use worldtokens_loader::{Checkpoint, FileDtype, Qwen3VlConfig};
 use worldtokens_models::layers::WeightSpec;
 use worldtokens_models::qwen3vl::{manifest::manifest, Text, Vision, VisionFeatures};
-use worldtokens_models::synth::random_checkpoint;
+use worldtokens_models::tools::synth::random_checkpoint;
 
 #[test]
 fn synthesized_checkpoint_loads_and_runs() {
@@ -51,7 +51,7 @@ fn synthesized_checkpoint_loads_and_runs() {
 /// config's special-token ids.
 #[test]
 fn presets_have_the_documented_geometry() {
-    use worldtokens_models::presets::{policy_manifest, preset, PRESETS};
+    use worldtokens_models::tools::presets::{policy_manifest, preset, PRESETS};
     let count = |m: &[WeightSpec], prefix: &str| -> usize {
         m.iter().filter(|w| w.key.starts_with(prefix)).map(WeightSpec::elements).sum()
     };

@@ -1,5 +1,5 @@
 //! The `worldtokens` Python module: `Policy` runs a policy package on its own device thread
-//! (`models::runner`), so a step releases the GIL while it waits, and other Python threads keep
+//! (`worldtokens_runtime::Runner`), so a step releases the GIL while it waits, and other Python threads keep
 //! running. Inputs are NumPy arrays in NumPy's order: images (H, W, 3) uint8, state (S,), noise
 //! (H, A); actions come back as an (H, A) float32 array.
 
@@ -12,13 +12,14 @@ use pyo3::types::{PyDict, PyList};
 use std::path::PathBuf;
 use worldtokens_engine::DeviceOptions;
 use worldtokens_loader::Rgb8;
-use worldtokens_models::runner::{Options, Reply, Request, Runner};
-use worldtokens_models::ModelError;
+use worldtokens_runtime::{cache, Error, Noise, Options, Reply, Request, Runner, State};
 
-fn runtime(e: ModelError) -> PyErr {
-    match e {
-        ModelError::Input(m) => PyValueError::new_err(m),
-        other => PyRuntimeError::new_err(other.to_string()),
+/// The caller's mistakes are `ValueError`s; the engine's, the device's and the package's
+/// `RuntimeError`s.
+fn runtime(e: Error) -> PyErr {
+    match e.is_input() {
+        true => PyValueError::new_err(e.to_string()),
+        false => PyRuntimeError::new_err(e.to_string()),
     }
 }
 
@@ -65,16 +66,16 @@ impl Policy {
         let runner = py.detach(|| {
             let model = match path {
                 Some(p) => p,
-                None => worldtokens_models::presets::cached_package("small", &mut |_, _| {})?,
+                None => cache::preset_package("small", &mut |_, _| {})?,
             };
             // Kernel choices cached where the CLI caches them (`worldtokens tune` fills it).
             let device = DeviceOptions {
                 adapter_name: adapter,
                 software,
-                tuning_cache: Some(worldtokens_models::presets::cache_dir()),
+                tuning_cache: Some(cache::folder()),
                 ..Default::default()
             };
-            Runner::start(Options { device, model, dtype, seed, max_instruction_tokens: 64 })
+            Runner::start(Options { dtype, seed, ..Options::new(device, model) })
         });
         Ok(Policy { runner: runner.map_err(runtime)?, last: None })
     }
@@ -94,22 +95,12 @@ impl Policy {
         seed: Option<u64>,
         unnorm_key: Option<String>,
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let m = &self.runner.metadata;
-        let (h, a) = (m.action_horizon, m.action_dim);
-        let noise = match noise {
-            Some(n) if n.shape() != [h, a] => {
-                return Err(PyValueError::new_err(format!("noise must be ({h}, {a}), got {:?}", n.shape())));
-            }
-            Some(n) => Some(n.as_array().iter().copied().collect()),
-            None => None,
-        };
         let request = Request {
-            images: self::images(images)?,
-            instruction,
-            state: state.map(|s| s.as_array().to_vec()),
-            noise,
+            state: state.map_or(State::Absent, |s| State::Given(s.as_array().to_vec())),
+            noise: noise.map(|n| Noise { values: n.as_array().iter().copied().collect(), shape: n.shape().to_vec() }),
             seed,
             unnorm_key,
+            ..Request::new(self::images(images)?, instruction)
         };
         let runner = &self.runner;
         let reply = py.detach(|| runner.act(request)).map_err(runtime)?;

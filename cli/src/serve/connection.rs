@@ -15,7 +15,7 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::{Message, WebSocket};
 use worldtokens_loader::Rgb8;
-use worldtokens_models::runner::{Metadata, Reply, Request, Runner};
+use worldtokens_runtime::{Error, Field, Metadata, Noise, Reply, Request, Runner, State};
 
 /// Which observation keys feed which input.
 pub struct Keys {
@@ -206,7 +206,7 @@ fn run(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, req: Request) ->
     let rx = s.runner.submit(req).map_err(|e| e.to_string())?;
     loop {
         match rx.recv_timeout(POLL) {
-            Ok(r) => return r.map_err(|e| e.to_string()),
+            Ok(r) => return r.map_err(|e| keyed(e, s.keys)),
             Err(mpsc::RecvTimeoutError::Disconnected) => return Err("the device thread has stopped".into()),
             Err(mpsc::RecvTimeoutError::Timeout) => match pump(ws) {
                 Pumped::Message(m) => queued.push_back(m),
@@ -215,6 +215,19 @@ fn run(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, req: Request) ->
             },
         }
     }
+}
+
+/// A request's problem in the protocol's words: the observation key that carries the field first.
+fn keyed(e: Error, keys: &Keys) -> String {
+    let Error::Invalid(i) = &e else { return e.to_string() };
+    let key = match i.field {
+        Field::Images => keys.images.join("`, `"),
+        Field::Instruction => keys.prompt.clone(),
+        Field::State => keys.state.clone(),
+        Field::Noise => "noise".into(),
+        Field::UnnormKey => "unnorm_key".into(),
+    };
+    format!("`{key}`: {}", i.problem)
 }
 
 fn openpi(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, obs: &Value) -> Result<Reply, String> {
@@ -236,9 +249,14 @@ fn openpi(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, obs: &Value) 
         None => return Err(format!("the observation has no `{}`", s.keys.prompt)),
     };
     let state = get(obs, &s.keys.state).map(|v| vector(v, &s.keys.state)).transpose()?;
-    let noise = get(obs, "noise").map(|v| noise(v, &s.runner.metadata)).transpose()?;
+    let noise = get(obs, "noise").map(noise).transpose()?;
     let unnorm_key = get(obs, "unnorm_key").and_then(Value::as_str).map(str::to_string);
-    let req = Request { images, instruction, state, noise, seed: None, unnorm_key };
+    let req = Request {
+        state: state.map_or(State::Absent, State::Given),
+        noise,
+        unnorm_key,
+        ..Request::new(images, instruction)
+    };
     run(ws, s, queued, req)
 }
 
@@ -297,12 +315,9 @@ fn starvla_infer(
             get(ex, "lang").and_then(Value::as_str).ok_or(format!("examples[{i}].lang must be a string"))?;
         let state = get(ex, "state").map(|v| vector(v, "state")).transpose()?;
         let req = Request {
-            images,
-            instruction: instruction.to_string(),
-            state,
-            noise: None,
-            seed: None,
+            state: state.map_or(State::Absent, State::Given),
             unnorm_key: unnorm_key.clone(),
+            ..Request::new(images, instruction)
         };
         let r = run(ws, s, queued, req)?;
         (h, a) = (r.horizon, r.action_dim);
@@ -328,12 +343,10 @@ fn vector(v: &Value, what: &str) -> Result<Vec<f32>, String> {
     Ok(vals)
 }
 
-fn noise(v: &Value, meta: &Metadata) -> Result<Vec<f32>, String> {
-    let (vals, shape) = numpy::to_f32(v).map_err(|e| format!("`noise`: {e}"))?;
-    if shape != [meta.action_horizon, meta.action_dim] {
-        return Err(format!("`noise` must be ({}, {}), got {shape:?}", meta.action_horizon, meta.action_dim));
-    }
-    Ok(vals)
+/// The noise array as sent; its shape is checked with the rest of the request.
+fn noise(v: &Value) -> Result<Noise, String> {
+    let (values, shape) = numpy::to_f32(v).map_err(|e| format!("`noise`: {e}"))?;
+    Ok(Noise { values, shape })
 }
 
 fn policy_timing(r: &Reply) -> Value {

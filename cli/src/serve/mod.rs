@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 use worldtokens_engine::DeviceOptions;
-use worldtokens_models::runner::{self, Runner};
+use worldtokens_runtime::{Options, Runner};
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -56,12 +56,11 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
         Some(m) => m.clone(),
         None => crate::builtin::preset_package("small")?,
     };
-    let opts = runner::Options {
-        device,
-        model: model.clone(),
+    let opts = Options {
         dtype: a.dtype.clone(),
         seed: a.seed,
         max_instruction_tokens: a.max_instruction_tokens,
+        ..Options::new(device, model.clone())
     };
     let runner = Runner::start(opts).map_err(|e| e.to_string())?;
     let meta = &runner.metadata;

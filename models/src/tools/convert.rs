@@ -10,10 +10,10 @@
 //! converted file (to change its dtype). Every tensor the configs call for is checked (present,
 //! shape, floating dtype, finite); everything else is dropped and reported.
 
+use super::presets::package_manifest;
 use crate::error::{ModelError, Result};
 pub use crate::layers::Placement;
 use crate::layers::WeightSpec;
-use crate::presets::package_manifest;
 use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};

@@ -10,7 +10,8 @@ use std::path::Path;
 use std::time::Instant;
 use worldtokens_engine::DType;
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
-use worldtokens_models::presets::{cache_dir, cached_package, sample_views};
+use worldtokens_models::tools::presets::sample_views;
+use worldtokens_runtime::cache;
 use worldtokens_test_support::engines::{engine, Setup};
 
 /// Resident set size in bytes (Linux; 0 elsewhere).
@@ -44,8 +45,8 @@ fn soak_control_steps_stay_identical_and_flat() {
     let cache = std::env::temp_dir().join(format!("wt-soak-cache-{}", std::process::id()));
     std::env::set_var("WORLDTOKENS_CACHE", &cache);
     let e = engine(Setup::Features);
-    let dir = cached_package("tiny", &mut |_, _| {}).unwrap();
-    assert!(dir.starts_with(cache_dir()));
+    let dir = cache::preset_package("tiny", &mut |_, _| {}).unwrap();
+    assert!(dir.starts_with(cache::folder()));
     let policy = Policy::load(e, &dir, DType::BF16).unwrap();
     let views = sample_views();
     let sizes: Vec<(usize, usize)> = views.iter().map(|v| (v.width, v.height)).collect();

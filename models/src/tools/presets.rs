@@ -14,11 +14,11 @@
 //! 151,936-row vocabulary; only its special-token ids differ from the real checkpoint's). The weights are random:
 //! nothing these packages compute means anything, and every tool that uses them says so.
 
+use super::synth::random_checkpoint;
 use crate::action_expert;
 use crate::error::{ModelError, Result};
 use crate::layers::WeightSpec;
 use crate::qwen3vl::manifest::manifest;
-use crate::synth::random_checkpoint;
 use crate::world_adapter;
 use std::path::Path;
 use worldtokens_loader::package::RANDOM_WEIGHTS;
@@ -28,8 +28,8 @@ use worldtokens_loader::{Qwen3VlConfig, TextConfig, VisionConfig};
 
 /// Two real photos bundled as sample camera views (models/assets/README.md), for the built-in
 /// policy, benchmarks and examples: a 224×224 one and a 300×200 one.
-const PRIMARY: &[u8] = include_bytes!("../assets/primary_224x224.png");
-const WRIST: &[u8] = include_bytes!("../assets/wrist_300x200.png");
+const PRIMARY: &[u8] = include_bytes!("../../assets/primary_224x224.png");
+const WRIST: &[u8] = include_bytes!("../../assets/wrist_300x200.png");
 /// The instruction sample observations carry.
 pub const SAMPLE_INSTRUCTION: &str = "put the black bowl on the plate";
 
@@ -42,7 +42,7 @@ pub fn sample_views() -> Vec<worldtokens_loader::Rgb8> {
 }
 
 /// The reduced Qwen tokenizer (tests/fixtures/tokenizer, made by generate_tokenizer.py).
-const TOKENIZER: &str = include_str!("../../tests/fixtures/tokenizer/qwen-2048/tokenizer.json");
+const TOKENIZER: &str = include_str!("../../../tests/fixtures/tokenizer/qwen-2048/tokenizer.json");
 /// Ranks in the reduced tokenizer; its special tokens follow.
 const RANKS: u32 = 2048;
 
@@ -286,38 +286,4 @@ pub fn synth_package(
         let _ = std::fs::remove_dir_all(&tmp);
     }
     result
-}
-
-/// The cache folder the built-in policy lives in: `WORLDTOKENS_CACHE`, else
-/// `$XDG_CACHE_HOME/worldtokens`, else `~/.cache/worldtokens`.
-pub fn cache_dir() -> std::path::PathBuf {
-    use std::path::PathBuf;
-    if let Some(d) = std::env::var_os("WORLDTOKENS_CACHE") {
-        return PathBuf::from(d);
-    }
-    if let Some(d) = std::env::var_os("XDG_CACHE_HOME") {
-        return PathBuf::from(d).join("worldtokens");
-    }
-    match std::env::var_os("HOME") {
-        Some(h) => PathBuf::from(h).join(".cache").join("worldtokens"),
-        None => std::env::temp_dir().join("worldtokens-cache"),
-    }
-}
-
-/// The package of a preset (random weights, seed 0, bf16) in the cache folder, synthesized on
-/// first use; `progress(done, total)` in bytes while it is written.
-pub fn cached_package(name: &str, progress: &mut dyn FnMut(usize, usize)) -> Result<std::path::PathBuf> {
-    let p = preset(name)?;
-    let dir = cache_dir().join(format!("preset-{name}-seed0-bf16-v1"));
-    if dir.join("policy.safetensors").is_file() {
-        return Ok(dir);
-    }
-    std::fs::create_dir_all(cache_dir())
-        .map_err(|e| ModelError::Input(format!("cannot create {}: {e}", cache_dir().display())))?;
-    match synth_package(&p, &dir, 0, StoreDtype::BF16, progress) {
-        Ok(()) => Ok(dir),
-        // Another process synthesized it meanwhile: use theirs.
-        Err(_) if dir.join("policy.safetensors").is_file() => Ok(dir),
-        Err(e) => Err(e),
-    }
 }

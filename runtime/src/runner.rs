@@ -1,0 +1,68 @@
+//! A [`Session`] on a thread of its own that owns the device and runs requests one after another,
+//! so several callers (the server's connections, Python threads) share one GPU without
+//! interleaving their steps, and a caller can wait without holding anything (a socket's pings,
+//! the Python GIL).
+
+use crate::error::{Error, Result};
+use crate::metadata::Metadata;
+use crate::request::Request;
+use crate::session::{Options, Reply, Session, Steps};
+use std::sync::mpsc;
+
+struct Job {
+    request: Request,
+    reply: mpsc::Sender<Result<Reply>>,
+}
+
+/// A running policy thread. Cloning gives another handle to the same thread; the thread ends when
+/// the last handle is dropped.
+#[derive(Clone)]
+pub struct Runner {
+    queue: mpsc::Sender<Job>,
+    pub metadata: Metadata,
+}
+
+impl Runner {
+    /// Start the thread; returns once the policy is loaded (or failed to load).
+    pub fn start(opts: Options) -> Result<Runner> {
+        let (queue, jobs) = mpsc::channel::<Job>();
+        let (ready_tx, ready) = mpsc::channel::<Result<Metadata>>();
+        std::thread::Builder::new()
+            .name("worldtokens-device".into())
+            .spawn(move || match Session::open(&opts) {
+                Ok(session) => {
+                    let _ = ready_tx.send(Ok(session.metadata.clone()));
+                    let mut steps = Steps::new(&session);
+                    for job in jobs {
+                        let _ = job.reply.send(steps.act(&job.request));
+                    }
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                }
+            })
+            .map_err(|e| stopped(format!("cannot start the policy thread: {e}")))?;
+        let metadata = ready.recv().map_err(|_| stopped("the policy thread stopped while loading".into()))??;
+        Ok(Runner { queue, metadata })
+    }
+
+    /// Queue a request; the answer arrives on the returned channel.
+    pub fn submit(&self, request: Request) -> Result<mpsc::Receiver<Result<Reply>>> {
+        let (reply, rx) = mpsc::channel();
+        self.queue.send(Job { request, reply }).map_err(|_| gone())?;
+        Ok(rx)
+    }
+
+    /// Run a request and wait for its answer.
+    pub fn act(&self, request: Request) -> Result<Reply> {
+        self.submit(request)?.recv().map_err(|_| gone())?
+    }
+}
+
+fn stopped(message: String) -> Error {
+    Error::Stopped(message)
+}
+
+fn gone() -> Error {
+    stopped("the policy thread has stopped".into())
+}

@@ -1,0 +1,180 @@
+//! A policy loaded on an engine ([`Session`]) and its compiled control steps ([`Steps`]): one per
+//! distinct view geometry (and state or capture choice), compiled on first use and kept, the
+//! oldest dropped when a new geometry needs room, so a client that changes its camera sizes pays
+//! one compile, not one per step.
+
+use crate::error::{Error, Field, Result};
+use crate::metadata::{statistics_text, Metadata};
+use crate::request::{Request, State};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Instant;
+use worldtokens_engine::{DeviceOptions, Engine};
+use worldtokens_loader::{ActionStatistics, Package};
+use worldtokens_models::policy::{seeded_noise, Capture, CompileOptions, CompiledPolicy, Observation, Policy};
+
+/// Compiled steps kept at once.
+const MAX_COMPILED: usize = 4;
+
+/// How to open a [`Session`].
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub device: DeviceOptions,
+    /// A package folder or a converted file.
+    pub model: PathBuf,
+    /// Storage dtype of the weight matrices (`None`: the converted file's, else bf16).
+    pub dtype: Option<String>,
+    /// Seed of each compiled step's own noise stream, for requests with neither noise nor seed.
+    pub seed: u64,
+    /// Longest instruction, in tokens, a compiled step accepts.
+    pub max_instruction_tokens: usize,
+}
+
+impl Options {
+    /// A model on these device options: bf16 unless the file says otherwise, seed 0, 64 tokens.
+    pub fn new(device: DeviceOptions, model: PathBuf) -> Options {
+        Options { device, model, dtype: None, seed: 0, max_instruction_tokens: 64 }
+    }
+}
+
+/// An engine with a loaded policy.
+pub struct Session {
+    pub engine: Engine,
+    pub policy: Policy,
+    pub metadata: Metadata,
+    seed: u64,
+    max_instruction_tokens: usize,
+}
+
+/// An action chunk and how long it took.
+#[derive(Clone, Debug)]
+pub struct Reply {
+    /// H × A actions in robot units, row-major (un-normalized with the request's dataset).
+    pub actions: Vec<f32>,
+    /// The same before un-normalization.
+    pub normalized: Vec<f32>,
+    pub horizon: usize,
+    pub action_dim: usize,
+    /// The whole request (compiling a new geometry included).
+    pub infer_ms: f64,
+    /// The control step itself: inputs written, submitted, actions read back.
+    pub step_ms: f64,
+    /// GPU time per region where the adapter has timestamps.
+    pub gpu_ms: Vec<(String, f64)>,
+    /// What the heads were fed, when the request asked for it.
+    pub capture: Option<Capture>,
+}
+
+impl Session {
+    /// Open the engine and load the package (its notes go to stderr).
+    pub fn open(opts: &Options) -> Result<Session> {
+        let engine = Engine::new(&opts.device)?;
+        let package = Package::open(&opts.model)?;
+        package.notes.iter().for_each(|n| eprintln!("note: {n}"));
+        let dtype = Policy::runtime_dtype(&package, opts.dtype.as_deref())?;
+        let metadata = Metadata::of(&package, engine.gpu.describe());
+        let policy = Policy::from_package(&engine, package, dtype)?;
+        Ok(Session { engine, policy, metadata, seed: opts.seed, max_instruction_tokens: opts.max_instruction_tokens })
+    }
+}
+
+/// Which compiled step serves a request.
+#[derive(Clone, PartialEq, Eq)]
+struct Geometry {
+    view_sizes: Vec<(usize, usize)>,
+    with_state: bool,
+    capture: bool,
+}
+
+/// The compiled steps of a session.
+pub struct Steps<'s> {
+    session: &'s Session,
+    compiled: Vec<(Geometry, CompiledPolicy<'s>)>,
+    statistics: HashMap<String, ActionStatistics>,
+}
+
+impl<'s> Steps<'s> {
+    pub fn new(session: &'s Session) -> Steps<'s> {
+        Steps { session, compiled: Vec::new(), statistics: HashMap::new() }
+    }
+
+    /// Check the request, compile its geometry when it is new, run it.
+    pub fn act(&mut self, req: &Request) -> Result<Reply> {
+        let t0 = Instant::now();
+        let s = self.session;
+        req.check(&s.metadata)?;
+        let index = self.compiled_for(req)?;
+        let m = &s.metadata;
+        let seeded = match (&req.noise, req.seed) {
+            (None, Some(seed)) => Some(seeded_noise(seed, m.action_horizon * m.action_dim)),
+            _ => None,
+        };
+        let noise = req.noise.as_ref().map(|n| n.values.as_slice()).or(seeded.as_deref());
+        let state = match &req.state {
+            State::Given(v) => Some(v.as_slice()),
+            _ => None,
+        };
+        let obs = Observation { images: &req.images, instruction: &req.instruction, state, noise };
+        let chunk = self.compiled[index].1.act(&s.engine, &obs)?;
+        let actions = match &req.unnorm_key {
+            None => chunk.actions,
+            Some(key) => {
+                let mut a = chunk.normalized.clone();
+                self.statistics(key)?.unnormalize(s.policy.config().normalization_mode, &mut a);
+                a
+            }
+        };
+        Ok(Reply {
+            actions,
+            normalized: chunk.normalized,
+            horizon: chunk.horizon,
+            action_dim: chunk.action_dim,
+            infer_ms: t0.elapsed().as_secs_f64() * 1e3,
+            step_ms: chunk.total_ms,
+            gpu_ms: chunk.gpu_ms,
+            capture: chunk.capture,
+        })
+    }
+
+    /// The index of the compiled step for the request's geometry, compiled when new.
+    fn compiled_for(&mut self, req: &Request) -> Result<usize> {
+        let key = Geometry {
+            view_sizes: req.images.iter().map(|i| (i.width, i.height)).collect(),
+            with_state: req.with_state(),
+            capture: req.capture,
+        };
+        if let Some(i) = self.compiled.iter().position(|(k, _)| *k == key) {
+            return Ok(i);
+        }
+        let s = self.session;
+        let opts = CompileOptions {
+            max_instruction_tokens: s.max_instruction_tokens,
+            with_state: key.with_state,
+            seed: s.seed,
+            capture: key.capture,
+            ..CompileOptions::new(&key.view_sizes)
+        };
+        let step = s.policy.compile(&s.engine, &opts)?;
+        if self.compiled.len() == MAX_COMPILED {
+            self.compiled.remove(0);
+        }
+        self.compiled.push((key, step));
+        Ok(self.compiled.len() - 1)
+    }
+
+    /// The statistics of a dataset, parsed on first use.
+    fn statistics(&mut self, key: &str) -> Result<&ActionStatistics> {
+        if !self.statistics.contains_key(key) {
+            let p = &self.session.policy;
+            let text = statistics_text(&p.package).ok_or_else(|| {
+                Error::invalid(
+                    Field::UnnormKey,
+                    format!("unnorm_key `{key}` given, but the package has no statistics file"),
+                )
+            })?;
+            let parsed = ActionStatistics::parse(text, Some(key), p.config().action_head.action_dim)?;
+            self.statistics.insert(key.to_string(), parsed);
+        }
+        Ok(&self.statistics[key])
+    }
+}
