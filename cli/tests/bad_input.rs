@@ -90,6 +90,8 @@ fn absurd_flags_are_refused_before_anything_is_allocated() {
     fails(w(&["bench", "--steps", "1000000000"]), "outside 1..=1000");
     // Used to wrap around (or overflow) sizing the prompt.
     fails(w(&["act", "--max-instruction-tokens", "18446744073709551615"]), "outside 0..=8192");
+    // `serve` refuses it at start, as `act` does (it used to start, then fail every request).
+    fails(w(&["serve", "--port", "0", "--max-instruction-tokens", "9000"]), "outside 0..=8192");
     assert!(!d.join("cache").exists(), "nothing was synthesized for refused flags");
     std::fs::remove_dir_all(&d).unwrap();
 }

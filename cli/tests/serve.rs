@@ -247,19 +247,24 @@ fn starvla_envelope_infer_ping_and_errors_in_the_reply() {
         ("lang", "stack the cups".into()),
         ("state", get(&obs, "observation/state").unwrap().clone()),
     ]);
-    let infer = |key: &str| {
+    let infer_with = |key: Value| {
         map(vec![
             ("type", "infer".into()),
             ("request_id", "r1".into()),
             (
                 "payload",
-                map(vec![
-                    ("examples", Value::Array(vec![example.clone(), example.clone()])),
-                    ("unnorm_key", key.into()),
-                ]),
+                map(vec![("examples", Value::Array(vec![example.clone(), example.clone()])), ("unnorm_key", key)]),
             ),
         ])
     };
+    let infer = |key: &str| infer_with(key.into());
+    // A dataset named by anything but a string is an error naming the field, never the default.
+    for (key, kind) in [(Value::from(3), "an integer"), (Value::Binary(b"synthetic".to_vec()), "bytes")] {
+        let wrong = call(&mut ws, infer_with(key));
+        assert_eq!(get(&wrong, "status").and_then(Value::as_str), Some("error"), "{wrong}");
+        let message = get(get(&wrong, "error").unwrap(), "message").and_then(Value::as_str).unwrap();
+        assert!(message.contains("payload.unnorm_key") && message.contains(kind), "{message}");
+    }
     let ok = call(&mut ws, infer("synthetic"));
     assert_eq!(get(&ok, "status").and_then(Value::as_str), Some("ok"), "{ok}");
     assert_eq!(get(&ok, "type").and_then(Value::as_str), Some("inference_result"));

@@ -53,6 +53,7 @@ impl PipelineCache {
                     // zero for these values) is bound.
                     let source = key.source_inlined(params)?;
                     let compiled = source.and_then(|s| compile(c, key, s).ok());
+                    Counters::add(if compiled.is_some() { &c.counters.inlined } else { &c.counters.inline_refused });
                     cache.insert(entry, compiled.clone());
                     compiled
                 }

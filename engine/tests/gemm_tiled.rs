@@ -3,7 +3,8 @@
 //! multiples of the tile or of BK = 16, K below one step, one row), with x and y strided views
 //! whose padding holds NaN sentinels that must be neither read into a result nor written, and y
 //! poisoned with NaN before each run. Every specialization (WDT × BIAS × ACT × ACCUM / GLU) of every
-//! path the adapter can run is dispatched: the SIMT path, both geometries of the cooperative twin,
+//! path the adapter can run is dispatched (each in one of the device configurations; every
+//! configuration runs every path with every epilogue, see `covers`): the SIMT path, both geometries of the cooperative twin,
 //! and the cooperative path itself where the adapter has cooperative matrices (not lavapipe).
 //!
 //! Tolerances:
@@ -183,21 +184,35 @@ fn epilogue(i: usize) -> (bool, Epilogue) {
     (bias, Epilogue { act, accumulate, glu })
 }
 
+/// The device configurations' order, for spreading the specializations over them.
+fn config_index(e: &Engine) -> usize {
+    let name = config_name(e);
+    [Setup::Features, Setup::Fallback, Setup::Unchecked].iter().position(|s| s.name() == name).expect("a device setup")
+}
+
+/// Whether the tests dispatch (path, dtype, epilogue) in this configuration. Every configuration
+/// runs every (path, epilogue) pair, with one dtype that cycles with the epilogue, the path and
+/// the configuration, so across the three device configurations each (path, dtype, epilogue)
+/// triple runs exactly once (a tiled specialization is a slow compile on llvmpipe: the full
+/// product in each configuration took most of a cold CI's test time). A path the fallback lacks
+/// (it has no f16) gives its share to `features`, which runs two dtypes of it.
+fn covers(e: &Engine, (pi, path): (usize, GemmPath), di: usize, i: usize) -> bool {
+    let turn = |ci: usize| (i + pi + ci) % 3 == di;
+    let ci = config_index(e);
+    let in_fallback = GemmPath::all_for(&common::engine(Setup::Fallback).caps).contains(&path);
+    turn(ci) || (ci == 0 && !in_fallback && turn(1))
+}
+
 #[test]
 fn every_specialization_matches_reference() {
     // Paths are forced here: the hardware-kernels configuration would only repeat `features`.
-    // Every (path, dtype, epilogue) in `features`; in the other configurations every (path,
-    // epilogue) with one dtype each, cycling, so each of them still runs every epilogue and
-    // every dtype of every path (a tiled specialization is a slow compile on llvmpipe: the full
-    // product in all three took 5 of a cold CI's minutes).
     each_device(|e| {
-        let all = config_name(e) == Setup::Features.name();
         let mut rng = SplitMix64::new(31);
-        for path in paths(e) {
+        for (pi, path) in paths(e).into_iter().enumerate() {
             let mut case = 0;
             for (di, dtype) in [DType::F32, DType::F16, DType::BF16].into_iter().enumerate() {
                 for i in 0..EPILOGUES {
-                    if all || i % 3 == di {
+                    if covers(e, (pi, path), di, i) {
                         let shape = SHAPES[case % SHAPES.len()];
                         // Pad 3 (x rows unaligned) and 4 alternate.
                         check(e, &mut rng, path, shape, dtype, 3 + case % 2, epilogue(i));
@@ -211,14 +226,19 @@ fn every_specialization_matches_reference() {
 
 #[test]
 fn every_shape_on_every_path() {
-    // Each shape with each dtype on each path (one epilogue per case, cycling); paths are forced,
-    // so the hardware-kernels configuration would only repeat `features`.
+    // Each shape with each dtype on each path, with an epilogue `every_specialization` runs in
+    // this configuration (so no specialization is compiled for this test alone); paths are
+    // forced, so the hardware-kernels configuration would only repeat `features`.
     each_device(|e| {
         let mut rng = SplitMix64::new(32);
-        for path in paths(e) {
+        for (pi, path) in paths(e).into_iter().enumerate() {
             for (si, &shape) in SHAPES.iter().enumerate() {
-                for dtype in [DType::F32, DType::F16, DType::BF16] {
-                    check(e, &mut rng, path, shape, dtype, 2, epilogue(7 * si + dtype as usize));
+                for (di, dtype) in [DType::F32, DType::F16, DType::BF16].into_iter().enumerate() {
+                    let i = (0..EPILOGUES)
+                        .map(|j| (7 * si + j) % EPILOGUES)
+                        .find(|&i| covers(e, (pi, path), di, i))
+                        .expect("every dtype has epilogues in every configuration");
+                    check(e, &mut rng, path, shape, dtype, 2, epilogue(i));
                 }
             }
         }

@@ -6,7 +6,7 @@ mod common;
 use common::{assert_allclose, each, each_private};
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask};
 use worldtokens_engine::rng::SplitMix64;
-use worldtokens_engine::{reference, DType};
+use worldtokens_engine::{reference, DType, ParamsBinding};
 
 #[test]
 fn replay_is_identical_and_creates_nothing() {
@@ -137,8 +137,17 @@ fn pipelines_are_cached_across_graphs() {
             kernels::Linear::new(&x, &w, &y).record(&mut rec).unwrap();
             rec.finish().unwrap()
         };
+        let before = e.counters();
         let g1 = build();
         let after_first = e.counters();
+        // Where the parameters are inlined (the features configuration on llvmpipe), the
+        // register GEMM's block really was: a failed inlining quietly binds it instead.
+        if e.params == ParamsBinding::Inline {
+            assert!(after_first.inlined > before.inlined, "the GEMM's parameters were not inlined");
+        } else {
+            assert_eq!(after_first.inlined, before.inlined, "inlined under {:?}", e.params);
+        }
+        assert_eq!(after_first.inline_refused, before.inline_refused, "a parameter block could not be inlined");
         let g2 = build();
         let after_second = e.counters();
         assert_eq!(after_first.pipelines, after_second.pipelines, "the second graph recompiled a pipeline");

@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{assert_allclose, assert_close, each, engine, Setup};
+use common::{assert_allclose, assert_close, config_name, each, engine, Setup};
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::tuning::AttentionKernel;
@@ -290,7 +290,12 @@ fn attention_matches_reference() {
     ];
     each(|e| {
         let mut rng = SplitMix64::new(6);
-        for a in &cases {
+        // Both kernels: the engine's choice for this adapter, and the flash kernel, unsplit and
+        // with its keys split 2 and 8 ways (8 leaves some runs without keys in most cases). Every
+        // variant of every case in `features`; elsewhere the engine's choice and one flash
+        // variant per case, cycling (each a new specialization, a slow compile on llvmpipe).
+        let all = config_name(e) == Setup::Features.name();
+        for (ci, a) in cases.iter().enumerate() {
             let (hd, kd) = (a.heads * a.d, a.kv_heads * a.d);
             let q = rng.vec(a.sq * hd, 1.0);
             let k = rng.vec(a.skv * kd, 1.0);
@@ -330,9 +335,10 @@ fn attention_matches_reference() {
                 };
                 seg_ok && (!a.causal || j <= i) && keep[j] != 0
             });
-            // Both kernels: the engine's choice for this adapter, and the flash kernel, unsplit and
-            // with its keys split 2 and 8 ways (8 leaves some runs without keys in most cases).
-            for flash in [None, Some(0), Some(2), Some(8)] {
+            let variants = [None, Some(0), Some(2), Some(8)];
+            for flash in
+                variants.into_iter().enumerate().filter(|&(v, _)| all || v == 0 || v == 1 + ci % 3).map(|(_, f)| f)
+            {
                 e.poison(&ot).unwrap();
                 run(e, |r| {
                     let spec = Attention { kernel: flash.map(|split| AttentionKernel::Flash { split }), ..spec };

@@ -176,8 +176,10 @@ impl Checkpoint {
             }
             return Checkpoint::open_files(&files);
         }
-        let single = path.join("model.safetensors");
-        if single.is_file() {
+        // The single file is confined to the folder like a shard (a symlink out of it is refused).
+        if let Some(single) = crate::files::package_file(path, "model.safetensors")
+            .map_err(|m| io(&path.join("model.safetensors"), format!("the package {m}")))?
+        {
             return Checkpoint::open_files(&[single]);
         }
         Err(LoadError::Checkpoint(format!(

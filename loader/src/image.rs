@@ -39,7 +39,11 @@ impl Rgb8 {
     /// a few LSB.
     pub fn decode(bytes: &[u8]) -> Result<Rgb8> {
         if crate::jpeg::is_jpeg(bytes) {
-            let limits = crate::jpeg::Limits { max_side: MAX_SIDE, max_bytes: crate::limits::MAX_DECODED_IMAGE_BYTES };
+            let limits = crate::jpeg::Limits {
+                max_side: MAX_SIDE,
+                max_pixels: crate::limits::MAX_IMAGE_PIXELS as u64,
+                max_bytes: crate::limits::MAX_DECODED_IMAGE_BYTES,
+            };
             match crate::jpeg::decode_rgb(bytes, limits) {
                 Ok(d) => return Rgb8::new(d.width, d.height, d.rgb),
                 Err(crate::jpeg::JpegError::Unsupported(_)) => {} // the image crate below
@@ -53,9 +57,19 @@ impl Rgb8 {
                 }
             }
         }
-        let mut reader = ::image::ImageReader::new(std::io::Cursor::new(bytes))
-            .with_guessed_format()
-            .map_err(|e| LoadError::Image(format!("cannot read: {e}")))?;
+        let reader = || {
+            ::image::ImageReader::new(std::io::Cursor::new(bytes))
+                .with_guessed_format()
+                .map_err(|e| LoadError::Image(format!("cannot read: {e}")))
+        };
+        // The size from the header, against the pixel limit, before anything is decoded.
+        let (w, h) = reader()?
+            .into_dimensions()
+            .map_err(|e| LoadError::Image(format!("cannot decode (PNG and JPEG are supported): {e}")))?;
+        if let Err(LoadError::Config(m)) = crate::limits::check_image_size("its size", w as usize, h as usize) {
+            return Err(LoadError::Image(format!("image too large: {m}")));
+        }
+        let mut reader = reader()?;
         let mut limits = ::image::Limits::default();
         limits.max_image_width = Some(MAX_SIDE);
         limits.max_image_height = Some(MAX_SIDE);

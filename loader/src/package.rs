@@ -189,13 +189,16 @@ pub fn embedded_files(ck: &Checkpoint) -> Vec<(String, String)> {
 /// A source folder's two weight sets: the Hugging Face Qwen3-VL checkpoint and `policy.safetensors`.
 pub fn source_weights(dir: &Path) -> Result<(Checkpoint, Checkpoint)> {
     let vlm = Checkpoint::open(dir)?;
-    let policy_file = dir.join("policy.safetensors");
-    if !policy_file.is_file() {
-        return Err(LoadError::Checkpoint(format!(
-            "{} not found: a policy package keeps the adapter and head weights (world_adapter.*, action_model.*) there",
-            policy_file.display()
-        )));
-    }
+    let named = dir.join("policy.safetensors");
+    // Confined to the folder like every file a package names (a symlink out of it is refused).
+    let policy_file = files::package_file(dir, "policy.safetensors")
+        .map_err(|m| LoadError::Checkpoint(format!("{}: the package {m}", named.display())))?
+        .ok_or_else(|| {
+            LoadError::Checkpoint(format!(
+                "{} not found: a policy package keeps the adapter and head weights (world_adapter.*, action_model.*) there",
+                named.display()
+            ))
+        })?;
     Ok((vlm, Checkpoint::open(&policy_file)?))
 }
 

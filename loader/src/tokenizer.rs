@@ -7,6 +7,8 @@ use std::path::Path;
 
 pub struct Tokenizer {
     inner: tokenizers::Tokenizer,
+    /// The longest token's text in the vocabulary, in bytes (see [`Tokenizer::max_token_bytes`]).
+    max_token_bytes: usize,
 }
 
 impl Tokenizer {
@@ -37,7 +39,9 @@ impl Tokenizer {
         serde_json::from_str::<serde::de::IgnoredAny>(json).map_err(|e| bad(e.to_string()))?;
         let parsed = std::panic::catch_unwind(|| json.parse::<tokenizers::Tokenizer>())
             .map_err(|_| bad("the tokenizers crate failed on it".into()))?;
-        Ok(Tokenizer { inner: parsed.map_err(|e| bad(e.to_string()))? })
+        let inner = parsed.map_err(|e| bad(e.to_string()))?;
+        let max_token_bytes = inner.get_vocab(true).keys().map(String::len).max().unwrap_or(1).max(1);
+        Ok(Tokenizer { inner, max_token_bytes })
     }
 
     /// Token ids of `text`, special tokens included where they are written.
@@ -52,6 +56,14 @@ impl Tokenizer {
     /// The id of a token (e.g. a special token), if the vocabulary has it.
     pub fn token_id(&self, token: &str) -> Option<u32> {
         self.inner.token_to_id(token)
+    }
+
+    /// The most bytes of text one token can stand for: its vocabulary entry's length in bytes
+    /// (a byte-level BPE writes each byte as one character of at most 2 bytes, so this is an
+    /// upper bound). A text of B bytes needs at least B / this many tokens (normalization aside),
+    /// which bounds what is worth tokenizing before a length limit applies.
+    pub fn max_token_bytes(&self) -> usize {
+        self.max_token_bytes
     }
 
     pub fn vocab_size(&self) -> usize {

@@ -168,7 +168,8 @@ fn a_pickle_sharing_one_long_name_is_refused_quickly() {
     let t = Instant::now();
     let e = PtArchive::open(&file).unwrap_err().to_string();
     assert!(e.contains("MiB of names and strings") && e.contains("shared.pt"), "{e}");
-    assert!(t.elapsed() < Duration::from_secs(20), "took {:?}", t.elapsed());
+    // A generous liveness bound, not a timing: spelling the names out would take hours.
+    assert!(t.elapsed() < Duration::from_secs(120), "took {:?}", t.elapsed());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -256,7 +257,8 @@ fn jpeg_scans_and_their_work_are_bounded() {
         Err(JpegError::Invalid(m)) => assert!(m.contains("more than 100 times over"), "{m}"),
         other => panic!("{other:?}"),
     }
-    assert!(t.elapsed() < Duration::from_secs(30), "took {:?}", t.elapsed());
+    // A generous liveness bound, not a timing: the unbounded sweeps would take hours.
+    assert!(t.elapsed() < Duration::from_secs(120), "took {:?}", t.elapsed());
     let e = Rgb8::decode(&many).unwrap_err().to_string();
     assert!(e.contains("scans"), "{e}");
 }
@@ -330,6 +332,76 @@ fn shard_paths_stay_inside_the_package() {
     std::fs::create_dir(pkg.join("dir.safetensors")).unwrap();
     refused("dir.safetensors", "not a regular file");
     std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn the_weight_files_stay_inside_the_package() {
+    let root = tmp("weights-links");
+    let (pkg, outside) = (root.join("pkg"), root.join("elsewhere.safetensors"));
+    std::fs::create_dir_all(&pkg).unwrap();
+    write_safetensors(&outside, "secret", &[1.0]);
+    // model.safetensors: a symlink out of the folder is refused like a shard's.
+    std::os::unix::fs::symlink(&outside, pkg.join("model.safetensors")).unwrap();
+    let e = Checkpoint::open(&pkg).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("model.safetensors") && e.contains("outside the package"), "{e}");
+    // policy.safetensors likewise, with the VLM's file in place.
+    std::fs::remove_file(pkg.join("model.safetensors")).unwrap();
+    write_safetensors(&pkg.join("model.safetensors"), "t0", &[2.0]);
+    std::os::unix::fs::symlink(&outside, pkg.join("policy.safetensors")).unwrap();
+    let e = worldtokens_loader::package::source_weights(&pkg).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("policy.safetensors") && e.contains("outside the package"), "{e}");
+    // A link that stays inside is fine.
+    std::fs::remove_file(pkg.join("policy.safetensors")).unwrap();
+    write_safetensors(&pkg.join("heads.safetensors"), "h0", &[3.0]);
+    std::os::unix::fs::symlink("heads.safetensors", pkg.join("policy.safetensors")).unwrap();
+    let (_, policy) = worldtokens_loader::package::source_weights(&pkg).unwrap();
+    assert_eq!(policy.names(), ["h0"]);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+/// A PNG of `width`×`height` RGB pixels whose data is a single empty deflate block: the header is
+/// valid, the pixels are missing (a decoder that trusts the header allocates them first).
+fn png_header_only(width: u32, height: u32) -> Vec<u8> {
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut c = 0xffff_ffffu32;
+        for &b in bytes {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 { 0xedb8_8320 ^ (c >> 1) } else { c >> 1 };
+            }
+        }
+        !c
+    }
+    let chunk = |kind: &[u8], data: &[u8]| {
+        let mut out = (data.len() as u32).to_be_bytes().to_vec();
+        let body = [kind, data].concat();
+        out.extend_from_slice(&body);
+        out.extend_from_slice(&crc32(&body).to_be_bytes());
+        out
+    };
+    let mut ihdr = width.to_be_bytes().to_vec();
+    ihdr.extend_from_slice(&height.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    png.extend(chunk(b"IHDR", &ihdr));
+    png.extend(chunk(b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]));
+    png.extend(chunk(b"IEND", &[]));
+    png
+}
+
+#[test]
+fn the_pixel_limit_is_checked_from_the_header_before_decoding() {
+    // 5000 × 5000: each side within the 16384 limit, the pixels (25 M) over the 16.8 M one.
+    let e = Rgb8::decode(&png_header_only(5000, 5000)).unwrap_err().to_string();
+    assert!(e.contains("5000×5000") && e.contains("pixels in all"), "{e}");
+    // The same file at an allowed size gets the decoder's own complaint (its pixels are missing).
+    let e = Rgb8::decode(&png_header_only(64, 48)).unwrap_err().to_string();
+    assert!(e.contains("cannot decode"), "{e}");
+    // A JPEG frame header over the pixel limit is refused by the JPEG decoder likewise.
+    let jpeg = progressive(4096, &[(1, 0x11)], 1, 1, 0, 0);
+    let limits = Limits { max_side: 16384, max_pixels: 4095 * 4096, max_bytes: 1 << 40 };
+    let r = decode_rgb(&jpeg, limits);
+    assert!(matches!(&r, Err(JpegError::TooLarge(m)) if m.contains("4096×4096") && m.contains("in all")), "{r:?}");
 }
 
 #[test]

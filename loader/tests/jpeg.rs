@@ -283,7 +283,7 @@ fn mutated_files_never_panic() {
                     _ => b[at] = [0x00, 0x01, 0x10, 0x22, 0x44, 0xC0, 0xC4, 0xDA, 0xDD, 0xD9][rng.below(10)],
                 }
             }
-            let limits = Limits { max_side: 16384, max_bytes: 64 << 20 };
+            let limits = Limits { max_side: 16384, max_pixels: 1 << 28, max_bytes: 64 << 20 };
             match decode_rgb(&b, limits) {
                 Ok(d) => {
                     assert_eq!(d.rgb.len(), d.width * d.height * 3);
@@ -344,7 +344,7 @@ fn huge_dimensions_are_refused_before_allocating() {
     }
     // Even with the side limit lifted, the byte budget refuses it (before any allocation: the
     // planes alone would be ~6 GiB).
-    let lifted = Limits { max_side: 65535, max_bytes: 1 << 30 };
+    let lifted = Limits { max_side: 65535, max_pixels: 1 << 32, max_bytes: 1 << 30 };
     assert!(matches!(decode_rgb(&huge, lifted), Err(JpegError::TooLarge(_))));
     let e = Rgb8::decode(&huge).unwrap_err().to_string();
     assert!(e.contains("too large"), "{e}");

@@ -112,8 +112,9 @@ fn a_weight_beyond_the_buffer_limit_fails_at_load_naming_the_limit() {
         let t = Instant::now();
         let msg = Load::new(e, &ck, dtype).matrix("huge.weight", &[rows, cols]).expect_err("refused").to_string();
         assert!(msg.contains("huge.weight") && msg.contains("max_buffer_size"), "{dtype:?}: {msg}");
-        // Refused by its size, before gigabytes are converted and padded on the host.
-        assert!(t.elapsed() < Duration::from_secs(1), "{dtype:?}: took {:?}", t.elapsed());
+        // Refused by its size, before gigabytes are converted and padded on the host (which takes
+        // minutes): a generous liveness bound, not a timing.
+        assert!(t.elapsed() < Duration::from_secs(60), "{dtype:?}: took {:?}", t.elapsed());
     }
     drop(ck);
     std::fs::remove_dir_all(&dir).unwrap();

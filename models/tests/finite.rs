@@ -6,8 +6,8 @@ mod common;
 
 use common::package::package;
 use common::{each, tiny_a_views};
-use std::cell::RefCell;
 use std::path::Path;
+use std::sync::Mutex;
 use worldtokens_engine::DType;
 use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
 use worldtokens_loader::Checkpoint;
@@ -46,10 +46,13 @@ fn set_tensor(file: &Path, name: &str, value: f32) {
     std::fs::rename(&tmp, file).unwrap();
 }
 
-/// One compiled step per engine configuration, acting on `states` in turn; the results of the
-/// last configuration (every configuration must agree on which steps fail).
-fn run(dir: &Path, states: &[&[f32]]) -> Vec<Result<Vec<f32>, ModelError>> {
-    let out = RefCell::new(Vec::new());
+/// Each configuration's name and its steps' results.
+type Runs = Vec<(&'static str, Vec<Result<Vec<f32>, ModelError>>)>;
+
+/// One compiled step per engine configuration, acting on `states` in turn: each configuration's
+/// results (the tests hold every configuration to the same expectations).
+fn run(dir: &Path, states: &[&[f32]]) -> Runs {
+    let out = Mutex::new(Vec::new());
     each(|e| {
         let policy = Policy::load(e, dir, DType::F32).unwrap();
         let (views, sizes) = tiny_a_views();
@@ -60,30 +63,28 @@ fn run(dir: &Path, states: &[&[f32]]) -> Vec<Result<Vec<f32>, ModelError>> {
             .map(|&state| {
                 let obs =
                     Observation { images: &views, instruction: "stack the cups", state: Some(state), noise: None };
-                let r = step.act(e, &obs).map(|c| c.actions);
-                eprintln!(
-                    "DEBUG {} state {:?}: {:?}",
-                    common::config_name(e),
-                    &state[..1],
-                    r.as_ref().map(|a| a[..3].to_vec())
-                );
-                r
+                step.act(e, &obs).map(|c| c.actions)
             })
             .collect();
-        let mut prev = out.borrow_mut();
-        if !prev.is_empty() {
-            let kinds = |v: &[Result<Vec<f32>, ModelError>]| v.iter().map(|r| r.is_ok()).collect::<Vec<_>>();
-            assert_eq!(kinds(&prev), kinds(&results), "the configurations disagree");
-        }
-        *prev = results;
+        out.lock().unwrap().push((common::config_name(e), results));
     });
-    out.into_inner()
+    out.into_inner().unwrap()
 }
 
-fn non_finite_stage(r: &Result<Vec<f32>, ModelError>) -> String {
-    match r {
-        Err(ModelError::NonFinite(m)) => m.clone(),
-        other => panic!("expected a non-finite error, got {other:?}"),
+/// The message of the non-finite error each configuration gave for the step at `index`.
+fn non_finite_stages(runs: &Runs, index: usize) -> Vec<String> {
+    runs.iter()
+        .map(|(config, r)| match &r[index] {
+            Err(ModelError::NonFinite(m)) => format!("[{config}] {m}"),
+            other => panic!("[{config}] expected a non-finite error, got {other:?}"),
+        })
+        .collect()
+}
+
+/// Every configuration's error for the step at `index` names `stage`.
+fn caught_in(runs: &Runs, index: usize, stage: &str) {
+    for m in non_finite_stages(runs, index) {
+        assert!(m.contains(stage), "{m}");
     }
 }
 
@@ -92,34 +93,33 @@ const SANE: &[f32] = &[0.1, -0.2, 0.3, 0.0, 0.5];
 #[test]
 fn an_absurd_state_is_caught_in_the_first_flow_step_and_the_step_stays_usable() {
     let dir = package("finite-state");
-    let r = run(&dir, &[SANE, &[3.4e38, 0.0, 0.0, 0.0, 0.0], SANE]);
-    let first = r[0].as_ref().expect("sane inputs pass the checks");
-    assert!(first.iter().all(|a| a.is_finite()));
-    let m = non_finite_stage(&r[1]);
-    assert!(m.contains("flow step 0 of 4"), "{m}");
-    assert!(r[2].is_ok(), "the flags are cleared every step: {:?}", r[2]);
+    let runs = run(&dir, &[SANE, &[3.4e38, 0.0, 0.0, 0.0, 0.0], SANE]);
+    assert_eq!(runs.len(), 4, "every configuration ran");
+    for (config, r) in &runs {
+        let first = r[0].as_ref().unwrap_or_else(|e| panic!("[{config}] sane inputs must pass the checks: {e}"));
+        assert!(first.iter().all(|a| a.is_finite()));
+        assert!(r[2].is_ok(), "[{config}] the flags are cleared every step: {:?}", r[2]);
+    }
+    caught_in(&runs, 1, "flow step 0 of 4");
 }
 
 #[test]
 fn an_overflowing_vision_tower_is_caught_there() {
     let dir = package("finite-vision");
     set_tensor(&dir.join("model.safetensors"), "model.visual.blocks.0.mlp.linear_fc2.weight", 3.0e38);
-    let m = non_finite_stage(&run(&dir, &[SANE])[0]);
-    assert!(m.contains("the vision tower"), "{m}");
+    caught_in(&run(&dir, &[SANE]), 0, "the vision tower");
 }
 
 #[test]
 fn an_overflowing_language_model_is_caught_at_the_vlm_features() {
     let dir = package("finite-vlm");
     set_tensor(&dir.join("model.safetensors"), "model.language_model.layers.0.mlp.down_proj.weight", 3.0e38);
-    let m = non_finite_stage(&run(&dir, &[SANE])[0]);
-    assert!(m.contains("the language model"), "{m}");
+    caught_in(&run(&dir, &[SANE]), 0, "the language model");
 }
 
 #[test]
 fn an_overflowing_adapter_is_caught_at_the_world_tokens() {
     let dir = package("finite-adapter");
     set_tensor(&dir.join("policy.safetensors"), "world_adapter.blocks.1.ffn.fc2.weight", 3.0e38);
-    let m = non_finite_stage(&run(&dir, &[SANE])[0]);
-    assert!(m.contains("the World Adapter"), "{m}");
+    caught_in(&run(&dir, &[SANE]), 0, "the World Adapter");
 }

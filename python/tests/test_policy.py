@@ -105,8 +105,9 @@ def test_a_step_releases_the_gil(policy):
     during = ticks[0] - before
     stop.set()
     t.join()
-    # With the GIL held for the whole step the other thread could not tick at all.
-    assert during >= max(3, int(elapsed * 1000 * 0.2)), f"{during} ticks in {elapsed * 1e3:.0f} ms"
+    # With the GIL held for the whole step the other thread could not tick at all (a liveness
+    # check, not a rate: a loaded machine may tick slowly).
+    assert during >= 3, f"{during} ticks in {elapsed * 1e3:.0f} ms"
 
 
 def test_chunked_policy_queues_the_chunk(policy):

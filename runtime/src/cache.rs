@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 use worldtokens_loader::writer::StoreDtype;
-use worldtokens_models::tools::presets::{preset, synth_package};
+use worldtokens_models::tools::presets::{partial_prefix, preset, synth_package};
 use worldtokens_models::{ModelError, Result};
 
 /// An environment variable's value, with an empty one treated as unset (as XDG says for its
@@ -46,12 +46,44 @@ pub fn preset_package(name: &str, progress: &mut dyn FnMut(usize, usize)) -> Res
     if has_preset(name) {
         return Ok(dir);
     }
+    // One synthesis at a time in this process, so a temp folder with this process's id is never
+    // one of ours in progress (see `clear_abandoned`).
+    static SYNTHESIZING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = SYNTHESIZING.lock().unwrap_or_else(|p| p.into_inner());
+    if has_preset(name) {
+        return Ok(dir);
+    }
     let root = folder();
     std::fs::create_dir_all(&root).map_err(|e| ModelError::Input(format!("cannot create {}: {e}", root.display())))?;
+    clear_abandoned(&dir);
     match synth_package(&p, &dir, 0, StoreDtype::BF16, progress) {
         Ok(()) => Ok(dir),
         // Another process synthesized it meanwhile: use theirs.
         Err(_) if has_preset(name) => Ok(dir),
         Err(e) => Err(e),
+    }
+}
+
+/// Remove the temp folders of runs that were interrupted while synthesizing `dir`: their process
+/// is gone, or has this process's id (a container's restart repeats ids) while this process
+/// synthesizes nothing else (the lock in `preset_package`). Where
+/// processes cannot be looked up (no `/proc`), nothing is removed: the folders only take space,
+/// as each run writes a folder of its own.
+fn clear_abandoned(dir: &std::path::Path) {
+    let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else { return };
+    let proc = std::path::Path::new("/proc/self");
+    let Ok(entries) = std::fs::read_dir(parent) else { return };
+    if !proc.exists() {
+        return;
+    }
+    let prefix = partial_prefix(name);
+    for e in entries.flatten() {
+        let file = e.file_name();
+        let Some(rest) = file.to_str().and_then(|f| f.strip_prefix(&prefix)) else { continue };
+        let Some(pid) = rest.split('-').next().and_then(|p| p.parse::<u32>().ok()) else { continue };
+        let alive = pid != std::process::id() && std::path::Path::new(&format!("/proc/{pid}")).exists();
+        if !alive {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
     }
 }

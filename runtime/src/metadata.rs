@@ -19,10 +19,15 @@ pub struct Metadata {
     pub random_weights: bool,
     /// The adapter the policy runs on, in words.
     pub adapter: String,
+    /// The longest instruction, in tokens, the compiled steps take.
+    pub max_instruction_tokens: usize,
+    /// The longest instruction, in bytes, worth tokenizing: no longer text fits the compiled
+    /// steps' token limit (checked before tokenizing, so a huge instruction costs nothing).
+    pub max_instruction_bytes: usize,
 }
 
 impl Metadata {
-    pub fn of(package: &Package, adapter: String) -> Metadata {
+    pub fn of(package: &Package, adapter: String, max_instruction_tokens: usize) -> Metadata {
         let datasets = statistics_text(package)
             .and_then(|t| serde_json::from_str::<serde_json::Value>(t).ok())
             .and_then(|v| v.as_object().map(|o| o.keys().cloned().collect()))
@@ -42,6 +47,13 @@ impl Metadata {
             },
             random_weights: package.random_weights(),
             adapter,
+            max_instruction_tokens,
+            // Each token stands for at most `max_token_bytes` bytes; 3× covers what Unicode
+            // normalization can expand a text by before the tokenizer's model sees it.
+            max_instruction_bytes: max_instruction_tokens
+                .saturating_mul(package.tokenizer.max_token_bytes())
+                .saturating_mul(3)
+                .max(1024),
         }
     }
 }

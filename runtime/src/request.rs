@@ -62,9 +62,10 @@ impl Request {
         matches!(self.state, State::Given(_))
     }
 
-    /// Every field against the policy, before anything runs: a view per camera, the state its
-    /// encoder takes, noise of the chunk's shape exactly, a dataset the statistics have. (Sizes
-    /// of the views and the instruction's length are checked where the step is compiled.)
+    /// Every field against the policy, before anything runs: a view per camera, an instruction
+    /// short enough to be worth tokenizing, the state its encoder takes, noise of the chunk's
+    /// shape exactly, a dataset the statistics have. (The views' sizes and the instruction's
+    /// token count are checked where the step is compiled and the prompt built.)
     pub fn check(&self, m: &Metadata) -> Result<()> {
         if self.images.len() != m.cameras.len() {
             return Err(Error::invalid(
@@ -74,6 +75,18 @@ impl Request {
                     self.images.len(),
                     m.cameras.len(),
                     m.cameras.join(", ")
+                ),
+            ));
+        }
+        if self.instruction.len() > m.max_instruction_bytes {
+            return Err(Error::invalid(
+                Field::Instruction,
+                format!(
+                    "the instruction is {} bytes; the compiled step takes at most {} tokens, which no text over {} \
+                     bytes fits (shorten it, or compile with a larger maximum instruction length)",
+                    self.instruction.len(),
+                    m.max_instruction_tokens,
+                    m.max_instruction_bytes
                 ),
             ));
         }

@@ -72,7 +72,7 @@ impl Session {
         let package = Package::open(&opts.model)?;
         package.notes.iter().for_each(|n| eprintln!("note: {n}"));
         let dtype = Policy::runtime_dtype(&package, opts.dtype.as_deref())?;
-        let metadata = Metadata::of(&package, engine.gpu.describe());
+        let metadata = Metadata::of(&package, engine.gpu.describe(), opts.max_instruction_tokens);
         let policy = Policy::from_package(&engine, package, dtype)?;
         Ok(Session { engine, policy, metadata, seed: opts.seed, max_instruction_tokens: opts.max_instruction_tokens })
     }

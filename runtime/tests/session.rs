@@ -51,6 +51,8 @@ fn metadata() -> Metadata {
         architecture: "world_tokens",
         random_weights: false,
         adapter: "none".into(),
+        max_instruction_tokens: 16,
+        max_instruction_bytes: 4096,
     }
 }
 
@@ -75,6 +77,7 @@ fn request_check_names_each_field() {
             "infinity",
         ),
         (Request { unnorm_key: Some("libero".into()), ..good.clone() }, Field::UnnormKey, "(tiny)"),
+        (Request { instruction: "a".repeat(4097), ..good.clone() }, Field::Instruction, "4097 bytes"),
     ];
     for (req, want, text) in cases {
         let (got, problem) = field(req.check(&m).unwrap_err());
@@ -140,6 +143,10 @@ fn steps_keep_seeds_geometries_and_datasets_apart() {
     assert_eq!(f, Field::State);
     let long = steps.act(&Request { instruction: "pick ".repeat(40), ..seeded(&big, 5) }).unwrap_err();
     assert!(long.is_input() && long.to_string().contains("at most 16"), "{long}");
+    // One far too long for any tokenization to fit is refused before it is tokenized.
+    let bound = session.metadata.max_instruction_bytes;
+    let huge = steps.act(&Request { instruction: "pick ".repeat(bound), ..seeded(&big, 5) }).unwrap_err();
+    assert_eq!(field(huge).0, Field::Instruction);
     assert_eq!(steps.act(&seeded(&big, 5)).unwrap().actions, a5.actions);
 }
 

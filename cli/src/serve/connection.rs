@@ -250,7 +250,7 @@ fn openpi(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, obs: &Value) 
     };
     let state = get(obs, &s.keys.state).map(|v| vector(v, &s.keys.state)).transpose()?;
     let noise = get(obs, "noise").map(noise).transpose()?;
-    let unnorm_key = get(obs, "unnorm_key").and_then(Value::as_str).map(str::to_string);
+    let unnorm_key = dataset(get(obs, "unnorm_key"), "unnorm_key")?;
     let req = Request {
         state: state.map_or(State::Absent, State::Given),
         noise,
@@ -301,7 +301,7 @@ fn starvla_infer(
         Some(Value::Array(e)) if !e.is_empty() => e,
         _ => return Err("`payload.examples` must be a non-empty list".into()),
     };
-    let unnorm_key = get(payload, "unnorm_key").and_then(Value::as_str).map(str::to_string);
+    let unnorm_key = dataset(get(payload, "unnorm_key"), "payload.unnorm_key")?;
     let mut all = Vec::new();
     let (mut h, mut a) = (0, 0);
     for (i, ex) in examples.iter().enumerate() {
@@ -324,6 +324,35 @@ fn starvla_infer(
         all.extend(r.actions);
     }
     Ok((all, vec![examples.len(), h, a]))
+}
+
+/// The dataset a request names: a string, or nil (or no key) for the package's default. Any other
+/// type is an error: falling back to the default statistics would give plausible actions in the
+/// wrong units.
+fn dataset(v: Option<&Value>, what: &str) -> Result<Option<String>, String> {
+    match v {
+        None | Some(Value::Nil) => Ok(None),
+        Some(Value::String(s)) => match s.as_str() {
+            Some(s) => Ok(Some(s.to_string())),
+            None => Err(format!("`{what}` is not valid UTF-8")),
+        },
+        Some(other) => Err(format!("`{what}` must be a string (a dataset name) or nil, got {}", kind(other))),
+    }
+}
+
+/// A msgpack value's type, for messages (never its contents: they are the client's).
+fn kind(v: &Value) -> &'static str {
+    match v {
+        Value::Nil => "nil",
+        Value::Boolean(_) => "a boolean",
+        Value::Integer(_) => "an integer",
+        Value::F32(_) | Value::F64(_) => "a float",
+        Value::String(_) => "a string",
+        Value::Binary(_) => "bytes",
+        Value::Array(_) => "a list",
+        Value::Map(_) => "a map",
+        Value::Ext(..) => "an extension value",
+    }
 }
 
 /// An (H, W, 3) uint8 array as an image (numpy's order: rows first).

@@ -10,7 +10,7 @@ use clap::Args;
 use std::net::TcpListener;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use worldtokens_engine::DeviceOptions;
 use worldtokens_runtime::{Options, Runner};
 
@@ -44,8 +44,8 @@ pub struct ServeArgs {
     /// Storage dtype of the weight matrices: bf16, f16 or f32 (default: the converted file's, else bf16)
     #[arg(long)]
     dtype: Option<String>,
-    /// Longest instruction (in tokens) a compiled step accepts
-    #[arg(long, default_value_t = 64)]
+    /// Longest instruction (in tokens) a compiled step accepts (at most 8192)
+    #[arg(long, default_value_t = 64, value_parser = crate::flags::at_most(worldtokens_loader::limits::MAX_INSTRUCTION_TOKENS))]
     max_instruction_tokens: usize,
 }
 
@@ -101,6 +101,7 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
     eprintln!("  state ← {}, instruction ← {}", keys.state, keys.prompt);
     eprintln!("listening on ws://{addr} (GET /healthz); Ctrl-C stops");
     let max_message = a.max_message_mib.checked_mul(1 << 20).ok_or("--max-message-mib is too large")?;
+    let mut last_accept_error = None;
     std::thread::scope(|scope| {
         while !STOP.load(Ordering::Relaxed) {
             match listener.accept() {
@@ -109,15 +110,57 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
                     let shared = connection::Shared { keys: &keys, runner: runner.clone(), max_message, stop: &STOP };
                     scope.spawn(move || {
                         if let Err(e) = connection::handle(stream, shared) {
-                            eprintln!("{peer}: {e}");
+                            eprintln!("{peer}: {}", for_log(&e));
                         }
                     });
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(20)),
-                Err(e) => eprintln!("accept: {e}"),
+                // Out of file descriptors, say: the error repeats until a connection closes, so
+                // back off instead of spinning, and say so at most once a second.
+                Err(e) => {
+                    if last_accept_error.is_none_or(|t: Instant| t.elapsed() >= Duration::from_secs(1)) {
+                        eprintln!("accept: {e} (retrying)");
+                        last_accept_error = Some(Instant::now());
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
             }
         }
     });
     eprintln!("stopped");
     Ok(())
+}
+
+/// Text that may carry what a client sent (a dtype, a key), made safe for a log line: control
+/// characters escaped (no forged lines, no terminal escapes) and at most 300 characters kept.
+fn for_log(text: &str) -> String {
+    const KEEP: usize = 300;
+    let mut out: String = text
+        .chars()
+        .take(KEEP)
+        .flat_map(|c| -> Box<dyn Iterator<Item = char>> {
+            if c.is_control() {
+                Box::new(c.escape_default())
+            } else {
+                Box::new(std::iter::once(c))
+            }
+        })
+        .collect();
+    let more = text.chars().count().saturating_sub(KEEP);
+    if more > 0 {
+        out.push_str(&format!("… ({more} more characters)"));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn client_text_is_escaped_and_truncated_for_the_log() {
+        let line = super::for_log("bad dtype `\u{1b}[31m<f4\nforged: ok`");
+        assert!(!line.contains('\u{1b}') && !line.contains('\n'), "{line}");
+        assert!(line.contains("\\u{1b}[31m<f4\\nforged"), "{line}");
+        let long = super::for_log(&"x".repeat(1000));
+        assert!(long.starts_with(&"x".repeat(300)) && long.ends_with("(700 more characters)"), "{long}");
+    }
 }

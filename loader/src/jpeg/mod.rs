@@ -104,13 +104,15 @@ use zigzag::NATURAL;
 pub struct Limits {
     /// The largest width and height accepted.
     pub max_side: u32,
+    /// The most pixels accepted (width × height), checked from the frame header.
+    pub max_pixels: u64,
     /// The most bytes the decoder may allocate for sample planes and the RGB output together.
     pub max_bytes: u64,
 }
 
 impl Default for Limits {
     fn default() -> Self {
-        Limits { max_side: 16384, max_bytes: 1 << 30 }
+        Limits { max_side: 16384, max_pixels: 1 << 28, max_bytes: 1 << 30 }
     }
 }
 
@@ -441,10 +443,10 @@ impl<'a> Decoder<'a> {
             return unsupported("sampling factors 3 or 4");
         }
         let max_side = self.limits.max_side as usize;
-        if width > max_side || height > max_side {
+        if width > max_side || height > max_side || (width * height) as u64 > self.limits.max_pixels {
             return Err(JpegError::TooLarge(format!(
-                "{width}×{height} pixels, at most {} a side",
-                self.limits.max_side
+                "{width}×{height} pixels, at most {} a side and {} in all",
+                self.limits.max_side, self.limits.max_pixels
             )));
         }
         let hmax = comps.iter().map(|c| c.h).max().unwrap_or(1);

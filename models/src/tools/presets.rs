@@ -232,6 +232,12 @@ pub fn package_bytes(p: &Preset, dtype: StoreDtype) -> Result<usize> {
     Ok(package_manifest(&p.vlm, &p.policy)?.iter().map(WeightSpec::elements).sum::<usize>() * dtype.bytes())
 }
 
+/// The start of the name of the temp folder `synth_package` writes `name` in (the process id and
+/// a timestamp follow), for tools that clear what interrupted runs left behind.
+pub fn partial_prefix(name: &std::ffi::OsStr) -> String {
+    format!(".{}.partial-", name.to_string_lossy())
+}
+
 /// Write the preset as a source package into `dir`, which must not exist yet. Everything goes to
 /// a hidden temp folder beside it first and is renamed at the end, so a failed run leaves no
 /// package behind. `progress(done, total)` is called in bytes as the weights are written.
@@ -249,11 +255,14 @@ pub fn synth_package(
             dir.display()
         )));
     }
-    // A temp folder beside the target, unique to this process (so concurrent first uses of the
-    // built-in policy do not collide, and no folder of the user's is ever reused or deleted).
+    // A temp folder beside the target, unique to this process and this moment (so concurrent
+    // first uses of the built-in policy do not collide, a folder an interrupted run left behind
+    // never blocks a later one whose process id repeats it, as in containers, and no folder of
+    // the user's is ever reused or deleted).
     let name = dir.file_name().ok_or_else(|| ModelError::Input(format!("--out {} names no folder", dir.display())))?;
     let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let tmp = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    let tmp = parent.join(format!("{}{}-{nanos}", partial_prefix(name), std::process::id()));
     std::fs::create_dir(&tmp).map_err(|e| io(&tmp, e))?;
     let result = (|| -> Result<()> {
         let write = |name: &str, text: &str| std::fs::write(tmp.join(name), text).map_err(|e| io(&tmp.join(name), e));
