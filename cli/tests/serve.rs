@@ -9,7 +9,7 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::OnceLock;
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 use tungstenite::Message;
 
@@ -32,6 +32,8 @@ fn tiny() -> &'static Path {
 struct Server {
     child: Child,
     port: u16,
+    /// The server's stderr lines so far.
+    log: Arc<Mutex<Vec<String>>>,
 }
 
 impl Drop for Server {
@@ -57,9 +59,11 @@ fn serve(extra: &[&str]) -> Server {
             break addr.rsplit(':').next().unwrap().parse().unwrap();
         }
     };
-    // Keep draining stderr so the server never blocks on a full pipe.
-    std::thread::spawn(move || for _ in lines {});
-    Server { child, port }
+    // Keep draining stderr (so the server never blocks on a full pipe), keeping the lines.
+    let log = Arc::new(Mutex::new(Vec::new()));
+    let kept = log.clone();
+    std::thread::spawn(move || lines.map_while(Result::ok).for_each(|l| kept.lock().unwrap().push(l)));
+    Server { child, port, log }
 }
 
 fn connect(port: u16) -> tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>> {
@@ -322,4 +326,37 @@ fn healthz_bad_requests_and_a_clean_stop() {
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "SIGINT should stop the server cleanly: {status}");
+}
+
+#[test]
+fn client_text_reaches_the_log_escaped() {
+    let server = serve(&[]);
+    // An image whose dtype carries a terminal escape and a forged log line.
+    let mut obs = observation();
+    let forged = "\u{1b}[31m<f4\nforged: request ok";
+    if let Value::Map(entries) = &mut obs {
+        entries[0].1 = array(forged, vec![0; 12], &[2, 2, 3]);
+    }
+    let mut ws = connect(server.port);
+    ws.send(Message::binary(pack(&obs))).unwrap();
+    let reply = loop {
+        match ws.read() {
+            Ok(Message::Text(t)) => break t.to_string(),
+            Ok(_) => {}
+            Err(e) => panic!("no error message: {e}"),
+        }
+    };
+    assert!(reply.contains("observation/image"), "{reply}");
+    let until = Instant::now() + Duration::from_secs(30);
+    let line = loop {
+        let found = server.log.lock().unwrap().iter().find(|l| l.contains("observation/image")).cloned();
+        if let Some(l) = found {
+            break l;
+        }
+        assert!(Instant::now() < until, "the failed request was not logged: {:?}", server.log.lock().unwrap());
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(line.contains("\\u{1b}[31m<f4\\nforged"), "{line}");
+    let log = server.log.lock().unwrap();
+    assert!(log.iter().all(|l| !l.contains('\u{1b}') && !l.starts_with("forged")), "{log:?}");
 }

@@ -13,7 +13,7 @@
 
 mod common;
 
-use common::{assert_allclose, assert_close, each, each_device};
+use common::{assert_allclose, assert_close, each, each_device, runs_variant};
 use worldtokens_engine::kernels::{
     self, Activation, Attention, Epilogue, FiniteFlag, GemmPath, HeadNorm, Mask, Modulation, Norm, NormKind, QProj,
     QkPrep,
@@ -316,7 +316,7 @@ fn attention_with_qk_norm_and_rope_matches_reference() {
         type Case = (usize, usize, usize, usize, bool, Option<Vec<usize>>);
         let cases: [Case; 3] =
             [(37, 4, 2, 16, true, None), (20, 2, 2, 64, false, Some(vec![12, 8])), (9, 2, 1, 128, true, None)];
-        for (s, qh, kh, d, with_norm, segments) in cases {
+        for (ci, (s, qh, kh, d, with_norm, segments)) in cases.into_iter().enumerate() {
             let cols = (qh + 2 * kh) * d;
             let x = rng.vec(s * cols, 2.0);
             let (wq, wk) = (rng.vec(d, 1.0), rng.vec(d, 1.0));
@@ -350,7 +350,11 @@ fn attention_with_qk_norm_and_rope_matches_reference() {
                 None => j <= i,
             };
             let want = reference::attention(&q, &k, &v, s, s, qh, kh, d, 1.0 / (d as f32).sqrt(), visible);
-            for flash in [None, Some(0), Some(2)] {
+            // The engine's route and the flash kernel, unsplit and split; one flash variant per
+            // case outside `features` (`runs_variant`).
+            let variants = [None, Some(0), Some(2)];
+            for (_, flash) in variants.into_iter().enumerate().filter(|&(v, _)| runs_variant(e, ci, v, variants.len()))
+            {
                 let xt = e.upload("qkv", &[s, cols], &x).unwrap();
                 let o = e.zeros("o", &[s, qh * d]).unwrap();
                 e.poison(&o).unwrap();
@@ -388,7 +392,8 @@ fn attention_with_projected_queries_matches_reference() {
     // keys; the norm's flag stays down on finite input.
     each(|e| {
         let mut rng = SplitMix64::new(26);
-        for (s, kin, heads, d, skv, dtype) in [(41, 48, 3, 16, 33, DType::BF16), (5, 37, 2, 64, 20, DType::F32)] {
+        let cases = [(41, 48, 3, 16, 33, DType::BF16), (5, 37, 2, 64, 20, DType::F32)];
+        for (ci, (s, kin, heads, d, skv, dtype)) in cases.into_iter().enumerate() {
             let x = rng.vec(s * kin, 2.0);
             let md = rng.vec(2 * kin, 0.5);
             let w: Vec<f32> = rng.vec(heads * d * kin, 0.3).into_iter().map(|v| dtype.round(v)).collect();
@@ -412,7 +417,9 @@ fn attention_with_projected_queries_matches_reference() {
                 .collect();
             let want =
                 reference::attention(&q, &k, &v, s, skv, heads, heads, d, 1.0 / (d as f32).sqrt(), |_, j| keep[j] != 0);
-            for flash in [None, Some(0), Some(4)] {
+            let variants = [None, Some(0), Some(4)];
+            for (_, flash) in variants.into_iter().enumerate().filter(|&(v, _)| runs_variant(e, ci, v, variants.len()))
+            {
                 let qs = e.zeros("q", &[s, heads * d]).unwrap();
                 let o = e.zeros("o", &[s, heads * d]).unwrap();
                 e.poison(&o).unwrap();

@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{assert_allclose, assert_close, config_name, each, engine, Setup};
+use common::{assert_allclose, assert_close, each, engine, runs_variant, Setup};
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::tuning::AttentionKernel;
@@ -291,10 +291,8 @@ fn attention_matches_reference() {
     each(|e| {
         let mut rng = SplitMix64::new(6);
         // Both kernels: the engine's choice for this adapter, and the flash kernel, unsplit and
-        // with its keys split 2 and 8 ways (8 leaves some runs without keys in most cases). Every
-        // variant of every case in `features`; elsewhere the engine's choice and one flash
-        // variant per case, cycling (each a new specialization, a slow compile on llvmpipe).
-        let all = config_name(e) == Setup::Features.name();
+        // with its keys split 2 and 8 ways (8 leaves some runs without keys in most cases); every
+        // variant in `features`, one flash variant per case elsewhere (`runs_variant`).
         for (ci, a) in cases.iter().enumerate() {
             let (hd, kd) = (a.heads * a.d, a.kv_heads * a.d);
             let q = rng.vec(a.sq * hd, 1.0);
@@ -336,8 +334,7 @@ fn attention_matches_reference() {
                 seg_ok && (!a.causal || j <= i) && keep[j] != 0
             });
             let variants = [None, Some(0), Some(2), Some(8)];
-            for flash in
-                variants.into_iter().enumerate().filter(|&(v, _)| all || v == 0 || v == 1 + ci % 3).map(|(_, f)| f)
+            for (_, flash) in variants.into_iter().enumerate().filter(|&(v, _)| runs_variant(e, ci, v, variants.len()))
             {
                 e.poison(&ot).unwrap();
                 run(e, |r| {

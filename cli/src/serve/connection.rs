@@ -357,7 +357,9 @@ fn kind(v: &Value) -> &'static str {
 
 /// An (H, W, 3) uint8 array as an image (numpy's order: rows first).
 fn image(v: &Value, what: &str) -> Result<Rgb8, String> {
-    let a = numpy::as_array(v)?.ok_or_else(|| format!("`{what}` must be a NumPy array (H, W, 3) of uint8"))?;
+    let a = numpy::as_array(v)
+        .map_err(|e| format!("`{what}`: {e}"))?
+        .ok_or_else(|| format!("`{what}` must be a NumPy array (H, W, 3) of uint8"))?;
     if a.dtype != "|u1" || a.shape.len() != 3 || a.shape[2] != 3 {
         return Err(format!("`{what}` is {} {:?}; images are (H, W, 3) uint8 (numpy's HWC)", a.dtype, a.shape));
     }

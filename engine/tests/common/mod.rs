@@ -4,4 +4,6 @@
 #![allow(unused_imports)]
 
 pub use worldtokens_test_support::compare::{assert_allclose, assert_close};
-pub use worldtokens_test_support::engines::{config_name, configs, each, each_device, each_private, engine, Setup};
+pub use worldtokens_test_support::engines::{
+    config_name, configs, each, each_device, each_private, engine, runs_variant, Setup,
+};

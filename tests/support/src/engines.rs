@@ -196,3 +196,12 @@ pub fn each_private(f: impl Fn(&Engine)) {
         run_in(&open(s), &f);
     }
 }
+
+/// Whether a test runs `variant` (of `variants` kernel variants: 0 the engine's own choice, the
+/// others forced ones) of its case number `case` on this engine: every variant in `features`;
+/// in the other configurations the engine's choice and one forced variant per case, cycling with
+/// the case, so each forced variant still runs in every configuration. Each variant of a case is
+/// a specialization of its own, and on llvmpipe a compile of 0.5–5 s (docs/DESIGN.md, "Testing").
+pub fn runs_variant(e: &Engine, case: usize, variant: usize, variants: usize) -> bool {
+    config_name(e) == Setup::Features.name() || variant == 0 || variant == 1 + case % (variants - 1).max(1)
+}
