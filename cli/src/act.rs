@@ -140,16 +140,16 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         capture: a.dump.is_some(),
         ..Request::new(images, a.instruction.clone())
     };
-    let reply = Steps::new(&session).act(&request).map_err(|e| flagged(e, a))?;
-    if let (Some(path), Some(c)) = (&a.dump, &reply.capture) {
+    let chunk = Steps::new(&session).act(&request).map_err(|e| flagged(e, a))?.chunk;
+    if let (Some(path), Some(c)) = (&a.dump, &chunk.capture) {
         let ids: Vec<i64> = c.input_ids.iter().map(|&i| i as i64).collect();
-        let hw = vec![reply.horizon, reply.action_dim];
+        let hw = vec![chunk.horizon, chunk.action_dim];
         let mut tensors = vec![
             ("vision.pixel_values", Data::F32(&c.pixel_values), c.pixel_shape.to_vec()),
             ("vlm.input_ids", Data::I64(&ids), vec![ids.len()]),
             ("vlm.features", Data::F32(&c.features), c.feature_shape.to_vec()),
-            ("actions.normalized", Data::F32(&reply.normalized), hw.clone()),
-            ("actions", Data::F32(&reply.actions), hw),
+            ("actions.normalized", Data::F32(&chunk.normalized), hw.clone()),
+            ("actions", Data::F32(&chunk.actions), hw),
         ];
         if let Some((w, shape)) = &c.world_tokens {
             tensors.push(("adapter.world_tokens", Data::F32(w), shape.to_vec()));
@@ -160,27 +160,27 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         let views = if a.images.is_empty() { " with the bundled sample views" } else { "" };
         println!("policy: the built-in `small` preset (RANDOM weights: the actions mean nothing){views}");
     }
-    let rows: Vec<&[f32]> = reply.actions.chunks(reply.action_dim).collect();
+    let rows: Vec<&[f32]> = chunk.actions.chunks(chunk.action_dim).collect();
     if a.json {
         #[derive(serde::Serialize)]
         struct Out<'a> {
             actions: &'a [&'a [f32]],
             timing_ms: Fields<&'a str, f64>,
         }
-        let mut timing = vec![("total", reply.step_ms)];
-        timing.extend(reply.gpu_ms.iter().map(|(n, v)| (n.as_str(), *v)));
+        let mut timing = vec![("total", chunk.total_ms)];
+        timing.extend(chunk.gpu_ms.iter().map(|(n, v)| (n.as_str(), *v)));
         json::print(&Out { actions: &rows, timing_ms: Fields(timing) })?;
     } else {
         println!("adapter: {}", session.metadata.adapter);
-        println!("{} actions × {} dims (weights {}):", reply.horizon, reply.action_dim, session.policy.dtype.name());
+        println!("{} actions × {} dims (weights {}):", chunk.horizon, chunk.action_dim, session.policy.dtype.name());
         for r in rows {
             let cells: Vec<String> = r.iter().map(|v| format!("{v:>9.4}")).collect();
             println!("  {}", cells.join(" "));
         }
-        let parts: Vec<String> = reply.gpu_ms.iter().map(|(n, v)| format!("{n} {v:.1} ms")).collect();
+        let parts: Vec<String> = chunk.gpu_ms.iter().map(|(n, v)| format!("{n} {v:.1} ms")).collect();
         println!(
             "step: {:.1} ms{}",
-            reply.step_ms,
+            chunk.total_ms,
             if parts.is_empty() { String::new() } else { format!(" (GPU: {})", parts.join(", ")) }
         );
     }

@@ -105,7 +105,7 @@ impl Policy {
         let runner = &self.runner;
         let reply = py.detach(|| runner.act(request)).map_err(runtime)?;
         let out =
-            PyArray2::from_vec2(py, &reply.actions.chunks(reply.action_dim).map(<[f32]>::to_vec).collect::<Vec<_>>())
+            PyArray2::from_vec2(py, &reply.chunk.actions.chunks(reply.chunk.action_dim).map(<[f32]>::to_vec).collect::<Vec<_>>())
                 .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
         self.last = Some(reply);
         Ok(out)
@@ -117,7 +117,7 @@ impl Policy {
         let Some(r) = &self.last else { return Ok(None) };
         let d = PyDict::new(py);
         d.set_item("infer_ms", r.infer_ms)?;
-        for (name, ms) in &r.gpu_ms {
+        for (name, ms) in &r.chunk.gpu_ms {
             d.set_item(format!("{name}_ms"), ms)?;
         }
         Ok(Some(d))

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 use worldtokens_engine::{DeviceOptions, Engine};
 use worldtokens_loader::{ActionStatistics, Package};
-use worldtokens_models::policy::{seeded_noise, Capture, CompileOptions, CompiledPolicy, Observation, Policy};
+use worldtokens_models::policy::{seeded_noise, ActionChunk, CompileOptions, CompiledPolicy, Observation, Policy};
 
 /// Compiled steps kept at once.
 const MAX_COMPILED: usize = 4;
@@ -46,23 +46,14 @@ pub struct Session {
     max_instruction_tokens: usize,
 }
 
-/// An action chunk and how long it took.
+/// A request's action chunk and how long it took.
 #[derive(Clone, Debug)]
 pub struct Reply {
-    /// H × A actions in robot units, row-major (un-normalized with the request's dataset).
-    pub actions: Vec<f32>,
-    /// The same before un-normalization.
-    pub normalized: Vec<f32>,
-    pub horizon: usize,
-    pub action_dim: usize,
-    /// The whole request (compiling a new geometry included).
+    /// The control step's chunk, its actions in robot units of the request's dataset (and the
+    /// captured inputs when the request asked for them).
+    pub chunk: ActionChunk,
+    /// The whole request (compiling a new geometry included); the step alone is `chunk.total_ms`.
     pub infer_ms: f64,
-    /// The control step itself: inputs written, submitted, actions read back.
-    pub step_ms: f64,
-    /// GPU time per region where the adapter has timestamps.
-    pub gpu_ms: Vec<(String, f64)>,
-    /// What the heads were fed, when the request asked for it.
-    pub capture: Option<Capture>,
 }
 
 impl Session {
@@ -115,25 +106,12 @@ impl<'s> Steps<'s> {
             _ => None,
         };
         let obs = Observation { images: &req.images, instruction: &req.instruction, state, noise };
-        let chunk = self.compiled[index].1.act(&s.engine, &obs)?;
-        let actions = match &req.unnorm_key {
-            None => chunk.actions,
-            Some(key) => {
-                let mut a = chunk.normalized.clone();
-                self.statistics(key)?.unnormalize(s.policy.config().normalization_mode, &mut a);
-                a
-            }
-        };
-        Ok(Reply {
-            actions,
-            normalized: chunk.normalized,
-            horizon: chunk.horizon,
-            action_dim: chunk.action_dim,
-            infer_ms: t0.elapsed().as_secs_f64() * 1e3,
-            step_ms: chunk.total_ms,
-            gpu_ms: chunk.gpu_ms,
-            capture: chunk.capture,
-        })
+        let mut chunk = self.compiled[index].1.act(&s.engine, &obs)?;
+        if let Some(key) = &req.unnorm_key {
+            chunk.actions = chunk.normalized.clone();
+            self.statistics(key)?.unnormalize(s.policy.config().normalization_mode, &mut chunk.actions);
+        }
+        Ok(Reply { chunk, infer_ms: t0.elapsed().as_secs_f64() * 1e3 })
     }
 
     /// The index of the compiled step for the request's geometry, compiled when new.

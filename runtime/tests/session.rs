@@ -110,32 +110,40 @@ fn steps_keep_seeds_geometries_and_datasets_apart() {
     let a5 = steps.act(&seeded(&big, 5)).unwrap();
     let explicit = Noise { values: seeded_noise(5, h * a), shape: vec![h, a] };
     let e5 = steps.act(&Request { noise: Some(explicit), ..request(big.clone(), "stack the cups") }).unwrap();
-    assert_eq!(a5.actions, e5.actions, "seed 5 and its explicit noise differ");
+    assert_eq!(a5.chunk.actions, e5.chunk.actions, "seed 5 and its explicit noise differ");
     let own = steps.act(&request(big.clone(), "stack the cups")).unwrap();
-    assert_eq!(own.actions, steps.act(&seeded(&big, 9)).unwrap().actions, "the stream's first draw is not seed 9");
+    assert_eq!(
+        own.chunk.actions,
+        steps.act(&seeded(&big, 9)).unwrap().chunk.actions,
+        "the stream's first draw is not seed 9"
+    );
     let next = steps.act(&request(big.clone(), "stack the cups")).unwrap();
-    assert_ne!(own.actions, next.actions, "the step's own stream must draw on");
-    assert_ne!(a5.actions, steps.act(&seeded(&big, 6)).unwrap().actions, "seeds 5 and 6 gave the same actions");
+    assert_ne!(own.chunk.actions, next.chunk.actions, "the step's own stream must draw on");
+    assert_ne!(
+        a5.chunk.actions,
+        steps.act(&seeded(&big, 6)).unwrap().chunk.actions,
+        "seeds 5 and 6 gave the same actions"
+    );
 
     // Another geometry compiles its own step; going back and forth changes nothing.
     let s5 = steps.act(&seeded(&small, 5)).unwrap();
-    assert_ne!(s5.actions, a5.actions, "other view sizes gave the same actions");
+    assert_ne!(s5.chunk.actions, a5.chunk.actions, "other view sizes gave the same actions");
     for _ in 0..2 {
-        assert_eq!(steps.act(&seeded(&big, 5)).unwrap().actions, a5.actions);
-        assert_eq!(steps.act(&seeded(&small, 5)).unwrap().actions, s5.actions);
+        assert_eq!(steps.act(&seeded(&big, 5)).unwrap().chunk.actions, a5.chunk.actions);
+        assert_eq!(steps.act(&seeded(&small, 5)).unwrap().chunk.actions, s5.chunk.actions);
     }
 
     // The dataset applies per request: the package's one dataset is its default.
     let tiny = steps.act(&Request { unnorm_key: Some("tiny".into()), ..seeded(&big, 5) }).unwrap();
-    assert_eq!(tiny.actions, a5.actions);
-    assert_eq!(tiny.normalized, a5.normalized);
-    assert_ne!(a5.actions, a5.normalized, "the statistics must change the actions");
+    assert_eq!(tiny.chunk.actions, a5.chunk.actions);
+    assert_eq!(tiny.chunk.normalized, a5.chunk.normalized);
+    assert_ne!(a5.chunk.actions, a5.chunk.normalized, "the statistics must change the actions");
 
     // Capture only when asked, of the same step.
-    assert!(a5.capture.is_none());
+    assert!(a5.chunk.capture.is_none());
     let c = steps.act(&Request { capture: true, ..seeded(&big, 5) }).unwrap();
-    assert_eq!(c.actions, a5.actions);
-    assert_eq!(c.capture.expect("a capture").noise, seeded_noise(5, h * a));
+    assert_eq!(c.chunk.actions, a5.chunk.actions);
+    assert_eq!(c.chunk.capture.expect("a capture").noise, seeded_noise(5, h * a));
 
     // A bad request names its field and leaves the steps usable; an instruction too long for
     // the compiled step is the model's error.
@@ -147,7 +155,7 @@ fn steps_keep_seeds_geometries_and_datasets_apart() {
     let bound = session.metadata.max_instruction_bytes;
     let huge = steps.act(&Request { instruction: "pick ".repeat(bound), ..seeded(&big, 5) }).unwrap_err();
     assert_eq!(field(huge).0, Field::Instruction);
-    assert_eq!(steps.act(&seeded(&big, 5)).unwrap().actions, a5.actions);
+    assert_eq!(steps.act(&seeded(&big, 5)).unwrap().chunk.actions, a5.chunk.actions);
 }
 
 #[test]
@@ -164,7 +172,7 @@ fn the_device_thread_answers_each_caller_with_its_own_request() {
             )
         })
         .collect();
-    let alone: Vec<Vec<f32>> = cases.iter().map(|r| runner.act(r.clone()).unwrap().actions).collect();
+    let alone: Vec<Vec<f32>> = cases.iter().map(|r| runner.act(r.clone()).unwrap().chunk.actions).collect();
     for (i, x) in alone.iter().enumerate() {
         for y in &alone[i + 1..] {
             assert_ne!(x, y, "two different requests gave the same actions");
@@ -177,7 +185,7 @@ fn the_device_thread_answers_each_caller_with_its_own_request() {
             s.spawn(move || {
                 for round in 0..3 {
                     for i in (t..cases.len()).step_by(2) {
-                        let got = runner.act(cases[i].clone()).unwrap().actions;
+                        let got = runner.act(cases[i].clone()).unwrap().chunk.actions;
                         assert_eq!(got, alone[i], "thread {t} round {round} request {i} got another's actions");
                     }
                 }

@@ -177,7 +177,7 @@ fn serve(ws: &mut Ws, s: &Shared) -> Result<(), String> {
                     timing.push(("prev_total_ms", Value::from(p)));
                 }
                 let reply = numpy::map(vec![
-                    ("actions", numpy::f32_array(&r.actions, &[r.horizon, r.action_dim])),
+                    ("actions", numpy::f32_array(&r.chunk.actions, &[r.chunk.horizon, r.chunk.action_dim])),
                     ("server_timing", numpy::map(timing)),
                     ("policy_timing", policy_timing(&r)),
                 ]);
@@ -320,8 +320,8 @@ fn starvla_infer(
             ..Request::new(images, instruction)
         };
         let r = run(ws, s, queued, req)?;
-        (h, a) = (r.horizon, r.action_dim);
-        all.extend(r.actions);
+        (h, a) = (r.chunk.horizon, r.chunk.action_dim);
+        all.extend(r.chunk.actions);
     }
     Ok((all, vec![examples.len(), h, a]))
 }
@@ -382,7 +382,7 @@ fn noise(v: &Value) -> Result<Noise, String> {
 
 fn policy_timing(r: &Reply) -> Value {
     let mut m = vec![("infer_ms".to_string(), Value::from(r.infer_ms))];
-    m.extend(r.gpu_ms.iter().map(|(n, ms)| (format!("{n}_ms"), Value::from(*ms))));
+    m.extend(r.chunk.gpu_ms.iter().map(|(n, ms)| (format!("{n}_ms"), Value::from(*ms))));
     Value::Map(m.into_iter().map(|(k, v)| (Value::from(k), v)).collect())
 }
 
