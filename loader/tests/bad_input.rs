@@ -302,12 +302,19 @@ fn index(dir: &Path, shards: &[&str]) {
     std::fs::write(dir.join("model.safetensors.index.json"), json.to_string()).unwrap();
 }
 
-#[test]
-fn shard_paths_stay_inside_the_package() {
-    let root = tmp("shards");
+/// A temp folder holding an empty package folder and, beside it, a safetensors file outside the
+/// package: (the temp folder, the package, the outside file).
+fn package_beside_a_file(tag: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let root = tmp(tag);
     let (pkg, outside) = (root.join("pkg"), root.join("outside.safetensors"));
     std::fs::create_dir_all(&pkg).unwrap();
     write_safetensors(&outside, "secret", &[1.0]);
+    (root, pkg, outside)
+}
+
+#[test]
+fn shard_paths_stay_inside_the_package() {
+    let (root, pkg, outside) = package_beside_a_file("shards");
     write_safetensors(&pkg.join("a.safetensors"), "t0", &[2.0]);
     index(&pkg, &["a.safetensors"]);
     assert_eq!(Checkpoint::open(&pkg).unwrap().names(), ["t0"]);
@@ -336,10 +343,7 @@ fn shard_paths_stay_inside_the_package() {
 
 #[test]
 fn the_weight_files_stay_inside_the_package() {
-    let root = tmp("weights-links");
-    let (pkg, outside) = (root.join("pkg"), root.join("elsewhere.safetensors"));
-    std::fs::create_dir_all(&pkg).unwrap();
-    write_safetensors(&outside, "secret", &[1.0]);
+    let (root, pkg, outside) = package_beside_a_file("weights-links");
     // model.safetensors: a symlink out of the folder is refused like a shard's.
     std::os::unix::fs::symlink(&outside, pkg.join("model.safetensors")).unwrap();
     let e = Checkpoint::open(&pkg).map(|_| ()).unwrap_err().to_string();

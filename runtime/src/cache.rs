@@ -71,11 +71,10 @@ pub fn preset_package(name: &str, progress: &mut dyn FnMut(usize, usize)) -> Res
 /// as each run writes a folder of its own.
 fn clear_abandoned(dir: &std::path::Path) {
     let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else { return };
-    let proc = std::path::Path::new("/proc/self");
-    let Ok(entries) = std::fs::read_dir(parent) else { return };
-    if !proc.exists() {
+    if !std::path::Path::new("/proc/self").exists() {
         return;
     }
+    let Ok(entries) = std::fs::read_dir(parent) else { return };
     let prefix = partial_prefix(name);
     for e in entries.flatten() {
         let file = e.file_name();
