@@ -2,130 +2,18 @@
 //! PyPI) gets the metadata, the same actions as `worldtokens act`, its RuntimeError on a bad
 //! request, and two clients run at once; pings are answered while a step runs; starVLA's envelope
 //! (infer, ping, per-request unnorm_key, errors inside the reply); `GET /healthz`; a clean stop on
-//! SIGINT.
+//! SIGINT whatever the clients do. Hostile clients and the limits: hostile.rs.
 
+mod common;
+
+use common::*;
 use rmpv::Value;
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::path::Path;
+use std::process::Command;
 use std::time::{Duration, Instant};
 use tungstenite::Message;
-
-fn bin() -> &'static str {
-    env!("CARGO_BIN_EXE_worldtokens")
-}
-
-/// The tiny preset, synthesized once per test binary.
-fn tiny() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("wt-serve-tiny-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let out = Command::new(bin()).args(["synth", "--preset", "tiny", "--out"]).arg(&dir).output().unwrap();
-        assert!(out.status.success(), "synth: {}", String::from_utf8_lossy(&out.stderr));
-        dir
-    })
-}
-
-struct Server {
-    child: Child,
-    port: u16,
-    /// The server's stderr lines so far.
-    log: Arc<Mutex<Vec<String>>>,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn serve(extra: &[&str]) -> Server {
-    let mut child = Command::new(bin())
-        .args(["--software", "serve", "--port", "0", "--model"])
-        .arg(tiny())
-        .args(extra)
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let port = loop {
-        let line = lines.next().expect("the server exited before listening").unwrap();
-        if let Some(addr) = line.strip_prefix("listening on ws://") {
-            let addr = addr.split_whitespace().next().unwrap();
-            break addr.rsplit(':').next().unwrap().parse().unwrap();
-        }
-    };
-    // Keep draining stderr (so the server never blocks on a full pipe), keeping the lines.
-    let log = Arc::new(Mutex::new(Vec::new()));
-    let kept = log.clone();
-    std::thread::spawn(move || lines.map_while(Result::ok).for_each(|l| kept.lock().unwrap().push(l)));
-    Server { child, port, log }
-}
-
-fn connect(port: u16) -> tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>> {
-    let (mut ws, _) = tungstenite::connect(format!("ws://127.0.0.1:{port}")).unwrap();
-    match ws.read().unwrap() {
-        Message::Binary(b) => {
-            let meta = rmpv::decode::read_value(&mut &b[..]).unwrap();
-            assert!(get(&meta, "action_horizon").is_some(), "metadata first: {meta}");
-        }
-        m => panic!("expected the metadata, got {m:?}"),
-    }
-    ws
-}
-
-fn get<'a>(v: &'a Value, key: &str) -> Option<&'a Value> {
-    v.as_map()?.iter().find(|(k, _)| k.as_str() == Some(key) || k.as_slice() == Some(key.as_bytes())).map(|(_, v)| v)
-}
-
-fn array(dtype: &str, data: Vec<u8>, shape: &[usize]) -> Value {
-    Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), Value::from(dtype)),
-        (Value::Binary(b"shape".to_vec()), Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect())),
-    ])
-}
-
-fn f32s(v: &Value) -> (Vec<f32>, Vec<usize>) {
-    let data = get(v, "data").and_then(Value::as_slice).unwrap();
-    let shape =
-        get(v, "shape").and_then(Value::as_array).unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
-    (data.chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(), shape)
-}
-
-fn views() -> Vec<(Vec<u8>, usize, usize)> {
-    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/assets");
-    ["primary_224x224.png", "wrist_300x200.png"]
-        .iter()
-        .map(|f| {
-            let img = worldtokens_loader::Rgb8::open(&assets.join(f)).unwrap();
-            (img.data.clone(), img.height, img.width)
-        })
-        .collect()
-}
-
-fn pack(v: &Value) -> Vec<u8> {
-    let mut out = Vec::new();
-    rmpv::encode::write_value(&mut out, v).unwrap();
-    out
-}
-
-fn observation() -> Value {
-    let v = views();
-    let img = |(data, h, w): &(Vec<u8>, usize, usize)| array("|u1", data.clone(), &[*h, *w, 3]);
-    let state: Vec<u8> = [0.1f32; 7].iter().flat_map(|x| x.to_le_bytes()).collect();
-    Value::Map(vec![
-        (Value::from("observation/image"), img(&v[0])),
-        (Value::from("observation/wrist_image"), img(&v[1])),
-        (Value::from("observation/state"), array("<f4", state, &[7])),
-        (Value::from("prompt"), Value::from("put the black bowl on the plate")),
-    ])
-}
 
 const STATE: &str = "0.1,-0.2,0.3,0,0.5,-0.6,1";
 
@@ -192,9 +80,26 @@ fn the_real_openpi_client_gets_metadata_the_act_actions_errors_and_concurrency()
             .collect()
     };
     assert_eq!(as_f32(&got["actions"]), as_f32(&want["actions"]), "serve and act differ");
-    let (a, b) = (as_f32(&got["concurrent"][0]), as_f32(&got["concurrent"][1]));
-    assert_eq!(a, b, "two concurrent clients with the same inputs and noise");
-    assert!(a.iter().all(|x| x.is_finite()) && a != as_f32(&got["actions"]), "the explicit noise was used");
+    assert_eq!(as_f32(&got["after"]), as_f32(&got["alone"][0][0]), "a client that left mid-step changed nothing");
+    // Each concurrent client's replies, in order, are the ones its requests got alone.
+    for client in 0..2 {
+        for k in 0..3 {
+            let (alone, together) = (as_f32(&got["alone"][client][k]), as_f32(&got["concurrent"][client][k]));
+            assert!(alone.iter().all(|x| x.is_finite()), "client {client} request {k}");
+            assert_eq!(together, alone, "client {client} request {k}: concurrent and alone differ");
+        }
+    }
+    let distinct: std::collections::HashSet<Vec<u32>> = (0..2)
+        .flat_map(|c| (0..3).map(move |k| (c, k)))
+        .map(|(c, k)| as_f32(&got["alone"][c][k]).iter().map(|x| x.to_bits()).collect())
+        .collect();
+    assert_eq!(distinct.len(), 6, "every request differs from every other, so a mixed-up reply shows");
+    // The client that left mid-step was noticed and its step answered nobody.
+    let until = Instant::now() + Duration::from_secs(30);
+    while !server.log.lock().unwrap().iter().any(|l| l.contains("during the step")) {
+        assert!(Instant::now() < until, "no log line of the client that left: {:?}", server.log.lock().unwrap());
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }
 
 #[test]
@@ -284,6 +189,91 @@ fn starvla_envelope_infer_ping_and_errors_in_the_reply() {
 }
 
 #[test]
+fn starvla_examples_match_their_single_runs_and_each_request_names_its_dataset() {
+    // The tiny package with a second dataset whose bounds are twice the first's.
+    let dir = std::env::temp_dir().join(format!("wt-serve-two-datasets-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    for entry in std::fs::read_dir(tiny()).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), dir.join(entry.file_name())).unwrap();
+    }
+    let stats_file = dir.join("dataset_statistics.json");
+    let mut stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats_file).unwrap()).unwrap();
+    let mut wide = stats["synthetic"].clone();
+    for bound in ["min", "max"] {
+        let doubled: Vec<f64> =
+            wide["action"][bound].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() * 2.0).collect();
+        wide["action"][bound] = serde_json::json!(doubled);
+    }
+    stats["wide"] = wide;
+    std::fs::write(&stats_file, stats.to_string()).unwrap();
+    // With two datasets the package names its default.
+    let config_file = dir.join("policy_config.json");
+    let mut config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_file).unwrap()).unwrap();
+    config["action_normalization"]["dataset"] = "synthetic".into();
+    std::fs::write(&config_file, config.to_string()).unwrap();
+    let mut cmd = Command::new(bin());
+    cmd.args(["--software", "serve", "--port", "0", "--model"]).arg(&dir);
+    let server = Server::start(cmd);
+
+    let obs = observation();
+    let f32_array = |v: &[f32], shape: &[usize]| array("<f4", v.iter().flat_map(|x| x.to_le_bytes()).collect(), shape);
+    let noise = |k: usize| -> Vec<f32> { (0..56).map(|i| ((i * 5 + k * 11) % 13) as f32 / 6.5 - 1.0).collect() };
+    let states = [[0.1f32, -0.2, 0.3, 0.0, 0.5, -0.6, 1.0], [-0.4f32, 0.2, 0.0, 0.3, -0.1, 0.6, -1.0]];
+    let views =
+        [get(&obs, "observation/image").unwrap().clone(), get(&obs, "observation/wrist_image").unwrap().clone()];
+    let example = |k: usize| {
+        map(vec![
+            ("image", Value::Array(views.to_vec())),
+            ("lang", format!("stack cup {k}").into()),
+            ("state", f32_array(&states[k], &[7])),
+            ("noise", f32_array(&noise(k), &[8, 7])),
+        ])
+    };
+    let batch = |key: &str| {
+        map(vec![
+            ("type", "infer".into()),
+            ("request_id", "b".into()),
+            (
+                "payload",
+                map(vec![("examples", Value::Array(vec![example(0), example(1)])), ("unnorm_key", key.into())]),
+            ),
+        ])
+    };
+    let mut ws = connect(server.port);
+    let mut actions = |key: &str| {
+        let reply = call(&mut ws, &batch(key));
+        assert_eq!(get(&reply, "status").and_then(Value::as_str), Some("ok"), "{reply}");
+        let (a, shape) = f32s(get(get(&reply, "data").unwrap(), "actions").unwrap());
+        assert_eq!(shape, [2, 8, 7]);
+        a
+    };
+    let (narrow, wide) = (actions("synthetic"), actions("wide"));
+    // Each example alone, through openpi, with the same inputs and dataset.
+    let mut single = connect(server.port);
+    for k in 0..2 {
+        let alone = map(vec![
+            ("observation/image", views[0].clone()),
+            ("observation/wrist_image", views[1].clone()),
+            ("observation/state", f32_array(&states[k], &[7])),
+            ("prompt", format!("stack cup {k}").into()),
+            ("noise", f32_array(&noise(k), &[8, 7])),
+            ("unnorm_key", "wide".into()),
+        ]);
+        let (got, _) = f32s(get(&call(&mut single, &alone), "actions").unwrap());
+        assert_eq!(got, wide[k * 56..(k + 1) * 56], "example {k} differs from its single run");
+    }
+    assert_ne!(wide[..56], wide[56..], "the two examples differ");
+    // The dataset is the request's: the wide bounds double every normalized dimension (the
+    // gripper, dimension 6, is not normalized).
+    for (i, (n, w)) in narrow.iter().zip(&wide).enumerate() {
+        let want = if i % 7 == 6 { *n } else { 2.0 * n };
+        assert!((w - want).abs() <= 1e-5 * want.abs().max(1.0), "action {i}: {w} vs {want}");
+    }
+}
+
+#[test]
 fn healthz_bad_requests_and_a_clean_stop() {
     let mut server = serve(&[]);
     let mut s = TcpStream::connect(("127.0.0.1", server.port)).unwrap();
@@ -315,6 +305,27 @@ fn healthz_bad_requests_and_a_clean_stop() {
     other.send(Message::binary(pack(&observation()))).unwrap();
     assert!(matches!(other.read().unwrap(), Message::Binary(_)));
 
+    // Stopping is not held up by a client dribbling its HTTP head a byte a second, nor by one
+    // that sent a request and never reads; /healthz answers meanwhile.
+    let port = server.port;
+    let dribbler = std::thread::spawn(move || {
+        let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+        for b in b"GET / HTTP/1.1\r\nhost: a-very-slow-client\r\n".iter() {
+            if s.write_all(&[*b]).is_err() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
+    });
+    let mut deaf = connect(server.port);
+    deaf.send(Message::binary(pack(&observation()))).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut s = TcpStream::connect(("127.0.0.1", server.port)).unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\nhost: x\r\n\r\n").unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    assert!(text.starts_with("HTTP/1.1 200"), "/healthz while a client dribbles: {text}");
+
     let pid = server.child.id().to_string();
     assert!(Command::new("kill").args(["-INT", &pid]).status().unwrap().success());
     let until = Instant::now() + Duration::from_secs(10);
@@ -326,6 +337,8 @@ fn healthz_bad_requests_and_a_clean_stop() {
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "SIGINT should stop the server cleanly: {status}");
+    drop(deaf);
+    dribbler.join().unwrap();
 }
 
 #[test]

@@ -3,15 +3,17 @@
     serve_client.py PORT PRIMARY.rgb H W WRIST.rgb H W STATE_CSV
 
 Prints one JSON object: the metadata, the actions of two steps, the server timing, what the error
-path raised, and the actions two concurrent clients got.
+path raised, and what concurrent clients got against what the same requests got one at a time.
 """
 
 import json
 import sys
 import threading
+import time
 
 import numpy as np
-from openpi_client import websocket_client_policy
+from openpi_client import msgpack_numpy, websocket_client_policy
+from websockets.sync.client import connect
 
 
 def load(path, h, w):
@@ -45,20 +47,51 @@ try:
 except RuntimeError as e:
     out["error"] = str(e)
 
-# Two clients at once, each with its own connection; explicit noise makes them comparable.
-noise = np.linspace(-1.0, 1.0, out["shape"][0] * out["shape"][1], dtype=np.float32).reshape(out["shape"])
+# Two clients at once, each with its own connection, views of other sizes (their own compiled
+# steps), prompt and noise, three requests each; a third client leaves in the middle of its step.
+# Every reply must equal what the same request got alone, so replies mixed up between clients fail.
+shape = out["shape"]
+def noise(seed):
+    return np.random.default_rng(seed).standard_normal(shape).astype(np.float32)
+requests = [
+    [dict(obs, noise=noise(10 + k)) for k in range(3)],
+    [
+        {
+            "observation/image": np.ascontiguousarray(primary[:160, :200]),
+            "observation/wrist_image": np.ascontiguousarray(wrist[:120, :180]),
+            "observation/state": -state,
+            "prompt": f"open the drawer {k}",
+            "noise": noise(20 + k),
+        }
+        for k in range(3)
+    ],
+]
+# The error closed `client`'s connection (openpi's error path), so a new one.
+client = websocket_client_policy.WebsocketClientPolicy(host="localhost", port=port)
+alone = [[client.infer(r)["actions"].tolist() for r in reqs] for reqs in requests]
 results = [None, None]
 
 
 def run(i):
     c = websocket_client_policy.WebsocketClientPolicy(host="localhost", port=port)
-    results[i] = c.infer(dict(obs, noise=noise))["actions"].tolist()
+    results[i] = [c.infer(r)["actions"].tolist() for r in requests[i]]
 
 
-threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+def leave():
+    ws = connect(f"ws://localhost:{port}", compression=None, max_size=None)
+    ws.recv()  # the metadata
+    big = dict(obs, **{"observation/image": np.zeros((300, 260, 3), np.uint8)})
+    ws.send(msgpack_numpy.Packer().pack(big))
+    time.sleep(0.05)
+    ws.close()
+
+
+threads = [threading.Thread(target=run, args=(i,)) for i in range(2)] + [threading.Thread(target=leave)]
 for t in threads:
     t.start()
 for t in threads:
     t.join()
+out["alone"] = alone
 out["concurrent"] = results
+out["after"] = client.infer(requests[0][0])["actions"].tolist()
 print(json.dumps(out))

@@ -1,8 +1,9 @@
 //! The tuner (`engine/src/tuner.rs`) on the test adapter: a shape is measured once, its choice is
 //! one of the candidates that agreed with the reference, the result of the chosen kernel matches
 //! the f64 CPU reference, and the choice is cached on disk per adapter and build: a second engine
-//! reads it instead of measuring, `Force` measures again, `Off` neither reads nor writes, and a
-//! corrupt file is reported and replaced. A weight beyond f16's range, or stored in f32, never
+//! reads back the kernel and timings that were measured instead of measuring, a file of another
+//! driver is refused, `Force` measures again, `Off` neither reads nor writes, and a corrupt file is
+//! reported and replaced. Only an adapter that offers no timestamps skips. A weight beyond f16's range, or stored in f32, never
 //! meets the f16 paths.
 
 mod common;
@@ -52,6 +53,20 @@ fn gemm(e: &Engine, (m, k, n): (usize, usize, usize), wdt: DType, big: Option<f3
     assert_close("tuned GEMM", &got, &want, |i| 2.5e-3 * mag[i] + 1e-6);
 }
 
+/// Whether the tuner can measure here. Only an adapter that does not offer timestamps may skip
+/// (a software adapter in CI offers them): one that offers them and a tuner that lost them fails.
+fn measures(e: &Engine) -> bool {
+    let offered = e.gpu.adapter_features.contains(worldtokens_engine::wgpu::Features::TIMESTAMP_QUERY);
+    assert_eq!(
+        e.caps.timestamps, offered,
+        "the adapter offers timestamps, so the Features configuration must use them"
+    );
+    if !offered {
+        eprintln!("skipped: {} offers no timestamps, so nothing is measured", e.gpu.info.name);
+    }
+    offered
+}
+
 fn gemm_entries(r: &TuningReport) -> Vec<(usize, usize, usize, bool, bool)> {
     r.gemms.iter().map(|(s, c)| (s.m, s.n, s.k, s.half_ok, c.cached)).collect()
 }
@@ -60,10 +75,9 @@ fn gemm_entries(r: &TuningReport) -> Vec<(usize, usize, usize, bool, bool)> {
 fn a_shape_is_measured_once_and_cached_per_adapter() {
     let dir = folder("cache");
     let shape = (70, 45, 37);
-    {
+    let measured = {
         let e = engine(Autotune::On, Some(&dir));
-        if !e.caps.timestamps {
-            eprintln!("skipped: the adapter has no timestamps, so nothing is measured");
+        if !measures(&e) {
             return;
         }
         gemm(&e, shape, DType::BF16, None);
@@ -86,13 +100,34 @@ fn a_shape_is_measured_once_and_cached_per_adapter() {
         assert!(text.starts_with("worldtokens-kernel-choices 1\n"), "{text}");
         assert!(text.contains(&e.gpu.info.name), "the file names its adapter:\n{text}");
         assert!(text.contains("gemm m=70 n=37 k=45 wdt=bf16 glu=0 batches=1 half=1 -> "), "{text}");
-    }
-    // A second engine (Auto) reads the choice instead of measuring.
+        choice.clone()
+    };
+    // A second engine (Auto) reads the choice instead of measuring: the same kernel and timings.
     let e = engine(Autotune::Auto, Some(&dir));
     gemm(&e, shape, DType::BF16, None);
     let r = e.tuning_report();
     assert_eq!((r.measured, gemm_entries(&r)), (0, vec![(70, 37, 45, true, true)]), "{:?}", r.note);
     assert!(r.note.is_none(), "{:?}", r.note);
+    let read = &r.gemms[0].1;
+    assert_eq!(read.kernel, measured.kernel, "the cache gives back the kernel that was measured");
+    let names_read: Vec<_> = read.timings.iter().map(|t| t.kernel.clone()).collect();
+    let names_measured: Vec<_> = measured.timings.iter().map(|t| t.kernel.clone()).collect();
+    assert_eq!(names_read, names_measured);
+    for (r, m) in read.timings.iter().zip(&measured.timings) {
+        if let (Ok(a), Ok(b)) = (&r.result, &m.result) {
+            assert!((a - b).abs() <= 0.005 + 1e-6 * b, "{}: {a} µs read back, {b} µs measured", m.kernel);
+        }
+    }
+    // A file written under another driver is not used: noted, and measured again.
+    let file = r.file.clone().unwrap();
+    let ours = std::fs::read_to_string(&file).unwrap();
+    let driver_line = ours.lines().find(|l| l.starts_with("# driver ")).expect("the file names its driver").to_string();
+    std::fs::write(&file, ours.replace(&driver_line, "# driver some-other-driver / 99.1")).unwrap();
+    let e = engine(Autotune::Auto, Some(&dir));
+    let note = e.tuning_report().note.expect("a note on the other driver's file");
+    assert!(note.contains("another adapter, driver or engine build"), "{note}");
+    gemm(&e, shape, DType::BF16, None);
+    assert_eq!(e.tuning_report().measured, 1, "measured again, not taken from the other driver's file");
     // Force measures again; Off uses neither measurement nor file.
     let e = engine(Autotune::Force, Some(&dir));
     gemm(&e, shape, DType::BF16, None);
@@ -122,8 +157,7 @@ fn a_shape_is_measured_once_and_cached_per_adapter() {
 #[test]
 fn weights_beyond_f16_or_in_f32_never_meet_the_f16_paths() {
     let e = engine(Autotune::On, None);
-    if !e.caps.timestamps {
-        eprintln!("skipped: no timestamps");
+    if !measures(&e) {
         return;
     }
     gemm(&e, (66, 24, 19), DType::BF16, Some(70000.0));
@@ -149,8 +183,7 @@ fn weights_beyond_f16_or_in_f32_never_meet_the_f16_paths() {
 #[test]
 fn attention_shapes_are_measured_and_the_choice_is_exact() {
     let e = engine(Autotune::On, None);
-    if !e.caps.timestamps {
-        eprintln!("skipped: no timestamps");
+    if !measures(&e) {
         return;
     }
     let (sq, skv, heads, kv_heads, d) = (13, 29, 4, 2, 32);

@@ -19,14 +19,20 @@ fn compiled_steps_on_other_threads_give_the_single_threaded_actions() {
         .collect();
     let sizes: Vec<(usize, usize)> = views.iter().map(|v| (v.width, v.height)).collect();
     let opts = CompileOptions { with_state: true, ..CompileOptions::new(&sizes) };
-    let state = [0.1f32, -0.2, 0.3, 0.0, 0.5];
+    // The two streams differ in every input (views of the same sizes, instruction, state, noise),
+    // so actions crossed between threads, or an input of one leaking into the other, show.
+    let inverted: Vec<_> = views
+        .iter()
+        .map(|v| worldtokens_loader::Rgb8::new(v.width, v.height, v.data.iter().map(|p| 255 - p).collect()).unwrap())
+        .collect();
+    let (state_a, state_b) = ([0.1f32, -0.2, 0.3, 0.0, 0.5], [-0.4f32, 0.6, 0.0, 0.2, -0.1]);
     let noise = |k: f32| -> &'static [f32] { (0..56).map(|i| (i as f32 * k).sin()).collect::<Vec<_>>().leak() };
     let (na, nb) = (noise(0.37), noise(1.91));
-    let obs = |n: &'static [f32]| Observation {
-        images: &views,
-        instruction: "pick up the cup",
-        state: Some(&state),
-        noise: Some(n),
+    let input_a = (&views, "pick up the cup", &state_a);
+    let input_b = (&inverted, "open the drawer", &state_b);
+    let obs = |n: &'static [f32]| {
+        let (images, instruction, state) = if std::ptr::eq(n, na) { input_a } else { input_b };
+        Observation { images, instruction, state: Some(state), noise: Some(n) }
     };
 
     // Single-threaded: the references.

@@ -1,6 +1,6 @@
 """The Python module on the tiny preset: the same actions as `worldtokens act` for the same inputs
 and seed; openpi's `infer`; bad input raises with the engine's message; a step releases the GIL;
-the LeRobot-style queue. Needs the CLI binary (WORLDTOKENS_BIN, default target/debug/worldtokens)
+the LeRobot-style queue and its image layout; two threads on one policy. Needs the CLI binary (WORLDTOKENS_BIN, default target/debug/worldtokens)
 to synthesize the preset and run `act`."""
 
 import json
@@ -122,3 +122,36 @@ def test_chunked_policy_queues_the_chunk(policy):
     assert len(cp._queue) == 0
     cp.select_action(batch)
     assert len(cp._queue) == 2, "a new chunk is predicted only when the queue runs dry"
+    # The LeRobot layout comes back as the very pixels: (C, H, W) floats of the 300x200 view, whose
+    # height and width differ, so a transpose that swapped them would fail here.
+    for img, lerobot in zip(images, chw):
+        np.testing.assert_array_equal(worldtokens.lerobot._image(lerobot), img)
+        np.testing.assert_array_equal(worldtokens.lerobot._image(img[None]), img)
+
+
+def test_two_threads_on_one_policy_get_their_own_actions(policy):
+    # Different views, instructions, states and seeds per thread: each thread's actions must be
+    # the ones the same call gives alone, so replies crossed between threads fail.
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    small = [np.ascontiguousarray(i[:120, :160]) for i in images]
+    calls = [
+        (images, INSTRUCTION, np.array(STATE), 11),
+        (small, "open the drawer", -np.array(STATE), 12),
+    ]
+    alone = [policy.act(v, text, state=s, seed=seed) for v, text, s, seed in calls]
+    assert not np.array_equal(alone[0], alone[1])
+    got = [[None] * 3, [None] * 3]
+
+    def run(i):
+        v, text, s, seed = calls[i]
+        for k in range(3):
+            got[i][k] = policy.act(v, text, state=s, seed=seed)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i in range(2):
+        for k in range(3):
+            np.testing.assert_array_equal(got[i][k], alone[i], err_msg=f"thread {i} call {k}")

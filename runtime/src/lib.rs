@@ -19,5 +19,5 @@ mod session;
 pub use error::{Error, Field, Invalid, Result};
 pub use metadata::Metadata;
 pub use request::{Noise, Request, State};
-pub use runner::Runner;
+pub use runner::{Answer, Runner};
 pub use session::{Options, Reply, Session, Steps};

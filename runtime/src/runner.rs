@@ -9,9 +9,27 @@ use crate::request::Request;
 use crate::session::{Options, Reply, Session, Steps};
 use std::sync::mpsc;
 
+/// Where a request's answer goes: a channel (`submit`), or whatever a caller brings (the server's
+/// async connections bring theirs).
+pub trait Answer: Send + 'static {
+    /// Whether the caller still waits for the answer. A request whose caller has gone (a client that
+    /// disconnected while it waited in the queue) is dropped unrun.
+    fn wanted(&self) -> bool {
+        true
+    }
+    fn send(self: Box<Self>, answer: Result<Reply>);
+}
+
+impl Answer for mpsc::Sender<Result<Reply>> {
+    fn send(self: Box<Self>, answer: Result<Reply>) {
+        // A caller that stopped waiting does not want it.
+        let _ = mpsc::Sender::send(&self, answer);
+    }
+}
+
 struct Job {
     request: Request,
-    reply: mpsc::Sender<Result<Reply>>,
+    answer: Box<dyn Answer>,
 }
 
 /// A running policy thread. Cloning gives another handle to the same thread; the thread ends when
@@ -34,7 +52,10 @@ impl Runner {
                     let _ = ready_tx.send(Ok(session.metadata.clone()));
                     let mut steps = Steps::new(&session);
                     for job in jobs {
-                        let _ = job.reply.send(steps.act(&job.request));
+                        if job.answer.wanted() {
+                            let answer = steps.act(&job.request);
+                            job.answer.send(answer);
+                        }
                     }
                 }
                 Err(e) => {
@@ -49,8 +70,13 @@ impl Runner {
     /// Queue a request; the answer arrives on the returned channel.
     pub fn submit(&self, request: Request) -> Result<mpsc::Receiver<Result<Reply>>> {
         let (reply, rx) = mpsc::channel();
-        self.queue.send(Job { request, reply }).map_err(|_| gone())?;
+        self.submit_to(request, Box::new(reply))?;
         Ok(rx)
+    }
+
+    /// Queue a request whose answer goes to `answer`, in arrival order with every other.
+    pub fn submit_to(&self, request: Request, answer: Box<dyn Answer>) -> Result<()> {
+        self.queue.send(Job { request, answer }).map_err(|_| gone())
     }
 
     /// Run a request and wait for its answer.

@@ -1,219 +1,518 @@
-//! One client connection: the HTTP request line (a `GET /healthz` is answered 200 and closed), the
-//! WebSocket handshake, the metadata, then requests — openpi's plain observation maps, or
-//! starVLA's `{"type": "infer" | "ping", …}` envelope — each passed to the device thread while
-//! this thread keeps reading, so pings are answered during long steps.
+//! One client connection, a task on the server's runtime: the HTTP request head (`GET /healthz`
+//! and `GET /metrics` are answered and closed), the WebSocket handshake, the metadata, then
+//! requests — openpi's plain observation maps, or starVLA's envelope — one at a time. While a
+//! step runs on the device thread the connection keeps reading, so pings are answered; one
+//! message that arrives meanwhile waits (held, counted), and reading stops after it, so a client
+//! that sends faster than the device steps is slowed by TCP, not buffered without end.
 
-use super::numpy::{self, get};
-use rmpv::Value;
-use std::collections::VecDeque;
-use std::io::{Read, Write};
-use std::net::TcpStream;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc;
+use super::budget::{self, Held, Slot};
+use super::log::Log;
+use super::metrics::{Metrics, Outcome, Protocol};
+use super::msgpack::{self, Out};
+use super::numpy;
+use super::requests::{self, EnvelopeKind, Keys, Message as Parsed};
+use super::stream::Stream;
+use futures_util::stream::FusedStream;
+use futures_util::{SinkExt, StreamExt};
+use serde_json::json;
+use std::net::SocketAddr;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tungstenite::protocol::frame::coding::CloseCode;
-use tungstenite::protocol::{CloseFrame, WebSocketConfig};
-use tungstenite::{Message, WebSocket};
-use worldtokens_loader::Rgb8;
-use worldtokens_runtime::{Error, Field, Metadata, Noise, Reply, Request, Runner, State};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+use tokio::sync::{oneshot, watch};
+use tokio::time::timeout;
+use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
+use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
+use tokio_tungstenite::tungstenite::{Error as WsError, Message};
+use tokio_tungstenite::WebSocketStream;
+use worldtokens_runtime::{Answer, Error, Field, Reply, Request, Runner};
 
-/// Which observation keys feed which input.
-pub struct Keys {
-    /// One per camera, in the package's camera order.
-    pub images: Vec<String>,
-    pub state: String,
-    pub prompt: String,
-}
-
-/// How often a waiting connection looks at its socket (pings) and the shutdown flag.
-const POLL: Duration = Duration::from_millis(20);
-/// The longest HTTP request head accepted before the handshake.
-const MAX_HEAD: usize = 16 << 10;
-
-/// What a connection needs from the server.
-pub struct Shared<'a> {
-    pub keys: &'a Keys,
-    pub runner: Runner,
+/// The per-connection limits (docs/RELIABILITY.md lists them with their flags).
+pub struct Limits {
     pub max_message: usize,
-    pub stop: &'a AtomicBool,
+    /// From accept to the end of the WebSocket handshake.
+    pub handshake: Duration,
+    /// The longest wait for a client's next frame between requests (pings count).
+    pub idle: Duration,
+    /// The longest a reply may take to be written (a client that never reads).
+    pub write: Duration,
+    pub msgpack: msgpack::Limits,
 }
 
-/// The TCP stream with the bytes already read while looking at the request head put back in front.
-struct Replay {
-    head: Vec<u8>,
-    at: usize,
-    stream: TcpStream,
+/// What every connection shares.
+pub struct Server {
+    pub keys: Keys,
+    pub runner: Runner,
+    pub limits: Limits,
+    pub metrics: Arc<Metrics>,
+    pub budget: Arc<budget::Budget>,
+    pub log: Log,
+    /// The metadata message, encoded once.
+    pub metadata: Vec<u8>,
+    /// Turns true when the server stops.
+    pub stopping: watch::Receiver<bool>,
 }
 
-impl Read for Replay {
-    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        if self.at < self.head.len() {
-            let n = buf.len().min(self.head.len() - self.at);
-            buf[..n].copy_from_slice(&self.head[self.at..self.at + n]);
-            self.at += n;
-            return Ok(n);
+type Ws = WebSocketStream<Stream>;
+
+/// A message that arrived while a step ran, with its bytes held.
+type Waiting = Option<(Message, Held)>;
+
+/// Why a connection ended, for its log line.
+type Ended = String;
+
+pub async fn handle(tcp: TcpStream, peer: SocketAddr, id: u64, slot: Slot, server: Arc<Server>) {
+    let mut conn =
+        Connection { id, s: &server, slot, requests: 0, prev_total_ms: None, stopping: server.stopping.clone() };
+    let (ended, websocket) = conn.run(tcp).await;
+    // Plain HTTP requests (health checks, scrapes) are not logged: they would drown the requests.
+    if websocket {
+        server.log.event(
+            "connection",
+            &[
+                ("conn", json!(id)),
+                ("peer", json!(peer.to_string())),
+                ("requests", json!(conn.requests)),
+                ("closed", json!(ended)),
+            ],
+        );
+    }
+}
+
+struct Connection<'a> {
+    id: u64,
+    s: &'a Server,
+    slot: Slot,
+    requests: u64,
+    prev_total_ms: Option<f64>,
+    stopping: watch::Receiver<bool>,
+}
+
+/// How one request went wrong.
+enum Failure {
+    /// The request was answered with an error; `Outcome` says which kind.
+    Request(Outcome, String),
+    /// The connection is over (the client left, the server stops, a socket error).
+    Over(Ended),
+}
+
+impl<'a> Connection<'a> {
+    /// Serve the connection to its end; says why it ended and whether it was a WebSocket.
+    async fn run(&mut self, tcp: TcpStream) -> (Ended, bool) {
+        let mut stream = Stream::new(tcp, self.slot.meter());
+        let head = match stream.head(self.s.limits.handshake).await {
+            Ok(h) => h.to_ascii_lowercase(),
+            Err(e) => return (e, false),
+        };
+        if !head.contains("upgrade: websocket") {
+            // The head is answered from its copy; its bytes are not held while the reply is made.
+            drop(self.slot.claim(0));
+            return (self.http(&mut stream, &head).await, false);
         }
-        self.stream.read(buf)
+        let max = self.s.limits.max_message;
+        let config = WebSocketConfig::default().max_message_size(Some(max)).max_frame_size(Some(max));
+        let mut ws =
+            match timeout(self.s.limits.handshake, tokio_tungstenite::accept_async_with_config(stream, Some(config)))
+                .await
+            {
+                Ok(Ok(ws)) => ws,
+                Ok(Err(e)) => return (format!("handshake: {e}"), true),
+                Err(_) => return (format!("no handshake within {} s", self.s.limits.handshake.as_secs()), true),
+            };
+        // The handshake's bytes are spent (the head at most 16 KiB).
+        drop(self.slot.claim(0));
+        if let Err(e) = self.send(&mut ws, Message::binary(self.s.metadata.clone())).await {
+            return (e, true);
+        }
+        (self.serve(&mut ws).await, true)
     }
-}
 
-impl Write for Replay {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.stream.write(buf)
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        self.stream.flush()
-    }
-}
-
-pub fn handle(mut stream: TcpStream, s: Shared) -> Result<(), String> {
-    stream.set_read_timeout(Some(Duration::from_secs(10))).map_err(|e| e.to_string())?;
-    let head = read_head(&mut stream)?;
-    let text = String::from_utf8_lossy(&head).to_ascii_lowercase();
-    let path = text.split_whitespace().nth(1).unwrap_or("").to_string();
-    if !text.contains("upgrade: websocket") {
-        let (status, body) = match path.as_str() {
-            "/healthz" => ("200 OK", "ok\n"),
-            _ => ("426 Upgrade Required", "a websocket policy server (openpi protocol); GET /healthz for health\n"),
+    /// A plain HTTP request: health, metrics, or a pointer to the protocol.
+    async fn http(&self, stream: &mut Stream, head: &str) -> Ended {
+        let path = head.split_whitespace().nth(1).unwrap_or("");
+        let (status, kind, body) = match path {
+            "/healthz" => ("200 OK", "text/plain", "ok\n".to_string()),
+            "/metrics" => ("200 OK", "text/plain; version=0.0.4", self.s.metrics.render(&self.s.budget)),
+            _ => (
+                "426 Upgrade Required",
+                "text/plain",
+                "a websocket policy server (openpi protocol); GET /healthz for health, /metrics for metrics\n".into(),
+            ),
         };
         let reply = format!(
-            "HTTP/1.1 {status}\r\ncontent-type: text/plain\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
+            "HTTP/1.1 {status}\r\ncontent-type: {kind}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
             body.len()
         );
-        return stream.write_all(reply.as_bytes()).map_err(|e| e.to_string());
-    }
-    let config = WebSocketConfig::default().max_message_size(Some(s.max_message)).max_frame_size(Some(s.max_message));
-    let replay = Replay { head, at: 0, stream };
-    let mut ws = tungstenite::accept_with_config(replay, Some(config)).map_err(|e| format!("handshake: {e}"))?;
-    ws.get_mut().stream.set_read_timeout(Some(POLL)).map_err(|e| e.to_string())?;
-    ws.send(Message::binary(numpy::encode(&metadata(&s.runner.metadata, s.keys)))).map_err(|e| e.to_string())?;
-    serve(&mut ws, &s)
-}
-
-fn read_head(stream: &mut TcpStream) -> Result<Vec<u8>, String> {
-    let mut head = Vec::new();
-    let mut buf = [0u8; 1024];
-    while !head.windows(4).any(|w| w == b"\r\n\r\n") {
-        if head.len() > MAX_HEAD {
-            return Err("an HTTP request head over 16 KiB".into());
-        }
-        let n = stream.read(&mut buf).map_err(|e| format!("reading the request: {e}"))?;
-        if n == 0 {
-            return Err("the client closed before sending a request".into());
-        }
-        head.extend_from_slice(&buf[..n]);
-    }
-    Ok(head)
-}
-
-type Ws = WebSocket<Replay>;
-
-/// The next data message, `None` when the client has gone or the server stops. Pings are answered
-/// by tungstenite as they are read.
-fn next_message(ws: &mut Ws, stop: &AtomicBool, queued: &mut VecDeque<Message>) -> Option<Message> {
-    if let Some(m) = queued.pop_front() {
-        return Some(m);
-    }
-    loop {
-        if stop.load(Ordering::Relaxed) {
-            let _ = ws.close(Some(CloseFrame { code: CloseCode::Away, reason: "server shutting down".into() }));
-            let _ = ws.flush();
-            return None;
-        }
-        match pump(ws) {
-            Pumped::Message(m) => return Some(m),
-            Pumped::Nothing => {}
-            Pumped::Closed => return None,
-        }
-    }
-}
-
-enum Pumped {
-    Message(Message),
-    Nothing,
-    Closed,
-}
-
-/// Read what has arrived (within one poll interval) and flush the replies tungstenite queued.
-fn pump(ws: &mut Ws) -> Pumped {
-    let r = match ws.read() {
-        Ok(m @ (Message::Binary(_) | Message::Text(_))) => Pumped::Message(m),
-        Ok(Message::Close(_)) => Pumped::Closed,
-        Ok(_) => Pumped::Nothing,
-        Err(tungstenite::Error::Io(e))
-            if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) =>
-        {
-            Pumped::Nothing
-        }
-        Err(_) => Pumped::Closed,
-    };
-    let _ = ws.flush();
-    r
-}
-
-fn serve(ws: &mut Ws, s: &Shared) -> Result<(), String> {
-    let mut queued = VecDeque::new();
-    let mut prev_total_ms: Option<f64> = None;
-    loop {
-        let start = Instant::now();
-        let Some(msg) = next_message(ws, s.stop, &mut queued) else { return Ok(()) };
-        let bytes = match msg {
-            Message::Binary(b) => b,
-            _ => return fail(ws, "requests are binary msgpack maps, not text"),
+        let write = async {
+            stream.write_all(reply.as_bytes()).await?;
+            stream.shutdown().await
         };
-        let request = match numpy::decode(&bytes) {
-            Ok(v) => v,
-            Err(e) => return fail(ws, &e),
-        };
-        if let Some(kind) = get(&request, "type").and_then(Value::as_str) {
-            let reply = starvla(ws, s, &mut queued, kind, &request);
-            ws.send(Message::binary(numpy::encode(&reply))).map_err(|e| e.to_string())?;
-            continue;
+        match timeout(self.s.limits.write, write).await {
+            Ok(Ok(())) => format!("http {path}"),
+            Ok(Err(e)) => format!("http {path}: {e}"),
+            Err(_) => format!("http {path}: write timed out"),
         }
-        match openpi(ws, s, &mut queued, &request) {
-            Ok(r) => {
-                let mut timing = vec![("infer_ms", Value::from(r.infer_ms))];
-                if let Some(p) = prev_total_ms {
-                    timing.push(("prev_total_ms", Value::from(p)));
+    }
+
+    async fn serve(&mut self, ws: &mut Ws) -> Ended {
+        let mut waiting: Waiting = None;
+        loop {
+            let (msg, held) = match waiting.take() {
+                Some(w) => w,
+                None => match self.next(ws).await {
+                    Ok(m) => m,
+                    Err(ended) => return ended,
+                },
+            };
+            let start = Instant::now();
+            self.requests += 1;
+            let bytes = match msg {
+                Message::Binary(b) => b,
+                _ => {
+                    let error = "requests are binary msgpack maps, not text".to_string();
+                    self.logged(Protocol::Openpi, 0, &[], start, Outcome::Invalid, Some(&error), None);
+                    return self.fail(ws, &error).await;
                 }
-                let reply = numpy::map(vec![
-                    ("actions", numpy::f32_array(&r.chunk.actions, &[r.chunk.horizon, r.chunk.action_dim])),
-                    ("server_timing", numpy::map(timing)),
-                    ("policy_timing", policy_timing(&r)),
-                ]);
-                ws.send(Message::binary(numpy::encode(&reply))).map_err(|e| e.to_string())?;
+            };
+            match self.request(ws, &bytes, start, &mut waiting).await {
+                Ok(()) => {}
+                Err(ended) => return ended,
             }
-            Err(e) => return fail(ws, &e),
+            // The request's bytes are freed once it is answered.
+            drop(held);
+            drop(bytes);
+            self.prev_total_ms = Some(start.elapsed().as_secs_f64() * 1e3);
         }
-        prev_total_ms = Some(start.elapsed().as_secs_f64() * 1e3);
+    }
+
+    /// The client's next data message, waiting at most the idle limit; pings are answered by
+    /// reading on.
+    async fn next(&mut self, ws: &mut Ws) -> Result<(Message, Held), Ended> {
+        let idle = self.s.limits.idle;
+        loop {
+            let frame = tokio::select! {
+                f = timeout(idle, ws.next()) => f,
+                _ = self.stopping.changed() => return Err(self.goodbye(ws).await),
+            };
+            match frame {
+                Err(_) => {
+                    let why = format!("idle for {} s (--idle-timeout-s)", idle.as_secs());
+                    self.close(ws, CloseCode::Away, &why).await;
+                    return Err(why);
+                }
+                Ok(frame) => match self.frame(ws, frame).await? {
+                    Some(m) => return Ok(m),
+                    None => continue,
+                },
+            }
+        }
+    }
+
+    /// One frame as read: a data message (with its bytes claimed), `None` for a control frame, or
+    /// the connection's end.
+    async fn frame(
+        &mut self,
+        ws: &mut Ws,
+        frame: Option<Result<Message, WsError>>,
+    ) -> Result<Option<(Message, Held)>, Ended> {
+        match frame {
+            Some(Ok(m @ (Message::Binary(_) | Message::Text(_)))) => {
+                let held = self.slot.claim(m.len());
+                Ok(Some((m, held)))
+            }
+            Some(Ok(Message::Close(_))) | None => Err("closed by the client".into()),
+            Some(Ok(_)) => {
+                drop(self.slot.claim(0));
+                Ok(None)
+            }
+            // A message refused while it arrives is still a request, logged and counted.
+            Some(Err(WsError::Capacity(e))) => {
+                let e = format!("{e} (the server's --max-message-mib is {})", self.s.limits.max_message >> 20);
+                self.logged(Protocol::Openpi, 0, &[], Instant::now(), Outcome::Invalid, Some(&e), None);
+                Err(self.fail(ws, &e).await)
+            }
+            Some(Err(WsError::Io(e))) if budget::is_busy(&e) => {
+                let e = e.to_string();
+                self.logged(Protocol::Openpi, 0, &[], Instant::now(), Outcome::Busy, Some(&e), None);
+                Err(self.fail(ws, &e).await)
+            }
+            Some(Err(WsError::Protocol(e))) => {
+                self.close(ws, CloseCode::Protocol, &e.to_string()).await;
+                Err(format!("protocol error: {e}"))
+            }
+            Some(Err(e)) => Err(format!("read: {e}")),
+        }
+    }
+
+    /// Parse one message and answer it.
+    async fn request(&mut self, ws: &mut Ws, bytes: &[u8], start: Instant, waiting: &mut Waiting) -> Result<(), Ended> {
+        let parsed = msgpack::parse(bytes, self.s.limits.msgpack).and_then(requests::message);
+        let parsed = match parsed {
+            Ok(p) => p,
+            Err(e) => {
+                self.logged(Protocol::Openpi, bytes.len(), &[], start, Outcome::Invalid, Some(&e), None);
+                return Err(self.fail(ws, &e).await);
+            }
+        };
+        match parsed {
+            Parsed::Observation(obs) => {
+                let step = match requests::observation(&obs, &self.s.keys) {
+                    Ok(req) => {
+                        let views = views(&req);
+                        (self.step(ws, req, waiting).await, views)
+                    }
+                    Err(e) => (Err(Failure::Request(Outcome::Invalid, e)), vec![]),
+                };
+                match step {
+                    (Ok(r), views) => {
+                        self.logged(Protocol::Openpi, bytes.len(), &views, start, Outcome::Ok, None, Some(r.infer_ms));
+                        let reply = self.openpi_reply(&r).encode();
+                        self.send(ws, Message::binary(reply)).await
+                    }
+                    (Err(Failure::Request(outcome, e)), views) => {
+                        self.logged(Protocol::Openpi, bytes.len(), &views, start, outcome, Some(&e), None);
+                        Err(self.fail(ws, &e).await)
+                    }
+                    (Err(Failure::Over(ended)), views) => {
+                        self.logged(Protocol::Openpi, bytes.len(), &views, start, Outcome::Failed, Some(&ended), None);
+                        Err(ended)
+                    }
+                }
+            }
+            Parsed::Envelope { id, kind } => {
+                let (reply, outcome) = match kind {
+                    EnvelopeKind::Ping => (envelope_ok(&id, "pong", None), (Outcome::Ok, String::new(), vec![], None)),
+                    EnvelopeKind::Bad(e) => (envelope_error(&id, &e), (Outcome::Invalid, e, vec![], None)),
+                    EnvelopeKind::Infer(msg) => match self.infer(ws, &msg, waiting).await {
+                        Ok((actions, shape, views, ms)) => {
+                            let data = Out::map(vec![("actions", numpy::f32_array(&actions, &shape))]);
+                            (
+                                envelope_ok(&id, "inference_result", Some(data)),
+                                (Outcome::Ok, String::new(), views, Some(ms)),
+                            )
+                        }
+                        Err((Failure::Request(outcome, e), views)) => {
+                            (envelope_error(&id, &e), (outcome, e, views, None))
+                        }
+                        Err((Failure::Over(ended), views)) => {
+                            self.logged(
+                                Protocol::Starvla,
+                                bytes.len(),
+                                &views,
+                                start,
+                                Outcome::Failed,
+                                Some(&ended),
+                                None,
+                            );
+                            return Err(ended);
+                        }
+                    },
+                };
+                let (outcome, e, views, ms) = outcome;
+                let error = (outcome != Outcome::Ok).then_some(e.as_str());
+                self.logged(Protocol::Starvla, bytes.len(), &views, start, outcome, error, ms);
+                self.send(ws, Message::binary(reply.encode())).await
+            }
+        }
+    }
+
+    /// A starVLA batch, one step per example (in order; batching the device steps is the next
+    /// step). Returns the actions (B, T, D), the views and the device time in all.
+    #[allow(clippy::type_complexity)]
+    async fn infer(
+        &mut self,
+        ws: &mut Ws,
+        msg: &msgpack::Value<'_>,
+        waiting: &mut Waiting,
+    ) -> Result<(Vec<f32>, Vec<usize>, Vec<[usize; 2]>, f64), (Failure, Vec<[usize; 2]>)> {
+        let examples = requests::examples(msg).map_err(|e| (Failure::Request(Outcome::Invalid, e), vec![]))?;
+        let n = examples.len();
+        let views: Vec<[usize; 2]> = examples.iter().flat_map(views).collect();
+        let (mut all, mut ms) = (Vec::new(), 0.0);
+        let (mut h, mut a) = (0, 0);
+        for (i, req) in examples.into_iter().enumerate() {
+            let r = self.step(ws, req, waiting).await.map_err(|f| {
+                let f = match f {
+                    Failure::Request(o, e) if n > 1 => Failure::Request(o, format!("examples[{i}]: {e}")),
+                    f => f,
+                };
+                (f, views.clone())
+            })?;
+            (h, a) = (r.chunk.horizon, r.chunk.action_dim);
+            ms += r.infer_ms;
+            all.extend(r.chunk.actions);
+        }
+        Ok((all, vec![n, h, a], views, ms))
+    }
+
+    /// Run one request on the device thread; meanwhile read on (pings), keep the first message
+    /// that arrives, and notice a client that leaves or a server that stops.
+    async fn step(&mut self, ws: &mut Ws, req: Request, waiting: &mut Waiting) -> Result<Reply, Failure> {
+        // Checked here too, so a request the policy cannot take never waits for the device.
+        req.check(&self.s.runner.metadata).map_err(|e| Failure::Request(Outcome::Invalid, keyed(e, &self.s.keys)))?;
+        let (tx, mut rx) = oneshot::channel();
+        let waiter = Waiter { tx: Some(tx), metrics: self.s.metrics.clone() };
+        self.s.metrics.queue(1);
+        self.s.runner.submit_to(req, Box::new(waiter)).map_err(|e| Failure::Request(Outcome::Failed, e.to_string()))?;
+        loop {
+            tokio::select! {
+                answer = &mut rx => {
+                    let answer = answer.map_err(|_| Failure::Request(Outcome::Failed, "the device thread has stopped".into()))?;
+                    return match answer {
+                        Ok(r) => {
+                            self.s.metrics.step(r.infer_ms);
+                            Ok(r)
+                        }
+                        Err(e) => Err(Failure::Request(if e.is_input() { Outcome::Invalid } else { Outcome::Failed }, keyed(e, &self.s.keys))),
+                    };
+                }
+                frame = ws.next(), if waiting.is_none() => {
+                    if let Some(m) = self.frame(ws, frame).await.map_err(|e| Failure::Over(format!("{e} during the step")))? {
+                        *waiting = Some(m);
+                    }
+                }
+                _ = self.stopping.changed() => return Err(Failure::Over(self.goodbye(ws).await)),
+            }
+        }
+    }
+
+    /// Write one message within the write limit.
+    async fn send(&self, ws: &mut Ws, m: Message) -> Result<(), Ended> {
+        match timeout(self.s.limits.write, ws.send(m)).await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(format!("write: {e}")),
+            Err(_) => {
+                Err(format!("the client read nothing for {} s (--write-timeout-s)", self.s.limits.write.as_secs()))
+            }
+        }
+    }
+
+    /// openpi's error path: the message as a text frame, then close with 1011 (internal error).
+    async fn fail(&mut self, ws: &mut Ws, message: &str) -> Ended {
+        let _ = self.send(ws, Message::text(format!("worldtokens: {message}"))).await;
+        self.close(ws, CloseCode::Error, "request failed; see the text frame").await;
+        message.to_string()
+    }
+
+    /// The server is stopping: say so, and go.
+    async fn goodbye(&mut self, ws: &mut Ws) -> Ended {
+        self.close(ws, CloseCode::Away, "server shutting down").await;
+        "the server stopped".into()
+    }
+
+    /// Close with `code`, and let the client's close (or its end) arrive for a moment, so it
+    /// reads what was sent before the socket goes; what it sends meanwhile is dropped unkept.
+    async fn close(&mut self, ws: &mut Ws, code: CloseCode, reason: &str) {
+        // A close reason is at most 123 bytes; ours are short and ASCII.
+        let reason: String = reason.chars().take(100).collect();
+        let frame = CloseFrame { code, reason: reason.into() };
+        let ended_before = ws.is_terminated();
+        if timeout(Duration::from_secs(1), ws.close(Some(frame))).await.is_err() {
+            return;
+        }
+        let slot = &self.slot;
+        if ended_before {
+            // The stream ended on an error (a message over the limit): drain the socket itself.
+            let _ = timeout(Duration::from_secs(2), drain_raw(ws.get_mut(), slot)).await;
+            return;
+        }
+        let drain = async {
+            while let Some(Ok(_)) = ws.next().await {
+                drop(slot.claim(0));
+            }
+        };
+        let _ = timeout(Duration::from_secs(2), drain).await;
+    }
+
+    fn openpi_reply(&self, r: &Reply) -> Out {
+        let mut timing = vec![("infer_ms", Out::from(r.infer_ms))];
+        if let Some(p) = self.prev_total_ms {
+            timing.push(("prev_total_ms", Out::from(p)));
+        }
+        let mut policy = vec![("infer_ms".to_string(), Out::from(r.infer_ms))];
+        policy.extend(r.chunk.gpu_ms.iter().map(|(n, ms)| (format!("{n}_ms"), Out::from(*ms))));
+        Out::map(vec![
+            ("actions", numpy::f32_array(&r.chunk.actions, &[r.chunk.horizon, r.chunk.action_dim])),
+            ("server_timing", Out::map(timing)),
+            ("policy_timing", Out::Map(policy.into_iter().map(|(k, v)| (Out::from(k), v)).collect())),
+        ])
+    }
+
+    /// The request's log line, and its count in the metrics.
+    #[allow(clippy::too_many_arguments)]
+    fn logged(
+        &self,
+        protocol: Protocol,
+        bytes: usize,
+        views: &[[usize; 2]],
+        start: Instant,
+        outcome: Outcome,
+        error: Option<&str>,
+        infer_ms: Option<f64>,
+    ) {
+        self.s.metrics.request(protocol, outcome);
+        let views: Vec<String> = views.iter().map(|[w, h]| format!("{w}x{h}")).collect();
+        let mut fields = vec![
+            ("conn", json!(self.id)),
+            ("protocol", json!(protocol.name())),
+            ("bytes", json!(bytes)),
+            ("views", json!(views.join(","))),
+            ("ms", json!(round(start.elapsed().as_secs_f64() * 1e3))),
+        ];
+        if let Some(ms) = infer_ms {
+            fields.push(("infer_ms", json!(round(ms))));
+        }
+        fields.push(("outcome", json!(outcome.name())));
+        if let Some(e) = error {
+            fields.push(("error", json!(e)));
+        }
+        self.s.log.event("request", &fields);
     }
 }
 
-/// openpi's error path: the message as a text frame, then close with 1011 (internal error).
-fn fail(ws: &mut Ws, message: &str) -> Result<(), String> {
-    let _ = ws.send(Message::text(format!("worldtokens: {message}")));
-    let reason = "request failed; see the text frame".into();
-    let _ = ws.close(Some(CloseFrame { code: CloseCode::Error, reason }));
-    // Let the close handshake finish (bounded), so the client sees the text frame first.
-    let until = Instant::now() + Duration::from_secs(2);
-    while Instant::now() < until && !matches!(pump(ws), Pumped::Closed) {}
-    Err(message.to_string())
+fn round(ms: f64) -> f64 {
+    (ms * 100.0).round() / 100.0
 }
 
-/// Run one observation on the device thread, answering pings (and queueing anything else that
-/// arrives) until the reply comes.
-fn run(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, req: Request) -> Result<Reply, String> {
-    let rx = s.runner.submit(req).map_err(|e| e.to_string())?;
-    loop {
-        match rx.recv_timeout(POLL) {
-            Ok(r) => return r.map_err(|e| keyed(e, s.keys)),
-            Err(mpsc::RecvTimeoutError::Disconnected) => return Err("the device thread has stopped".into()),
-            Err(mpsc::RecvTimeoutError::Timeout) => match pump(ws) {
-                Pumped::Message(m) => queued.push_back(m),
-                Pumped::Nothing => {}
-                Pumped::Closed => return Err("the client closed the connection during the step".into()),
-            },
+/// The (width, height) of each view of a request, for the log.
+fn views(r: &Request) -> Vec<[usize; 2]> {
+    r.images.iter().map(|im| [im.width, im.height]).collect()
+}
+
+/// Read and drop what the client still sends, until it closes (the caller bounds the time).
+async fn drain_raw(stream: &mut Stream, slot: &Slot) {
+    let mut buf = vec![0u8; 16 << 10];
+    while let Ok(n) = stream.read(&mut buf).await {
+        drop(slot.claim(0));
+        if n == 0 {
+            break;
         }
+    }
+}
+
+/// Where the device thread's answer goes: the connection's channel, unless the connection has
+/// gone (then the request is dropped unrun). Counts the queue depth down however it ends.
+struct Waiter {
+    tx: Option<oneshot::Sender<worldtokens_runtime::Result<Reply>>>,
+    metrics: Arc<Metrics>,
+}
+
+impl Answer for Waiter {
+    fn wanted(&self) -> bool {
+        self.tx.as_ref().is_some_and(|tx| !tx.is_closed())
+    }
+    fn send(mut self: Box<Self>, answer: worldtokens_runtime::Result<Reply>) {
+        if let Some(tx) = self.tx.take() {
+            // A connection that has gone does not want it.
+            let _ = tx.send(answer);
+        }
+    }
+}
+
+impl Drop for Waiter {
+    fn drop(&mut self) {
+        self.metrics.queue(-1);
     }
 }
 
@@ -230,186 +529,25 @@ fn keyed(e: Error, keys: &Keys) -> String {
     format!("`{key}`: {}", i.problem)
 }
 
-fn openpi(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, obs: &Value) -> Result<Reply, String> {
-    let images = s
-        .keys
-        .images
-        .iter()
-        .map(|k| {
-            image(
-                get(obs, k)
-                    .ok_or_else(|| format!("the observation has no `{k}` (cameras: {})", s.keys.images.join(", ")))?,
-                k,
-            )
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let instruction = match get(obs, &s.keys.prompt) {
-        Some(Value::String(p)) => p.as_str().ok_or("the prompt is not valid UTF-8")?.to_string(),
-        Some(_) => return Err(format!("`{}` must be a string", s.keys.prompt)),
-        None => return Err(format!("the observation has no `{}`", s.keys.prompt)),
-    };
-    let state = get(obs, &s.keys.state).map(|v| vector(v, &s.keys.state)).transpose()?;
-    let noise = get(obs, "noise").map(noise).transpose()?;
-    let unnorm_key = dataset(get(obs, "unnorm_key"), "unnorm_key")?;
-    let req = Request {
-        state: state.map_or(State::Absent, State::Given),
-        noise,
-        unnorm_key,
-        ..Request::new(images, instruction)
-    };
-    run(ws, s, queued, req)
-}
-
-/// starVLA's envelope: errors go back inside the reply and the connection stays open.
-fn starvla(ws: &mut Ws, s: &Shared, queued: &mut VecDeque<Message>, kind: &str, msg: &Value) -> Value {
-    let id = get(msg, "request_id").cloned().unwrap_or(Value::Nil);
-    let ok = |kind: &str, data: Option<Value>| {
-        let mut m = vec![("status", Value::from("ok")), ("ok", Value::from(true)), ("type", Value::from(kind))];
-        m.push(("request_id", id.clone()));
-        if let Some(d) = data {
-            m.push(("data", d));
-        }
-        numpy::map(m)
-    };
-    let result = match kind {
-        "ping" => return ok("pong", None),
-        "infer" => starvla_infer(ws, s, queued, msg),
-        other => Err(format!("unknown request type `{other}` (infer, ping)")),
-    };
-    match result {
-        Ok((actions, shape)) => {
-            ok("inference_result", Some(numpy::map(vec![("actions", numpy::f32_array(&actions, &shape))])))
-        }
-        Err(message) => numpy::map(vec![
-            ("status", Value::from("error")),
-            ("ok", Value::from(false)),
-            ("type", Value::from("inference_result")),
-            ("request_id", id),
-            ("error", numpy::map(vec![("message", Value::from(message))])),
-        ]),
+fn envelope_ok(id: &Out, kind: &str, data: Option<Out>) -> Out {
+    let mut m = vec![
+        ("status", Out::from("ok")),
+        ("ok", Out::from(true)),
+        ("type", Out::from(kind)),
+        ("request_id", id.clone()),
+    ];
+    if let Some(d) = data {
+        m.push(("data", d));
     }
+    Out::map(m)
 }
 
-fn starvla_infer(
-    ws: &mut Ws,
-    s: &Shared,
-    queued: &mut VecDeque<Message>,
-    msg: &Value,
-) -> Result<(Vec<f32>, Vec<usize>), String> {
-    let payload = get(msg, "payload").ok_or("an infer request needs a `payload`")?;
-    let examples = match get(payload, "examples") {
-        Some(Value::Array(e)) if !e.is_empty() => e,
-        _ => return Err("`payload.examples` must be a non-empty list".into()),
-    };
-    let unnorm_key = dataset(get(payload, "unnorm_key"), "payload.unnorm_key")?;
-    let mut all = Vec::new();
-    let (mut h, mut a) = (0, 0);
-    for (i, ex) in examples.iter().enumerate() {
-        let images = match get(ex, "image") {
-            Some(Value::Array(v)) => {
-                v.iter().map(|im| image(im, &format!("examples[{i}].image"))).collect::<Result<Vec<_>, _>>()?
-            }
-            _ => return Err(format!("examples[{i}].image must be a list of HWC uint8 arrays")),
-        };
-        let instruction =
-            get(ex, "lang").and_then(Value::as_str).ok_or(format!("examples[{i}].lang must be a string"))?;
-        let state = get(ex, "state").map(|v| vector(v, "state")).transpose()?;
-        let req = Request {
-            state: state.map_or(State::Absent, State::Given),
-            unnorm_key: unnorm_key.clone(),
-            ..Request::new(images, instruction)
-        };
-        let r = run(ws, s, queued, req)?;
-        (h, a) = (r.chunk.horizon, r.chunk.action_dim);
-        all.extend(r.chunk.actions);
-    }
-    Ok((all, vec![examples.len(), h, a]))
-}
-
-/// The dataset a request names: a string, or nil (or no key) for the package's default. Any other
-/// type is an error: falling back to the default statistics would give plausible actions in the
-/// wrong units.
-fn dataset(v: Option<&Value>, what: &str) -> Result<Option<String>, String> {
-    match v {
-        None | Some(Value::Nil) => Ok(None),
-        Some(Value::String(s)) => match s.as_str() {
-            Some(s) => Ok(Some(s.to_string())),
-            None => Err(format!("`{what}` is not valid UTF-8")),
-        },
-        Some(other) => Err(format!("`{what}` must be a string (a dataset name) or nil, got {}", kind(other))),
-    }
-}
-
-/// A msgpack value's type, for messages (never its contents: they are the client's).
-fn kind(v: &Value) -> &'static str {
-    match v {
-        Value::Nil => "nil",
-        Value::Boolean(_) => "a boolean",
-        Value::Integer(_) => "an integer",
-        Value::F32(_) | Value::F64(_) => "a float",
-        Value::String(_) => "a string",
-        Value::Binary(_) => "bytes",
-        Value::Array(_) => "a list",
-        Value::Map(_) => "a map",
-        Value::Ext(..) => "an extension value",
-    }
-}
-
-/// An (H, W, 3) uint8 array as an image (numpy's order: rows first).
-fn image(v: &Value, what: &str) -> Result<Rgb8, String> {
-    let a = numpy::as_array(v)
-        .map_err(|e| format!("`{what}`: {e}"))?
-        .ok_or_else(|| format!("`{what}` must be a NumPy array (H, W, 3) of uint8"))?;
-    if a.dtype != "|u1" || a.shape.len() != 3 || a.shape[2] != 3 {
-        return Err(format!("`{what}` is {} {:?}; images are (H, W, 3) uint8 (numpy's HWC)", a.dtype, a.shape));
-    }
-    Rgb8::new(a.shape[1], a.shape[0], a.data.to_vec()).map_err(|e| format!("`{what}`: {e}"))
-}
-
-fn vector(v: &Value, what: &str) -> Result<Vec<f32>, String> {
-    let (vals, shape) = numpy::to_f32(v).map_err(|e| format!("`{what}`: {e}"))?;
-    if shape.len() > 1 {
-        return Err(format!("`{what}` must be one vector, got shape {shape:?}"));
-    }
-    Ok(vals)
-}
-
-/// The noise array as sent; its shape is checked with the rest of the request.
-fn noise(v: &Value) -> Result<Noise, String> {
-    let (values, shape) = numpy::to_f32(v).map_err(|e| format!("`noise`: {e}"))?;
-    Ok(Noise { values, shape })
-}
-
-fn policy_timing(r: &Reply) -> Value {
-    let mut m = vec![("infer_ms".to_string(), Value::from(r.infer_ms))];
-    m.extend(r.chunk.gpu_ms.iter().map(|(n, ms)| (format!("{n}_ms"), Value::from(*ms))));
-    Value::Map(m.into_iter().map(|(k, v)| (Value::from(k), v)).collect())
-}
-
-fn metadata(m: &Metadata, keys: &Keys) -> Value {
-    let strs = |v: &[String]| Value::Array(v.iter().map(|s| Value::from(s.as_str())).collect());
-    // [H, W], the order numpy and starVLA's `training_obs_image_size` use.
-    let hw = m
-        .image_size
-        .map(|[w, h]| Value::Array(vec![Value::from(h as u64), Value::from(w as u64)]))
-        .unwrap_or(Value::Nil);
-    numpy::map(vec![
-        ("engine", Value::from(concat!("worldtokens ", env!("CARGO_PKG_VERSION")))),
-        ("architecture", Value::from(m.architecture)),
-        ("random_weights", Value::from(m.random_weights)),
-        ("adapter", Value::from(m.adapter.as_str())),
-        ("cameras", strs(&m.cameras)),
-        ("image_keys", strs(&keys.images)),
-        ("state_key", Value::from(keys.state.as_str())),
-        ("prompt_key", Value::from(keys.prompt.as_str())),
-        ("image_size", hw.clone()),
-        ("training_obs_image_size", hw),
-        ("action_horizon", Value::from(m.action_horizon as u64)),
-        ("action_chunk_size", Value::from(m.action_horizon as u64)),
-        ("action_dim", Value::from(m.action_dim as u64)),
-        ("state_dim", Value::from(m.state_dim as u64)),
-        ("datasets", strs(&m.datasets)),
-        ("available_unnorm_keys", strs(&m.datasets)),
-        ("default_unnorm_key", m.default_dataset.as_deref().map(Value::from).unwrap_or(Value::Nil)),
+fn envelope_error(id: &Out, message: &str) -> Out {
+    Out::map(vec![
+        ("status", Out::from("error")),
+        ("ok", Out::from(false)),
+        ("type", Out::from("inference_result")),
+        ("request_id", id.clone()),
+        ("error", Out::map(vec![("message", Out::from(message))])),
     ])
 }

@@ -1,18 +1,29 @@
 //! `worldtokens serve`: a policy behind openpi's websocket protocol (the `openpi-client` package's
 //! `WebsocketClientPolicy` connects unchanged) and starVLA's envelope on the same port, with
-//! `GET /healthz`. One thread per connection; every step runs on the one device thread, in arrival
-//! order. Protocol, metadata and keys: docs/CLI.md.
+//! `GET /healthz` and `GET /metrics`. Connections are tasks on a small async runtime; every step
+//! runs on the one device thread, in arrival order. Everything a client can make the server hold
+//! is bounded (docs/RELIABILITY.md). Protocol, metadata and keys: docs/CLI.md.
 
+mod budget;
 mod connection;
+mod log;
+mod metrics;
+mod msgpack;
 mod numpy;
+mod requests;
+mod stream;
 
 use clap::Args;
-use std::net::TcpListener;
+use msgpack::Out;
+use requests::Keys;
+use serde_json::json;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
+use tokio::net::TcpListener;
+use tokio::sync::watch;
 use worldtokens_engine::DeviceOptions;
-use worldtokens_runtime::{Options, Runner};
+use worldtokens_runtime::{Metadata, Options, Runner};
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -36,8 +47,29 @@ pub struct ServeArgs {
     #[arg(long, default_value = "prompt")]
     prompt_key: String,
     /// Largest request accepted, in MiB
-    #[arg(long, default_value_t = 64)]
-    max_message_mib: usize,
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=1024))]
+    max_message_mib: u64,
+    /// Most client connections open at once; more are answered 503 and closed
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    max_connections: u64,
+    /// Most bytes all requests together may hold, in MiB, from the first byte read to the reply
+    /// (a read past it fails that connection with "server busy")
+    #[arg(long, default_value_t = 512, value_parser = clap::value_parser!(u64).range(1..=1 << 20))]
+    max_held_mib: u64,
+    /// Seconds from accepting a connection to the end of its WebSocket handshake
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=3600))]
+    handshake_timeout_s: u64,
+    /// Seconds a connection may stay silent between requests (pings count; openpi's client pings
+    /// every 20 s)
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..=86_400))]
+    idle_timeout_s: u64,
+    /// Seconds a reply may take to be written before the connection is dropped (a client that
+    /// never reads)
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..=3600))]
+    write_timeout_s: u64,
+    /// Log lines as text (key=value) or JSON objects, one per line
+    #[arg(long, value_enum, default_value_t = log::Format::Text)]
+    log_format: log::Format,
     /// Seed of the initial noise of each compiled step (requests may also send `noise`)
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -49,7 +81,8 @@ pub struct ServeArgs {
     max_instruction_tokens: usize,
 }
 
-static STOP: AtomicBool = AtomicBool::new(false);
+/// The longest a stop waits for connections to say goodbye (each closes within about 3 s).
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
 
 pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
     let model = match &a.model {
@@ -63,7 +96,7 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
         ..Options::new(device, model.clone())
     };
     let runner = Runner::start(opts).map_err(|e| e.to_string())?;
-    let meta = &runner.metadata;
+    let meta = runner.metadata.clone();
     let cams = &meta.cameras;
     let images = if !a.image_keys.is_empty() {
         a.image_keys.clone()
@@ -82,12 +115,15 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
     if images.len() != cams.len() {
         return Err(format!("{} --image-key given for {} cameras ({})", images.len(), cams.len(), cams.join(", ")));
     }
-    let keys = connection::Keys { images, state: a.state_key.clone(), prompt: a.prompt_key.clone() };
-    let listener = TcpListener::bind((a.host.as_str(), a.port))
+    let keys = Keys { images, state: a.state_key.clone(), prompt: a.prompt_key.clone() };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| format!("cannot start the server's runtime: {e}"))?;
+    let listener = rt
+        .block_on(TcpListener::bind((a.host.as_str(), a.port)))
         .map_err(|e| format!("cannot listen on {}:{}: {e}", a.host, a.port))?;
-    listener.set_nonblocking(true).map_err(|e| e.to_string())?;
     let addr = listener.local_addr().map_err(|e| e.to_string())?;
-    ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed)).map_err(|e| format!("cannot handle SIGINT: {e}"))?;
     eprintln!(
         "serving {} ({}{}) on {}",
         model.display(),
@@ -99,68 +135,137 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
         eprintln!("  camera {cam:<12} ← {key}");
     }
     eprintln!("  state ← {}, instruction ← {}", keys.state, keys.prompt);
-    eprintln!("listening on ws://{addr} (GET /healthz); Ctrl-C stops");
-    let max_message = a.max_message_mib.checked_mul(1 << 20).ok_or("--max-message-mib is too large")?;
-    let mut last_accept_error = None;
-    std::thread::scope(|scope| {
-        while !STOP.load(Ordering::Relaxed) {
-            match listener.accept() {
-                Ok((stream, peer)) => {
-                    let _ = stream.set_nonblocking(false);
-                    let shared = connection::Shared { keys: &keys, runner: runner.clone(), max_message, stop: &STOP };
-                    scope.spawn(move || {
-                        if let Err(e) = connection::handle(stream, shared) {
-                            eprintln!("{peer}: {}", for_log(&e));
-                        }
-                    });
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(20)),
-                // Out of file descriptors, say: the error repeats until a connection closes, so
-                // back off instead of spinning, and say so at most once a second.
-                Err(e) => {
-                    if last_accept_error.is_none_or(|t: Instant| t.elapsed() >= Duration::from_secs(1)) {
-                        eprintln!("accept: {e} (retrying)");
-                        last_accept_error = Some(Instant::now());
-                    }
-                    std::thread::sleep(Duration::from_millis(100));
-                }
-            }
-        }
+    let (stop, stopping) = watch::channel(false);
+    let server = Arc::new(connection::Server {
+        metadata: metadata(&meta, &keys).encode(),
+        keys,
+        runner,
+        limits: connection::Limits {
+            max_message: (a.max_message_mib << 20) as usize,
+            handshake: Duration::from_secs(a.handshake_timeout_s),
+            idle: Duration::from_secs(a.idle_timeout_s),
+            write: Duration::from_secs(a.write_timeout_s),
+            msgpack: msgpack::Limits::default(),
+        },
+        metrics: Arc::default(),
+        budget: budget::Budget::new((a.max_held_mib << 20) as usize, a.max_connections as usize),
+        log: log::Log { format: a.log_format },
+        stopping,
     });
+    eprintln!("listening on ws://{addr} (GET /healthz, /metrics); Ctrl-C stops");
+    rt.block_on(serve(listener, server, stop));
+    // Connections still open after the grace period are dropped with the runtime.
+    rt.shutdown_timeout(Duration::from_millis(100));
     eprintln!("stopped");
     Ok(())
 }
 
-/// Text that may carry what a client sent (a dtype, a key), made safe for a log line: control
-/// characters escaped (no forged lines, no terminal escapes) and at most 300 characters kept.
-fn for_log(text: &str) -> String {
-    const KEEP: usize = 300;
-    let mut out: String = text
-        .chars()
-        .take(KEEP)
-        .flat_map(|c| -> Box<dyn Iterator<Item = char>> {
-            if c.is_control() {
-                Box::new(c.escape_default())
-            } else {
-                Box::new(std::iter::once(c))
+/// Accept until SIGINT or SIGTERM, then tell every connection and wait for them (bounded).
+async fn serve(listener: TcpListener, server: Arc<connection::Server>, stop: watch::Sender<bool>) {
+    let mut tasks = tokio::task::JoinSet::new();
+    let mut last_accept_error: Option<Instant> = None;
+    let mut ids = 0u64;
+    let signal = stop_signal();
+    tokio::pin!(signal);
+    loop {
+        let accepted = tokio::select! {
+            a = listener.accept() => a,
+            _ = &mut signal => break,
+            // Reap finished connections as they end.
+            Some(_) = tasks.join_next(), if !tasks.is_empty() => continue,
+        };
+        match accepted {
+            Ok((tcp, peer)) => {
+                let _ = tcp.set_nodelay(true);
+                ids += 1;
+                match server.budget.connect() {
+                    Some(slot) => {
+                        tasks.spawn(connection::handle(tcp, peer, ids, slot, server.clone()));
+                    }
+                    None => {
+                        server.metrics.refused();
+                        tasks.spawn(refuse(tcp, server.budget.connections()));
+                    }
+                }
             }
-        })
-        .collect();
-    let more = text.chars().count().saturating_sub(KEEP);
-    if more > 0 {
-        out.push_str(&format!("… ({more} more characters)"));
+            // Out of file descriptors, say: the error repeats until a connection closes, so
+            // back off instead of spinning, and say so at most once a second.
+            Err(e) => {
+                if last_accept_error.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+                    server.log.event("accept", &[("error", json!(e.to_string())), ("retry", json!("100 ms"))]);
+                    last_accept_error = Some(Instant::now());
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
     }
-    out
+    eprintln!("stopping: closing {} connection(s)", server.budget.connections());
+    let _ = stop.send(true);
+    let _ = tokio::time::timeout(SHUTDOWN_GRACE, async { while tasks.join_next().await.is_some() {} }).await;
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn client_text_is_escaped_and_truncated_for_the_log() {
-        let line = super::for_log("bad dtype `\u{1b}[31m<f4\nforged: ok`");
-        assert!(!line.contains('\u{1b}') && !line.contains('\n'), "{line}");
-        assert!(line.contains("\\u{1b}[31m<f4\\nforged"), "{line}");
-        let long = super::for_log(&"x".repeat(1000));
-        assert!(long.starts_with(&"x".repeat(300)) && long.ends_with("(700 more characters)"), "{long}");
+/// SIGINT (Ctrl-C) or, where there is one, SIGTERM (what `docker stop` and systemd send).
+async fn stop_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
     }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+/// A connection over the cap: a short 503 and close. What the client sent is read for a moment
+/// and dropped (closing with it unread would reset the connection, and the client might not see
+/// the 503), never kept.
+async fn refuse(mut tcp: tokio::net::TcpStream, open: usize) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let body = format!("too many connections ({open} open, --max-connections); retry later\n");
+    let reply = format!(
+        "HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain\r\ncontent-length: {}\r\nretry-after: 1\r\nconnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    let _ = tokio::time::timeout(Duration::from_secs(2), async {
+        tcp.write_all(reply.as_bytes()).await?;
+        tcp.shutdown().await?;
+        let mut sink = [0u8; 4096];
+        let mut left = 64usize << 10;
+        while left > 0 {
+            match tcp.read(&mut sink).await? {
+                0 => break,
+                n => left = left.saturating_sub(n),
+            }
+        }
+        std::io::Result::Ok(())
+    })
+    .await;
+}
+
+fn metadata(m: &Metadata, keys: &Keys) -> Out {
+    // [H, W], the order numpy and starVLA's `training_obs_image_size` use.
+    let hw = m.image_size.map(|[w, h]| Out::Array(vec![Out::from(h), Out::from(w)])).unwrap_or(Out::Nil);
+    Out::map(vec![
+        ("engine", Out::from(concat!("worldtokens ", env!("CARGO_PKG_VERSION")))),
+        ("architecture", Out::from(m.architecture)),
+        ("random_weights", Out::from(m.random_weights)),
+        ("adapter", Out::from(m.adapter.as_str())),
+        ("cameras", Out::strs(&m.cameras)),
+        ("image_keys", Out::strs(&keys.images)),
+        ("state_key", Out::from(keys.state.as_str())),
+        ("prompt_key", Out::from(keys.prompt.as_str())),
+        ("image_size", hw.clone()),
+        ("training_obs_image_size", hw),
+        ("action_horizon", Out::from(m.action_horizon)),
+        ("action_chunk_size", Out::from(m.action_horizon)),
+        ("action_dim", Out::from(m.action_dim)),
+        ("state_dim", Out::from(m.state_dim)),
+        ("datasets", Out::strs(&m.datasets)),
+        ("available_unnorm_keys", Out::strs(&m.datasets)),
+        ("default_unnorm_key", m.default_dataset.as_deref().map(Out::from).unwrap_or(Out::Nil)),
+    ])
 }

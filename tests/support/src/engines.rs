@@ -8,9 +8,9 @@
 //!   the tiled GEMM, flash attention and the fusions only they have), so a software adapter
 //!   tests the GPU path's numbers too.
 //!
-//! All but `features` read the kernels' parameters from a storage binding
-//! (`ParamsBinding::Storage`); `features` binds them as the adapter's default does (inlined as
-//! constants on llvmpipe).
+//! The kernels' parameters: `features` binds them as the adapter's default does (inlined as
+//! constants on llvmpipe), `hardware kernels` as hardware adapters do (a uniform binding,
+//! `ParamsBinding::Uniform`), and the other two from a storage binding, so every binding runs.
 //!
 //! The adapter: `WORLDTOKENS_TEST_ADAPTER` (a name substring) if set; else the default adapter if
 //! `WORLDTOKENS_TEST_HARDWARE` is set; else the software adapter when one exists (CI: lavapipe),
@@ -51,10 +51,14 @@ impl Setup {
             // the ones it names (engine/tests/tuner.rs tests the tuner).
             autotune: Some(Autotune::Off),
             // Only `features` binds the parameters the adapter's way (inlined per dispatch on
-            // llvmpipe, uniform on hardware); the others read them from storage. Both forms are
-            // tested, and the per-shape compiles of inlining (each test shape is a new pipeline)
-            // are paid once, not four times.
-            params: (self != Setup::Features).then_some(ParamsBinding::Storage),
+            // llvmpipe), so the per-shape compiles of inlining (each test shape is a new
+            // pipeline) are paid once, not four times; the hardware kernels bind them as
+            // hardware does (uniform), the rest from storage.
+            params: match self {
+                Setup::Features => None,
+                Setup::Hardware => Some(ParamsBinding::Uniform),
+                Setup::Fallback | Setup::Unchecked => Some(ParamsBinding::Storage),
+            },
             ..adapter()
         }
     }
