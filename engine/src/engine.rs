@@ -43,7 +43,7 @@ impl Engine {
             f16: gpu.has(wgpu::Features::SHADER_F16),
             coop_f16: gpu.coop_f16_size(),
         };
-        let tuning = Tuning::select(gpu.info.device_type, &caps, opts.gemm);
+        let tuning = Tuning::select(gpu.info.device_type, &caps, opts.gemm)?;
         let mode = opts.autotune.unwrap_or_default();
         // Measuring needs timestamps; by default only hardware adapters measure (software ones
         // keep the fixed table unless told to, or unless a cache file says otherwise).

@@ -81,13 +81,22 @@ pub enum GemmChoice {
     Register,
     /// The tiled SIMT path.
     Simt,
-    /// The tiled path's f16-operand twin where the device has f16, else SIMT.
+    /// The tiled path's f16-operand twin (needs f16: an error elsewhere).
     Simt16,
-    /// Cooperative matrices where the device has them, else SIMT.
+    /// Cooperative matrices (needs them: an error elsewhere).
     Coop,
 }
 
 impl GemmChoice {
+    pub fn name(self) -> &'static str {
+        match self {
+            GemmChoice::Register => "register",
+            GemmChoice::Simt => "simt",
+            GemmChoice::Simt16 => "simt16",
+            GemmChoice::Coop => "coop",
+        }
+    }
+
     /// `register`, `simt`, `simt16` or `coop`.
     pub fn parse(s: &str) -> Result<GemmChoice> {
         match s {
@@ -174,21 +183,35 @@ impl Tuning {
     }
 
     /// The tuning for this device, with the GEMM path a user named (used for every shape,
-    /// untuned: `crate::tuner`).
-    pub fn select(t: wgpu::DeviceType, caps: &Caps, gemm: Option<GemmChoice>) -> Tuning {
+    /// untuned: `crate::tuner`). A path the device cannot run is an error, never another path
+    /// run in its place under its name.
+    pub fn select(t: wgpu::DeviceType, caps: &Caps, gemm: Option<GemmChoice>) -> Result<Tuning> {
         let mut tuning = Tuning::for_device(t);
+        let missing = |what: &str| {
+            Error::Device(format!(
+                "the GEMM path `{}` needs {what}, which this adapter does not offer (or optional features are \
+                 off); name another (`register`, `simt`, `simt16` where f16 is, `coop` where cooperative \
+                 matrices are), or leave WORLDTOKENS_GEMM unset",
+                gemm.map(GemmChoice::name).unwrap_or_default()
+            ))
+        };
         match gemm {
             None => {}
             Some(GemmChoice::Register) => tuning.tiled = None,
             Some(GemmChoice::Simt) => tuning.tiled = Some(GemmPath::Simt),
-            Some(GemmChoice::Simt16) => tuning.tiled = Some(if caps.f16 { GemmPath::SimtHalf } else { GemmPath::Simt }),
-            Some(GemmChoice::Coop) => tuning.tiled = Some(GemmPath::coop_for(caps).unwrap_or(GemmPath::Simt)),
+            Some(GemmChoice::Simt16) if caps.f16 => tuning.tiled = Some(GemmPath::SimtHalf),
+            Some(GemmChoice::Simt16) => return Err(missing("shader f16")),
+            Some(GemmChoice::Coop) => {
+                tuning.tiled = Some(GemmPath::coop_for(caps).ok_or_else(|| {
+                    missing("an f16 × f16 → f32 cooperative matrix of size 8 or 16, with f16 and subgroups")
+                })?)
+            }
         }
         tuning.gemm_forced = gemm.is_some();
         if tuning.tiled.is_some() && tuning.tiled_min_rows == 0 {
             tuning.tiled_min_rows = 64;
         }
-        tuning
+        Ok(tuning)
     }
 }
 
@@ -444,6 +467,14 @@ mod tests {
         let e = env(&[("WORLDTOKENS_GEMM", "simt16"), ("WORLDTOKENS_TUNE", "OFF"), ("WORLDTOKENS_PARAMS", "")]);
         let e = e.unwrap();
         assert_eq!((e.gemm, e.autotune, e.params), (Some(GemmChoice::Simt16), Some(Autotune::Off), None));
+        let no_coop = Caps { subgroups: true, timestamps: true, timestamps_in_passes: true, f16: true, coop_f16: None };
+        let cpu = wgpu::DeviceType::Cpu;
+        let e = Tuning::select(cpu, &no_coop, Some(GemmChoice::Coop)).unwrap_err().to_string();
+        assert!(e.contains("`coop` needs an f16 × f16 → f32 cooperative matrix"), "never SIMT under coop's name: {e}");
+        let no_f16 = Caps { f16: false, ..no_coop };
+        assert!(Tuning::select(cpu, &no_f16, Some(GemmChoice::Simt16)).unwrap_err().to_string().contains("shader f16"));
+        let coop8 = Caps { coop_f16: Some(8), ..no_coop };
+        assert_eq!(Tuning::select(cpu, &coop8, Some(GemmChoice::Coop)).unwrap().tiled, Some(GemmPath::Coop { cm: 8 }));
         let bad = env(&[("WORLDTOKENS_GEMM", "warp")]).unwrap_err().to_string();
         assert!(bad.contains("WORLDTOKENS_GEMM=warp") && bad.contains("`coop`"), "{bad}");
         let bad = env(&[("WORLDTOKENS_PARAMS", "push")]).unwrap_err().to_string();

@@ -24,7 +24,7 @@ use tokio::sync::{oneshot, watch};
 use tokio::time::timeout;
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
-use tokio_tungstenite::tungstenite::{Error as WsError, Message};
+use tokio_tungstenite::tungstenite::{Bytes, Error as WsError, Message};
 use tokio_tungstenite::WebSocketStream;
 use worldtokens_runtime::{Answer, Error, Field, Reply, Request, Runner};
 
@@ -87,6 +87,18 @@ struct Connection<'a> {
     requests: u64,
     prev_total_ms: Option<f64>,
     stopping: watch::Receiver<bool>,
+}
+
+/// A decoded message, owning what it needs (the message's bytes are gone).
+enum Work {
+    Observation(Result<Request, String>),
+    Envelope { id: Out, job: Job },
+}
+
+enum Job {
+    Ping,
+    Bad(String),
+    Infer(Result<Vec<Request>, String>),
 }
 
 /// How one request went wrong.
@@ -175,13 +187,12 @@ impl<'a> Connection<'a> {
                     return self.fail(ws, &error).await;
                 }
             };
-            match self.request(ws, &bytes, start, &mut waiting).await {
+            match self.request(ws, bytes, start, &mut waiting).await {
                 Ok(()) => {}
                 Err(ended) => return ended,
             }
-            // The request's bytes are freed once it is answered.
+            // The request's count is freed once it is answered.
             drop(held);
-            drop(bytes);
             self.prev_total_ms = Some(start.elapsed().as_secs_f64() * 1e3);
         }
     }
@@ -245,19 +256,33 @@ impl<'a> Connection<'a> {
         }
     }
 
-    /// Parse one message and answer it.
-    async fn request(&mut self, ws: &mut Ws, bytes: &[u8], start: Instant, waiting: &mut Waiting) -> Result<(), Ended> {
-        let parsed = msgpack::parse(bytes, self.s.limits.msgpack).and_then(requests::message);
-        let parsed = match parsed {
-            Ok(p) => p,
+    /// Decode one message, free its bytes (the decoded requests stand in for them under the same
+    /// held count), and answer it.
+    async fn request(&mut self, ws: &mut Ws, bytes: Bytes, start: Instant, waiting: &mut Waiting) -> Result<(), Ended> {
+        let len = bytes.len();
+        let work = match msgpack::parse(&bytes, self.s.limits.msgpack).and_then(requests::message) {
+            Err(e) => Err(e),
+            Ok(Parsed::Observation(obs)) => Ok(Work::Observation(requests::observation(&obs, &self.s.keys))),
+            Ok(Parsed::Envelope { id, kind }) => Ok(Work::Envelope {
+                id,
+                job: match kind {
+                    EnvelopeKind::Ping => Job::Ping,
+                    EnvelopeKind::Bad(e) => Job::Bad(e),
+                    EnvelopeKind::Infer(msg) => Job::Infer(requests::examples(&msg)),
+                },
+            }),
+        };
+        drop(bytes);
+        let work = match work {
+            Ok(w) => w,
             Err(e) => {
-                self.logged(Protocol::Openpi, bytes.len(), &[], start, Outcome::Invalid, Some(&e), None);
+                self.logged(Protocol::Openpi, len, &[], start, Outcome::Invalid, Some(&e), None);
                 return Err(self.fail(ws, &e).await);
             }
         };
-        match parsed {
-            Parsed::Observation(obs) => {
-                let step = match requests::observation(&obs, &self.s.keys) {
+        match work {
+            Work::Observation(req) => {
+                let (step, views) = match req {
                     Ok(req) => {
                         let views = views(&req);
                         (self.step(ws, req, waiting).await, views)
@@ -265,53 +290,41 @@ impl<'a> Connection<'a> {
                     Err(e) => (Err(Failure::Request(Outcome::Invalid, e)), vec![]),
                 };
                 match step {
-                    (Ok(r), views) => {
-                        self.logged(Protocol::Openpi, bytes.len(), &views, start, Outcome::Ok, None, Some(r.infer_ms));
+                    Ok(r) => {
+                        self.logged(Protocol::Openpi, len, &views, start, Outcome::Ok, None, Some(r.infer_ms));
                         let reply = self.openpi_reply(&r).encode();
                         self.send(ws, Message::binary(reply)).await
                     }
-                    (Err(Failure::Request(outcome, e)), views) => {
-                        self.logged(Protocol::Openpi, bytes.len(), &views, start, outcome, Some(&e), None);
+                    Err(Failure::Request(outcome, e)) => {
+                        self.logged(Protocol::Openpi, len, &views, start, outcome, Some(&e), None);
                         Err(self.fail(ws, &e).await)
                     }
-                    (Err(Failure::Over(ended)), views) => {
-                        self.logged(Protocol::Openpi, bytes.len(), &views, start, Outcome::Failed, Some(&ended), None);
+                    Err(Failure::Over(ended)) => {
+                        self.logged(Protocol::Openpi, len, &views, start, Outcome::Failed, Some(&ended), None);
                         Err(ended)
                     }
                 }
             }
-            Parsed::Envelope { id, kind } => {
-                let (reply, outcome) = match kind {
-                    EnvelopeKind::Ping => (envelope_ok(&id, "pong", None), (Outcome::Ok, String::new(), vec![], None)),
-                    EnvelopeKind::Bad(e) => (envelope_error(&id, &e), (Outcome::Invalid, e, vec![], None)),
-                    EnvelopeKind::Infer(msg) => match self.infer(ws, &msg, waiting).await {
+            Work::Envelope { id, job } => {
+                let (reply, (outcome, error, views, ms)) = match job {
+                    Job::Ping => (envelope_ok(&id, "pong", None), (Outcome::Ok, None, vec![], None)),
+                    Job::Bad(e) => (envelope_error(&id, &e), (Outcome::Invalid, Some(e), vec![], None)),
+                    Job::Infer(Err(e)) => (envelope_error(&id, &e), (Outcome::Invalid, Some(e), vec![], None)),
+                    Job::Infer(Ok(examples)) => match self.infer(ws, examples, waiting).await {
                         Ok((actions, shape, views, ms)) => {
                             let data = Out::map(vec![("actions", numpy::f32_array(&actions, &shape))]);
-                            (
-                                envelope_ok(&id, "inference_result", Some(data)),
-                                (Outcome::Ok, String::new(), views, Some(ms)),
-                            )
+                            (envelope_ok(&id, "inference_result", Some(data)), (Outcome::Ok, None, views, Some(ms)))
                         }
                         Err((Failure::Request(outcome, e), views)) => {
-                            (envelope_error(&id, &e), (outcome, e, views, None))
+                            (envelope_error(&id, &e), (outcome, Some(e), views, None))
                         }
                         Err((Failure::Over(ended), views)) => {
-                            self.logged(
-                                Protocol::Starvla,
-                                bytes.len(),
-                                &views,
-                                start,
-                                Outcome::Failed,
-                                Some(&ended),
-                                None,
-                            );
+                            self.logged(Protocol::Starvla, len, &views, start, Outcome::Failed, Some(&ended), None);
                             return Err(ended);
                         }
                     },
                 };
-                let (outcome, e, views, ms) = outcome;
-                let error = (outcome != Outcome::Ok).then_some(e.as_str());
-                self.logged(Protocol::Starvla, bytes.len(), &views, start, outcome, error, ms);
+                self.logged(Protocol::Starvla, len, &views, start, outcome, error.as_deref(), ms);
                 self.send(ws, Message::binary(reply.encode())).await
             }
         }
@@ -323,10 +336,9 @@ impl<'a> Connection<'a> {
     async fn infer(
         &mut self,
         ws: &mut Ws,
-        msg: &msgpack::Value<'_>,
+        examples: Vec<Request>,
         waiting: &mut Waiting,
     ) -> Result<(Vec<f32>, Vec<usize>, Vec<[usize; 2]>, f64), (Failure, Vec<[usize; 2]>)> {
-        let examples = requests::examples(msg).map_err(|e| (Failure::Request(Outcome::Invalid, e), vec![]))?;
         let n = examples.len();
         let views: Vec<[usize; 2]> = examples.iter().flat_map(views).collect();
         let (mut all, mut ms) = (Vec::new(), 0.0);
