@@ -115,3 +115,54 @@ fn act_refuses_bad_input() {
     assert!(!o.status.success() && stderr.contains("2 cameras"), "{stderr}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The tensor-core path end to end: `act` on the `small` preset with `WORLDTOKENS_GEMM=coop`
+/// matches the default path within the f16 bound (coop rounds the GEMM operands to f16; measured
+/// 7.6e-5 of the largest action on lavapipe with the emulation layer), and differs from it (so the
+/// cooperative path, not the default, ran: a path the adapter lacks is an error, never a
+/// fallback). Needs an adapter with cooperative matrices: `.ci/run` runs it on lavapipe with the
+/// emulation layer loaded (`cargo test --test act -- --ignored cooperative`).
+#[test]
+#[ignore = "needs an adapter with cooperative matrices (on lavapipe: the emulation layer; .ci/run loads it)"]
+fn the_cooperative_path_matches_the_default_on_small() {
+    let dir = std::env::temp_dir().join(format!("wt-coop-small-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let synth = worldtokens(Setup::Features).args(["synth", "--preset", "small", "--out"]).arg(&dir).output().unwrap();
+    assert!(synth.status.success(), "{}", String::from_utf8_lossy(&synth.stderr));
+    let assets = fixtures().join("../../models/assets");
+    let act = |gemm: Option<&str>| -> Vec<f32> {
+        let mut c = worldtokens(Setup::Features);
+        if let Some(g) = gemm {
+            c.env("WORLDTOKENS_GEMM", g);
+        } else {
+            // The default path needs no layer (and its shader cache is the usual one).
+            c.env_remove("VK_INSTANCE_LAYERS").env_remove("WORLDTOKENS_GEMM");
+        }
+        let o = c
+            .args(["act", "--json", "--seed", "7", "--state=0.1,-0.2,0.3,0,0.5,-0.6,1", "--model"])
+            .arg(&dir)
+            .arg("--image")
+            .arg(assets.join("primary_224x224.png"))
+            .arg("--image")
+            .arg(assets.join("wrist_300x200.png"))
+            .args(["--instruction", "put the bowl on the plate"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "act ({gemm:?}): {}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().clone())
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect()
+    };
+    let (coop, default) = (act(Some("coop")), act(None));
+    let scale = default.iter().fold(0f32, |m, x| m.max(x.abs()));
+    let diff = coop.iter().zip(&default).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    eprintln!("cooperative vs default on small: max |diff| {diff:.3e}, max |action| {scale:.3}");
+    assert!(diff <= 2e-3 * scale.max(1.0), "the cooperative path is {diff} from the default (scale {scale})");
+    assert!(diff > 0.0, "bit-identical actions: the cooperative path did not run");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -14,7 +14,7 @@ fn engine_runs_with_the_adapters_real_limits() {
                 .unwrap();
         assert_eq!(c.engine.limits(), &adapter.limits(), "device limits differ from the adapter's");
     }
-    let fallback = &common::configs()[1].engine;
+    let fallback = common::engine(Setup::Fallback);
     assert!(fallback.gpu.features.is_empty(), "fallback configuration enabled {:?}", fallback.gpu.features);
     assert!(!fallback.caps.subgroups && !fallback.caps.timestamps);
 }
@@ -25,7 +25,7 @@ fn engine_runs_with_the_adapters_real_limits() {
 #[test]
 fn configurations_are_what_they_claim() {
     let setups: Vec<Setup> = common::configs().iter().map(|c| c.setup).collect();
-    assert_eq!(setups, Setup::ALL);
+    assert_eq!(setups, Setup::active());
     for c in common::configs() {
         let has = c.engine.gpu.adapter_features.contains(wgpu::Features::SUBGROUP);
         assert_eq!(c.engine.caps.subgroups, has && c.setup != Setup::Fallback, "{}", c.name());

@@ -187,7 +187,10 @@ fn epilogue(i: usize) -> (bool, Epilogue) {
 /// The device configurations' order, for spreading the specializations over them.
 fn config_index(e: &Engine) -> usize {
     let name = config_name(e);
-    [Setup::Features, Setup::Fallback, Setup::Unchecked].iter().position(|s| s.name() == name).expect("a device setup")
+    [Setup::Features, Setup::Fallback, Setup::Unchecked, Setup::Cooperative]
+        .iter()
+        .position(|s| s.name() == name)
+        .expect("a device setup")
 }
 
 /// Whether the tests dispatch (path, dtype, epilogue) in this configuration. Every configuration
@@ -196,9 +199,16 @@ fn config_index(e: &Engine) -> usize {
 /// triple runs exactly once (a tiled specialization is a slow compile on llvmpipe: the full
 /// product in each configuration took most of a cold CI's test time). A path the fallback lacks
 /// (it has no f16) gives its share to `features`, which runs two dtypes of it.
+///
+/// The cooperative configuration (a run of its own, on an adapter with cooperative matrices)
+/// runs only the cooperative path, every epilogue once with the dtype cycling: its compiles are
+/// the slow ones under emulation, and the other paths are the three device configurations'.
 fn covers(e: &Engine, (pi, path): (usize, GemmPath), di: usize, i: usize) -> bool {
     let turn = |ci: usize| (i + pi + ci) % 3 == di;
     let ci = config_index(e);
+    if ci == 3 {
+        return matches!(path, GemmPath::Coop { .. }) && i % 3 == di;
+    }
     let in_fallback = GemmPath::all_for(&common::engine(Setup::Fallback).caps).contains(&path);
     turn(ci) || (ci == 0 && !in_fallback && turn(1))
 }
@@ -232,6 +242,10 @@ fn every_shape_on_every_path() {
     each_device(|e| {
         let mut rng = SplitMix64::new(32);
         for (pi, path) in paths(e).into_iter().enumerate() {
+            // The cooperative configuration runs only its own path (`covers`).
+            if config_index(e) == 3 && !matches!(path, GemmPath::Coop { .. }) {
+                continue;
+            }
             for (si, &shape) in SHAPES.iter().enumerate() {
                 for (di, dtype) in [DType::F32, DType::F16, DType::BF16].into_iter().enumerate() {
                     let i = (0..EPILOGUES)
@@ -257,9 +271,20 @@ fn caps_describe_the_adapter() {
         if e.gpu.features.is_empty() {
             assert!(c.coop_f16.is_none() && !c.f16, "the fallback configuration kept {c:?}");
         }
-        if e.gpu.info.driver.contains("llvmpipe") {
-            assert_eq!(c.coop_f16, None, "lavapipe has no cooperative matrices");
-        }
+        // Whatever the adapter reports (lavapipe: none, unless the emulation layer is loaded):
+        // the path exists exactly where the device enabled the feature and lists an f16 × f16 →
+        // f32 square of size 8 or 16.
+        use worldtokens_engine::wgpu::{CooperativeScalarType as T, Features};
+        let listed = e.gpu.coop_matrix.iter().any(|p| {
+            p.m_size == p.n_size
+                && p.n_size == p.k_size
+                && [8, 16].contains(&p.m_size)
+                && p.ab_type == T::F16
+                && p.cr_type == T::F32
+                && !p.saturating_accumulation
+        });
+        let enabled = e.gpu.has(Features::EXPERIMENTAL_COOPERATIVE_MATRIX | Features::SHADER_F16 | Features::SUBGROUP);
+        assert_eq!(c.coop_f16.is_some(), listed && enabled, "{c:?} from {:?}", e.gpu.coop_matrix);
     });
     let fallback = common::engine(Setup::Fallback);
     assert!(!fallback.gpu.has(worldtokens_engine::wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX));

@@ -3,10 +3,32 @@
 
 mod common;
 
-use common::{assert_allclose, each, each_private};
+use common::{assert_allclose, each, each_private, Setup};
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{reference, DType, ParamsBinding};
+
+/// Unmasked self-attention of the q | k | v columns of `qkv` into `out` (`heads` of width / heads).
+fn self_attention(
+    rec: &mut worldtokens_engine::Recorder,
+    qkv: &worldtokens_engine::Tensor,
+    heads: usize,
+    out: &worldtokens_engine::Tensor,
+) {
+    let d = qkv.cols() / 3;
+    let hd = d / heads;
+    let spec = Attention {
+        heads,
+        kv_heads: heads,
+        head_dim: hd,
+        scale: 1.0 / (hd as f32).sqrt(),
+        mask: Mask::default(),
+        prep: None,
+        kernel: None,
+    };
+    let (q, k, v) = (qkv.slice_cols(0, d).unwrap(), qkv.slice_cols(d, d).unwrap(), qkv.slice_cols(2 * d, d).unwrap());
+    kernels::attention(rec, &spec, &q, &k, &v, out).unwrap();
+}
 
 #[test]
 fn replay_is_identical_and_creates_nothing() {
@@ -36,18 +58,7 @@ fn replay_is_identical_and_creates_nothing() {
         rec.region("attention");
         kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
         kernels::Linear::new(&h, &wqkv_t, &qkv).record(&mut rec).unwrap();
-        let spec = Attention {
-            heads,
-            kv_heads: heads,
-            head_dim: hd,
-            scale: 1.0 / (hd as f32).sqrt(),
-            mask: Mask::default(),
-            prep: None,
-            kernel: None,
-        };
-        let (q, k, v) =
-            (qkv.slice_cols(0, d).unwrap(), qkv.slice_cols(d, d).unwrap(), qkv.slice_cols(2 * d, d).unwrap());
-        kernels::attention(&mut rec, &spec, &q, &k, &v, &att).unwrap();
+        self_attention(&mut rec, &qkv, heads, &att);
         kernels::Linear { epilogue: Epilogue::RESIDUAL, ..kernels::Linear::new(&att, &wo_t, &x) }
             .record(&mut rec)
             .unwrap();
@@ -83,7 +94,7 @@ fn replay_is_identical_and_creates_nothing() {
                 heads,
                 heads,
                 hd,
-                spec.scale,
+                1.0 / (hd as f32).sqrt(),
                 |_, _| true,
             ));
             let proj = reference::linear(&att, &wo, None, s, d, d, Activation::None);
@@ -207,4 +218,55 @@ fn oversized_binding_names_the_tensor() {
         rec.finish().unwrap().run().unwrap();
         assert_eq!(e.read(&out).unwrap(), (0..3 * cols).map(|v| v as f32).collect::<Vec<_>>());
     });
+}
+
+/// The uniform binding hardware adapters get (`ParamsBinding::Uniform`), on this adapter too: a
+/// graph of norm, GEMMs (bias, activation, residual) and attention gives the storage binding's
+/// results, replay after replay. (Not a whole test configuration: llvmpipe compiles anew at every
+/// dispatch whose uniform values changed.)
+#[test]
+fn uniform_parameters_give_the_storage_results() {
+    let run = |binding: ParamsBinding| -> Vec<Vec<f32>> {
+        let opts = worldtokens_engine::DeviceOptions { params: Some(binding), ..Setup::Features.options() };
+        let e = worldtokens_engine::Engine::new(&opts).unwrap();
+        assert_eq!(e.params, binding);
+        let mut rng = SplitMix64::new(29);
+        let (s, d, heads, f) = (13, 40, 5, 56);
+        let x = e.upload("x", &[s, d], &rng.vec(s * d, 1.0)).unwrap();
+        let h = e.zeros("h", &[s, d]).unwrap();
+        let qkv = e.zeros("qkv", &[s, 3 * d]).unwrap();
+        let att = e.zeros("att", &[s, d]).unwrap();
+        let mid = e.zeros("mid", &[s, f]).unwrap();
+        let wqkv = e.upload_weight("wqkv", &[3 * d, d], DType::BF16, &rng.vec(3 * d * d, 0.2)).unwrap();
+        let w1 = e.upload_weight("w1", &[f, d], DType::F32, &rng.vec(f * d, 0.2)).unwrap();
+        let b1 = e.upload("b1", &[f], &rng.vec(f, 0.1)).unwrap();
+        let w2 = e.upload_weight("w2", &[d, f], DType::F32, &rng.vec(d * f, 0.2)).unwrap();
+        let mut rec = e.recorder();
+        kernels::layer_norm(&mut rec, &x, None, None, 1e-5, &h).unwrap();
+        kernels::Linear::new(&h, &wqkv, &qkv).record(&mut rec).unwrap();
+        self_attention(&mut rec, &qkv, heads, &att);
+        kernels::Linear {
+            bias: Some(&b1),
+            epilogue: Epilogue::act(Activation::GeluErf),
+            ..kernels::Linear::new(&att, &w1, &mid)
+        }
+        .record(&mut rec)
+        .unwrap();
+        kernels::Linear { epilogue: Epilogue::RESIDUAL, ..kernels::Linear::new(&mid, &w2, &x) }
+            .record(&mut rec)
+            .unwrap();
+        let graph = rec.finish().unwrap();
+        (0..2)
+            .map(|_| {
+                graph.run().unwrap();
+                e.read(&x).unwrap()
+            })
+            .collect()
+    };
+    let (uniform, storage) = (run(ParamsBinding::Uniform), run(ParamsBinding::Storage));
+    // The residual accumulates into x, so the second replay differs from the first in both.
+    assert_ne!(storage[0], storage[1]);
+    for (i, (u, s)) in uniform.iter().zip(&storage).enumerate() {
+        assert_allclose(&format!("replay {i}, uniform vs storage"), u, s, 1e-6, 1e-6);
+    }
 }

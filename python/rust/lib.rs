@@ -10,6 +10,7 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use std::path::PathBuf;
+use std::sync::Mutex;
 use worldtokens_engine::DeviceOptions;
 use worldtokens_loader::Rgb8;
 use worldtokens_runtime::{cache, Error, Noise, Options, Reply, Request, Runner, State};
@@ -28,7 +29,10 @@ fn runtime(e: Error) -> PyErr {
 #[pyclass(module = "worldtokens", subclass)]
 struct Policy {
     runner: Runner,
-    last: Option<Reply>,
+    /// The last step's reply, for `timing`. Behind a lock so `act` takes `&self`: several Python
+    /// threads may step one policy at once (their steps queue on the device thread); a `&mut self`
+    /// method would fail the second with "Already borrowed" while the first waits without the GIL.
+    last: Mutex<Option<Reply>>,
 }
 
 /// (H, W, 3) uint8 arrays as images; non-contiguous arrays are copied in order.
@@ -77,7 +81,7 @@ impl Policy {
             };
             Runner::start(Options { dtype, seed, ..Options::new(device, model) })
         });
-        Ok(Policy { runner: runner.map_err(runtime)?, last: None })
+        Ok(Policy { runner: runner.map_err(runtime)?, last: Mutex::new(None) })
     }
 
     /// One control step: `images` one per camera in the package's order, the instruction, the
@@ -86,7 +90,7 @@ impl Policy {
     #[pyo3(signature = (images, instruction, state=None, noise=None, seed=None, unnorm_key=None))]
     #[allow(clippy::too_many_arguments)]
     fn act<'py>(
-        &mut self,
+        &self,
         py: Python<'py>,
         images: Vec<PyReadonlyArray3<'py, u8>>,
         instruction: String,
@@ -104,17 +108,20 @@ impl Policy {
         };
         let runner = &self.runner;
         let reply = py.detach(|| runner.act(request)).map_err(runtime)?;
-        let out =
-            PyArray2::from_vec2(py, &reply.chunk.actions.chunks(reply.chunk.action_dim).map(<[f32]>::to_vec).collect::<Vec<_>>())
-                .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-        self.last = Some(reply);
+        let out = PyArray2::from_vec2(
+            py,
+            &reply.chunk.actions.chunks(reply.chunk.action_dim).map(<[f32]>::to_vec).collect::<Vec<_>>(),
+        )
+        .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        *self.last.lock().unwrap_or_else(|p| p.into_inner()) = Some(reply);
         Ok(out)
     }
 
     /// The timing of the last step: `infer_ms` and the GPU regions (`vision_ms`, …).
     #[getter]
     fn timing<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
-        let Some(r) = &self.last else { return Ok(None) };
+        let last = self.last.lock().unwrap_or_else(|p| p.into_inner());
+        let Some(r) = last.as_ref() else { return Ok(None) };
         let d = PyDict::new(py);
         d.set_item("infer_ms", r.infer_ms)?;
         for (name, ms) in &r.chunk.gpu_ms {

@@ -7,10 +7,16 @@
 //! * `hardware kernels`: features on, with the kernels hardware GPUs get (`Tuning::HARDWARE`:
 //!   the tiled GEMM, flash attention and the fusions only they have), so a software adapter
 //!   tests the GPU path's numbers too.
+//! * `cooperative`: the hardware kernels with every tiled GEMM (any row count) on the
+//!   cooperative-matrix path. Not in a plain run: only where the adapter has cooperative
+//!   matrices, selected with `WORLDTOKENS_TEST_SETUPS=cooperative` (`.ci/run` runs it on lavapipe
+//!   with the emulation layer loaded, in a run of its own).
 //!
-//! The kernels' parameters: `features` binds them as the adapter's default does (inlined as
-//! constants on llvmpipe), `hardware kernels` as hardware adapters do (a uniform binding,
-//! `ParamsBinding::Uniform`), and the other two from a storage binding, so every binding runs.
+//! All but `features` read the kernels' parameters from a storage binding
+//! (`ParamsBinding::Storage`); `features` binds them as the adapter's default does (inlined as
+//! constants on llvmpipe). The uniform binding hardware adapters get is run on its own
+//! (`engine/tests/graph.rs`): on llvmpipe every dispatch whose uniform values changed compiles
+//! anew, which made the hardware configuration's tests several times slower with it.
 //!
 //! The adapter: `WORLDTOKENS_TEST_ADAPTER` (a name substring) if set; else the default adapter if
 //! `WORLDTOKENS_TEST_HARDWARE` is set; else the software adapter when one exists (CI: lavapipe),
@@ -19,6 +25,7 @@
 
 use std::sync::OnceLock;
 use worldtokens_engine::device::{select_adapter, OPTIONAL_FEATURES};
+use worldtokens_engine::tuning::GemmPath;
 use worldtokens_engine::{wgpu, Autotune, DeviceOptions, Engine, ParamsBinding, Tuning};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -27,10 +34,45 @@ pub enum Setup {
     Fallback,
     Unchecked,
     Hardware,
+    /// The hardware kernels with the tiled GEMM on its cooperative-matrix path; only where the
+    /// adapter has cooperative matrices (on lavapipe: with the emulation layer loaded, as
+    /// `.ci/run` does in a run of its own).
+    Cooperative,
 }
 
 impl Setup {
+    /// The configurations a plain `cargo test` runs.
     pub const ALL: [Setup; 4] = [Setup::Features, Setup::Fallback, Setup::Unchecked, Setup::Hardware];
+    const NAMED: [Setup; 5] = [Setup::Features, Setup::Fallback, Setup::Unchecked, Setup::Hardware, Setup::Cooperative];
+
+    /// The configurations of this run: `WORLDTOKENS_TEST_SETUPS` (a comma-separated list of
+    /// `features`, `fallback`, `unchecked`, `hardware`, `cooperative`) if set, else [`Setup::ALL`].
+    pub fn active() -> &'static [Setup] {
+        static ACTIVE: OnceLock<Vec<Setup>> = OnceLock::new();
+        ACTIVE.get_or_init(|| match std::env::var("WORLDTOKENS_TEST_SETUPS") {
+            Ok(list) if !list.trim().is_empty() => list
+                .split(',')
+                .map(|w| {
+                    let w = w.trim();
+                    *Setup::NAMED.iter().find(|s| s.key() == w).unwrap_or_else(|| {
+                        panic!("WORLDTOKENS_TEST_SETUPS: unknown configuration `{w}` (features, fallback, unchecked, hardware, cooperative)")
+                    })
+                })
+                .collect(),
+            _ => Setup::ALL.to_vec(),
+        })
+    }
+
+    /// The configuration's word in `WORLDTOKENS_TEST_SETUPS`.
+    pub fn key(self) -> &'static str {
+        match self {
+            Setup::Features => "features",
+            Setup::Fallback => "fallback",
+            Setup::Unchecked => "unchecked",
+            Setup::Hardware => "hardware",
+            Setup::Cooperative => "cooperative",
+        }
+    }
     /// What the CLI binary can select with its flags (a debug binary has no unchecked path).
     pub const CLI: [Setup; 2] = [Setup::Features, Setup::Fallback];
 
@@ -40,6 +82,7 @@ impl Setup {
             Setup::Fallback => "fallback",
             Setup::Unchecked => "unchecked shaders",
             Setup::Hardware => "hardware kernels",
+            Setup::Cooperative => "cooperative",
         }
     }
 
@@ -51,14 +94,9 @@ impl Setup {
             // the ones it names (engine/tests/tuner.rs tests the tuner).
             autotune: Some(Autotune::Off),
             // Only `features` binds the parameters the adapter's way (inlined per dispatch on
-            // llvmpipe), so the per-shape compiles of inlining (each test shape is a new
-            // pipeline) are paid once, not four times; the hardware kernels bind them as
-            // hardware does (uniform), the rest from storage.
-            params: match self {
-                Setup::Features => None,
-                Setup::Hardware => Some(ParamsBinding::Uniform),
-                Setup::Fallback | Setup::Unchecked => Some(ParamsBinding::Storage),
-            },
+            // llvmpipe); the others read them from storage. The per-shape compiles of inlining
+            // (each test shape is a new pipeline) are paid once, not four times.
+            params: (self != Setup::Features).then_some(ParamsBinding::Storage),
             ..adapter()
         }
     }
@@ -66,7 +104,7 @@ impl Setup {
     /// The `worldtokens` flags that select the same adapter and configuration.
     pub fn cli_args(self) -> Vec<String> {
         assert!(
-            !matches!(self, Setup::Unchecked | Setup::Hardware),
+            !matches!(self, Setup::Unchecked | Setup::Hardware | Setup::Cooperative),
             "the CLI tests run a debug binary with its adapter's tuning: no unchecked shader path, no other kernels"
         );
         let a = adapter();
@@ -129,6 +167,16 @@ pub fn open(setup: Setup) -> Config {
     if setup == Setup::Hardware {
         engine.tuning = Tuning::HARDWARE;
     }
+    if setup == Setup::Cooperative {
+        let coop = GemmPath::coop_for(&engine.caps).unwrap_or_else(|| {
+            panic!(
+                "the cooperative configuration needs an adapter with cooperative matrices; {} has none \
+                 (on lavapipe, load the emulation layer: VK_LAYER_PATH and VK_INSTANCE_LAYERS, as .ci/run does)",
+                engine.gpu.describe()
+            )
+        });
+        engine.tuning = Tuning { tiled: Some(coop), tiled_min_rows: 1, ..Tuning::HARDWARE };
+    }
     let gpu = &engine.gpu;
     if setup == Setup::Fallback {
         assert!(gpu.features.is_empty(), "the fallback configuration enabled {:?}", gpu.features);
@@ -145,15 +193,26 @@ pub fn open(setup: Setup) -> Config {
     Config { setup, engine }
 }
 
-/// The four configurations, shared by every test of the binary.
+/// The configurations of this run ([`Setup::active`]), shared by every test of the binary.
 pub fn configs() -> &'static [Config] {
     static CONFIGS: OnceLock<Vec<Config>> = OnceLock::new();
-    CONFIGS.get_or_init(|| Setup::ALL.iter().map(|&s| open(s)).collect())
+    CONFIGS.get_or_init(|| Setup::active().iter().map(|&s| open(s)).collect())
 }
 
 /// The shared engine of one configuration.
 pub fn engine(setup: Setup) -> &'static Engine {
-    &configs().iter().find(|c| c.setup == setup).expect("every setup is opened").engine
+    static OTHERS: OnceLock<std::sync::Mutex<Vec<&'static Config>>> = OnceLock::new();
+    if let Some(c) = configs().iter().find(|c| c.setup == setup) {
+        return &c.engine;
+    }
+    // A configuration outside this run's (a test that compares with it): opened once, kept.
+    let mut others = OTHERS.get_or_init(Default::default).lock().unwrap();
+    if let Some(c) = others.iter().find(|c| c.setup == setup) {
+        return &c.engine;
+    }
+    let c: &'static Config = Box::leak(Box::new(open(setup)));
+    others.push(c);
+    &c.engine
 }
 
 fn run_in(c: &Config, f: &impl Fn(&Engine)) {
@@ -182,7 +241,9 @@ pub fn each_device(f: impl Fn(&Engine)) {
 
 /// Which configuration an engine was opened in, from what it enabled (for messages).
 pub fn config_name(e: &Engine) -> &'static str {
-    if e.tuning.flash && e.gpu.info.device_type == wgpu::DeviceType::Cpu {
+    if matches!(e.tuning.tiled, Some(GemmPath::Coop { .. })) {
+        Setup::Cooperative.name()
+    } else if e.tuning.flash && e.gpu.info.device_type == wgpu::DeviceType::Cpu {
         Setup::Hardware.name()
     } else if e.gpu.features.is_empty() && !(e.gpu.adapter_features & OPTIONAL_FEATURES).is_empty() {
         Setup::Fallback.name()
@@ -196,7 +257,7 @@ pub fn config_name(e: &Engine) -> &'static str {
 /// Run `f` once per configuration on engines of its own, for tests that count created objects
 /// (tests of one binary run in parallel and would otherwise see each other's objects).
 pub fn each_private(f: impl Fn(&Engine)) {
-    for s in Setup::ALL {
+    for &s in Setup::active() {
         run_in(&open(s), &f);
     }
 }
