@@ -123,7 +123,8 @@ fn a_shape_is_measured_once_and_cached_per_adapter() {
     let ours = std::fs::read_to_string(&file).unwrap();
     let driver_line = ours.lines().find(|l| l.starts_with("# driver ")).expect("the file names its driver").to_string();
     std::fs::write(&file, ours.replace(&driver_line, "# driver some-other-driver / 99.1")).unwrap();
-    let e = engine(Autotune::Auto, Some(&dir));
+    // (On: a software adapter measures only when told to, file or no file.)
+    let e = engine(Autotune::On, Some(&dir));
     let note = e.tuning_report().note.expect("a note on the other driver's file");
     assert!(note.contains("another adapter, driver or engine build"), "{note}");
     gemm(&e, shape, DType::BF16, None);
