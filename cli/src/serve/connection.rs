@@ -113,6 +113,8 @@ impl<'a> Connection<'a> {
     /// Serve the connection to its end; says why it ended and whether it was a WebSocket.
     async fn run(&mut self, tcp: TcpStream) -> (Ended, bool) {
         let mut stream = Stream::new(tcp, self.slot.meter());
+        // One limit from accept to the end of the handshake, the HTTP head included.
+        let handshake_until = Instant::now() + self.s.limits.handshake;
         let head = match stream.head(self.s.limits.handshake).await {
             Ok(h) => h.to_ascii_lowercase(),
             Err(e) => return (e, false),
@@ -124,14 +126,16 @@ impl<'a> Connection<'a> {
         }
         let max = self.s.limits.max_message;
         let config = WebSocketConfig::default().max_message_size(Some(max)).max_frame_size(Some(max));
-        let mut ws =
-            match timeout(self.s.limits.handshake, tokio_tungstenite::accept_async_with_config(stream, Some(config)))
-                .await
-            {
-                Ok(Ok(ws)) => ws,
-                Ok(Err(e)) => return (format!("handshake: {e}"), true),
-                Err(_) => return (format!("no handshake within {} s", self.s.limits.handshake.as_secs()), true),
-            };
+        let mut ws = match timeout(
+            handshake_until.saturating_duration_since(Instant::now()),
+            tokio_tungstenite::accept_async_with_config(stream, Some(config)),
+        )
+        .await
+        {
+            Ok(Ok(ws)) => ws,
+            Ok(Err(e)) => return (format!("handshake: {e}"), true),
+            Err(_) => return (format!("no handshake within {} s", self.s.limits.handshake.as_secs()), true),
+        };
         // The handshake's bytes are spent (the head at most 16 KiB).
         drop(self.slot.claim(0));
         if let Err(e) = self.send(&mut ws, Message::binary(self.s.metadata.clone())).await {
