@@ -346,7 +346,8 @@ fn client_text_reaches_the_log_escaped() {
     let server = serve(&[]);
     // An image whose dtype carries a terminal escape and a forged log line.
     let mut obs = observation();
-    let forged = "\u{1b}[31m<f4\nforged: request ok";
+    // (15 bytes: a dtype over 16 is refused without being repeated.)
+    let forged = "\u{1b}[31m<f4\nforged";
     if let Value::Map(entries) = &mut obs {
         entries[0].1 = array(forged, vec![0; 12], &[2, 2, 3]);
     }

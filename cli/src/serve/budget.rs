@@ -91,6 +91,19 @@ impl Slot {
     }
 }
 
+impl Slot {
+    /// A control frame (ping, pong) of `payload` bytes has arrived: free its own bytes only (a
+    /// client's control frame is 2 header bytes, a 4-byte mask and at most 125 of payload), so
+    /// pings between the fragments of a large message never free the fragments' count.
+    pub fn control(&self, payload: usize) {
+        let own = payload + 6;
+        let freed = self.unclaimed.fetch_update(Ordering::AcqRel, Ordering::Acquire, |u| Some(u.saturating_sub(own)));
+        if let Ok(before) = freed {
+            self.budget.give(before.min(own));
+        }
+    }
+}
+
 impl Drop for Slot {
     fn drop(&mut self) {
         self.budget.give(self.unclaimed.swap(0, Ordering::AcqRel));
@@ -146,6 +159,9 @@ mod tests {
         assert_eq!(budget.bytes(), 90);
         drop(held);
         assert_eq!(budget.bytes(), 40);
+        // A ping inside a fragmented message frees its own 6 + 4 bytes, not the fragments'.
+        b.control(4);
+        assert_eq!(budget.bytes(), 30);
         drop(b);
         assert_eq!((budget.bytes(), budget.connections()), (0, 1), "a closed connection frees its unread bytes");
         assert!(budget.connect().is_some());

@@ -237,8 +237,8 @@ impl<'a> Connection<'a> {
                 Ok(Some((m, held)))
             }
             Some(Ok(Message::Close(_))) | None => Err("closed by the client".into()),
-            Some(Ok(_)) => {
-                drop(self.slot.claim(0));
+            Some(Ok(m)) => {
+                self.slot.control(m.len());
                 Ok(None)
             }
             // A message refused while it arrives is still a request, logged and counted.
@@ -272,7 +272,7 @@ impl<'a> Connection<'a> {
                 job: match kind {
                     EnvelopeKind::Ping => Job::Ping,
                     EnvelopeKind::Bad(e) => Job::Bad(e),
-                    EnvelopeKind::Infer(msg) => Job::Infer(requests::examples(&msg)),
+                    EnvelopeKind::Infer(msg) => Job::Infer(requests::examples(&msg, &self.s.keys)),
                 },
             }),
         };

@@ -47,7 +47,9 @@ impl Log {
                         Value::String(s) if !s.is_empty() && s.chars().all(|c| c.is_ascii_graphic() && c != '"') => {
                             truncated(s)
                         }
-                        Value::String(s) => format!("\"{}\"", for_log(&s.replace('\\', "\\\\").replace('"', "\\\""))),
+                        Value::String(s) => {
+                            format!("\"{}\"", escaped(&truncated(s).replace('\\', "\\\\").replace('"', "\\\"")))
+                        }
                         v => v.to_string(),
                     };
                     line.push_str(&format!(" {k}={v}"));
@@ -72,10 +74,10 @@ fn truncated(text: &str) -> String {
 }
 
 /// Text that may carry what a client sent, made safe for a text log line: control characters
-/// escaped (no forged lines, no terminal escapes) and at most 300 characters kept.
-pub fn for_log(text: &str) -> String {
+/// escaped (no forged lines, no terminal escapes). Truncated (`truncated`) before, not after.
+fn escaped(text: &str) -> String {
     let mut out = String::new();
-    for c in truncated(text).chars() {
+    for c in text.chars() {
         if c.is_control() {
             out.extend(c.escape_default());
         } else {
@@ -91,10 +93,10 @@ mod tests {
 
     #[test]
     fn client_text_is_escaped_and_truncated_for_the_log() {
-        let line = for_log("bad dtype `\u{1b}[31m<f4\nforged: ok`");
+        let line = escaped(&truncated("bad dtype `\u{1b}[31m<f4\nforged: ok`"));
         assert!(!line.contains('\u{1b}') && !line.contains('\n'), "{line}");
         assert!(line.contains("\\u{1b}[31m<f4\\nforged"), "{line}");
-        let long = for_log(&"x".repeat(1000));
+        let long = escaped(&truncated(&"x".repeat(1000)));
         assert!(long.starts_with(&"x".repeat(300)) && long.ends_with("(700 more characters)"), "{long}");
     }
 

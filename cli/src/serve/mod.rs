@@ -18,6 +18,7 @@ use msgpack::Out;
 use requests::Keys;
 use serde_json::json;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
@@ -84,6 +85,9 @@ pub struct ServeArgs {
 /// The longest a stop waits for connections to say goodbye (each closes within about 3 s).
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
 
+/// Connections over `--max-connections` answered 503 at once; more are closed unanswered.
+const MAX_REFUSING: usize = 64;
+
 pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
     let model = match &a.model {
         Some(m) => m.clone(),
@@ -115,7 +119,14 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
     if images.len() != cams.len() {
         return Err(format!("{} --image-key given for {} cameras ({})", images.len(), cams.len(), cams.join(", ")));
     }
-    let keys = Keys { images, state: a.state_key.clone(), prompt: a.prompt_key.clone() };
+    let keys = Keys {
+        images,
+        state: a.state_key.clone(),
+        prompt: a.prompt_key.clone(),
+        // A policy without a state encoder refuses any state with the runtime's own message.
+        state_values: if meta.state_dim == 0 { worldtokens_loader::limits::MAX_ACTION_DIM } else { meta.state_dim },
+        noise_values: meta.action_horizon * meta.action_dim,
+    };
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -165,6 +176,7 @@ async fn serve(listener: TcpListener, server: Arc<connection::Server>, stop: wat
     let mut tasks = tokio::task::JoinSet::new();
     let mut last_accept_error: Option<Instant> = None;
     let mut ids = 0u64;
+    let refusing = Arc::new(AtomicUsize::new(0));
     let signal = stop_signal();
     tokio::pin!(signal);
     loop {
@@ -184,7 +196,17 @@ async fn serve(listener: TcpListener, server: Arc<connection::Server>, stop: wat
                     }
                     None => {
                         server.metrics.refused();
-                        tasks.spawn(refuse(tcp, server.budget.connections()));
+                        // At most `MAX_REFUSING` turned-away connections are answered at once;
+                        // beyond them a connection is closed unanswered (a connect flood must
+                        // not cost a descriptor for 2 s each).
+                        if refusing.load(Ordering::Relaxed) < MAX_REFUSING {
+                            refusing.fetch_add(1, Ordering::Relaxed);
+                            let (open, refusing) = (server.budget.connections(), refusing.clone());
+                            tasks.spawn(async move {
+                                refuse(tcp, open).await;
+                                refusing.fetch_sub(1, Ordering::Relaxed);
+                            });
+                        }
                     }
                 }
             }

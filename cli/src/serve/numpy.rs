@@ -22,12 +22,18 @@ pub fn as_array<'a>(v: &Value<'a>) -> Result<Option<Array<'a>>, String> {
         Some(other) => return Err(format!("an `__ndarray__` marker of {}, not true", other.kind())),
     }
     let dtype = match v.get("dtype")? {
-        Some(d) => d.as_str()?.ok_or("an __ndarray__ whose `dtype` is not a string")?,
+        Some(d) => d.as_str()?.ok_or_else(|| format!("an __ndarray__ whose `dtype` is {}, not a string", d.kind()))?,
         None => return Err("an __ndarray__ without a `dtype`".into()),
     };
+    // NumPy's dtype strings are a few characters ("<f4", "|u1"); a longer one is never repeated
+    // back in an error in full.
+    if dtype.len() > 16 {
+        return Err(format!("an __ndarray__ dtype of {} bytes (NumPy's are like `<f4`)", dtype.len()));
+    }
     let data = match v.get("data")? {
         Some(Value::Bin(b)) => b,
-        _ => return Err("an __ndarray__ without binary `data`".into()),
+        Some(other) => return Err(format!("an __ndarray__ whose `data` is {}, not bytes", other.kind())),
+        None => return Err("an __ndarray__ without `data`".into()),
     };
     let shape: Vec<usize> = match v.get("shape")? {
         Some(Value::Array(dims)) if dims.len <= MAX_DIMS => dims

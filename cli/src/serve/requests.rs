@@ -8,13 +8,21 @@ use super::numpy;
 use worldtokens_loader::Rgb8;
 use worldtokens_runtime::{Noise, Request, State};
 
-/// Which observation keys feed which input.
+/// Which observation keys feed which input, and the sizes the policy takes.
 pub struct Keys {
     /// One per camera, in the package's camera order.
     pub images: Vec<String>,
     pub state: String,
     pub prompt: String,
+    /// Values of a state and of a noise the policy takes: larger arrays are refused before they
+    /// are converted (an f16 array would double in size), with the exact checks after.
+    pub state_values: usize,
+    pub noise_values: usize,
 }
+
+/// The longest client-named identifier (a dataset, a request id, a request type) accepted: it may
+/// be repeated back in an error or a log line.
+const MAX_NAME: usize = 256;
 
 /// What a message asks for.
 pub enum Message<'a> {
@@ -42,7 +50,7 @@ pub fn message<'a>(msg: Value<'a>) -> Result<Message<'a>, String> {
         None | Some(Value::Nil) => Out::Nil,
         Some(Value::Uint(u)) => Out::Uint(u),
         Some(Value::Int(i)) => Out::Int(i),
-        Some(v @ Value::Str(_)) => match text(v, "request_id") {
+        Some(v @ Value::Str(_)) => match text(v, "request_id").and_then(|id| name(id, "request_id")) {
             Ok(id) => Out::from(id),
             Err(e) => return Ok(Message::Envelope { id: Out::Nil, kind: EnvelopeKind::Bad(e) }),
         },
@@ -51,7 +59,7 @@ pub fn message<'a>(msg: Value<'a>) -> Result<Message<'a>, String> {
             return Ok(Message::Envelope { id: Out::Nil, kind: EnvelopeKind::Bad(e) });
         }
     };
-    let kind = match text(kind, "type") {
+    let kind = match text(kind, "type").and_then(|k| name(k, "type")) {
         Ok("ping") => EnvelopeKind::Ping,
         Ok("infer") => EnvelopeKind::Infer(msg),
         Ok(other) => EnvelopeKind::Bad(format!("unknown request type `{other}` (infer, ping)")),
@@ -74,8 +82,8 @@ pub fn observation(obs: &Value, keys: &Keys) -> Result<Request, String> {
         Some(v) => text(v, &keys.prompt)?.to_string(),
         None => return Err(format!("the observation has no `{}`", keys.prompt)),
     };
-    let state = obs.get(&keys.state)?.map(|v| vector(&v, &keys.state)).transpose()?;
-    let noise = obs.get("noise")?.map(|v| noise(&v)).transpose()?;
+    let state = obs.get(&keys.state)?.map(|v| vector(&v, &keys.state, keys.state_values)).transpose()?;
+    let noise = obs.get("noise")?.map(|v| noise(&v, keys.noise_values)).transpose()?;
     let unnorm_key = dataset(obs.get("unnorm_key")?, "unnorm_key")?;
     Ok(Request {
         state: state.map_or(State::Absent, State::Given),
@@ -86,7 +94,7 @@ pub fn observation(obs: &Value, keys: &Keys) -> Result<Request, String> {
 }
 
 /// The examples of a starVLA `infer` envelope, one request each.
-pub fn examples(msg: &Value) -> Result<Vec<Request>, String> {
+pub fn examples(msg: &Value, keys: &Keys) -> Result<Vec<Request>, String> {
     let payload = msg.get("payload")?.ok_or("an infer request needs a `payload`")?;
     if !matches!(payload, Value::Map(_)) {
         return Err(format!("`payload` must be a map, got {}", payload.kind()));
@@ -118,9 +126,14 @@ pub fn examples(msg: &Value) -> Result<Vec<Request>, String> {
                 Some(v) => text(v, &format!("examples[{i}].lang"))?.to_string(),
                 None => return Err(format!("`examples[{i}]` has no `lang`")),
             };
-            let state = ex.get("state")?.map(|v| vector(&v, &format!("examples[{i}].state"))).transpose()?;
+            let state =
+                ex.get("state")?.map(|v| vector(&v, &format!("examples[{i}].state"), keys.state_values)).transpose()?;
             // Not starVLA's: explicit noise per example, as openpi observations may carry it.
-            let noise = ex.get("noise")?.map(|v| noise(&v)).transpose().map_err(|e| format!("examples[{i}].{e}"))?;
+            let noise = ex
+                .get("noise")?
+                .map(|v| noise(&v, keys.noise_values))
+                .transpose()
+                .map_err(|e| format!("examples[{i}]: {e}"))?;
             Ok(Request {
                 state: state.map_or(State::Absent, State::Given),
                 noise,
@@ -138,13 +151,21 @@ fn text<'a>(v: Value<'a>, what: &str) -> Result<&'a str, String> {
         .ok_or_else(|| format!("`{what}` must be a string, got {}", v.kind()))
 }
 
+/// An identifier of at most `MAX_NAME` bytes.
+fn name<'a>(s: &'a str, what: &str) -> Result<&'a str, String> {
+    if s.len() > MAX_NAME {
+        return Err(format!("`{what}` is {} bytes; at most {MAX_NAME}", s.len()));
+    }
+    Ok(s)
+}
+
 /// The dataset a request names: a string, or nil (or no key) for the package's default. Any other
 /// type is an error: falling back to the default statistics would give plausible actions in the
 /// wrong units.
 fn dataset(v: Option<Value>, what: &str) -> Result<Option<String>, String> {
     match v {
         None | Some(Value::Nil) => Ok(None),
-        Some(v @ Value::Str(_)) => Ok(Some(text(v, what)?.to_string())),
+        Some(v @ Value::Str(_)) => Ok(Some(name(text(v, what)?, what)?.to_string())),
         Some(other) => Err(format!("`{what}` must be a string (a dataset name) or nil, got {}", other.kind())),
     }
 }
@@ -162,27 +183,36 @@ fn image(v: &Value, what: &str) -> Result<Rgb8, String> {
 
 /// A state: a 1-D float array, or a list of numbers (what a client that converted to a Python
 /// list sends).
-fn vector(v: &Value, what: &str) -> Result<Vec<f32>, String> {
+fn vector(v: &Value, what: &str, most: usize) -> Result<Vec<f32>, String> {
+    let too_many = |n: usize| format!("`{what}` has {n} values; the policy takes at most {most}");
     if let Some(a) = numpy::as_array(v).map_err(|e| format!("`{what}`: {e}"))? {
         if a.shape.len() != 1 {
             return Err(format!("`{what}` must be one vector, got shape {:?}", a.shape));
         }
+        if a.shape[0] > most {
+            return Err(too_many(a.shape[0]));
+        }
         return numpy::floats(&a).map_err(|e| format!("`{what}`: {e}"));
     }
     match v {
+        Value::Array(items) if items.len > most => Err(too_many(items.len)),
         Value::Array(items) => items
-            .map(|x| x.as_f64().map(|f| f as f32))
-            .collect::<Option<Vec<_>>>()
-            .ok_or_else(|| format!("`{what}` must be a list of numbers")),
+            .map(|x| x.as_f64().map(|f| f as f32).ok_or(x.kind()))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|kind| format!("`{what}` must be a list of numbers, got one holding {kind}")),
         v => Err(format!("`{what}` must be a float array or a list of numbers, got {}", v.kind())),
     }
 }
 
 /// The noise as sent, a float array; its shape is checked with the rest of the request.
-fn noise(v: &Value) -> Result<Noise, String> {
+fn noise(v: &Value, most: usize) -> Result<Noise, String> {
     let a = numpy::as_array(v)
         .map_err(|e| format!("`noise`: {e}"))?
         .ok_or_else(|| format!("`noise` must be a float NumPy array, got {}", v.kind()))?;
+    let n: usize = a.shape.iter().product();
+    if n > most {
+        return Err(format!("`noise` has {n} values; the policy's chunk has {most} (H × A)"));
+    }
     let values = numpy::floats(&a).map_err(|e| format!("`noise`: {e}"))?;
     Ok(Noise { values, shape: a.shape })
 }

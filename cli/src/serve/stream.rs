@@ -30,15 +30,18 @@ impl Stream {
         let mut head = Vec::new();
         let mut buf = [0u8; 1024];
         let read = async {
-            while !head.windows(4).any(|w| w == b"\r\n\r\n") {
-                if head.len() > MAX_HEAD {
-                    return Err("an HTTP request head over 16 KiB".to_string());
-                }
+            // Only the bytes new since the last read (and the 3 before them) are searched.
+            let mut searched: usize = 0;
+            while !head[searched.saturating_sub(3)..].windows(4).any(|w| w == b"\r\n\r\n") {
+                searched = head.len();
                 let n = self.read(&mut buf).await.map_err(|e| format!("reading the request: {e}"))?;
                 if n == 0 {
                     return Err("the client closed before sending a request".into());
                 }
                 head.extend_from_slice(&buf[..n]);
+                if head.len() > MAX_HEAD {
+                    return Err("an HTTP request head over 16 KiB".to_string());
+                }
             }
             Ok(())
         };
