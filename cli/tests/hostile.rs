@@ -95,6 +95,8 @@ fn every_limit_refuses_clearly_and_the_server_keeps_serving() {
         "2",
         "--handshake-timeout-s",
         "1",
+        "--message-timeout-s",
+        "2",
     ]);
     let mut good = connect(server.port);
     let first = call(&mut good, &observation());
@@ -158,9 +160,17 @@ fn every_limit_refuses_clearly_and_the_server_keeps_serving() {
     let (text, _) = send_raw(&mut ws, vec![0xc0; 3 << 20]);
     assert!(text.contains("after the msgpack value"), "read this time: {text}");
 
+    // A message stalled half-way is dropped after --message-timeout-s, freeing its bytes.
+    let mut slow = connect(server.port);
+    tcp(&mut slow).write_all(&[frame_header(1 << 20), vec![0xc0; 1000]].concat()).unwrap();
+    let t = Instant::now();
+    let (text, code) = refusal(&mut slow);
+    assert!(text.contains("--message-timeout-s") && code == Some(1011), "{text} {code:?}");
+    assert!(t.elapsed() < Duration::from_secs(15), "dropped after {:?}", t.elapsed());
+
     // Connections: once every earlier one has gone (the scrape itself is one), six fill the six
     // places and the next is turned away with 503.
-    drop((good, ws));
+    drop((good, ws, slow));
     let until = Instant::now() + Duration::from_secs(10);
     while metric(&http_get(server.port, "/metrics"), "worldtokens_connections") > 1.0 {
         assert!(Instant::now() < until, "closed connections were never counted out");

@@ -92,6 +92,11 @@ impl Slot {
 }
 
 impl Slot {
+    /// Bytes read that no message has claimed yet: a message on its way in.
+    pub fn unclaimed(&self) -> usize {
+        self.unclaimed.load(Ordering::Acquire)
+    }
+
     /// A control frame (ping, pong) of `payload` bytes has arrived: free its own bytes only (a
     /// client's control frame is 2 header bytes, a 4-byte mask and at most 125 of payload), so
     /// pings between the fragments of a large message never free the fragments' count.

@@ -37,6 +37,8 @@ pub struct Limits {
     pub idle: Duration,
     /// The longest a reply may take to be written (a client that never reads).
     pub write: Duration,
+    /// The longest a message may take to arrive once its first byte has.
+    pub message: Duration,
     pub msgpack: msgpack::Limits,
 }
 
@@ -205,9 +207,34 @@ impl<'a> Connection<'a> {
     /// reading on.
     async fn next(&mut self, ws: &mut Ws) -> Result<(Message, Held), Ended> {
         let idle = self.s.limits.idle;
+        let message_limit = self.s.limits.message;
+        // Bytes of a message that has begun to arrive are held; it must be whole within the
+        // message limit of its first byte (seen to a second), or the connection goes, so a client
+        // stalling inside a large frame cannot keep its bytes against the budget.
+        let mut begun: Option<Instant> = None;
+        let mut check = tokio::time::interval(Duration::from_secs(1));
+        // The idle limit runs from the last frame, across the checks' wake-ups.
+        let mut idle_until = tokio::time::Instant::now() + idle;
         loop {
             let frame = tokio::select! {
-                f = timeout(idle, ws.next()) => f,
+                f = tokio::time::timeout_at(idle_until, ws.next()) => f,
+                _ = check.tick() => {
+                    if self.slot.unclaimed() == 0 {
+                        begun = None;
+                        continue;
+                    }
+                    // A message on its way is not silence: its own limit governs it.
+                    idle_until = tokio::time::Instant::now() + idle;
+                    if begun.get_or_insert_with(Instant::now).elapsed() > message_limit {
+                        let why = format!(
+                            "a message still incomplete after {} s (--message-timeout-s)",
+                            message_limit.as_secs()
+                        );
+                        self.logged(Protocol::Openpi, 0, &[], Instant::now(), Outcome::Busy, Some(&why), None);
+                        return Err(self.fail(ws, &why).await);
+                    }
+                    continue;
+                }
                 _ = self.stopping.changed() => return Err(self.goodbye(ws).await),
             };
             match frame {
@@ -218,7 +245,7 @@ impl<'a> Connection<'a> {
                 }
                 Ok(frame) => match self.frame(ws, frame).await? {
                     Some(m) => return Ok(m),
-                    None => continue,
+                    None => idle_until = tokio::time::Instant::now() + idle,
                 },
             }
         }

@@ -64,6 +64,10 @@ pub struct ServeArgs {
     /// every 20 s)
     #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..=86_400))]
     idle_timeout_s: u64,
+    /// Seconds a message may take to arrive once its first byte has (a client that stalls inside
+    /// a large frame holds its bytes against --max-held-mib meanwhile)
+    #[arg(long, default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..=3600))]
+    message_timeout_s: u64,
     /// Seconds a reply may take to be written before the connection is dropped (a client that
     /// never reads)
     #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..=3600))]
@@ -156,6 +160,7 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
             handshake: Duration::from_secs(a.handshake_timeout_s),
             idle: Duration::from_secs(a.idle_timeout_s),
             write: Duration::from_secs(a.write_timeout_s),
+            message: Duration::from_secs(a.message_timeout_s),
             msgpack: msgpack::Limits::default(),
         },
         metrics: Arc::default(),
