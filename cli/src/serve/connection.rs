@@ -189,8 +189,7 @@ impl<'a> Connection<'a> {
                 Message::Binary(b) => b,
                 _ => {
                     let error = "requests are binary msgpack maps, not text".to_string();
-                    self.logged(Protocol::Openpi, 0, &[], start, Outcome::Invalid, Some(&error), None);
-                    return self.fail(ws, &error).await;
+                    return self.refuse(ws, (0, &[], start), Outcome::Invalid, &error).await;
                 }
             };
             match self.request(ws, bytes, start, &mut waiting).await {
@@ -230,8 +229,7 @@ impl<'a> Connection<'a> {
                             "a message still incomplete after {} s (--message-timeout-s)",
                             message_limit.as_secs()
                         );
-                        self.logged(Protocol::Openpi, 0, &[], Instant::now(), Outcome::Busy, Some(&why), None);
-                        return Err(self.fail(ws, &why).await);
+                        return Err(self.refuse(ws, (0, &[], Instant::now()), Outcome::Busy, &why).await);
                     }
                     continue;
                 }
@@ -271,13 +269,11 @@ impl<'a> Connection<'a> {
             // A message refused while it arrives is still a request, logged and counted.
             Some(Err(WsError::Capacity(e))) => {
                 let e = format!("{e} (the server's --max-message-mib is {})", self.s.limits.max_message >> 20);
-                self.logged(Protocol::Openpi, 0, &[], Instant::now(), Outcome::Invalid, Some(&e), None);
-                Err(self.fail(ws, &e).await)
+                Err(self.refuse(ws, (0, &[], Instant::now()), Outcome::Invalid, &e).await)
             }
             Some(Err(WsError::Io(e))) if budget::is_busy(&e) => {
                 let e = e.to_string();
-                self.logged(Protocol::Openpi, 0, &[], Instant::now(), Outcome::Busy, Some(&e), None);
-                Err(self.fail(ws, &e).await)
+                Err(self.refuse(ws, (0, &[], Instant::now()), Outcome::Busy, &e).await)
             }
             Some(Err(WsError::Protocol(e))) => {
                 self.close(ws, CloseCode::Protocol, &e.to_string()).await;
@@ -307,8 +303,7 @@ impl<'a> Connection<'a> {
         let work = match work {
             Ok(w) => w,
             Err(e) => {
-                self.logged(Protocol::Openpi, len, &[], start, Outcome::Invalid, Some(&e), None);
-                return Err(self.fail(ws, &e).await);
+                return Err(self.refuse(ws, (len, &[], start), Outcome::Invalid, &e).await);
             }
         };
         match work {
@@ -326,10 +321,7 @@ impl<'a> Connection<'a> {
                         let reply = self.openpi_reply(&r).encode();
                         self.send(ws, Message::binary(reply)).await
                     }
-                    Err(Failure::Request(outcome, e)) => {
-                        self.logged(Protocol::Openpi, len, &views, start, outcome, Some(&e), None);
-                        Err(self.fail(ws, &e).await)
-                    }
+                    Err(Failure::Request(outcome, e)) => Err(self.refuse(ws, (len, &views, start), outcome, &e).await),
                     Err(Failure::Over(ended)) => {
                         self.logged(Protocol::Openpi, len, &views, start, Outcome::Failed, Some(&ended), None);
                         Err(ended)
@@ -429,6 +421,19 @@ impl<'a> Connection<'a> {
                 Err(format!("the client read nothing for {} s (--write-timeout-s)", self.s.limits.write.as_secs()))
             }
         }
+    }
+
+    /// An openpi request (of `bytes` bytes, these views, begun at `start`) refused: logged and
+    /// counted with its outcome, then openpi's error path.
+    async fn refuse(
+        &mut self,
+        ws: &mut Ws,
+        (bytes, views, start): (usize, &[[usize; 2]], Instant),
+        outcome: Outcome,
+        error: &str,
+    ) -> Ended {
+        self.logged(Protocol::Openpi, bytes, views, start, outcome, Some(error), None);
+        self.fail(ws, error).await
     }
 
     /// openpi's error path: the message as a text frame, then close with 1011 (internal error).
