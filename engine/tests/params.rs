@@ -10,6 +10,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use worldtokens_engine::kernels::{all_specializations, KERNELS};
 use worldtokens_engine::shader::{ParamsLayout, SOURCES};
 use worldtokens_engine::{Caps, Tuning};
+use worldtokens_test_support::cores;
 
 /// (name, type, byte offset) per field, as `ParamsLayout::fields` has them.
 type Fields = Vec<(String, String, usize)>;
@@ -81,14 +82,17 @@ fn rust_and_wgsl_parameter_blocks_agree() {
     // Failure message -> the specializations that show it (one message per layout, not per key).
     let mut failures: BTreeMap<String, Vec<String>> = BTreeMap::new();
     let mut checked = BTreeSet::new();
-    for key in &keys {
+    // Each key parsed on its own, on every core (half a minute on one).
+    let problems = cores::map(&keys, |key| {
         let source = key.source().unwrap_or_else(|e| panic!("{e}"));
         let module = naga::front::wgsl::parse_str(&source)
             .unwrap_or_else(|e| panic!("{key}: WGSL parse: {}", e.emit_to_string(&source)));
-        let problem = match wgsl_params(&module) {
+        match wgsl_params(&module) {
             Ok(wgsl) => mismatch(key.shader, &key.kernel.params, &wgsl),
             Err(e) => Some(format!("{}: {e}", key.shader)),
-        };
+        }
+    });
+    for (key, problem) in keys.iter().zip(problems) {
         if let Some(p) = problem {
             failures.entry(p).or_default().push(key.to_string());
         }

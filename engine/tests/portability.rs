@@ -17,7 +17,9 @@
 
 use naga::valid::{Capabilities, ValidationFlags, Validator};
 use worldtokens_engine::kernels::all_specializations;
+use worldtokens_engine::shader::KernelKey;
 use worldtokens_engine::{Caps, Tuning};
+use worldtokens_test_support::cores;
 
 /// SPIR-V's OpCooperativeMatrixMulAddKHR (SPV_KHR_cooperative_matrix).
 const OP_COOP_MUL_ADD: u32 = 4459;
@@ -31,6 +33,80 @@ fn count_op(words: &[u32], opcode: u32) -> usize {
         i += len.max(1);
     }
     n
+}
+
+/// Why `key` fails to validate or translate to any backend (empty when it does not).
+fn translate(key: &KernelKey) -> Vec<String> {
+    let mut failures = Vec::new();
+    let subgroups = key.get("SUBGROUPS") == Some(1);
+    let f16 = key.get("TILE16") == Some(1);
+    let coop = key.get("COOP") == Some(1);
+    let source = key.source().unwrap_or_else(|e| panic!("{e}"));
+    let module = match naga::front::wgsl::parse_str(&source) {
+        Ok(m) => m,
+        Err(e) => {
+            failures.push(format!("{key}: WGSL parse: {}", e.emit_to_string(&source)));
+            return failures;
+        }
+    };
+    let mut capabilities =
+        if subgroups { Capabilities::SUBGROUP | Capabilities::SUBGROUP_BARRIER } else { Capabilities::empty() };
+    if f16 {
+        capabilities |= Capabilities::SHADER_FLOAT16;
+    }
+    if coop {
+        capabilities |= Capabilities::COOPERATIVE_MATRIX | Capabilities::SUBGROUP;
+    }
+    let info = match Validator::new(ValidationFlags::all(), capabilities).validate(&module) {
+        Ok(i) => i,
+        Err(e) => {
+            failures.push(format!("{key}: validation: {}", e.emit_to_string(&source)));
+            return failures;
+        }
+    };
+    match naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None) {
+        Err(e) => failures.push(format!("{key}: SPIR-V: {e}")),
+        // The cooperative kernels must really multiply with matrix instructions (four
+        // accumulators per subgroup), not fall back to the twin's FMAs.
+        Ok(words) if coop && count_op(&words, OP_COOP_MUL_ADD) != 4 => failures.push(format!(
+            "{key}: SPIR-V has {} OpCooperativeMatrixMulAddKHR, expected 4",
+            count_op(&words, OP_COOP_MUL_ADD)
+        )),
+        Ok(_) => {}
+    }
+    let msl_opts = naga::back::msl::Options { lang_version: if coop { (2, 3) } else { (2, 1) }, ..Default::default() };
+    match naga::back::msl::write_string(&module, &info, &msl_opts, &naga::back::msl::PipelineOptions::default()) {
+        Err(e) => failures.push(format!("{key}: MSL: {e}")),
+        Ok((msl, _)) if coop && !msl.contains("simdgroup_multiply_accumulate") => {
+            failures.push(format!("{key}: MSL without simdgroup_multiply_accumulate"))
+        }
+        Ok(_) => {}
+    }
+    if coop {
+        return failures;
+    }
+    let shader_model = if f16 { naga::back::hlsl::ShaderModel::V6_2 } else { naga::back::hlsl::ShaderModel::V6_0 };
+    let hlsl_opts = naga::back::hlsl::Options { shader_model, ..Default::default() };
+    let mut hlsl = String::new();
+    let hlsl_pipe = naga::back::hlsl::PipelineOptions::default();
+    if let Err(e) = naga::back::hlsl::Writer::new(&mut hlsl, &hlsl_opts, &hlsl_pipe).write(&module, &info, None) {
+        failures.push(format!("{key}: HLSL: {e}"));
+    }
+    if !subgroups && !f16 {
+        let mut glsl = String::new();
+        let pipe = naga::back::glsl::PipelineOptions {
+            shader_stage: naga::ShaderStage::Compute,
+            entry_point: "main".into(),
+            multiview: None,
+        };
+        let opts = naga::back::glsl::Options::default();
+        let r = naga::back::glsl::Writer::new(&mut glsl, &module, &info, &opts, &pipe, Default::default())
+            .and_then(|mut w| w.write().map(|_| ()));
+        if let Err(e) = r {
+            failures.push(format!("{key}: GLSL: {e}"));
+        }
+    }
+    failures
 }
 
 #[test]
@@ -52,78 +128,8 @@ fn every_specialization_translates_to_every_backend() {
     for cm in [8, 16] {
         assert!(keys.iter().any(|k| k.get("COOP") == Some(1) && k.get("CM") == Some(cm)), "no COOP CM={cm} key");
     }
-    let mut failures = Vec::new();
-    for key in &keys {
-        let subgroups = key.get("SUBGROUPS") == Some(1);
-        let f16 = key.get("TILE16") == Some(1);
-        let coop = key.get("COOP") == Some(1);
-        let source = key.source().unwrap_or_else(|e| panic!("{e}"));
-        let module = match naga::front::wgsl::parse_str(&source) {
-            Ok(m) => m,
-            Err(e) => {
-                failures.push(format!("{key}: WGSL parse: {}", e.emit_to_string(&source)));
-                continue;
-            }
-        };
-        let mut capabilities =
-            if subgroups { Capabilities::SUBGROUP | Capabilities::SUBGROUP_BARRIER } else { Capabilities::empty() };
-        if f16 {
-            capabilities |= Capabilities::SHADER_FLOAT16;
-        }
-        if coop {
-            capabilities |= Capabilities::COOPERATIVE_MATRIX | Capabilities::SUBGROUP;
-        }
-        let info = match Validator::new(ValidationFlags::all(), capabilities).validate(&module) {
-            Ok(i) => i,
-            Err(e) => {
-                failures.push(format!("{key}: validation: {}", e.emit_to_string(&source)));
-                continue;
-            }
-        };
-        match naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None) {
-            Err(e) => failures.push(format!("{key}: SPIR-V: {e}")),
-            // The cooperative kernels must really multiply with matrix instructions (four
-            // accumulators per subgroup), not fall back to the twin's FMAs.
-            Ok(words) if coop && count_op(&words, OP_COOP_MUL_ADD) != 4 => failures.push(format!(
-                "{key}: SPIR-V has {} OpCooperativeMatrixMulAddKHR, expected 4",
-                count_op(&words, OP_COOP_MUL_ADD)
-            )),
-            Ok(_) => {}
-        }
-        let msl_opts =
-            naga::back::msl::Options { lang_version: if coop { (2, 3) } else { (2, 1) }, ..Default::default() };
-        match naga::back::msl::write_string(&module, &info, &msl_opts, &naga::back::msl::PipelineOptions::default()) {
-            Err(e) => failures.push(format!("{key}: MSL: {e}")),
-            Ok((msl, _)) if coop && !msl.contains("simdgroup_multiply_accumulate") => {
-                failures.push(format!("{key}: MSL without simdgroup_multiply_accumulate"))
-            }
-            Ok(_) => {}
-        }
-        if coop {
-            continue;
-        }
-        let shader_model = if f16 { naga::back::hlsl::ShaderModel::V6_2 } else { naga::back::hlsl::ShaderModel::V6_0 };
-        let hlsl_opts = naga::back::hlsl::Options { shader_model, ..Default::default() };
-        let mut hlsl = String::new();
-        let hlsl_pipe = naga::back::hlsl::PipelineOptions::default();
-        if let Err(e) = naga::back::hlsl::Writer::new(&mut hlsl, &hlsl_opts, &hlsl_pipe).write(&module, &info, None) {
-            failures.push(format!("{key}: HLSL: {e}"));
-        }
-        if !subgroups && !f16 {
-            let mut glsl = String::new();
-            let pipe = naga::back::glsl::PipelineOptions {
-                shader_stage: naga::ShaderStage::Compute,
-                entry_point: "main".into(),
-                multiview: None,
-            };
-            let opts = naga::back::glsl::Options::default();
-            let r = naga::back::glsl::Writer::new(&mut glsl, &module, &info, &opts, &pipe, Default::default())
-                .and_then(|mut w| w.write().map(|_| ()));
-            if let Err(e) = r {
-                failures.push(format!("{key}: GLSL: {e}"));
-            }
-        }
-    }
+    // Each key on its own, on every core (a minute on one).
+    let failures: Vec<String> = cores::map(&keys, translate).into_iter().flatten().collect();
     assert!(
         failures.is_empty(),
         "{} of {} specializations failed:\n{}",

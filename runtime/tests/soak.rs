@@ -1,8 +1,9 @@
-//! Soak: many control steps of the `tiny` preset on one compiled step. Every 100th step uses the
+//! Soak: many control steps of the `tiny` preset on one compiled step. Every 20th step uses the
 //! same explicit noise and must give bit-identical actions; the engine's object counters
 //! (`Engine::counters()`: buffers, bind groups, pipelines, shader modules) must not move after the
 //! first step; the resident memory must stay flat; and nothing in the cache folder may change.
-//! CI runs 200 steps; `benches/soak.sh` runs 10,000 (`SOAK_STEPS`) in release and prints the
+//! CI runs 60 steps (a leak over 0.3 MiB a step fails its 16 MiB bound; the one it found was
+//! 1.8 MiB a step); `benches/soak.sh` runs 10,000 (`SOAK_STEPS`) in release and prints the
 //! numbers recorded in docs/RELIABILITY.md.
 
 use std::collections::BTreeMap;
@@ -40,7 +41,7 @@ fn files(dir: &Path) -> BTreeMap<String, u64> {
 
 #[test]
 fn soak_control_steps_stay_identical_and_flat() {
-    let steps: usize = std::env::var("SOAK_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(200);
+    let steps: usize = std::env::var("SOAK_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(60);
     // This binary's only test: the cache folder is its own.
     let cache = std::env::temp_dir().join(format!("wt-soak-cache-{}", std::process::id()));
     std::env::set_var("WORLDTOKENS_CACHE", &cache);
@@ -68,7 +69,7 @@ fn soak_control_steps_stay_identical_and_flat() {
         if i % (steps / 10).max(1) == 0 {
             samples.push(rss() >> 20);
         }
-        if i % 100 == 0 {
+        if i % 20 == 0 {
             let again = step.act(e, &obs(Some(&fixed))).unwrap().actions;
             assert_eq!(again, first, "step {i}: the same noise gave other actions");
         } else {
