@@ -24,6 +24,14 @@
 const NEG: f32 = -3.0e38; // finite "minus infinity": no inf arithmetic on any backend
 const D4: u32 = MAX_D / 4u;
 
+// The private rows are indexed through `dim`, a clamp that is the identity here (c < d / 4 <= D4).
+// Without it, a shader module created without bounds checks (release builds) lets llvmpipe's LLVM
+// read the loops' trip counts off the array sizes and unroll them all: the module with head_dim
+// 128 compiled in 54 s instead of 2.8 s (docs/DESIGN.md, "Testing"). The results are the same.
+fn dim(c: u32) -> u32 {
+    return min(c, D4 - 1u);
+}
+
 fn k4(i: u32) -> vec4<f32> {
     return vec4<f32>(k[i], k[i + 1u], k[i + 2u], k[i + 3u]);
 }
@@ -54,8 +62,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let qb = p.q_off + r * p.q_stride + h * d;
     for (var c = 0u; c < d4; c++) {
         let i = qb + 4u * c;
-        qr[c] = vec4<f32>(q[i], q[i + 1u], q[i + 2u], q[i + 3u]) * p.scale;
-        acc[c] = vec4<f32>(0.0);
+        qr[dim(c)] = vec4<f32>(q[i], q[i + 1u], q[i + 2u], q[i + 3u]) * p.scale;
+        acc[dim(c)] = vec4<f32>(0.0);
     }
     var m = NEG;
     var l = 0.0;
@@ -72,7 +80,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             let kr = kb + j * p.k_stride;
             var dot4 = vec4<f32>(0.0);
             for (var c = 0u; c < d4; c++) {
-                dot4 += qr[c] * k4(kr + 4u * c);
+                dot4 += qr[dim(c)] * k4(kr + 4u * c);
             }
             let dot = dot4.x + dot4.y + dot4.z + dot4.w;
             sc[t] = select(NEG, dot, visible);
@@ -81,14 +89,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         let alpha = exp(m - mx);
         l *= alpha;
         for (var c = 0u; c < d4; c++) {
-            acc[c] *= alpha;
+            acc[dim(c)] *= alpha;
         }
         for (var t = 0u; t < n; t++) {
             let pt = select(0.0, exp(sc[t] - mx), sc[t] > NEG);
             l += pt;
             let vr = vb + (base + t) * p.v_stride;
             for (var c = 0u; c < d4; c++) {
-                acc[c] += pt * v4(vr + 4u * c);
+                acc[dim(c)] += pt * v4(vr + 4u * c);
             }
         }
         m = mx;
@@ -97,7 +105,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         let inv = select(0.0, 1.0 / l, l > 0.0);
         let ob = p.o_off + row * p.o_stride + h * d;
         for (var c = 0u; c < d4; c++) {
-            let a = acc[c] * inv;
+            let a = acc[dim(c)] * inv;
             o[ob + 4u * c] = a.x;
             o[ob + 4u * c + 1u] = a.y;
             o[ob + 4u * c + 2u] = a.z;

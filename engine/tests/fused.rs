@@ -350,8 +350,8 @@ fn attention_with_qk_norm_and_rope_matches_reference() {
                 None => j <= i,
             };
             let want = reference::attention(&q, &k, &v, s, s, qh, kh, d, 1.0 / (d as f32).sqrt(), visible);
-            // The engine's route and the flash kernel, unsplit and split; one flash variant per
-            // case outside `features` (`runs_variant`).
+            // The engine's route and the flash kernel, unsplit and split: all in `features`, fewer
+            // in the others (`runs_variant`).
             let variants = [None, Some(0), Some(2)];
             for (_, flash) in variants.into_iter().enumerate().filter(|&(v, _)| runs_variant(e, ci, v, variants.len()))
             {

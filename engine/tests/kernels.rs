@@ -292,7 +292,8 @@ fn attention_matches_reference() {
         let mut rng = SplitMix64::new(6);
         // Both kernels: the engine's choice for this adapter, and the flash kernel, unsplit and
         // with its keys split 2 and 8 ways (8 leaves some runs without keys in most cases); every
-        // variant in `features`, one flash variant per case elsewhere (`runs_variant`).
+        // variant in `features`, one variant per case in `unchecked shaders`, and the engine's
+        // choice and one flash variant per case in the others (`runs_variant`).
         for (ci, a) in cases.iter().enumerate() {
             let (hd, kd) = (a.heads * a.d, a.kv_heads * a.d);
             let q = rng.vec(a.sq * hd, 1.0);
