@@ -265,12 +265,12 @@ pub fn each_private(f: impl Fn(&Engine)) {
 /// Whether a test runs `variant` (of `variants` kernel variants: 0 the engine's own choice, the
 /// others forced ones) of its case number `case` on this engine: every variant in `features`;
 /// in `unchecked shaders` one variant per case, cycling with the case (so each runs there in a
-/// test with as many cases as variants: without bounds checks llvmpipe compiles the attention kernels about ten times
-/// slower, up to a minute for one, and that configuration's two variants a case were 300 of the
-/// attention test's 405 s cold); in the others the engine's choice and one forced variant per
-/// case, cycling with the case, so each forced variant still runs in every configuration. Each
-/// variant of a case is a specialization of its own, and on llvmpipe a compile of 0.5–5 s
-/// (docs/DESIGN.md, "Testing").
+/// test with as many cases as variants), because without bounds checks llvmpipe compiles the
+/// attention kernels up to ten times slower (the flash kernel 12–20 s a variant), and that
+/// configuration's two variants a case were 300 of the attention test's 405 s cold; in the
+/// others the engine's choice and one forced variant per case, cycling with the case, so each
+/// forced variant still runs in every configuration. Each variant of a case is a specialization
+/// of its own, and on llvmpipe a compile of 0.5–5 s (docs/DESIGN.md, "Testing").
 pub fn runs_variant(e: &Engine, case: usize, variant: usize, variants: usize) -> bool {
     match config_name(e) {
         n if n == Setup::Features.name() => true,

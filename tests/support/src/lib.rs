@@ -1,7 +1,8 @@
 //! Test-only helpers shared by the crates' integration tests (a dev-dependency, never a
 //! dependency): the engines the GPU tests run on (`engines`), the one way tests compare numbers
-//! (`compare`), CPU-bound work over every core (`cores`), the fuzz driver (`fuzz`), strided test tensors (`strided`), where the committed fixtures are, and tiny policy packages
-//! built from them.
+//! (`compare`), CPU-bound work over every core (`cores`), the fuzz driver (`fuzz`), strided test
+//! tensors (`strided`), where the committed fixtures are, and tiny policy packages built from
+//! them.
 
 pub mod compare;
 pub mod cores;
