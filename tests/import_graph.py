@@ -24,6 +24,7 @@ CRATES = {
     "models": "models/src",
     "runtime": "runtime/src",
     "cli": "cli/src",
+    "capi": "capi/src",
     "python": "python/rust",
     "test-support": "tests/support/src",
 }

@@ -27,9 +27,17 @@ impl Answer for mpsc::Sender<Result<Reply>> {
     }
 }
 
-struct Job {
-    request: Request,
-    answer: Box<dyn Answer>,
+enum Job {
+    Act {
+        request: Request,
+        answer: Box<dyn Answer>,
+    },
+    /// Compile a geometry ahead of its first request (`Steps::prepare`).
+    Prepare {
+        view_sizes: Vec<(usize, usize)>,
+        with_state: bool,
+        done: mpsc::Sender<Result<()>>,
+    },
 }
 
 /// A running policy thread. Cloning gives another handle to the same thread; the thread ends when
@@ -52,9 +60,15 @@ impl Runner {
                     let _ = ready_tx.send(Ok(session.metadata.clone()));
                     let mut steps = Steps::new(&session);
                     for job in jobs {
-                        if job.answer.wanted() {
-                            let answer = steps.act(&job.request);
-                            job.answer.send(answer);
+                        match job {
+                            Job::Act { request, answer } if answer.wanted() => {
+                                let reply = steps.act(&request);
+                                answer.send(reply);
+                            }
+                            Job::Act { .. } => {}
+                            Job::Prepare { view_sizes, with_state, done } => {
+                                let _ = done.send(steps.prepare(&view_sizes, with_state));
+                            }
                         }
                     }
                 }
@@ -76,7 +90,15 @@ impl Runner {
 
     /// Queue a request whose answer goes to `answer`, in arrival order with every other.
     pub fn submit_to(&self, request: Request, answer: Box<dyn Answer>) -> Result<()> {
-        self.queue.send(Job { request, answer }).map_err(|_| gone())
+        self.queue.send(Job::Act { request, answer }).map_err(|_| gone())
+    }
+
+    /// Compile the step for views of these sizes (`(width, height)` per camera) now, in the
+    /// queue's order, and wait until it is ready (`Steps::prepare`).
+    pub fn prepare(&self, view_sizes: Vec<(usize, usize)>, with_state: bool) -> Result<()> {
+        let (done, rx) = mpsc::channel();
+        self.queue.send(Job::Prepare { view_sizes, with_state, done }).map_err(|_| gone())?;
+        rx.recv().map_err(|_| gone())?
     }
 
     /// Run a request and wait for its answer.

@@ -94,7 +94,7 @@ impl<'s> Steps<'s> {
         let t0 = Instant::now();
         let s = self.session;
         req.check(&s.metadata)?;
-        let index = self.compiled_for(req)?;
+        let index = self.compiled_for_request(req)?;
         let m = &s.metadata;
         let seeded = match (&req.noise, req.seed) {
             (None, Some(seed)) => Some(seeded_noise(seed, m.action_horizon * m.action_dim)),
@@ -114,13 +114,36 @@ impl<'s> Steps<'s> {
         Ok(Reply { chunk, infer_ms: t0.elapsed().as_secs_f64() * 1e3 })
     }
 
+    /// Compile the step for views of these sizes, `(width, height)` per camera, with or without a
+    /// state token, before the first request needs it (a controller compiles at start-up, not in
+    /// its first control period). A no-op when that step is already compiled.
+    pub fn prepare(&mut self, view_sizes: &[(usize, usize)], with_state: bool) -> Result<()> {
+        let cameras = &self.session.metadata.cameras;
+        if view_sizes.len() != cameras.len() {
+            return Err(Error::invalid(
+                Field::Images,
+                format!(
+                    "{} view sizes given; the policy has {} cameras ({})",
+                    view_sizes.len(),
+                    cameras.len(),
+                    cameras.join(", ")
+                ),
+            ));
+        }
+        self.compiled_for(Geometry { view_sizes: view_sizes.to_vec(), with_state, capture: false }).map(|_| ())
+    }
+
     /// The index of the compiled step for the request's geometry, compiled when new.
-    fn compiled_for(&mut self, req: &Request) -> Result<usize> {
-        let key = Geometry {
+    fn compiled_for_request(&mut self, req: &Request) -> Result<usize> {
+        self.compiled_for(Geometry {
             view_sizes: req.images.iter().map(|i| (i.width, i.height)).collect(),
             with_state: req.with_state(),
             capture: req.capture,
-        };
+        })
+    }
+
+    /// The index of the compiled step for a geometry, compiled when new.
+    fn compiled_for(&mut self, key: Geometry) -> Result<usize> {
         if let Some(i) = self.compiled.iter().position(|(k, _)| *k == key) {
             return Ok(i);
         }

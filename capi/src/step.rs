@@ -1,0 +1,192 @@
+//! One control step (`wt_policy_act`) and its timings (`wt_policy_timing`).
+
+use crate::boundary::{c_string, guard, optional_text, required, slice, text, wt_error, wt_status, Failure};
+use crate::policy::wt_policy;
+use std::ffi::c_char;
+use worldtokens_loader::{limits, Rgb8};
+use worldtokens_runtime::{Noise, Request, State};
+
+/// One camera view: 8-bit RGB pixels, row by row, `row_stride` bytes from one row's start to the
+/// next (at least 3 × width; more when rows are padded).
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct wt_view {
+    pub data: *const u8,
+    pub height: u32,
+    pub width: u32,
+    pub row_stride: usize,
+}
+
+/// A step's input. All zeros except the views and the instruction is a step without a state,
+/// with the handle's own noise stream, for the package's default dataset.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct wt_step {
+    /// One view per camera, in the policy's camera order (`wt_policy_camera`).
+    pub views: *const wt_view,
+    pub view_count: usize,
+    /// The instruction, UTF-8, NUL-terminated.
+    pub instruction: *const c_char,
+    /// The robot state, `state_len` values (`state_dim` of `wt_info`); NULL when the policy has
+    /// no state encoder.
+    pub state: *const f32,
+    pub state_len: usize,
+    /// Run a policy that has a state encoder without its state token (with `state` NULL; only
+    /// meaningful if it was trained to work without one).
+    pub skip_state: bool,
+    /// Explicit initial noise, action_horizon × action_dim values row by row; NULL: the noise of
+    /// `seed` when `has_seed`, else the handle's seeded stream.
+    pub noise: *const f32,
+    pub noise_len: usize,
+    /// When true, the initial noise is the one `seed` gives: the same numbers as
+    /// `worldtokens act --seed`, a server request's seed and Python's `seed=`.
+    pub has_seed: bool,
+    pub seed: u64,
+    /// The dataset whose statistics un-normalize the actions; NULL: the package's default.
+    pub unnorm_key: *const c_char,
+}
+
+/// Run one control step: `actions` receives the chunk, action_horizon × action_dim floats row by
+/// row, in robot units; `capacity` is how many floats it holds. On failure `actions` is not
+/// written. Steps from several threads on one handle run one after another.
+///
+/// # Safety
+/// `policy` is NULL or an open handle; `step` is NULL or valid, its pointers valid for their
+/// lengths (each view's `data` for `row_stride × (height − 1) + 3 × width` bytes), its strings
+/// NUL-terminated; `actions` is NULL or holds `capacity` floats; `error` is NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn wt_policy_act(
+    policy: *mut wt_policy,
+    step: *const wt_step,
+    actions: *mut f32,
+    capacity: usize,
+    error: *mut *mut wt_error,
+) -> wt_status {
+    guard(error, || {
+        let p = unsafe { required(policy.cast_const(), "policy") }?;
+        let s = unsafe { required(step, "step") }?;
+        let m = &p.runner.metadata;
+        let floats = m.action_horizon * m.action_dim;
+        if actions.is_null() {
+            return Err(Failure::null("actions (the output buffer)"));
+        }
+        if capacity < floats {
+            return Err(Failure::new(
+                wt_status::WT_ERROR_BUFFER_TOO_SMALL,
+                format!(
+                    "the actions buffer holds {capacity} floats; the chunk is {} × {} = {floats}",
+                    m.action_horizon, m.action_dim
+                ),
+            ));
+        }
+        let request = unsafe { request(s, m.action_horizon, m.action_dim) }?;
+        let reply = p.runner.act(request)?;
+        let out = unsafe { std::slice::from_raw_parts_mut(actions, floats) };
+        out.copy_from_slice(&reply.chunk.actions);
+        // The names Python's `timing` uses.
+        let mut timing = vec![(c_string("infer_ms"), reply.infer_ms)];
+        timing.extend(reply.chunk.gpu_ms.iter().map(|(name, ms)| (c_string(&format!("{name}_ms")), *ms)));
+        *p.last_timing.lock().unwrap_or_else(|e| e.into_inner()) = Some(timing);
+        Ok(())
+    })
+}
+
+/// The request a step describes, its pointers checked and its data copied.
+///
+/// # Safety
+/// As `wt_policy_act`'s `step`.
+unsafe fn request(s: &wt_step, horizon: usize, dim: usize) -> Result<Request, Failure> {
+    let views = unsafe { slice(s.views, s.view_count, "step.views") }?;
+    let images = views.iter().enumerate().map(|(i, v)| unsafe { image(v, i) }).collect::<Result<Vec<_>, _>>()?;
+    let instruction = unsafe { text(s.instruction, "step.instruction") }?;
+    let state = unsafe { slice(s.state, s.state_len, "step.state") }?;
+    let state = match (s.state.is_null(), s.skip_state) {
+        (false, true) => return Err(Failure::argument("step.state is given and step.skip_state is set; choose one")),
+        (false, false) => State::Given(state.to_vec()),
+        (true, true) => State::Skipped,
+        (true, false) => State::Absent,
+    };
+    let noise = match s.noise.is_null() {
+        true if s.noise_len > 0 => return Err(Failure::null(&format!("step.noise (with length {})", s.noise_len))),
+        true => None,
+        false => {
+            let values = unsafe { slice(s.noise, s.noise_len, "step.noise") }?.to_vec();
+            // A flat buffer of the chunk's size is (H, A); any other length is reported as given.
+            let shape = if values.len() == horizon * dim { vec![horizon, dim] } else { vec![values.len()] };
+            Some(Noise { values, shape })
+        }
+    };
+    Ok(Request {
+        state,
+        noise,
+        seed: s.has_seed.then_some(s.seed),
+        unnorm_key: unsafe { optional_text(s.unnorm_key, "step.unnorm_key") }?.map(str::to_string),
+        ..Request::new(images, instruction)
+    })
+}
+
+/// A view's pixels copied out of the caller's (possibly padded) rows.
+///
+/// # Safety
+/// `v.data` is valid for `row_stride × (height − 1) + 3 × width` bytes.
+unsafe fn image(v: &wt_view, i: usize) -> Result<Rgb8, Failure> {
+    let (w, h) = (v.width as usize, v.height as usize);
+    if w == 0 || h == 0 || w > limits::MAX_IMAGE_SIDE || h > limits::MAX_IMAGE_SIDE {
+        return Err(Failure::argument(format!(
+            "step.views[{i}] is {w} × {h}; each side must be 1 to {} pixels",
+            limits::MAX_IMAGE_SIDE
+        )));
+    }
+    let row = 3 * w;
+    if v.row_stride < row {
+        return Err(Failure::argument(format!(
+            "step.views[{i}] has row_stride {} bytes; a row of {w} RGB pixels needs at least {row}",
+            v.row_stride
+        )));
+    }
+    let span = (h - 1).checked_mul(v.row_stride).and_then(|b| b.checked_add(row));
+    let span = span.ok_or_else(|| Failure::argument(format!("step.views[{i}]: its rows span more than memory")))?;
+    let bytes = unsafe { slice(v.data, span, &format!("step.views[{i}].data")) }?;
+    let mut data = Vec::with_capacity(row * h);
+    for r in 0..h {
+        data.extend_from_slice(&bytes[r * v.row_stride..r * v.row_stride + row]);
+    }
+    Rgb8::new(w, h, data).map_err(|e| Failure::argument(format!("step.views[{i}]: {e}")))
+}
+
+/// A timing of the last step that finished on this handle, in milliseconds, by the names Python's
+/// `Policy.timing` uses: "infer_ms" (the whole step, a first compile included) and, where the
+/// adapter has timestamps, "vision_ms", "text_ms", "adapter_ms" (world_tokens) and "head_ms".
+/// `WT_ERROR_UNAVAILABLE` when no step has finished or the adapter did not measure that name.
+///
+/// # Safety
+/// `policy` is NULL or an open handle; `name` NULL or NUL-terminated; `ms` NULL or writable;
+/// `error` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn wt_policy_timing(
+    policy: *const wt_policy,
+    name: *const c_char,
+    ms: *mut f64,
+    error: *mut *mut wt_error,
+) -> wt_status {
+    guard(error, || {
+        let p = unsafe { required(policy, "policy") }?;
+        let name = unsafe { text(name, "name") }?;
+        if ms.is_null() {
+            return Err(Failure::null("ms"));
+        }
+        let last = p.last_timing.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(timing) = last.as_ref() else {
+            return Err(Failure::new(wt_status::WT_ERROR_UNAVAILABLE, "no step has finished on this policy yet"));
+        };
+        let Some((_, value)) = timing.iter().find(|(n, _)| n.to_bytes() == name.as_bytes()) else {
+            let known: Vec<_> = timing.iter().map(|(n, _)| n.to_string_lossy().into_owned()).collect();
+            return Err(Failure::new(
+                wt_status::WT_ERROR_UNAVAILABLE,
+                format!("no timing `{name}` for the last step (it has {})", known.join(", ")),
+            ));
+        };
+        unsafe { *ms = *value };
+        Ok(())
+    })
+}
