@@ -190,8 +190,10 @@ fn prepare(runner: &Runner, sizes: &[wt_view_size]) -> Result<(), Failure> {
 #[no_mangle]
 pub unsafe extern "C" fn wt_policy_close(policy: *mut wt_policy) {
     if !policy.is_null() {
-        // Dropping the runner's last handle ends its thread; a panic there must not unwind into C.
-        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| drop(unsafe { Box::from_raw(policy) })));
+        // Joins the device thread, so nothing of the policy runs after the call returns; a panic
+        // there must not unwind into C.
+        let _ =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| unsafe { Box::from_raw(policy) }.runner.close()));
     }
 }
 

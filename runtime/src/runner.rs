@@ -7,7 +7,7 @@ use crate::error::{Error, Result};
 use crate::metadata::Metadata;
 use crate::request::Request;
 use crate::session::{Options, Reply, Session, Steps};
-use std::sync::mpsc;
+use std::sync::{mpsc, Arc};
 
 /// Where a request's answer goes: a channel (`submit`), or whatever a caller brings (the server's
 /// async connections bring theirs).
@@ -45,6 +45,8 @@ enum Job {
 #[derive(Clone)]
 pub struct Runner {
     queue: mpsc::Sender<Job>,
+    /// The device thread, joined by the last handle's `close`.
+    thread: Arc<std::thread::JoinHandle<()>>,
     pub metadata: Metadata,
 }
 
@@ -53,7 +55,7 @@ impl Runner {
     pub fn start(opts: Options) -> Result<Runner> {
         let (queue, jobs) = mpsc::channel::<Job>();
         let (ready_tx, ready) = mpsc::channel::<Result<Metadata>>();
-        std::thread::Builder::new()
+        let thread = std::thread::Builder::new()
             .name("worldtokens-device".into())
             .spawn(move || match Session::open(&opts) {
                 Ok(session) => {
@@ -78,7 +80,7 @@ impl Runner {
             })
             .map_err(|e| stopped(format!("cannot start the policy thread: {e}")))?;
         let metadata = ready.recv().map_err(|_| stopped("the policy thread stopped while loading".into()))??;
-        Ok(Runner { queue, metadata })
+        Ok(Runner { queue, thread: Arc::new(thread), metadata })
     }
 
     /// Queue a request; the answer arrives on the returned channel.
@@ -104,6 +106,20 @@ impl Runner {
     /// Run a request and wait for its answer.
     pub fn act(&self, request: Request) -> Result<Reply> {
         self.submit(request)?.recv().map_err(|_| gone())?
+    }
+}
+
+impl Runner {
+    /// Drop this handle and, when it is the last one, wait until the device thread has run what
+    /// was queued and released the device (a plain drop lets the thread finish on its own, which
+    /// a library caller that unloads or exits next must not do).
+    pub fn close(self) {
+        let Runner { queue, thread, .. } = self;
+        drop(queue);
+        if let Ok(handle) = Arc::try_unwrap(thread) {
+            // A panic on the device thread has already answered its callers with `gone()`.
+            let _ = handle.join();
+        }
     }
 }
 
