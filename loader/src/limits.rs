@@ -45,6 +45,8 @@ pub const MAX_HORIZON: usize = 4096;
 pub const MAX_FLOW_STEPS: usize = 1000;
 /// Cameras of a policy, and `bench --views`.
 pub const MAX_CAMERAS: usize = 64;
+/// Observations one compiled step takes at once (`CompileOptions::batch`).
+pub const MAX_BATCH: usize = 256;
 /// Timed or warm-up iterations of `bench`.
 pub const MAX_BENCH_ITERS: usize = 1_000_000;
 /// A package's text files (configs, tokenizer, statistics): Qwen's tokenizer.json is 11 MB.

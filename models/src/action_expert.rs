@@ -5,6 +5,11 @@
 //! * once per control step: the state token and the K/V projections of the encoder tokens (the
 //!   world tokens W) for every cross-attention block, reused by all flow steps;
 //! * per flow step: action encoder, the DiT blocks, output AdaLN, decoder, `x += dt · v`.
+//!
+//! A batch of B observations runs as B sequences stacked row-wise: every GEMM reads each weight
+//! once for all of them; self-attention sees only its own sequence's rows and cross-attention
+//! only its own observation's encoder rows (key ranges); the action rows of the B sequences are
+//! gathered into one contiguous (B·H) block for the row-wise layers around the blocks.
 
 use crate::error::{ModelError, Result};
 use crate::layers::{
@@ -114,6 +119,9 @@ pub struct FlowOptions<'a> {
     pub cache_conditioning: bool,
     /// u32 per encoder row, 0 = padding, masked out of the cross-attention keys.
     pub encoder_mask: Option<&'a Tensor>,
+    /// Observations per control step (at least 1): the encoder holds `batch` observations'
+    /// tokens, one block of rows each, and every input and output has `batch` blocks of rows.
+    pub batch: usize,
 }
 
 #[derive(Clone)]
@@ -126,25 +134,26 @@ struct Conditioning {
     tau: Tensor,
 }
 
-/// The compiled control step's inputs and outputs.
+/// The compiled control step's inputs and outputs (B = `FlowOptions::batch` blocks of rows each).
 pub struct FlowIo {
-    /// (H, A) initial noise, written before each run.
+    /// (B·H, A) initial noise, written before each run.
     pub noise: Tensor,
-    /// (1, state_dim) when the policy uses a state.
+    /// (B, state_dim) when the policy uses a state.
     pub state: Option<Tensor>,
-    /// (H, A) normalized actions after the last step.
+    /// (B·H, A) normalized actions after the last step.
     pub actions: Tensor,
-    /// (H, A) velocity of each flow step.
+    /// (B·H, A) velocity of each flow step.
     pub velocities: Vec<Tensor>,
 }
 
-/// The flow loop's intermediate tensors.
+/// The flow loop's intermediate tensors (B sequences of T rows; row-wise tensors B·H rows).
 struct Scratch {
-    /// (H, A) the integrated sample.
+    /// (B·H, A) the integrated sample.
     x: Tensor,
-    /// (T, D) state token | future tokens, written once per control step.
+    /// (B·T, D) per sequence: state token | future tokens | position rows, written once per
+    /// control step.
     template: Tensor,
-    /// (T, D) the DiT's residual stream: template rows, then the action rows.
+    /// (B·T, D) the DiT's residual stream: per sequence the template rows, then the action rows.
     sequence: Tensor,
     attention: AttentionScratch,
     ffn: Tensor,
@@ -160,8 +169,28 @@ struct Scratch {
     encoder_kv_all: Tensor,
     /// Per block, its columns of `encoder_kv_all` (cross-attention blocks only).
     encoder_kv: Vec<Option<Tensor>>,
-    /// Rows of `sequence` before the action rows.
+    /// Rows of each sequence before its action rows.
     first_action: usize,
+    /// Observations (B) and rows per sequence (T).
+    batch: usize,
+    t: usize,
+    /// With B > 1: the B·H action rows' indices in `sequence` (u32), the state rows' (u32), and
+    /// a (B·H, D) buffer the action rows are gathered into and scattered from.
+    rows: Option<BatchRows>,
+}
+
+/// Where a batch's action and state rows sit in its stacked sequences.
+struct BatchRows {
+    actions: Tensor,
+    states: Tensor,
+    gathered: Tensor,
+}
+
+/// The attention masks of a batch: each sequence's self-attention sees its own rows; its
+/// cross-attention its own observation's encoder rows (and never padded ones).
+struct Masks<'a> {
+    self_attention: Mask<'a>,
+    cross: Mask<'a>,
 }
 
 /// Whether DiT block `index` cross-attends to the encoder tokens (all do without interleaving,
@@ -240,15 +269,15 @@ impl Block<Live> {
         rec: &mut Recorder,
         modulation: &Tensor,
         encoder_kv: Option<&Tensor>,
-        encoder_mask: Option<&Tensor>,
+        masks: &Masks,
         s: &Scratch,
         flag: Option<FiniteFlag>,
     ) -> Result<()> {
         let seq = &s.sequence;
         let (keys, mask) = match encoder_kv {
             // Cross-attention skips padded encoder rows (the baseline reads the right-padded prompt).
-            Some(kv) => (Keys::Projected { kv }, Mask { key_mask: encoder_mask, ..Mask::default() }),
-            None => (Keys::SelfAttention, Mask::default()),
+            Some(kv) => (Keys::Projected { kv }, masks.cross),
+            None => (Keys::SelfAttention, masks.self_attention),
         };
         // Both norms are fused into the GEMMs that read them.
         let (scale, shift) = self.norm1.scale_shift(modulation)?;
@@ -262,15 +291,16 @@ impl Scratch {
     fn new(
         e: &Engine,
         head: &ActionExpert,
-        t_len: usize,
         first_action: usize,
         encoder_rows: usize,
+        opts: &FlowOptions,
         tau_written: bool,
-        steps: usize,
     ) -> Result<Scratch> {
-        let feature_buffers = if tau_written { steps } else { 1 };
+        let feature_buffers = if tau_written { opts.steps } else { 1 };
         let c = &head.cfg;
-        let (d, h) = (c.hidden_size, c.action_horizon);
+        let b = opts.batch;
+        let (d, t) = (c.hidden_size, first_action + c.action_horizon);
+        let (h, t_len) = (b * c.action_horizon, b * t);
         let z = |name: &str, shape: &[usize]| e.zeros(&format!("flow.{name}"), shape);
         let crosses = head.transformer_blocks.iter().filter(|b| b.cross).count();
         let encoder_kv_all = z("encoder_kv", &[encoder_rows, crosses * 2 * d])?;
@@ -296,10 +326,26 @@ impl Scratch {
             encoder_kv_all,
             encoder_kv,
             first_action,
+            batch: b,
+            t,
+            rows: match b {
+                1 => None,
+                _ => {
+                    let actions: Vec<u32> = (0..b)
+                        .flat_map(|i| (0..c.action_horizon).map(move |r| (i * t + first_action + r) as u32))
+                        .collect();
+                    let states: Vec<u32> = (0..b).map(|i| (i * t) as u32).collect();
+                    Some(BatchRows {
+                        actions: e.upload_u32("flow.action_rows", &actions)?,
+                        states: e.upload_u32("flow.state_rows", &states)?,
+                        gathered: z("gathered", &[h, d])?,
+                    })
+                }
+            },
         })
     }
 
-    /// The action rows of the sequence.
+    /// The action rows of the one sequence (batch 1).
     fn actions(&self, horizon: usize) -> Result<Tensor> {
         Ok(self.sequence.slice_rows(self.first_action, horizon)?)
     }
@@ -350,6 +396,13 @@ impl ActionExpert {
         let c = &self.cfg;
         if opts.steps == 0 {
             return Err(ModelError::Input("the flow needs at least one step".into()));
+        }
+        if opts.batch == 0 || !encoder.rows().is_multiple_of(opts.batch) {
+            return Err(ModelError::Input(format!(
+                "a batch of {} observations cannot split {} encoder rows evenly",
+                opts.batch,
+                encoder.rows()
+            )));
         }
         if opts.with_state && self.state_encoder.is_none() {
             return Err(ModelError::Input(
@@ -403,32 +456,50 @@ impl ActionExpert {
         } else {
             None
         };
+        let bh = opts.batch * h;
         let io = FlowIo {
-            noise: e.zeros("flow.noise", &[h, a])?,
-            state: if opts.with_state { Some(e.zeros("flow.state", &[1, c.state_dim])?) } else { None },
-            actions: e.zeros("flow.actions", &[h, a])?,
+            noise: e.zeros("flow.noise", &[bh, a])?,
+            state: if opts.with_state { Some(e.zeros("flow.state", &[opts.batch, c.state_dim])?) } else { None },
+            actions: e.zeros("flow.actions", &[bh, a])?,
             velocities: (0..steps)
-                .map(|k| e.zeros(&format!("flow.velocity.{k}"), &[h, a]))
+                .map(|k| e.zeros(&format!("flow.velocity.{k}"), &[bh, a]))
                 .collect::<Result<_, _>>()?,
         };
-        let s = Scratch::new(e, self, first_action + h, first_action, encoder.rows(), cached.is_some(), steps)?;
-        // What no input changes, written once now: the template's future-token rows and the action
-        // rows' position embeddings (each flow step starts the sequence from the template and adds
-        // the action encoder's output), and with cached conditioning each step's τ_k features.
+        let s = Scratch::new(e, self, first_action, encoder.rows(), opts, cached.is_some())?;
+        // What no input changes, written once now: each sequence's future-token rows and its
+        // action rows' position embeddings (each flow step starts the sequences from the template
+        // and adds the action encoder's output), and with cached conditioning each step's τ_k
+        // features.
         let mut pre = e.recorder();
-        let future = s.template.slice_rows(first_action - c.num_future_tokens, c.num_future_tokens)?;
-        kernels::copy(&mut pre, &self.future_tokens, &future)?;
-        kernels::copy(&mut pre, &self.position_embedding.slice_rows(0, h)?, &s.template.slice_rows(first_action, h)?)?;
+        for b in 0..s.batch {
+            let at = b * s.t + first_action;
+            let future = s.template.slice_rows(at - c.num_future_tokens, c.num_future_tokens)?;
+            kernels::copy(&mut pre, &self.future_tokens, &future)?;
+            kernels::copy(&mut pre, &self.position_embedding.slice_rows(0, h)?, &s.template.slice_rows(at, h)?)?;
+        }
         if let Some(cond) = &cached {
             for (k, features) in s.action_features.iter().enumerate() {
-                kernels::copy(
-                    &mut pre,
-                    &cond.tau.slice_rows(k * h, h)?,
-                    &features.slice_cols(c.hidden_size, c.hidden_size)?,
-                )?;
+                self.copy_tau(&mut pre, cond, k, features, s.batch)?;
             }
         }
         pre.finish()?.run()?;
+        // Batch 1 keeps the masks it always had; a batch keeps each sequence to itself.
+        let per_observation = encoder.rows() / opts.batch;
+        let (self_ranges, cross_ranges) = match opts.batch {
+            1 => (None, None),
+            b => (
+                Some(Mask::segments(&vec![s.t; b])),
+                Some(
+                    (0..b)
+                        .flat_map(|i| std::iter::repeat_n((i * per_observation, (i + 1) * per_observation), s.t))
+                        .collect::<Vec<_>>(),
+                ),
+            ),
+        };
+        let masks = Masks {
+            self_attention: Mask { ranges: self_ranges.as_deref(), ..Mask::default() },
+            cross: Mask { key_mask: opts.encoder_mask, ranges: cross_ranges.as_deref(), ..Mask::default() },
+        };
 
         rec.region("head");
         kernels::copy(rec, &io.noise, &s.x)?;
@@ -447,17 +518,41 @@ impl ActionExpert {
             let flag = flags.map(|flags| FiniteFlag { flags, slot: k });
             // The velocity's last GEMM also takes the Euler step x += v / steps.
             let euler = kernels::Euler { target: &s.x, dt: 1.0 / steps as f32 };
-            self.velocity(rec, &cond, row, opts.encoder_mask, &s, velocity, euler, flag)?;
+            self.velocity(rec, &cond, row, &masks, &s, velocity, euler, flag)?;
         }
         kernels::copy(rec, &s.x, &io.actions)?;
         Ok(io)
     }
 
-    /// The template's state token (when a state is fed), from this control step's state.
+    /// Step k's τ_k features into the second half of `features`, once per observation.
+    fn copy_tau(
+        &self,
+        rec: &mut Recorder,
+        cond: &Conditioning,
+        k: usize,
+        features: &Tensor,
+        batch: usize,
+    ) -> Result<()> {
+        let (d, h) = (self.cfg.hidden_size, self.cfg.action_horizon);
+        for b in 0..batch {
+            kernels::copy(rec, &cond.tau.slice_rows(k * h, h)?, &features.slice_rows(b * h, h)?.slice_cols(d, d)?)?;
+        }
+        Ok(())
+    }
+
+    /// Each sequence's state token (when a state is fed), from this control step's states.
     fn state_token(&self, rec: &mut Recorder, io: &FlowIo, s: &Scratch) -> Result<()> {
         if let (Some(state), Some(encoder)) = (&io.state, &self.state_encoder) {
-            let hidden = rec.engine().zeros("flow.state_hidden", &[1, self.cfg.mlp_hidden_size])?;
-            encoder.record(rec, state, &hidden, &s.template.slice_rows(0, 1)?, Epilogue::NONE)?;
+            let e = rec.engine();
+            let hidden = e.zeros("flow.state_hidden", &[s.batch, self.cfg.mlp_hidden_size])?;
+            match &s.rows {
+                None => encoder.record(rec, state, &hidden, &s.template.slice_rows(0, 1)?, Epilogue::NONE)?,
+                Some(rows) => {
+                    let tokens = e.zeros("flow.state_tokens", &[s.batch, self.cfg.hidden_size])?;
+                    encoder.record(rec, state, &hidden, &tokens, Epilogue::NONE)?;
+                    kernels::scatter_rows(rec, &tokens, &rows.states, &s.template, false)?;
+                }
+            }
         }
         Ok(())
     }
@@ -487,34 +582,47 @@ impl ActionExpert {
         rec: &mut Recorder,
         cond: &Conditioning,
         row: usize,
-        encoder_mask: Option<&Tensor>,
+        masks: &Masks,
         s: &Scratch,
         velocity: &Tensor,
         euler: kernels::Euler,
         flag: Option<FiniteFlag>,
     ) -> Result<()> {
         let (d, h) = (self.cfg.hidden_size, self.cfg.action_horizon);
-        let actions = s.actions(h)?;
         // Action encoder: [layer1(x), τ_k] → swish(layer2) → layer3, + position rows 0..H.
         let enc = &self.action_encoder;
         let features = if s.tau_written {
             &s.action_features[row]
         } else {
             let f = &s.action_features[0];
-            kernels::copy(rec, &cond.tau.slice_rows(row * h, h)?, &f.slice_cols(d, d)?)?;
+            self.copy_tau(rec, cond, row, f, s.batch)?;
             f
         };
         enc.layer1.record(rec, &s.x, &features.slice_cols(0, d)?, Epilogue::NONE)?;
         enc.layer2.record(rec, features, &s.action_hidden, Epilogue::act(Activation::Silu))?;
-        // The sequence restarts from the template (state and future tokens, and the position
+        // The sequences restart from the template (state and future tokens, and the position
         // embeddings in the action rows), and the action encoder's output is added into those rows.
         kernels::copy(rec, &s.template, &s.sequence)?;
-        enc.layer3.record(rec, &s.action_hidden, &actions, Epilogue::RESIDUAL)?;
+        let actions = match &s.rows {
+            None => {
+                let actions = s.actions(h)?;
+                enc.layer3.record(rec, &s.action_hidden, &actions, Epilogue::RESIDUAL)?;
+                actions
+            }
+            Some(rows) => {
+                enc.layer3.record(rec, &s.action_hidden, &rows.gathered, Epilogue::NONE)?;
+                kernels::scatter_rows(rec, &rows.gathered, &rows.actions, &s.sequence, true)?;
+                rows.gathered.clone()
+            }
+        };
         for ((b, kv), m) in self.transformer_blocks.iter().zip(&s.encoder_kv).zip(&cond.mods) {
-            b.record(rec, &m.slice_rows(row, 1)?, kv.as_ref(), encoder_mask, s, flag)?;
+            b.record(rec, &m.slice_rows(row, 1)?, kv.as_ref(), masks, s, flag)?;
         }
         // Output AdaLN, projection and decoder, on the action rows only: the velocity is the last
-        // H rows and everything after the blocks is row-wise.
+        // H rows of each sequence and everything after the blocks is row-wise.
+        if let Some(rows) = &s.rows {
+            kernels::gather_rows(rec, &s.sequence, &rows.actions, &rows.gathered)?;
+        }
         let (scale, shift) = self.norm_out.scale_shift(&cond.out_mod.slice_rows(row, 1)?)?;
         let x = Input::normed(&actions, self.norm_out.spec(&scale, &shift), flag);
         self.proj_out_2.record_input(rec, x, &s.output, Epilogue::NONE)?;

@@ -5,7 +5,7 @@
 
 use crate::action_expert::{ActionExpert, FlowIo, FlowOptions};
 use crate::error::{ModelError, Result};
-use crate::qwen3vl::{positions, prompt, Text, TextIo, Vision, VisionFeatures, VisionIo};
+use crate::qwen3vl::{positions, prompt, Sequences, Text, TextIo, Vision, VisionFeatures, VisionIo};
 use crate::world_adapter::WorldAdapter;
 use std::path::Path;
 use std::time::Instant;
@@ -36,6 +36,7 @@ pub fn seeded_noise(seed: u64, len: usize) -> Vec<f32> {
 }
 
 /// One observation: the camera views in the package's camera order, the instruction, the state.
+#[derive(Clone, Copy)]
 pub struct Observation<'a> {
     pub images: &'a [Rgb8],
     pub instruction: &'a str,
@@ -107,8 +108,12 @@ pub struct CompileOptions {
     pub steps: Option<usize>,
     /// Cache the conditioning (the deployed way); `false` recomputes it every flow step.
     pub cache_conditioning: bool,
-    /// Also read back the VLM features and world tokens (costs a readback; for dumps and checks).
+    /// Also read back the VLM features and world tokens (costs a readback; for dumps and checks;
+    /// batch 1 only).
     pub capture: bool,
+    /// The most observations one step takes (`CompiledPolicy::act_batch`): one graph runs them
+    /// together, every weight read once for all. A smaller batch runs on the same graph.
+    pub batch: usize,
 }
 
 impl CompileOptions {
@@ -122,6 +127,12 @@ impl CompileOptions {
             limits::check("the number of Euler steps", steps, 1, limits::MAX_FLOW_STEPS)?;
         }
         limits::check("the number of camera views", self.view_sizes.len(), 1, limits::MAX_CAMERAS)?;
+        limits::check("the batch size", self.batch, 1, limits::MAX_BATCH)?;
+        if self.capture && self.batch > 1 {
+            return Err(ModelError::Input(
+                "capture reads back one observation's features; compile it with batch 1".into(),
+            ));
+        }
         for &(w, h) in &self.view_sizes {
             limits::check_image_size("a compiled view size", w, h)?;
         }
@@ -129,7 +140,7 @@ impl CompileOptions {
     }
 
     /// Two-camera-style defaults for these view sizes: 64 instruction tokens, no state, seed 0,
-    /// the package's step count, cached conditioning, no capture.
+    /// the package's step count, cached conditioning, no capture, batch 1.
     pub fn new(view_sizes: &[(usize, usize)]) -> CompileOptions {
         CompileOptions {
             view_sizes: view_sizes.to_vec(),
@@ -139,6 +150,7 @@ impl CompileOptions {
             steps: None,
             cache_conditioning: true,
             capture: false,
+            batch: 1,
         }
     }
 }
@@ -233,28 +245,32 @@ impl Policy {
         let (cfg, vlm) = (&self.package.policy, &self.package.vlm);
         opts.check()?;
         let grids = self.grids(&opts.view_sizes)?;
+        let batch = opts.batch;
         // The prompt with an empty instruction, to size the template; instructions are right-padded.
         let template = prompt::build(&self.package.tokenizer, vlm, &grids, &cfg.prompt_for(""))?;
         let seq_len = template.input_ids.len().saturating_add(opts.max_instruction_tokens);
         let steps = opts.steps.unwrap_or(cfg.action_head.num_inference_steps);
         let checks = FiniteChecks::new(e, steps)?;
         let mut rec = e.recorder();
-        let vio = self.vision.record_checked(&mut rec, &grids, checks.slot(VISION))?;
-        let feats = VisionFeatures {
-            image_embeds: &vio.image_embeds,
-            deepstack: &vio.deepstack,
-            positions: &template.image_positions,
-        };
+        // A batch is B observations' views in a row (each image its own attention segment), and
+        // B prompts stacked row-wise; observation b's image tokens go to its own prompt's rows.
+        let all_grids: Vec<[usize; 3]> = (0..batch).flat_map(|_| grids.iter().copied()).collect();
+        let vio = self.vision.record_checked(&mut rec, &all_grids, checks.slot(VISION))?;
+        let image_rows: Vec<usize> =
+            (0..batch).flat_map(|b| template.image_positions.iter().map(move |p| b * seq_len + p)).collect();
+        let feats =
+            VisionFeatures { image_embeds: &vio.image_embeds, deepstack: &vio.deepstack, positions: &image_rows };
         let last = match cfg.vlm_features {
             VlmFeatures::Layer(n) => Some(n),
             _ => None,
         };
-        let tio = self.text.record_checked(&mut rec, seq_len, Some(feats), false, last, checks.slot(TEXT))?;
+        let prompts = Sequences { len: seq_len, count: batch };
+        let tio = self.text.record_checked(&mut rec, prompts, Some(feats), false, last, checks.slot(TEXT))?;
         let features = match cfg.vlm_features {
             VlmFeatures::LastNormed => tio.hidden_normed.clone(),
             _ => tio.hidden_prenorm.clone(),
         };
-        let key_mask = e.upload_u32("policy.key_mask", &vec![1; seq_len])?;
+        let key_mask = e.upload_u32("policy.key_mask", &vec![1; batch * seq_len])?;
         let (fio, world_tokens) = self.record_heads(&mut rec, &features, &key_mask, opts, &checks)?;
         let out = rec.output(&fio.actions)?;
         let flags_out = rec.output(&checks.flags)?;
@@ -265,6 +281,7 @@ impl Policy {
         Ok(CompiledPolicy {
             policy: self,
             view_sizes: opts.view_sizes.clone(),
+            batch,
             grids,
             image_positions: template.image_positions,
             template_len: template.input_ids.len(),
@@ -295,7 +312,7 @@ impl Policy {
     ) -> Result<(FlowIo, Option<Tensor>)> {
         let (encoder, encoder_mask, world_tokens) = match &self.adapter {
             Some(adapter) => {
-                let aio = adapter.record_checked(rec, features, Some(key_mask), checks.slot(ADAPTER))?;
+                let aio = adapter.record_checked(rec, features, Some(key_mask), opts.batch, checks.slot(ADAPTER))?;
                 (aio.world_tokens.clone(), None, Some(aio.world_tokens))
             }
             // The baseline's head reads the padded prompt itself, so it masks the pads.
@@ -306,6 +323,7 @@ impl Policy {
             with_state: opts.with_state,
             cache_conditioning: opts.cache_conditioning,
             encoder_mask,
+            batch: opts.batch,
         };
         Ok((self.head.record_checked(rec, &encoder, &flow, Some(&checks.flow_steps()?))?, world_tokens))
     }
@@ -381,6 +399,8 @@ impl CaptureSlots {
 pub struct CompiledPolicy<'p> {
     policy: &'p Policy,
     view_sizes: Vec<(usize, usize)>,
+    /// The most observations a step takes.
+    batch: usize,
     grids: Vec<[usize; 3]>,
     image_positions: Vec<usize>,
     /// Prompt tokens around an empty instruction.
@@ -402,11 +422,15 @@ pub struct CompiledPolicy<'p> {
 }
 
 /// One observation turned into the graph's inputs.
-struct Inputs {
+struct Row {
     pixels: Vec<f32>,
     /// The right-padded prompt and its real length.
     ids: Vec<u32>,
     real: usize,
+    /// The prompt's token embeddings and MRoPE tables.
+    embeds: Vec<f32>,
+    cos: Vec<f32>,
+    sin: Vec<f32>,
 }
 
 impl CompiledPolicy<'_> {
@@ -415,37 +439,85 @@ impl CompiledPolicy<'_> {
         self.graph.stats()
     }
 
+    /// The most observations one step takes (`CompileOptions::batch`).
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
     /// Observation in, action chunk out. Errors leave the compiled policy usable.
     pub fn act(&mut self, e: &Engine, obs: &Observation) -> Result<ActionChunk> {
+        let mut chunks = self.act_batch(e, std::slice::from_ref(obs))?;
+        Ok(chunks.remove(0))
+    }
+
+    /// Up to `batch` observations in, one action chunk each, in order, from one submit. Each
+    /// observation is checked before anything runs (an error names it); rows of the compiled
+    /// batch beyond the observations given repeat the last one, and their results are dropped.
+    /// A row's chunk does not depend on the other rows. Errors leave the compiled policy usable.
+    pub fn act_batch(&mut self, e: &Engine, obs: &[Observation]) -> Result<Vec<ActionChunk>> {
         let t0 = Instant::now();
-        self.check(obs)?;
-        let noise = self.noise(obs.noise)?;
-        let inputs = self.write_inputs(e, obs, &noise)?;
+        if obs.is_empty() || obs.len() > self.batch {
+            return Err(ModelError::Input(format!(
+                "{} observations given; this step was compiled for 1 to {}",
+                obs.len(),
+                self.batch
+            )));
+        }
+        let in_row = |i: usize| {
+            let batched = self.batch > 1;
+            move |err: ModelError| match err {
+                ModelError::Input(m) if batched => ModelError::Input(format!("observation {i}: {m}")),
+                other => other,
+            }
+        };
+        for (i, o) in obs.iter().enumerate() {
+            self.check(o).and_then(|_| self.check_noise(o.noise)).map_err(in_row(i))?;
+        }
+        let rows = obs.iter().enumerate().map(|(i, o)| self.row(o).map_err(in_row(i))).collect::<Result<Vec<_>>>()?;
+        // Drawn only once every row is known good, so a refused batch draws nothing.
+        let noises: Vec<Vec<f32>> = obs.iter().map(|o| self.noise(o.noise)).collect();
+        self.write_inputs(e, obs, &rows, &noises)?;
         e.write(&self.checks.flags, &vec![0.0; self.checks.flags.len()])?;
         let prepare = t0.elapsed().as_secs_f64() * 1e3;
         let report = self.graph.run()?;
         let p = self.policy;
-        let normalized = report.outputs[self.out].clone();
-        if let Some(stage) = self.checks.first_raised(&report.outputs[self.flags_out], &normalized) {
+        let all = &report.outputs[self.out];
+        if let Some(stage) =
+            self.checks.first_raised(&report.outputs[self.flags_out], &all[..obs.len() * self.chunk_len()])
+        {
+            let which = if self.batch > 1 { " of this batch" } else { "" };
             return Err(ModelError::NonFinite(format!(
-                "a NaN or an infinity first appeared in {stage}; no actions are returned from this step"
+                "a NaN or an infinity first appeared in {stage}{which}; no actions are returned from this step"
             )));
         }
-        let mut actions = normalized.clone();
-        if let Some(stats) = &p.package.statistics {
-            stats.unnormalize(p.package.policy.normalization_mode, &mut actions);
-        }
         let hs = &p.package.policy.action_head;
-        Ok(ActionChunk {
-            actions,
-            normalized,
-            horizon: hs.action_horizon,
-            action_dim: hs.action_dim,
-            total_ms: t0.elapsed().as_secs_f64() * 1e3,
-            host_ms: HostTimes { prepare, encode: report.encode_ms, submit: report.submit_ms },
-            capture: self.capture(&report.outputs, inputs, noise),
-            gpu_ms: report.gpu_ms,
-        })
+        let total_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let host_ms = HostTimes { prepare, encode: report.encode_ms, submit: report.submit_ms };
+        let mut chunks = Vec::with_capacity(obs.len());
+        for (i, (row, noise)) in rows.into_iter().zip(noises).enumerate() {
+            let normalized = all[i * self.chunk_len()..(i + 1) * self.chunk_len()].to_vec();
+            let mut actions = normalized.clone();
+            if let Some(stats) = &p.package.statistics {
+                stats.unnormalize(p.package.policy.normalization_mode, &mut actions);
+            }
+            chunks.push(ActionChunk {
+                actions,
+                normalized,
+                horizon: hs.action_horizon,
+                action_dim: hs.action_dim,
+                total_ms,
+                host_ms,
+                capture: self.capture(&report.outputs, row, noise),
+                gpu_ms: report.gpu_ms.clone(),
+            });
+        }
+        Ok(chunks)
+    }
+
+    /// Values of one chunk (H × A).
+    fn chunk_len(&self) -> usize {
+        let hs = &self.policy.package.policy.action_head;
+        hs.action_horizon * hs.action_dim
     }
 
     /// The observation fits what was compiled: cameras, view sizes, state.
@@ -479,12 +551,11 @@ impl CompiledPolicy<'_> {
         }
     }
 
-    /// The given noise, checked, or standard normal noise from the seeded generator.
-    fn noise(&mut self, given: Option<&[f32]>) -> Result<Vec<f32>> {
+    /// Given noise must have the chunk's size and be finite.
+    fn check_noise(&self, given: Option<&[f32]>) -> Result<()> {
         let hs = &self.policy.package.policy.action_head;
-        let n = hs.action_horizon * hs.action_dim;
         match given {
-            Some(v) if v.len() != n => Err(ModelError::Input(format!(
+            Some(v) if v.len() != self.chunk_len() => Err(ModelError::Input(format!(
                 "noise has {} values, expected {}×{}",
                 v.len(),
                 hs.action_horizon,
@@ -493,8 +564,15 @@ impl CompiledPolicy<'_> {
             Some(v) if v.iter().any(|x| !x.is_finite()) => {
                 Err(ModelError::Input("noise contains NaN or infinity".into()))
             }
-            Some(v) => Ok(v.to_vec()),
-            None => Ok(self.rng.gaussians(n)),
+            _ => Ok(()),
+        }
+    }
+
+    /// The given noise (checked), or standard normal noise from the seeded generator.
+    fn noise(&mut self, given: Option<&[f32]>) -> Vec<f32> {
+        match given {
+            Some(v) => v.to_vec(),
+            None => self.rng.gaussians(self.chunk_len()),
         }
     }
 
@@ -518,8 +596,9 @@ impl CompiledPolicy<'_> {
         Ok((ids, real))
     }
 
-    /// Preprocess the observation and write every input of the graph.
-    fn write_inputs(&self, e: &Engine, obs: &Observation, noise: &[f32]) -> Result<Inputs> {
+    /// One observation's inputs: its preprocessed views, its right-padded prompt and the
+    /// prompt's positions and key mask.
+    fn row(&self, obs: &Observation) -> Result<Row> {
         let p = self.policy;
         let vlm = &p.package.vlm;
         let mut pixels = Vec::new();
@@ -534,22 +613,36 @@ impl CompiledPolicy<'_> {
         for axis in pos.iter_mut() {
             axis.extend((0..(self.seq_len - real) as i64).map(|k| next + k));
         }
-        let mask: Vec<u32> = (0..self.seq_len).map(|i| (i < real) as u32).collect();
-        e.write(&self.vio.pixel_values, &pixels)?;
-        e.write(&self.tio.embeds, &p.text.embed(&ids)?)?;
         let (cos, sin) = positions::mrope_tables(&pos, &vlm.text);
-        e.write(&self.tio.rope_cos, &cos)?;
-        e.write(&self.tio.rope_sin, &sin)?;
+        let embeds = p.text.embed(&ids)?;
+        Ok(Row { pixels, ids, real, embeds, cos, sin })
+    }
+
+    /// Write every input of the graph: the rows' data in order, the compiled rows past them
+    /// repeating the last (their results are dropped).
+    fn write_inputs(&self, e: &Engine, obs: &[Observation], rows: &[Row], noises: &[Vec<f32>]) -> Result<()> {
+        let row = |b: usize| &rows[b.min(rows.len() - 1)];
+        let all =
+            |f: &dyn Fn(&Row) -> &[f32]| -> Vec<f32> { (0..self.batch).flat_map(|b| f(row(b)).to_vec()).collect() };
+        e.write(&self.vio.pixel_values, &all(&|r| &r.pixels))?;
+        e.write(&self.tio.embeds, &all(&|r| &r.embeds))?;
+        e.write(&self.tio.rope_cos, &all(&|r| &r.cos))?;
+        e.write(&self.tio.rope_sin, &all(&|r| &r.sin))?;
+        let mask: Vec<u32> =
+            (0..self.batch).flat_map(|b| (0..self.seq_len).map(move |i| (i < row(b).real) as u32)).collect();
         e.write_u32(&self.key_mask, &mask)?;
-        e.write(&self.fio.noise, noise)?;
-        if let (Some(s), Some(t)) = (obs.state, &self.fio.state) {
-            e.write(t, s)?;
+        let noise: Vec<f32> = (0..self.batch).flat_map(|b| noises[b.min(noises.len() - 1)].clone()).collect();
+        e.write(&self.fio.noise, &noise)?;
+        if let Some(t) = &self.fio.state {
+            let states: Vec<f32> =
+                (0..self.batch).flat_map(|b| obs[b.min(obs.len() - 1)].state.unwrap_or(&[]).to_vec()).collect();
+            e.write(t, &states)?;
         }
-        Ok(Inputs { pixels, ids, real })
+        Ok(())
     }
 
     /// The captured intermediate results, when compiled with `capture`.
-    fn capture(&self, outputs: &[Vec<f32>], inputs: Inputs, noise: Vec<f32>) -> Option<Capture> {
+    fn capture(&self, outputs: &[Vec<f32>], inputs: Row, noise: Vec<f32>) -> Option<Capture> {
         let slots = self.captured.as_ref()?;
         let (d, real) = (slots.feature_shape[1], inputs.real);
         let patch_dim = self.policy.package.preprocess.patch_dim();

@@ -71,7 +71,7 @@ struct Shared<M: Mode> {
 
 /// The adapter's intermediate tensors for one context length.
 struct Scratch {
-    /// (K, d) the queries' residual stream.
+    /// (B·K, d) the queries' residual stream, K rows per observation.
     queries: Tensor,
     attention: AttentionScratch,
     /// (context rows, L·2d): every block's k | v of the context, block j's from column j·2d.
@@ -80,8 +80,9 @@ struct Scratch {
 }
 
 impl Scratch {
-    fn new(e: &Engine, c: &AdapterSizes, context_rows: usize) -> Result<Scratch> {
-        let (k, d) = (c.num_queries, c.hidden_size);
+    /// For `batch` observations: their queries stacked, B·K rows.
+    fn new(e: &Engine, c: &AdapterSizes, context_rows: usize, batch: usize) -> Result<Scratch> {
+        let (k, d) = (batch * c.num_queries, c.hidden_size);
         Ok(Scratch {
             queries: e.zeros("adapter.queries", &[k, d])?,
             attention: AttentionScratch::new(e, "adapter", k, &Heads::split(d, c.num_heads))?,
@@ -96,18 +97,17 @@ impl Block<Live> {
         &self,
         rec: &mut Recorder,
         cross_kv: &Tensor,
-        key_mask: Option<&Tensor>,
+        masks: &Masks,
         s: &Scratch,
         flag: Option<FiniteFlag>,
     ) -> Result<()> {
         let q = &s.queries;
         // Every norm is fused into the GEMM that reads it; the context's K/V are projected already.
         let keys = Keys::Projected { kv: cross_kv };
-        let padded = Mask { key_mask, ..Mask::default() };
         let x = Input::normed(q, self.norm_query.spec(), flag);
-        self.cross_attn.record(rec, x, keys, padded, &s.attention, q)?;
+        self.cross_attn.record(rec, x, keys, masks.cross, &s.attention, q)?;
         let x = Input::normed(q, self.norm_self.spec(), flag);
-        self.self_attn.record(rec, x, Keys::SelfAttention, Mask::default(), &s.attention, q)?;
+        self.self_attn.record(rec, x, Keys::SelfAttention, masks.self_attention, &s.attention, q)?;
         let x = Input::normed(q, self.norm_ffn.spec(), flag);
         self.ffn.record_input(rec, x, &s.ffn, q, Epilogue::RESIDUAL)
     }
@@ -126,8 +126,15 @@ pub struct WorldAdapter<M: Mode = Live> {
 
 /// The recorded adapter's inputs and output.
 pub struct AdapterIo {
-    /// (K, d) world tokens.
+    /// (B·K, d) world tokens, K rows per observation.
     pub world_tokens: Tensor,
+}
+
+/// A batch's attention masks: each observation's queries see only its own context rows (and
+/// never padded ones) and only each other.
+struct Masks<'a> {
+    cross: Mask<'a>,
+    self_attention: Mask<'a>,
 }
 
 impl<M: Mode> WorldAdapter<M> {
@@ -179,15 +186,17 @@ impl WorldAdapter {
     /// Record the adapter reading `context` (S, d_h); `key_mask` (u32 per context row, 0 = padding)
     /// masks padded prompt tokens out of the cross-attention keys.
     pub fn record(&self, rec: &mut Recorder, context: &Tensor, key_mask: Option<&Tensor>) -> Result<AdapterIo> {
-        self.record_checked(rec, context, key_mask, None)
+        self.record_checked(rec, context, key_mask, 1, None)
     }
 
-    /// [`Self::record`], raising `flag` when a norm of the adapter reads a non-finite value.
+    /// [`Self::record`] for `batch` observations whose contexts are stacked in `context` (an equal
+    /// block of rows each), raising `flag` when a norm of the adapter reads a non-finite value.
     pub fn record_checked(
         &self,
         rec: &mut Recorder,
         context: &Tensor,
         key_mask: Option<&Tensor>,
+        batch: usize,
         flag: Option<FiniteFlag>,
     ) -> Result<AdapterIo> {
         let e = rec.engine();
@@ -199,14 +208,40 @@ impl WorldAdapter {
                 context.shape()
             )));
         }
-        let s = Scratch::new(e, &self.cfg, context.rows())?;
-        let world_tokens = e.zeros("adapter.world_tokens", &[self.cfg.num_queries, self.cfg.hidden_size])?;
+        if batch == 0 || !context.rows().is_multiple_of(batch) {
+            return Err(ModelError::Input(format!(
+                "a batch of {batch} observations cannot split the {} context rows evenly",
+                context.rows()
+            )));
+        }
+        let k = self.cfg.num_queries;
+        let s = Scratch::new(e, &self.cfg, context.rows(), batch)?;
+        let world_tokens = e.zeros("adapter.world_tokens", &[batch * k, self.cfg.hidden_size])?;
+        // Batch 1 keeps the masks it always had; a batch keeps each observation to itself.
+        let per_observation = context.rows() / batch;
+        let (cross_ranges, self_ranges) = match batch {
+            1 => (None, None),
+            b => (
+                Some(
+                    (0..b)
+                        .flat_map(|i| std::iter::repeat_n((i * per_observation, (i + 1) * per_observation), k))
+                        .collect::<Vec<_>>(),
+                ),
+                Some(Mask::segments(&vec![k; b])),
+            ),
+        };
+        let masks = Masks {
+            cross: Mask { key_mask, ranges: cross_ranges.as_deref(), ..Mask::default() },
+            self_attention: Mask { ranges: self_ranges.as_deref(), ..Mask::default() },
+        };
         rec.region("adapter");
-        worldtokens_engine::kernels::copy(rec, &self.queries, &s.queries)?;
+        for b in 0..batch {
+            worldtokens_engine::kernels::copy(rec, &self.queries, &s.queries.slice_rows(b * k, k)?)?;
+        }
         self.cross_kv(rec, context, &s.cross_kv, flag)?;
         let width = 2 * self.cfg.hidden_size;
         for (j, b) in self.blocks.iter().enumerate() {
-            b.record(rec, &s.cross_kv.slice_cols(j * width, width)?, key_mask, &s, flag)?;
+            b.record(rec, &s.cross_kv.slice_cols(j * width, width)?, &masks, &s, flag)?;
         }
         self.norm_out.record_flagged(rec, &s.queries, &world_tokens, flag)?;
         Ok(AdapterIo { world_tokens })

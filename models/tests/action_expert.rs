@@ -46,8 +46,13 @@ fn action_expert_matches_reference() {
                 let head = ActionExpert::load(e, &ck, &cfg, encoder_dim, dtype).unwrap();
                 let et = e.upload("encoder", &[enc.len() / encoder_dim, encoder_dim], &enc).unwrap();
                 let mut rec = e.recorder();
-                let opts =
-                    FlowOptions { steps, with_state: state.is_some(), cache_conditioning: true, encoder_mask: None };
+                let opts = FlowOptions {
+                    steps,
+                    with_state: state.is_some(),
+                    cache_conditioning: true,
+                    encoder_mask: None,
+                    batch: 1,
+                };
                 let io = head.record(&mut rec, &et, &opts).unwrap();
                 let outs: Vec<usize> =
                     io.velocities.iter().chain([&io.actions]).map(|t| rec.output(t).unwrap()).collect();
@@ -117,7 +122,7 @@ fn mismatched_variant_and_state_are_refused() {
         let cfg = HeadSizes { state_dim: 0, ..cfg };
         let head = ActionExpert::load(e, &ck, &cfg, 48, DType::F32).expect("a policy may ignore its state encoder");
         let enc = e.zeros("encoder", &[3, 48]).unwrap();
-        let opts = FlowOptions { steps: 4, with_state: true, cache_conditioning: true, encoder_mask: None };
+        let opts = FlowOptions { steps: 4, with_state: true, cache_conditioning: true, encoder_mask: None, batch: 1 };
         let err = head.record(&mut e.recorder(), &enc, &opts).err().unwrap().to_string();
         assert!(err.contains("no state encoder"), "{err}");
     });

@@ -57,6 +57,7 @@ fn images_and_instruction_to_actions() {
             with_state: true,
             cache_conditioning: true,
             encoder_mask: None,
+            batch: 1,
         };
         let fio = head.record(&mut rec, &aio.world_tokens, &flow).unwrap();
         let (o_w, o_a) = (rec.output(&aio.world_tokens).unwrap(), rec.output(&fio.actions).unwrap());

@@ -8,5 +8,5 @@ pub mod text;
 pub mod vision;
 
 pub use prompt::Prompt;
-pub use text::{Text, TextIo, VisionFeatures};
+pub use text::{Sequences, Text, TextIo, VisionFeatures};
 pub use vision::{Vision, VisionIo};

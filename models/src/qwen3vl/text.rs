@@ -76,11 +76,20 @@ pub struct TextIo {
     pub layers: Vec<Tensor>,
 }
 
+/// The prompts a prefill runs: `count` sequences of `len` tokens each, stacked row-wise (a batch
+/// of observations), each attending causally to itself only.
+#[derive(Clone, Copy, Debug)]
+pub struct Sequences {
+    pub len: usize,
+    pub count: usize,
+}
+
 /// What the vision tower feeds the language model.
 pub struct VisionFeatures<'a> {
     pub image_embeds: &'a Tensor,
     pub deepstack: &'a [Tensor],
-    /// Prompt positions of the image tokens, in order (one per image-embedding row).
+    /// Prompt positions of the image tokens, in order (one per image-embedding row), as rows of
+    /// the stacked sequences (sequence b's position p is row b·len + p).
     pub positions: &'a [usize],
 }
 
@@ -100,7 +109,15 @@ impl Scratch {
 }
 
 impl SelfAttn<Live> {
-    fn record(&self, rec: &mut Recorder, x: Input, io: &TextIo, s: &Scratch, residual: &Tensor) -> Result<()> {
+    fn record(
+        &self,
+        rec: &mut Recorder,
+        x: Input,
+        io: &TextIo,
+        s: &Scratch,
+        residual: &Tensor,
+        ranges: Option<&[(usize, usize)]>,
+    ) -> Result<()> {
         let (p, a) = (&self.proj, &s.attention);
         let Heads { heads, kv_heads, head_dim } = p.heads;
         p.q.record_input(rec, x, &a.qkv, kernels::Epilogue::NONE)?;
@@ -111,7 +128,8 @@ impl SelfAttn<Live> {
             kernels::HeadNorm { q: &self.q_norm.weight, k: &self.k_norm.weight, q_heads: heads, eps: self.q_norm.eps };
         let prep = kernels::QkPrep { qk: &qk, cos: &io.rope_cos, sin: &io.rope_sin, norm: Some(norm) };
         let (q, k, v) = p.heads.split_qkv(&a.qkv)?;
-        let causal = Mask { causal: Some(0), ..Default::default() };
+        // Causal within each sequence; sequences of a batch see only themselves.
+        let causal = Mask { causal: Some(0), ranges, ..Default::default() };
         let spec = kernels::Attention { prep: Some(prep), ..p.heads.spec(causal) };
         kernels::attention(rec, &spec, &q, &k, &v, &a.out)?;
         p.o.record(rec, &a.out, residual, kernels::Epilogue::RESIDUAL)
@@ -119,10 +137,17 @@ impl SelfAttn<Live> {
 }
 
 impl Layer<Live> {
-    fn record(&self, rec: &mut Recorder, io: &TextIo, s: &Scratch, flag: Option<FiniteFlag>) -> Result<()> {
+    fn record(
+        &self,
+        rec: &mut Recorder,
+        io: &TextIo,
+        s: &Scratch,
+        ranges: Option<&[(usize, usize)]>,
+        flag: Option<FiniteFlag>,
+    ) -> Result<()> {
         let x = &io.hidden_prenorm;
         // Both norms are fused into the GEMMs that read them.
-        self.self_attn.record(rec, Input::normed(x, self.input_layernorm.spec(), flag), io, s, x)?;
+        self.self_attn.record(rec, Input::normed(x, self.input_layernorm.spec(), flag), io, s, x, ranges)?;
         self.mlp.record(rec, Input::normed(x, self.post_attention_layernorm.spec(), flag), &s.mlp, x)
     }
 }
@@ -187,7 +212,7 @@ impl Text {
         capture_layers: bool,
         last_layer: Option<usize>,
     ) -> Result<TextIo> {
-        self.record_checked(rec, seq_len, vision, capture_layers, last_layer, None)
+        self.record_checked(rec, Sequences { len: seq_len, count: 1 }, vision, capture_layers, last_layer, None)
     }
 
     /// [`Self::record`], raising `flag` when a norm of the model reads a non-finite value (the
@@ -195,7 +220,7 @@ impl Text {
     pub fn record_checked(
         &self,
         rec: &mut Recorder,
-        seq_len: usize,
+        sequences: Sequences,
         vision: Option<VisionFeatures>,
         capture_layers: bool,
         last_layer: Option<usize>,
@@ -212,7 +237,11 @@ impl Text {
             None => self.layers.len(),
         };
         let e = rec.engine();
-        let (s, d, hd) = (seq_len, self.cfg.hidden_size, self.cfg.head_dim);
+        let (s, d, hd) = (sequences.len * sequences.count, self.cfg.hidden_size, self.cfg.head_dim);
+        let ranges = match sequences.count {
+            0 | 1 => None,
+            n => Some(kernels::Mask::segments(&vec![sequences.len; n])),
+        };
         let mut io = TextIo {
             embeds: e.zeros("text.embeds", &[s, d])?,
             rope_cos: e.zeros("text.rope.cos", &[s, hd / 2])?,
@@ -242,7 +271,7 @@ impl Text {
         }
         capture(rec, &mut io, "text.hidden.0".into())?;
         for (l, layer) in self.layers.iter().enumerate().take(layers_run) {
-            layer.record(rec, &io, &scratch, flag)?;
+            layer.record(rec, &io, &scratch, ranges.as_deref(), flag)?;
             // DeepStack: the l-th tap's features are added into the image rows after layer l.
             if let (Some(vf), Some(slots)) = (&vision, &slots) {
                 if let Some(ds) = vf.deepstack.get(l) {
