@@ -1,6 +1,7 @@
 //! `worldtokens bench`: per-chunk latency by the paper's protocol — policy inference only (VLM
 //! encoding of the observation and instruction, world-token recomputation, flow integration),
-//! batch 1, two 224×224 views, an 8-action chunk, 4 Euler steps. Cold start (device, load and
+//! batch 1, two 224×224 views, an 8-action chunk, 4 Euler steps (`--batch B`: B observations per
+//! step, for throughput). Cold start (device, load and
 //! upload, compile, first step) is reported apart from the steady state (median, p10, p90, max over
 //! the timed iterations after warm-up), with the VLM / adapter / head split from GPU timestamps.
 
@@ -41,6 +42,10 @@ pub struct BenchArgs {
     /// Untimed iterations after the first step
     #[arg(long, default_value_t = 2, value_parser = flags::at_most(limits::MAX_BENCH_ITERS))]
     warmup: usize,
+    /// Observations per step, each with its own noise: one compiled graph and one submit for all
+    /// (the protocol's is 1; at most 256). Latencies are per step; throughput counts every chunk
+    #[arg(long, default_value_t = 1, value_parser = flags::in_range(1, limits::MAX_BATCH))]
+    batch: usize,
     /// Recompute the timestep embeddings, modulation vectors and encoder K/V in every flow step
     #[arg(long)]
     no_cache_conditioning: bool,
@@ -111,6 +116,7 @@ struct Measured {
     steps: usize,
     horizon: usize,
     action_dim: usize,
+    batch: usize,
     cold: ColdStart,
     weight_bytes: u64,
     /// Each timed step's milliseconds, in order and sorted, and their median.
@@ -180,6 +186,7 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
         with_state,
         steps: a.steps,
         cache_conditioning: !a.no_cache_conditioning,
+        batch: a.batch,
         ..CompileOptions::new(&sizes)
     };
     let steps = a.steps.unwrap_or(head.num_inference_steps);
@@ -193,18 +200,21 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
         state: if with_state { Some(&state) } else { None },
         noise: None,
     };
-    let first = compiled.act(&e, &obs).map_err(|e| err(&e))?;
+    // The same observation in every row; each row draws its own noise.
+    let batch = vec![obs; a.batch];
+    let mut step = || compiled.act_batch(&e, &batch).map(|mut chunks| chunks.swap_remove(0)).map_err(|e| err(&e));
+    let first = step()?;
     let first_ms = first.total_ms;
     let mut bar = Progress::new("bench", a.warmup + a.iters, Unit::Steps);
     for i in 0..a.warmup {
-        compiled.act(&e, &obs).map_err(|e| err(&e))?;
+        step()?;
         bar.set(i + 1);
     }
     let mut totals = Vec::new();
     let mut regions: Vec<(String, Vec<f64>)> = Vec::new();
     let mut host: [Vec<f64>; 3] = Default::default();
     for i in 0..a.iters {
-        let chunk = compiled.act(&e, &obs).map_err(|e| err(&e))?;
+        let chunk = step()?;
         totals.push(chunk.total_ms);
         for (v, ms) in host.iter_mut().zip([chunk.host_ms.prepare, chunk.host_ms.encode, chunk.host_ms.submit]) {
             v.push(ms);
@@ -243,6 +253,7 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
         steps,
         horizon,
         action_dim,
+        batch: a.batch,
         cold: ColdStart {
             device: device_ms,
             load: load_ms,
@@ -302,6 +313,7 @@ fn print_json(m: &Measured, a: &BenchArgs) -> Result<(), String> {
         steps: usize,
         action_horizon: usize,
         action_dim: usize,
+        batch: usize,
         cache_conditioning: bool,
         warmup: usize,
         iters: usize,
@@ -334,6 +346,7 @@ fn print_json(m: &Measured, a: &BenchArgs) -> Result<(), String> {
         steps: m.steps,
         action_horizon: horizon,
         action_dim: m.action_dim,
+        batch: m.batch,
         cache_conditioning: !a.no_cache_conditioning,
         warmup: a.warmup,
         iters: a.iters,
@@ -354,8 +367,8 @@ fn print_json(m: &Measured, a: &BenchArgs) -> Result<(), String> {
             submits: stats.submits,
             weight_bytes: stats.weight_bytes,
         },
-        actions_per_second: horizon as f64 / (med / 1e3),
-        chunks_per_second: 1e3 / med,
+        actions_per_second: (m.batch * horizon) as f64 / (med / 1e3),
+        chunks_per_second: m.batch as f64 * 1e3 / med,
         kernel_choices: crate::kernel_report::json(&m.choices, &m.weights),
     })
 }
@@ -374,10 +387,11 @@ fn print_text(m: &Measured, a: &BenchArgs, detail: bool) {
         }
     }
     println!(
-        "protocol     {} view(s) {}×{}, batch 1, {horizon} actions × {action_dim}, {steps} Euler steps, weights {}, conditioning {}",
+        "protocol     {} view(s) {}×{}, batch {}, {horizon} actions × {action_dim}, {steps} Euler steps, weights {}, conditioning {}",
         a.views,
         a.image_size.0,
         a.image_size.1,
+        m.batch,
         m.dtype,
         if a.no_cache_conditioning { "recomputed every step" } else { "cached" }
     );
@@ -418,7 +432,8 @@ fn print_text(m: &Measured, a: &BenchArgs, detail: bool) {
         stats.submits,
         stats.weight_bytes as f64 / 1e6
     );
-    println!("throughput   {:.1} actions/s ({:.2} chunks/s)", horizon as f64 / (med / 1e3), 1e3 / med);
+    let chunks = m.batch as f64 * 1e3 / med;
+    println!("throughput   {:.1} actions/s ({chunks:.2} chunks/s)", chunks * horizon as f64);
 }
 
 #[cfg(test)]

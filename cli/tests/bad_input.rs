@@ -88,6 +88,7 @@ fn absurd_flags_are_refused_before_anything_is_allocated() {
     fails(w(&["bench", "--views", "1000000"]), "outside 1..=64");
     fails(w(&["bench", "--iters", "0"]), "outside 1..=1000000");
     fails(w(&["bench", "--steps", "1000000000"]), "outside 1..=1000");
+    fails(w(&["bench", "--batch", "0"]), "outside 1..=256");
     // Used to wrap around (or overflow) sizing the prompt.
     fails(w(&["act", "--max-instruction-tokens", "18446744073709551615"]), "outside 0..=8192");
     // `serve` refuses it at start, as `act` does (it used to start, then fail every request).

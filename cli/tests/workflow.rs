@@ -95,8 +95,9 @@ fn check_bench(bench: &serde_json::Value, setup: Setup) {
         (split, _) => panic!("{}: unexpected GPU split {split}", setup.name()),
     }
     let horizon = bench["action_horizon"].as_u64().unwrap() as f64;
-    assert!(close(f(&bench["actions_per_second"]), horizon * 1e3 / median), "{bench}");
-    assert!(close(f(&bench["chunks_per_second"]), 1e3 / median), "{bench}");
+    let batch = bench["batch"].as_u64().unwrap() as f64;
+    assert!(close(f(&bench["actions_per_second"]), batch * horizon * 1e3 / median), "{bench}");
+    assert!(close(f(&bench["chunks_per_second"]), batch * 1e3 / median), "{bench}");
     assert_eq!(bench["steps"], 4);
     assert_eq!(bench["views"], 2);
     assert_eq!(bench["image_size"], serde_json::json!([224, 224]));
@@ -184,8 +185,14 @@ fn synth_convert_inspect_act_bench() {
     for setup in Setup::CLI {
         let args = ["bench", "--model", "tiny.wt.safetensors", "--json", "--iters", "2", "--warmup", "0"];
         let bench = json(&ok(in_setup(&d, setup).current_dir(&d).args(args).output().unwrap(), "bench"));
+        assert_eq!(bench["batch"], 1, "the protocol's batch");
         check_bench(&bench, setup);
     }
+    // bench --batch 3: one step for three chunks, throughput counting all of them.
+    let args = ["bench", "--model", "tiny.wt.safetensors", "--json", "--iters", "2", "--warmup", "0", "--batch", "3"];
+    let bench = json(&ok(in_setup(&d, Setup::Features).current_dir(&d).args(args).output().unwrap(), "bench --batch"));
+    assert_eq!(bench["batch"], 3, "{bench}");
+    check_bench(&bench, Setup::Features);
 
     // Bad input: refused, and nothing half-written is left.
     fails(w(&["synth", "--preset", "huge", "--out", "x"]), "unknown preset `huge`");

@@ -552,6 +552,9 @@ impl Answer for Waiter {
     }
     fn send(mut self: Box<Self>, answer: worldtokens_runtime::Result<Reply>) {
         if let Some(tx) = self.tx.take() {
+            // Off the queue before the answer can reach the client: a client that reads
+            // /metrics right after its answer must not still see its request queued.
+            self.metrics.queue(-1);
             // A connection that has gone does not want it.
             let _ = tx.send(answer);
         }
@@ -559,8 +562,12 @@ impl Answer for Waiter {
 }
 
 impl Drop for Waiter {
+    /// A request dropped unanswered (its client gone, or the device thread stopped) leaves the
+    /// queue here; an answered one left it in `send`.
     fn drop(&mut self) {
-        self.metrics.queue(-1);
+        if self.tx.is_some() {
+            self.metrics.queue(-1);
+        }
     }
 }
 
