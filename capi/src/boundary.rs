@@ -182,3 +182,26 @@ pub(crate) unsafe fn slice<'a, T>(p: *const T, len: usize, what: &str) -> Result
 pub(crate) fn c_string(s: &str) -> CString {
     CString::new(s.replace('\0', "\\0")).unwrap_or_default()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The one failure C cannot provoke: a panic inside an entry point is caught, and comes back
+    /// as `WT_ERROR_INTERNAL` with its message, not as an unwind into C.
+    #[test]
+    fn a_panic_becomes_an_internal_error_with_its_message() {
+        let mut error: *mut wt_error = std::ptr::null_mut();
+        let status = guard(&mut error, || panic!("index 3 out of range"));
+        assert_eq!(status, wt_status::WT_ERROR_INTERNAL);
+        let message = unsafe { CStr::from_ptr(wt_error_message(error)) }.to_str().unwrap().to_string();
+        assert!(message.contains("internal error") && message.contains("index 3 out of range"), "{message}");
+        assert_eq!(unsafe { wt_error_status(error) }, wt_status::WT_ERROR_INTERNAL);
+        unsafe { wt_error_free(error) };
+        // A NULL error pointer: the status alone; a success leaves `*error` untouched.
+        assert_eq!(guard(std::ptr::null_mut(), || panic!("again")), wt_status::WT_ERROR_INTERNAL);
+        let mut untouched: *mut wt_error = std::ptr::null_mut();
+        assert_eq!(guard(&mut untouched, || Ok(())), wt_status::WT_OK);
+        assert!(untouched.is_null());
+    }
+}
