@@ -51,6 +51,120 @@ pub struct ActArgs {
     /// Print {"actions": [[…]…], "timing_ms": {…}} instead of text
     #[arg(long)]
     json: bool,
+    /// A JSON list of observations, run as batches (those of one view geometry in one step):
+    /// [{"images": ["a.png", "b.png"], "instruction": "…", "state": [..], "seed": 0, "noise":
+    /// "n.safetensors"}, …], paths relative to the file; prints one chunk per observation in
+    /// order (`--json`: a list of {"actions", "timing_ms"} or {"error"})
+    #[arg(long, conflicts_with_all = ["images", "state", "no_state", "noise", "dump"])]
+    batch_file: Option<PathBuf>,
+}
+
+/// One observation of a `--batch-file`.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BatchRow {
+    images: Vec<PathBuf>,
+    instruction: String,
+    #[serde(default)]
+    state: Option<Vec<f32>>,
+    #[serde(default)]
+    seed: Option<u64>,
+    #[serde(default)]
+    noise: Option<PathBuf>,
+}
+
+/// The observations of a `--batch-file` as requests (seed 0 when a row gives neither noise nor
+/// a seed, as `act`'s own --seed default).
+fn batch_requests(path: &Path) -> Result<Vec<Request>, String> {
+    use worldtokens_loader::{files, limits};
+    let text = files::read_text(path, limits::MAX_TEXT_FILE_BYTES)
+        .map_err(|e| format!("cannot read {}: {e} (--batch-file)", path.display()))?;
+    let rows: Vec<BatchRow> = serde_json::from_str(&text)
+        .map_err(|e| format!("--batch-file {}: not a JSON list of observations ({e})", path.display()))?;
+    if rows.is_empty() || rows.len() > limits::MAX_BATCH * 64 {
+        return Err(format!(
+            "--batch-file {}: {} observations (give 1 to {})",
+            path.display(),
+            rows.len(),
+            limits::MAX_BATCH * 64
+        ));
+    }
+    let dir = path.parent().unwrap_or(Path::new("."));
+    rows.into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let images = r
+                .images
+                .iter()
+                .map(|p| Rgb8::open(&dir.join(p)).map_err(|e| format!("observation {i}: {e}")))
+                .collect::<Result<_, _>>()?;
+            let noise =
+                r.noise.map(|p| read_noise(&dir.join(p))).transpose().map_err(|e| format!("observation {i}: {e}"))?;
+            Ok(Request {
+                state: r.state.map_or(State::Absent, State::Given),
+                seed: Some(r.seed.unwrap_or(0)),
+                noise,
+                ..Request::new(images, r.instruction)
+            })
+        })
+        .collect()
+}
+
+/// `act --batch-file`: every observation answered in order; the exit status fails when any did.
+fn run_batch(opts: &DeviceOptions, a: &ActArgs, path: &Path) -> Result<(), String> {
+    let requests = batch_requests(path)?;
+    let model = match &a.model {
+        Some(m) => m.clone(),
+        None => crate::builtin::preset_package("small")?,
+    };
+    let session = Session::open(&Options {
+        dtype: a.dtype.clone(),
+        max_instruction_tokens: a.max_instruction_tokens,
+        ..Options::new(opts.clone(), model)
+    })
+    .map_err(|e| e.to_string())?;
+    let answers = Steps::new(&session).act_batch(&requests);
+    let failed = answers.iter().filter(|r| r.is_err()).count();
+    if a.json {
+        let out: Vec<serde_json::Value> = answers
+            .iter()
+            .map(|r| match r {
+                Ok(reply) => {
+                    let c = &reply.chunk;
+                    let mut timing = serde_json::Map::new();
+                    timing.insert("total".into(), c.total_ms.into());
+                    for (name, ms) in &c.gpu_ms {
+                        timing.insert(name.clone(), (*ms).into());
+                    }
+                    let rows: Vec<&[f32]> = c.actions.chunks(c.action_dim).collect();
+                    serde_json::json!({ "actions": rows, "timing_ms": timing })
+                }
+                Err(e) => serde_json::json!({ "error": e.to_string() }),
+            })
+            .collect();
+        json::print(&out)?;
+    } else {
+        for (i, r) in answers.iter().enumerate() {
+            match r {
+                Ok(reply) => {
+                    let c = &reply.chunk;
+                    println!(
+                        "observation {i}: {} actions × {} dims, step {:.1} ms",
+                        c.horizon, c.action_dim, c.total_ms
+                    );
+                    for row in c.actions.chunks(c.action_dim) {
+                        let cells: Vec<String> = row.iter().map(|v| format!("{v:>9.4}")).collect();
+                        println!("  {}", cells.join(" "));
+                    }
+                }
+                Err(e) => println!("observation {i}: error: {e}"),
+            }
+        }
+    }
+    match failed {
+        0 => Ok(()),
+        n => Err(format!("{n} of {} observations failed (their errors are printed in their place)", answers.len())),
+    }
 }
 
 /// The `noise` tensor of a safetensors file (f32) as given (its shape is checked with the rest of
@@ -87,6 +201,9 @@ fn flagged(e: Error, a: &ActArgs) -> String {
 }
 
 pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
+    if let Some(path) = &a.batch_file {
+        return run_batch(opts, a, path);
+    }
     let err = |e: &dyn std::fmt::Display| e.to_string();
     let given: Option<Vec<f32>> = match &a.state {
         Some(s) => Some(

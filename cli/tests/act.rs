@@ -166,3 +166,59 @@ fn the_cooperative_path_matches_the_default_on_small() {
     assert!(diff > 0.0, "bit-identical actions: the cooperative path did not run");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `act --batch-file`: the observations of one geometry run as one batch, each row's actions the
+/// ones `act` gives it alone (within the f32 bound: see models/tests/batch.rs), in order; a bad
+/// row gets its own error in its place and fails the exit status, not its neighbours.
+#[test]
+fn a_batch_file_gives_each_observation_its_own_actions() {
+    let dir = package::package("cli-batch");
+    let vlm = fixtures().join("qwen3vl/tiny-a");
+    let (v0, v1) = (vlm.join("view0.png"), vlm.join("view1.png"));
+    let rows = serde_json::json!([
+        {"images": [v0, v1], "instruction": "put the black bowl on the plate", "state": [0.1, 0.2, 0.3, 0.4, 0.5], "seed": 1},
+        // The views swapped: another geometry (the two views differ in size), so a step of its own.
+        {"images": [v1, v0], "instruction": "go", "state": [-0.5, 0.0, 0.5, 1.0, 0.0], "seed": 2},
+        {"images": [v0, v1], "instruction": "", "state": [0.0, 0.0, 0.0, 0.0, 0.0], "seed": 3},
+        {"images": [v0, v1], "instruction": "go", "state": [1.0], "seed": 4}
+    ]);
+    let file = dir.join("batch.json");
+    std::fs::write(&file, rows.to_string()).unwrap();
+    let o = worldtokens(Setup::Features)
+        .args(["act", "--json", "--dtype", "f32", "--model"])
+        .arg(&dir)
+        .arg("--batch-file")
+        .arg(&file)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("1 of 4 observations failed"), "{stderr}");
+    let out: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let out = out.as_array().unwrap();
+    assert_eq!(out.len(), 4);
+    assert!(out[3]["error"].as_str().unwrap().contains("the state has 1 values"), "{}", out[3]);
+    let flat = |v: &serde_json::Value| -> Vec<f32> {
+        v["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32))
+            .collect()
+    };
+    for (k, row) in rows.as_array().unwrap()[..3].iter().enumerate() {
+        let state: Vec<String> = row["state"].as_array().unwrap().iter().map(|v| v.to_string()).collect();
+        let images: Vec<&str> = row["images"].as_array().unwrap().iter().map(|p| p.as_str().unwrap()).collect();
+        let alone = worldtokens(Setup::Features)
+            .args(["act", "--json", "--dtype", "f32", "--model"])
+            .arg(&dir)
+            .args(["--image", images[0], "--image", images[1], "--instruction", row["instruction"].as_str().unwrap()])
+            .args(["--state", &state.join(","), "--seed", &row["seed"].to_string()])
+            .output()
+            .unwrap();
+        assert!(alone.status.success(), "{}", String::from_utf8_lossy(&alone.stderr));
+        let alone: serde_json::Value = serde_json::from_slice(&alone.stdout).unwrap();
+        assert_err_over_rms(&format!("batch-file row {k}"), &flat(&out[k]), &flat(&alone), F32_BOUND);
+    }
+    assert!(flat(&out[0]) != flat(&out[1]), "rows 0 and 1 should differ");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

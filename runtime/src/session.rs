@@ -75,6 +75,18 @@ struct Geometry {
     view_sizes: Vec<(usize, usize)>,
     with_state: bool,
     capture: bool,
+    /// The most requests the step takes at once.
+    batch: usize,
+}
+
+/// The geometry a request needs, for one request at a time.
+fn geometry(req: &Request) -> Geometry {
+    Geometry {
+        view_sizes: req.images.iter().map(|i| (i.width, i.height)).collect(),
+        with_state: req.with_state(),
+        capture: req.capture,
+        batch: 1,
+    }
 }
 
 /// The compiled steps of a session.
@@ -92,26 +104,85 @@ impl<'s> Steps<'s> {
     /// Check the request, compile its geometry when it is new, run it.
     pub fn act(&mut self, req: &Request) -> Result<Reply> {
         let t0 = Instant::now();
-        let s = self.session;
-        req.check(&s.metadata)?;
-        let index = self.compiled_for_request(req)?;
-        let m = &s.metadata;
-        let seeded = match (&req.noise, req.seed) {
-            (None, Some(seed)) => Some(seeded_noise(seed, m.action_horizon * m.action_dim)),
-            _ => None,
-        };
-        let noise = req.noise.as_ref().map(|n| n.values.as_slice()).or(seeded.as_deref());
-        let state = match &req.state {
-            State::Given(v) => Some(v.as_slice()),
-            _ => None,
-        };
-        let obs = Observation { images: &req.images, instruction: &req.instruction, state, noise };
-        let mut chunk = self.compiled[index].1.act(&s.engine, &obs)?;
-        if let Some(key) = &req.unnorm_key {
-            chunk.actions = chunk.normalized.clone();
-            self.statistics(key)?.unnormalize(s.policy.config().normalization_mode, &mut chunk.actions);
+        req.check(&self.session.metadata)?;
+        let index = self.compiled_for_request(req, 1)?;
+        let mut replies = self.run(index, &[req], t0)?;
+        Ok(replies.remove(0))
+    }
+
+    /// Several requests at once: those of one geometry (view sizes, state or not) run together as
+    /// one step of a step compiled for their number, the others apart; each answer in its
+    /// request's place. A request that does not fit the policy gets its own error and never fails
+    /// the others: when a batch is refused, its requests run one by one, so each gets its own
+    /// answer.
+    pub fn act_batch(&mut self, reqs: &[Request]) -> Vec<Result<Reply>> {
+        let t0 = Instant::now();
+        let mut answers: Vec<Option<Result<Reply>>> = reqs.iter().map(|_| None).collect();
+        let mut groups: Vec<(Geometry, Vec<usize>)> = Vec::new();
+        for (i, r) in reqs.iter().enumerate() {
+            if let Err(e) = r.check(&self.session.metadata) {
+                answers[i] = Some(Err(e));
+                continue;
+            }
+            // A capturing request runs alone (capture is a batch-1 feature).
+            let key = geometry(r);
+            match groups.iter_mut().find(|(k, _)| *k == key && !r.capture) {
+                Some((_, rows)) => rows.push(i),
+                None => groups.push((key, vec![i])),
+            }
         }
-        Ok(Reply { chunk, infer_ms: t0.elapsed().as_secs_f64() * 1e3 })
+        for rows in groups.iter().flat_map(|(_, rows)| rows.chunks(worldtokens_loader::limits::MAX_BATCH)) {
+            let batch: Vec<&Request> = rows.iter().map(|&i| &reqs[i]).collect();
+            let together =
+                self.compiled_for_request(batch[0], batch.len()).and_then(|index| self.run(index, &batch, t0));
+            match together {
+                Ok(replies) => rows.iter().zip(replies).for_each(|(&i, r)| answers[i] = Some(Ok(r))),
+                Err(_) if rows.len() > 1 => {
+                    for &i in rows {
+                        answers[i] = Some(self.act(&reqs[i]));
+                    }
+                }
+                Err(e) => answers[rows[0]] = Some(Err(e)),
+            }
+        }
+        answers.into_iter().map(|a| a.expect("every request answered")).collect()
+    }
+
+    /// Run checked requests of one geometry on compiled step `index` (compiled for at least as
+    /// many), un-normalizing each with its dataset.
+    fn run(&mut self, index: usize, reqs: &[&Request], t0: Instant) -> Result<Vec<Reply>> {
+        let s = self.session;
+        let m = &s.metadata;
+        let seeded: Vec<Option<Vec<f32>>> = reqs
+            .iter()
+            .map(|r| match (&r.noise, r.seed) {
+                (None, Some(seed)) => Some(seeded_noise(seed, m.action_horizon * m.action_dim)),
+                _ => None,
+            })
+            .collect();
+        let obs: Vec<Observation> = reqs
+            .iter()
+            .zip(&seeded)
+            .map(|(r, seeded)| Observation {
+                images: &r.images,
+                instruction: &r.instruction,
+                state: match &r.state {
+                    State::Given(v) => Some(v.as_slice()),
+                    _ => None,
+                },
+                noise: r.noise.as_ref().map(|n| n.values.as_slice()).or(seeded.as_deref()),
+            })
+            .collect();
+        let chunks = self.compiled[index].1.act_batch(&s.engine, &obs)?;
+        let mut replies = Vec::with_capacity(chunks.len());
+        for (r, mut chunk) in reqs.iter().zip(chunks) {
+            if let Some(key) = &r.unnorm_key {
+                chunk.actions = chunk.normalized.clone();
+                self.statistics(key)?.unnormalize(s.policy.config().normalization_mode, &mut chunk.actions);
+            }
+            replies.push(Reply { chunk, infer_ms: t0.elapsed().as_secs_f64() * 1e3 });
+        }
+        Ok(replies)
     }
 
     /// Compile the step for views of these sizes, `(width, height)` per camera, with or without a
@@ -130,16 +201,14 @@ impl<'s> Steps<'s> {
                 ),
             ));
         }
-        self.compiled_for(Geometry { view_sizes: view_sizes.to_vec(), with_state, capture: false }).map(|_| ())
+        self.compiled_for(Geometry { view_sizes: view_sizes.to_vec(), with_state, capture: false, batch: 1 })
+            .map(|_| ())
     }
 
-    /// The index of the compiled step for the request's geometry, compiled when new.
-    fn compiled_for_request(&mut self, req: &Request) -> Result<usize> {
-        self.compiled_for(Geometry {
-            view_sizes: req.images.iter().map(|i| (i.width, i.height)).collect(),
-            with_state: req.with_state(),
-            capture: req.capture,
-        })
+    /// The index of the compiled step for the request's geometry and `batch` requests like it,
+    /// compiled when new.
+    fn compiled_for_request(&mut self, req: &Request, batch: usize) -> Result<usize> {
+        self.compiled_for(Geometry { batch, ..geometry(req) })
     }
 
     /// The index of the compiled step for a geometry, compiled when new.
@@ -153,6 +222,7 @@ impl<'s> Steps<'s> {
             with_state: key.with_state,
             seed: s.seed,
             capture: key.capture,
+            batch: key.batch,
             ..CompileOptions::new(&key.view_sizes)
         };
         let step = s.policy.compile(&s.engine, &opts)?;
