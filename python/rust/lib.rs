@@ -117,6 +117,66 @@ impl Policy {
         Ok(out)
     }
 
+    /// Several observations at once: a list of dicts with the keys of `act`'s arguments
+    /// (`images`, `instruction`, and optionally `state`, `noise`, `seed`, `unnorm_key`). Those of
+    /// one view geometry run as one batched step, every weight read once for all; each gets the
+    /// actions it would get alone. Returns (B, H, A) float32; one GIL release for the whole batch.
+    /// The first observation that fails raises, naming its index.
+    fn act_batch<'py>(
+        &self,
+        py: Python<'py>,
+        observations: Vec<Bound<'py, PyDict>>,
+    ) -> PyResult<Bound<'py, numpy::PyArray3<f32>>> {
+        let mut requests = Vec::with_capacity(observations.len());
+        for (i, o) in observations.iter().enumerate() {
+            let at = |e: PyErr| PyValueError::new_err(format!("observation {i}: {e}"));
+            let get = |key: &str| o.get_item(key).map_err(at);
+            let images: Vec<PyReadonlyArray3<u8>> = match get("images")? {
+                Some(v) => v.extract().map_err(at)?,
+                None => return Err(PyValueError::new_err(format!("observation {i} has no `images`"))),
+            };
+            let instruction: String = match get("instruction")? {
+                Some(v) => v.extract().map_err(at)?,
+                None => return Err(PyValueError::new_err(format!("observation {i} has no `instruction`"))),
+            };
+            let state: Option<PyArrayLike1<f32, AllowTypeChange>> =
+                get("state")?.filter(|v| !v.is_none()).map(|v| v.extract()).transpose().map_err(at)?;
+            let noise: Option<PyArrayLike2<f32, AllowTypeChange>> =
+                get("noise")?.filter(|v| !v.is_none()).map(|v| v.extract()).transpose().map_err(at)?;
+            let seed: Option<u64> =
+                get("seed")?.filter(|v| !v.is_none()).map(|v| v.extract()).transpose().map_err(at)?;
+            let unnorm_key: Option<String> =
+                get("unnorm_key")?.filter(|v| !v.is_none()).map(|v| v.extract()).transpose().map_err(at)?;
+            requests.push(Request {
+                state: state.map_or(State::Absent, |s| State::Given(s.as_array().to_vec())),
+                noise: noise
+                    .map(|n| Noise { values: n.as_array().iter().copied().collect(), shape: n.shape().to_vec() }),
+                seed,
+                unnorm_key,
+                ..Request::new(self::images(images).map_err(at)?, instruction)
+            });
+        }
+        if requests.is_empty() {
+            return Err(PyValueError::new_err("act_batch needs at least one observation"));
+        }
+        let runner = &self.runner;
+        let answers = py.detach(|| runner.act_batch(requests)).map_err(runtime)?;
+        let mut chunks = Vec::with_capacity(answers.len());
+        let mut last = None;
+        for (i, a) in answers.into_iter().enumerate() {
+            let reply = a.map_err(|e| {
+                let err = runtime(e);
+                let kind = err.get_type(py);
+                PyErr::from_type(kind, format!("observation {i}: {}", err.value(py)))
+            })?;
+            chunks.push(reply.chunk.actions.chunks(reply.chunk.action_dim).map(<[f32]>::to_vec).collect::<Vec<_>>());
+            last = Some(reply);
+        }
+        let out = numpy::PyArray3::from_vec3(py, &chunks).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        *self.last.lock().unwrap_or_else(|p| p.into_inner()) = last;
+        Ok(out)
+    }
+
     /// The timing of the last step: `infer_ms` and the GPU regions (`vision_ms`, …).
     #[getter]
     fn timing<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {

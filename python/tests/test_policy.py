@@ -155,3 +155,28 @@ def test_two_threads_on_one_policy_get_their_own_actions(policy):
     for i in range(2):
         for k in range(3):
             np.testing.assert_array_equal(got[i][k], alone[i], err_msg=f"thread {i} call {k}")
+
+
+def test_a_batch_gives_each_observation_its_own_actions(policy):
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    flipped = [np.ascontiguousarray(i[::-1]) for i in images]
+    observations = [
+        {"images": images, "instruction": INSTRUCTION, "state": np.array(STATE), "seed": 1},
+        {"images": flipped, "instruction": "go", "state": np.array(STATE) * 0.5, "seed": 2},
+        {"images": images, "instruction": "", "state": np.zeros(7), "noise": np.ones((8, 7), dtype=np.float32)},
+    ]
+    got = policy.act_batch(observations)
+    assert got.shape == (3, 8, 7) and got.dtype == np.float32
+    for k, o in enumerate(observations):
+        alone = policy.act(o["images"], o["instruction"], state=o["state"], seed=o.get("seed"), noise=o.get("noise"))
+        # Within the engine's f32 bound (models/tests/batch.rs): a row in a batch and alone differ
+        # only in the order of some f32 sums.
+        bound = 2e-5 * float(np.sqrt(np.mean(alone.astype(np.float64) ** 2)))
+        np.testing.assert_allclose(got[k], alone, rtol=0, atol=bound)
+    assert not np.allclose(got[0], got[1])
+    # openpi's infer takes a list too; a bad observation raises naming its index.
+    obs = {"observation/image": images[0], "observation/wrist_image": images[1],
+           "observation/state": np.array(STATE), "prompt": INSTRUCTION}
+    assert policy.infer([obs, obs])["actions"].shape == (2, 8, 7)
+    with pytest.raises(ValueError, match="observation 1: .*state has 3 values"):
+        policy.act_batch([observations[0], {**observations[1], "state": np.zeros(3)}])

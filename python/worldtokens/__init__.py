@@ -27,7 +27,8 @@ class Policy(_Policy):
     `seed` seeds the initial noise of steps that bring none.
 
     `act(images, instruction, state=None, noise=None, seed=None, unnorm_key=None)` returns the (H, A)
-    float32 actions; `timing` holds the last step's `infer_ms` and GPU regions; `metadata` describes
+    float32 actions; `act_batch([{"images": …, "instruction": …, "state": …, "seed": …}, …])` runs
+    several observations as one batched step and returns (B, H, A), each row what `act` gives it; `timing` holds the last step's `infer_ms` and GPU regions; `metadata` describes
     the policy. `infer(obs)` / `reset()` follow openpi's `BasePolicy`, with the keys of openpi's
     LIBERO example unless `image_keys`, `state_key` and `prompt_key` are set on the instance.
     """
@@ -50,20 +51,28 @@ class Policy(_Policy):
     def image_keys(self, keys):
         self.__dict__["_image_keys"] = list(keys)
 
-    def infer(self, obs):
-        """openpi's `BasePolicy.infer`: an observation dict in, `{"actions": (H, A), "policy_timing"}` out."""
+    def _observation(self, obs):
+        """An openpi observation dict as `act_batch`'s keys."""
         missing = [k for k in [*self.image_keys, self.prompt_key] if k not in obs]
         if missing:
             raise KeyError(f"the observation lacks {missing}")
-        images = [np.ascontiguousarray(obs[k], dtype=np.uint8) for k in self.image_keys]
         state = obs.get(self.state_key)
-        actions = self.act(
-            images,
-            str(obs[self.prompt_key]),
-            state=None if state is None else np.asarray(state, dtype=np.float32),
-            noise=obs.get("noise"),
-            unnorm_key=obs.get("unnorm_key"),
-        )
+        return {
+            "images": [np.ascontiguousarray(obs[k], dtype=np.uint8) for k in self.image_keys],
+            "instruction": str(obs[self.prompt_key]),
+            "state": None if state is None else np.asarray(state, dtype=np.float32),
+            "noise": obs.get("noise"),
+            "unnorm_key": obs.get("unnorm_key"),
+        }
+
+    def infer(self, obs):
+        """openpi's `BasePolicy.infer`: an observation dict in, `{"actions": (H, A), "policy_timing"}`
+        out; a list of observation dicts runs as a batch (`act_batch`): actions (B, H, A)."""
+        if isinstance(obs, (list, tuple)):
+            actions = self.act_batch([self._observation(o) for o in obs])
+            return {"actions": actions, "policy_timing": dict(self.timing)}
+        o = self._observation(obs)
+        actions = self.act(o.pop("images"), o.pop("instruction"), **o)
         return {"actions": actions, "policy_timing": dict(self.timing)}
 
     def reset(self):

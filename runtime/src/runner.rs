@@ -32,6 +32,11 @@ enum Job {
         request: Request,
         answer: Box<dyn Answer>,
     },
+    /// Several requests as batches (`Steps::act_batch`), answered together.
+    Batch {
+        requests: Vec<Request>,
+        done: mpsc::Sender<Vec<Result<Reply>>>,
+    },
     /// Compile a geometry ahead of its first request (`Steps::prepare`).
     Prepare {
         view_sizes: Vec<(usize, usize)>,
@@ -68,6 +73,9 @@ impl Runner {
                                 answer.send(reply);
                             }
                             Job::Act { .. } => {}
+                            Job::Batch { requests, done } => {
+                                let _ = done.send(steps.act_batch(&requests));
+                            }
                             Job::Prepare { view_sizes, with_state, done } => {
                                 let _ = done.send(steps.prepare(&view_sizes, with_state));
                             }
@@ -93,6 +101,14 @@ impl Runner {
     /// Queue a request whose answer goes to `answer`, in arrival order with every other.
     pub fn submit_to(&self, request: Request, answer: Box<dyn Answer>) -> Result<()> {
         self.queue.send(Job::Act { request, answer }).map_err(|_| gone())
+    }
+
+    /// Run requests as batches (those of one view geometry in one step, `Steps::act_batch`) and
+    /// wait for every answer, each in its request's place.
+    pub fn act_batch(&self, requests: Vec<Request>) -> Result<Vec<Result<Reply>>> {
+        let (done, rx) = mpsc::channel();
+        self.queue.send(Job::Batch { requests, done }).map_err(|_| gone())?;
+        rx.recv().map_err(|_| gone())
     }
 
     /// Compile the step for views of these sizes (`(width, height)` per camera) now, in the
