@@ -55,6 +55,24 @@ fn images(list: Vec<PyReadonlyArray3<u8>>) -> PyResult<Vec<Rgb8>> {
         .collect()
 }
 
+/// A request from `act`'s arguments (NumPy's arrays as given).
+fn request(
+    images: Vec<PyReadonlyArray3<u8>>,
+    instruction: String,
+    state: Option<PyArrayLike1<f32, AllowTypeChange>>,
+    noise: Option<PyArrayLike2<f32, AllowTypeChange>>,
+    seed: Option<u64>,
+    unnorm_key: Option<String>,
+) -> PyResult<Request> {
+    Ok(Request {
+        state: state.map_or(State::Absent, |s| State::Given(s.as_array().to_vec())),
+        noise: noise.map(|n| Noise { values: n.as_array().iter().copied().collect(), shape: n.shape().to_vec() }),
+        seed,
+        unnorm_key,
+        ..Request::new(self::images(images)?, instruction)
+    })
+}
+
 #[pymethods]
 impl Policy {
     #[new]
@@ -99,13 +117,7 @@ impl Policy {
         seed: Option<u64>,
         unnorm_key: Option<String>,
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let request = Request {
-            state: state.map_or(State::Absent, |s| State::Given(s.as_array().to_vec())),
-            noise: noise.map(|n| Noise { values: n.as_array().iter().copied().collect(), shape: n.shape().to_vec() }),
-            seed,
-            unnorm_key,
-            ..Request::new(self::images(images)?, instruction)
-        };
+        let request = request(images, instruction, state, noise, seed, unnorm_key)?;
         let runner = &self.runner;
         let reply = py.detach(|| runner.act(request)).map_err(runtime)?;
         let out = PyArray2::from_vec2(
@@ -147,14 +159,7 @@ impl Policy {
                 get("seed")?.filter(|v| !v.is_none()).map(|v| v.extract()).transpose().map_err(at)?;
             let unnorm_key: Option<String> =
                 get("unnorm_key")?.filter(|v| !v.is_none()).map(|v| v.extract()).transpose().map_err(at)?;
-            requests.push(Request {
-                state: state.map_or(State::Absent, |s| State::Given(s.as_array().to_vec())),
-                noise: noise
-                    .map(|n| Noise { values: n.as_array().iter().copied().collect(), shape: n.shape().to_vec() }),
-                seed,
-                unnorm_key,
-                ..Request::new(self::images(images).map_err(at)?, instruction)
-            });
+            requests.push(request(images, instruction, state, noise, seed, unnorm_key).map_err(at)?);
         }
         if requests.is_empty() {
             return Err(PyValueError::new_err("act_batch needs at least one observation"));
