@@ -12,7 +12,13 @@
 //! prompt's keys differently. Measured at most 1.5e-6 with the row kernels and 5.4e-6 with the
 //! hardware kernels (the baseline, whose head reads the language model's output directly), short
 //! of the 1e-6 first aimed for; a row that saw another row's tokens, or a padded one, would differ
-//! by the rows' own difference, which the test checks is over 1000 times the bound.
+//! by the rows' own difference, which the test checks is over 1000 times `F32_BOUND` (and 100
+//! times the cooperative bound).
+//!
+//! In the emulated cooperative-matrix configuration the bound is 2e-3, the one `act`'s cooperative
+//! test holds that path to: GEMMs of more than 64 rows (`Tuning::tiled_min_rows`) take the tiled
+//! path, there with f16 operands, and a batch's stacked rows cross that line where one
+//! observation's do not, so the two runs round differently (measured 6.7e-4).
 
 mod common;
 
@@ -22,7 +28,14 @@ use worldtokens_engine::DType;
 use worldtokens_loader::Rgb8;
 use worldtokens_models::policy::{CompileOptions, Observation, Policy};
 
-const BATCH_BOUND: f64 = F32_BOUND;
+/// The bound for this configuration (see above).
+fn bound(config: &str) -> f64 {
+    if config == "cooperative" {
+        2e-3
+    } else {
+        F32_BOUND
+    }
+}
 
 /// The views with every pixel shifted by a pattern of `k`: the same sizes, other images.
 fn other_views(views: &[Rgb8], k: usize) -> Vec<Rgb8> {
@@ -45,6 +58,7 @@ fn every_row_of_a_batch_is_the_observation_run_alone() {
         for dir in [package("batch"), baseline_package("batch-baseline")] {
             let policy = Policy::load(e, &dir, DType::F32).unwrap();
             let arch = format!("{:?} [{}]", policy.config().architecture, config_name(e));
+            let bound = bound(config_name(e));
             let hs = &policy.config().action_head;
             let (chunk, state_dim) = (hs.action_horizon * hs.action_dim, hs.state_dim);
             let (views, sizes) = tiny_a_views();
@@ -70,19 +84,22 @@ fn every_row_of_a_batch_is_the_observation_run_alone() {
             let want: Vec<Vec<f32>> = obs.iter().map(|o| alone.act(e, o).unwrap().normalized).collect();
             for (a, b) in [(0, 1), (1, 2), (0, 2)] {
                 let apart = err_over_rms(&want[a], &want[b]);
-                assert!(apart > 1000.0 * BATCH_BOUND, "{arch}: rows {a} and {b} differ by only {apart:.1e}");
+                assert!(
+                    apart > (1000.0 * F32_BOUND).max(100.0 * bound),
+                    "{arch}: rows {a} and {b} differ by only {apart:.1e}"
+                );
             }
 
             let got = batched.act_batch(e, &obs).unwrap();
             assert_eq!(got.len(), 3);
             for (k, (g, w)) in got.iter().zip(&want).enumerate() {
-                assert_err_over_rms(&format!("{arch} batch row {k}"), &g.normalized, w, BATCH_BOUND);
+                assert_err_over_rms(&format!("{arch} batch row {k}"), &g.normalized, w, bound);
             }
             // Fewer observations than compiled: the same graph, the last one repeated and dropped.
             let two = batched.act_batch(e, &obs[1..]).unwrap();
             assert_eq!(two.len(), 2);
             for (k, g) in two.iter().enumerate() {
-                assert_err_over_rms(&format!("{arch} batch of 2, row {k}"), &g.normalized, &want[k + 1], BATCH_BOUND);
+                assert_err_over_rms(&format!("{arch} batch of 2, row {k}"), &g.normalized, &want[k + 1], bound);
             }
             // A bad observation is refused by its index, and the step stays usable.
             let short = [0.5f32; 1];
@@ -96,7 +113,7 @@ fn every_row_of_a_batch_is_the_observation_run_alone() {
             let err = batched.act_batch(e, &[obs[0], obs[1], obs[2], obs[0]]).err().unwrap().to_string();
             assert!(err.contains("4 observations given") && err.contains("1 to 3"), "{arch}: {err}");
             let again = batched.act_batch(e, &obs[..1]).unwrap();
-            assert_err_over_rms(&format!("{arch} after an error"), &again[0].normalized, &want[0], BATCH_BOUND);
+            assert_err_over_rms(&format!("{arch} after an error"), &again[0].normalized, &want[0], bound);
             // A batch of 1 is `act`, and capture stays a batch-1 feature.
             let msg = policy.compile(e, &CompileOptions { batch: 2, capture: true, ..base.clone() }).err().unwrap();
             assert!(msg.to_string().contains("batch 1"), "{msg}");
