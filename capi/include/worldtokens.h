@@ -263,6 +263,26 @@ enum wt_status wt_policy_act(struct wt_policy *policy,
                              size_t capacity,
                              struct wt_error **error);
 
+// Run `count` steps at once: those of one view geometry (view sizes, a state or not) as one
+// batched step, every weight read once for all of them; each step's chunk is the one it gets
+// alone, to within f32 rounding. Step i's chunk goes to `actions + i × H × A`; `capacity` must
+// hold `count × H × A` floats. `statuses` (NULL, or `count` entries) receives each step's status;
+// a failed step's actions are not written and never fail the others. Returns `WT_OK` when every
+// step succeeded, else the first failed step's status, with its message (naming the step) in
+// `*error`.
+//
+// # Safety
+// `policy` is NULL or an open handle; `steps` is NULL or points to `count` steps, each valid as
+// for `wt_policy_act`; `actions` is NULL or holds `capacity` floats; `statuses` is NULL or holds
+// `count` entries; `error` is NULL or writable.
+enum wt_status wt_policy_act_batch(struct wt_policy *policy,
+                                   const struct wt_step *steps,
+                                   size_t count,
+                                   float *actions,
+                                   size_t capacity,
+                                   enum wt_status *statuses,
+                                   struct wt_error **error);
+
 // A timing of the last step that finished on this handle, in milliseconds, by the names Python's
 // `Policy.timing` uses: "infer_ms" (the whole step, a first compile included) and, where the
 // adapter has timestamps, "vision_ms", "text_ms", "adapter_ms" (world_tokens) and "head_ms".

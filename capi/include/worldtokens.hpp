@@ -157,6 +157,12 @@ public:
 
   // One step into a caller's buffer of at least action_horizon × action_dim floats.
   void act(const step &s, span<float> actions) {
+    wt_step c = to_c(s);
+    wt_error *e = nullptr;
+    detail::check(wt_policy_act(handle_, &c, actions.data(), actions.size(), &e), e);
+  }
+  // The C form of a step (borrowing its spans and strings).
+  static wt_step to_c(const step &s) {
     wt_step c = {};
     c.views = s.views.data();
     c.view_count = s.views.size();
@@ -169,14 +175,25 @@ public:
     c.has_seed = s.seed.has_value();
     c.seed = s.seed.value_or(0);
     c.unnorm_key = detail::c_str_or_null(s.unnorm_key);
-    wt_error *e = nullptr;
-    detail::check(wt_policy_act(handle_, &c, actions.data(), actions.size(), &e), e);
+    return c;
   }
   // One step into a new vector (action_horizon × action_dim floats, row by row).
   std::vector<float> act(const step &s) {
     wt_info i = info();
     std::vector<float> actions(i.action_horizon * i.action_dim);
     act(s, actions);
+    return actions;
+  }
+  // Several steps at once (wt_policy_act_batch): those of one view geometry as one batched
+  // step. Returns their chunks one after another (count × H × A floats); throws the first failed
+  // step's error.
+  std::vector<float> act_batch(const std::vector<step> &steps) {
+    std::vector<wt_step> c(steps.size());
+    for (std::size_t i = 0; i < steps.size(); i++) c[i] = to_c(steps[i]);
+    wt_info i = info();
+    std::vector<float> actions(steps.size() * i.action_horizon * i.action_dim);
+    wt_error *e = nullptr;
+    detail::check(wt_policy_act_batch(handle_, c.data(), c.size(), actions.data(), actions.size(), nullptr, &e), e);
     return actions;
   }
   // A timing of the last step by name ("infer_ms", "vision_ms", …), or nullopt when unavailable.

@@ -26,7 +26,7 @@ pub use policy::{
     wt_info, wt_open_options, wt_policy, wt_policy_adapter, wt_policy_architecture, wt_policy_camera, wt_policy_close,
     wt_policy_dataset, wt_policy_info, wt_policy_open, wt_policy_prepare, wt_view_size,
 };
-pub use step::{wt_policy_act, wt_policy_timing, wt_step, wt_view};
+pub use step::{wt_policy_act, wt_policy_act_batch, wt_policy_timing, wt_step, wt_view};
 
 /// The version of this ABI. A program compares `wt_abi_version()` with the macro it was compiled
 /// against; any change to a function's signature or a struct's layout increments it.

@@ -83,11 +83,101 @@ pub unsafe extern "C" fn wt_policy_act(
         let reply = p.runner.act(request)?;
         let out = unsafe { std::slice::from_raw_parts_mut(actions, floats) };
         out.copy_from_slice(&reply.chunk.actions);
-        // The names Python's `timing` uses.
-        let mut timing = vec![(c_string("infer_ms"), reply.infer_ms)];
-        timing.extend(reply.chunk.gpu_ms.iter().map(|(name, ms)| (c_string(&format!("{name}_ms")), *ms)));
-        *p.last_timing.lock().unwrap_or_else(|e| e.into_inner()) = Some(timing);
+        record_timing(p, &reply);
         Ok(())
+    })
+}
+
+/// The reply's timings as the handle's last, by the names Python's `timing` uses.
+fn record_timing(p: &wt_policy, reply: &worldtokens_runtime::Reply) {
+    let mut timing = vec![(c_string("infer_ms"), reply.infer_ms)];
+    timing.extend(reply.chunk.gpu_ms.iter().map(|(name, ms)| (c_string(&format!("{name}_ms")), *ms)));
+    *p.last_timing.lock().unwrap_or_else(|e| e.into_inner()) = Some(timing);
+}
+
+/// Run `count` steps at once: those of one view geometry (view sizes, a state or not) as one
+/// batched step, every weight read once for all of them; each step's chunk is the one it gets
+/// alone, to within f32 rounding. Step i's chunk goes to `actions + i × H × A`; `capacity` must
+/// hold `count × H × A` floats. `statuses` (NULL, or `count` entries) receives each step's status;
+/// a failed step's actions are not written and never fail the others. Returns `WT_OK` when every
+/// step succeeded, else the first failed step's status, with its message (naming the step) in
+/// `*error`.
+///
+/// # Safety
+/// `policy` is NULL or an open handle; `steps` is NULL or points to `count` steps, each valid as
+/// for `wt_policy_act`; `actions` is NULL or holds `capacity` floats; `statuses` is NULL or holds
+/// `count` entries; `error` is NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn wt_policy_act_batch(
+    policy: *mut wt_policy,
+    steps: *const wt_step,
+    count: usize,
+    actions: *mut f32,
+    capacity: usize,
+    statuses: *mut wt_status,
+    error: *mut *mut wt_error,
+) -> wt_status {
+    guard(error, || {
+        let p = unsafe { required(policy.cast_const(), "policy") }?;
+        let steps = unsafe { slice(steps, count, "steps") }?;
+        if steps.is_empty() {
+            return Err(Failure::argument("count is 0; give at least one step"));
+        }
+        let m = &p.runner.metadata;
+        let floats = m.action_horizon * m.action_dim;
+        if actions.is_null() {
+            return Err(Failure::null("actions (the output buffer)"));
+        }
+        let needed = floats.checked_mul(steps.len()).ok_or_else(|| {
+            Failure::argument(format!("{} steps of {floats} floats each overflow a buffer", steps.len()))
+        })?;
+        if capacity < needed {
+            return Err(Failure::new(
+                wt_status::WT_ERROR_BUFFER_TOO_SMALL,
+                format!(
+                    "the actions buffer holds {capacity} floats; {} chunks of {} × {} need {needed}",
+                    steps.len(),
+                    m.action_horizon,
+                    m.action_dim
+                ),
+            ));
+        }
+        // Each step's own problem stays its own: the well-formed steps run together.
+        let mut failures: Vec<Option<Failure>> = Vec::with_capacity(steps.len());
+        let mut requests = Vec::new();
+        for s in steps {
+            match unsafe { request(s, m.action_horizon, m.action_dim) } {
+                Ok(r) => {
+                    requests.push(r);
+                    failures.push(None);
+                }
+                Err(f) => failures.push(Some(f)),
+            }
+        }
+        let mut answers = p.runner.act_batch(requests)?.into_iter();
+        let out = unsafe { std::slice::from_raw_parts_mut(actions, needed) };
+        for (i, failure) in failures.iter_mut().enumerate() {
+            if failure.is_some() {
+                continue;
+            }
+            match answers.next().expect("one answer per request") {
+                Ok(reply) => {
+                    out[i * floats..(i + 1) * floats].copy_from_slice(&reply.chunk.actions);
+                    record_timing(p, &reply);
+                }
+                Err(e) => *failure = Some(Failure::from(e)),
+            }
+        }
+        if !statuses.is_null() {
+            let st = unsafe { std::slice::from_raw_parts_mut(statuses, steps.len()) };
+            for (s, f) in st.iter_mut().zip(&failures) {
+                *s = f.as_ref().map_or(wt_status::WT_OK, |f| f.status);
+            }
+        }
+        match failures.into_iter().enumerate().find_map(|(i, f)| f.map(|f| (i, f))) {
+            None => Ok(()),
+            Some((i, f)) => Err(Failure::new(f.status, format!("step {i}: {}", f.message))),
+        }
     })
 }
 

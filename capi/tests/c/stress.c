@@ -6,7 +6,9 @@
  * 1. open and close the policy OPENS times;
  * 2. two threads step two handles, and two more threads step one shared handle, each with the
  *    same seeds: every chunk must equal the single-threaded one of its seed;
- * 3. every error path: its status, a message, and an output buffer left untouched.
+ * 3. a batch (wt_policy_act_batch): each row within the f32 bound of its seed's chunk alone, and
+ *    a bad row failing alone;
+ * 4. every error path: its status, a message, and an output buffer left untouched.
  * Exits 0 when all hold; prints what failed otherwise. */
 #include <worldtokens.h>
 
@@ -291,7 +293,42 @@ int main(int argc, char **argv) {
   wt_policy_close(b);
   printf("four threads stepped three handles\n");
 
-  /* 3. Error paths. */
+  /* 3. A batch: every row is its seed's chunk alone, to within the engine's f32 bound (2e-5 of the
+   * chunk's RMS: the stacked rows may change the order of some f32 sums). */
+  wt_step batch[STEPS + 1];
+  for (int k = 0; k < STEPS; k++) batch[k] = step_for((uint64_t)k);
+  float rows[STEPS + 1][FLOATS];
+  wt_status statuses[STEPS + 1];
+  CHECK(wt_policy_act_batch(p, batch, STEPS, &rows[0][0], STEPS * FLOATS, statuses, NULL) == WT_OK, "batch of %d", STEPS);
+  for (int k = 0; k < STEPS; k++) {
+    double rms = 0, worst = 0;
+    for (int i = 0; i < FLOATS; i++) rms += (double)want[k][i] * want[k][i];
+    rms = sqrt(rms / FLOATS);
+    for (int i = 0; i < FLOATS; i++) worst = fmax(worst, fabs((double)rows[k][i] - want[k][i]));
+    CHECK(statuses[k] == WT_OK && worst <= 2e-5 * rms, "batch row %d: %g from its chunk alone (rms %g)", k, worst, rms);
+  }
+  /* A bad row fails alone, with its own status; the others are still written. */
+  batch[STEPS] = step_for(0);
+  batch[STEPS].state_len = 6;
+  for (int k = 0; k <= STEPS; k++)
+    for (int i = 0; i < FLOATS; i++) rows[k][i] = NAN;
+  wt_error *be = NULL;
+  wt_status bs = wt_policy_act_batch(p, batch, STEPS + 1, &rows[0][0], (STEPS + 1) * FLOATS, statuses, &be);
+  CHECK(bs == WT_ERROR_INPUT && statuses[STEPS] == WT_ERROR_INPUT && strstr(wt_error_message(be), "step 3:") != NULL,
+        "batch with a bad row: %d, %s", (int)bs, wt_error_message(be));
+  wt_error_free(be);
+  CHECK(isnan(rows[STEPS][0]) && !isnan(rows[0][0]) && statuses[0] == WT_OK, "the bad row alone fails");
+  be = NULL;
+  bs = wt_policy_act_batch(p, batch, STEPS, &rows[0][0], STEPS * FLOATS - 1, NULL, &be);
+  CHECK(bs == WT_ERROR_BUFFER_TOO_SMALL, "batch into a short buffer: %d (%s)", (int)bs, wt_error_message(be));
+  wt_error_free(be);
+  be = NULL;
+  bs = wt_policy_act_batch(p, batch, 0, &rows[0][0], STEPS * FLOATS, NULL, &be);
+  CHECK(bs == WT_ERROR_ARGUMENT, "a batch of 0: %d (%s)", (int)bs, wt_error_message(be));
+  wt_error_free(be);
+  printf("a batch of %d matched its rows alone\n", STEPS);
+
+  /* 4. Error paths. */
   error_paths(p);
   wt_policy_close(p);
   for (int i = 0; i < 2; i++) wt_image_free(images[i]);
