@@ -13,8 +13,8 @@
 
 use crate::error::{ModelError, Result};
 use crate::layers::{
-    AdaLayerNorm, AttentionScratch, Heads, Input, Keys, LayerNorm, Linear, Live, Load, Manifest, Mlp, Mode,
-    ModulationOrder, MultiHeadAttention, Stack, WeightSpec, Weights,
+    AdaLayerNorm, AttentionScratch, BatchRanges, Heads, Input, Keys, LayerNorm, Linear, Live, Load, Manifest, Mlp,
+    Mode, ModulationOrder, MultiHeadAttention, Stack, WeightSpec, Weights,
 };
 use std::sync::Arc;
 use worldtokens_engine::kernels::{self, Activation, Epilogue, FiniteFlag, Mask, Sinusoid};
@@ -483,22 +483,11 @@ impl ActionExpert {
             }
         }
         pre.finish()?.run()?;
-        // Batch 1 keeps the masks it always had; a batch keeps each sequence to itself.
-        let per_observation = encoder.rows() / opts.batch;
-        let (self_ranges, cross_ranges) = match opts.batch {
-            1 => (None, None),
-            b => (
-                Some(Mask::segments(&vec![s.t; b])),
-                Some(
-                    (0..b)
-                        .flat_map(|i| std::iter::repeat_n((i * per_observation, (i + 1) * per_observation), s.t))
-                        .collect::<Vec<_>>(),
-                ),
-            ),
-        };
+        // Each sequence attends to itself and to its own observation's encoder rows.
+        let ranges = BatchRanges::new(opts.batch, s.t, encoder.rows() / opts.batch);
         let masks = Masks {
-            self_attention: Mask { ranges: self_ranges.as_deref(), ..Mask::default() },
-            cross: Mask { key_mask: opts.encoder_mask, ranges: cross_ranges.as_deref(), ..Mask::default() },
+            self_attention: Mask { ranges: ranges.self_attention.as_deref(), ..Mask::default() },
+            cross: Mask { key_mask: opts.encoder_mask, ranges: ranges.cross.as_deref(), ..Mask::default() },
         };
 
         rec.region("head");

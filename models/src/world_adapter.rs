@@ -4,8 +4,8 @@
 
 use crate::error::{ModelError, Result};
 use crate::layers::{
-    AttentionScratch, Heads, Input, Keys, LayerNorm, Live, Load, Manifest, Mlp, Mode, MultiHeadAttention, Stack,
-    WeightSpec, Weights,
+    AttentionScratch, BatchRanges, Heads, Input, Keys, LayerNorm, Live, Load, Manifest, Mlp, Mode, MultiHeadAttention,
+    Stack, WeightSpec, Weights,
 };
 use std::sync::Arc;
 use worldtokens_engine::kernels::{self, Activation, Batch, Epilogue, FiniteFlag, Mask};
@@ -217,22 +217,11 @@ impl WorldAdapter {
         let k = self.cfg.num_queries;
         let s = Scratch::new(e, &self.cfg, context.rows(), batch)?;
         let world_tokens = e.zeros("adapter.world_tokens", &[batch * k, self.cfg.hidden_size])?;
-        // Batch 1 keeps the masks it always had; a batch keeps each observation to itself.
-        let per_observation = context.rows() / batch;
-        let (cross_ranges, self_ranges) = match batch {
-            1 => (None, None),
-            b => (
-                Some(
-                    (0..b)
-                        .flat_map(|i| std::iter::repeat_n((i * per_observation, (i + 1) * per_observation), k))
-                        .collect::<Vec<_>>(),
-                ),
-                Some(Mask::segments(&vec![k; b])),
-            ),
-        };
+        // Each observation's queries attend to each other and to its own context rows.
+        let ranges = BatchRanges::new(batch, k, context.rows() / batch);
         let masks = Masks {
-            cross: Mask { key_mask, ranges: cross_ranges.as_deref(), ..Mask::default() },
-            self_attention: Mask { ranges: self_ranges.as_deref(), ..Mask::default() },
+            cross: Mask { key_mask, ranges: ranges.cross.as_deref(), ..Mask::default() },
+            self_attention: Mask { ranges: ranges.self_attention.as_deref(), ..Mask::default() },
         };
         rec.region("adapter");
         for b in 0..batch {

@@ -44,6 +44,25 @@ impl Heads {
     }
 }
 
+/// The key ranges that keep a batch's observations apart in attention: `batch` blocks of
+/// `queries` query rows, block i seeing only its own `queries` rows in self-attention and only its
+/// own `keys` rows of the context in cross-attention. `None` for a batch of one, whose masks need
+/// no ranges (so its graph is the one an unbatched step records).
+pub struct BatchRanges {
+    pub self_attention: Option<Vec<(usize, usize)>>,
+    pub cross: Option<Vec<(usize, usize)>>,
+}
+
+impl BatchRanges {
+    pub fn new(batch: usize, queries: usize, keys: usize) -> BatchRanges {
+        if batch <= 1 {
+            return BatchRanges { self_attention: None, cross: None };
+        }
+        let cross = (0..batch).flat_map(|i| std::iter::repeat_n((i * keys, (i + 1) * keys), queries)).collect();
+        BatchRanges { self_attention: Some(Mask::segments(&vec![queries; batch])), cross: Some(cross) }
+    }
+}
+
 /// Where the keys and values come from.
 pub enum Keys<'a> {
     /// Projected from the queries' own (normed) input, with the queries (q | k | v in one GEMM).

@@ -8,7 +8,7 @@ mod mlp;
 mod norm;
 pub mod weights;
 
-pub use attention::{AttentionScratch, Heads, Keys, MultiHeadAttention};
+pub use attention::{AttentionScratch, BatchRanges, Heads, Keys, MultiHeadAttention};
 pub use linear::{Input, Linear, Stack};
 pub use mlp::{Mlp, SwiGlu};
 pub use norm::{AdaLayerNorm, LayerNorm, ModulationOrder, RmsNorm};
