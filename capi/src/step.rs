@@ -4,7 +4,7 @@ use crate::boundary::{c_string, guard, optional_text, required, slice, text, wt_
 use crate::policy::wt_policy;
 use std::ffi::c_char;
 use worldtokens_loader::{limits, Rgb8};
-use worldtokens_runtime::{Noise, Request, State};
+use worldtokens_runtime::{Metadata, Noise, Request, State};
 
 /// One camera view: 8-bit RGB pixels, row by row, `row_stride` bytes from one row's start to the
 /// next (at least 3 × width; more when rows are padded).
@@ -66,19 +66,7 @@ pub unsafe extern "C" fn wt_policy_act(
         let p = unsafe { required(policy.cast_const(), "policy") }?;
         let s = unsafe { required(step, "step") }?;
         let m = &p.runner.metadata;
-        let floats = m.action_horizon * m.action_dim;
-        if actions.is_null() {
-            return Err(Failure::null("actions (the output buffer)"));
-        }
-        if capacity < floats {
-            return Err(Failure::new(
-                wt_status::WT_ERROR_BUFFER_TOO_SMALL,
-                format!(
-                    "the actions buffer holds {capacity} floats; the chunk is {} × {} = {floats}",
-                    m.action_horizon, m.action_dim
-                ),
-            ));
-        }
+        let floats = output_floats(m, actions, capacity, 1)?;
         let request = unsafe { request(s, m.action_horizon, m.action_dim) }?;
         let reply = p.runner.act(request)?;
         let out = unsafe { std::slice::from_raw_parts_mut(actions, floats) };
@@ -86,6 +74,28 @@ pub unsafe extern "C" fn wt_policy_act(
         record_timing(p, &reply);
         Ok(())
     })
+}
+
+/// The floats `chunks` chunks take, checked against the caller's buffer before anything runs.
+fn output_floats(m: &Metadata, actions: *mut f32, capacity: usize, chunks: usize) -> Result<usize, Failure> {
+    if actions.is_null() {
+        return Err(Failure::null("actions (the output buffer)"));
+    }
+    let (h, a) = (m.action_horizon, m.action_dim);
+    let needed = (h * a)
+        .checked_mul(chunks)
+        .ok_or_else(|| Failure::argument(format!("{chunks} chunks of {h} × {a} floats overflow a buffer")))?;
+    if capacity < needed {
+        let what = match chunks {
+            1 => format!("the chunk is {h} × {a} = {needed}"),
+            n => format!("{n} chunks of {h} × {a} need {needed}"),
+        };
+        return Err(Failure::new(
+            wt_status::WT_ERROR_BUFFER_TOO_SMALL,
+            format!("the actions buffer holds {capacity} floats; {what}"),
+        ));
+    }
+    Ok(needed)
 }
 
 /// The reply's timings as the handle's last, by the names Python's `timing` uses.
@@ -125,23 +135,7 @@ pub unsafe extern "C" fn wt_policy_act_batch(
         }
         let m = &p.runner.metadata;
         let floats = m.action_horizon * m.action_dim;
-        if actions.is_null() {
-            return Err(Failure::null("actions (the output buffer)"));
-        }
-        let needed = floats.checked_mul(steps.len()).ok_or_else(|| {
-            Failure::argument(format!("{} steps of {floats} floats each overflow a buffer", steps.len()))
-        })?;
-        if capacity < needed {
-            return Err(Failure::new(
-                wt_status::WT_ERROR_BUFFER_TOO_SMALL,
-                format!(
-                    "the actions buffer holds {capacity} floats; {} chunks of {} × {} need {needed}",
-                    steps.len(),
-                    m.action_horizon,
-                    m.action_dim
-                ),
-            ));
-        }
+        let needed = output_floats(m, actions, capacity, steps.len())?;
         // Each step's own problem stays its own: the well-formed steps run together.
         let mut failures: Vec<Option<Failure>> = Vec::with_capacity(steps.len());
         let mut requests = Vec::new();
