@@ -1,6 +1,7 @@
 //! `worldtokens serve` through the real binary on the tiny preset: the real `openpi-client` (from
 //! PyPI) gets the metadata, the same actions as `worldtokens act`, its RuntimeError on a bad
-//! request, and two clients run at once; pings are answered while a step runs; starVLA's envelope
+//! request, and two clients run at once; clients batched by `--max-batch` get what they get
+//! alone; pings are answered while a step runs; starVLA's envelope
 //! (infer, ping, per-request unnorm_key, errors inside the reply); `GET /healthz`; a clean stop on
 //! SIGINT whatever the clients do. Hostile clients and the limits: hostile.rs.
 
@@ -100,6 +101,57 @@ fn the_real_openpi_client_gets_metadata_the_act_actions_errors_and_concurrency()
         assert!(Instant::now() < until, "no log line of the client that left: {:?}", server.log.lock().unwrap());
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+#[test]
+fn openpi_clients_batched_by_serve_get_what_they_get_alone() {
+    let py = python();
+    // A long window, so the six clients' first requests surely meet; the batch closes when full.
+    let batched = serve(&["--max-batch", "8", "--batch-window-ms", "3000"]);
+    let alone = serve(&[]);
+    let dir = std::env::temp_dir().join(format!("wt-serve-batch-views-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut args = vec![batched.port.to_string(), alone.port.to_string()];
+    for (i, (data, h, w)) in views().into_iter().enumerate() {
+        let f = dir.join(format!("view{i}.rgb"));
+        std::fs::write(&f, data).unwrap();
+        args.extend([f.display().to_string(), h.to_string(), w.to_string()]);
+    }
+    args.push(STATE.into());
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/serve_batch_client.py");
+    let out = Command::new(&py).arg(&script).args(&args).output().unwrap();
+    assert!(out.status.success(), "client: {}", String::from_utf8_lossy(&out.stderr));
+    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(got["metadata"]["max_batch"], 8);
+    let as_f32 = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32))
+            .collect()
+    };
+    let mut largest = 0;
+    for client in 0..6 {
+        let replies = got["batched"][client].as_array().unwrap();
+        assert_eq!(replies.len(), 2, "client {client}: {replies:?}");
+        for (step, reply) in replies.iter().enumerate() {
+            if (client, step) == (5, 1) {
+                let err = reply["error"].as_str().expect("the over-long instruction failed");
+                assert!(err.contains("instruction needs"), "the error is the request's own: {err}");
+                continue;
+            }
+            let batch = reply["server_timing"]["batch"].as_u64().unwrap();
+            largest = largest.max(batch);
+            // A batch's rows run the same kernels on more rows, which can reorder a reduction:
+            // the model tests' bound (2e-5 of the chunk's RMS, models/tests/common).
+            let (g, w) = (as_f32(&reply["actions"]), as_f32(&got["alone"][client][step]));
+            assert_eq!(g.len(), w.len());
+            let rms = (w.iter().map(|x| (x * x) as f64).sum::<f64>() / w.len() as f64).sqrt();
+            let err = g.iter().zip(&w).map(|(a, b)| (a - b).abs() as f64).fold(0.0, f64::max);
+            assert!(err <= 2e-5 * rms, "client {client} step {step} (batch {batch}): {err} against RMS {rms}");
+        }
+    }
+    assert!(largest >= 4, "the clients' requests of one geometry ran together (largest batch {largest})");
 }
 
 #[test]

@@ -8,13 +8,16 @@ use crate::metadata::{statistics_text, Metadata};
 use crate::request::{Request, State};
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use worldtokens_engine::{DeviceOptions, Engine};
+use worldtokens_loader::limits::MAX_BATCH;
 use worldtokens_loader::{ActionStatistics, Package};
+use worldtokens_models::ModelError;
 use worldtokens_models::policy::{seeded_noise, ActionChunk, CompileOptions, CompiledPolicy, Observation, Policy};
 
-/// Compiled steps kept at once.
-const MAX_COMPILED: usize = 4;
+/// Compiled steps kept at once: a geometry served at batches up to 8 holds four (1, 2, 4, 8),
+/// and a second geometry must not evict them step by step.
+const MAX_COMPILED: usize = 8;
 
 /// How to open a [`Session`].
 #[derive(Clone, Debug)]
@@ -28,12 +31,43 @@ pub struct Options {
     pub seed: u64,
     /// Longest instruction, in tokens, a compiled step accepts.
     pub max_instruction_tokens: usize,
+    /// How requests share a step.
+    pub batching: Batching,
 }
 
 impl Options {
-    /// A model on these device options: bf16 unless the file says otherwise, seed 0, 64 tokens.
+    /// A model on these device options: bf16 unless the file says otherwise, seed 0, 64 tokens,
+    /// batches as callers give them (`Batching::default`).
     pub fn new(device: DeviceOptions, model: PathBuf) -> Options {
-        Options { device, model, dtype: None, seed: 0, max_instruction_tokens: 64 }
+        Options { device, model, dtype: None, seed: 0, max_instruction_tokens: 64, batching: Batching::default() }
+    }
+}
+
+/// How requests share a control step.
+#[derive(Clone, Debug)]
+pub struct Batching {
+    /// The most requests one step runs; a larger group (`Steps::act_batch`) runs as several.
+    pub max_batch: usize,
+    /// Whether requests queued one by one (`Runner::submit_to`) run together: `Some(window)`
+    /// gathers up to `max_batch` of them, the first waiting at most `window` from its arrival for
+    /// the others (requests that queued while the device was busy never wait more). `None` runs
+    /// each alone, in arrival order.
+    pub coalesce: Option<Duration>,
+}
+
+impl Default for Batching {
+    /// Batches exactly as callers give them, up to the engine's limit; single requests alone.
+    fn default() -> Batching {
+        Batching { max_batch: MAX_BATCH, coalesce: None }
+    }
+}
+
+impl Batching {
+    /// The batch a step is compiled for to run `n` requests: the next power of two (within
+    /// `max_batch`), so a server whose batches vary from 1 to 8 compiles four steps, not eight.
+    /// The spare rows repeat the last request and are dropped; rows never see each other.
+    pub fn compiled_size(&self, n: usize) -> usize {
+        n.next_power_of_two().min(self.max_batch).max(n)
     }
 }
 
@@ -44,6 +78,7 @@ pub struct Session {
     pub metadata: Metadata,
     seed: u64,
     max_instruction_tokens: usize,
+    pub batching: Batching,
 }
 
 /// A request's action chunk and how long it took.
@@ -54,18 +89,31 @@ pub struct Reply {
     pub chunk: ActionChunk,
     /// The whole request (compiling a new geometry included); the step alone is `chunk.total_ms`.
     pub infer_ms: f64,
+    /// How many requests ran in the request's step (itself included).
+    pub batch: usize,
 }
 
 impl Session {
     /// Open the engine and load the package (its notes go to stderr).
     pub fn open(opts: &Options) -> Result<Session> {
+        let most = opts.batching.max_batch;
+        if !(1..=MAX_BATCH).contains(&most) {
+            return Err(Error::Model(ModelError::Input(format!("the largest batch is {most}; it must be 1 to {MAX_BATCH}"))));
+        }
         let engine = Engine::new(&opts.device)?;
         let package = Package::open(&opts.model)?;
         package.notes.iter().for_each(|n| eprintln!("note: {n}"));
         let dtype = Policy::runtime_dtype(&package, opts.dtype.as_deref())?;
         let metadata = Metadata::of(&package, engine.gpu.describe(), opts.max_instruction_tokens);
         let policy = Policy::from_package(&engine, package, dtype)?;
-        Ok(Session { engine, policy, metadata, seed: opts.seed, max_instruction_tokens: opts.max_instruction_tokens })
+        Ok(Session {
+            engine,
+            policy,
+            metadata,
+            seed: opts.seed,
+            max_instruction_tokens: opts.max_instruction_tokens,
+            batching: opts.batching.clone(),
+        })
     }
 }
 
@@ -110,9 +158,9 @@ impl<'s> Steps<'s> {
         Ok(replies.remove(0))
     }
 
-    /// Several requests at once: those of one geometry (view sizes, state or not) run together as
-    /// one step of a step compiled for their number, the others apart; each answer in its
-    /// request's place. A request that does not fit the policy gets its own error and never fails
+    /// Several requests at once: those of one geometry (view sizes, state or not) run together,
+    /// up to `Batching::max_batch` per step, on a step compiled for their number rounded up
+    /// (`Batching::compiled_size`), the others apart; each answer in its request's place. A request that does not fit the policy gets its own error and never fails
     /// the others: when a batch is refused, its requests run one by one, so each gets its own
     /// answer.
     pub fn act_batch(&mut self, reqs: &[Request]) -> Vec<Result<Reply>> {
@@ -131,10 +179,11 @@ impl<'s> Steps<'s> {
                 None => groups.push((key, vec![i])),
             }
         }
-        for rows in groups.iter().flat_map(|(_, rows)| rows.chunks(worldtokens_loader::limits::MAX_BATCH)) {
+        let most = self.session.batching.max_batch;
+        for rows in groups.iter().flat_map(|(_, rows)| rows.chunks(most)) {
             let batch: Vec<&Request> = rows.iter().map(|&i| &reqs[i]).collect();
-            let together =
-                self.compiled_for_request(batch[0], batch.len()).and_then(|index| self.run(index, &batch, t0));
+            let size = self.session.batching.compiled_size(batch.len());
+            let together = self.compiled_for_request(batch[0], size).and_then(|index| self.run(index, &batch, t0));
             match together {
                 Ok(replies) => rows.iter().zip(replies).for_each(|(&i, r)| answers[i] = Some(Ok(r))),
                 Err(_) if rows.len() > 1 => {
@@ -180,7 +229,7 @@ impl<'s> Steps<'s> {
                 chunk.actions = chunk.normalized.clone();
                 self.statistics(key)?.unnormalize(s.policy.config().normalization_mode, &mut chunk.actions);
             }
-            replies.push(Reply { chunk, infer_ms: t0.elapsed().as_secs_f64() * 1e3 });
+            replies.push(Reply { chunk, infer_ms: t0.elapsed().as_secs_f64() * 1e3, batch: reqs.len() });
         }
         Ok(replies)
     }

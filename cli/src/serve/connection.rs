@@ -20,7 +20,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::{mpsc, watch};
 use tokio::time::timeout;
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
@@ -353,8 +353,8 @@ impl<'a> Connection<'a> {
         }
     }
 
-    /// A starVLA batch, one step per example (in order; batching the device steps is the next
-    /// step). Returns the actions (B, T, D), the views and the device time in all.
+    /// A starVLA batch, its examples run together (in steps of up to `--max-batch`). Returns the
+    /// actions (B, T, D), the views and the longest request time of the examples.
     #[allow(clippy::type_complexity)]
     async fn infer(
         &mut self,
@@ -364,52 +364,90 @@ impl<'a> Connection<'a> {
     ) -> Result<(Vec<f32>, Vec<usize>, Vec<[usize; 2]>, f64), (Failure, Vec<[usize; 2]>)> {
         let n = examples.len();
         let views: Vec<[usize; 2]> = examples.iter().flat_map(views).collect();
-        let (mut all, mut ms) = (Vec::new(), 0.0);
-        let (mut h, mut a) = (0, 0);
-        for (i, req) in examples.into_iter().enumerate() {
-            let r = self.step(ws, req, waiting).await.map_err(|f| {
-                let f = match f {
-                    Failure::Request(o, e) if n > 1 => Failure::Request(o, format!("examples[{i}]: {e}")),
-                    f => f,
-                };
-                (f, views.clone())
-            })?;
-            (h, a) = (r.chunk.horizon, r.chunk.action_dim);
-            ms += r.infer_ms;
-            all.extend(r.chunk.actions);
-        }
+        let replies = self.steps(ws, examples, waiting).await.map_err(|(i, f)| {
+            let f = match f {
+                Failure::Request(o, e) if n > 1 => Failure::Request(o, format!("examples[{i}]: {e}")),
+                f => f,
+            };
+            (f, views.clone())
+        })?;
+        let (h, a) = (replies[0].chunk.horizon, replies[0].chunk.action_dim);
+        let ms = replies.iter().map(|r| r.infer_ms).fold(0.0, f64::max);
+        let all = replies.into_iter().flat_map(|r| r.chunk.actions).collect();
         Ok((all, vec![n, h, a], views, ms))
     }
 
-    /// Run one request on the device thread; meanwhile read on (pings), keep the first message
-    /// that arrives, and notice a client that leaves or a server that stops.
+    /// Run one request on the device thread (with whatever other connections' requests it is
+    /// batched with); meanwhile read on (pings), keep the first message that arrives, and notice a
+    /// client that leaves or a server that stops.
     async fn step(&mut self, ws: &mut Ws, req: Request, waiting: &mut Waiting) -> Result<Reply, Failure> {
+        let mut replies = self.steps(ws, vec![req], waiting).await.map_err(|(_, f)| f)?;
+        Ok(replies.remove(0))
+    }
+
+    /// Run requests on the device thread as one batch (a single one is batched with other
+    /// connections' under `--max-batch`), reading on meanwhile as `step` does. An error names
+    /// the request's index.
+    async fn steps(
+        &mut self,
+        ws: &mut Ws,
+        reqs: Vec<Request>,
+        waiting: &mut Waiting,
+    ) -> Result<Vec<Reply>, (usize, Failure)> {
         // Checked here too, so a request the policy cannot take never waits for the device.
-        req.check(&self.s.runner.metadata).map_err(|e| Failure::Request(Outcome::Invalid, keyed(e, &self.s.keys)))?;
-        let (tx, mut rx) = oneshot::channel();
-        let waiter = Waiter { tx: Some(tx), metrics: self.s.metrics.clone() };
-        self.s.metrics.queue(1);
-        self.s.runner.submit_to(req, Box::new(waiter)).map_err(|e| Failure::Request(Outcome::Failed, e.to_string()))?;
-        loop {
+        for (i, req) in reqs.iter().enumerate() {
+            req.check(&self.s.runner.metadata)
+                .map_err(|e| (i, Failure::Request(Outcome::Invalid, keyed(e, &self.s.keys))))?;
+        }
+        let n = reqs.len();
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        let mut answers: Vec<(Request, Box<dyn Answer>)> = reqs
+            .into_iter()
+            .enumerate()
+            .map(|(index, req)| {
+                let waiter = Waiter { tx: Some(tx.clone()), index, metrics: self.s.metrics.clone() };
+                (req, Box::new(waiter) as Box<dyn Answer>)
+            })
+            .collect();
+        // Only the waiters hold senders: when the device thread drops them all, `recv` ends.
+        drop(tx);
+        self.s.metrics.queue(n as i64);
+        let submitted = if n == 1 {
+            let (req, answer) = answers.remove(0);
+            self.s.runner.submit_to(req, answer)
+        } else {
+            self.s.runner.submit_together(answers)
+        };
+        submitted.map_err(|e| (0, Failure::Request(Outcome::Failed, e.to_string())))?;
+        let mut replies: Vec<Option<Reply>> = (0..n).map(|_| None).collect();
+        let mut left = n;
+        while left > 0 {
             tokio::select! {
-                answer = &mut rx => {
-                    let answer = answer.map_err(|_| Failure::Request(Outcome::Failed, "the device thread has stopped".into()))?;
-                    return match answer {
-                        Ok(r) => {
-                            self.s.metrics.step(r.infer_ms);
-                            Ok(r)
-                        }
-                        Err(e) => Err(Failure::Request(if e.is_input() { Outcome::Invalid } else { Outcome::Failed }, keyed(e, &self.s.keys))),
+                answer = rx.recv() => {
+                    let Some((i, answer)) = answer else {
+                        return Err((0, Failure::Request(Outcome::Failed, "the device thread has stopped".into())));
                     };
+                    match answer {
+                        Ok(r) => {
+                            self.s.metrics.step(r.infer_ms, r.batch);
+                            replies[i] = Some(r);
+                            left -= 1;
+                        }
+                        Err(e) => {
+                            let outcome = if e.is_input() { Outcome::Invalid } else { Outcome::Failed };
+                            return Err((i, Failure::Request(outcome, keyed(e, &self.s.keys))));
+                        }
+                    }
                 }
                 frame = ws.next(), if waiting.is_none() => {
-                    if let Some(m) = self.frame(ws, frame).await.map_err(|e| Failure::Over(format!("{e} during the step")))? {
+                    if let Some(m) = self.frame(ws, frame).await.map_err(|e| (0, Failure::Over(format!("{e} during the step"))))? {
                         *waiting = Some(m);
                     }
                 }
-                _ = self.stopping.changed() => return Err(Failure::Over(self.goodbye(ws).await)),
+                _ = self.stopping.changed() => return Err((0, Failure::Over(self.goodbye(ws).await))),
             }
         }
+        Ok(replies.into_iter().map(|r| r.expect("every reply arrived")).collect())
     }
 
     /// Write one message within the write limit.
@@ -474,7 +512,7 @@ impl<'a> Connection<'a> {
     }
 
     fn openpi_reply(&self, r: &Reply) -> Out {
-        let mut timing = vec![("infer_ms", Out::from(r.infer_ms))];
+        let mut timing = vec![("infer_ms", Out::from(r.infer_ms)), ("batch", Out::from(r.batch))];
         if let Some(p) = self.prev_total_ms {
             timing.push(("prev_total_ms", Out::from(p)));
         }
@@ -539,10 +577,12 @@ async fn drain_raw(stream: &mut Stream, slot: &Slot) {
     }
 }
 
-/// Where the device thread's answer goes: the connection's channel, unless the connection has
-/// gone (then the request is dropped unrun). Counts the queue depth down however it ends.
+/// Where the device thread's answer goes: the connection's channel, with the request's index,
+/// unless the connection has gone (then the request is dropped unrun). Counts the queue depth
+/// down however it ends.
 struct Waiter {
-    tx: Option<oneshot::Sender<worldtokens_runtime::Result<Reply>>>,
+    tx: Option<mpsc::UnboundedSender<(usize, worldtokens_runtime::Result<Reply>)>>,
+    index: usize,
     metrics: Arc<Metrics>,
 }
 
@@ -556,7 +596,7 @@ impl Answer for Waiter {
             // /metrics right after its answer must not still see its request queued.
             self.metrics.queue(-1);
             // A connection that has gone does not want it.
-            let _ = tx.send(answer);
+            let _ = tx.send((self.index, answer));
         }
     }
 }

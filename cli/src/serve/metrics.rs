@@ -1,6 +1,7 @@
 //! The server's counters, served at `GET /metrics` in the Prometheus text format (docs/CLI.md
-//! lists them): requests by protocol and outcome, the device time of each step as a histogram,
-//! the requests waiting for the device, connections, refused connections and the bytes held.
+//! lists them): requests by protocol and outcome, the device time of each step and the batch
+//! each request ran in as histograms, the requests waiting for the device, connections, refused
+//! connections and the bytes held.
 
 use super::budget::Budget;
 use std::fmt::Write;
@@ -50,9 +51,14 @@ impl Outcome {
 /// adapter's.
 const BUCKETS: [f64; 12] = [0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0];
 
+/// Upper bounds of the batch-size histogram (`--max-batch` is at most 256).
+const BATCH_BUCKETS: [usize; 9] = [1, 2, 4, 8, 16, 32, 64, 128, 256];
+
 #[derive(Default)]
 pub struct Metrics {
     requests: [[AtomicU64; 4]; 2],
+    batch_buckets: [AtomicU64; BATCH_BUCKETS.len()],
+    batch_rows: AtomicU64,
     step_buckets: [AtomicU64; BUCKETS.len()],
     step_count: AtomicU64,
     step_micros: AtomicU64,
@@ -65,8 +71,14 @@ impl Metrics {
         self.requests[protocol as usize][outcome as usize].fetch_add(1, Ordering::Relaxed);
     }
 
-    /// One step's device time.
-    pub fn step(&self, ms: f64) {
+    /// One answered request: its time and the number of requests its step ran.
+    pub fn step(&self, ms: f64, batch: usize) {
+        for (b, &le) in self.batch_buckets.iter().zip(&BATCH_BUCKETS) {
+            if batch <= le {
+                b.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        self.batch_rows.fetch_add(batch as u64, Ordering::Relaxed);
         let s = ms / 1e3;
         for (b, &le) in self.step_buckets.iter().zip(&BUCKETS) {
             if s <= le {
@@ -104,7 +116,7 @@ impl Metrics {
                 );
             }
         }
-        family(&mut o, "step_seconds", "histogram", "Device time of each control step.");
+        family(&mut o, "step_seconds", "histogram", "Time of each answered request on the device thread (its step, and a compile it needed).");
         for (b, le) in self.step_buckets.iter().zip(BUCKETS) {
             let _ = writeln!(o, "worldtokens_step_seconds_bucket{{le=\"{le}\"}} {}", b.load(Ordering::Relaxed));
         }
@@ -112,6 +124,13 @@ impl Metrics {
         let _ = writeln!(o, "worldtokens_step_seconds_bucket{{le=\"+Inf\"}} {count}");
         let sum = self.step_micros.load(Ordering::Relaxed) as f64 / 1e6;
         let _ = writeln!(o, "worldtokens_step_seconds_sum {sum}\nworldtokens_step_seconds_count {count}");
+        family(&mut o, "batch_size", "histogram", "Requests in the step of each answered request.");
+        for (b, le) in self.batch_buckets.iter().zip(BATCH_BUCKETS) {
+            let _ = writeln!(o, "worldtokens_batch_size_bucket{{le=\"{le}\"}} {}", b.load(Ordering::Relaxed));
+        }
+        let _ = writeln!(o, "worldtokens_batch_size_bucket{{le=\"+Inf\"}} {count}");
+        let rows = self.batch_rows.load(Ordering::Relaxed);
+        let _ = writeln!(o, "worldtokens_batch_size_sum {rows}\nworldtokens_batch_size_count {count}");
         family(&mut o, "queue_depth", "gauge", "Requests given to the device and not yet answered.");
         let _ = writeln!(o, "worldtokens_queue_depth {}", self.queued.load(Ordering::Relaxed).max(0));
         family(&mut o, "connections", "gauge", "Open client connections.");
@@ -133,8 +152,8 @@ mod tests {
         let m = Metrics::default();
         m.request(Protocol::Openpi, Outcome::Ok);
         m.request(Protocol::Starvla, Outcome::Invalid);
-        m.step(30.0);
-        m.step(3000.0);
+        m.step(30.0, 1);
+        m.step(3000.0, 3);
         let text = m.render(&Budget::new(1 << 20, 4));
         for line in [
             "worldtokens_requests_total{protocol=\"openpi\",outcome=\"ok\"} 1",
@@ -147,6 +166,9 @@ mod tests {
             "worldtokens_step_seconds_count 2",
             "worldtokens_step_seconds_sum 3.03",
             "worldtokens_connections 0",
+            "worldtokens_batch_size_bucket{le=\"2\"} 1",
+            "worldtokens_batch_size_bucket{le=\"4\"} 2",
+            "worldtokens_batch_size_sum 4",
         ] {
             assert!(text.lines().any(|l| l == line), "no line `{line}` in\n{text}");
         }

@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use worldtokens_engine::DeviceOptions;
-use worldtokens_runtime::{Metadata, Options, Runner};
+use worldtokens_runtime::{Batching, Metadata, Options, Runner};
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -84,6 +84,16 @@ pub struct ServeArgs {
     /// Longest instruction (in tokens) a compiled step accepts (at most 8192)
     #[arg(long, default_value_t = 64, value_parser = crate::flags::at_most(worldtokens_loader::limits::MAX_INSTRUCTION_TOKENS))]
     max_instruction_tokens: usize,
+    /// Most requests one step runs (at most 256): requests of one view geometry from different
+    /// connections that queue together run as one batched step, and a starVLA envelope's examples
+    /// run in steps of this many. 1 runs every request alone, in arrival order
+    #[arg(long, default_value_t = 1, value_parser = crate::flags::in_range(1, worldtokens_loader::limits::MAX_BATCH))]
+    max_batch: usize,
+    /// With --max-batch over 1: milliseconds a request may wait, from its arrival, for others to
+    /// share its step. 0 batches only what queued while the device was busy (no request waits
+    /// for company); a few ms fills batches of robots whose steps are not in phase
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=10_000))]
+    batch_window_ms: u64,
 }
 
 /// The longest a stop waits for connections to say goodbye (each closes within about 3 s).
@@ -101,6 +111,10 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
         dtype: a.dtype.clone(),
         seed: a.seed,
         max_instruction_tokens: a.max_instruction_tokens,
+        batching: Batching {
+            max_batch: a.max_batch,
+            coalesce: (a.max_batch > 1).then(|| Duration::from_millis(a.batch_window_ms)),
+        },
         ..Options::new(device, model.clone())
     };
     let runner = Runner::start(opts).map_err(|e| e.to_string())?;
@@ -150,9 +164,12 @@ pub fn run(device: DeviceOptions, a: &ServeArgs) -> Result<(), String> {
         eprintln!("  camera {cam:<12} ← {key}");
     }
     eprintln!("  state ← {}, instruction ← {}", keys.state, keys.prompt);
+    if a.max_batch > 1 {
+        eprintln!("  batches of up to {} requests, gathered for up to {} ms", a.max_batch, a.batch_window_ms);
+    }
     let (stop, stopping) = watch::channel(false);
     let server = Arc::new(connection::Server {
-        metadata: metadata(&meta, &keys).encode(),
+        metadata: metadata(&meta, &keys, a.max_batch).encode(),
         keys,
         runner,
         limits: connection::Limits {
@@ -273,7 +290,7 @@ async fn refuse(mut tcp: tokio::net::TcpStream, open: usize) {
     .await;
 }
 
-fn metadata(m: &Metadata, keys: &Keys) -> Out {
+fn metadata(m: &Metadata, keys: &Keys, max_batch: usize) -> Out {
     // [H, W], the order numpy and starVLA's `training_obs_image_size` use.
     let hw = m.image_size.map(|[w, h]| Out::Array(vec![Out::from(h), Out::from(w)])).unwrap_or(Out::Nil);
     Out::map(vec![
@@ -294,5 +311,6 @@ fn metadata(m: &Metadata, keys: &Keys) -> Out {
         ("datasets", Out::strs(&m.datasets)),
         ("available_unnorm_keys", Out::strs(&m.datasets)),
         ("default_unnorm_key", m.default_dataset.as_deref().map(Out::from).unwrap_or(Out::Nil)),
+        ("max_batch", Out::from(max_batch)),
     ])
 }
