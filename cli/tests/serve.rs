@@ -142,13 +142,8 @@ fn openpi_clients_batched_by_serve_get_what_they_get_alone() {
             }
             let batch = reply["server_timing"]["batch"].as_u64().unwrap();
             largest = largest.max(batch);
-            // A batch's rows run the same kernels on more rows, which can reorder a reduction:
-            // the model tests' bound (2e-5 of the chunk's RMS, models/tests/common).
             let (g, w) = (as_f32(&reply["actions"]), as_f32(&got["alone"][client][step]));
-            assert_eq!(g.len(), w.len());
-            let rms = (w.iter().map(|x| (x * x) as f64).sum::<f64>() / w.len() as f64).sqrt();
-            let err = g.iter().zip(&w).map(|(a, b)| (a - b).abs() as f64).fold(0.0, f64::max);
-            assert!(err <= 2e-5 * rms, "client {client} step {step} (batch {batch}): {err} against RMS {rms}");
+            assert_like_alone(&format!("client {client} step {step} (batch {batch})"), &g, &w);
         }
     }
     assert!(largest >= 4, "the clients' requests of one geometry ran together (largest batch {largest})");
@@ -265,8 +260,9 @@ fn starvla_examples_match_their_single_runs_and_each_request_names_its_dataset()
     let mut config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_file).unwrap()).unwrap();
     config["action_normalization"]["dataset"] = "synthetic".into();
     std::fs::write(&config_file, config.to_string()).unwrap();
+    // The envelope's two examples run as one batched step.
     let mut cmd = Command::new(bin());
-    cmd.args(["--software", "serve", "--port", "0", "--model"]).arg(&dir);
+    cmd.args(["--software", "serve", "--port", "0", "--max-batch", "2", "--model"]).arg(&dir);
     let server = Server::start(cmd);
 
     let obs = observation();
@@ -314,7 +310,7 @@ fn starvla_examples_match_their_single_runs_and_each_request_names_its_dataset()
             ("unnorm_key", "wide".into()),
         ]);
         let (got, _) = f32s(get(&call(&mut single, &alone), "actions").unwrap());
-        assert_eq!(got, wide[k * 56..(k + 1) * 56], "example {k} differs from its single run");
+        assert_like_alone(&format!("example {k}"), &wide[k * 56..(k + 1) * 56], &got);
     }
     assert_ne!(wide[..56], wide[56..], "the two examples differ");
     // The dataset is the request's: the wide bounds double every normalized dimension (the

@@ -196,3 +196,13 @@ impl Server {
         kib / 1024.0
     }
 }
+
+/// A batched row against the same request run alone: a batch runs the same kernels on more rows,
+/// which can reorder a reduction, so within the model tests' bound (2e-5 of the chunk's RMS,
+/// models/tests/common) rather than bit for bit.
+pub fn assert_like_alone(what: &str, got: &[f32], alone: &[f32]) {
+    assert_eq!(got.len(), alone.len(), "{what}");
+    let rms = (alone.iter().map(|x| (x * x) as f64).sum::<f64>() / alone.len() as f64).sqrt();
+    let err = got.iter().zip(alone).map(|(a, b)| (a - b).abs() as f64).fold(0.0, f64::max);
+    assert!(err <= 2e-5 * rms, "{what}: {err} from its run alone (RMS {rms})");
+}
