@@ -4,8 +4,9 @@
     serve_load.py --port 8000 [--clients 4] [--requests 10] [--json]
 
 Each client opens its own connection and sends its requests back to back (the LIBERO keys, two
-224×224 views, a 7-D state); every step queues on the server's one device. Reports per-request
-latency (p50, p99, max) as the client sees it, the server's own infer_ms, throughput, and errors.
+224×224 views, a 7-D state); every step queues on the server's one device (or shares a batched
+step, under `serve --max-batch`). Reports per-request latency (p50, p99, max) as the client sees
+it, the server's own infer_ms, the mean batch a request ran in, throughput, and errors.
 Needs the packages of cli/tests/requirements-serve.txt.
 """
 
@@ -43,7 +44,7 @@ def main():
         "observation/state": np.zeros(7, np.float32),
         "prompt": "put the black bowl on the plate",
     }
-    latencies, infer, errors = [], [], []
+    latencies, infer, batches, errors = [], [], [], []
     lock = threading.Lock()
 
     def client(i):
@@ -57,6 +58,7 @@ def main():
                 with lock:
                     latencies.append(dt)
                     infer.append(r["server_timing"]["infer_ms"])
+                    batches.append(r["server_timing"].get("batch", 1))
         except Exception as e:  # noqa: BLE001 - counted and reported
             with lock:
                 errors.append(f"client {i}: {e!r}")
@@ -75,6 +77,7 @@ def main():
         "errors": errors,
         "latency_ms": {"p50": quantile(latencies, 0.5), "p99": quantile(latencies, 0.99), "max": max(latencies, default=float("nan"))},
         "server_infer_ms": {"p50": quantile(infer, 0.5), "p99": quantile(infer, 0.99)},
+        "batch_mean": sum(batches) / len(batches) if batches else float("nan"),
         "throughput_steps_per_s": len(latencies) / wall,
         "wall_s": wall,
     }
@@ -85,6 +88,7 @@ def main():
         print(f"{a.clients} clients × {a.requests} requests: {out['completed']} done, {len(errors)} errors in {wall:.1f} s")
         print(f"client latency p50 {l['p50']:.1f} ms  p99 {l['p99']:.1f} ms  max {l['max']:.1f} ms (queued behind the other clients)")
         print(f"server infer   p50 {s['p50']:.1f} ms  p99 {s['p99']:.1f} ms;  {out['throughput_steps_per_s']:.2f} steps/s")
+        print(f"mean batch {out['batch_mean']:.2f} requests per step")
         for e in errors:
             print("error:", e)
     raise SystemExit(1 if errors else 0)

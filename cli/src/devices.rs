@@ -2,7 +2,7 @@
 
 use crate::json::{self, Fields};
 use serde::Serialize;
-use worldtokens_engine::device::{enumerate, select_adapter};
+use worldtokens_engine::device::{enumerate, selected_index};
 use worldtokens_engine::{wgpu, DeviceOptions};
 
 const FEATURES: &[(&str, wgpu::Features)] = &[
@@ -28,11 +28,13 @@ fn limits(l: &wgpu::Limits) -> Vec<(&'static str, u64)> {
 
 pub fn run(opts: &DeviceOptions, json: bool) -> Result<(), String> {
     let adapters = enumerate(opts.backends);
-    let picked = select_adapter(opts).map(|a| a.get_info());
-    let is_picked = |i: &wgpu::AdapterInfo| picked.as_ref().is_ok_and(|p| p.name == i.name && p.backend == i.backend);
+    let picked = selected_index(&adapters, opts);
+    let is_picked = |n: usize| picked.as_ref().is_ok_and(|&p| p == n);
     if json {
         #[derive(Serialize)]
         struct Adapter {
+            /// `--adapter '#index'` picks this one.
+            index: usize,
             name: String,
             backend: String,
             device_type: String,
@@ -46,31 +48,34 @@ pub fn run(opts: &DeviceOptions, json: bool) -> Result<(), String> {
             adapters: Vec<Adapter>,
             picked: &'a str,
         }
+        let picked_name = picked.as_ref().ok().map(|&p| adapters[p].get_info().name);
         let adapters = adapters
             .iter()
-            .map(|a| {
+            .enumerate()
+            .map(|(index, a)| {
                 let i = a.get_info();
                 let f = a.features();
                 Adapter {
+                    index,
                     backend: format!("{:?}", i.backend).to_lowercase(),
                     device_type: format!("{:?}", i.device_type),
                     driver: format!("{} {}", i.driver, i.driver_info).trim().to_string(),
-                    picked: is_picked(&i),
+                    picked: is_picked(index),
                     features: Fields(FEATURES.iter().map(|(n, x)| (*n, f.contains(*x))).collect()),
                     limits: Fields(limits(&a.limits())),
                     name: i.name,
                 }
             })
             .collect();
-        json::print(&Out { adapters, picked: picked.as_ref().map_or("", |p| p.name.as_str()) })?;
+        json::print(&Out { adapters, picked: picked_name.as_deref().unwrap_or("") })?;
     } else {
         if adapters.is_empty() {
             println!("no adapters found");
         }
-        for a in &adapters {
+        for (index, a) in adapters.iter().enumerate() {
             let i = a.get_info();
-            let mark = if is_picked(&i) { "  <- picked" } else { "" };
-            println!("{} ({:?}, {:?}){mark}", i.name, i.backend, i.device_type);
+            let mark = if is_picked(index) { "  <- picked" } else { "" };
+            println!("#{index} {} ({:?}, {:?}){mark}", i.name, i.backend, i.device_type);
             println!("  driver: {} {}", i.driver, i.driver_info);
             let f = a.features();
             let have: Vec<&str> = FEATURES.iter().filter(|(_, x)| f.contains(*x)).map(|(n, _)| *n).collect();

@@ -52,7 +52,8 @@ struct DeviceArgs {
     /// Backend to use: vulkan, metal, dx12 or gl (default: WGPU_BACKEND, else all)
     #[arg(long, global = true, value_parser = parse_backend)]
     backend: Option<wgpu::Backends>,
-    /// Use the adapter whose name contains this text (default: WGPU_ADAPTER_NAME)
+    /// Use the adapter whose name contains this text, or '#N' for the one `devices` numbers N (two
+    /// GPUs of one model share a name) (default: WGPU_ADAPTER_NAME)
     #[arg(long, global = true)]
     adapter: Option<String>,
     /// Use a software adapter (lavapipe, llvmpipe, WARP)

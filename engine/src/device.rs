@@ -15,7 +15,9 @@ use crate::tuning::{Autotune, Environment, GemmChoice, ParamsBinding};
 pub struct DeviceOptions {
     /// Backends to search, e.g. `wgpu::Backends::VULKAN`. `None`: `WGPU_BACKEND` or all backends.
     pub backends: Option<wgpu::Backends>,
-    /// Case-insensitive substring of the adapter name. `None`: `WGPU_ADAPTER_NAME` if set.
+    /// Case-insensitive substring of the adapter name, or `#N`: the adapter at index N of
+    /// [`enumerate`]'s list (what `worldtokens devices` numbers; two GPUs of one model share a
+    /// name). `None`: `WGPU_ADAPTER_NAME` if set.
     pub adapter_name: Option<String>,
     /// Pick a software (CPU) adapter such as lavapipe, llvmpipe or WARP.
     pub software: bool,
@@ -114,41 +116,65 @@ pub fn select_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
     pick_adapter(&opts.with_environment()?)
 }
 
+/// Which of `adapters` (`enumerate(opts.backends)`'s list) [`select_adapter`] picks, by index
+/// (`devices` marks it: two GPUs of one model look alike).
+pub fn selected_index(adapters: &[wgpu::Adapter], opts: &DeviceOptions) -> Result<usize> {
+    pick_index(adapters, &opts.with_environment()?)
+}
+
 /// [`select_adapter`] for options whose environment is already applied.
 fn pick_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
-    let adapters = enumerate(opts.backends);
-    let name = opts.adapter_name.clone().map(|s| s.to_lowercase());
+    let mut adapters = enumerate(opts.backends);
+    let i = pick_index(&adapters, opts)?;
+    Ok(adapters.swap_remove(i))
+}
+
+fn pick_index(adapters: &[wgpu::Adapter], opts: &DeviceOptions) -> Result<usize> {
     let seen: Vec<String> = adapters
         .iter()
-        .map(|a| {
+        .enumerate()
+        .map(|(n, a)| {
             let i = a.get_info();
-            format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type)
+            format!("#{n} {} ({:?}, {:?})", i.name, i.backend, i.device_type)
         })
         .collect();
-    let mut candidates: Vec<wgpu::Adapter> = adapters
-        .into_iter()
-        .filter(|a| {
-            let info = a.get_info();
+    let seen = if seen.is_empty() { "none".to_string() } else { seen.join("; ") };
+    // `#N`: that adapter, whatever its name.
+    if let Some(n) = opts.adapter_name.as_deref().and_then(|s| s.strip_prefix('#')) {
+        let i: usize = n.trim().parse().map_err(|_| {
+            Error::NoAdapter(format!("`#{n}` is not an adapter index (#0, #1, …); adapters found: {seen}"))
+        })?;
+        let a = adapters
+            .get(i)
+            .ok_or_else(|| Error::NoAdapter(format!("there is no adapter #{i}; adapters found: {seen}")))?;
+        if opts.software && a.get_info().device_type != wgpu::DeviceType::Cpu {
+            return Err(Error::NoAdapter(format!("adapter #{i} is not a software adapter; adapters found: {seen}")));
+        }
+        return Ok(i);
+    }
+    let name = opts.adapter_name.clone().map(|s| s.to_lowercase());
+    let mut candidates: Vec<usize> = (0..adapters.len())
+        .filter(|&k| {
+            let info = adapters[k].get_info();
             let name_ok = name.as_ref().is_none_or(|n| info.name.to_lowercase().contains(n));
             let type_ok = !opts.software || info.device_type == wgpu::DeviceType::Cpu;
             name_ok && type_ok
         })
         .collect();
     // Prefer the native APIs over GL for the same kind of device (llvmpipe appears as both
-    // lavapipe on Vulkan and llvmpipe on GL).
+    // lavapipe on Vulkan and llvmpipe on GL). The sort is stable: among equals, the first listed.
     let backend_rank = |b: wgpu::Backend| u32::from(b == wgpu::Backend::Gl);
-    candidates.sort_by_key(|a| {
-        let i = a.get_info();
+    candidates.sort_by_key(|&k| {
+        let i = adapters[k].get_info();
         (type_rank(i.device_type, opts.software), backend_rank(i.backend))
     });
-    candidates.into_iter().next().ok_or_else(|| {
+    candidates.first().copied().ok_or_else(|| {
         let wanted = match (&name, opts.software) {
             (Some(n), true) => format!("a software adapter whose name contains `{n}`"),
             (Some(n), false) => format!("an adapter whose name contains `{n}`"),
             (None, true) => "a software (CPU) adapter".to_string(),
             (None, false) => "any adapter".to_string(),
         };
-        let seen = if seen.is_empty() { "none".to_string() } else { seen.join("; ") };
         Error::NoAdapter(format!(
             "wanted {wanted}; adapters found: {seen}. On Debian/Ubuntu install the software Vulkan \
              driver with `apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1` \

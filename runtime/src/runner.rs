@@ -40,11 +40,7 @@ enum Job {
     /// Requests that run as batches (`Steps::act_batch`), each answered in its own place.
     Together(Vec<(Request, Box<dyn Answer>)>),
     /// Compile a geometry ahead of its first request (`Steps::prepare`).
-    Prepare {
-        view_sizes: Vec<(usize, usize)>,
-        with_state: bool,
-        done: mpsc::Sender<Result<()>>,
-    },
+    Prepare { view_sizes: Vec<(usize, usize)>, with_state: bool, done: mpsc::Sender<Result<()>> },
 }
 
 /// A running policy thread. Cloning gives another handle to the same thread; the thread ends when

@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 use worldtokens_engine::{DeviceOptions, Engine};
 use worldtokens_loader::limits::MAX_BATCH;
 use worldtokens_loader::{ActionStatistics, Package};
-use worldtokens_models::ModelError;
 use worldtokens_models::policy::{seeded_noise, ActionChunk, CompileOptions, CompiledPolicy, Observation, Policy};
+use worldtokens_models::ModelError;
 
 /// Compiled steps kept at once: a geometry served at batches up to 8 holds four (1, 2, 4, 8),
 /// and a second geometry must not evict them step by step.
@@ -98,7 +98,9 @@ impl Session {
     pub fn open(opts: &Options) -> Result<Session> {
         let most = opts.batching.max_batch;
         if !(1..=MAX_BATCH).contains(&most) {
-            return Err(Error::Model(ModelError::Input(format!("the largest batch is {most}; it must be 1 to {MAX_BATCH}"))));
+            return Err(Error::Model(ModelError::Input(format!(
+                "the largest batch is {most}; it must be 1 to {MAX_BATCH}"
+            ))));
         }
         let engine = Engine::new(&opts.device)?;
         let package = Package::open(&opts.model)?;

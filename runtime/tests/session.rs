@@ -3,12 +3,15 @@
 //! each problem names its field; a `seed` means the same noise as explicit `seeded_noise` and as
 //! the first draw of a step compiled with that seed; each view geometry gets its own compiled
 //! step and switching between them mixes nothing up; `unnorm_key` applies per request; capture
-//! only when asked; errors leave the steps usable; and the device thread answers each of two
-//! threads with its own request's actions.
+//! only when asked; errors leave the steps usable; the device thread answers each of two
+//! threads with its own request's actions, and, coalescing, runs what queues together as one
+//! batch.
 
+use std::time::Duration;
 use worldtokens_loader::{resize_bicubic, Resampler, Rgb8};
 use worldtokens_models::policy::seeded_noise;
-use worldtokens_runtime::{Error, Field, Metadata, Noise, Options, Request, Runner, Session, State, Steps};
+use worldtokens_runtime::{Batching, Error, Field, Metadata, Noise, Options, Request, Runner, Session, State, Steps};
+use worldtokens_test_support::compare::{assert_err_over_rms, F32_BOUND};
 use worldtokens_test_support::engines::Setup;
 use worldtokens_test_support::{fixture, package};
 
@@ -192,4 +195,36 @@ fn the_device_thread_answers_each_caller_with_its_own_request() {
             });
         }
     });
+}
+
+#[test]
+fn a_coalescing_runner_batches_what_queues_together_and_each_gets_its_own_answer() {
+    let batching = Batching { max_batch: 4, coalesce: Some(Duration::from_millis(300)) };
+    let runner = Runner::start(Options { batching, ..options("coalesce") }).unwrap();
+    let (big, small) = (views(), smaller(&views()));
+    let cases: Vec<Request> = (0..5)
+        .map(|i| Request {
+            seed: Some(200 + i),
+            ..request(if i == 1 { small.clone() } else { big.clone() }, &format!("stack block {i}"))
+        })
+        .collect();
+    // One at a time (each waits for its answer), nothing queues behind a request: batches of one.
+    let alone: Vec<Vec<f32>> = cases
+        .iter()
+        .map(|r| {
+            let reply = runner.act(r.clone()).unwrap();
+            assert_eq!(reply.batch, 1);
+            reply.chunk.actions
+        })
+        .collect();
+    // All five queued at once: the first four are taken together (three of one geometry run as
+    // one step, the smaller views as another), the fifth is past its window when the device is
+    // free again and runs alone.
+    let waits: Vec<_> = cases.iter().map(|r| runner.submit(r.clone()).unwrap()).collect();
+    let replies: Vec<_> = waits.into_iter().map(|w| w.recv().unwrap().unwrap()).collect();
+    let batches: Vec<usize> = replies.iter().map(|r| r.batch).collect();
+    assert_eq!(batches, [3, 1, 3, 3, 1]);
+    for (i, (r, want)) in replies.iter().zip(&alone).enumerate() {
+        assert_err_over_rms(&format!("request {i} (batch {})", r.batch), &r.chunk.actions, want, F32_BOUND);
+    }
 }

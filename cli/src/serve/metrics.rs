@@ -116,7 +116,12 @@ impl Metrics {
                 );
             }
         }
-        family(&mut o, "step_seconds", "histogram", "Time of each answered request on the device thread (its step, and a compile it needed).");
+        family(
+            &mut o,
+            "step_seconds",
+            "histogram",
+            "Time of each answered request on the device thread (its step, and a compile it needed).",
+        );
         for (b, le) in self.step_buckets.iter().zip(BUCKETS) {
             let _ = writeln!(o, "worldtokens_step_seconds_bucket{{le=\"{le}\"}} {}", b.load(Ordering::Relaxed));
         }
