@@ -133,6 +133,15 @@ except Exception as e:  # a failed step is reported above; keep going
     print(f"GEMM path comparison incomplete: {e}")
 PY
 
+# --- 3c. the batch sweep: one graph and one submit for B observations (docs/DESIGN.md "Batches").
+# Goal on an H100-class GPU: B = 8 at no more than 1.5 × the B = 1 step. The peer's batched
+# forward runs beside it in step 4. On the fixed kernel table (--tune off): every batch size has
+# GEMMs of new row counts, and measuring each would cost more than the sweep.
+BATCHES=${WT_BATCHES:-"1 2 4 8 16 32"}
+for b in $BATCHES; do
+  run "bench-batch-$b.json" "${WT[@]}" --tune off bench --model "$PKG" --batch "$b" --iters 10 --warmup 2 --json
+done
+
 # --- 4. the PyTorch peer ---------------------------------------------------------------------
 PEER="$ROOT/benches/peer/peer.py"
 if [ "$SKIP_PEER" = 0 ]; then
@@ -141,6 +150,10 @@ if [ "$SKIP_PEER" = 0 ]; then
     run peer-kernels.json python3 "$PEER" kernels --device "$PEER_DEVICE" --dtype bf16 --json
     run peer-bench-eager.json python3 "$PEER" bench --model "$PKG" --device "$PEER_DEVICE" --dtype bf16 --iters "$ITERS" --json
     run peer-bench-compiled.json python3 "$PEER" bench --model "$PKG" --device "$PEER_DEVICE" --dtype bf16 --compile --iters "$ITERS" --json
+    # The peer's batched forward at the sweep's sizes after one load (eager: a compiled graph per
+    # batch size would cost minutes each); a JSON list, one result per size.
+    run peer-bench-batch.json python3 "$PEER" bench --model "$PKG" --device "$PEER_DEVICE" --dtype bf16 \
+      --batch "$(echo $BATCHES | tr ' ' ',')" --iters 10 --warmup 2 --json
   else
     FAILED+=(peer); say "python3 cannot import torch and transformers: the peer is skipped"
   fi
@@ -155,6 +168,30 @@ for peer in peer-bench-eager.json peer-bench-compiled.json; do
     python3 "$COMPARE" "$OUT/bench.json" "$OUT/$peer" 2>&1 | tee -a "$OUT/summary.txt"
   fi
 done
+python3 - "$OUT" $BATCHES <<'PY' 2>&1 | tee -a "$OUT/summary.txt"
+import json, os, sys
+out, batches = sys.argv[1], [int(b) for b in sys.argv[2:]]
+def load(name):
+    try:
+        return json.load(open(os.path.join(out, name)))
+    except Exception:  # a failed or skipped step
+        return None
+peers = load("peer-bench-batch.json")
+peers = {p["batch"]: p for p in (peers if isinstance(peers, list) else [peers] if peers else [])}
+rows = [(b, load(f"bench-batch-{b}.json"), peers.get(b)) for b in batches]
+base = rows[0][1]["step_ms"]["median"] if rows and rows[0][1] else None
+print("--- batch sweep (step = all B chunks; goal: B = 8 at <= 1.5x the B = 1 step)")
+print(f"{'B':>3} {'wt step ms':>11} {'x B=1':>6} {'wt chunks/s':>12} {'peer eager ms':>14} {'peer chunks/s':>14} {'peer row check':>15}")
+for b, wt, peer in rows:
+    ws = f"{wt['step_ms']['median']:.2f}" if wt else "-"
+    ratio = f"{wt['step_ms']['median'] / base:.2f}" if wt and base else "-"
+    wc = f"{wt['chunks_per_second']:.1f}" if wt else "-"
+    ps = f"{peer['step_ms']['median']:.2f}" if peer else "-"
+    pc = f"{peer['chunks_per_second']:.1f}" if peer else "-"
+    chk = peer.get("peer", {}).get("batch_row_vs_alone") if peer else None
+    chk = f"{chk:.1e}" if chk is not None else "-"
+    print(f"{b:>3} {ws:>11} {ratio:>6} {wc:>12} {ps:>14} {pc:>14} {chk:>15}")
+PY
 if [ -s "$OUT/kernels.json" ] && [ -s "$OUT/peer-kernels.json" ]; then
   echo "--- kernels" | tee -a "$OUT/summary.txt"
   python3 "$COMPARE" --kernels "$OUT/kernels.json" "$OUT/peer-kernels.json" 2>&1 | tee -a "$OUT/summary.txt"

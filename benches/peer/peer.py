@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The PyTorch peer of `worldtokens`: the same policy package, in PyTorch (benches/peer/README.md).
 
-    peer.py bench   --model DIR [--device cpu|cuda] [--dtype bf16|f32] [--compile] [--iters N] [--json]
+    peer.py bench   --model DIR [--device cpu|cuda] [--dtype bf16|f32] [--compile] [--batch B] [--iters N] [--json]
     peer.py act     --model DIR --image A.png --image B.png [--instruction …] [--state=…] [--noise F] [--dump F] [--json]
     peer.py kernels [--device cpu|cuda] [--dtype bf16,f32] [--iters N] [--json]
     peer.py check   --model DIR      (the peer's adapter/head against the reference classes, and what
@@ -111,79 +111,103 @@ def cmd_bench(args):
     state = policy.default_state()
     gen = torch.Generator(device=dev).manual_seed(0)
 
-    def one():
-        timer = wtpeer.Timer(dev)
-        t0 = time.perf_counter()
-        policy.step(views, instruction, state=state, noise=policy.noise(gen), timer=timer)
-        total = (time.perf_counter() - t0) * 1e3  # the actions are on the host: synchronized
-        return total, timer.spans_ms()
+    # One load, then each batch size in turn (a list of sizes gives a JSON list of results).
+    def measure(batch):
+        def one():
+            timer = wtpeer.Timer(dev)
+            t0 = time.perf_counter()
+            if batch == 1:
+                policy.step(views, instruction, state=state, noise=policy.noise(gen), timer=timer)
+            else:
+                noises = torch.stack([policy.noise(gen) for _ in range(batch)])
+                policy.step_batch(views, instruction, noises, state=state, timer=timer)
+            total = (time.perf_counter() - t0) * 1e3  # the actions are on the host: synchronized
+            return total, timer.spans_ms()
 
-    first_ms, _ = one()
-    for i in range(args.warmup):
-        one()
-        progress(f"warm-up {i + 1}/{args.warmup}")
-    totals, spans = [], {}
-    for i in range(args.iters):
-        total, s = one()
-        totals.append(total)
-        for k, v in s.items():
-            spans.setdefault(k, []).append(v)
-        progress(f"timed {i + 1}/{args.iters}: {total:.1f} ms")
-    srt = sorted(totals)
-    med = wtpeer.quantile(srt, 0.5)
-    split = {k: wtpeer.quantile(sorted(spans[k]), 0.5) for k in ("vlm", "adapter", "head")}
-    if policy.adapter is None:
-        split.pop("adapter")
-    split_source = "CUDA events" if dev.type == "cuda" else "synchronized host timers"
-    h = policy.head_cfg
-    out = {
-        "model": str(args.model),
-        "random_weights": policy.pkg.random_weights,
-        "architecture": {"world_tokens": "WorldTokens", "qwen_gr00t": "QwenGr00t"}[policy.pkg.architecture],
-        "adapter": info["adapter"],
-        "backend": info["backend"],
-        "device_type": info["device_type"],
-        "driver": info["driver"],
-        "dtype": args.dtype,
-        "views": args.views,
-        "image_size": size,
-        "steps": policy.head.steps,
-        "action_horizon": h["horizon"],
-        "action_dim": h["action_dim"],
-        "cache_conditioning": not args.no_cache_conditioning,
-        "warmup": args.warmup,
-        "iters": args.iters,
-        "cold_start_ms": {
-            "device": device_ms, "load": load_ms, "compile": compile_ms, "first_step": first_ms,
-            "total": device_ms + load_ms + compile_ms + first_ms, "read_weights": read_ms,
-        },
-        "weight_file_bytes": weight_bytes,
-        "step_ms": {"median": med, "p10": wtpeer.quantile(srt, 0.1), "p90": wtpeer.quantile(srt, 0.9),
-                    "max": srt[-1], "samples": totals},
-        "gpu_split_ms": split,
-        "actions_per_second": h["horizon"] / (med / 1e3),
-        "chunks_per_second": 1e3 / med,
-        # Peer-only fields.
-        "device": info["device"],
-        # The engine's `host_ms.prepare` counterpart: image processor + prompt + input tensors.
-        "host_ms": {"prepare": wtpeer.quantile(sorted(spans["preprocess"]), 0.5)},
-        "peer": peer_fields(args, dev, policy, mode, split_source),
-    }
+        # A batched forward must give each row what it gives alone: the last row against a single
+        # step with the same noise (max |diff| / max |action|; dtype rounding, reordered by the batch).
+        batch_check = None
+        if batch > 1:
+            noises = torch.stack([policy.noise(gen) for _ in range(batch)])
+            rows = policy.step_batch(views, instruction, noises, state=state)
+            alone = policy.step(views, instruction, state=state, noise=noises[-1])["actions"]
+            batch_check = float((rows[-1] - alone).abs().max() / alone.abs().max().clamp_min(1e-30))
+
+        first_ms, _ = one()
+        for i in range(args.warmup):
+            one()
+            progress(f"warm-up {i + 1}/{args.warmup}")
+        totals, spans = [], {}
+        for i in range(args.iters):
+            total, s = one()
+            totals.append(total)
+            for k, v in s.items():
+                spans.setdefault(k, []).append(v)
+            progress(f"timed {i + 1}/{args.iters}: {total:.1f} ms")
+        srt = sorted(totals)
+        med = wtpeer.quantile(srt, 0.5)
+        split = {k: wtpeer.quantile(sorted(spans[k]), 0.5) for k in ("vlm", "adapter", "head")}
+        if policy.adapter is None:
+            split.pop("adapter")
+        split_source = "CUDA events" if dev.type == "cuda" else "synchronized host timers"
+        h = policy.head_cfg
+        out = {
+            "model": str(args.model),
+            "random_weights": policy.pkg.random_weights,
+            "architecture": {"world_tokens": "WorldTokens", "qwen_gr00t": "QwenGr00t"}[policy.pkg.architecture],
+            "adapter": info["adapter"],
+            "backend": info["backend"],
+            "device_type": info["device_type"],
+            "driver": info["driver"],
+            "dtype": args.dtype,
+            "views": args.views,
+            "image_size": size,
+            "steps": policy.head.steps,
+            "action_horizon": h["horizon"],
+            "action_dim": h["action_dim"],
+            "cache_conditioning": not args.no_cache_conditioning,
+            "warmup": args.warmup,
+            "iters": args.iters,
+            "cold_start_ms": {
+                "device": device_ms, "load": load_ms, "compile": compile_ms, "first_step": first_ms,
+                "total": device_ms + load_ms + compile_ms + first_ms, "read_weights": read_ms,
+            },
+            "weight_file_bytes": weight_bytes,
+            "batch": batch,
+            "step_ms": {"median": med, "p10": wtpeer.quantile(srt, 0.1), "p90": wtpeer.quantile(srt, 0.9),
+                        "max": srt[-1], "samples": totals},
+            "gpu_split_ms": split,
+            "actions_per_second": batch * h["horizon"] / (med / 1e3),
+            "chunks_per_second": batch * 1e3 / med,
+            # Peer-only fields.
+            "device": info["device"],
+            # The engine's `host_ms.prepare` counterpart: image processor + prompt + input tensors.
+            "host_ms": {"prepare": wtpeer.quantile(sorted(spans["preprocess"]), 0.5)},
+            "peer": peer_fields(args, dev, policy, mode, split_source),
+        }
+        if batch_check is not None:
+            out["peer"]["batch_row_vs_alone"] = batch_check
+        if args.json:
+            return out
+        print(f"peer bench — {args.model}{' (RANDOM weights)' if out['random_weights'] else ''}")
+        print(f"device       {info['device']}; {info['driver']}")
+        print(f"protocol     {args.views} view(s) {size[0]}×{size[1]}, batch {batch}, {h['horizon']} actions × {h['action_dim']}, "
+              f"{policy.head.steps} Euler steps, {args.dtype}, conditioning "
+              f"{'recomputed every step' if args.no_cache_conditioning else 'cached'}, compile {mode}")
+        print(f"cold start   device {device_ms:.0f} ms, load {load_ms:.0f} ms, setup {compile_ms:.0f} ms, "
+              f"first step {first_ms:.0f} ms")
+        print(f"steady state median {med:.1f} ms  p10 {out['step_ms']['p10']:.1f}  p90 {out['step_ms']['p90']:.1f}  "
+              f"max {srt[-1]:.1f}  ({args.iters} iterations after {args.warmup} warm-up)")
+        print(f"split ({split_source})  " + ", ".join(f"{k} {v:.1f} ms" for k, v in split.items())
+              + f"; prepare inputs {out['host_ms']['prepare']:.1f} ms")
+        print(f"throughput   {out['actions_per_second']:.1f} actions/s ({out['chunks_per_second']:.2f} chunks/s)")
+        if batch_check is not None:
+            print(f"batch check  last row vs the same observation alone: {batch_check:.2e} of max |action|")
+        return out
+
+    results = [measure(b) for b in args.batch]
     if args.json:
-        emit(out)
-        return
-    print(f"peer bench — {args.model}{' (RANDOM weights)' if out['random_weights'] else ''}")
-    print(f"device       {info['device']}; {info['driver']}")
-    print(f"protocol     {args.views} view(s) {size[0]}×{size[1]}, batch 1, {h['horizon']} actions × {h['action_dim']}, "
-          f"{policy.head.steps} Euler steps, {args.dtype}, conditioning "
-          f"{'recomputed every step' if args.no_cache_conditioning else 'cached'}, compile {mode}")
-    print(f"cold start   device {device_ms:.0f} ms, load {load_ms:.0f} ms, setup {compile_ms:.0f} ms, "
-          f"first step {first_ms:.0f} ms")
-    print(f"steady state median {med:.1f} ms  p10 {out['step_ms']['p10']:.1f}  p90 {out['step_ms']['p90']:.1f}  "
-          f"max {srt[-1]:.1f}  ({args.iters} iterations after {args.warmup} warm-up)")
-    print(f"split ({split_source})  " + ", ".join(f"{k} {v:.1f} ms" for k, v in split.items())
-          + f"; prepare inputs {out['host_ms']['prepare']:.1f} ms")
-    print(f"throughput   {out['actions_per_second']:.1f} actions/s ({out['chunks_per_second']:.2f} chunks/s)")
+        emit(results[0] if len(results) == 1 else results)
 
 
 def progress(msg):
@@ -366,6 +390,9 @@ def main():
     b.add_argument("--steps", type=int, default=None)
     b.add_argument("--iters", type=int, default=10)
     b.add_argument("--warmup", type=int, default=2)
+    b.add_argument("--batch", type=lambda v: [int(x) for x in v.split(",")], default=[1],
+                   help="observations per forward (the same one, each row its own noise), as `worldtokens bench "
+                        "--batch`; a list (2,4,8) measures each after one load and prints a JSON list")
     b.set_defaults(fn=cmd_bench)
 
     a = sub.add_parser("act", help="one control step")
@@ -379,7 +406,7 @@ def main():
     a.add_argument("--dump", default=None)
     a.set_defaults(fn=cmd_act)
 
-    k = sub.add_parser("kernels", help="GEMM and attention at models/src/shapes.rs's shapes")
+    k = sub.add_parser("kernels", help="GEMM and attention at models/src/tools/shapes.rs's shapes")
     common(k, dtype_default="bf16,f32")
     k.add_argument("--iters", type=int, default=5)
     k.set_defaults(fn=cmd_kernels)

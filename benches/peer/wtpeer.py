@@ -47,22 +47,22 @@ SAMPLE_VIEWS = [ASSETS / "primary_224x224.png", ASSETS / "wrist_300x200.png"]
 
 
 def sample_instruction() -> str:
-    """The engine's `SAMPLE_INSTRUCTION` (models/src/presets.rs), read from the source."""
-    src = (ROOT / "models" / "src" / "presets.rs").read_text()
+    """The engine's `SAMPLE_INSTRUCTION` (models/src/tools/presets.rs), read from the source."""
+    src = (ROOT / "models" / "src" / "tools" / "presets.rs").read_text()
     m = re.search(r'pub const SAMPLE_INSTRUCTION: &str = "([^"]*)";', src)
     if not m:
-        raise RuntimeError("SAMPLE_INSTRUCTION not found in models/src/presets.rs")
+        raise RuntimeError("SAMPLE_INSTRUCTION not found in models/src/tools/presets.rs")
     return m.group(1)
 
 
 def policy_shapes():
-    """POLICY_GEMM_SHAPES and POLICY_ATTENTION of models/src/shapes.rs, read from the source."""
-    src = (ROOT / "models" / "src" / "shapes.rs").read_text()
+    """POLICY_GEMM_SHAPES and POLICY_ATTENTION of models/src/tools/shapes.rs, read from the source."""
+    src = (ROOT / "models" / "src" / "tools" / "shapes.rs").read_text()
 
     def block(name):
         m = re.search(rf"pub const {name}: &\[[^\]]*\] = &\[(.*?)\n\];", src, re.S)
         if not m:
-            raise RuntimeError(f"{name} not found in models/src/shapes.rs")
+            raise RuntimeError(f"{name} not found in models/src/tools/shapes.rs")
         return m.group(1)
 
     gemm = [(lbl, int(m), int(k), int(n))
@@ -73,7 +73,7 @@ def policy_shapes():
         attn.append(dict(label=lbl, sq=int(sq), skv=int(skv), heads=int(h), kv_heads=int(hkv), head_dim=int(hd),
                          causal=causal == "true", segment=int(seg) if seg else None))
     if not gemm or not attn:
-        raise RuntimeError("could not parse models/src/shapes.rs")
+        raise RuntimeError("could not parse models/src/tools/shapes.rs")
     return gemm, attn
 
 
@@ -332,8 +332,11 @@ class VlmFeatures:
         return kw
 
     def __call__(self, input_ids, pixel_values, grid):
-        out = self.model(**self.kwargs(input_ids, pixel_values, grid))
-        return out.last_hidden_state[0]
+        return self.batch(input_ids, pixel_values, grid)[0]
+
+    def batch(self, input_ids, pixel_values, grid):
+        """(B, S, d) for B prompts of one length (input_ids (B, S); the images of all in order)."""
+        return self.model(**self.kwargs(input_ids, pixel_values, grid)).last_hidden_state
 
 
 def hidden_state_semantics(cg_model, vlm: VlmFeatures, input_ids, pixel_values, grid) -> dict:
@@ -405,23 +408,39 @@ class Prompt:
 
 
 def _sdpa_heads(x, heads):
-    n, d = x.shape
-    return x.view(n, heads, d // heads).transpose(0, 1)
+    """(..., n, d) → (..., heads, n, d / heads): a leading batch dimension, or none."""
+    *lead, n, d = x.shape
+    return x.view(*lead, n, heads, d // heads).transpose(-2, -3)
+
+
+def _merge_heads(a):
+    """(..., heads, n, dh) → (..., n, heads · dh)."""
+    a = a.transpose(-2, -3)
+    return a.reshape(*a.shape[:-2], a.shape[-2] * a.shape[-1])
+
+
+def _sdpa(q, k, v, mask=None):
+    """SDPA on (heads, n, dh) or (B, heads, n, dh); the unbatched form through SDPA's 4-D one."""
+    if q.dim() == 3:
+        return F.scaled_dot_product_attention(q[None], k[None], v[None], attn_mask=mask)[0]
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
 def mha_sdpa(m: ref.MHA, x, ctx, key_mask=None):
-    """reference_policy.MHA.forward with F.scaled_dot_product_attention (scale 1/√head_dim)."""
+    """reference_policy.MHA.forward with F.scaled_dot_product_attention (scale 1/√head_dim); x and
+    ctx (n, d) or (B, n, d), key_mask (S,) or (B, S)."""
     q = _sdpa_heads(m.q_proj(x), m.heads)
     k = _sdpa_heads(m.k_proj(ctx), m.heads)
     v = _sdpa_heads(m.v_proj(ctx), m.heads)
-    mask = None if key_mask is None else key_mask[None, None, :]
-    a = F.scaled_dot_product_attention(q[None], k[None], v[None], attn_mask=mask)[0]
-    return m.o_proj(a.transpose(0, 1).reshape(x.shape[0], x.shape[1]))
+    mask = None if key_mask is None else key_mask[..., None, None, :]
+    return m.o_proj(_merge_heads(_sdpa(q, k, v, mask)))
 
 
 def adapter_forward(adapter: ref.WorldAdapter, h, key_mask=None):
-    """reference_policy.WorldAdapter.forward, with SDPA (REFERENCE §7.2)."""
+    """reference_policy.WorldAdapter.forward, with SDPA (REFERENCE §7.2); h (S, d) or (B, S, d)."""
     q = adapter.queries
+    if h.dim() == 3:
+        q = q.expand(h.shape[0], -1, -1)
     for b in adapter.blocks:
         c = b.norm_context(h)
         q = q + mha_sdpa(b.cross_attn, b.norm_query(q), c, key_mask)
@@ -504,17 +523,19 @@ class Head:
         if state is None:
             return None
         se = self.e.state_encoder
-        return se.layer2(F.relu(se.layer1(state[None, :])))
+        return se.layer2(F.relu(se.layer1(state[..., None, :])))  # (1, d) or (B, 1, d)
 
     # -- per flow step
     def velocity(self, x, cond, kv, state_tok):
+        """x: (H, A), or (B, H, A) for a batch (then kv and state_tok batched too)."""
         e, d = self.e, self.d
         mods, (oshift, oscale), tau = cond
         ae = e.action_encoder
-        a = ae.layer3(F.silu(ae.layer2(torch.cat([ae.layer1(x), tau.expand(x.shape[0], -1)], dim=-1))))
-        a = a + e.position_embedding.weight[: x.shape[0]]
-        parts = ([] if state_tok is None else [state_tok]) + [e.future_tokens.weight, a]
-        h = torch.cat(parts)
+        lead = x.shape[:-2]
+        a = ae.layer3(F.silu(ae.layer2(torch.cat([ae.layer1(x), tau.expand(*x.shape[:-1], -1)], dim=-1))))
+        a = a + e.position_embedding.weight[: x.shape[-2]]
+        parts = ([] if state_tok is None else [state_tok]) + [e.future_tokens.weight.expand(*lead, -1, -1), a]
+        h = torch.cat(parts, dim=-2)
         for blk, (scale, shift), kvi in zip(e.model.transformer_blocks, mods, kv):
             n = F.layer_norm(h, (d,), eps=1e-5) * (1 + scale) + shift
             at = blk.attn1
@@ -523,13 +544,12 @@ class Head:
                 k, v = _sdpa_heads(at.to_k(n), self.heads), _sdpa_heads(at.to_v(n), self.heads)
             else:
                 k, v = kvi
-            o = F.scaled_dot_product_attention(q[None], k[None], v[None])[0]
-            h = h + at.to_out[0](o.transpose(0, 1).reshape(h.shape[0], d))
+            h = h + at.to_out[0](_merge_heads(_sdpa(q, k, v)))
             hn = F.layer_norm(h, (d,), eps=1e-5)
             h = h + blk.ff.net[2](F.gelu(blk.ff.net[0].proj(hn), approximate="tanh"))
         y = e.model.proj_out_2(F.layer_norm(h, (d,), eps=1e-6) * (1 + oscale) + oshift)
         v = e.action_decoder.layer2(F.relu(e.action_decoder.layer1(y)))
-        return v[-self.horizon:]
+        return v[..., -self.horizon:, :]
 
     def sample(self, enc, noise, state=None):
         """Per control step: encoder K/V and state token once, then the Euler loop."""
@@ -683,6 +703,30 @@ class PeerPolicy:
             if self.adapter is not None:
                 out["adapter.world_tokens"] = enc.float().cpu()
         return out
+
+    def step_batch(self, views, instruction, noises, state=None, timer: Timer | None = None):
+        """B copies of one observation (the engine's `bench --batch`), each row its own noise
+        (noises (B, H, A)), as one batched forward: the images of every row through the processor
+        and the vision tower together, the B prompts (one length: no padding) through the language
+        model as a batch, the adapter and the flow loop with a leading batch dimension. Returns
+        the actions (B, H, A) f32 on the host."""
+        t = timer or Timer(self.device)
+        b = noises.shape[0]
+        with torch.inference_mode():
+            t.mark("begin")
+            pv, grid, pads = self.preprocess(list(views) * b)
+            row = self.prompt.ids(instruction, pads[: len(views)])
+            ids = torch.tensor([row] * b, dtype=torch.long, device=self.device)
+            t.mark("preprocess")
+            feats = self.vlm.batch(ids, pv.to(self.dtype), grid)
+            t.mark("vlm")
+            enc = self.adapter_fn(self.adapter, feats) if self.adapter is not None else feats
+            t.mark("adapter")
+            states = None if state is None else state.expand(b, -1)
+            x = self.head_fn(enc, noises.to(self.dtype), states)
+            actions = self.unnormalize(x).cpu()
+            t.mark("head")
+        return actions
 
 
 def check_against_reference(policy: PeerPolicy, feats, noise, state=None) -> dict:
