@@ -53,6 +53,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             instruction: SAMPLE_INSTRUCTION,
             state: (state_dim > 0).then_some(&state[..]),
             noise: None,
+            prefix: None,
         };
         step.act(&e, &observe()).map_err(|e| e.to_string())?; // warm-up: first-use shader compilation
         let (mut latencies, mut missed) = (Vec::new(), 0);

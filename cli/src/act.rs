@@ -7,7 +7,7 @@ use clap::Args;
 use std::path::{Path, PathBuf};
 use worldtokens_engine::DeviceOptions;
 use worldtokens_loader::Rgb8;
-use worldtokens_runtime::{Error, Field, Noise, Options, Request, Session, State, Steps};
+use worldtokens_runtime::{Error, Field, Noise, Options, Prefix, Request, Schedule, Session, State, Steps};
 
 #[derive(Args)]
 pub struct ActArgs {
@@ -55,8 +55,44 @@ pub struct ActArgs {
     /// [{"images": ["a.png", "b.png"], "instruction": "…", "state": [..], "seed": 0, "noise":
     /// "n.safetensors"}, …], paths relative to the file; prints one chunk per observation in
     /// order (`--json`: a list of {"actions", "timing_ms"} or {"error"})
-    #[arg(long, conflicts_with_all = ["images", "state", "no_state", "noise", "dump"])]
+    #[arg(long, conflicts_with_all = ["images", "state", "no_state", "noise", "dump", "prev_actions"])]
     batch_file: Option<PathBuf>,
+    /// Real-time chunking: a safetensors file whose tensor `actions` (shape [K, A], f32, robot
+    /// units) is what the previous chunk planned for this chunk's first K rows; the chunk is
+    /// guided towards it (docs/CLI.md, "Real-time chunking")
+    #[arg(long)]
+    prev_actions: Option<PathBuf>,
+    /// With --prev-actions: the actions that execute before this chunk arrives (d)
+    #[arg(long, default_value_t = 0, requires = "prev_actions", value_parser = crate::flags::at_most(worldtokens_loader::limits::MAX_HORIZON))]
+    inference_delay: usize,
+    /// With --prev-actions: rows from this one on are not guided (P; default: every row given)
+    #[arg(long, requires = "prev_actions", value_parser = crate::flags::at_most(worldtokens_loader::limits::MAX_HORIZON))]
+    prefix_horizon: Option<usize>,
+    /// With --prev-actions: how the guidance weight falls from d to P: exp, linear, ones or zeros
+    #[arg(long, default_value = "exp", requires = "prev_actions", value_parser = parse_schedule)]
+    prefix_schedule: Schedule,
+    /// With --prev-actions: the largest guidance weight β
+    #[arg(long, default_value_t = 5.0, requires = "prev_actions", allow_negative_numbers = true)]
+    max_guidance: f32,
+}
+
+fn parse_schedule(s: &str) -> Result<Schedule, String> {
+    Schedule::parse(s).map_err(|e| e.to_string())
+}
+
+/// The `actions` tensor of a `--prev-actions` file (f32), as given (checked with the request).
+fn read_prev_actions(path: &Path) -> Result<(Vec<f32>, Vec<usize>), String> {
+    use worldtokens_loader::{files, limits};
+    let bytes = files::read_capped(path, limits::MAX_NOISE_FILE_BYTES)
+        .map_err(|e| format!("cannot read {}: {e} (--prev-actions)", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| format!("--prev-actions {}: not a safetensors file ({e:?})", path.display()))?;
+    let t = st.tensor("actions").map_err(|_| format!("--prev-actions {} has no tensor `actions`", path.display()))?;
+    if t.dtype() != safetensors::Dtype::F32 {
+        return Err(format!("--prev-actions {}: `actions` must be f32, is {:?}", path.display(), t.dtype()));
+    }
+    let values = t.data().chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    Ok((values, t.shape().to_vec()))
 }
 
 /// One observation of a `--batch-file`.
@@ -191,6 +227,9 @@ fn flagged(e: Error, a: &ActArgs) -> String {
         Field::Instruction => format!("--instruction: {}", i.problem),
         Field::Noise => format!("--noise {}: {}", a.noise.as_deref().unwrap_or(Path::new("")).display(), i.problem),
         Field::UnnormKey => i.problem.clone(),
+        Field::Prefix => format!("--prev-actions: {}", i.problem),
+        Field::PrefixHorizon => format!("--prefix-horizon: {}", i.problem),
+        Field::MaxGuidance => format!("--max-guidance: {}", i.problem),
         Field::State if a.state.is_some() => format!("--state: {}", i.problem),
         Field::State => format!(
             "{}; give --state with comma-separated values, or --no-state to run it without its state token \
@@ -214,6 +253,19 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         None => None,
     };
     let noise = a.noise.as_deref().map(read_noise).transpose()?;
+    let prefix = match &a.prev_actions {
+        Some(path) => {
+            let (actions, shape) = read_prev_actions(path)?;
+            Some(Prefix {
+                delay: a.inference_delay,
+                horizon: a.prefix_horizon,
+                schedule: a.prefix_schedule,
+                max_guidance: a.max_guidance,
+                ..Prefix::new(actions, shape)
+            })
+        }
+        None => None,
+    };
     let builtin = a.model.is_none();
     let images: Vec<Rgb8> = match (a.images.is_empty(), builtin) {
         (true, true) => crate::builtin::sample_views(),
@@ -255,6 +307,7 @@ pub fn run(opts: &DeviceOptions, a: &ActArgs) -> Result<(), String> {
         noise,
         seed: Some(a.seed),
         capture: a.dump.is_some(),
+        prefix,
         ..Request::new(images, a.instruction.clone())
     };
     let chunk = Steps::new(&session).act(&request).map_err(|e| flagged(e, a))?.chunk;

@@ -199,6 +199,7 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
         instruction: builtin::INSTRUCTION,
         state: if with_state { Some(&state) } else { None },
         noise: None,
+        prefix: None,
     };
     // The same observation in every row; each row draws its own noise.
     let batch = vec![obs; a.batch];

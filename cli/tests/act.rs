@@ -222,3 +222,77 @@ fn a_batch_file_gives_each_observation_its_own_actions() {
     assert!(flat(&out[0]) != flat(&out[1]), "rows 0 and 1 should differ");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Real-time chunking through the CLI: `--prev-actions` (robot units) pulls the executed rows of
+/// the chunk to the previous chunk's plan. The same observation and noise run plain and guided
+/// towards the plain chunk shifted by 0.5 in every dimension: on the first d rows the guided
+/// chunk is far closer to that target than the plain one is (the guidance weight is the largest
+/// there); the numbers of the guided flow are the model tests' (models/tests/guidance.rs). Bad
+/// prefixes are refused naming their flag.
+#[test]
+fn prev_actions_guide_the_chunk_and_bad_ones_are_refused() {
+    let dir = package::package("cli-act-rtc");
+    let vlm = fixtures().join("qwen3vl/tiny-a");
+    let act = |extra: &[&str]| {
+        worldtokens(Setup::Features)
+            .args(["act", "--json", "--dtype", "f32", "--seed", "3", "--state", "0.1,0.2,0.3,0.4,0.5"])
+            .args(["--instruction", "put the black bowl on the plate", "--model"])
+            .arg(&dir)
+            .arg("--image")
+            .arg(vlm.join("view0.png"))
+            .arg("--image")
+            .arg(vlm.join("view1.png"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let actions = |o: &std::process::Output| -> Vec<f32> {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let out: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        out["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32))
+            .collect()
+    };
+    let plain = actions(&act(&[]));
+    let write = |name: &str, values: &[f32], shape: Vec<usize>| {
+        let path = dir.join(name);
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape, &bytes).unwrap();
+        safetensors::serialize_to_file([("actions", view)], None, &path).unwrap();
+        path.display().to_string()
+    };
+    let target: Vec<f32> = plain.iter().map(|a| a + 0.5).collect();
+    let prev = write("prev.safetensors", &target, vec![8, 7]);
+    let guided = actions(&act(&["--prev-actions", &prev, "--inference-delay", "3", "--prefix-horizon", "6"]));
+    let gap = |a: &[f32]| a[..3 * 7].iter().zip(&target).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(
+        gap(&guided) < 0.2 * gap(&plain),
+        "guided rows 0..3 are {} from the target, plain {}",
+        gap(&guided),
+        gap(&plain)
+    );
+    assert_ne!(guided[7 * 7..], plain[7 * 7..], "the unguided rows still follow the guided flow");
+    let short = write("short.safetensors", &target[..3 * 7], vec![3, 7]);
+    let wide = write("wide.safetensors", &target[..4 * 8], vec![4, 8]);
+    for (extra, says) in [
+        (vec!["--prev-actions", wide.as_str()], "--prev-actions: the previous actions must be [K, 7]"),
+        (
+            vec!["--prev-actions", short.as_str(), "--prefix-horizon", "5"],
+            "--prefix-horizon: the prefix horizon is 5 but only 3",
+        ),
+        (vec!["--prev-actions", short.as_str(), "--prefix-schedule", "cosine"], "unknown prefix schedule `cosine`"),
+        (
+            vec!["--prev-actions", short.as_str(), "--max-guidance", "-1"],
+            "--max-guidance: the maximum guidance weight is -1",
+        ),
+        (vec!["--inference-delay", "2"], "--prev-actions"),
+    ] {
+        let o = act(&extra);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && stderr.contains(says) && !stderr.contains("panicked"), "{extra:?}: {stderr}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

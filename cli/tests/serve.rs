@@ -123,6 +123,7 @@ fn openpi_clients_batched_by_serve_get_what_they_get_alone() {
     assert!(out.status.success(), "client: {}", String::from_utf8_lossy(&out.stderr));
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(got["metadata"]["max_batch"], 8);
+    assert_eq!(got["metadata"]["real_time_chunking"], true);
     let as_f32 = |v: &serde_json::Value| -> Vec<f32> {
         v.as_array()
             .unwrap()
@@ -421,4 +422,48 @@ fn client_text_reaches_the_log_escaped() {
     assert!(line.contains("\\u{1b}[31m<f4\\nforged"), "{line}");
     let log = server.log.lock().unwrap();
     assert!(log.iter().all(|l| !l.contains('\u{1b}') && !l.starts_with("forged")), "{log:?}");
+}
+
+#[test]
+fn prev_actions_guide_a_served_chunk_and_bad_prefix_keys_are_named() {
+    let server = serve(&[]);
+    let mut ws = connect(server.port);
+    let with = |extra: Vec<(&str, Value)>| {
+        let Value::Map(mut m) = observation() else { unreachable!() };
+        let noise: Vec<u8> = (0..56).flat_map(|i| (((i * 7) % 11) as f32 / 5.5 - 1.0).to_le_bytes()).collect();
+        m.push((Value::from("noise"), array("<f4", noise, &[8, 7])));
+        m.extend(extra.into_iter().map(|(k, v)| (Value::from(k), v)));
+        Value::Map(m)
+    };
+    let (plain, _) = f32s(get(&call(&mut ws, &with(vec![])), "actions").unwrap());
+    let target: Vec<f32> = plain.iter().map(|a| a - 0.5).collect();
+    let prev = array("<f4", target[..6 * 7].iter().flat_map(|x| x.to_le_bytes()).collect(), &[6, 7]);
+    let guided_request = with(vec![
+        ("prev_actions", prev.clone()),
+        ("inference_delay", Value::from(2)),
+        ("prefix_schedule", Value::from("linear")),
+        ("max_guidance", Value::F64(5.0)),
+    ]);
+    let (guided, _) = f32s(get(&call(&mut ws, &guided_request), "actions").unwrap());
+    let gap = |a: &[f32]| a[..2 * 7].iter().zip(&target).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(gap(&guided) < 0.2 * gap(&plain), "guided {} vs plain {}", gap(&guided), gap(&plain));
+    // The same request again gives the same chunk (nothing of the last one carries over).
+    let (again, _) = f32s(get(&call(&mut ws, &guided_request), "actions").unwrap());
+    assert_eq!(again, guided);
+    for (extra, says) in [
+        (vec![("inference_delay", Value::from(1))], "`inference_delay` is given without `prev_actions`"),
+        (
+            vec![("prev_actions", prev.clone()), ("prefix_horizon", Value::from(7))],
+            "`prefix_horizon`: the prefix horizon is 7",
+        ),
+        (vec![("prev_actions", prev.clone()), ("inference_delay", Value::from(-2))], "`inference_delay` is -2"),
+        (vec![("prev_actions", Value::from("none"))], "`prev_actions` must be a float NumPy array"),
+    ] {
+        let mut bad = connect(server.port);
+        bad.send(Message::binary(pack(&with(extra.clone())))).unwrap();
+        match bad.read().unwrap() {
+            Message::Text(t) => assert!(t.contains(says), "{extra:?}: {t}"),
+            m => panic!("{extra:?}: expected the error text, got {m:?}"),
+        }
+    }
 }

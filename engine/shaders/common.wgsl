@@ -45,3 +45,22 @@ fn activate(x: f32) -> f32 {
     return x;
 #endif
 }
+
+// The derivative of `activate` at x (the backward pass multiplies the upstream gradient by it).
+// ReLU's is 0 at 0, as PyTorch's.
+fn activate_grad(x: f32) -> f32 {
+#if ACT == 1
+    let c = SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044715 * x * x);
+    let t = tanh_safe(SQRT_2_OVER_PI * (x + 0.044715 * x * x * x));
+    return 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c;
+#elif ACT == 2
+    return 0.5 * (1.0 + erf_f32(x * INV_SQRT_2)) + x * exp(-0.5 * x * x) * (INV_SQRT_2 * 0.5641895835477563);
+#elif ACT == 3
+    let s = 1.0 / (1.0 + exp(-x));
+    return s * (1.0 + x * (1.0 - s));
+#elif ACT == 4
+    return select(0.0, 1.0, x > 0.0);
+#else
+    return 1.0;
+#endif
+}

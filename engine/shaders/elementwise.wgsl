@@ -7,6 +7,7 @@
 //   4 SWIGLU  y = silu(a) · b      (a = gate, b = up)
 //   5 ACT     y = activate(a)      (ACT selects the function)
 //   6 MUL     y = a · b
+//   7 ACT_GRAD y = b · activate'(a)   (a = the activation's input, b = the gradient of its output)
 // Defines: WG, OP, ACT.
 
 #include "common.wgsl"
@@ -14,7 +15,7 @@
 #params
 
 @group(0) @binding(1) var<storage, read> a: array<f32>;
-#if OP == 1 || OP == 4 || OP == 6
+#if OP == 1 || OP == 4 || OP == 6 || OP == 7
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 #endif
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
@@ -28,7 +29,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let av = a[p.a_off + r * p.a_stride + c];
     let yi = p.y_off + r * p.y_stride + c;
-#if OP == 1 || OP == 4 || OP == 6
+#if OP == 1 || OP == 4 || OP == 6 || OP == 7
     let bv = b[p.b_off + r * p.b_stride + c];
 #endif
 #if OP == 0
@@ -43,7 +44,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     y[yi] = silu(av) * bv;
 #elif OP == 5
     y[yi] = activate(av);
-#else
+#elif OP == 6
     y[yi] = av * bv;
+#else
+    y[yi] = bv * activate_grad(av);
 #endif
 }

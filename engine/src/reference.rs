@@ -63,6 +63,118 @@ impl Activation {
     }
 }
 
+impl Activation {
+    /// The activation's derivative in f64 (ReLU's is 0 at 0, as PyTorch's).
+    pub fn derivative(self, x: f64) -> f64 {
+        match self {
+            Activation::None => 1.0,
+            Activation::GeluTanh => {
+                let c = (2.0 / std::f64::consts::PI).sqrt();
+                let t = (c * (x + 0.044715 * x * x * x)).tanh();
+                0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044715 * x * x)
+            }
+            Activation::GeluErf => {
+                0.5 * (1.0 + erf(x / std::f64::consts::SQRT_2))
+                    + x * (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt()
+            }
+            Activation::Silu => {
+                let s = 1.0 / (1.0 + (-x).exp());
+                s * (1.0 + x * (1.0 - s))
+            }
+            Activation::Relu => f64::from(u8::from(x > 0.0)),
+        }
+    }
+}
+
+/// The gradient of a LayerNorm's input from its output's `dy`: y = n·(1 + scale)·w + shift with
+/// n = (x − mean)/√(var + eps) over rows of `cols`; `scale` one row shared by all rows, `w` the
+/// affine weight (the bias and the shift do not reach x).
+pub fn layer_norm_grad(
+    x: &[f32],
+    dy: &[f32],
+    cols: usize,
+    eps: f32,
+    w: Option<&[f32]>,
+    scale: Option<&[f32]>,
+) -> Vec<f64> {
+    let rows = x.len() / cols;
+    let mut dx = vec![0.0; x.len()];
+    for r in 0..rows {
+        let row = &x[r * cols..(r + 1) * cols];
+        let mean = row.iter().map(|&v| v as f64).sum::<f64>() / cols as f64;
+        let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / cols as f64;
+        let inv = 1.0 / (var + eps as f64).sqrt();
+        let n: Vec<f64> = row.iter().map(|&v| (v as f64 - mean) * inv).collect();
+        let g: Vec<f64> = (0..cols)
+            .map(|c| {
+                dy[r * cols + c] as f64 * scale.map_or(1.0, |s| 1.0 + s[c] as f64) * w.map_or(1.0, |w| w[c] as f64)
+            })
+            .collect();
+        let g_mean = g.iter().sum::<f64>() / cols as f64;
+        let gn_mean = g.iter().zip(&n).map(|(a, b)| a * b).sum::<f64>() / cols as f64;
+        for c in 0..cols {
+            dx[r * cols + c] = inv * (g[c] - g_mean - n[c] * gn_mean);
+        }
+    }
+    dx
+}
+
+/// The gradients (dq, dk, dv) of [`attention`] from its output's `dout` (sq, h·d): dk and dv
+/// (skv, hkv·d) summed over the query heads that share a K/V head.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_grad(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    dout: &[f32],
+    sq: usize,
+    skv: usize,
+    heads: usize,
+    kv_heads: usize,
+    d: usize,
+    scale: f32,
+    visible: impl Fn(usize, usize) -> bool,
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let (mut dq, mut dk, mut dv) =
+        (vec![0.0; sq * heads * d], vec![0.0; skv * kv_heads * d], vec![0.0; skv * kv_heads * d]);
+    let group = heads / kv_heads;
+    let (qi, ki) = (
+        |i: usize, h: usize, c: usize| i * heads * d + h * d + c,
+        |j: usize, h: usize, c: usize| j * kv_heads * d + h * d + c,
+    );
+    for h in 0..heads {
+        let kh = h / group;
+        for i in 0..sq {
+            let keys: Vec<usize> = (0..skv).filter(|&j| visible(i, j)).collect();
+            if keys.is_empty() {
+                continue;
+            }
+            let s: Vec<f64> = keys
+                .iter()
+                .map(|&j| (0..d).map(|c| q[qi(i, h, c)] as f64 * k[ki(j, kh, c)] as f64).sum::<f64>() * scale as f64)
+                .collect();
+            let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+            let z: f64 = e.iter().sum();
+            let p: Vec<f64> = e.iter().map(|x| x / z).collect();
+            let dp: Vec<f64> = keys
+                .iter()
+                .map(|&j| (0..d).map(|c| dout[qi(i, h, c)] as f64 * v[ki(j, kh, c)] as f64).sum::<f64>())
+                .collect();
+            let delta: f64 = p.iter().zip(&dp).map(|(a, b)| a * b).sum();
+            for (t, &j) in keys.iter().enumerate() {
+                let ds = p[t] * (dp[t] - delta);
+                for c in 0..d {
+                    dq[qi(i, h, c)] += ds * k[ki(j, kh, c)] as f64 * scale as f64;
+                    dk[ki(j, kh, c)] += ds * q[qi(i, h, c)] as f64 * scale as f64;
+                    dv[ki(j, kh, c)] += p[t] * dout[qi(i, h, c)] as f64;
+                }
+            }
+        }
+    }
+    (dq, dk, dv)
+}
+
 /// `act(x·Wᵀ + b)`: x (m, k), w (n, k).
 pub fn linear(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize, act: Activation) -> Vec<f64> {
     let mut y = vec![0.0; m * n];

@@ -362,6 +362,25 @@ impl ActionStatistics {
         Ok(ActionStatistics { min, max, q01, q99, mask })
     }
 
+    /// Robot-unit actions (rows of action_dim) to the normalized range, the inverse of
+    /// [`Self::unnormalize`]: x = 2·(a − lo)/(hi − lo) − 1 on the masked dimensions; a dimension
+    /// whose bounds coincide (every action the same) maps to 0.
+    pub fn normalize(&self, mode: NormMode, actions: &mut [f32]) {
+        let dim = self.mask.len();
+        for row in actions.chunks_mut(dim) {
+            for (j, x) in row.iter_mut().enumerate() {
+                if !self.mask[j] {
+                    continue;
+                }
+                let (lo, hi) = match mode {
+                    NormMode::MinMax => (self.min[j], self.max[j]),
+                    NormMode::Q99 => (self.q01[j], self.q99[j]),
+                };
+                *x = if hi > lo { 2.0 * (*x - lo) / (hi - lo) - 1.0 } else { 0.0 };
+            }
+        }
+    }
+
     /// Normalized actions (rows of action_dim) back to robot units:
     /// min_max: (x + 1)/2 · (max − min) + min; q99: (x + 1)/2 · (q99 − q01) + q01; masked-off
     /// dimensions unchanged.

@@ -3,7 +3,8 @@
 //! (Qwen3-VL → World Adapter → DiT flow), and then `act` turns an observation into an action chunk
 //! with one submit: write the inputs, replay, read back only the H × A actions.
 
-use crate::action_expert::{ActionExpert, FlowIo, FlowOptions};
+pub use crate::action_expert::Schedule;
+use crate::action_expert::{step_weights, ActionExpert, FlowIo, FlowOptions};
 use crate::error::{ModelError, Result};
 use crate::qwen3vl::{positions, prompt, Sequences, Text, TextIo, Vision, VisionFeatures, VisionIo};
 use crate::world_adapter::WorldAdapter;
@@ -13,7 +14,7 @@ use worldtokens_engine::kernels::FiniteFlag;
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::{DType, Engine, Graph, GraphStats, Tensor};
 use worldtokens_loader::policy::{Architecture, PolicyConfig, VlmFeatures};
-use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
+use worldtokens_loader::{resize_bicubic, ActionStatistics, Package, Resampler, Rgb8};
 
 /// A loaded policy package.
 pub struct Policy {
@@ -44,6 +45,29 @@ pub struct Observation<'a> {
     /// (H × A) initial noise; `None` draws it from the compiled policy's seeded generator (its
     /// first step's noise is [`seeded_noise`] of `CompileOptions::seed`; each later step draws on).
     pub noise: Option<&'a [f32]>,
+    /// Real-time chunking: guide the chunk towards the previous one's plan (a step compiled with
+    /// `CompileOptions::guidance`); `None` is the plain flow.
+    pub prefix: Option<Prefix<'a>>,
+}
+
+/// Real-time chunking's inputs (docs/REFERENCE.md §9.5): the previous chunk's plan for this
+/// chunk's first rows, and how strongly to follow it.
+#[derive(Clone, Copy, Debug)]
+pub struct Prefix<'a> {
+    /// (K × A) what the previous chunk planned for this chunk's rows 0..K, in robot units
+    /// (1 ≤ K ≤ H).
+    pub actions: &'a [f32],
+    /// d: the actions that execute before this chunk arrives (a delay past `horizon` is
+    /// `horizon`).
+    pub delay: usize,
+    /// P: rows from P on are not guided (P ≤ K).
+    pub horizon: usize,
+    pub schedule: Schedule,
+    /// β, the largest guidance weight (5 in the method's reference), finite and ≥ 0.
+    pub max_guidance: f32,
+    /// The statistics `actions` are in (those this chunk is un-normalized with); `None`: the
+    /// package's own (none: `actions` are already normalized).
+    pub statistics: Option<&'a ActionStatistics>,
 }
 
 /// What `act` returns.
@@ -114,6 +138,9 @@ pub struct CompileOptions {
     /// The most observations one step takes (`CompiledPolicy::act_batch`): one graph runs them
     /// together, every weight read once for all. A smaller batch runs on the same graph.
     pub batch: usize,
+    /// Compile the guided flow of real-time chunking (observations may carry a `Prefix`; the
+    /// head's backward pass is recorded in every flow step); batch 1.
+    pub guidance: bool,
 }
 
 impl CompileOptions {
@@ -131,6 +158,11 @@ impl CompileOptions {
         if self.capture && self.batch > 1 {
             return Err(ModelError::Input(
                 "capture reads back one observation's features; compile it with batch 1".into(),
+            ));
+        }
+        if self.guidance && self.batch > 1 {
+            return Err(ModelError::Input(
+                "the guided flow (a prefix) runs one observation per step; compile it with batch 1".into(),
             ));
         }
         for &(w, h) in &self.view_sizes {
@@ -151,6 +183,7 @@ impl CompileOptions {
             cache_conditioning: true,
             capture: false,
             batch: 1,
+            guidance: false,
         }
     }
 }
@@ -324,6 +357,7 @@ impl Policy {
             cache_conditioning: opts.cache_conditioning,
             encoder_mask,
             batch: opts.batch,
+            guidance: opts.guidance,
         };
         Ok((self.head.record_checked(rec, &encoder, &flow, Some(&checks.flow_steps()?))?, world_tokens))
     }
@@ -473,10 +507,15 @@ impl CompiledPolicy<'_> {
         for (i, o) in obs.iter().enumerate() {
             self.check(o).and_then(|_| self.check_noise(o.noise)).map_err(in_row(i))?;
         }
+        let prefix = self.prefix_inputs(obs[0].prefix)?;
         let rows = obs.iter().enumerate().map(|(i, o)| self.row(o).map_err(in_row(i))).collect::<Result<Vec<_>>>()?;
         // Drawn only once every row is known good, so a refused batch draws nothing.
         let noises: Vec<Vec<f32>> = obs.iter().map(|o| self.noise(o.noise)).collect();
         self.write_inputs(e, obs, &rows, &noises)?;
+        if let (Some(g), Some((y, w))) = (&self.fio.guidance, &prefix) {
+            e.write(&g.prefix, y)?;
+            e.write(&g.weights, w)?;
+        }
         e.write(&self.checks.flags, &vec![0.0; self.checks.flags.len()])?;
         let prepare = t0.elapsed().as_secs_f64() * 1e3;
         let report = self.graph.run()?;
@@ -549,6 +588,53 @@ impl CompiledPolicy<'_> {
             (Some(_), None) => Err(ModelError::Input("the policy was compiled without a state".into())),
             _ => Ok(()),
         }
+    }
+
+    /// The guided flow's inputs for this prefix, checked: the normalized prefix Y (H × A, zero
+    /// past its rows) and every step's row weights; all zero without a prefix (the plain flow).
+    fn prefix_inputs(&self, prefix: Option<Prefix>) -> Result<Option<(Vec<f32>, Vec<f32>)>> {
+        let Some(g) = &self.fio.guidance else {
+            return match prefix {
+                Some(_) => Err(ModelError::Input(
+                    "a prefix (real-time chunking) needs a step compiled with guidance (CompileOptions::guidance)"
+                        .into(),
+                )),
+                None => Ok(None),
+            };
+        };
+        let hs = &self.policy.package.policy.action_head;
+        let (h, a) = (hs.action_horizon, hs.action_dim);
+        let steps = g.corrections.len();
+        let Some(p) = prefix else { return Ok(Some((vec![0.0; h * a], vec![0.0; steps * h * a]))) };
+        if p.actions.is_empty() || p.actions.len() % a != 0 || p.actions.len() > h * a {
+            return Err(ModelError::Input(format!(
+                "the prefix has {} values; it must be K × {a} (the action dimension) with 1 ≤ K ≤ {h} (the chunk's rows)",
+                p.actions.len()
+            )));
+        }
+        if p.actions.iter().any(|v| !v.is_finite()) {
+            return Err(ModelError::Input("the prefix contains NaN or infinity".into()));
+        }
+        let k = p.actions.len() / a;
+        if p.horizon > k {
+            return Err(ModelError::Input(format!(
+                "the prefix horizon is {} but the prefix has {k} rows; it must be at most the rows given",
+                p.horizon
+            )));
+        }
+        if !p.max_guidance.is_finite() || p.max_guidance < 0.0 {
+            return Err(ModelError::Input(format!(
+                "the maximum guidance weight is {}; it must be finite and ≥ 0",
+                p.max_guidance
+            )));
+        }
+        let mut y = p.actions.to_vec();
+        if let Some(stats) = p.statistics.or(self.policy.package.statistics.as_ref()) {
+            stats.normalize(self.policy.package.policy.normalization_mode, &mut y);
+        }
+        y.resize(h * a, 0.0);
+        let w = step_weights(p.schedule, p.delay, p.horizon, h, a, steps, p.max_guidance as f64);
+        Ok(Some((y, w)))
     }
 
     /// Given noise must have the chunk's size and be finite.

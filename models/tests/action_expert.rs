@@ -52,6 +52,7 @@ fn action_expert_matches_reference() {
                     cache_conditioning: true,
                     encoder_mask: None,
                     batch: 1,
+                    guidance: false,
                 };
                 let io = head.record(&mut rec, &et, &opts).unwrap();
                 let outs: Vec<usize> =
@@ -122,7 +123,14 @@ fn mismatched_variant_and_state_are_refused() {
         let cfg = HeadSizes { state_dim: 0, ..cfg };
         let head = ActionExpert::load(e, &ck, &cfg, 48, DType::F32).expect("a policy may ignore its state encoder");
         let enc = e.zeros("encoder", &[3, 48]).unwrap();
-        let opts = FlowOptions { steps: 4, with_state: true, cache_conditioning: true, encoder_mask: None, batch: 1 };
+        let opts = FlowOptions {
+            steps: 4,
+            with_state: true,
+            cache_conditioning: true,
+            encoder_mask: None,
+            batch: 1,
+            guidance: false,
+        };
         let err = head.record(&mut e.recorder(), &enc, &opts).err().unwrap().to_string();
         assert!(err.contains("no state encoder"), "{err}");
     });

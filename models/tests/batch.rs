@@ -79,6 +79,7 @@ fn every_row_of_a_batch_is_the_observation_run_alone() {
                     instruction: instructions[k],
                     state: (state_dim > 0).then_some(&states[k][..]),
                     noise: Some(&noises[k]),
+                    prefix: None,
                 })
                 .collect();
             let want: Vec<Vec<f32>> = obs.iter().map(|o| alone.act(e, o).unwrap().normalized).collect();

@@ -102,6 +102,7 @@ fn converted_baseline_acts_like_its_source() {
             instruction: "put the black bowl on the plate",
             state: None,
             noise: Some(&noise),
+            prefix: None,
         };
         let mut got = Vec::new();
         for path in [&dir, &file] {

@@ -58,6 +58,7 @@ fn images_and_instruction_to_actions() {
             cache_conditioning: true,
             encoder_mask: None,
             batch: 1,
+            guidance: false,
         };
         let fio = head.record(&mut rec, &aio.world_tokens, &flow).unwrap();
         let (o_w, o_a) = (rec.output(&aio.world_tokens).unwrap(), rec.output(&fio.actions).unwrap());

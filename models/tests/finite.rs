@@ -61,8 +61,13 @@ fn run(dir: &Path, states: &[&[f32]]) -> Runs {
         let results: Vec<_> = states
             .iter()
             .map(|&state| {
-                let obs =
-                    Observation { images: &views, instruction: "stack the cups", state: Some(state), noise: None };
+                let obs = Observation {
+                    images: &views,
+                    instruction: "stack the cups",
+                    state: Some(state),
+                    noise: None,
+                    prefix: None,
+                };
                 step.act(e, &obs).map(|c| c.actions)
             })
             .collect();

@@ -31,6 +31,7 @@ fn act_matches_the_references_and_handles_bad_input() {
             instruction: "put the black bowl on the plate",
             state: Some(&state),
             noise: Some(&noise),
+            prefix: None,
         };
 
         let before = e.counters();
@@ -106,6 +107,7 @@ fn baseline_reads_the_vlm_features_with_the_prompt_mask() {
             instruction: "put the black bowl on the plate",
             state: None,
             noise: Some(&noise),
+            prefix: None,
         };
         // Right-padded by 11 tokens: the head's cross-attention must mask the pads.
         let opts = CompileOptions { max_instruction_tokens: 20, capture: true, ..CompileOptions::new(&sizes) };
@@ -151,6 +153,7 @@ fn capture_gives_the_world_tokens_and_uncached_conditioning_agrees() {
             instruction: "put the black bowl on the plate",
             state: Some(&state),
             noise: Some(&noise),
+            prefix: None,
         };
         let base = CompileOptions { max_instruction_tokens: 11, with_state: true, ..CompileOptions::new(&sizes) };
         let cached =
@@ -184,6 +187,7 @@ fn drawn_noise_is_standard_normal_and_seeded() {
         instruction: "put the black bowl on the plate",
         state: Some(&state),
         noise: None,
+        prefix: None,
     };
     let mut all = Vec::new();
     let mut firsts: Vec<Vec<f32>> = Vec::new();

@@ -32,7 +32,7 @@ fn compiled_steps_on_other_threads_give_the_single_threaded_actions() {
     let input_b = (&inverted, "open the drawer", &state_b);
     let obs = |n: &'static [f32]| {
         let (images, instruction, state) = if std::ptr::eq(n, na) { input_a } else { input_b };
-        Observation { images, instruction, state: Some(state), noise: Some(n) }
+        Observation { images, instruction, state: Some(state), noise: Some(n), prefix: None }
     };
 
     // Single-threaded: the references.

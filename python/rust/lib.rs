@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 use worldtokens_engine::DeviceOptions;
 use worldtokens_loader::Rgb8;
-use worldtokens_runtime::{cache, Error, Noise, Options, Reply, Request, Runner, State};
+use worldtokens_runtime::{cache, Error, Noise, Options, Prefix, Reply, Request, Runner, Schedule, State};
 
 /// The caller's mistakes are `ValueError`s; the engine's, the device's and the package's
 /// `RuntimeError`s.
@@ -105,7 +105,14 @@ impl Policy {
     /// One control step: `images` one per camera in the package's order, the instruction, the
     /// state when the policy has one, and either explicit `noise` (H, A) or a `seed` for it
     /// (otherwise the policy's own seeded stream). Returns the (H, A) actions in robot units.
-    #[pyo3(signature = (images, instruction, state=None, noise=None, seed=None, unnorm_key=None))]
+    ///
+    /// Real-time chunking: `prev_actions` (K, A), what the previous chunk planned for this
+    /// chunk's first K rows in robot units, guides the chunk towards it; `inference_delay` (d,
+    /// the actions that execute before this chunk arrives), `prefix_horizon` (P, rows from P on
+    /// unguided; default K), `prefix_schedule` (exp, linear, ones, zeros) and `max_guidance` (β)
+    /// shape the guidance (docs/REFERENCE.md §9.5).
+    #[pyo3(signature = (images, instruction, state=None, noise=None, seed=None, unnorm_key=None,
+        prev_actions=None, inference_delay=0, prefix_horizon=None, prefix_schedule="exp", max_guidance=5.0))]
     #[allow(clippy::too_many_arguments)]
     fn act<'py>(
         &self,
@@ -116,8 +123,23 @@ impl Policy {
         noise: Option<PyArrayLike2<'py, f32, AllowTypeChange>>,
         seed: Option<u64>,
         unnorm_key: Option<String>,
+        prev_actions: Option<PyArrayLike2<'py, f32, AllowTypeChange>>,
+        inference_delay: usize,
+        prefix_horizon: Option<usize>,
+        prefix_schedule: &str,
+        max_guidance: f32,
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let request = request(images, instruction, state, noise, seed, unnorm_key)?;
+        let mut request = request(images, instruction, state, noise, seed, unnorm_key)?;
+        if let Some(p) = prev_actions {
+            let schedule = Schedule::parse(prefix_schedule).map_err(|e| PyValueError::new_err(e.to_string()))?;
+            request.prefix = Some(Prefix {
+                delay: inference_delay,
+                horizon: prefix_horizon,
+                schedule,
+                max_guidance,
+                ..Prefix::new(p.as_array().iter().copied().collect(), p.shape().to_vec())
+            });
+        }
         let runner = &self.runner;
         let reply = py.detach(|| runner.act(request)).map_err(runtime)?;
         let out = PyArray2::from_vec2(
@@ -159,6 +181,11 @@ impl Policy {
                 get("seed")?.filter(|v| !v.is_none()).map(|v| v.extract()).transpose().map_err(at)?;
             let unnorm_key: Option<String> =
                 get("unnorm_key")?.filter(|v| !v.is_none()).map(|v| v.extract()).transpose().map_err(at)?;
+            if get("prev_actions")?.is_some_and(|v| !v.is_none()) {
+                return Err(PyValueError::new_err(format!(
+                    "observation {i} has `prev_actions`: real-time chunking runs one observation per step; use act()"
+                )));
+            }
             requests.push(request(images, instruction, state, noise, seed, unnorm_key).map_err(at)?);
         }
         if requests.is_empty() {

@@ -15,7 +15,10 @@ import numpy as np
 from ._worldtokens import Policy as _Policy
 from ._worldtokens import __version__, load_image
 
-__all__ = ["Policy", "load_image", "__version__", "ChunkedPolicy"]
+__all__ = ["Policy", "load_image", "__version__", "ChunkedPolicy", "RealTimeController"]
+
+
+_PREFIX_KEYS = ("prev_actions", "inference_delay", "prefix_horizon", "prefix_schedule", "max_guidance")
 
 
 class Policy(_Policy):
@@ -26,8 +29,9 @@ class Policy(_Policy):
     substring; `dtype` the weight storage (bf16, f16, f32); `software` picks lavapipe/llvmpipe/WARP;
     `seed` seeds the initial noise of steps that bring none.
 
-    `act(images, instruction, state=None, noise=None, seed=None, unnorm_key=None)` returns the (H, A)
-    float32 actions; `act_batch([{"images": …, "instruction": …, "state": …, "seed": …}, …])` runs
+    `act(images, instruction, state=None, noise=None, seed=None, unnorm_key=None, prev_actions=None,
+    inference_delay=0, prefix_horizon=None, prefix_schedule="exp", max_guidance=5.0)` returns the
+    (H, A) float32 actions (`prev_actions`: real-time chunking, `RealTimeController`); `act_batch([{"images": …, "instruction": …, "state": …, "seed": …}, …])` runs
     several observations as one batched step and returns (B, H, A), each row what `act` gives it; `timing` holds the last step's `infer_ms` and GPU regions; `metadata` describes
     the policy. `infer(obs)` / `reset()` follow openpi's `BasePolicy`, with the keys of openpi's
     LIBERO example unless `image_keys`, `state_key` and `prompt_key` are set on the instance.
@@ -63,6 +67,8 @@ class Policy(_Policy):
             "state": None if state is None else np.asarray(state, dtype=np.float32),
             "noise": obs.get("noise"),
             "unnorm_key": obs.get("unnorm_key"),
+            # Real-time chunking's keys, as `serve` takes them.
+            **{k: obs[k] for k in _PREFIX_KEYS if k in obs},
         }
 
     def infer(self, obs):
@@ -80,3 +86,4 @@ class Policy(_Policy):
 
 
 from .lerobot import ChunkedPolicy  # noqa: E402  (needs Policy defined)
+from .realtime import RealTimeController  # noqa: E402

@@ -12,6 +12,10 @@ pub enum Field {
     State,
     Noise,
     UnnormKey,
+    /// Real-time chunking's previous actions, and its horizon and weight.
+    Prefix,
+    PrefixHorizon,
+    MaxGuidance,
 }
 
 /// A field that does not fit the policy, and how.

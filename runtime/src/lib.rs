@@ -19,6 +19,6 @@ mod session;
 
 pub use error::{Error, Field, Invalid, Result};
 pub use metadata::Metadata;
-pub use request::{Noise, Request, State};
+pub use request::{Noise, Prefix, Request, Schedule, State};
 pub use runner::{Answer, Runner};
 pub use session::{Batching, Options, Reply, Session, Steps};

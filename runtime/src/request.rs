@@ -4,6 +4,7 @@
 use crate::error::{Error, Field, Result};
 use crate::metadata::Metadata;
 use worldtokens_loader::Rgb8;
+pub use worldtokens_models::policy::Schedule;
 
 /// One control step's input.
 #[derive(Clone, Debug)]
@@ -22,6 +23,37 @@ pub struct Request {
     pub unnorm_key: Option<String>,
     /// Also return what the heads were fed (`Reply::capture`; for `act --dump`).
     pub capture: bool,
+    /// Real-time chunking: guide the chunk towards the previous chunk's plan.
+    pub prefix: Option<Prefix>,
+}
+
+/// Real-time chunking's inputs (docs/REFERENCE.md §9.5), as a client gives them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prefix {
+    /// What the previous chunk planned for this chunk's first K rows, in robot units (of the
+    /// request's dataset), shaped (K, A) or (1, K, A).
+    pub actions: Vec<f32>,
+    pub shape: Vec<usize>,
+    /// d: the actions that execute before this chunk arrives.
+    pub delay: usize,
+    /// P: rows from P on are not guided; `None`: K, every row given.
+    pub horizon: Option<usize>,
+    pub schedule: Schedule,
+    /// β, the largest guidance weight.
+    pub max_guidance: f32,
+}
+
+impl Prefix {
+    /// The method's defaults around these actions: delay 0, every row given guided, the `exp`
+    /// schedule, β = 5.
+    pub fn new(actions: Vec<f32>, shape: Vec<usize>) -> Prefix {
+        Prefix { actions, shape, delay: 0, horizon: None, schedule: Schedule::Exp, max_guidance: 5.0 }
+    }
+
+    /// K, the rows given.
+    pub fn rows(&self) -> usize {
+        self.shape.iter().rev().nth(1).copied().unwrap_or(0)
+    }
 }
 
 /// The robot state of a request.
@@ -54,6 +86,7 @@ impl Request {
             seed: None,
             unnorm_key: None,
             capture: false,
+            prefix: None,
         }
     }
 
@@ -94,6 +127,9 @@ impl Request {
         if let Some(n) = &self.noise {
             check_noise(n, m.action_horizon, m.action_dim)?;
         }
+        if let Some(p) = &self.prefix {
+            check_prefix(p, m.action_horizon, m.action_dim)?;
+        }
         if let Some(key) = &self.unnorm_key {
             if !m.datasets.is_empty() && !m.datasets.contains(key) {
                 return Err(Error::invalid(
@@ -129,6 +165,43 @@ impl Request {
             _ => Ok(()),
         }
     }
+}
+
+/// A prefix of (K, A) (or (1, K, A)) finite values with 1 ≤ K ≤ H, a horizon within its rows and a
+/// finite, non-negative β.
+fn check_prefix(p: &Prefix, horizon: usize, dim: usize) -> Result<()> {
+    let shape = p.shape.as_slice();
+    let k = p.rows();
+    let shaped = matches!(shape, [_, a] | [1, _, a] if *a == dim);
+    if !shaped || k == 0 || k > horizon || p.actions.len() != k * dim {
+        let hint = if shape.len() == 2 && shape[0] == dim && shape[1] != dim { " (it looks transposed)" } else { "" };
+        return Err(Error::invalid(
+            Field::Prefix,
+            format!(
+                "the previous actions must be [K, {dim}] (rows × action_dim) with 1 ≤ K ≤ {horizon} (the chunk's \
+                 rows), but they have shape {shape:?} and {} values{hint}",
+                p.actions.len()
+            ),
+        ));
+    }
+    if p.actions.iter().any(|v| !v.is_finite()) {
+        return Err(Error::invalid(Field::Prefix, "the previous actions contain NaN or infinity"));
+    }
+    if let Some(h) = p.horizon {
+        if h > k {
+            return Err(Error::invalid(
+                Field::PrefixHorizon,
+                format!("the prefix horizon is {h} but only {k} previous actions were given; it must be at most {k}"),
+            ));
+        }
+    }
+    if !p.max_guidance.is_finite() || p.max_guidance < 0.0 {
+        return Err(Error::invalid(
+            Field::MaxGuidance,
+            format!("the maximum guidance weight is {}; it must be finite and at least 0", p.max_guidance),
+        ));
+    }
+    Ok(())
 }
 
 /// The noise must have the chunk's shape exactly: (H, A) or (1, H, A). A transposed (A, H) array

@@ -32,7 +32,8 @@ impl Answer for mpsc::Sender<Result<Reply>> {
 
 enum Job {
     Act {
-        request: Request,
+        /// Boxed: a request is large, and the queue holds many jobs of other kinds.
+        request: Box<Request>,
         answer: Box<dyn Answer>,
         /// When it was queued: a request that waited for the device already has had its window.
         queued: Instant,
@@ -83,7 +84,7 @@ impl Runner {
 
     /// Queue a request whose answer goes to `answer`, in arrival order with every other.
     pub fn submit_to(&self, request: Request, answer: Box<dyn Answer>) -> Result<()> {
-        self.queue.send(Job::Act { request, answer, queued: Instant::now() }).map_err(|_| gone())
+        self.queue.send(Job::Act { request: Box::new(request), answer, queued: Instant::now() }).map_err(|_| gone())
     }
 
     /// Queue requests that run as batches (those of one view geometry in one step, up to
@@ -145,7 +146,7 @@ fn work(session: &Session, jobs: &mpsc::Receiver<Job>) {
         match job {
             Job::Act { request, answer, queued } if answer.wanted() => match batching.coalesce {
                 Some(window) if batching.max_batch > 1 => {
-                    let mut batch = vec![(request, answer)];
+                    let mut batch = vec![(*request, answer)];
                     let deadline = queued + window;
                     // Jobs held back earlier come first; then whatever arrives in the window.
                     let mut looked = std::mem::take(&mut held).into_iter();
@@ -158,7 +159,7 @@ fn work(session: &Session, jobs: &mpsc::Receiver<Job>) {
                             },
                         };
                         match next {
-                            Job::Act { request, answer, .. } if answer.wanted() => batch.push((request, answer)),
+                            Job::Act { request, answer, .. } if answer.wanted() => batch.push((*request, answer)),
                             Job::Act { .. } => {}
                             other => held.push_back(other),
                         }

@@ -12,7 +12,9 @@ use std::time::{Duration, Instant};
 use worldtokens_engine::{DeviceOptions, Engine};
 use worldtokens_loader::limits::MAX_BATCH;
 use worldtokens_loader::{ActionStatistics, Package};
-use worldtokens_models::policy::{seeded_noise, ActionChunk, CompileOptions, CompiledPolicy, Observation, Policy};
+use worldtokens_models::policy::{
+    seeded_noise, ActionChunk, CompileOptions, CompiledPolicy, Observation, Policy, Prefix as ModelPrefix,
+};
 use worldtokens_models::ModelError;
 
 /// Compiled steps kept at once: a geometry served at batches up to 8 holds four (1, 2, 4, 8),
@@ -125,6 +127,8 @@ struct Geometry {
     view_sizes: Vec<(usize, usize)>,
     with_state: bool,
     capture: bool,
+    /// The guided flow of real-time chunking (a request with a prefix).
+    guidance: bool,
     /// The most requests the step takes at once.
     batch: usize,
 }
@@ -135,6 +139,7 @@ fn geometry(req: &Request) -> Geometry {
         view_sizes: req.images.iter().map(|i| (i.width, i.height)).collect(),
         with_state: req.with_state(),
         capture: req.capture,
+        guidance: req.prefix.is_some(),
         batch: 1,
     }
 }
@@ -174,9 +179,10 @@ impl<'s> Steps<'s> {
                 answers[i] = Some(Err(e));
                 continue;
             }
-            // A capturing request runs alone (capture is a batch-1 feature).
+            // A capturing or guided request runs alone (both are batch-1 features).
             let key = geometry(r);
-            match groups.iter_mut().find(|(k, _)| *k == key && !r.capture) {
+            let alone = r.capture || r.prefix.is_some();
+            match groups.iter_mut().find(|(k, _)| *k == key && !alone) {
                 Some((_, rows)) => rows.push(i),
                 None => groups.push((key, vec![i])),
             }
@@ -204,6 +210,12 @@ impl<'s> Steps<'s> {
     fn run(&mut self, index: usize, reqs: &[&Request], t0: Instant) -> Result<Vec<Reply>> {
         let s = self.session;
         let m = &s.metadata;
+        // The statistics each prefix is in: its request's dataset's (parsed now, read below).
+        for r in reqs {
+            if let (Some(key), Some(_)) = (&r.unnorm_key, &r.prefix) {
+                self.statistics(key)?;
+            }
+        }
         let seeded: Vec<Option<Vec<f32>>> = reqs
             .iter()
             .map(|r| match (&r.noise, r.seed) {
@@ -222,6 +234,14 @@ impl<'s> Steps<'s> {
                     _ => None,
                 },
                 noise: r.noise.as_ref().map(|n| n.values.as_slice()).or(seeded.as_deref()),
+                prefix: r.prefix.as_ref().map(|p| ModelPrefix {
+                    actions: &p.actions,
+                    delay: p.delay,
+                    horizon: p.horizon.unwrap_or(p.rows()),
+                    schedule: p.schedule,
+                    max_guidance: p.max_guidance,
+                    statistics: r.unnorm_key.as_ref().and_then(|k| self.statistics.get(k)),
+                }),
             })
             .collect();
         let chunks = self.compiled[index].1.act_batch(&s.engine, &obs)?;
@@ -252,8 +272,8 @@ impl<'s> Steps<'s> {
                 ),
             ));
         }
-        self.compiled_for(Geometry { view_sizes: view_sizes.to_vec(), with_state, capture: false, batch: 1 })
-            .map(|_| ())
+        let key = Geometry { view_sizes: view_sizes.to_vec(), with_state, capture: false, guidance: false, batch: 1 };
+        self.compiled_for(key).map(|_| ())
     }
 
     /// The index of the compiled step for the request's geometry and `batch` requests like it,
@@ -274,8 +294,12 @@ impl<'s> Steps<'s> {
             seed: s.seed,
             capture: key.capture,
             batch: key.batch,
+            guidance: key.guidance,
             ..CompileOptions::new(&key.view_sizes)
         };
+        if key.guidance {
+            eprintln!("note: compiling the guided step (real-time chunking) for this geometry, once");
+        }
         let step = s.policy.compile(&s.engine, &opts)?;
         if self.compiled.len() == MAX_COMPILED {
             self.compiled.remove(0);

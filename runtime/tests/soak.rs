@@ -56,7 +56,8 @@ fn soak_control_steps_stay_identical_and_flat() {
     let opts = CompileOptions { with_state: head.state_dim > 0, seed: 11, ..CompileOptions::new(&sizes) };
     let mut step = policy.compile(e, &opts).unwrap();
     let fixed: Vec<f32> = (0..n).map(|i| (i as f32 * 0.618).sin()).collect();
-    let obs = |noise| Observation { images: &views, instruction: "stack the cups", state: Some(&state), noise };
+    let obs =
+        |noise| Observation { images: &views, instruction: "stack the cups", state: Some(&state), noise, prefix: None };
 
     let first = step.act(e, &obs(Some(&fixed))).unwrap().actions;
     let (counters, cached) = (e.counters(), files(&cache));

@@ -620,6 +620,9 @@ fn keyed(e: Error, keys: &Keys) -> String {
         Field::State => keys.state.clone(),
         Field::Noise => "noise".into(),
         Field::UnnormKey => "unnorm_key".into(),
+        Field::Prefix => "prev_actions".into(),
+        Field::PrefixHorizon => "prefix_horizon".into(),
+        Field::MaxGuidance => "max_guidance".into(),
     };
     format!("`{key}`: {}", i.problem)
 }

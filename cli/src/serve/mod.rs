@@ -312,5 +312,7 @@ fn metadata(m: &Metadata, keys: &Keys, max_batch: usize) -> Out {
         ("available_unnorm_keys", Out::strs(&m.datasets)),
         ("default_unnorm_key", m.default_dataset.as_deref().map(Out::from).unwrap_or(Out::Nil)),
         ("max_batch", Out::from(max_batch)),
+        // Real-time chunking: requests may carry `prev_actions` (docs/CLI.md).
+        ("real_time_chunking", Out::from(true)),
     ])
 }

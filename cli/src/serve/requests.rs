@@ -6,7 +6,7 @@
 use super::msgpack::{Out, Value};
 use super::numpy;
 use worldtokens_loader::Rgb8;
-use worldtokens_runtime::{Noise, Request, State};
+use worldtokens_runtime::{Noise, Prefix, Request, Schedule, State};
 
 /// Which observation keys feed which input, and the sizes the policy takes.
 pub struct Keys {
@@ -85,12 +85,58 @@ pub fn observation(obs: &Value, keys: &Keys) -> Result<Request, String> {
     let state = obs.get(&keys.state)?.map(|v| vector(&v, &keys.state, keys.state_values)).transpose()?;
     let noise = obs.get("noise")?.map(|v| noise(&v, keys.noise_values)).transpose()?;
     let unnorm_key = dataset(obs.get("unnorm_key")?, "unnorm_key")?;
+    let prefix = prefix(obs, keys.noise_values)?;
     Ok(Request {
         state: state.map_or(State::Absent, State::Given),
         noise,
         unnorm_key,
+        prefix,
         ..Request::new(images, instruction)
     })
+}
+
+/// Real-time chunking's keys (docs/CLI.md): `prev_actions` (K, A) floats, and with it optionally
+/// `inference_delay`, `prefix_horizon` (integers), `prefix_schedule` (a string) and
+/// `max_guidance` (a number). The others without `prev_actions` are an error, not ignored.
+fn prefix(obs: &Value, most: usize) -> Result<Option<Prefix>, String> {
+    let Some(v) = obs.get("prev_actions")? else {
+        for key in ["inference_delay", "prefix_horizon", "prefix_schedule", "max_guidance"] {
+            if obs.get(key)?.is_some() {
+                return Err(format!(
+                    "`{key}` is given without `prev_actions`, the previous chunk's actions it applies to"
+                ));
+            }
+        }
+        return Ok(None);
+    };
+    let a = numpy::as_array(&v)
+        .map_err(|e| format!("`prev_actions`: {e}"))?
+        .ok_or_else(|| format!("`prev_actions` must be a float NumPy array (K, A), got {}", v.kind()))?;
+    let n: usize = a.shape.iter().product();
+    if n > most {
+        return Err(format!("`prev_actions` has {n} values; a chunk has {most} (H × A)"));
+    }
+    let actions = numpy::floats(&a).map_err(|e| format!("`prev_actions`: {e}"))?;
+    let mut p = Prefix::new(actions, a.shape);
+    let count = |key: &str| -> Result<Option<usize>, String> {
+        match obs.get(key)? {
+            None | Some(Value::Nil) => Ok(None),
+            Some(Value::Uint(u)) => Ok(Some(usize::try_from(u).unwrap_or(usize::MAX))),
+            Some(Value::Int(i)) => Err(format!("`{key}` is {i}; it must be 0 or more")),
+            Some(other) => Err(format!("`{key}` must be an integer, got {}", other.kind())),
+        }
+    };
+    if let Some(d) = count("inference_delay")? {
+        p.delay = d;
+    }
+    p.horizon = count("prefix_horizon")?;
+    if let Some(v) = obs.get("prefix_schedule")? {
+        p.schedule = Schedule::parse(text(v, "prefix_schedule")?).map_err(|e| format!("`prefix_schedule`: {e}"))?;
+    }
+    if let Some(v) = obs.get("max_guidance")? {
+        p.max_guidance = v.as_f64().ok_or_else(|| format!("`max_guidance` must be a number, got {}", v.kind()))? as f32;
+    }
+    Ok(Some(p))
 }
 
 /// The examples of a starVLA `infer` envelope, one request each.

@@ -39,10 +39,11 @@ enum Op {
     SwiGlu = 4,
     Act = 5,
     Mul = 6,
+    ActGrad = 7,
 }
 
 fn key(op: Op, act: Activation) -> KernelKey {
-    let act = if op == Op::Act { act.id() } else { 0 };
+    let act = if op == Op::Act || op == Op::ActGrad { act.id() } else { 0 };
     KernelKey::new(&KERNEL, &[("WG", WG), ("OP", op as u32), ("ACT", act)])
 }
 
@@ -52,6 +53,7 @@ pub(crate) fn keys(_: &Tuning, _: &Caps) -> Vec<KernelKey> {
         .map(|&o| key(o, Activation::None))
         .collect();
     v.extend(Activation::ALL.iter().map(|&a| key(Op::Act, a)));
+    v.extend(Activation::ALL.iter().map(|&a| key(Op::ActGrad, a)));
     v
 }
 
@@ -129,6 +131,11 @@ pub fn swiglu(rec: &mut Recorder, gate: &Tensor, up: &Tensor, y: &Tensor) -> Res
 /// `y = act(a)`
 pub fn activation(rec: &mut Recorder, act: Activation, a: &Tensor, y: &Tensor) -> Result<()> {
     record(rec, Op::Act, act, 0.0, a, None, y)
+}
+/// `y = dy · act'(x)`: the gradient of an activation's input from its output's `dy` and its input
+/// `x` (the backward pass of `y = act(x)`).
+pub fn activation_grad(rec: &mut Recorder, act: Activation, x: &Tensor, dy: &Tensor, y: &Tensor) -> Result<()> {
+    record(rec, Op::ActGrad, act, 0.0, x, Some(dy), y)
 }
 /// One forward-Euler step of the flow: `x += dt · v`.
 pub fn euler_step(rec: &mut Recorder, dt: f32, v: &Tensor, x: &Tensor) -> Result<()> {

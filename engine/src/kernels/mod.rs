@@ -4,16 +4,19 @@
 mod attention;
 mod elementwise;
 mod gemm;
+mod grad;
 mod norm;
 mod rope;
 mod rows;
 mod support;
 
 pub use attention::{
-    attention, attention_projected, Attention, Mask, QProj, QkPrep, FUSED_Q_ROWS, LLVMPIPE_LOOP_LIMIT, MAX_HEAD_DIM,
+    attention, attention_grad, attention_projected, Attention, AttentionGrads, Mask, QProj, QkPrep, FUSED_Q_ROWS,
+    LLVMPIPE_LOOP_LIMIT, MAX_HEAD_DIM,
 };
-pub use elementwise::{activation, add, axpy, copy, euler_step, mul, scale, swiglu};
+pub use elementwise::{activation, activation_grad, add, axpy, copy, euler_step, mul, scale, swiglu};
 pub use gemm::{Batch, Epilogue, Euler, Linear, TileGeometry, SMALL_M};
+pub use grad::{layer_norm_grad, transpose_weight, Write};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};
@@ -34,7 +37,10 @@ pub const KERNELS: &[&Kernel] = &[
     &gemm::TILED,
     &attention::ROWS,
     &attention::FLASH,
+    &attention::GRAD,
     &norm::KERNEL,
+    &grad::NORM_GRAD,
+    &grad::TRANSPOSE,
     &rope::KERNEL,
     &elementwise::KERNEL,
     &rows::GATHER,

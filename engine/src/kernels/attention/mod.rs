@@ -6,13 +6,16 @@
 //! allows (`crate::tuner`), unless `Attention::kernel` names one.
 
 mod flash;
+mod grad;
 mod rows;
 mod spec;
 
 pub use flash::FUSED_Q_ROWS;
+pub use grad::{attention_grad, AttentionGrads};
 pub use spec::{Attention, Mask, QProj, QkPrep, LLVMPIPE_LOOP_LIMIT, MAX_HEAD_DIM};
 
 pub(crate) use flash::KERNEL as FLASH;
+pub(crate) use grad::KERNEL as GRAD;
 pub(crate) use rows::KERNEL as ROWS;
 
 use crate::choices::Choice;

@@ -11,6 +11,10 @@
 //! only its own observation's encoder rows (key ranges); the action rows of the B sequences are
 //! gathered into one contiguous (B·H) block for the row-wise layers around the blocks.
 
+mod guidance;
+
+pub use guidance::{guidance_weight, prefix_weights, step_weights, GuidanceIo, Schedule};
+
 use crate::error::{ModelError, Result};
 use crate::layers::{
     AdaLayerNorm, AttentionScratch, BatchRanges, Heads, Input, Keys, LayerNorm, Linear, Live, Load, Manifest, Mlp,
@@ -122,6 +126,9 @@ pub struct FlowOptions<'a> {
     /// Observations per control step (at least 1): the encoder holds `batch` observations'
     /// tokens, one block of rows each, and every input and output has `batch` blocks of rows.
     pub batch: usize,
+    /// Record the guided flow of real-time chunking (`guidance`: every step's velocity
+    /// corrected towards `FlowIo::guidance`'s prefix); batch 1.
+    pub guidance: bool,
 }
 
 #[derive(Clone)]
@@ -144,6 +151,8 @@ pub struct FlowIo {
     pub actions: Tensor,
     /// (B·H, A) velocity of each flow step.
     pub velocities: Vec<Tensor>,
+    /// The guided flow's inputs, when it was compiled (`FlowOptions::guidance`).
+    pub guidance: Option<GuidanceIo>,
 }
 
 /// The flow loop's intermediate tensors (B sequences of T rows; row-wise tensors B·H rows).
@@ -464,8 +473,26 @@ impl ActionExpert {
             velocities: (0..steps)
                 .map(|k| e.zeros(&format!("flow.velocity.{k}"), &[bh, a]))
                 .collect::<Result<_, _>>()?,
+            guidance: match opts.guidance {
+                false => None,
+                true => Some(GuidanceIo {
+                    prefix: e.zeros("flow.prefix", &[h, a])?,
+                    weights: e.zeros("flow.prefix_weights", &[steps * h, a])?,
+                    corrections: (0..steps)
+                        .map(|k| e.zeros(&format!("flow.correction.{k}"), &[h, a]))
+                        .collect::<Result<_, _>>()?,
+                }),
+            },
         };
         let s = Scratch::new(e, self, first_action, encoder.rows(), opts, cached.is_some())?;
+        // The guided flow's saved activations and transposed weights (batch 1).
+        let guided = match &io.guidance {
+            Some(_) if opts.batch > 1 => {
+                return Err(ModelError::Input("the guided flow runs one observation per step (batch 1)".into()))
+            }
+            Some(_) => Some((guidance::Saved::new(e, self, s.t)?, guidance::Transposed::new(e, self)?)),
+            None => None,
+        };
         // What no input changes, written once now: each sequence's future-token rows and its
         // action rows' position embeddings (each flow step starts the sequences from the template
         // and adds the action encoder's output), and with cached conditioning each step's τ_k
@@ -505,8 +532,15 @@ impl ActionExpert {
                 }
             };
             let flag = flags.map(|flags| FiniteFlag { flags, slot: k });
+            let dt = 1.0 / steps as f32;
+            if let (Some((saved, transposed)), Some(gio)) = (&guided, &io.guidance) {
+                let t = k as f32 / steps as f32;
+                let inputs = (saved, transposed, gio);
+                self.guided_step(rec, (&cond, row), &masks, &s, inputs, (k, t, dt), velocity, flag)?;
+                continue;
+            }
             // The velocity's last GEMM also takes the Euler step x += v / steps.
-            let euler = kernels::Euler { target: &s.x, dt: 1.0 / steps as f32 };
+            let euler = kernels::Euler { target: &s.x, dt };
             self.velocity(rec, &cond, row, &masks, &s, velocity, euler, flag)?;
         }
         kernels::copy(rec, &s.x, &io.actions)?;
