@@ -180,3 +180,65 @@ def test_a_batch_gives_each_observation_its_own_actions(policy):
     assert policy.infer([obs, obs])["actions"].shape == (2, 8, 7)
     with pytest.raises(ValueError, match="observation 1: .*state has 3 values"):
         policy.act_batch([observations[0], {**observations[1], "state": np.zeros(3)}])
+
+
+def test_prev_actions_guide_the_chunk_and_bad_ones_raise(policy):
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    state = np.array(STATE, np.float32)
+    plain = policy.act(images, INSTRUCTION, state=state, seed=3)
+    target = plain + 0.5
+    guided = policy.act(images, INSTRUCTION, state=state, seed=3, prev_actions=target[:6], inference_delay=2,
+                        prefix_schedule="linear")
+    gap = lambda a: np.abs(a[:2] - target[:2]).max()  # noqa: E731
+    assert gap(guided) < 0.2 * gap(plain), (gap(guided), gap(plain))
+    with pytest.raises(ValueError, match="previous actions must be"):
+        policy.act(images, INSTRUCTION, state=state, prev_actions=np.zeros((3, 5), np.float32))
+    with pytest.raises(ValueError, match="prefix horizon is 4"):
+        policy.act(images, INSTRUCTION, state=state, prev_actions=target[:3], prefix_horizon=4)
+    with pytest.raises(ValueError, match="unknown prefix schedule"):
+        policy.act(images, INSTRUCTION, state=state, prev_actions=target[:3], prefix_schedule="cosine")
+    with pytest.raises(ValueError, match="one observation per step"):
+        policy.act_batch([{"images": images, "instruction": INSTRUCTION, "state": state, "prev_actions": target}])
+
+
+def test_the_realtime_controller_continues_the_previous_plan(policy):
+    # A fake robot clock: one step() is one control period, and a chunk in flight is let arrive
+    # after exactly two periods (wait()), so the loop is deterministic: the delay measured is 3
+    # periods (the request's, and two more), and from the second request on d = 3 is what the
+    # next chunk is guided with. Guided, the rows a new chunk has for the periods already executed
+    # match what the robot executed; plain, they do not.
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    gaps = {}
+    for guided in (True, False):
+        c = worldtokens.RealTimeController(policy, control_hz=20, execution_horizon=3, guided=guided)
+        for seed in range(14):
+            # A new observation (here: a new seed) each period, as a robot's camera gives.
+            c.step({"images": images, "instruction": INSTRUCTION, "state": np.array(STATE, np.float32), "seed": seed})
+            if c.periods_in_flight == 2:
+                c.wait()
+        assert c.misses == 0 and len(c.executed) == 14
+        assert c.delays and all(d == 3 for d in c.delays), c.delays
+        worst = 0.0
+        for (start, chunk), _ in zip(c.history[2:], range(10)):
+            executed = np.array(c.executed[start - 1:start - 1 + 3])  # periods start .. start + 2
+            worst = max(worst, float(np.abs(chunk[:3] - executed).max()))
+        gaps[guided] = worst
+    assert gaps[True] < 0.25 * gaps[False], gaps
+
+
+def test_the_realtime_controller_keeps_its_rate_on_a_fake_clock(policy):
+    now, slept = [0.0], []
+
+    def sleep(dt):
+        slept.append(dt)
+        now[0] += dt
+
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    obs = {"images": images, "instruction": INSTRUCTION, "state": np.array(STATE, np.float32)}
+    done = []
+    c = worldtokens.RealTimeController(policy, control_hz=10, execution_horizon=4, clock=lambda: now[0], sleep=sleep)
+    assert c.run(lambda: obs, done.append, periods=5) == 0
+    assert len(done) == 5 and all(a.shape == (7,) for a in done)
+    assert np.allclose(slept, 0.1) and abs(now[0] - 0.5) < 1e-9
+    with pytest.raises(ValueError, match="execution_horizon is 9"):
+        worldtokens.RealTimeController(policy, control_hz=10, execution_horizon=9)

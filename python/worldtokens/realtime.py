@@ -13,7 +13,9 @@ previous requests, so the switch to it does not jump:
 
 or, in a loop of your own that keeps the rate, `action = controller.step(observation)` once per
 control period. `misses` counts the periods in which the chunk ran out before the next one arrived
-(the last action is held); `delays` lists each chunk's measured delay in periods.
+(the last action is held); `delays` lists each chunk's measured delay in periods; `executed` the
+actions returned, one per period; `history` each chunk with the period it was requested in (its
+row i is for period + i).
 """
 
 import math
@@ -59,6 +61,7 @@ class RealTimeController:
         self.misses = 0
         self.delays = []
         self.executed = []
+        self.history = []
 
     def _act(self, obs, prev=None, delay=0):
         """One chunk for `obs`, guided towards `prev` (the rows the current chunk still plans)."""
@@ -95,6 +98,11 @@ class RealTimeController:
         """Whether a chunk is being computed."""
         return self._pending is not None
 
+    @property
+    def periods_in_flight(self):
+        """Control periods since the chunk in flight was requested (None when none is)."""
+        return None if self._pending is None else self._tick - self._pending[2]
+
     def _delay_estimate(self):
         """d for the next request: the longest of the last three measured delays (1 before any)."""
         return max(self.delays[-3:], default=1)
@@ -114,8 +122,10 @@ class RealTimeController:
             elapsed = self._tick - asked
             self.delays.append(elapsed)
             self._chunk, self._index = box["chunk"], min(elapsed, self.horizon)
+            self.history.append((asked, self._chunk))
         if self._chunk is None:
             self._chunk, self._index = self._act(obs), 0
+            self.history.append((self._tick, self._chunk))
         if self._pending is None and self._index >= self.execution_horizon:
             self._request(obs, self._chunk[self._index:], self._delay_estimate())
         if self._index < self.horizon:
