@@ -17,7 +17,7 @@ use worldtokens_engine::{DeviceOptions, Engine, F16Range, GraphStats, TuningRepo
 use worldtokens_loader::limits;
 use worldtokens_loader::package::read_through;
 use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
-use worldtokens_models::policy::{CompileOptions, Observation, Policy};
+use worldtokens_models::policy::{CompileOptions, Observation, Policy, Prefix, Schedule};
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -49,6 +49,11 @@ pub struct BenchArgs {
     /// Recompute the timestep embeddings, modulation vectors and encoder K/V in every flow step
     #[arg(long)]
     no_cache_conditioning: bool,
+    /// Time the guided step of real-time chunking: each chunk guided towards the first chunk's
+    /// second half (delay 2, the `exp` schedule, β = 5), the action expert's backward pass in
+    /// every flow step (batch 1)
+    #[arg(long, conflicts_with = "batch")]
+    guided: bool,
     /// Storage dtype of the weight matrices (default: the converted file's, else bf16)
     #[arg(long)]
     dtype: Option<String>,
@@ -117,6 +122,8 @@ struct Measured {
     horizon: usize,
     action_dim: usize,
     batch: usize,
+    /// The guided step of real-time chunking (`--guided`).
+    guided: bool,
     cold: ColdStart,
     weight_bytes: u64,
     /// Each timed step's milliseconds, in order and sorted, and their median.
@@ -187,6 +194,7 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
         steps: a.steps,
         cache_conditioning: !a.no_cache_conditioning,
         batch: a.batch,
+        guidance: a.guided,
         ..CompileOptions::new(&sizes)
     };
     let steps = a.steps.unwrap_or(head.num_inference_steps);
@@ -202,9 +210,23 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
         prefix: None,
     };
     // The same observation in every row; each row draws its own noise.
-    let batch = vec![obs; a.batch];
+    let mut batch = vec![obs; a.batch];
+    let first = compiled.act_batch(&e, &batch).map(|mut chunks| chunks.swap_remove(0)).map_err(|e| err(&e))?;
+    // Guided: every later step continues the first chunk's second half (what a robot that
+    // executed half of it would pass).
+    let half = horizon / 2;
+    let prev = first.actions[half * action_dim..].to_vec();
+    if a.guided {
+        batch[0].prefix = Some(Prefix {
+            actions: &prev,
+            delay: 2.min(horizon - half),
+            horizon: horizon - half,
+            schedule: Schedule::Exp,
+            max_guidance: 5.0,
+            statistics: None,
+        });
+    }
     let mut step = || compiled.act_batch(&e, &batch).map(|mut chunks| chunks.swap_remove(0)).map_err(|e| err(&e));
-    let first = step()?;
     let first_ms = first.total_ms;
     let mut bar = Progress::new("bench", a.warmup + a.iters, Unit::Steps);
     for i in 0..a.warmup {
@@ -255,6 +277,7 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
         horizon,
         action_dim,
         batch: a.batch,
+        guided: a.guided,
         cold: ColdStart {
             device: device_ms,
             load: load_ms,
@@ -315,6 +338,7 @@ fn print_json(m: &Measured, a: &BenchArgs) -> Result<(), String> {
         action_horizon: usize,
         action_dim: usize,
         batch: usize,
+        guided: bool,
         cache_conditioning: bool,
         warmup: usize,
         iters: usize,
@@ -348,6 +372,7 @@ fn print_json(m: &Measured, a: &BenchArgs) -> Result<(), String> {
         action_horizon: horizon,
         action_dim: m.action_dim,
         batch: m.batch,
+        guided: m.guided,
         cache_conditioning: !a.no_cache_conditioning,
         warmup: a.warmup,
         iters: a.iters,
@@ -388,11 +413,12 @@ fn print_text(m: &Measured, a: &BenchArgs, detail: bool) {
         }
     }
     println!(
-        "protocol     {} view(s) {}×{}, batch {}, {horizon} actions × {action_dim}, {steps} Euler steps, weights {}, conditioning {}",
+        "protocol     {} view(s) {}×{}, batch {}, {horizon} actions × {action_dim}, {steps} Euler steps{}, weights {}, conditioning {}",
         a.views,
         a.image_size.0,
         a.image_size.1,
         m.batch,
+        if m.guided { " guided (real-time chunking)" } else { "" },
         m.dtype,
         if a.no_cache_conditioning { "recomputed every step" } else { "cached" }
     );

@@ -187,20 +187,6 @@ impl Engine {
         self.weight_tensor(name, shape, dtype, cols.div_ceil(8) * 8)
     }
 
-    /// `w`ᵀ as a new weight of `w`'s dtype, transposed on the GPU bit for bit (the backward pass
-    /// multiplies by it: `dx = dy·W` is the forward GEMM on `Wᵀ`). Its values are `w`'s, so it
-    /// shares `w`'s count of them against f16's range.
-    pub fn transposed_weight(&self, name: &str, w: &Tensor) -> Result<Tensor> {
-        if !w.is_weight() {
-            return Err(Error::Shape(format!("`{}` is not a weight matrix", w.name())));
-        }
-        let out = Tensor { range: w.range.clone(), ..self.weight_arena(name, &[w.cols(), w.rows()], w.dtype)? };
-        let mut rec = self.recorder();
-        crate::kernels::transpose_weight(&mut rec, w, &out)?;
-        rec.finish()?.run()?;
-        Ok(out)
-    }
-
     /// Write rows `row0..` of a weight made by [`Self::weight_arena`] (or `upload_weight`): `data`
     /// holds whole rows of `t`'s width, as f32 values converted to its dtype, or (`bytes`) already
     /// in it.

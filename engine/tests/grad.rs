@@ -215,7 +215,7 @@ fn transposed_weights_multiply_as_the_original() {
                 let w = if view { wide.slice_cols(extra, k).unwrap() } else { wide.clone() };
                 let wv: Vec<f32> =
                     (0..n).flat_map(|r| full[r * (k + extra) + extra..(r + 1) * (k + extra)].to_vec()).collect();
-                let wt = e.transposed_weight("wT", &w).unwrap();
+                let wt = kernels::transposed_weight(e, "wT", &w).unwrap();
                 assert_eq!(wt.shape(), [k, n]);
                 // y = x·W (x: m × n), the GEMM y = x·(Wᵀ)ᵀ on the transposed weight.
                 let x = rng.vec(m * n, 1.0);

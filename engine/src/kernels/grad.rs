@@ -1,11 +1,13 @@
 //! The backward pass's own kernels (the vector-Jacobian product of the action expert, real-time
 //! chunking: docs/DESIGN.md, "Guided flow"): the gradient of a LayerNorm's input, and weight
-//! matrices transposed bit for bit, so that `dx = dy·W` is the forward GEMM on `Wᵀ`. The
+//! matrices transposed bit for bit (`transposed_weight`), so that `dx = dy·W` is the forward GEMM
+//! on `Wᵀ`. The
 //! activations' gradients are element-wise (`activation_grad`), attention's is with attention
 //! (`attention_grad`).
 
 use super::norm::Modulation;
 use super::support::{check, f32_only, params, rows_grid, u32_of};
+use crate::engine::Engine;
 use crate::error::{Error, Result};
 use crate::graph::Recorder;
 use crate::shader::{Kernel, KernelKey};
@@ -206,4 +208,18 @@ pub fn transpose_weight(rec: &mut Recorder, src: &Tensor, dst: &Tensor) -> Resul
     let label = format!("transpose {}", src.name());
     let wdt = src.dtype().wdt()?;
     rec.dispatch(transpose_key(wdt), &label, &params, vec![(1, sv), (2, dv)], [words.div_ceil(TRANSPOSE_WG), gy, gz])
+}
+
+/// `w`ᵀ as a new weight of `w`'s dtype, transposed on the GPU bit for bit and ready when this
+/// returns (the backward pass multiplies by it: `dx = dy·W` is the forward GEMM on `Wᵀ`). Its
+/// values are `w`'s, so it shares `w`'s count of them against f16's range.
+pub fn transposed_weight(e: &Engine, name: &str, w: &Tensor) -> Result<Tensor> {
+    if !w.is_weight() {
+        return Err(Error::Shape(format!("`{}` is not a weight matrix", w.name())));
+    }
+    let out = Tensor { range: w.range.clone(), ..e.weight_arena(name, &[w.cols(), w.rows()], w.dtype())? };
+    let mut rec = e.recorder();
+    transpose_weight(&mut rec, w, &out)?;
+    rec.finish()?.run()?;
+    Ok(out)
 }
