@@ -15,6 +15,9 @@ views with a slowly moving state and its own noise seed. For each rate, guided (
 * `prefix_error`: the largest difference between a new chunk's rows for the d periods that passed
   while it was computed and the actions the robot executed in them, over the action range.
 
+The first chunk computed in the background is left out of both: its request had no measured delay
+yet (the controller assumes 1 period), so it describes the start, not the steady loop.
+
 Needs the Python module (`pip install ./python`) and, for --plot, matplotlib.
 """
 
@@ -42,13 +45,15 @@ def simulate(policy, hz, delay, execute, periods, guided, state_dim):
         if c.periods_in_flight == delay - 1:
             c.wait()
     executed = np.array(c.executed)
-    switches = [start + d for (start, _), d in zip(c.history[1:], c.delays)]
+    # Steady state: from the second chunk computed in the background on (see the docstring).
+    arrived = list(zip(c.history[1:], c.delays))[1:]
+    switches = [start + d for (start, _), d in arrived]
     jumps = np.abs(np.diff(executed, axis=0)).max(axis=1)  # jumps[t - 1]: period t-1 → t (0-based)
     at_switch = [jumps[s - 2] for s in switches if 2 <= s <= len(executed)]
     inner = [j for i, j in enumerate(jumps) if i + 2 not in switches]
     span = float(executed.max() - executed.min()) or 1.0
     prefix = 0.0
-    for (start, chunk), d in zip(c.history[1:], c.delays):
+    for (start, chunk), d in arrived:
         rows = min(d, len(chunk))
         got = executed[start - 1:start - 1 + rows]
         prefix = max(prefix, float(np.abs(chunk[: len(got)] - got).max()))
@@ -104,9 +109,10 @@ def main():
             ax.plot(np.arange(1, last + 1), r["executed"][:last, 0], style, label="RTC" if g else "plain", marker=".")
         for s in runs[True]["switches"][:3]:
             ax.axvline(s, color="grey", lw=0.6)
+        ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_xlabel(f"control period ({hz:.0f} Hz, delay {d})")
         ax.set_ylabel("action dimension 0")
-        ax.set_title("executed actions across three chunk switches (grey: RTC's switches)")
+        ax.set_title("executed actions across three chunk switches (grey lines)")
         ax.legend()
         fig.tight_layout()
         fig.savefig(a.plot, dpi=110)
