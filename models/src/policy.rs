@@ -507,6 +507,13 @@ impl CompiledPolicy<'_> {
         for (i, o) in obs.iter().enumerate() {
             self.check(o).and_then(|_| self.check_noise(o.noise)).map_err(in_row(i))?;
         }
+        // A guided step takes one observation; a prefix elsewhere in a batch is refused, not ignored.
+        if let Some(i) = obs.iter().skip(1).position(|o| o.prefix.is_some()) {
+            return Err(ModelError::Input(format!(
+                "observation {}: a prefix (real-time chunking) runs one observation per step",
+                i + 1
+            )));
+        }
         let prefix = self.prefix_inputs(obs[0].prefix)?;
         let rows = obs.iter().enumerate().map(|(i, o)| self.row(o).map_err(in_row(i))).collect::<Result<Vec<_>>>()?;
         // Drawn only once every row is known good, so a refused batch draws nothing.

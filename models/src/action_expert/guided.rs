@@ -212,13 +212,7 @@ impl ActionExpert {
     ) -> Result<()> {
         let (d, h) = (self.cfg.hidden_size, self.cfg.action_horizon);
         let enc = &self.action_encoder;
-        let features = if s.tau_written {
-            &s.action_features[row]
-        } else {
-            let f = &s.action_features[0];
-            self.copy_tau(rec, cond, row, f, s.batch)?;
-            f
-        };
+        let features = self.step_features(rec, cond, row, s)?;
         enc.layer1.record(rec, &s.x, &features.slice_cols(0, d)?, Epilogue::NONE)?;
         enc.layer2.record(rec, features, &g.pre2, Epilogue::NONE)?;
         kernels::activation(rec, Activation::Silu, &g.pre2, &s.action_hidden)?;

@@ -255,6 +255,23 @@ impl ActionExpert {
         Ok(())
     }
 
+    /// The action encoder's (B·H, 2·D) input buffer of a flow step, `[layer1(x) | τ_k]`, its τ_k
+    /// half in place: written at compile with cached conditioning, copied now without.
+    fn step_features<'s>(
+        &self,
+        rec: &mut Recorder,
+        cond: &Conditioning,
+        row: usize,
+        s: &'s Scratch,
+    ) -> Result<&'s Tensor> {
+        if s.tau_written {
+            return Ok(&s.action_features[row]);
+        }
+        let f = &s.action_features[0];
+        self.copy_tau(rec, cond, row, f, s.batch)?;
+        Ok(f)
+    }
+
     /// Each sequence's state token (when a state is fed), from this control step's states.
     fn state_token(&self, rec: &mut Recorder, io: &FlowIo, s: &Scratch) -> Result<()> {
         if let (Some(state), Some(encoder)) = (&io.state, &self.state_encoder) {
@@ -306,13 +323,7 @@ impl ActionExpert {
         let (d, h) = (self.cfg.hidden_size, self.cfg.action_horizon);
         // Action encoder: [layer1(x), τ_k] → swish(layer2) → layer3, + position rows 0..H.
         let enc = &self.action_encoder;
-        let features = if s.tau_written {
-            &s.action_features[row]
-        } else {
-            let f = &s.action_features[0];
-            self.copy_tau(rec, cond, row, f, s.batch)?;
-            f
-        };
+        let features = self.step_features(rec, cond, row, s)?;
         enc.layer1.record(rec, &s.x, &features.slice_cols(0, d)?, Epilogue::NONE)?;
         enc.layer2.record(rec, features, &s.action_hidden, Epilogue::act(Activation::Silu))?;
         // The sequences restart from the template (state and future tokens, and the position
