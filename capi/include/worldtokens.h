@@ -18,7 +18,7 @@
 
 // The version of this ABI. A program compares `wt_abi_version()` with the macro it was compiled
 // against; any change to a function's signature or a struct's layout increments it.
-#define WT_ABI_VERSION 1
+#define WT_ABI_VERSION 2
 
 // What a call returned. Every function that can fail returns one; `WT_OK` is 0.
 typedef enum wt_status {
@@ -134,6 +134,19 @@ typedef struct wt_step {
   uint64_t seed;
   // The dataset whose statistics un-normalize the actions; NULL: the package's default.
   const char *unnorm_key;
+  // Real-time chunking (docs/C_API.md): what the previous chunk planned for this chunk's first
+  // K rows, K × action_dim floats row by row in robot units (1 ≤ K ≤ action_horizon); the
+  // chunk is guided towards it. NULL: a plain step (the fields below are then ignored).
+  const float *prev_actions;
+  size_t prev_actions_len;
+  // d: the actions that execute before this chunk arrives.
+  size_t inference_delay;
+  // P: rows from P on are not guided; 0: every row given (K).
+  size_t prefix_horizon;
+  // "exp", "linear", "ones" or "zeros"; NULL: "exp".
+  const char *prefix_schedule;
+  // β, the largest guidance weight; 0: 5, the method's default.
+  float max_guidance;
 } wt_step;
 
 #ifdef __cplusplus

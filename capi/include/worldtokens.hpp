@@ -103,6 +103,13 @@ struct step {
   span<const float> noise;
   std::optional<std::uint64_t> seed;
   std::optional<std::string> unnorm_key;
+  // Real-time chunking: the previous chunk's plan for this chunk's first K rows (K × A, robot
+  // units); empty: a plain step. 0 for prefix_horizon and max_guidance: their defaults.
+  span<const float> prev_actions;
+  std::size_t inference_delay = 0;
+  std::size_t prefix_horizon = 0;
+  std::optional<std::string> prefix_schedule;
+  float max_guidance = 0;
 };
 
 // A policy on its device (wt_policy).
@@ -175,6 +182,12 @@ public:
     c.has_seed = s.seed.has_value();
     c.seed = s.seed.value_or(0);
     c.unnorm_key = detail::c_str_or_null(s.unnorm_key);
+    c.prev_actions = s.prev_actions.empty() ? nullptr : s.prev_actions.data();
+    c.prev_actions_len = s.prev_actions.size();
+    c.inference_delay = s.inference_delay;
+    c.prefix_horizon = s.prefix_horizon;
+    c.prefix_schedule = detail::c_str_or_null(s.prefix_schedule);
+    c.max_guidance = s.max_guidance;
     return c;
   }
   // One step into a new vector (action_horizon × action_dim floats, row by row).

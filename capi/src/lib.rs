@@ -30,7 +30,7 @@ pub use step::{wt_policy_act, wt_policy_act_batch, wt_policy_timing, wt_step, wt
 
 /// The version of this ABI. A program compares `wt_abi_version()` with the macro it was compiled
 /// against; any change to a function's signature or a struct's layout increments it.
-pub const WT_ABI_VERSION: u32 = 1;
+pub const WT_ABI_VERSION: u32 = 2;
 
 /// The ABI version of the loaded library (`WT_ABI_VERSION` of the header it was built with).
 #[no_mangle]

@@ -4,7 +4,7 @@ use crate::boundary::{c_string, guard, optional_text, required, slice, text, wt_
 use crate::policy::wt_policy;
 use std::ffi::c_char;
 use worldtokens_loader::{limits, Rgb8};
-use worldtokens_runtime::{Metadata, Noise, Request, State};
+use worldtokens_runtime::{Metadata, Noise, Prefix, Request, Schedule, State};
 
 /// One camera view: 8-bit RGB pixels, row by row, `row_stride` bytes from one row's start to the
 /// next (at least 3 × width; more when rows are padded).
@@ -44,6 +44,19 @@ pub struct wt_step {
     pub seed: u64,
     /// The dataset whose statistics un-normalize the actions; NULL: the package's default.
     pub unnorm_key: *const c_char,
+    /// Real-time chunking (docs/C_API.md): what the previous chunk planned for this chunk's first
+    /// K rows, K × action_dim floats row by row in robot units (1 ≤ K ≤ action_horizon); the
+    /// chunk is guided towards it. NULL: a plain step (the fields below are then ignored).
+    pub prev_actions: *const f32,
+    pub prev_actions_len: usize,
+    /// d: the actions that execute before this chunk arrives.
+    pub inference_delay: usize,
+    /// P: rows from P on are not guided; 0: every row given (K).
+    pub prefix_horizon: usize,
+    /// "exp", "linear", "ones" or "zeros"; NULL: "exp".
+    pub prefix_schedule: *const c_char,
+    /// β, the largest guidance weight; 0: 5, the method's default.
+    pub max_guidance: f32,
 }
 
 /// Run one control step: `actions` receives the chunk, action_horizon × action_dim floats row by
@@ -200,11 +213,37 @@ unsafe fn request(s: &wt_step, horizon: usize, dim: usize) -> Result<Request, Fa
             Some(Noise { values, shape })
         }
     };
+    let prefix = match s.prev_actions.is_null() {
+        true if s.prev_actions_len > 0 => {
+            return Err(Failure::null(&format!("step.prev_actions (with length {})", s.prev_actions_len)))
+        }
+        true => None,
+        false => {
+            let values = unsafe { slice(s.prev_actions, s.prev_actions_len, "step.prev_actions") }?.to_vec();
+            // Whole rows are (K, A); any other length is reported as given.
+            let shape =
+                if dim > 0 && values.len() % dim == 0 { vec![values.len() / dim, dim] } else { vec![values.len()] };
+            let schedule = match unsafe { optional_text(s.prefix_schedule, "step.prefix_schedule") }? {
+                Some(name) => {
+                    Schedule::parse(name).map_err(|e| Failure::argument(format!("step.prefix_schedule: {e}")))?
+                }
+                None => Schedule::Exp,
+            };
+            Some(Prefix {
+                delay: s.inference_delay,
+                horizon: (s.prefix_horizon > 0).then_some(s.prefix_horizon),
+                schedule,
+                max_guidance: if s.max_guidance == 0.0 { 5.0 } else { s.max_guidance },
+                ..Prefix::new(values, shape)
+            })
+        }
+    };
     Ok(Request {
         state,
         noise,
         seed: s.has_seed.then_some(s.seed),
         unnorm_key: unsafe { optional_text(s.unnorm_key, "step.unnorm_key") }?.map(str::to_string),
+        prefix,
         ..Request::new(images, instruction)
     })
 }

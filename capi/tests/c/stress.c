@@ -171,6 +171,25 @@ static void error_paths(wt_policy *p) {
   s.unnorm_key = "\xc3\x28";
   ACT("act: unnorm_key not UTF-8", WT_ERROR_ARGUMENT, &s, FLOATS);
 
+  /* Real-time chunking: bad previous actions are refused naming their field. */
+  float prev[FLOATS] = {0};
+  s = step_for(0);
+  s.prev_actions = prev;
+  s.prev_actions_len = 8;
+  ACT("act: prev_actions not whole rows", WT_ERROR_INPUT, &s, FLOATS);
+  s.prev_actions = NULL;
+  ACT("act: NULL prev_actions with a length", WT_ERROR_NULL, &s, FLOATS);
+  s.prev_actions = prev;
+  s.prev_actions_len = 3 * 7;
+  s.prefix_horizon = 4;
+  ACT("act: prefix horizon past the rows given", WT_ERROR_INPUT, &s, FLOATS);
+  s.prefix_horizon = 0;
+  s.prefix_schedule = "cosine";
+  ACT("act: unknown prefix schedule", WT_ERROR_ARGUMENT, &s, FLOATS);
+  s.prefix_schedule = NULL;
+  s.max_guidance = -1;
+  ACT("act: negative max_guidance", WT_ERROR_INPUT, &s, FLOATS);
+
   /* A NULL error pointer: the status alone. */
   poison(actions);
   st = wt_policy_act(p, NULL, actions, FLOATS, NULL);
@@ -280,6 +299,24 @@ int main(int argc, char **argv) {
   free(padded);
   double ms = 0;
   CHECK(wt_policy_timing(p, "infer_ms", &ms, NULL) == WT_OK && ms > 0, "infer_ms after a step");
+
+  /* Real-time chunking: guided towards seed 0's chunk shifted by 0.5, the first two rows land far
+   * closer to that target than the plain chunk of seed 1 (the step's own noise) does. */
+  float target[FLOATS], guided[FLOATS];
+  for (int i = 0; i < FLOATS; i++) target[i] = want[0][i] + 0.5f;
+  s = step_for(1);
+  s.prev_actions = target;
+  s.prev_actions_len = 6 * 7;
+  s.inference_delay = 2;
+  s.prefix_schedule = "linear";
+  CHECK(wt_policy_act(p, &s, guided, FLOATS, NULL) == WT_OK, "a guided step");
+  double gap_guided = 0, gap_plain = 0;
+  for (int i = 0; i < 2 * 7; i++) {
+    gap_guided = fmax(gap_guided, fabs((double)guided[i] - target[i]));
+    gap_plain = fmax(gap_plain, fabs((double)want[1][i] - target[i]));
+  }
+  CHECK(gap_guided < 0.2 * gap_plain, "guided rows %g from the target, plain %g", gap_guided, gap_plain);
+  printf("a guided step: rows 0..1 %.4f from the target (plain %.4f)\n", gap_guided, gap_plain);
 
   /* 2. Two threads on two handles, two on one shared handle. */
   wt_policy *a = open_policy(), *b = open_policy();
