@@ -66,6 +66,12 @@ fn main() {
         has_seed: true,
         seed: 7,
         unnorm_key: std::ptr::null(),
+        prev_actions: std::ptr::null(),
+        prev_actions_len: 0,
+        inference_delay: 0,
+        prefix_horizon: 0,
+        prefix_schedule: std::ptr::null(),
+        max_guidance: 0.0,
     };
     let mut actions = vec![0f32; m.action_horizon * m.action_dim];
     let c_step = |out: &mut [f32]| {
