@@ -81,11 +81,7 @@ fn haproxy_spreads_clients_over_two_servers_and_a_killed_one_loses_no_retried_re
         "gpu0".to_string(),
         gpu1.port.to_string(),
     ];
-    for (i, (data, h, w)) in views().into_iter().enumerate() {
-        let f = dir.join(format!("view{i}.rgb"));
-        std::fs::write(&f, data).unwrap();
-        args.extend([f.display().to_string(), h.to_string(), w.to_string()]);
-    }
+    args.extend(view_args(&dir));
     args.push(STATE.into());
     let out = Command::new(&py).arg(manifest.join("tests/scale_out_client.py")).args(&args).output().unwrap();
     assert!(out.status.success(), "clients: {}", String::from_utf8_lossy(&out.stderr));

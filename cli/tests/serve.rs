@@ -35,13 +35,8 @@ fn the_real_openpi_client_gets_metadata_the_act_actions_errors_and_concurrency()
     let py = python();
     let server = serve(&[]);
     let dir = std::env::temp_dir().join(format!("wt-serve-views-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
     let mut args = vec![server.port.to_string()];
-    for (i, (data, h, w)) in views().into_iter().enumerate() {
-        let f = dir.join(format!("view{i}.rgb"));
-        std::fs::write(&f, data).unwrap();
-        args.extend([f.display().to_string(), h.to_string(), w.to_string()]);
-    }
+    args.extend(view_args(&dir));
     args.push(STATE.into());
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/serve_client.py");
     let out = Command::new(&py).arg(&script).args(&args).output().unwrap();
@@ -110,13 +105,8 @@ fn openpi_clients_batched_by_serve_get_what_they_get_alone() {
     let batched = serve(&["--max-batch", "8", "--batch-window-ms", "3000"]);
     let alone = serve(&[]);
     let dir = std::env::temp_dir().join(format!("wt-serve-batch-views-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
     let mut args = vec![batched.port.to_string(), alone.port.to_string()];
-    for (i, (data, h, w)) in views().into_iter().enumerate() {
-        let f = dir.join(format!("view{i}.rgb"));
-        std::fs::write(&f, data).unwrap();
-        args.extend([f.display().to_string(), h.to_string(), w.to_string()]);
-    }
+    args.extend(view_args(&dir));
     args.push(STATE.into());
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/serve_batch_client.py");
     let out = Command::new(&py).arg(&script).args(&args).output().unwrap();

@@ -366,25 +366,19 @@ impl ActionStatistics {
     /// [`Self::unnormalize`]: x = 2·(a − lo)/(hi − lo) − 1 on the masked dimensions; a dimension
     /// whose bounds coincide (every action the same) maps to 0.
     pub fn normalize(&self, mode: NormMode, actions: &mut [f32]) {
-        let dim = self.mask.len();
-        for row in actions.chunks_mut(dim) {
-            for (j, x) in row.iter_mut().enumerate() {
-                if !self.mask[j] {
-                    continue;
-                }
-                let (lo, hi) = match mode {
-                    NormMode::MinMax => (self.min[j], self.max[j]),
-                    NormMode::Q99 => (self.q01[j], self.q99[j]),
-                };
-                *x = if hi > lo { 2.0 * (*x - lo) / (hi - lo) - 1.0 } else { 0.0 };
-            }
-        }
+        self.each_masked(mode, actions, |x, lo, hi| if hi > lo { 2.0 * (x - lo) / (hi - lo) - 1.0 } else { 0.0 });
     }
 
     /// Normalized actions (rows of action_dim) back to robot units:
     /// min_max: (x + 1)/2 · (max − min) + min; q99: (x + 1)/2 · (q99 − q01) + q01; masked-off
     /// dimensions unchanged.
     pub fn unnormalize(&self, mode: NormMode, actions: &mut [f32]) {
+        self.each_masked(mode, actions, |x, lo, hi| (x + 1.0) / 2.0 * (hi - lo) + lo);
+    }
+
+    /// `f(value, lo, hi)` on every masked dimension of every row, with that dimension's bounds
+    /// in `mode`.
+    fn each_masked(&self, mode: NormMode, actions: &mut [f32], f: impl Fn(f32, f32, f32) -> f32) {
         let dim = self.mask.len();
         for row in actions.chunks_mut(dim) {
             for (j, x) in row.iter_mut().enumerate() {
@@ -395,7 +389,7 @@ impl ActionStatistics {
                     NormMode::MinMax => (self.min[j], self.max[j]),
                     NormMode::Q99 => (self.q01[j], self.q99[j]),
                 };
-                *x = (*x + 1.0) / 2.0 * (hi - lo) + lo;
+                *x = f(*x, lo, hi);
             }
         }
     }

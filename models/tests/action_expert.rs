@@ -10,7 +10,7 @@
 
 mod common;
 
-use common::{assert_err_over_rms, config_name, each, each_private, f32s, fixture, head_a, F32_BOUND};
+use common::{assert_err_over_rms, config_name, each, each_private, f32s, fixture, head_a, head_b, F32_BOUND};
 use worldtokens_engine::DType;
 use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
@@ -19,22 +19,7 @@ use worldtokens_models::action_expert::{ActionExpert, FlowOptions};
 #[test]
 fn action_expert_matches_reference() {
     each_private(|e| {
-        let base = head_a();
-        let legacy = HeadSizes {
-            hidden_size: 32,
-            num_heads: 2,
-            num_layers: 3,
-            ffn_size: 128,
-            output_dim: 24,
-            mlp_hidden_size: 40,
-            state_dim: 0,
-            num_future_tokens: 4,
-            max_seq_len: 16,
-            interleave_self_attention: false,
-            num_inference_steps: 3,
-            ..head_a()
-        };
-        for (name, cfg, encoder_dim) in [("head-a", base, 48), ("head-b", legacy, 80)] {
+        for (name, cfg, encoder_dim) in [("head-a", head_a(), 48), ("head-b", head_b(), 80)] {
             let steps = cfg.num_inference_steps;
             let dir = fixture(&format!("policy/{name}"));
             let ck = std::sync::Arc::new(Checkpoint::open(&dir.join("policy.safetensors")).unwrap());

@@ -11,9 +11,8 @@
 
 mod common;
 
-use common::{assert_err_over_rms, config_name, each_private, f32s, fixture, head_a};
+use common::{assert_err_over_rms, config_name, each_private, f32s, fixture, head_a, head_b};
 use worldtokens_engine::DType;
-use worldtokens_loader::policy::HeadSizes;
 use worldtokens_loader::Checkpoint;
 use worldtokens_models::action_expert::{
     guidance_weight, prefix_weights, step_weights, ActionExpert, FlowOptions, Schedule,
@@ -22,27 +21,10 @@ use worldtokens_models::action_expert::{
 /// The reference's schedule order (`RTC_SCHEDULES`).
 const SCHEDULES: [Schedule; 4] = [Schedule::Exp, Schedule::Linear, Schedule::Ones, Schedule::Zeros];
 
-fn legacy() -> HeadSizes {
-    HeadSizes {
-        hidden_size: 32,
-        num_heads: 2,
-        num_layers: 3,
-        ffn_size: 128,
-        output_dim: 24,
-        mlp_hidden_size: 40,
-        state_dim: 0,
-        num_future_tokens: 4,
-        max_seq_len: 16,
-        interleave_self_attention: false,
-        num_inference_steps: 3,
-        ..head_a()
-    }
-}
-
 #[test]
 fn the_guided_flow_matches_autograd_through_the_reference() {
     each_private(|e| {
-        for (name, cfg, encoder_dim) in [("head-a", head_a(), 48), ("head-b", legacy(), 80)] {
+        for (name, cfg, encoder_dim) in [("head-a", head_a(), 48), ("head-b", head_b(), 80)] {
             let (steps, h, a) = (cfg.num_inference_steps, cfg.action_horizon, cfg.action_dim);
             let dir = fixture(&format!("policy/{name}"));
             let ck = std::sync::Arc::new(Checkpoint::open(&dir.join("policy.safetensors")).unwrap());

@@ -117,6 +117,19 @@ pub fn views() -> Vec<(Vec<u8>, usize, usize)> {
         .collect()
 }
 
+/// The sample views as raw RGB files in `dir` (created), for the Python clients' command lines:
+/// each view's path, height and width.
+pub fn view_args(dir: &Path) -> Vec<String> {
+    std::fs::create_dir_all(dir).unwrap();
+    let mut args = Vec::new();
+    for (i, (data, h, w)) in views().into_iter().enumerate() {
+        let f = dir.join(format!("view{i}.rgb"));
+        std::fs::write(&f, data).unwrap();
+        args.extend([f.display().to_string(), h.to_string(), w.to_string()]);
+    }
+    args
+}
+
 pub fn pack(v: &Value) -> Vec<u8> {
     let mut out = Vec::new();
     rmpv::encode::write_value(&mut out, v).unwrap();

@@ -61,3 +61,21 @@ pub fn head_a() -> HeadSizes {
         num_inference_steps: 4,
     }
 }
+
+/// The head-b fixture's sizes (the legacy all-cross variant, no state, 3 steps).
+pub fn head_b() -> HeadSizes {
+    HeadSizes {
+        hidden_size: 32,
+        num_heads: 2,
+        num_layers: 3,
+        ffn_size: 128,
+        output_dim: 24,
+        mlp_hidden_size: 40,
+        state_dim: 0,
+        num_future_tokens: 4,
+        max_seq_len: 16,
+        interleave_self_attention: false,
+        num_inference_steps: 3,
+        ..head_a()
+    }
+}
