@@ -41,3 +41,22 @@ fn missing_adapter_explains_how_to_get_one() {
     let msg = err.to_string();
     assert!(msg.contains("no such adapter 1234") && msg.contains("mesa-vulkan-drivers"), "{msg}");
 }
+
+/// `#N` picks the adapter `devices` lists at index N, whatever its name (two GPUs of one model
+/// share one); an index past the list, or no number, is an error listing the adapters.
+#[test]
+fn an_adapter_is_picked_by_its_index() {
+    let adapters = worldtokens_engine::device::enumerate(None);
+    for (i, a) in adapters.iter().enumerate() {
+        let opts = DeviceOptions { adapter_name: Some(format!("#{i}")), ..Default::default() };
+        let picked = select_adapter(&opts).unwrap().get_info();
+        let want = a.get_info();
+        assert_eq!((picked.name, picked.backend), (want.name.clone(), want.backend), "#{i}");
+        assert_eq!(worldtokens_engine::device::selected_index(&adapters, &opts).unwrap(), i);
+    }
+    let past = format!("#{}", adapters.len());
+    let err = select_adapter(&DeviceOptions { adapter_name: Some(past.clone()), ..Default::default() }).unwrap_err();
+    assert!(err.to_string().contains(&format!("no adapter {past}")) && err.to_string().contains("#0"), "{err}");
+    let err = select_adapter(&DeviceOptions { adapter_name: Some("#one".into()), ..Default::default() }).unwrap_err();
+    assert!(err.to_string().contains("not an adapter index"), "{err}");
+}
