@@ -6,12 +6,13 @@
 //! every step's correction λ_k·g_k (the vector-Jacobian product on the GPU against autograd's) and
 //! the final actions, as max |error| / RMS of the reference, within 1e-4, the bound (f32:
 //! the backward pass's reductions reorder what autograd sums; measured at most 1.7e-5 for a
-//! correction, 3.2e-6 for the actions, over every case and configuration on lavapipe). The host's weights and
-//! guidance schedule against the reference's definitions by value.
+//! correction, 3.2e-6 for the actions, over every case and configuration on lavapipe). The host's
+//! weights and guidance schedule against the reference's definitions by value. And the guided step
+//! through the whole policy on both architectures (`a_guided_policy_step_on_both_architectures`).
 
 mod common;
 
-use common::{assert_err_over_rms, config_name, each_private, f32s, fixture, head_a, head_b};
+use common::{assert_err_over_rms, config_name, each, each_private, f32s, fixture, head_a, head_b};
 use worldtokens_engine::DType;
 use worldtokens_loader::Checkpoint;
 use worldtokens_models::action_expert::{
@@ -120,4 +121,56 @@ fn prefix_weights_and_guidance_follow_their_definitions() {
     }
     let err = Schedule::parse("cosine").unwrap_err().to_string();
     assert!(err.contains("cosine") && err.contains("exp, linear, ones or zeros"), "{err}");
+}
+
+/// The guided step through the whole policy, on both architectures (world_tokens: the adapter's
+/// world tokens; qwen_gr00t: the right-padded prompt under its key mask), from robot-unit
+/// previous actions: with every weight zero (`zeros` at delay 0) it is the plain step (the guided
+/// forward pass runs unfused kernels, so to `F32_BOUND`, or the cooperative configuration's 2e-3
+/// where GEMMs of many rows take f16 operands); guided towards the plain chunk shifted by 0.5, its
+/// first two rows land far closer to that target; a prefix on a step compiled without guidance is
+/// refused, and so is one past the first observation of a batch.
+#[test]
+fn a_guided_policy_step_on_both_architectures() {
+    use common::package::{baseline_package, package};
+    use worldtokens_models::policy::{CompileOptions, Observation, Policy, Prefix};
+    each(|e| {
+        let bound = if config_name(e) == "cooperative" { 2e-3 } else { common::F32_BOUND };
+        for dir in [package("guided-policy"), baseline_package("guided-policy-baseline")] {
+            let policy = Policy::load(e, &dir, worldtokens_engine::DType::F32).unwrap();
+            let arch = format!("{:?} [{}]", policy.config().architecture, config_name(e));
+            let hs = &policy.config().action_head;
+            let (h, a, state_dim) = (hs.action_horizon, hs.action_dim, hs.state_dim);
+            let (views, sizes) = common::tiny_a_views();
+            let opts =
+                CompileOptions { max_instruction_tokens: 24, with_state: state_dim > 0, ..CompileOptions::new(&sizes) };
+            let mut plain = policy.compile(e, &opts).unwrap();
+            let mut guided = policy.compile(e, &CompileOptions { guidance: true, ..opts.clone() }).unwrap();
+            let state: Vec<f32> = (0..state_dim).map(|i| 0.1 * i as f32).collect();
+            let noise: Vec<f32> = (0..h * a).map(|i| ((i * 7) % 13) as f32 / 6.5 - 1.0).collect();
+            let obs = Observation {
+                images: &views,
+                instruction: "stack the cups",
+                state: (state_dim > 0).then_some(&state[..]),
+                noise: Some(&noise),
+                prefix: None,
+            };
+            let base = plain.act(e, &obs).unwrap().actions;
+            fn prefix(actions: &[f32], delay: usize, horizon: usize, schedule: Schedule) -> Prefix<'_> {
+                Prefix { actions, delay, horizon, schedule, max_guidance: 5.0, statistics: None }
+            }
+            let zero = Observation { prefix: Some(prefix(&base, 0, h, Schedule::Zeros)), ..obs };
+            assert_err_over_rms(&format!("{arch}: zero weights"), &guided.act(e, &zero).unwrap().actions, &base, bound);
+            let target: Vec<f32> = base.iter().map(|x| x + 0.5).collect();
+            let pulled = Observation { prefix: Some(prefix(&target[..6 * a], 2, 6, Schedule::Linear)), ..obs };
+            let got = guided.act(e, &pulled).unwrap().actions;
+            let gap = |v: &[f32]| v[..2 * a].iter().zip(&target).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(gap(&got) < 0.2 * gap(&base), "{arch}: guided {} vs plain {}", gap(&got), gap(&base));
+            let err = plain.act(e, &pulled).unwrap_err().to_string();
+            assert!(err.contains("compiled with guidance"), "{arch}: {err}");
+            let mut batched = policy.compile(e, &CompileOptions { batch: 2, ..opts.clone() }).unwrap();
+            let err = batched.act_batch(e, &[obs, pulled]).unwrap_err().to_string();
+            assert!(err.contains("observation 1") && err.contains("one observation per step"), "{arch}: {err}");
+        }
+    });
 }
