@@ -5,7 +5,8 @@
 //! and accumulated), every activation's gradient, attention's (self-attention with dq, dk, dv
 //! under segments, GQA and a causal mask; cross-attention's dq alone over a padded context), and
 //! weights transposed bit for bit in every storage dtype (checked through the GEMM that uses
-//! them: `x·W` computed as the forward GEMM on `Wᵀ`).
+//! them: `x·W` computed as the forward GEMM on `Wᵀ`, bit-identical to the GEMM on the host's
+//! transpose, and against the f64 product outside the cooperative configuration).
 //!
 //! Tolerances: norms and activations ≤ 1e-5 absolute + 1e-5 relative (f32 arithmetic on values of
 //! order 1); attention ≤ 2e-5 + 1e-4 relative, as the forward attention; the GEMM's per-element
@@ -230,7 +231,20 @@ fn transposed_weights_multiply_as_the_original() {
                     .map(|i| (0..n).map(|j| (x[(i / k) * n + j] * wv[j * k + i % k]).abs() as f64).sum())
                     .collect();
                 let what = format!("x·W through Wᵀ, W {n}×{k} {} view={view}", dtype.name());
-                assert_close(&what, &e.read(&y).unwrap(), &want, |i| 1e-5 * mag[i] + 1e-6);
+                // Bit for bit: the same GEMM on Wᵀ transposed on the host and uploaded gives the
+                // same output, in every configuration (whatever operand precision its path has).
+                let host: Vec<f32> = (0..k * n).map(|i| wv[(i % n) * k + i / n]).collect();
+                let ht = e.upload_weight("wT host", &[k, n], dtype, &host).unwrap();
+                let yh = e.zeros("y host", &[m, k]).unwrap();
+                run(e, |r| kernels::Linear::new(&xt, &ht, &yh).record(r).unwrap());
+                let (got, host_got) = (e.read(&y).unwrap(), e.read(&yh).unwrap());
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&host_got), "{what}: against the host's transpose");
+                // And against the f64 product, except where the cooperative path's f16 operands
+                // round it (its own bounds: engine/tests/gemm_tiled.rs).
+                if common::config_name(e) != "cooperative" {
+                    assert_close(&what, &got, &want, |i| 1e-5 * mag[i] + 1e-6);
+                }
                 y.assert_padding_untouched(e, &what);
             }
         }

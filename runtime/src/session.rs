@@ -167,9 +167,9 @@ impl<'s> Steps<'s> {
 
     /// Several requests at once: those of one geometry (view sizes, state or not) run together,
     /// up to `Batching::max_batch` per step, on a step compiled for their number rounded up
-    /// (`Batching::compiled_size`), the others apart; each answer in its request's place. A request that does not fit the policy gets its own error and never fails
-    /// the others: when a batch is refused, its requests run one by one, so each gets its own
-    /// answer.
+    /// (`Batching::compiled_size`), the others apart; each answer in its request's place. A
+    /// request that does not fit the policy gets its own error and never fails the others: when a
+    /// batch is refused, its requests run one by one, so each gets its own answer.
     pub fn act_batch(&mut self, reqs: &[Request]) -> Vec<Result<Reply>> {
         let t0 = Instant::now();
         let mut answers: Vec<Option<Result<Reply>>> = reqs.iter().map(|_| None).collect();
