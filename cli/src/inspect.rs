@@ -4,10 +4,11 @@ use crate::json::{self, Fields};
 use clap::Args;
 use serde::Serialize;
 use std::path::PathBuf;
+use worldtokens_loader::package::SCALE_SUFFIX;
 use worldtokens_loader::policy::{Architecture, NormMode, VlmFeatures};
 use worldtokens_loader::pt::PtArchive;
 use worldtokens_loader::{Checkpoint, FileDtype, Package, PackageFormat};
-use worldtokens_models::layers::Placement;
+use worldtokens_models::layers::{Placement, Quantization};
 use worldtokens_models::policy::Policy;
 use worldtokens_models::tools::presets::package_manifest;
 
@@ -46,6 +47,8 @@ fn dtype_name(d: FileDtype) -> &'static str {
         FileDtype::F16 => "f16",
         FileDtype::BF16 => "bf16",
         FileDtype::I64 => "i64",
+        FileDtype::I8 => "i8",
+        FileDtype::U8 => "u8",
         FileDtype::Other => "other",
     }
 }
@@ -143,7 +146,8 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
     };
     // The dtype the matrices would run in by default.
     let runtime_dtype = Policy::runtime_dtype(&p, None).map_err(|e| e.to_string())?;
-    let (runtime, rt_bytes) = (runtime_dtype.name().to_string(), runtime_dtype.bytes());
+    let (runtime, rt_bytes) = (runtime_dtype.name().to_string(), runtime_dtype.bytes_for(1));
+    let quantization = Quantization::of_checkpoint(cks[0]).map_err(|e| e.to_string())?;
     // Where the engine keeps each tensor, as the models declare it; tensors they do not read
     // (an unused lm_head, say) take no memory.
     let placements: std::collections::HashMap<String, Placement> = package_manifest(&p.vlm, &p.policy)
@@ -155,21 +159,49 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
     let mut dtypes: Vec<(&str, usize)> = Vec::new();
     let mut listing = Vec::new();
     for (part, prefix) in PARTS {
-        let (mut params, mut gpu, mut host) = (0usize, 0usize, 0usize);
+        let (mut params, mut gpu, mut host, mut file) = (0usize, 0usize, 0usize, 0usize);
+        // Matrices per format (a quantized one is its integers plus `<key>_scale`).
+        let mut formats: Vec<(String, usize)> = Vec::new();
         for ck in &cks {
             for name in ck.names().into_iter().filter(|n| n.starts_with(prefix)) {
                 let t = ck.get(name).expect("listed");
-                let n = t.len();
-                params += n;
+                let mut n = t.len();
+                file += t.bytes.len();
+                let scale_of =
+                    name.strip_suffix(SCALE_SUFFIX).filter(|b| placements.get(*b) == Some(&Placement::Matrix));
+                if scale_of.is_some() {
+                    gpu += t.bytes.len(); // a quantized matrix's f32 scales, uploaded as they are
+                    continue;
+                }
                 match placements.get(name) {
                     Some(Placement::Host) => host += t.bytes.len(),
                     Some(Placement::Matrix) => {
-                        let cols = t.shape[1..].iter().product::<usize>();
-                        gpu += t.shape[0] * cols.div_ceil(8) * 8 * rt_bytes;
+                        let format = match t.dtype {
+                            FileDtype::I8 => "int8".to_string(),
+                            FileDtype::U8 => {
+                                n *= 2;
+                                let groups =
+                                    ck.get(&format!("{name}{SCALE_SUFFIX}")).and_then(|s| s.shape.get(1).copied());
+                                groups.map_or("int4".into(), |g| format!("int4-g{}", t.shape[1] * 2 / g.max(1)))
+                            }
+                            _ => runtime.clone(),
+                        };
+                        let cols =
+                            if t.dtype == FileDtype::U8 { t.shape[1] * 2 } else { t.shape[1..].iter().product() };
+                        gpu += match t.dtype {
+                            FileDtype::I8 => t.shape[0] * cols.div_ceil(8) * 8,
+                            FileDtype::U8 => t.shape[0] * cols / 2,
+                            _ => t.shape[0] * cols.div_ceil(8) * 8 * rt_bytes,
+                        };
+                        match formats.iter_mut().find(|(f, _)| *f == format) {
+                            Some((_, c)) => *c += 1,
+                            None => formats.push((format, 1)),
+                        }
                     }
                     Some(Placement::F32) => gpu += n * 4,
                     None => {}
                 }
+                params += n;
                 let d = dtype_name(t.dtype);
                 match dtypes.iter_mut().find(|(k, _)| *k == d) {
                     Some((_, c)) => *c += n,
@@ -180,7 +212,8 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
                 }
             }
         }
-        parts.push((part, params, gpu, host));
+        let formats = formats.iter().map(|(f, c)| format!("{f} ×{c}")).collect::<Vec<_>>().join(", ");
+        parts.push((part, params, gpu, host, file, formats));
     }
     let cfg = &p.policy;
     let h = &cfg.action_head;
@@ -193,7 +226,8 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
     let odd_k = p
         .policy_weights
         .get("action_model.model.transformer_blocks.1.attn1.to_k.weight")
-        .and_then(|t| t.shape.get(1).copied());
+        // Packed int4 holds two inputs a byte.
+        .and_then(|t| t.shape.get(1).map(|k| if t.dtype == FileDtype::U8 { 2 * k } else { *k }));
     let variant = match odd_k {
         Some(k) if encoder != h.hidden_size && k == encoder => "legacy all-cross-attention",
         Some(k) if encoder != h.hidden_size && k == h.hidden_size => "interleaved cross/self-attention",
@@ -227,6 +261,9 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
             parameters: usize,
             gpu_bytes: usize,
             host_bytes: usize,
+            file_bytes: usize,
+            /// Weight matrices per format, e.g. "int4-g128 ×196, bf16 ×2".
+            matrices: String,
         }
         #[derive(Serialize)]
         struct Out<'a> {
@@ -236,6 +273,9 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
             vlm_features: String,
             random_weights: bool,
             runtime_dtype: &'a str,
+            /// The quantized format of the matrices, when the file is quantized.
+            quantization: Option<&'a str>,
+            quantization_keep: Option<&'a [String]>,
             file_dtypes: Fields<&'a str, usize>,
             parameters: usize,
             parts: Fields<&'a str, Part>,
@@ -247,7 +287,11 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
         }
         let parts = parts
             .iter()
-            .map(|&(n, parameters, gpu_bytes, host_bytes)| (n, Part { parameters, gpu_bytes, host_bytes }))
+            .map(|(n, parameters, gpu_bytes, host_bytes, file_bytes, matrices)| {
+                let (parameters, gpu_bytes, host_bytes, file_bytes) =
+                    (*parameters, *gpu_bytes, *host_bytes, *file_bytes);
+                (*n, Part { parameters, gpu_bytes, host_bytes, file_bytes, matrices: matrices.clone() })
+            })
             .collect();
         let tensors =
             a.tensors.then(|| listing.iter().map(|(n, d, s)| TensorRow { name: n, dtype: d, shape: s }).collect());
@@ -258,6 +302,8 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
             vlm_features: features,
             random_weights: random,
             runtime_dtype: &runtime,
+            quantization: quantization.as_ref().map(|q| q.format.name()),
+            quantization_keep: quantization.as_ref().map(|q| q.keep.as_slice()),
             file_dtypes: Fields(dtypes),
             parameters: total,
             parts: Fields(parts),
@@ -289,13 +335,19 @@ pub fn run(a: &InspectArgs) -> Result<(), String> {
     println!("normalization  {norm}");
     let dt: Vec<String> = dtypes.iter().map(|(d, n)| format!("{d} {:.1} M", *n as f64 / 1e6)).collect();
     println!("file dtypes    {}", dt.join(", "));
-    println!("parameters     {:.1} M in all (GPU bytes with matrices in {runtime}):", total as f64 / 1e6);
-    for (n, params, gpu, host) in &parts {
+    if let Some(q) = &quantization {
+        let keep = if q.keep.is_empty() { String::new() } else { format!(", kept in {runtime}: {}", q.keep.join(" ")) };
+        println!("quantization   {} weight-only{keep}", q.format.name());
+    }
+    println!("parameters     {:.1} M in all (GPU bytes with 16-bit matrices in {runtime}):", total as f64 / 1e6);
+    for (n, params, gpu, host, file, formats) in &parts {
         println!(
-            "  {n:<15} {:>9.1} M params  {:>9.1} MB on GPU{}",
+            "  {n:<15} {:>9.1} M params  {:>9.1} MB on GPU  {:>9.1} MB in files{}{}",
             *params as f64 / 1e6,
             *gpu as f64 / 1e6,
-            if *host > 0 { format!("  {:.1} MB host-side tables", *host as f64 / 1e6) } else { String::new() }
+            *file as f64 / 1e6,
+            if *host > 0 { format!("  {:.1} MB host-side tables", *host as f64 / 1e6) } else { String::new() },
+            if formats.is_empty() { String::new() } else { format!("  matrices: {formats}") }
         );
     }
     if a.tensors {

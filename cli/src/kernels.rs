@@ -94,7 +94,7 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
             let (ms, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
             let gflops = 2.0 * (m * k * n) as f64 / (ms * 1e6);
             // The engine stores rows padded to 8 columns; that is what a dispatch reads.
-            let weight_bytes = (n * k.div_ceil(8) * 8 * dtype.bytes()) as f64;
+            let weight_bytes = dtype.bytes_for(n * k.div_ceil(8) * 8) as f64;
             let weight_gbps = (m <= FEW_ROWS).then(|| weight_bytes / (ms * 1e6));
             let bw = weight_gbps.map(|g| format!("  {g:>7.2} GB/s of weights")).unwrap_or_default();
             say(format!(

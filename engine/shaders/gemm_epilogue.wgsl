@@ -75,9 +75,17 @@ fn store(row: u32, col: u32, acc: f32, up: f32) {
     if (row >= p.m || col >= p.n) {
         return;
     }
+#if WDT == 3
+    // int8: the row scales, which commute with the dot product (weights.wgsl).
+    var v = activate(biased(acc * w_row_scale(col), col));
+#if GLU
+    v *= biased(up * w_row_scale(p.n + col), p.n + col);
+#endif
+#else
     var v = activate(biased(acc, col));
 #if GLU
     v *= biased(up, p.n + col);
+#endif
 #endif
     let i = yo + row * p.y_stride + col;
 #if ACCUM

@@ -10,6 +10,8 @@ var<private> yo: u32;
 var<private> bo: u32;
 var<private> nwo: u32;
 var<private> nbo: u32;
+// An int8 weight's scale index of this batch's first W row (weights.wgsl).
+var<private> so: u32;
 
 fn set_batch(z: u32) {
     xo = p.x_off + z * p.x_bs;
@@ -18,4 +20,5 @@ fn set_batch(z: u32) {
     bo = p.b_off + z * p.b_bs;
     nwo = p.nw_off + z * p.n_bs;
     nbo = p.nb_off + z * p.n_bs;
+    so = p.s_off + z * p.w_bs;
 }

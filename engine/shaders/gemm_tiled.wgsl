@@ -1,7 +1,7 @@
 // y = act(x·Wᵀ + b) (or y += …) for hardware GPUs: workgroup tiles staged through workgroup memory,
 // register tiles per invocation, and optionally cooperative matrices (tensor cores). Computes what
 // gemm.wgsl computes (same Params, same BIAS / ACT / ACCUM epilogue, W in PyTorch (out, in)
-// layout stored f32 / f16 / bf16), shaped for GPUs rather than for lavapipe.
+// layout stored f32 / f16 / bf16 / int8 / int4), shaped for GPUs rather than for lavapipe.
 //
 // Why this shape:
 // * A workgroup owns a BM × BN tile of y and walks K in steps of BK. Each step stages an x tile
@@ -15,7 +15,8 @@
 //   of one row group read the same address). The PAD columns shift rows off the same banks for the
 //   transposing writes, and keep every row start 16-byte aligned (cooperative loads need that).
 // * W is unpacked from f16 / bf16 to f32 (or to f16 for the half paths) while staging, once per
-//   element per workgroup, not once per multiply.
+//   element per workgroup, not once per multiply; quantized W likewise (int4 times its group's
+//   scale; int8 as the integers, exact in f16, its row scales applied in the epilogue).
 // * Double buffering: while the tile of step t is multiplied, the invocations already hold the
 //   global values of step t + 1 in registers (`fetch`), and write them into the other buffer
 //   afterwards (`commit`). One barrier per K step: the buffer written in step t was last read in
@@ -111,14 +112,9 @@ const WT: u32 = BK * WP;
 // Two buffers of each: [x0][x1][w0][w1].
 const TILES: u32 = 2u * (XT + WT);
 
-// Staging work per invocation: LX x elements, LW W chunks of CW elements (a vec4 of f32, or a
-// vec4 of u32 holding 8 packed 16-bit values).
+// Staging work per invocation: LX x elements, LW W chunks of CW elements (weights.wgsl's `wchunk`:
+// a vec4 of f32, a vec4 of u32 holding 8 packed 16-bit values, a u32 of 4 int8 or 8 int4 values).
 const LX: u32 = BM * BK / WG;
-#if WDT == 0
-const CW: u32 = 4u;
-#else
-const CW: u32 = 8u;
-#endif
 const WCH: u32 = BN * BK / CW;
 const LW: u32 = (WCH + WG - 1u) / WG;
 
@@ -266,20 +262,12 @@ fn tile_stats(m0: u32, tid: u32) {
 }
 #endif
 
-// Global values of the next K step, held in registers between `fetch` and `commit`.
+// Global values of the next K step, held in registers between `fetch` and `commit`; with int4
+// weights also each chunk's group scale (a chunk of 8 lies in one group).
 var<private> xr: array<f32, LX>;
-#if WDT == 0
-var<private> wr: array<vec4<f32>, LW>;
-
-fn chunk_val(q: vec4<f32>, i: u32) -> f32 {
-    return q[i];
-}
-#else
-var<private> wr: array<vec4<u32>, LW>;
-
-fn chunk_val(q: vec4<u32>, i: u32) -> f32 {
-    return unpack2(q[i / 2u])[i % 2u];
-}
+var<private> wr: array<wchunk, LW>;
+#if WDT == 4
+var<private> wsc: array<f32, LW>;
 #endif
 
 // The W row behind tile column c of the workgroup whose first output column is n0, and whether
@@ -313,8 +301,11 @@ fn fetch(m0: u32, n0: u32, k0: u32, tid: u32) {
         let k = k0 + (c % (BK / CW)) * CW;
         // k < p.k with k a multiple of CW (≤ 8) keeps the chunk inside the 8-padded row.
         let ok = c < WCH && n.y != 0u && k < p.k;
-        let q = w[select(0u, (wo + n.x * p.w_stride + k) / CW, ok)];
-        wr[r] = select(vec4(0), q, ok);
+        let e = select(wo, wo + n.x * p.w_stride + k, ok);
+        wr[r] = select(wchunk(), w[e / CW], ok);
+#if WDT == 4
+        wsc[r] = w_group_scale(e);
+#endif
     }
 }
 
@@ -330,8 +321,13 @@ fn commit(b: u32, k0: u32, tid: u32) {
         if (c < WCH) {
             let n = c / (BK / CW);
             let kc = (c % (BK / CW)) * CW;
+#if WDT == 4
+            let sc = wsc[r];
+#else
+            let sc = 1.0;
+#endif
             for (var i = 0u; i < CW; i++) {
-                put(wi(b, kc + i, n), select(0.0, chunk_val(wr[r], i), k0 + kc + i < p.k));
+                put(wi(b, kc + i, n), select(0.0, chunk_val(wr[r], i) * sc, k0 + kc + i < p.k));
             }
         }
     }

@@ -100,10 +100,11 @@ impl<'e> Recorder<'e> {
         let limits = self.engine.limits();
         let max = limits.max_storage_buffer_binding_size;
         let align = limits.min_storage_buffer_offset_alignment as u64;
-        let eb = t.dtype.bytes() as u64;
+        // Bits per element: int4 weights hold two per byte (their offsets are multiples of 8).
+        let bits = t.dtype.bits() as u64;
         let size = t.buffer.size();
-        let start = t.offset as u64 * eb;
-        let end = ((t.offset + t.extent()) as u64 * eb).div_ceil(16) * 16;
+        let start = t.offset as u64 * bits / 8;
+        let end = ((t.offset + t.extent()) as u64 * bits).div_ceil(8).div_ceil(16) * 16;
         let (w0, w1) = if size <= max {
             (0, size)
         } else {
@@ -113,7 +114,7 @@ impl<'e> Recorder<'e> {
         if end.min(size) > w1 || end - w0 > max {
             return Err(Error::BindingTooLarge { tensor: t.name.to_string(), bytes: end - w0, limit: max });
         }
-        let off = (start - w0) / eb;
+        let off = (start - w0) * 8 / bits;
         let to_u32 = |v: u64, what: &str| {
             u32::try_from(v).map_err(|_| Error::Limit(format!("tensor `{}`: {what} {v} exceeds 32 bits", t.name)))
         };
@@ -122,7 +123,7 @@ impl<'e> Recorder<'e> {
             window: (w0, w1 - w0),
             off: to_u32(off, "element offset")?,
             stride: to_u32(t.row_stride as u64, "row stride")?,
-            weight_bytes: if t.weight { t.extent() as u64 * eb } else { 0 },
+            weight_bytes: if t.weight { t.dtype.bytes_for(t.extent()) as u64 } else { 0 },
         })
     }
 

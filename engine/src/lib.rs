@@ -11,6 +11,7 @@ mod health;
 pub mod kernels;
 mod pipelines;
 pub mod probe;
+pub mod quant;
 #[cfg(feature = "testing")]
 pub mod reference;
 pub mod rng;
@@ -25,6 +26,7 @@ pub use device::{DeviceOptions, Gpu};
 pub use engine::{CounterSnapshot, Engine};
 pub use error::{Error, Result};
 pub use graph::{Graph, GraphStats, Recorder, RunReport, View};
+pub use quant::Quantized;
 pub use shader::KernelKey;
 pub use tensor::{DType, F16Range, Tensor};
 pub use transfer::WeightRows;

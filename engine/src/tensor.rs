@@ -3,7 +3,8 @@
 //! A tensor is viewed as rows × cols (cols = last dimension, contiguous; rows = the product of the
 //! others) with a row stride, so slices of fused tensors (q/k/v columns of one projection, rows of a
 //! batch) are views, not copies. Weights in f16/bf16 are packed two per `u32` and unpacked in the
-//! shaders, so no `shader-f16` feature is required.
+//! shaders, so no `shader-f16` feature is required. Quantized weights (int8, int4: `crate::quant`)
+//! hold their integers in the tensor's buffer and their f32 scales in a second one.
 
 use crate::error::{Error, Result};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -16,13 +17,45 @@ pub enum DType {
     BF16,
     /// Indices, ranges and masks.
     U32,
+    /// A weight matrix in signed 8-bit integers, one f32 scale per row (output channel).
+    Int8,
+    /// A weight matrix in 4-bit integers, one f32 scale per `group` consecutive values of a row
+    /// (32, 64 or 128), two values per byte (`crate::quant`).
+    Int4 {
+        group: u32,
+    },
 }
 
+/// The group sizes an int4 weight may have.
+pub const INT4_GROUPS: [u32; 3] = [32, 64, 128];
+
 impl DType {
-    pub fn bytes(self) -> usize {
+    /// Bits per element.
+    pub fn bits(self) -> usize {
         match self {
-            DType::F16 | DType::BF16 => 2,
-            DType::F32 | DType::U32 => 4,
+            DType::Int4 { .. } => 4,
+            DType::Int8 => 8,
+            DType::F16 | DType::BF16 => 16,
+            DType::F32 | DType::U32 => 32,
+        }
+    }
+
+    /// Bytes that `elements` values occupy (int4: two per byte, rounded up).
+    pub fn bytes_for(self, elements: usize) -> usize {
+        (elements * self.bits()).div_ceil(8)
+    }
+
+    /// Whether this is a quantized weight format (integers and scales).
+    pub fn is_quantized(self) -> bool {
+        matches!(self, DType::Int8 | DType::Int4 { .. })
+    }
+
+    /// An int4 format, checking the group size.
+    pub fn int4(group: u32) -> Result<DType> {
+        if INT4_GROUPS.contains(&group) {
+            Ok(DType::Int4 { group })
+        } else {
+            Err(Error::Shape(format!("int4 group size {group} is not one of {INT4_GROUPS:?}")))
         }
     }
 
@@ -32,6 +65,8 @@ impl DType {
             DType::F32 => Ok(0),
             DType::F16 => Ok(1),
             DType::BF16 => Ok(2),
+            DType::Int8 => Ok(3),
+            DType::Int4 { .. } => Ok(4),
             DType::U32 => Err(Error::Shape("u32 tensors cannot be read as weights".into())),
         }
     }
@@ -42,34 +77,51 @@ impl DType {
             DType::F16 => "f16",
             DType::BF16 => "bf16",
             DType::U32 => "u32",
+            DType::Int8 => "int8",
+            DType::Int4 { group: 32 } => "int4-g32",
+            DType::Int4 { group: 64 } => "int4-g64",
+            DType::Int4 { group: 128 } => "int4-g128",
+            DType::Int4 { .. } => "int4",
         }
     }
 
+    /// A dtype by name: `f32`, `f16`, `bf16`, `int8`, `int4` (groups of 128) or `int4-gG`.
     pub fn parse(s: &str) -> Result<DType> {
-        match s.to_ascii_lowercase().as_str() {
+        let lower = s.to_ascii_lowercase();
+        match lower.as_str() {
             "f32" | "float32" => Ok(DType::F32),
             "f16" | "float16" => Ok(DType::F16),
             "bf16" | "bfloat16" => Ok(DType::BF16),
-            _ => Err(Error::Shape(format!("unknown dtype `{s}`; use f32, f16 or bf16"))),
+            "int8" => Ok(DType::Int8),
+            "int4" => Ok(DType::Int4 { group: 128 }),
+            _ => match lower.strip_prefix("int4-g").map(str::parse::<u32>) {
+                Some(Ok(g)) => DType::int4(g),
+                _ => Err(Error::Shape(format!(
+                    "unknown dtype `{s}`; use f32, f16, bf16, int8, int4 or int4-g32/-g64/-g128"
+                ))),
+            },
         }
     }
 
-    /// Encode f32 values in this dtype as little-endian bytes (round to nearest even).
+    /// Encode f32 values in this dtype as little-endian bytes (round to nearest even). Quantized
+    /// formats need their scales: `crate::quant::quantize`.
     pub fn encode(self, values: &[f32]) -> Vec<u8> {
         match self {
             DType::F32 => bytemuck::cast_slice(values).to_vec(),
             DType::F16 => values.iter().flat_map(|v| half::f16::from_f32(*v).to_le_bytes()).collect(),
             DType::BF16 => values.iter().flat_map(|v| half::bf16::from_f32(*v).to_le_bytes()).collect(),
             DType::U32 => values.iter().flat_map(|v| (*v as u32).to_le_bytes()).collect(),
+            DType::Int8 | DType::Int4 { .. } => Vec::new(),
         }
     }
 
-    /// The value a stored element reads back as (for CPU references of low-precision weights).
+    /// The value a stored element reads back as (for CPU references of low-precision weights;
+    /// quantized values: `crate::quant::dequantize`).
     pub fn round(self, v: f32) -> f32 {
         match self {
             DType::F16 => half::f16::from_f32(v).to_f32(),
             DType::BF16 => half::bf16::from_f32(v).to_f32(),
-            DType::F32 | DType::U32 => v,
+            DType::F32 | DType::U32 | DType::Int8 | DType::Int4 { .. } => v,
         }
     }
 }
@@ -89,6 +141,8 @@ pub struct Tensor {
     pub(crate) weight: bool,
     /// How the values of a weight fare in f16 (counted as they are uploaded), shared by its views.
     pub(crate) range: Option<Arc<RangeCounts>>,
+    /// A quantized weight's f32 scales, row-major: `DType::scales_per_row` per row of the buffer.
+    pub(crate) scales: Option<wgpu::Buffer>,
 }
 
 /// Counts of a weight's values that f16 cannot hold: what the f16-operand GEMM paths would do to
@@ -133,11 +187,24 @@ impl RangeCounts {
                 }
                 bytes.len() / 2
             }
-            DType::F16 | DType::U32 => bytes.len() / dtype.bytes(),
+            DType::F16 | DType::U32 => bytes.len() / dtype.bytes_for(1),
+            // Integers: their scales are counted (`count_scales`).
+            DType::Int8 | DType::Int4 { .. } => 0,
         };
         self.values.fetch_add(values as u64, Ordering::Relaxed);
         self.beyond.fetch_add(beyond, Ordering::Relaxed);
         self.subnormal.fetch_add(subnormal, Ordering::Relaxed);
+    }
+
+    /// Count a quantized weight's scales: the f16-operand paths stage int8 values as the integers
+    /// (their scale joins in the epilogue), int4 values as `(q − 8)·scale`, up to 8·scale.
+    pub(crate) fn count_scales(&self, dtype: DType, scales: &[f32]) {
+        let beyond = match dtype {
+            DType::Int4 { .. } => scales.iter().filter(|s| s.abs() * 8.0 >= 65520.0).count(),
+            _ => 0,
+        };
+        self.values.fetch_add(scales.len() as u64, Ordering::Relaxed);
+        self.beyond.fetch_add(beyond as u64, Ordering::Relaxed);
     }
 
     pub(crate) fn snapshot(&self) -> F16Range {
@@ -250,8 +317,16 @@ impl Tensor {
         Ok(t)
     }
 
-    /// Columns `start..start + count` of every row (a strided view).
+    /// Columns `start..start + count` of every row (a strided view). Not of a quantized weight,
+    /// whose scales are laid out by whole rows.
     pub fn slice_cols(&self, start: usize, count: usize) -> Result<Tensor> {
+        if self.dtype.is_quantized() {
+            return Err(Error::Shape(format!(
+                "`{}` is {}: its columns cannot be sliced",
+                self.name,
+                self.dtype.name()
+            )));
+        }
         if start + count > self.cols() {
             return Err(Error::Shape(format!(
                 "columns {start}..{} out of range for `{}` with {} columns",
@@ -264,6 +339,27 @@ impl Tensor {
         t.offset += start;
         t.shape = vec![self.rows(), count];
         Ok(t)
+    }
+
+    /// A quantized weight's scales as an f32 tensor: the rows of this view, `scales_per_row`
+    /// each, so that binding it windows the scales as the view windows the integers.
+    pub(crate) fn scale_tensor(&self) -> Result<Option<Tensor>> {
+        let Some(buffer) = &self.scales else { return Ok(None) };
+        let spr = crate::quant::scales_per_row(self.dtype, self.row_stride, &self.name)?;
+        if self.offset % self.row_stride != 0 {
+            return Err(Error::Shape(format!("`{}`: a view of a quantized weight starts inside a row", self.name)));
+        }
+        Ok(Some(Tensor {
+            buffer: buffer.clone(),
+            name: format!("{} scales", self.name).into(),
+            shape: vec![self.rows(), spr],
+            dtype: DType::F32,
+            offset: self.offset / self.row_stride * spr,
+            row_stride: spr,
+            weight: true,
+            range: None,
+            scales: None,
+        }))
     }
 
     pub(crate) fn expect_dtype(&self, d: DType, what: &str) -> Result<()> {

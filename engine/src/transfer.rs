@@ -5,6 +5,7 @@
 use crate::counters::Counters;
 use crate::engine::Engine;
 use crate::error::{Error, Result};
+use crate::quant::{quantize, scales_per_row, Quantized};
 use crate::tensor::{DType, RangeCounts, Tensor};
 use std::sync::Arc;
 
@@ -15,6 +16,9 @@ pub enum WeightRows<'a> {
     F32(&'a [f32]),
     /// Little-endian bytes already in the weight's dtype.
     Bytes(&'a [u8]),
+    /// A quantized weight's rows: packed integers (unpadded rows) and their scales
+    /// (`crate::quant`).
+    Quantized { data: &'a [u8], scales: &'a [f32] },
 }
 
 /// `data`'s rows of `cols` values, each zero-padded to `stride` values (the weights' row layout).
@@ -37,9 +41,8 @@ impl Engine {
     pub fn check_fits(&self, name: &str, shape: &[usize], dtype: DType, row_stride: Option<usize>) -> Result<()> {
         let cols = shape.last().copied().unwrap_or(1);
         let rows: usize = shape[..shape.len().saturating_sub(1)].iter().product();
-        let bytes =
-            (rows as u64).saturating_mul(row_stride.unwrap_or(cols) as u64).saturating_mul(dtype.bytes() as u64);
-        self.check_buffer_size(name, bytes)
+        let elements = (rows as u64).saturating_mul(row_stride.unwrap_or(cols) as u64);
+        self.check_buffer_size(name, elements.saturating_mul(dtype.bits() as u64).div_ceil(8))
     }
 
     fn check_buffer_size(&self, name: &str, bytes: u64) -> Result<()> {
@@ -79,7 +82,7 @@ impl Engine {
 
     fn tensor_in(&self, name: &str, shape: &[usize], dtype: DType, row_stride: usize) -> Result<Tensor> {
         let rows: usize = shape[..shape.len().saturating_sub(1)].iter().product();
-        let bytes = (rows as u64).saturating_mul(row_stride as u64).saturating_mul(dtype.bytes() as u64);
+        let bytes = (rows as u64).saturating_mul(row_stride as u64).saturating_mul(dtype.bits() as u64).div_ceil(8);
         Ok(Tensor {
             buffer: self.buffer(name, bytes)?,
             name: name.into(),
@@ -89,12 +92,28 @@ impl Engine {
             row_stride,
             weight: false,
             range: None,
+            scales: None,
         })
     }
 
+    /// A weight's buffer (and a quantized weight's scale buffer, zero-filled).
     fn weight_tensor(&self, name: &str, shape: &[usize], dtype: DType, row_stride: usize) -> Result<Tensor> {
         let range = Some(Arc::new(RangeCounts::default()));
-        Ok(Tensor { weight: true, range, ..self.tensor_in(name, shape, dtype, row_stride)? })
+        let t = self.tensor_in(name, shape, dtype, row_stride)?;
+        let scales = if dtype.is_quantized() {
+            let count = t.rows() * scales_per_row(dtype, row_stride, name)?;
+            Some(self.buffer(&format!("{name} scales"), count as u64 * 4)?)
+        } else {
+            None
+        };
+        Ok(Tensor { weight: true, range, scales, ..t })
+    }
+
+    /// The row stride of a `cols`-wide weight: padded to 8 values (the kernels read 8-value
+    /// chunks). An int4 row, a whole number of groups of 32 or more, needs no padding, which
+    /// keeps its groups aligned with the scale index the kernels compute.
+    fn weight_stride(cols: usize) -> usize {
+        cols.div_ceil(8) * 8
     }
 
     /// Count a weight's values against f16's range as they are uploaded, where a GEMM path with
@@ -164,7 +183,12 @@ impl Engine {
             return Err(Error::Shape(format!("weight `{name}`: u32 is not a weight dtype")));
         }
         let cols = shape.last().copied().unwrap_or(1);
-        let stride = cols.div_ceil(8) * 8;
+        if dtype.is_quantized() {
+            // Quantized on the host (round to nearest), then uploaded as a converted file's are.
+            let q = quantize(dtype, data, n / cols.max(1), cols, name)?;
+            return self.upload_quantized_counted(name, shape, &q, in_totals);
+        }
+        let stride = Self::weight_stride(cols);
         let t = self.weight_tensor(name, shape, dtype, stride)?;
         let bytes = dtype.encode(&padded_rows(data, cols, stride));
         if in_totals {
@@ -176,6 +200,36 @@ impl Engine {
         Ok(t)
     }
 
+    /// A quantized weight of `shape` from its integers (rows of packed values, `crate::quant`'s
+    /// layout) and scales, as a converted file stores them, after checking them against the shape.
+    pub fn upload_quantized(
+        &self,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        data: &[u8],
+        scales: &[f32],
+    ) -> Result<Tensor> {
+        let t = self.weight_arena(name, shape, dtype)?;
+        let cols = shape.last().copied().unwrap_or(1);
+        Quantized::check(dtype, t.rows(), cols, data, scales, name)?;
+        self.write_quantized_rows(&t, 0, data, scales, true)?;
+        Ok(t)
+    }
+
+    /// [`Self::upload_quantized`] of a host-quantized matrix; `in_totals` as for
+    /// `upload_weight_counted`.
+    fn upload_quantized_counted(&self, name: &str, shape: &[usize], q: &Quantized, in_totals: bool) -> Result<Tensor> {
+        let t = self.weight_arena(name, shape, q.dtype)?;
+        Quantized::check(q.dtype, t.rows(), t.cols(), &q.data, &q.scales, name)?;
+        if let Some(r) = t.range.as_ref().filter(|_| !in_totals) {
+            // The tuner's weights: counted for its own f16 decision, not in the model's totals.
+            r.count_scales(q.dtype, &q.scales);
+        }
+        self.write_quantized_rows(&t, 0, &q.data, &q.scales, in_totals)?;
+        Ok(t)
+    }
+
     /// A zero-filled weight matrix (rows × cols in `dtype`, rows padded as `upload_weight` pads
     /// them) that several layers fill with [`Self::write_weight_rows`]: stacked layers of
     /// different blocks in one buffer, so one (batched) GEMM computes them all.
@@ -184,7 +238,32 @@ impl Engine {
             return Err(Error::Shape(format!("weight `{name}`: u32 is not a weight dtype")));
         }
         let cols = shape.last().copied().unwrap_or(1);
-        self.weight_tensor(name, shape, dtype, cols.div_ceil(8) * 8)
+        self.weight_tensor(name, shape, dtype, Self::weight_stride(cols))
+    }
+
+    /// Rows `row0..` of a quantized weight: integers (unpadded rows) and scales, checked.
+    fn write_quantized_rows(&self, t: &Tensor, row0: usize, data: &[u8], scales: &[f32], count: bool) -> Result<()> {
+        let (cols, stride) = (t.cols(), t.row_stride);
+        let row_bytes = t.dtype.bytes_for(cols).max(1);
+        let rows = data.len() / row_bytes;
+        Quantized::check(t.dtype, rows, cols, data, scales, &t.name)?;
+        if t.offset % stride != 0 || row0 + rows > t.rows() {
+            return Err(Error::Shape(format!("writing {rows} quantized rows as rows {row0}.. of `{}`", t.name)));
+        }
+        let first = t.offset / stride + row0;
+        let spr = scales_per_row(t.dtype, stride, &t.name)?;
+        let stride_bytes = t.dtype.bytes_for(stride);
+        let bytes = padded_rows(data, row_bytes, stride_bytes);
+        let buffer = t.scales.as_ref().ok_or_else(|| Error::Shape(format!("`{}` has no scale buffer", t.name)))?;
+        self.gpu.queue.write_buffer(&t.buffer, (first * stride_bytes) as u64, &bytes);
+        self.gpu.queue.write_buffer(buffer, (first * spr * 4) as u64, bytemuck::cast_slice(scales));
+        if count {
+            if let (Some(r), true) = (&t.range, self.caps.f16 || self.caps.coop_f16.is_some()) {
+                r.count_scales(t.dtype, scales);
+                self.weight_range.count_scales(t.dtype, scales);
+            }
+        }
+        Ok(())
     }
 
     /// Write rows `row0..` of a weight made by [`Self::weight_arena`] (or `upload_weight`): `data`
@@ -192,10 +271,27 @@ impl Engine {
     /// in it.
     pub fn write_weight_rows(&self, t: &Tensor, row0: usize, data: WeightRows) -> Result<()> {
         self.health.check(&self.gpu.device, false)?;
-        let (cols, stride, eb) = (t.cols(), t.row_stride, t.dtype.bytes());
-        let values = match data {
-            WeightRows::F32(v) => v.len(),
-            WeightRows::Bytes(b) => b.len() / eb.max(1),
+        if t.dtype.is_quantized() && t.weight {
+            return match data {
+                WeightRows::Quantized { data, scales } => self.write_quantized_rows(t, row0, data, scales, true),
+                WeightRows::F32(v) => {
+                    let q = quantize(t.dtype, v, v.len() / t.cols().max(1), t.cols(), &t.name)?;
+                    self.write_quantized_rows(t, row0, &q.data, &q.scales, true)
+                }
+                WeightRows::Bytes(_) => Err(Error::Shape(format!(
+                    "weight `{}` is {}: write its integers and scales (WeightRows::Quantized)",
+                    t.name,
+                    t.dtype.name()
+                ))),
+            };
+        }
+        let (cols, stride, eb) = (t.cols(), t.row_stride, t.dtype.bytes_for(1));
+        let (values, bytes) = match data {
+            WeightRows::F32(v) => (v.len(), t.dtype.encode(&padded_rows(v, cols, stride))),
+            WeightRows::Bytes(b) => (b.len() / eb.max(1), padded_rows(b, cols * eb, stride * eb)),
+            WeightRows::Quantized { .. } => {
+                return Err(Error::Shape(format!("weight `{}` is {}, not quantized", t.name, t.dtype.name())))
+            }
         };
         let rows = values / cols.max(1);
         if !t.weight || t.dtype == DType::U32 || values != rows * cols || row0 + rows > t.rows() {
@@ -204,10 +300,6 @@ impl Engine {
                 t.name, t.shape
             )));
         }
-        let bytes = match data {
-            WeightRows::F32(v) => t.dtype.encode(&padded_rows(v, cols, stride)),
-            WeightRows::Bytes(b) => padded_rows(b, cols * eb, stride * eb),
-        };
         let at = ((t.offset + row0 * stride) * eb) as u64;
         self.count_range(t, &bytes);
         self.gpu.queue.write_buffer(&t.buffer, at, &bytes);
@@ -231,24 +323,27 @@ impl Engine {
     /// when the width needs it, so the usual case is one straight copy from the memory map.
     pub fn upload_weight_bytes(&self, name: &str, shape: &[usize], dtype: DType, bytes: &[u8]) -> Result<Tensor> {
         let n: usize = shape.iter().product();
-        if dtype == DType::U32 {
-            return Err(Error::Shape(format!("weight `{name}`: u32 is not a weight dtype")));
+        if dtype == DType::U32 || dtype.is_quantized() {
+            return Err(Error::Shape(format!(
+                "weight `{name}`: {} weights upload with their scales (upload_quantized)",
+                dtype.name()
+            )));
         }
-        if bytes.len() != n * dtype.bytes() {
+        if bytes.len() != n * dtype.bytes_for(1) {
             return Err(Error::Shape(format!(
                 "weight `{name}`: {} bytes for shape {shape:?} in {dtype:?} ({} expected)",
                 bytes.len(),
-                n * dtype.bytes()
+                n * dtype.bytes_for(1)
             )));
         }
         let cols = shape.last().copied().unwrap_or(1);
-        let stride = cols.div_ceil(8) * 8;
+        let stride = Self::weight_stride(cols);
         let t = self.weight_tensor(name, shape, dtype, stride)?;
         self.count_range(&t, bytes);
         if stride == cols {
             self.gpu.queue.write_buffer(&t.buffer, 0, bytes);
         } else {
-            let padded = padded_rows(bytes, cols * dtype.bytes(), stride * dtype.bytes());
+            let padded = padded_rows(bytes, cols * dtype.bytes_for(1), stride * dtype.bytes_for(1));
             self.gpu.queue.write_buffer(&t.buffer, 0, &padded);
         }
         Ok(t)

@@ -14,7 +14,8 @@
 //!   one f16 ulp relative, 2^-10 (WGSL leaves the rounding direction of an f32 → f16 conversion to
 //!   the implementation, so not half an ulp), or by at most 2^-24 absolute below f16's normal range
 //!   (2^-14). x is always rounded; W is rounded when stored in f32, exact in f16, and exact in
-//!   bf16 within f16's normal range. So each product moves by at most
+//!   bf16 within f16's normal range; an int8 weight enters as its integer (exact), its row scale
+//!   multiplying the f32 sum, an int4 weight as integer × group scale, rounded. So each product moves by at most
 //!   |x·w|·(2·2^-10 + 2^-20) + 2^-24·(|x| + |w|) (+ 2^-48), i.e. by 1.96e-3·|x·w| + 6e-8·(|x| + |w|),
 //!   plus the f32 accumulation's 1e-5 of Σ|x·w|; the activations' slopes are at most 1.13 (GELU's
 //!   largest, SiLU 1.10), so the bound is 2.3e-3·Σ|x·w| + 7e-8·Σ(|x| + |w|) + 1e-5·|y| + 1e-6.
@@ -32,7 +33,7 @@ use common::{assert_close, config_name, each, each_device, Setup};
 use worldtokens_engine::kernels::{self, Activation, Epilogue, GemmPath};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::tuning::GemmKernel;
-use worldtokens_engine::{reference, DType, Engine, Error, Recorder};
+use worldtokens_engine::{quant, reference, DType, Engine, Error, Recorder};
 use worldtokens_test_support::strided::Strided;
 
 /// What a path rounds, and so which bound of the module documentation holds it.
@@ -76,11 +77,13 @@ fn check(
 ) {
     let rows = if ep.glu { 2 * n } else { n };
     let x = rng.vec(m * k, 1.0);
-    let w: Vec<f32> = rng.vec(rows * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
+    let raw = rng.vec(rows * k, 0.5);
+    // The weights as the kernel reads them: rounded, or quantized (on upload) and dequantized.
+    let w = quant::read_back(dtype, &raw, rows, k).unwrap();
     let b = rng.vec(rows, 0.5);
     let y0 = rng.vec(m * n, 1.0);
     let xt = Strided::new(e, "x", m, k, x_pad, &x);
-    let wt = e.upload_weight("w", &[rows, k], dtype, &w).unwrap();
+    let wt = e.upload_weight("w", &[rows, k], dtype, &raw).unwrap();
     let bt = e.upload("b", &[rows], &b).unwrap();
     let yt = Strided::new(e, "y", m, n, 1, &y0);
     if !ep.accumulate {
@@ -151,8 +154,10 @@ fn check(
     let (want, bound) = reference(&x, &w, rounding);
     assert_close(&what, &got, &want, |i| bound[i]);
     if half {
-        let (x16, w16): (Vec<f32>, Vec<f32>) =
-            (x.iter().map(|&v| f16_round(v)).collect(), w.iter().map(|&v| f16_round(v)).collect());
+        // int8 weights are staged as their integers (exact in f16) and scaled after the sum in
+        // f32, so only x is rounded; int4 weights are staged as integer × scale, rounded.
+        let w16: Vec<f32> = if dtype == DType::Int8 { w.clone() } else { w.iter().map(|&v| f16_round(v)).collect() };
+        let x16: Vec<f32> = x.iter().map(|&v| f16_round(v)).collect();
         let exact = if products { Rounding::Products } else { Rounding::None };
         let (want16, bound16) = reference(&x16, &w16, exact);
         assert_close(&format!("{what} (f16 operands)"), &got, &want16, |i| bound16[i]);
@@ -254,6 +259,36 @@ fn every_shape_on_every_path() {
                         .expect("every dtype has epilogues in every configuration");
                     check(e, &mut rng, path, shape, dtype, 2, epilogue(i));
                 }
+            }
+        }
+    });
+}
+
+/// Quantized shapes: int8 with K not a multiple of 8 or of BK; int4 with K a whole number of
+/// groups but not of 128 where the group allows, M and N past a tile.
+const QUANTIZED: [((usize, usize, usize), DType); 6] = [
+    ((67, 133, 75), DType::Int8),
+    ((130, 96, 65), DType::Int4 { group: 32 }),
+    ((33, 192, 31), DType::Int4 { group: 64 }),
+    ((70, 384, 96), DType::Int4 { group: 128 }),
+    ((1, 1030, 3), DType::Int8),
+    ((129, 160, 130), DType::Int4 { group: 32 }),
+];
+
+#[test]
+fn quantized_weights_on_every_path() {
+    // Every path with int8 and int4 weights (the three group sizes share a specialization: the
+    // group is a parameter), each case with one epilogue `every_specialization` also compiles
+    // for some dtype, cycling, so the bias, activation, ACCUM and GLU epilogues all meet a
+    // quantized weight on every path in every configuration.
+    each_device(|e| {
+        let mut rng = SplitMix64::new(33);
+        for path in paths(e) {
+            if config_index(e) == 3 && !matches!(path, GemmPath::Coop { .. }) {
+                continue;
+            }
+            for (ci, &(shape, dtype)) in QUANTIZED.iter().enumerate() {
+                check(e, &mut rng, path, shape, dtype, 3 + ci % 2, epilogue((7 * ci + 3) % EPILOGUES));
             }
         }
     });

@@ -11,7 +11,7 @@ use common::{assert_allclose, assert_close, each, engine, runs_variant, Setup};
 use worldtokens_engine::kernels::{self, Activation, Attention, Epilogue, Mask, Modulation, Norm, NormKind, Sinusoid};
 use worldtokens_engine::rng::SplitMix64;
 use worldtokens_engine::tuning::AttentionKernel;
-use worldtokens_engine::{reference, DType, Engine, Recorder, Tensor};
+use worldtokens_engine::{quant, reference, DType, Engine, Recorder, Tensor};
 use worldtokens_test_support::strided::Strided;
 
 fn run(e: &Engine, f: impl FnOnce(&mut Recorder)) {
@@ -51,11 +51,13 @@ fn check_linear(
     (with_bias, ep): (bool, Epilogue),
 ) {
     let x = rng.vec(m * k, 1.0);
-    let w: Vec<f32> = rng.vec(n * k, 0.5).into_iter().map(|v| dtype.round(v)).collect();
+    let raw = rng.vec(n * k, 0.5);
+    // The weights as the kernel reads them: rounded, or quantized (on upload) and dequantized.
+    let w = quant::read_back(dtype, &raw, n, k).unwrap();
     let b = rng.vec(n, 0.5);
     let y0 = rng.vec(m * n, 1.0);
     let xt = strided(e, "x", m, k, x_pad, &x);
-    let wt = e.upload_weight("w", &[n, k], dtype, &w).unwrap();
+    let wt = e.upload_weight("w", &[n, k], dtype, &raw).unwrap();
     let bt = e.upload("b", &[n], &b).unwrap();
     let yt = strided(e, "y", m, n, 1, &y0);
     if !ep.accumulate {
@@ -93,7 +95,7 @@ fn linear_matches_reference() {
         let mut rng = SplitMix64::new(1);
         for (si, &(m, k, n)) in shapes.iter().enumerate() {
             for dtype in [DType::F32, DType::F16, DType::BF16] {
-                let ep = epilogue(si + dtype as usize);
+                let ep = epilogue(si + dtype.wdt().unwrap() as usize);
                 let pad = if si % 2 == 0 { 4 } else { 3 };
                 check_linear(e, &mut rng, (m, k, n), dtype, pad, pad == 4 && k % 4 == 0, ep);
             }
@@ -111,9 +113,35 @@ fn linear_vec4_path_matches_reference() {
         let mut rng = SplitMix64::new(12);
         for (si, &shape) in shapes.iter().enumerate() {
             for dtype in [DType::F32, DType::F16, DType::BF16] {
-                let ep = epilogue(si + 2 * dtype as usize);
+                let ep = epilogue(si + 2 * dtype.wdt().unwrap() as usize);
                 check_linear(e, &mut rng, shape, dtype, 4, true, ep);
             }
+        }
+    });
+}
+
+#[test]
+fn quantized_linear_matches_reference() {
+    // The register kernel (its split-K path for M ≤ 8 and its row-block path) on int8 and int4
+    // weights: int8 with K not a multiple of 8, int4 with K a multiple of its group but not of
+    // 128 where the group allows; N not a multiple of 4. Its vec4 and scalar x reads alternate.
+    let int4 = |g| DType::Int4 { group: g };
+    let cases = [
+        ((1, 7, 5), DType::Int8),
+        ((3, 96, 17), int4(32)),
+        ((9, 1030, 67), DType::Int8),
+        ((37, 192, 261), int4(64)),
+        ((8, 384, 9), int4(128)),
+        ((20, 160, 30), int4(32)),
+        ((70, 64, 13), int4(64)),
+        ((5, 4100, 12), DType::Int8),
+    ];
+    each(|e| {
+        let mut rng = SplitMix64::new(13);
+        for (si, &(shape, dtype)) in cases.iter().enumerate() {
+            let pad = if si % 2 == 0 { 4 } else { 3 };
+            let xvec = pad == 4 && shape.1 % 4 == 0;
+            check_linear(e, &mut rng, shape, dtype, pad, xvec, epilogue(si));
         }
     });
 }

@@ -15,6 +15,10 @@ pub enum FileDtype {
     F16,
     BF16,
     I64,
+    /// Signed bytes: a quantized matrix's int8 values.
+    I8,
+    /// Unsigned bytes: a quantized matrix's packed int4 values.
+    U8,
     Other,
 }
 
@@ -26,6 +30,8 @@ impl FileDtype {
             Dtype::F16 => FileDtype::F16,
             Dtype::BF16 => FileDtype::BF16,
             Dtype::I64 => FileDtype::I64,
+            Dtype::I8 => FileDtype::I8,
+            Dtype::U8 => FileDtype::U8,
             _ => FileDtype::Other,
         }
     }
@@ -72,7 +78,7 @@ impl TensorData<'_> {
             FileDtype::F32 => out.extend(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))),
             FileDtype::F16 => out.extend(b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())),
             FileDtype::BF16 => out.extend(b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())),
-            FileDtype::I64 | FileDtype::Other => {
+            FileDtype::I64 | FileDtype::I8 | FileDtype::U8 | FileDtype::Other => {
                 return Err(LoadError::Checkpoint(format!(
                     "tensor `{}` is {:?}, not a floating-point tensor",
                     self.name, self.dtype
@@ -128,7 +134,7 @@ pub fn first_non_finite(dtype: FileDtype, bytes: &[u8]) -> Option<usize> {
         }
         FileDtype::F16 => scan::<2>(bytes, |c| u16::from_le_bytes([c[0], c[1]]) & 0x7c00 == 0x7c00),
         FileDtype::BF16 => scan::<2>(bytes, |c| u16::from_le_bytes([c[0], c[1]]) & 0x7f80 == 0x7f80),
-        FileDtype::I64 | FileDtype::Other => None,
+        FileDtype::I64 | FileDtype::I8 | FileDtype::U8 | FileDtype::Other => None,
     }
 }
 

@@ -20,6 +20,12 @@ pub const FORMAT_KEY: &str = "worldtokens.format";
 pub const FORMAT: &str = "worldtokens-policy/1";
 /// The metadata key holding the storage dtype of the matrices (`bf16`, `f16`, `f32`).
 pub const DTYPE_KEY: &str = "worldtokens.dtype";
+/// The quantization of a converted file's weight matrices (`int8`, `int4-g128`, …), absent when
+/// none; and the patterns of the matrices it kept in the `DTYPE_KEY` dtype (a JSON list).
+pub const QUANT_KEY: &str = "worldtokens.quantization";
+pub const QUANT_KEEP_KEY: &str = "worldtokens.quantization.keep";
+/// The suffix of a quantized matrix's scales: `<key>_scale` beside `<key>`.
+pub const SCALE_SUFFIX: &str = "_scale";
 /// Prefix of the metadata keys holding the package's text files.
 pub const FILE_PREFIX: &str = "worldtokens.file.";
 

@@ -14,6 +14,10 @@ pub enum StoreDtype {
     F32,
     F16,
     BF16,
+    /// Signed bytes (int8 weights), written as bytes only.
+    I8,
+    /// Unsigned bytes (packed int4 weights), written as bytes only.
+    U8,
 }
 
 impl StoreDtype {
@@ -22,12 +26,15 @@ impl StoreDtype {
             StoreDtype::F32 => "F32",
             StoreDtype::F16 => "F16",
             StoreDtype::BF16 => "BF16",
+            StoreDtype::I8 => "I8",
+            StoreDtype::U8 => "U8",
         }
     }
     pub fn bytes(self) -> usize {
         match self {
             StoreDtype::F32 => 4,
             StoreDtype::F16 | StoreDtype::BF16 => 2,
+            StoreDtype::I8 | StoreDtype::U8 => 1,
         }
     }
 }
@@ -123,6 +130,9 @@ impl Writer {
             }
             StoreDtype::BF16 => {
                 values.iter().for_each(|v| buf.extend_from_slice(&half::bf16::from_f32(*v).to_le_bytes()))
+            }
+            StoreDtype::I8 | StoreDtype::U8 => {
+                return Err(io(&self.tmp, format!("tensor `{}` holds integers: write its bytes", spec.name)))
             }
         }
         self.out.write_all(&buf).map_err(|e| io(&self.tmp, e))?;

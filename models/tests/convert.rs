@@ -39,7 +39,7 @@ fn out(dir: &Path, name: &str) -> PathBuf {
 fn framework_checkpoint_and_source_package_convert_alike() {
     let dir = package("convert-framework");
     let from_source = out(&dir, "a.wt.safetensors");
-    let report = convert(&dir, None, &from_source, StoreDtype::BF16, &mut |_, _| {}).unwrap();
+    let report = convert(&dir, None, &from_source, StoreDtype::BF16, None, &mut |_, _| {}).unwrap();
     assert!(report.dropped.is_empty(), "{:?}", report.dropped);
     // The framework twin: the VLM under qwen_vl_interface.model., lm_head tied, a world-model branch.
     let mut tensors = Vec::new();
@@ -62,7 +62,7 @@ fn framework_checkpoint_and_source_package_convert_alike() {
     write_all(&ckpt, &tensors);
     // Configs found in the checkpoint's parent folder, as starVLA lays a run out.
     let from_framework = out(&dir, "b.wt.safetensors");
-    let report = convert(&ckpt, None, &from_framework, StoreDtype::BF16, &mut |_, _| {}).unwrap();
+    let report = convert(&ckpt, None, &from_framework, StoreDtype::BF16, None, &mut |_, _| {}).unwrap();
     let mut dropped: Vec<&str> = report.dropped.iter().map(|(n, _)| n.as_str()).collect();
     dropped.sort();
     assert_eq!(dropped, ["qwen_vl_interface.model.lm_head.weight", "world_model.head.weight"]);
@@ -92,7 +92,7 @@ fn converted_baseline_acts_like_its_source() {
     each(|e| {
         let dir = baseline_package("convert-baseline");
         let file = out(&dir, "baseline.wt.safetensors");
-        convert(&dir, None, &file, StoreDtype::F32, &mut |_, _| {}).unwrap();
+        convert(&dir, None, &file, StoreDtype::F32, None, &mut |_, _| {}).unwrap();
         let (views, sizes) = tiny_a_views();
         let want_bytes = std::fs::read(fixture("policy/baseline/expected.safetensors")).unwrap();
         let want = safetensors::SafeTensors::deserialize(&want_bytes).unwrap();
@@ -159,7 +159,7 @@ fn bad_tensors_are_refused_by_name() {
         edit(&mut t);
         write_all(&dir.join("policy.safetensors"), &t);
         let target = out(&dir, &format!("{name}.wt.safetensors"));
-        let msg = convert(&dir, None, &target, StoreDtype::BF16, &mut |_, _| {}).unwrap_err().to_string();
+        let msg = convert(&dir, None, &target, StoreDtype::BF16, None, &mut |_, _| {}).unwrap_err().to_string();
         assert!(msg.contains(says), "{name}: {msg}");
         assert!(!target.exists(), "{name}: an output file was left behind");
         let partial = out(&dir, &format!("{name}.wt.safetensors.partial"));
@@ -171,7 +171,7 @@ fn bad_tensors_are_refused_by_name() {
     x.3[0..4].copy_from_slice(&70000f32.to_le_bytes());
     write_all(&dir.join("policy.safetensors"), &t);
     let target = out(&dir, "f16.wt.safetensors");
-    let msg = convert(&dir, None, &target, StoreDtype::F16, &mut |_, _| {}).unwrap_err().to_string();
+    let msg = convert(&dir, None, &target, StoreDtype::F16, None, &mut |_, _| {}).unwrap_err().to_string();
     assert!(msg.contains("element 0 (70000) overflows f16"), "{msg}");
     assert!(!target.exists());
     std::fs::remove_dir_all(&dir).unwrap();

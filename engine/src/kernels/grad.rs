@@ -217,6 +217,15 @@ pub fn transposed_weight(e: &Engine, name: &str, w: &Tensor) -> Result<Tensor> {
     if !w.is_weight() {
         return Err(Error::Shape(format!("`{}` is not a weight matrix", w.name())));
     }
+    if w.dtype().is_quantized() {
+        // Wᵀ of a row-scaled matrix is column-scaled: not a format the GEMM reads.
+        return Err(Error::Shape(format!(
+            "`{}` is {}: the backward pass (guided flow, real-time chunking) needs its matrices unquantized; \
+             convert with `--keep 'action_model.*'` to keep the action expert in 16 bits",
+            w.name(),
+            w.dtype().name()
+        )));
+    }
     let out = Tensor { range: w.range.clone(), ..e.weight_arena(name, &[w.cols(), w.rows()], w.dtype())? };
     let mut rec = e.recorder();
     transpose_weight(&mut rec, w, &out)?;

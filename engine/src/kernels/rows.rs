@@ -61,6 +61,9 @@ pub fn gather_rows(rec: &mut Recorder, table: &Tensor, idx: &Tensor, y: &Tensor)
     check(table.cols() == y.cols(), || {
         format!("gather: table `{}` {:?} vs output `{}` {:?}", table.name(), table.shape(), y.name(), y.shape())
     })?;
+    check(!table.dtype().is_quantized(), || {
+        format!("gather: table `{}` is {}; tables stay unquantized", table.name(), table.dtype().name())
+    })?;
     check(
         table.dtype() == DType::F32 || (table.row_stride().is_multiple_of(8) && table.offset().is_multiple_of(8)),
         || format!("gather: table `{}` rows are not 8-aligned; upload it with Engine::upload_weight", table.name()),

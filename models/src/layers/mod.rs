@@ -6,10 +6,12 @@ mod attention;
 mod linear;
 mod mlp;
 mod norm;
+pub mod quantization;
 pub mod weights;
 
 pub use attention::{AttentionScratch, BatchRanges, Heads, Keys, MultiHeadAttention};
 pub use linear::{Input, Linear, Stack};
 pub use mlp::{Mlp, SwiGlu};
 pub use norm::{AdaLayerNorm, LayerNorm, ModulationOrder, RmsNorm};
-pub use weights::{HostTensor, Live, Load, Manifest, Mode, Placement, Spec, WeightSpec, Weights};
+pub use quantization::Quantization;
+pub use weights::{Declared, HostTensor, Live, Load, Manifest, Mode, Placement, Spec, WeightSpec, Weights};

@@ -8,12 +8,14 @@
 //! So the list of weight names is the loading code itself (candle's `VarBuilder` plays the same
 //! trick by building models against zeros).
 
+use super::quantization::Quantization;
 use crate::error::{ModelError, Result};
 use std::cell::RefCell;
 use std::fmt::Display;
 use std::rc::Rc;
 use std::sync::Arc;
-use worldtokens_engine::{DType, Engine, Tensor, WeightRows};
+use worldtokens_engine::{DType, Engine, Quantized, Tensor, WeightRows};
+use worldtokens_loader::package::SCALE_SUFFIX;
 use worldtokens_loader::{Checkpoint, FileDtype, TensorData};
 
 /// What a model holds for each weight: GPU tensors when loaded, nothing when only declared.
@@ -44,14 +46,22 @@ impl Mode for Live {
     }
 }
 
+/// What a declared tensor stands for: nothing, except that a fused buffer remembers its label,
+/// so the parts written into it are declared as its parts.
+#[derive(Clone, Debug, Default)]
+pub struct Declared {
+    /// A matrix buffer's full key and shape.
+    arena: Option<Rc<(String, Vec<usize>)>>,
+}
+
 impl Mode for Spec {
-    type Gpu = ();
+    type Gpu = Declared;
     type Host = ();
-    fn rows(_: &(), _: usize, _: usize) -> Result<()> {
-        Ok(())
+    fn rows(t: &Declared, _: usize, _: usize) -> Result<Declared> {
+        Ok(t.clone())
     }
-    fn elements(_: &(), _: usize, _: usize) -> Result<()> {
-        Ok(())
+    fn elements(t: &Declared, _: usize, _: usize) -> Result<Declared> {
+        Ok(t.clone())
     }
 }
 
@@ -73,11 +83,23 @@ pub struct WeightSpec {
     pub key: String,
     pub shape: Vec<usize>,
     pub placement: Placement,
+    /// The fused buffer a matrix is written into (its label's full key and the buffer's shape),
+    /// which decides its format in a quantized policy (`super::quantization`).
+    pub arena: Option<(String, Vec<usize>)>,
 }
 
 impl WeightSpec {
     pub fn elements(&self) -> usize {
         self.shape.iter().product()
+    }
+
+    /// The key and shape that decide this matrix's format under a quantization plan: its fused
+    /// buffer's when it has one, else its own.
+    pub fn format_key(&self) -> (&str, &[usize]) {
+        match &self.arena {
+            Some((label, shape)) => (label, shape),
+            None => (&self.key, &self.shape),
+        }
     }
 }
 
@@ -130,17 +152,86 @@ fn join(prefix: &str, name: &str) -> String {
 }
 
 /// Loads weights from a checkpoint onto the engine: matrices in `dtype`, the rest in f32.
+///
+/// Quantized matrices: a converted file's (its metadata names the plan; each quantized matrix is
+/// its integers and `<key>_scale`) upload as they are stored. With a quantized `dtype` and a
+/// file that is not quantized, matrices are quantized on the host as they load (round to nearest,
+/// what `convert --quantize` writes), those the rule keeps in bf16.
 #[derive(Clone)]
 pub struct Load<'a> {
     engine: &'a Engine,
     ckpt: &'a Arc<Checkpoint>,
+    /// The dtype of the matrices that are not quantized.
     dtype: DType,
+    /// The quantization plan, or why the file's could not be read (reported at the first load).
+    quant: std::result::Result<Option<Arc<Quantization>>, String>,
     prefix: String,
 }
 
 impl<'a> Load<'a> {
     pub fn new(engine: &'a Engine, ckpt: &'a Arc<Checkpoint>, dtype: DType) -> Load<'a> {
-        Load { engine, ckpt, dtype, prefix: String::new() }
+        let quant = match (Quantization::of_checkpoint(ckpt), dtype.is_quantized()) {
+            (Err(e), _) => Err(e.to_string()),
+            (Ok(Some(file)), true) if file.format != dtype => Err(format!(
+                "the file is quantized as {}; it cannot load as {} (convert the 16-bit policy instead)",
+                file.format.name(),
+                dtype.name()
+            )),
+            (Ok(Some(file)), _) => Ok(Some(Arc::new(file))),
+            (Ok(None), true) => Ok(Some(Arc::new(Quantization { format: dtype, keep: Vec::new() }))),
+            (Ok(None), false) => Ok(None),
+        };
+        let dtype = if dtype.is_quantized() { DType::BF16 } else { dtype };
+        Load { engine, ckpt, dtype, quant, prefix: String::new() }
+    }
+
+    /// The format of the matrix (or fused buffer) `key` of `shape`: quantized or `self.dtype`.
+    fn format_of(&self, key: &str, shape: &[usize]) -> Result<DType> {
+        match &self.quant {
+            Err(e) => Err(ModelError::Input(e.clone())),
+            Ok(q) => Ok(q.as_ref().and_then(|q| q.format_of(key, shape)).unwrap_or(self.dtype)),
+        }
+    }
+
+    /// The quantized matrix `key` of `shape` (out, in) as a file stores it: its integers (borrowed
+    /// from the mapping) and scales, checked against the shape and `format`; `None` when the file
+    /// holds it as floats.
+    fn stored_quantized(&self, key: &str, shape: [usize; 2], format: DType) -> Result<Option<(&[u8], Vec<f32>)>> {
+        let Some(t) = self.ckpt.get(key) else { return Ok(None) };
+        if !matches!(t.dtype, FileDtype::I8 | FileDtype::U8) {
+            return Ok(None);
+        }
+        let (rows, cols) = (shape[0], shape[1]);
+        let bad = |why: String| ModelError::Input(format!("quantized tensor `{key}`: {why}"));
+        let scale_key = format!("{key}{SCALE_SUFFIX}");
+        let s = self.ckpt.get(&scale_key).ok_or_else(|| bad(format!("its scales `{scale_key}` are missing")))?;
+        if s.dtype != FileDtype::F32 {
+            return Err(bad(format!("its scales `{scale_key}` are {:?}, expected F32", s.dtype)));
+        }
+        // The format the file's shapes say, which must be the one the plan gives this matrix.
+        let stored = match (t.dtype, s.shape) {
+            (FileDtype::I8, _) => DType::Int8,
+            (_, [_, groups]) if *groups > 0 && cols.is_multiple_of(*groups) => {
+                DType::int4((cols / groups) as u32).map_err(|e| bad(e.to_string()))?
+            }
+            (_, other) => return Err(bad(format!("int4 scales of shape {other:?} do not group its {cols} inputs"))),
+        };
+        if stored != format {
+            return Err(bad(format!("stored as {}, but the file's plan gives it {}", stored.name(), format.name())));
+        }
+        let want_data = [rows, if stored == DType::Int8 { cols } else { cols / 2 }];
+        let want_scales: Vec<usize> = if stored == DType::Int8 { vec![rows] } else { vec![rows, s.shape[1]] };
+        if t.shape != want_data || s.shape != want_scales.as_slice() {
+            return Err(bad(format!(
+                "integers {:?} and scales {:?}; the configs call for {want_data:?} and {want_scales:?} ({} of {shape:?})",
+                t.shape,
+                s.shape,
+                stored.name()
+            )));
+        }
+        let scales: Vec<f32> = s.bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        Quantized::check(stored, rows, cols, t.bytes, &scales, key)?;
+        Ok(Some((t.bytes, scales)))
     }
 }
 
@@ -157,23 +248,31 @@ impl Weights for Load<'_> {
 
     fn matrix(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
         let key = self.key(name);
-        let t = self.ckpt.require(&key, shape)?;
         let (rows, cols) = (shape[0], shape[1..].iter().product::<usize>());
+        let format = self.format_of(&key, shape)?;
         // Before any host conversion: a matrix too large for one buffer fails here, naming the limit.
-        self.engine.check_fits(&key, &[rows, cols], self.dtype, Some(cols.div_ceil(8) * 8))?;
-        if file_dtype(t.dtype) == Some(self.dtype) {
-            // Already in the storage dtype (a converted file, or a bf16 checkpoint run in bf16).
-            return Ok(self.engine.upload_weight_bytes(&key, &[rows, cols], self.dtype, t.bytes)?);
+        self.engine.check_fits(&key, &[rows, cols], format, Some(cols.div_ceil(8) * 8))?;
+        if format.is_quantized() {
+            if let Some((data, scales)) = self.stored_quantized(&key, [rows, cols], format)? {
+                return Ok(self.engine.upload_quantized(&key, &[rows, cols], format, data, &scales)?);
+            }
         }
-        Ok(self.engine.upload_weight(&key, &[rows, cols], self.dtype, &t.to_f32()?)?)
+        let t = self.require_float(&key, shape)?;
+        if file_dtype(t.dtype) == Some(format) {
+            // Already in the storage dtype (a converted file, or a bf16 checkpoint run in bf16).
+            return Ok(self.engine.upload_weight_bytes(&key, &[rows, cols], format, t.bytes)?);
+        }
+        // Converted (or quantized) on the host.
+        Ok(self.engine.upload_weight(&key, &[rows, cols], format, &t.to_f32()?)?)
     }
 
     fn arena(&self, label: &str, rows: usize, inputs: Option<usize>) -> Result<Tensor> {
         let label = self.key(label);
         Ok(match inputs {
             Some(cols) => {
-                self.engine.check_fits(&label, &[rows, cols], self.dtype, Some(cols.div_ceil(8) * 8))?;
-                self.engine.weight_arena(&label, &[rows, cols], self.dtype)?
+                let format = self.format_of(&label, &[rows, cols])?;
+                self.engine.check_fits(&label, &[rows, cols], format, Some(cols.div_ceil(8) * 8))?;
+                self.engine.weight_arena(&label, &[rows, cols], format)?
             }
             None => self.engine.upload_parameter(&label, &[rows], &vec![0.0; rows])?,
         })
@@ -181,7 +280,6 @@ impl Weights for Load<'_> {
 
     fn matrix_in(&self, arena: &Tensor, row: usize, name: &str, shape: [usize; 2]) -> Result<Tensor> {
         let key = self.key(name);
-        let t = self.ckpt.require(&key, &shape)?;
         if shape[1] != arena.cols() || row + shape[0] > arena.rows() {
             return Err(ModelError::Input(format!(
                 "`{key}` {shape:?} does not fit rows {row}.. of `{}` {:?}",
@@ -189,10 +287,18 @@ impl Weights for Load<'_> {
                 arena.shape()
             )));
         }
-        if file_dtype(t.dtype) == Some(self.dtype) {
-            self.engine.write_weight_rows(arena, row, WeightRows::Bytes(t.bytes))?;
+        // The part takes its buffer's format (decided by the buffer's label).
+        let format = arena.dtype();
+        let stored = if format.is_quantized() { self.stored_quantized(&key, shape, format)? } else { None };
+        if let Some((data, scales)) = stored {
+            self.engine.write_weight_rows(arena, row, WeightRows::Quantized { data, scales: &scales })?;
         } else {
-            self.engine.write_weight_rows(arena, row, WeightRows::F32(&t.to_f32()?))?;
+            let t = self.require_float(&key, &shape)?;
+            if file_dtype(t.dtype) == Some(format) {
+                self.engine.write_weight_rows(arena, row, WeightRows::Bytes(t.bytes))?;
+            } else {
+                self.engine.write_weight_rows(arena, row, WeightRows::F32(&t.to_f32()?))?;
+            }
         }
         Ok(arena.slice_rows(row, shape[0])?)
     }
@@ -219,7 +325,28 @@ impl Weights for Load<'_> {
     }
 
     fn shape_of(&self, name: &str) -> Option<Vec<usize>> {
-        self.ckpt.get(&self.key(name)).map(|t| t.shape.to_vec())
+        let t = self.ckpt.get(&self.key(name))?;
+        match (t.dtype, t.shape) {
+            // Packed int4: two values a byte, so the matrix is twice as wide as the tensor.
+            (FileDtype::U8, [rows, half]) => Some(vec![*rows, 2 * half]),
+            _ => Some(t.shape.to_vec()),
+        }
+    }
+}
+
+impl Load<'_> {
+    /// The floating-point matrix `key` of `shape`; an integer tensor here is a quantized matrix
+    /// where the plan has none (a file whose parts disagree with its metadata).
+    fn require_float(&self, key: &str, shape: &[usize]) -> Result<TensorData<'_>> {
+        if let Some(t) = self.ckpt.get(key).filter(|t| matches!(t.dtype, FileDtype::I8 | FileDtype::U8)) {
+            return Err(ModelError::Input(format!(
+                "tensor `{key}` holds {:?} integers, but the file's quantization plan keeps this matrix in {} \
+                 (a fused layer's parts must share a format; reconvert the policy)",
+                t.dtype,
+                self.dtype.name()
+            )));
+        }
+        Ok(self.ckpt.require(key, shape)?)
     }
 }
 
@@ -263,8 +390,8 @@ impl Manifest {
         Ok(list)
     }
 
-    fn push(&self, name: &str, shape: &[usize], placement: Placement) {
-        self.list.borrow_mut().push(WeightSpec { key: self.key(name), shape: shape.to_vec(), placement });
+    fn push(&self, name: &str, shape: &[usize], placement: Placement, arena: Option<(String, Vec<usize>)>) {
+        self.list.borrow_mut().push(WeightSpec { key: self.key(name), shape: shape.to_vec(), placement, arena });
     }
 }
 
@@ -279,32 +406,33 @@ impl Weights for Manifest {
         join(&self.prefix, name)
     }
 
-    fn matrix(&self, name: &str, shape: &[usize]) -> Result<()> {
-        self.push(name, shape, Placement::Matrix);
-        Ok(())
+    fn matrix(&self, name: &str, shape: &[usize]) -> Result<Declared> {
+        self.push(name, shape, Placement::Matrix, None);
+        Ok(Declared::default())
     }
 
-    fn arena(&self, _label: &str, _rows: usize, _inputs: Option<usize>) -> Result<()> {
-        Ok(())
+    fn arena(&self, label: &str, rows: usize, inputs: Option<usize>) -> Result<Declared> {
+        // A matrix buffer remembers its label and shape: its parts are declared with them.
+        Ok(Declared { arena: inputs.map(|cols| Rc::new((self.key(label), vec![rows, cols]))) })
     }
 
-    fn matrix_in(&self, _arena: &(), _row: usize, name: &str, shape: [usize; 2]) -> Result<()> {
-        self.push(name, &shape, Placement::Matrix);
-        Ok(())
+    fn matrix_in(&self, arena: &Declared, _row: usize, name: &str, shape: [usize; 2]) -> Result<Declared> {
+        self.push(name, &shape, Placement::Matrix, arena.arena.as_deref().cloned());
+        Ok(arena.clone())
     }
 
-    fn f32_in(&self, _arena: &(), _at: usize, name: &str, len: usize) -> Result<()> {
-        self.push(name, &[len], Placement::F32);
-        Ok(())
+    fn f32_in(&self, _arena: &Declared, _at: usize, name: &str, len: usize) -> Result<Declared> {
+        self.push(name, &[len], Placement::F32, None);
+        Ok(Declared::default())
     }
 
-    fn f32(&self, name: &str, shape: &[usize]) -> Result<()> {
-        self.push(name, shape, Placement::F32);
-        Ok(())
+    fn f32(&self, name: &str, shape: &[usize]) -> Result<Declared> {
+        self.push(name, shape, Placement::F32, None);
+        Ok(Declared::default())
     }
 
     fn host(&self, name: &str, shape: &[usize]) -> Result<()> {
-        self.push(name, shape, Placement::Host);
+        self.push(name, shape, Placement::Host, None);
         Ok(())
     }
 

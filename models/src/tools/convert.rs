@@ -13,13 +13,16 @@
 use super::presets::package_manifest;
 use crate::error::{ModelError, Result};
 pub use crate::layers::Placement;
+use crate::layers::Quantization;
 use crate::layers::WeightSpec;
 use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
+use worldtokens_engine::quant::{quantize, scales_per_row};
+use worldtokens_engine::DType;
 use worldtokens_loader::checkpoint::first_non_finite;
 use worldtokens_loader::package::{
-    embedded_files, read_text_files, source_weights, Configs, DTYPE_KEY, FILE_PREFIX, FORMAT, FORMAT_KEY,
+    embedded_files, read_text_files, source_weights, Configs, DTYPE_KEY, FILE_PREFIX, FORMAT, FORMAT_KEY, SCALE_SUFFIX,
 };
 use worldtokens_loader::pt::{PtArchive, PtDtype};
 use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
@@ -38,6 +41,37 @@ pub struct Report {
     /// Tensors in the source the engine does not use, with the reason.
     pub dropped: Vec<(String, &'static str)>,
     pub bytes: usize,
+    /// With a quantization plan: the matrices written as integers, and those it left in the
+    /// 16-bit dtype, with the reason.
+    pub quantized: usize,
+    pub unquantized: Vec<(String, String)>,
+}
+
+/// How one declared tensor is written: as one tensor, or as a quantized matrix's integers and
+/// scales (two tensors).
+#[derive(Clone, Debug)]
+enum Planned {
+    Plain(Spec),
+    Quantized { data: Spec, scales: Spec, format: DType },
+}
+
+impl Planned {
+    fn specs(&self) -> Vec<Spec> {
+        match self {
+            Planned::Plain(s) => vec![s.clone()],
+            Planned::Quantized { data, scales, .. } => vec![data.clone(), scales.clone()],
+        }
+    }
+
+    fn bytes(&self) -> usize {
+        self.specs().iter().map(|s| s.shape.iter().product::<usize>() * s.dtype.bytes()).sum()
+    }
+
+    fn name(&self) -> &str {
+        match self {
+            Planned::Plain(s) | Planned::Quantized { data: s, .. } => &s.name,
+        }
+    }
 }
 
 /// The source's element type, as far as conversion cares.
@@ -89,6 +123,7 @@ impl Source {
                     FileDtype::F16 => Elem::F16,
                     FileDtype::BF16 => Elem::BF16,
                     FileDtype::I64 => Elem::Other("I64"),
+                    FileDtype::I8 | FileDtype::U8 => Elem::Other("integers (an already quantized matrix?)"),
                     FileDtype::Other => Elem::Other("a non-float dtype"),
                 };
                 (elem, t.shape.to_vec())
@@ -226,12 +261,15 @@ fn decode(elem: Elem, bytes: &[u8]) -> Result<Vec<f32>> {
 }
 
 /// Convert `src` into the file `out` (written to `<out>.partial`, renamed when complete, so a
-/// failure leaves nothing behind). `progress(done, total)` counts bytes written.
+/// failure leaves nothing behind). `progress(done, total)` counts bytes written. With `quant`,
+/// the matrices its rule selects are written as integers and scales (round to nearest,
+/// `worldtokens_engine::quant`), the rest in `dtype`.
 pub fn convert(
     src: &Path,
     configs: Option<&Path>,
     out: &Path,
     dtype: StoreDtype,
+    quant: Option<&Quantization>,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Report> {
     if out.is_dir() {
@@ -246,7 +284,19 @@ pub fn convert(
     check_architecture(&cfg, &names, &source.what)?;
     let by_engine: HashMap<&str, &str> = names.iter().map(|(k, e)| (e.as_str(), k.as_str())).collect();
     let wanted = package_manifest(&cfg.vlm, &cfg.policy)?;
-    let specs = wanted.iter().map(|w| plan(&source, &by_engine, w, dtype)).collect::<Result<Vec<_>>>()?;
+    let planned = wanted.iter().map(|w| plan(&source, &by_engine, w, dtype, quant)).collect::<Result<Vec<_>>>()?;
+    let quantized = planned.iter().filter(|p| matches!(p, Planned::Quantized { .. })).count();
+    let unquantized: Vec<(String, String)> = match quant {
+        None => Vec::new(),
+        Some(q) => wanted
+            .iter()
+            .filter(|w| w.placement == Placement::Matrix)
+            .filter_map(|w| {
+                let (key, shape) = w.format_key();
+                q.kept_because(key, shape).map(|why| (w.key.clone(), why))
+            })
+            .collect(),
+    };
     let wanted_names: HashSet<&str> = wanted.iter().map(|t| t.key.as_str()).collect();
     let dropped: Vec<(String, &'static str)> = names
         .iter()
@@ -259,18 +309,28 @@ pub fn convert(
         (DTYPE_KEY.into(), dtype.name().to_ascii_lowercase()),
         ("worldtokens.source".into(), source.what.clone()),
     ];
+    meta.extend(quant.map(Quantization::metadata).unwrap_or_default());
     meta.extend(cfg.files.iter().map(|(n, t)| (format!("{FILE_PREFIX}{n}"), t.clone())));
     let meta_refs: Vec<(&str, &str)> = meta.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
-    let total: usize = specs.iter().map(|s| s.shape.iter().product::<usize>() * s.dtype.bytes()).sum();
-    let mut w = Writer::create(out, specs.clone(), &meta_refs)?;
+    let total: usize = planned.iter().map(Planned::bytes).sum();
+    let specs: Vec<Spec> = planned.iter().flat_map(Planned::specs).collect();
+    let mut w = Writer::create(out, specs, &meta_refs)?;
     let mut done = 0;
-    for spec in &specs {
-        write_tensor(&mut w, &source, by_engine[spec.name.as_str()], spec)?;
-        done += spec.shape.iter().product::<usize>() * spec.dtype.bytes();
+    for p in &planned {
+        write_tensor(&mut w, &source, by_engine[p.name()], p)?;
+        done += p.bytes();
         progress(done, total);
     }
     w.finish()?;
-    Ok(Report { out: out.to_path_buf(), source: source.what, kept: specs.len(), dropped, bytes: total })
+    Ok(Report {
+        out: out.to_path_buf(),
+        source: source.what,
+        kept: planned.len(),
+        dropped,
+        bytes: total,
+        quantized,
+        unquantized,
+    })
 }
 
 /// The architecture the config names must match the weights present (shapes cannot tell: the
@@ -313,13 +373,33 @@ pub fn check_weights(p: &Package) -> Result<()> {
         let t = ck.get(&w.key).ok_or_else(|| {
             bad(format!("{what}: missing tensor `{}` (the configs call for shape {:?})", w.key, w.shape))
         })?;
+        if matches!(t.dtype, FileDtype::I8 | FileDtype::U8) && w.placement == Placement::Matrix {
+            // A quantized matrix: int8 values as the shape, int4 two per byte, and its scales.
+            let want = [w.shape[0], if t.dtype == FileDtype::I8 { w.shape[1] } else { w.shape[1] / 2 }];
+            let scale = format!("{}{SCALE_SUFFIX}", w.key);
+            if w.shape.len() != 2 || t.shape != want || !ck.contains(&scale) {
+                return Err(bad(format!(
+                    "{what}: quantized tensor `{}` is {:?} {:?}{}; the configs call for {:?} (int8 {:?}, int4 packed \
+                     [{}, {}])",
+                    w.key,
+                    t.dtype,
+                    t.shape,
+                    if ck.contains(&scale) { String::new() } else { format!(" without `{scale}`") },
+                    w.shape,
+                    w.shape,
+                    w.shape[0],
+                    w.shape.get(1).map_or(0, |k| k / 2)
+                )));
+            }
+            continue;
+        }
         if t.shape != w.shape.as_slice() {
             return Err(bad(format!(
                 "{what}: tensor `{}` has shape {:?} but the configs call for {:?}",
                 w.key, t.shape, w.shape
             )));
         }
-        if matches!(t.dtype, FileDtype::I64 | FileDtype::Other) {
+        if matches!(t.dtype, FileDtype::I64 | FileDtype::I8 | FileDtype::U8 | FileDtype::Other) {
             return Err(bad(format!("{what}: tensor `{}` is not a floating-point tensor", w.key)));
         }
     }
@@ -327,9 +407,16 @@ pub fn check_weights(p: &Package) -> Result<()> {
 }
 
 /// How the declared tensor `w` will be written: found in the source under its engine name, with
-/// the declared shape and a floating dtype, stored as its placement prescribes.
-fn plan(source: &Source, by_engine: &HashMap<&str, &str>, w: &WeightSpec, dtype: StoreDtype) -> Result<Spec> {
-    let WeightSpec { key: name, shape, placement } = w;
+/// the declared shape and a floating dtype, stored as its placement prescribes (a matrix the
+/// quantization rule selects as integers and scales).
+fn plan(
+    source: &Source,
+    by_engine: &HashMap<&str, &str>,
+    w: &WeightSpec,
+    dtype: StoreDtype,
+    quant: Option<&Quantization>,
+) -> Result<Planned> {
+    let WeightSpec { key: name, shape, placement, .. } = w;
     let key = by_engine
         .get(name.as_str())
         .ok_or_else(|| bad(format!("{}: missing tensor `{name}` (expected shape {shape:?})", source.what)))?;
@@ -340,12 +427,34 @@ fn plan(source: &Source, by_engine: &HashMap<&str, &str>, w: &WeightSpec, dtype:
     if let Elem::Other(d) = elem {
         return Err(bad(format!("{}: tensor `{key}` is {d}; weights must be f32, f16, bf16 or f64", source.what)));
     }
-    Ok(Spec { name: name.clone(), shape: shape.clone(), dtype: stored_dtype(*placement, elem, dtype) })
+    let format = quant.filter(|_| *placement == Placement::Matrix).and_then(|q| {
+        let (key, shape) = w.format_key();
+        q.format_of(key, shape)
+    });
+    Ok(match format {
+        None => Planned::Plain(Spec {
+            name: name.clone(),
+            shape: shape.clone(),
+            dtype: stored_dtype(*placement, elem, dtype),
+        }),
+        Some(format) => {
+            let (rows, cols) = (shape[0], shape[1]);
+            let spr = scales_per_row(format, cols, name)?;
+            let (data_dtype, data_cols) =
+                if format == DType::Int8 { (StoreDtype::I8, cols) } else { (StoreDtype::U8, cols / 2) };
+            let scale_shape = if format == DType::Int8 { vec![rows] } else { vec![rows, spr] };
+            Planned::Quantized {
+                data: Spec { name: name.clone(), shape: vec![rows, data_cols], dtype: data_dtype },
+                scales: Spec { name: format!("{name}{SCALE_SUFFIX}"), shape: scale_shape, dtype: StoreDtype::F32 },
+                format,
+            }
+        }
+    })
 }
 
-/// Copy or narrow one tensor into the file; non-finite values and values that overflow the
-/// target dtype are refused.
-fn write_tensor(w: &mut Writer, source: &Source, key: &str, spec: &Spec) -> Result<()> {
+/// Copy, narrow or quantize one tensor into the file; non-finite values and values that
+/// overflow the target dtype are refused.
+fn write_tensor(w: &mut Writer, source: &Source, key: &str, planned: &Planned) -> Result<()> {
     let (elem, _) = source.meta(key).expect("checked by plan");
     let bytes = source.bytes(key)?;
     if let Some(i) = file_dtype(elem).and_then(|d| first_non_finite(d, &bytes)) {
@@ -354,6 +463,15 @@ fn write_tensor(w: &mut Writer, source: &Source, key: &str, spec: &Spec) -> Resu
             source.what
         )));
     }
+    let spec = match planned {
+        Planned::Plain(spec) => spec,
+        Planned::Quantized { data, format, .. } => {
+            let (rows, cols) = (data.shape[0], data.shape[1] * if *format == DType::Int8 { 1 } else { 2 });
+            let q = quantize(*format, &decode(elem, &bytes)?, rows, cols, key)?;
+            w.write_next_bytes(&q.data)?;
+            return Ok(w.write_next_bytes(bytemuck_f32(&q.scales).as_slice())?);
+        }
+    };
     let same = matches!(
         (elem, spec.dtype),
         (Elem::F32, StoreDtype::F32) | (Elem::F16, StoreDtype::F16) | (Elem::BF16, StoreDtype::BF16)
@@ -365,7 +483,7 @@ fn write_tensor(w: &mut Writer, source: &Source, key: &str, spec: &Spec) -> Resu
     // check above saw the source values, which may be finite where these are not).
     let values = decode(elem, &bytes)?;
     let overflows = |v: f32| match spec.dtype {
-        StoreDtype::F32 => !v.is_finite(),
+        StoreDtype::F32 | StoreDtype::I8 | StoreDtype::U8 => !v.is_finite(),
         StoreDtype::F16 => !half::f16::from_f32(v).is_finite(),
         StoreDtype::BF16 => !half::bf16::from_f32(v).is_finite(),
     };
@@ -378,4 +496,9 @@ fn write_tensor(w: &mut Writer, source: &Source, key: &str, spec: &Spec) -> Resu
         )));
     }
     Ok(w.write_next(&values)?)
+}
+
+/// f32 values as their little-endian bytes.
+fn bytemuck_f32(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }

@@ -157,7 +157,9 @@ pub const FUSED_Q_ROWS: usize = 64;
 
 /// Whether the flash kernel can project these queries itself.
 pub(super) fn fusable(proj: &QProj) -> bool {
+    // A quantized projection goes through the GEMM, the one kernel that reads scales.
     proj.x.rows() <= FUSED_Q_ROWS
+        && !proj.weight.dtype().is_quantized()
         && proj.norm.is_some_and(|n| n.kind == NormKind::Layer && n.weight.is_none() && n.bias.is_none())
 }
 

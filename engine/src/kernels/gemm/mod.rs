@@ -37,7 +37,8 @@ type Bindings = Vec<(u32, View)>;
 /// Linear { bias: Some(&b), epilogue: Epilogue::SWIGLU, ..Linear::new(&x, &w, &y) }.record(rec)?;
 /// ```
 ///
-/// x: (M, K) f32 view; W: (N, K) weight in f32/f16/bf16 made by `Engine::upload_weight` (with a
+/// x: (M, K) f32 view; W: (N, K) weight in f32/f16/bf16/int8/int4 made by `Engine::upload_weight`
+/// or `Engine::upload_quantized` (with a
 /// gated epilogue, (2N, K) and b (2N): see [`Epilogue::glu`]); b: (N) f32; y: (M, N) f32 view.
 #[derive(Clone, Copy, Debug)]
 pub struct Linear<'a> {
@@ -211,7 +212,8 @@ impl<'a> Linear<'a> {
                 let what = |t: &Tensor| format!("linear: batch {last} of `{}` lies outside its buffer", t.name());
                 check(fits(&xv, 4, b.x, (m - 1) * xv.stride as usize + k), || what(x))?;
                 let w_extent = (n * rows_per_col - 1) * wv.stride as usize + k;
-                check(fits(&wv, w.dtype().bytes() as u64, b.w_rows * wv.stride as usize, w_extent), || what(w))?;
+                let w_end = w.dtype().bytes_for(wv.off as usize + last * b.w_rows * wv.stride as usize + w_extent);
+                check(w_end as u64 <= wv.window.1, || what(w))?;
                 check(fits(&yv, 4, b.y, (m - 1) * yv.stride as usize + n), || what(y))?;
                 if let Some(t) = bias {
                     check(fits(&rec.view(t)?, 4, b.bias, n * rows_per_col), || what(t))?;
@@ -232,6 +234,22 @@ impl<'a> Linear<'a> {
                 u32_of(b.count, "batches")?
             }
         };
+        if let Some(st) = w.scale_tensor()? {
+            let mut sv = rec.view(&st)?;
+            if let Some(b) = batch {
+                let end = (sv.off as usize + (b.count - 1) * b.w_rows * st.row_stride() + st.extent()) * 4;
+                check(end as u64 <= sv.window.1, || {
+                    format!("linear: batch {} of `{}`'s scales lies outside its buffer", b.count - 1, w.name())
+                })?;
+                sv.weight_bytes *= b.count as u64;
+            }
+            params.s_off = sv.off;
+            params.g_shift = match w.dtype() {
+                DType::Int4 { group } => group.trailing_zeros(),
+                _ => 0,
+            };
+            bindings.push((10, sv));
+        }
         if let Some(b) = bias {
             let bv = rec.view(b)?;
             params.b_off = bv.off;

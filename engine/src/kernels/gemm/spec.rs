@@ -61,6 +61,10 @@ params! {
         e_off: u32,
         e_stride: u32,
         e_scale: f32,
+        /// A quantized W's scales (binding 10): the index of the view's first row's first scale,
+        /// and (int4) log2 of the group size (shaders/weights.wgsl).
+        s_off: u32,
+        g_shift: u32,
     }
 }
 
@@ -152,7 +156,7 @@ impl Prologue {
 /// bias, the prologue (norm, Euler output) and the epilogue.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) struct Variant {
-    /// The shader's WDT (0 f32, 1 f16, 2 bf16).
+    /// The shader's WDT (0 f32, 1 f16, 2 bf16, 3 int8, 4 int4).
     pub wdt: u32,
     pub bias: bool,
     pub norm: Prologue,
@@ -165,7 +169,7 @@ impl Variant {
     /// layer after a norm never accumulates).
     pub(crate) fn all() -> Vec<Variant> {
         let mut v = Vec::new();
-        for wdt in 0..3 {
+        for wdt in 0..5 {
             for bias in [false, true] {
                 for norm in Prologue::all() {
                     for act in Activation::ALL {
