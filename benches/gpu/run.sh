@@ -97,7 +97,7 @@ fi
 # The kernel choices are cached under OUT (so they come back with the results): tune measures
 # every candidate at every shape and says what it picked; bench then reads the cache.
 export WORLDTOKENS_CACHE=${WORLDTOKENS_CACHE:-$OUT/cache}
-run kernels.json "${WT[@]}" kernels --dtype bf16,f16 --iters 5 --json
+run kernels.json "${WT[@]}" kernels --dtype bf16,f16,int8,int4 --iters 5 --json
 run tune.txt "${WT[@]}" tune --model "$PKG" --iters 5 --warmup 1
 run bench.json "${WT[@]}" bench --model "$PKG" --iters "$ITERS" --warmup 3 --json
 run bench-fixed.json "${WT[@]}" --tune off bench --model "$PKG" --iters "$ITERS" --warmup 3 --json
@@ -141,6 +141,37 @@ BATCHES=${WT_BATCHES:-"1 2 4 8 16 32"}
 for b in $BATCHES; do
   run "bench-batch-$b.json" "${WT[@]}" --tune off bench --model "$PKG" --batch "$b" --iters 10 --warmup 2 --json
 done
+
+# --- 3d. quantized weights (docs/BENCHMARKS.md, "Quantized weights"): the policy with its
+# matrices quantized while loading (what `convert --quantize` writes), each against bf16. Goal on a
+# GPU: the DiT and adapter GEMMs at least 1.7x faster in int4 than in bf16 (kernels.json's rows).
+for q in int8 int4; do
+  run "act-$q.json" "${WT[@]}" act --model "$PKG" --dtype "$q" --seed 7 --json \
+    --image "$ROOT/models/assets/primary_224x224.png" --image "$ROOT/models/assets/wrist_300x200.png"
+  run "bench-$q.json" "${WT[@]}" bench --model "$PKG" --dtype "$q" --iters 10 --warmup 2 --json
+done
+python3 - "$OUT" <<'PY' 2>&1 | tee -a "$OUT/summary.txt"
+import json, math, os, sys
+out = sys.argv[1]
+load = lambda n: json.load(open(os.path.join(out, n)))
+try:
+    ref = [a for r in load("act-register.json")["actions"] for a in r]
+    rms = math.sqrt(sum(a * a for a in ref) / len(ref))
+    base = load("bench.json")["step_ms"]["median"]
+    for q in ("int8", "int4"):
+        got = [a for r in load(f"act-{q}.json")["actions"] for a in r]
+        err = max(abs(a - b) for a, b in zip(ref, got)) / rms
+        ms = load(f"bench-{q}.json")["step_ms"]["median"]
+        print(f"{q}: actions max|diff|/RMS {err:.3g} vs bf16; bench median {ms:.2f} ms ({base / ms:.2f}x bf16)")
+    k = load("kernels.json")["gemm"]
+    for label in sorted({g["label"] for g in k}):
+        row = {g["dtype"]: g["median_ms"] for g in k if g["label"] == label}
+        if "bf16" in row and "int4-g128" in row:
+            print(f"kernels {label}: bf16 {row['bf16']:.3f} ms, int8 {row.get('int8', float('nan')):.3f} ms, "
+                  f"int4 {row['int4-g128']:.3f} ms ({row['bf16'] / row['int4-g128']:.2f}x)")
+except Exception as e:  # a failed step is reported above; keep going
+    print(f"quantized comparison incomplete: {e}")
+PY
 
 # --- 4. the PyTorch peer ---------------------------------------------------------------------
 PEER="$ROOT/benches/peer/peer.py"

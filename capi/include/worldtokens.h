@@ -74,8 +74,9 @@ typedef struct wt_open_options {
   const char *adapter;
   // Pick a software (CPU) adapter such as lavapipe.
   bool software;
-  // Storage dtype of the weight matrices on the GPU: "bf16", "f16" or "f32"; NULL: the
-  // converted file's, else bf16.
+  // Storage dtype of the weight matrices on the GPU: "bf16", "f16" or "f32", or "int8" /
+  // "int4" (groups of 128; "int4-g64", "int4-g32") to quantize them while loading; NULL: the
+  // converted file's, else bf16. A quantized file keeps its own format.
   const char *dtype;
   // Seed of the noise stream for steps that give neither noise nor a seed.
   uint64_t seed;

@@ -110,7 +110,9 @@ pub unsafe extern "C" fn wt_policy_open(
         let dtype = unsafe { optional_text(o.dtype, "options.dtype") }?;
         let sizes = unsafe { slice(o.view_sizes, o.view_count, "options.view_sizes") }?;
         if let Some(d) = dtype {
-            DType::parse(d).map_err(|_| Failure::argument(format!("options.dtype is `{d}`; use bf16, f16 or f32")))?;
+            DType::parse(d).map_err(|_| {
+                Failure::argument(format!("options.dtype is `{d}`; use bf16, f16, f32, int8 or int4[-g32|-g64|-g128]"))
+            })?;
         }
         let tokens = match o.max_instruction_tokens as usize {
             0 => 64,

@@ -38,7 +38,8 @@ pub struct ActArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Storage dtype of the weight matrices on the GPU: bf16, f16 or f32 (default: the converted
-    /// file's, else bf16)
+    /// file's, else bf16); or int8, int4, int4-g64, int4-g32 to quantize them while loading (as
+    /// `convert --quantize` would; a quantized file keeps its own format)
     #[arg(long)]
     dtype: Option<String>,
     /// Longest instruction (in tokens) the compiled step accepts (at most 8192)

@@ -54,7 +54,8 @@ pub struct BenchArgs {
     /// every flow step (batch 1)
     #[arg(long, conflicts_with = "batch")]
     guided: bool,
-    /// Storage dtype of the weight matrices (default: the converted file's, else bf16)
+    /// Storage dtype of the weight matrices (default: the converted file's, else bf16); int8, int4,
+    /// int4-g64 or int4-g32 quantize them while loading
     #[arg(long)]
     dtype: Option<String>,
     /// Print one JSON object (fields documented in docs/CLI.md)

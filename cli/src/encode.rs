@@ -25,7 +25,7 @@ pub struct EncodeArgs {
     /// vlm.hidden_normed to this safetensors file
     #[arg(long)]
     dump: Option<PathBuf>,
-    /// Storage dtype of the weight matrices on the GPU: bf16, f16 or f32
+    /// Storage dtype of the weight matrices on the GPU: bf16, f16 or f32 (int8 / int4 quantize them)
     #[arg(long, default_value = "bf16")]
     dtype: String,
     /// Print one JSON object instead of text

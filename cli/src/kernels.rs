@@ -8,7 +8,8 @@ use worldtokens_models::tools::shapes::{POLICY_ATTENTION, POLICY_GEMM_SHAPES};
 
 #[derive(Args)]
 pub struct KernelsArgs {
-    /// Weight dtype(s) for the GEMMs, comma-separated: bf16, f16, f32
+    /// Weight dtype(s) for the GEMMs, comma-separated: bf16, f16, f32, int8, int4 (groups of 128) or
+    /// int4-g32 / -g64 (quantized on the host; an int4 shape whose K is not a whole number of groups is skipped)
     #[arg(long, default_value = "bf16")]
     dtype: String,
     /// Timed runs per measurement (the median is reported)
@@ -90,11 +91,19 @@ pub fn run(opts: &DeviceOptions, args: &KernelsArgs) -> Result<(), String> {
     let mut gemms = Vec::new();
     for &(label, m, k, n) in POLICY_GEMM_SHAPES {
         for &dtype in &dtypes {
+            if matches!(dtype, DType::Int4 { group } if k % group as usize != 0) {
+                continue; // such a matrix stays 16-bit in a quantized policy
+            }
             let g = probe::gemm_graph(&e, m, k, n, dtype).map_err(|e| e.to_string())?;
             let (ms, source) = probe::median_ms(&g, args.iters).map_err(|e| e.to_string())?;
             let gflops = 2.0 * (m * k * n) as f64 / (ms * 1e6);
-            // The engine stores rows padded to 8 columns; that is what a dispatch reads.
-            let weight_bytes = dtype.bytes_for(n * k.div_ceil(8) * 8) as f64;
+            // W as stored, rows padded to 8 columns, and a quantized W's f32 scales.
+            let scales = match dtype {
+                DType::Int8 => n,
+                DType::Int4 { group } => n * k / group as usize,
+                _ => 0,
+            };
+            let weight_bytes = (dtype.bytes_for(n * k.div_ceil(8) * 8) + 4 * scales) as f64;
             let weight_gbps = (m <= FEW_ROWS).then(|| weight_bytes / (ms * 1e6));
             let bw = weight_gbps.map(|g| format!("  {g:>7.2} GB/s of weights")).unwrap_or_default();
             say(format!(

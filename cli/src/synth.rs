@@ -5,6 +5,7 @@ use clap::Args;
 use std::path::PathBuf;
 use worldtokens_loader::writer::StoreDtype;
 use worldtokens_models::tools::presets::{package_bytes, preset, synth_package};
+use worldtokens_models::tools::synth::Outliers;
 
 #[derive(Args)]
 pub struct SynthArgs {
@@ -20,6 +21,10 @@ pub struct SynthArgs {
     /// Dtype of the weight files: bf16 (as Hugging Face ships Qwen3-VL), f16 or f32
     #[arg(long, default_value = "bf16")]
     dtype: String,
+    /// Heavy-tailed weights: 0.5% of every matrix's input channels ×20, as trained LLMs' outlier
+    /// channels are (to measure quantization on weights that are not flatteringly uniform)
+    #[arg(long)]
+    outliers: bool,
 }
 
 pub fn parse_store_dtype(s: &str) -> Result<StoreDtype, String> {
@@ -33,7 +38,8 @@ pub fn parse_store_dtype(s: &str) -> Result<StoreDtype, String> {
 
 pub fn run(a: &SynthArgs) -> Result<(), String> {
     let dtype = parse_store_dtype(&a.dtype)?;
-    let p = preset(&a.preset).map_err(|e| e.to_string())?;
+    let mut p = preset(&a.preset).map_err(|e| e.to_string())?;
+    p.outliers = a.outliers.then_some(Outliers::LLM_LIKE);
     let total = package_bytes(&p, dtype).map_err(|e| e.to_string())?;
     eprintln!(
         "writing the `{}` preset ({}) with RANDOM weights, seed {}: {:.1} MB",

@@ -55,7 +55,7 @@ impl DType {
         if INT4_GROUPS.contains(&group) {
             Ok(DType::Int4 { group })
         } else {
-            Err(Error::Shape(format!("int4 group size {group} is not one of {INT4_GROUPS:?}")))
+            Err(Error::Shape(format!("int4 group size {group} is not 32, 64 or 128")))
         }
     }
 

@@ -26,7 +26,7 @@ class Policy(_Policy):
 
     `Policy(path=None, adapter=None, dtype=None, software=False, seed=0)`: `path` is a package
     folder or a converted file (None: the built-in random-weight `small` policy); `adapter` a name
-    substring; `dtype` the weight storage (bf16, f16, f32); `software` picks lavapipe/llvmpipe/WARP;
+    substring; `dtype` the weight storage (bf16, f16, f32; int8 / int4 quantize while loading, a quantized file keeps its own); `software` picks lavapipe/llvmpipe/WARP;
     `seed` seeds the initial noise of steps that bring none.
 
     `act(images, instruction, state=None, noise=None, seed=None, unnorm_key=None, prev_actions=None,

@@ -78,7 +78,8 @@ pub struct ServeArgs {
     /// Seed of the initial noise of each compiled step (requests may also send `noise`)
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Storage dtype of the weight matrices: bf16, f16 or f32 (default: the converted file's, else bf16)
+    /// Storage dtype of the weight matrices: bf16, f16 or f32 (default: the converted file's, else
+    /// bf16); int8, int4, int4-g64 or int4-g32 quantize them while loading
     #[arg(long)]
     dtype: Option<String>,
     /// Longest instruction (in tokens) a compiled step accepts (at most 8192)

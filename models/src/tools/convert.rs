@@ -123,7 +123,9 @@ impl Source {
                     FileDtype::F16 => Elem::F16,
                     FileDtype::BF16 => Elem::BF16,
                     FileDtype::I64 => Elem::Other("I64"),
-                    FileDtype::I8 | FileDtype::U8 => Elem::Other("integers (an already quantized matrix?)"),
+                    FileDtype::I8 | FileDtype::U8 => {
+                        Elem::Other("integers: the file is already quantized (convert from the 16-bit policy)")
+                    }
                     FileDtype::Other => Elem::Other("a non-float dtype"),
                 };
                 (elem, t.shape.to_vec())

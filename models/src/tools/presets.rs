@@ -14,7 +14,7 @@
 //! 151,936-row vocabulary; only its special-token ids differ from the real checkpoint's). The weights are random:
 //! nothing these packages compute means anything, and every tool that uses them says so.
 
-use super::synth::random_checkpoint;
+use super::synth::random_checkpoint_with;
 use crate::action_expert;
 use crate::error::{ModelError, Result};
 use crate::layers::WeightSpec;
@@ -57,6 +57,8 @@ pub struct Preset {
     pub policy: PolicyConfig,
     /// `policy_config.json` as written.
     pub policy_json: String,
+    /// Heavy-tailed matrices (`synth --outliers`); none by default.
+    pub outliers: Option<super::synth::Outliers>,
 }
 
 fn policy_json(adapter: [usize; 5], head: [usize; 7], state_dim: usize) -> String {
@@ -162,6 +164,7 @@ pub fn preset(name: &str) -> Result<Preset> {
         vlm,
         policy,
         policy_json: json,
+        outliers: None,
     })
 }
 
@@ -191,7 +194,14 @@ pub fn structure_twin(name: &str) -> Result<Preset> {
         big.policy.action_head.state_dim,
     );
     let policy = PolicyConfig::parse(&json)?;
-    Ok(Preset { name: big.name, about: "a preset's layer structure at tiny widths", vlm, policy, policy_json: json })
+    Ok(Preset {
+        name: big.name,
+        about: "a preset's layer structure at tiny widths",
+        vlm,
+        policy,
+        policy_json: json,
+        outliers: None,
+    })
 }
 
 /// Synthetic min/max statistics for the 7-D actions (gripper not normalized).
@@ -285,9 +295,9 @@ pub fn synth_package(
             done += n;
             progress(done, total);
         };
-        random_checkpoint(&tmp.join("model.safetensors"), &manifest(&p.vlm)?, dtype, seed, &mut step)?;
-        let pm = policy_manifest(&p.vlm, &p.policy)?;
-        random_checkpoint(&tmp.join("policy.safetensors"), &pm, dtype, seed ^ 0x5eed, &mut step)?;
+        let (vm, pm) = (manifest(&p.vlm)?, policy_manifest(&p.vlm, &p.policy)?);
+        random_checkpoint_with(&tmp.join("model.safetensors"), &vm, dtype, seed, p.outliers, &mut step)?;
+        random_checkpoint_with(&tmp.join("policy.safetensors"), &pm, dtype, seed ^ 0x5eed, p.outliers, &mut step)?;
         Ok(())
     })();
     let result = result.and_then(|()| std::fs::rename(&tmp, dir).map_err(|e| io(dir, e)));

@@ -10,6 +10,20 @@ use worldtokens_engine::rng::SplitMix64;
 use worldtokens_loader::package::RANDOM_WEIGHTS;
 use worldtokens_loader::writer::{Spec, StoreDtype, Writer};
 
+/// Heavy-tailed weights: a `fraction` of every matrix's input channels (columns) scaled by
+/// `scale`, as trained language models' outlier channels are (random weights have no outliers
+/// and flatter the error of quantization).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Outliers {
+    pub fraction: f32,
+    pub scale: f32,
+}
+
+impl Outliers {
+    /// 0.5% of the input channels ×20.
+    pub const LLM_LIKE: Outliers = Outliers { fraction: 0.005, scale: 20.0 };
+}
+
 /// Write a safetensors file with every tensor of `manifest` filled with seeded random values.
 /// `written(bytes)` is called after each tensor.
 pub fn random_checkpoint(
@@ -17,6 +31,18 @@ pub fn random_checkpoint(
     manifest: &[WeightSpec],
     dtype: StoreDtype,
     seed: u64,
+    written: &mut dyn FnMut(usize),
+) -> Result<()> {
+    random_checkpoint_with(path, manifest, dtype, seed, None, written)
+}
+
+/// [`random_checkpoint`] with optional outlier input channels in every matrix.
+pub fn random_checkpoint_with(
+    path: &Path,
+    manifest: &[WeightSpec],
+    dtype: StoreDtype,
+    seed: u64,
+    outliers: Option<Outliers>,
     written: &mut dyn FnMut(usize),
 ) -> Result<()> {
     let specs: Vec<Spec> =
@@ -33,7 +59,17 @@ pub fn random_checkpoint(
         } else {
             let fan_in: usize = shape[1..].iter().product();
             let a = (3.0 / fan_in as f32).sqrt();
-            (0..n).map(|_| a * rng.uniform()).collect()
+            let mut v: Vec<f32> = (0..n).map(|_| a * rng.uniform()).collect();
+            if let Some(o) = outliers {
+                // The same channels in every row: a column is an outlier when its seeded draw
+                // falls below the fraction.
+                let mut pick = SplitMix64::new(seed ^ n as u64);
+                let columns: Vec<bool> = (0..fan_in).map(|_| (pick.uniform() + 1.0) / 2.0 < o.fraction).collect();
+                for row in v.chunks_mut(fan_in) {
+                    row.iter_mut().zip(&columns).filter(|(_, &c)| c).for_each(|(x, _)| *x *= o.scale);
+                }
+            }
+            v
         };
         w.write_next(&values)?;
         written(n * dtype.bytes());
