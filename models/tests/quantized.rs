@@ -49,7 +49,7 @@ fn actions(e: &Engine, path: &Path, dtype: DType) -> worldtokens_models::Result<
         prefix: None,
     };
     let policy = Policy::load(e, path, dtype)?;
-    Ok(policy.compile(e, &CompileOptions::new(&sizes))?.act(e, &obs)?.normalized)
+    Ok(policy.compile(e, &CompileOptions { with_state: true, ..CompileOptions::new(&sizes) })?.act(e, &obs)?.normalized)
 }
 
 #[test]
@@ -65,7 +65,9 @@ fn converted_and_load_time_quantization_agree_and_stay_close() {
         let q = Quantization::new(format, keep.clone()).unwrap();
         let file = dir.join(format!("{}-{}.wt.safetensors", format.name(), keep.len()));
         let report = convert(&dir, None, &file, StoreDtype::BF16, Some(&q), &mut |_, _| {}).unwrap();
-        assert!(report.quantized > 10, "{format:?}: only {} matrices quantized", report.quantized);
+        // int4 groups of 32 divide few of the fixture's widths (48, 56); int8 takes every matrix.
+        let least = if format == DType::Int8 { 40 } else { 4 };
+        assert!(report.quantized >= least, "{format:?}: only {} matrices quantized", report.quantized);
         let (tensors, meta) = read(&file);
         assert_eq!(meta.get("worldtokens.quantization").map(String::as_str), Some(format.name()));
         let by_name: HashMap<&str, &Tensor> = tensors.iter().map(|t| (t.0.as_str(), t)).collect();
@@ -138,7 +140,7 @@ fn malformed_quantized_files_are_refused_by_name() {
                 t[i] = (FUSED.into(), Dtype::BF16, s.clone(), vec![0; 2 * s[0] * s[1]]);
                 t.retain(|x| x.0 != format!("{FUSED}_scale"));
             }),
-            "model.language_model.layers.0.self_attn.k_proj.weight",
+            "tensor `model.language_model.layers.0.self_attn.k_proj.weight` is stored as BF16, but the file's quantization plan gives it int8",
         ),
         (
             "unknown format",
@@ -153,7 +155,7 @@ fn malformed_quantized_files_are_refused_by_name() {
                 m.insert("worldtokens.quantization".into(), "int4-g32".into());
                 let _ = t;
             }),
-            "stored as int8",
+            "holds I8 integers, but the file's quantization plan keeps this matrix in bf16",
         ),
     ];
     for (name, edit, says) in cases {

@@ -210,15 +210,10 @@ pub fn transpose_weight(rec: &mut Recorder, src: &Tensor, dst: &Tensor) -> Resul
     rec.dispatch(transpose_key(wdt), &label, &params, vec![(1, sv), (2, dv)], [words.div_ceil(TRANSPOSE_WG), gy, gz])
 }
 
-/// `w`ᵀ as a new weight of `w`'s dtype, transposed on the GPU bit for bit and ready when this
-/// returns (the backward pass multiplies by it: `dx = dy·W` is the forward GEMM on `Wᵀ`). Its
-/// values are `w`'s, so it shares `w`'s count of them against f16's range.
-pub fn transposed_weight(e: &Engine, name: &str, w: &Tensor) -> Result<Tensor> {
-    if !w.is_weight() {
-        return Err(Error::Shape(format!("`{}` is not a weight matrix", w.name())));
-    }
+/// Whether [`transposed_weight`] can transpose `w`: not a quantized matrix, since Wᵀ of a
+/// row-scaled matrix is column-scaled, a format no GEMM reads (the error names the way out).
+pub fn check_transposable(w: &Tensor) -> Result<()> {
     if w.dtype().is_quantized() {
-        // Wᵀ of a row-scaled matrix is column-scaled: not a format the GEMM reads.
         return Err(Error::Shape(format!(
             "`{}` is {}: the backward pass (guided flow, real-time chunking) needs its matrices unquantized; \
              convert with `--keep 'action_model.*'` to keep the action expert in 16 bits",
@@ -226,6 +221,17 @@ pub fn transposed_weight(e: &Engine, name: &str, w: &Tensor) -> Result<Tensor> {
             w.dtype().name()
         )));
     }
+    Ok(())
+}
+
+/// `w`ᵀ as a new weight of `w`'s dtype, transposed on the GPU bit for bit and ready when this
+/// returns (the backward pass multiplies by it: `dx = dy·W` is the forward GEMM on `Wᵀ`). Its
+/// values are `w`'s, so it shares `w`'s count of them against f16's range.
+pub fn transposed_weight(e: &Engine, name: &str, w: &Tensor) -> Result<Tensor> {
+    if !w.is_weight() {
+        return Err(Error::Shape(format!("`{}` is not a weight matrix", w.name())));
+    }
+    check_transposable(w)?;
     let out = Tensor { range: w.range.clone(), ..e.weight_arena(name, &[w.cols(), w.rows()], w.dtype())? };
     let mut rec = e.recorder();
     transpose_weight(&mut rec, w, &out)?;

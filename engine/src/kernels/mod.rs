@@ -16,7 +16,7 @@ pub use attention::{
 };
 pub use elementwise::{activation, activation_grad, add, axpy, copy, euler_step, mul, scale, swiglu};
 pub use gemm::{Batch, Epilogue, Euler, Linear, TileGeometry, SMALL_M};
-pub use grad::{layer_norm_grad, transpose_weight, transposed_weight, Write};
+pub use grad::{check_transposable, layer_norm_grad, transpose_weight, transposed_weight, Write};
 pub use norm::{adaln, layer_norm, norm, norm_flagged, rms_norm, FiniteFlag, Modulation, Norm, NormKind};
 pub use rope::{rope, rope_normed, HeadNorm};
 pub use rows::{gather_rows, scatter_rows, sinusoidal, Sinusoid};

@@ -53,6 +53,8 @@ impl Transposed {
     pub(super) fn new(e: &Engine, head: &ActionExpert) -> Result<Transposed> {
         let enc = &head.action_encoder;
         let d = head.cfg.hidden_size;
+        // Before its columns are sliced (a quantized matrix's cannot be): the refusal that says why.
+        kernels::check_transposable(&enc.layer2.weight)?;
         let layer2_x = Linear { weight: enc.layer2.weight.slice_cols(0, d)?, bias: None };
         let blocks = head
             .transformer_blocks

@@ -165,6 +165,9 @@ pub struct Load<'a> {
     dtype: DType,
     /// The quantization plan, or why the file's could not be read (reported at the first load).
     quant: std::result::Result<Option<Arc<Quantization>>, String>,
+    /// Whether the plan is the file's (its quantized matrices must be stored as integers), not a
+    /// quantization applied while loading.
+    file_plan: bool,
     prefix: String,
 }
 
@@ -181,8 +184,26 @@ impl<'a> Load<'a> {
             (Ok(None), true) => Ok(Some(Arc::new(Quantization { format: dtype, keep: Vec::new() }))),
             (Ok(None), false) => Ok(None),
         };
+        let file_plan = ckpt.metadata(worldtokens_loader::package::QUANT_KEY).is_some();
         let dtype = if dtype.is_quantized() { DType::BF16 } else { dtype };
-        Load { engine, ckpt, dtype, quant, prefix: String::new() }
+        Load { engine, ckpt, dtype, quant, file_plan, prefix: String::new() }
+    }
+
+    /// The integers of a matrix the plan quantizes, or floats to quantize here: a quantized
+    /// file must hold its integers (floats where its plan has integers: refused, naming them).
+    fn quantized_source(&self, key: &str, shape: [usize; 2], format: DType) -> Result<Option<(&[u8], Vec<f32>)>> {
+        let stored = self.stored_quantized(key, shape, format)?;
+        if stored.is_none() && self.file_plan {
+            if let Some(t) = self.ckpt.get(key) {
+                return Err(ModelError::Input(format!(
+                    "tensor `{key}` is stored as {:?}, but the file's quantization plan gives it {} (and `{key}{SCALE_SUFFIX}`): \
+                     the file is inconsistent; reconvert the policy",
+                    t.dtype,
+                    format.name()
+                )));
+            }
+        }
+        Ok(stored)
     }
 
     /// The format of the matrix (or fused buffer) `key` of `shape`: quantized or `self.dtype`.
@@ -253,7 +274,7 @@ impl Weights for Load<'_> {
         // Before any host conversion: a matrix too large for one buffer fails here, naming the limit.
         self.engine.check_fits(&key, &[rows, cols], format, Some(cols.div_ceil(8) * 8))?;
         if format.is_quantized() {
-            if let Some((data, scales)) = self.stored_quantized(&key, [rows, cols], format)? {
+            if let Some((data, scales)) = self.quantized_source(&key, [rows, cols], format)? {
                 return Ok(self.engine.upload_quantized(&key, &[rows, cols], format, data, &scales)?);
             }
         }
@@ -289,7 +310,7 @@ impl Weights for Load<'_> {
         }
         // The part takes its buffer's format (decided by the buffer's label).
         let format = arena.dtype();
-        let stored = if format.is_quantized() { self.stored_quantized(&key, shape, format)? } else { None };
+        let stored = if format.is_quantized() { self.quantized_source(&key, shape, format)? } else { None };
         if let Some((data, scales)) = stored {
             self.engine.write_weight_rows(arena, row, WeightRows::Quantized { data, scales: &scales })?;
         } else {

@@ -423,11 +423,12 @@ fn plan(
         .get(name.as_str())
         .ok_or_else(|| bad(format!("{}: missing tensor `{name}` (expected shape {shape:?})", source.what)))?;
     let (elem, got) = source.meta(key).expect("listed names exist");
-    if &got != shape {
-        return Err(bad(format!("{}: tensor `{key}` has shape {got:?}, expected {shape:?}", source.what)));
-    }
+    // The dtype first: a quantized file's packed matrices also have other shapes.
     if let Elem::Other(d) = elem {
         return Err(bad(format!("{}: tensor `{key}` is {d}; weights must be f32, f16, bf16 or f64", source.what)));
+    }
+    if &got != shape {
+        return Err(bad(format!("{}: tensor `{key}` has shape {got:?}, expected {shape:?}", source.what)));
     }
     let format = quant.filter(|_| *placement == Placement::Matrix).and_then(|q| {
         let (key, shape) = w.format_key();
