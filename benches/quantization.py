@@ -72,12 +72,13 @@ def main():
     ap.add_argument("--bin", default=os.path.join(ROOT, "target/release/worldtokens"))
     ap.add_argument("--no-bench", action="store_true")
     ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--tails", default="plain,outliers", help="which packages: plain, outliers or both")
     a = ap.parse_args()
     work = a.work or tempfile.mkdtemp(prefix="wt-quant-")
     os.makedirs(work, exist_ok=True)
     w = a.bin
     fidelity, memory, speed = [], [], []
-    for tails in ["plain", "outliers"]:
+    for tails in a.tails.split(","):
         src = os.path.join(work, f"{a.preset}-{tails}")
         if not os.path.exists(src):
             run([w, "synth", "--preset", a.preset, "--out", src] + (["--outliers"] if tails == "outliers" else []))
@@ -92,7 +93,7 @@ def main():
                 run([w, "act", "--model", f, "--image", VIEWS[0], "--image", VIEWS[1], "--instruction",
                      "put the bowl on the plate", "--state", "0.1,0.2,0.3,0,0,0,1", "--seed", "7", "--dump", dump])
             dumps[name] = read_f32(dump)
-            if tails == "plain":
+            if tails == a.tails.split(",")[0]:
                 info = json.loads(run([w, "inspect", f, "--json"]))
                 gpu = sum(p["gpu_bytes"] for p in info["parts"].values())
                 memory.append((name, os.path.getsize(f), gpu, {k: p["gpu_bytes"] for k, p in info["parts"].items()}))
