@@ -90,8 +90,10 @@ def main():
                 run([w, "convert", src, "--out", f] + flags)
             dump = f + ".dump.safetensors"
             if not os.path.exists(dump):
+                # `full` (DiT-B as the paper deploys it) has no state encoder; small and tiny a 7-D one.
+                state = [] if a.preset == "full" else ["--state", "0.1,0.2,0.3,0,0,0,1"]
                 run([w, "act", "--model", f, "--image", VIEWS[0], "--image", VIEWS[1], "--instruction",
-                     "put the bowl on the plate", "--state", "0.1,0.2,0.3,0,0,0,1", "--seed", "7", "--dump", dump])
+                     "put the bowl on the plate", "--seed", "7", "--dump", dump] + state)
             dumps[name] = read_f32(dump)
             if tails == a.tails.split(",")[0]:
                 info = json.loads(run([w, "inspect", f, "--json"]))

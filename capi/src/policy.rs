@@ -27,8 +27,9 @@ pub struct wt_open_options {
     pub adapter: *const c_char,
     /// Pick a software (CPU) adapter such as lavapipe.
     pub software: bool,
-    /// Storage dtype of the weight matrices on the GPU: "bf16", "f16" or "f32"; NULL: the
-    /// converted file's, else bf16.
+    /// Storage dtype of the weight matrices on the GPU: "bf16", "f16" or "f32", or "int8" /
+    /// "int4" (groups of 128; "int4-g64", "int4-g32") to quantize them while loading; NULL: the
+    /// converted file's, else bf16. A quantized file keeps its own format.
     pub dtype: *const c_char,
     /// Seed of the noise stream for steps that give neither noise nor a seed.
     pub seed: u64,

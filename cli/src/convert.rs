@@ -34,7 +34,8 @@ pub struct ConvertArgs {
     group: u32,
     /// Keep the matrices whose key matches PATTERN in --dtype (`*` any characters, `?` one; repeat
     /// the flag for several), e.g. --keep 'action_model.*' for a 16-bit action expert. A pattern
-    /// matching one part of a fused layer (q|k|v, gate|up) keeps the whole layer
+    /// matching one part of a fused layer (q|k|v, gate|up) keeps the whole layer; the blocks'
+    /// stacked K/V are kept by their buffer's name (convert says which, if a pattern names a part)
     #[arg(long, value_name = "PATTERN")]
     keep: Vec<String>,
 }

@@ -103,9 +103,35 @@ fn convert_inspect_act_bench_serve_a_quantized_policy() {
     fails(w(&["convert", "tiny", "--out", "x.wt.safetensors", "--keep", "action_model.*"]), "add --quantize");
     fails(w(&["convert", "tiny", "--out", "x.wt.safetensors", "--quantize", "int3"]), "use int8 or int4");
     fails(w(&["convert", "q.wt.safetensors", "--out", "x.wt.safetensors"]), "already quantized");
+    // One block's K of the adapter's stacked cross-attention K/V: the buffer decides, so say which.
+    let keep_k = [
+        "convert",
+        "tiny",
+        "--out",
+        "x.wt.safetensors",
+        "--quantize",
+        "int8",
+        "--keep",
+        "*.blocks.0.cross_attn.k_proj.*",
+    ];
+    fails(w(&keep_k), "fused buffer `world_adapter.blocks.cross_attn.kv.weight`");
+    // A pattern naming one of q | k | v keeps the block's fused projection.
+    let keep_q = [
+        "convert",
+        "tiny",
+        "--out",
+        "k.wt.safetensors",
+        "--quantize",
+        "int8",
+        "--keep",
+        "model.language_model.layers.0.self_attn.q_proj.weight",
+    ];
+    let out = ok(w(&keep_q), "convert --keep one part");
+    assert!(out.contains("self_attn.k_proj.weight"), "the fused k_proj was not kept with q_proj: {out}");
     let mut args = vec!["act", "--model", "q.wt.safetensors", "--dtype", "int8", "--state", "0,0,0,0,0,0,1"];
     args.extend(["--image", v0.to_str().unwrap(), "--image", v1.to_str().unwrap()]);
     fails(w(&args), "quantized as int4-g32");
     assert!(!d.join("x.wt.safetensors").exists());
+    assert!(d.join("k.wt.safetensors").exists());
     std::fs::remove_dir_all(&d).unwrap();
 }

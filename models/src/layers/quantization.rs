@@ -8,8 +8,10 @@
 //! * or its key matches a keep pattern (`*` any run of characters, `?` one).
 //!
 //! Layers fused into one buffer (q | k | v, gate | up, the blocks' stacked K/V) are decided by the
-//! buffer's label (`…{q_proj,k_proj,v_proj}.weight`, `blocks.cross_attn.kv.weight`), so all their
-//! parts share a format: a pattern matching any part's name inside the label keeps them all.
+//! buffer's label (`….{q_proj,k_proj,v_proj}.weight`, `blocks.cross_attn.kv.weight`), so all their
+//! parts share a format: a pattern matching the label, or one of the parts a `{…}` label lists,
+//! keeps them all. The blocks' stacked K/V are kept by their label only; `convert` refuses a pattern
+//! that names such a part and not its buffer, rather than quantize what was asked to be kept.
 //! Vectors (norms, biases), learned tables and the token embedding are never matrices here.
 
 use crate::error::{ModelError, Result};
@@ -72,8 +74,27 @@ impl Quantization {
                 return Some(format!("its {} inputs are not a whole number of groups of {group}", shape[1]));
             }
         }
-        self.keep.iter().find(|p| glob(p, key)).map(|p| format!("--keep {p}"))
+        let names = expand(key);
+        self.keep.iter().find(|p| names.iter().any(|n| glob(p, n))).map(|p| format!("--keep {p}"))
     }
+
+    /// The first keep pattern that matches `key` itself (a part of a fused buffer), if any.
+    pub fn keep_matching(&self, key: &str) -> Option<&str> {
+        self.keep.iter().find(|p| glob(p, key)).map(String::as_str)
+    }
+}
+
+/// The names a key stands for: itself, and for a fused buffer's label `a.{x,y}.b` also each
+/// part's `a.x.b`, `a.y.b`.
+fn expand(key: &str) -> Vec<String> {
+    let mut names = vec![key.to_string()];
+    if let (Some(open), Some(close)) = (key.find('{'), key.find('}')) {
+        if open < close {
+            let (head, tail) = (&key[..open], &key[close + 1..]);
+            names.extend(key[open + 1..close].split(',').map(|part| format!("{head}{part}{tail}")));
+        }
+    }
+    names
 }
 
 /// Whether `text` matches `pattern`: `*` any run of characters (none included), `?` any one.
@@ -107,7 +128,8 @@ mod tests {
     #[test]
     fn patterns_match_whole_keys() {
         assert!(glob("action_model.*", "action_model.transformer_blocks.0.ff.net.2.weight"));
-        assert!(glob("*.q_proj*", "m.layers.0.self_attn.{q_proj,k_proj,v_proj}.weight"));
+        assert!(!glob("*.q_proj*", "m.layers.0.self_attn.{q_proj,k_proj,v_proj}.weight"));
+        assert!(glob("*q_proj*", "m.layers.0.self_attn.{q_proj,k_proj,v_proj}.weight"));
         assert!(glob("a?c", "abc") && !glob("a?c", "abbc"));
         assert!(glob("*", "") && glob("**x*", "yyx") && !glob("x*", "yx"));
         assert!(!glob("action_model.", "action_model.x"));
@@ -120,6 +142,10 @@ mod tests {
         assert!(q.kept_because("model.x.weight", &[10, 96]).unwrap().contains("groups of 64"));
         assert!(q.kept_because("model.visual.patch_embed.proj.weight", &[10, 3, 2, 16, 16]).is_some());
         assert!(q.kept_because("action_model.a.weight", &[10, 128]).unwrap().contains("--keep"));
+        // A pattern naming one part of a fused buffer keeps the buffer.
+        let k = Quantization::new(DType::Int8, vec!["*.k_proj.weight".into()]).unwrap();
+        assert!(k.kept_because("m.attn.{q_proj,k_proj,v_proj}.weight", &[10, 8]).is_some());
+        assert!(k.kept_because("m.attn.{q_proj,v_proj}.weight", &[10, 8]).is_none());
         let i8 = Quantization::new(DType::Int8, vec![]).unwrap();
         assert_eq!(i8.format_of("model.x.weight", &[10, 7]), Some(DType::Int8));
         assert!(Quantization::new(DType::BF16, vec![]).is_err());

@@ -286,6 +286,9 @@ pub fn convert(
     check_architecture(&cfg, &names, &source.what)?;
     let by_engine: HashMap<&str, &str> = names.iter().map(|(k, e)| (e.as_str(), k.as_str())).collect();
     let wanted = package_manifest(&cfg.vlm, &cfg.policy)?;
+    if let Some(q) = quant {
+        check_keeps(q, &wanted)?;
+    }
     let planned = wanted.iter().map(|w| plan(&source, &by_engine, w, dtype, quant)).collect::<Result<Vec<_>>>()?;
     let quantized = planned.iter().filter(|p| matches!(p, Planned::Quantized { .. })).count();
     let unquantized: Vec<(String, String)> = match quant {
@@ -333,6 +336,22 @@ pub fn convert(
         quantized,
         unquantized,
     })
+}
+
+/// A keep pattern that matches a part of a fused buffer but not the buffer is refused: the buffer
+/// decides its parts' format (`crate::layers::quantization`), so the part would be quantized.
+fn check_keeps(q: &Quantization, wanted: &[WeightSpec]) -> Result<()> {
+    for w in wanted {
+        let (Some((label, shape)), Some(p)) = (&w.arena, q.keep_matching(&w.key)) else { continue };
+        if q.format_of(label, shape).is_some() {
+            return Err(bad(format!(
+                "--keep {p} matches `{}`, which is stored with its siblings in the fused buffer `{label}`; keep the \
+                 buffer (--keep '{label}') or none of it",
+                w.key
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// The architecture the config names must match the weights present (shapes cannot tell: the
