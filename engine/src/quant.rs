@@ -32,23 +32,7 @@ pub struct Quantized {
 /// Scales per row of a `cols`-wide matrix in `dtype` (1 for int8, cols / G for int4); an error
 /// naming `what` when the group does not divide the row or the dtype is not quantized.
 pub fn scales_per_row(dtype: DType, cols: usize, what: &str) -> Result<usize> {
-    match dtype {
-        DType::Int8 => Ok(1),
-        DType::Int4 { group } => {
-            let g = group as usize;
-            if !crate::tensor::INT4_GROUPS.contains(&group) {
-                return Err(Error::Shape(format!("`{what}`: int4 group size {group} is not 32, 64 or 128")));
-            }
-            if cols == 0 || !cols.is_multiple_of(g) {
-                return Err(Error::Shape(format!(
-                    "`{what}`: int4 groups of {g} do not divide its {cols} input features; choose a group that \
-                     divides them or keep this matrix unquantized"
-                )));
-            }
-            Ok(cols / g)
-        }
-        d => Err(Error::Shape(format!("`{what}`: {} is not a quantized format", d.name()))),
-    }
+    dtype.scales_per_row(cols, what)
 }
 
 /// The largest integer magnitude of a format (127, 7).
@@ -109,7 +93,7 @@ impl Quantized {
             DType::Int8 => self.data[r * self.cols + c] as i8 as i32,
             _ => {
                 let b = self.data[(r * self.cols + c) / 2];
-                (if c % 2 == 0 { b & 15 } else { b >> 4 }) as i32 - 8
+                (if c.is_multiple_of(2) { b & 15 } else { b >> 4 }) as i32 - 8
             }
         }
     }

@@ -50,6 +50,29 @@ impl DType {
         matches!(self, DType::Int8 | DType::Int4 { .. })
     }
 
+    /// Scales per row of a `cols`-wide matrix in this quantized format (1 for int8, cols / G for
+    /// int4); an error naming `what` when the group does not divide the row or the dtype is not
+    /// quantized.
+    pub fn scales_per_row(self, cols: usize, what: &str) -> Result<usize> {
+        match self {
+            DType::Int8 => Ok(1),
+            DType::Int4 { group } => {
+                let g = group as usize;
+                if !INT4_GROUPS.contains(&group) {
+                    return Err(Error::Shape(format!("`{what}`: int4 group size {group} is not 32, 64 or 128")));
+                }
+                if cols == 0 || !cols.is_multiple_of(g) {
+                    return Err(Error::Shape(format!(
+                        "`{what}`: int4 groups of {g} do not divide its {cols} input features; choose a group that \
+                         divides them or keep this matrix unquantized"
+                    )));
+                }
+                Ok(cols / g)
+            }
+            d => Err(Error::Shape(format!("`{what}`: {} is not a quantized format", d.name()))),
+        }
+    }
+
     /// An int4 format, checking the group size.
     pub fn int4(group: u32) -> Result<DType> {
         if INT4_GROUPS.contains(&group) {
@@ -116,7 +139,7 @@ impl DType {
     }
 
     /// The value a stored element reads back as (for CPU references of low-precision weights;
-    /// quantized values: `crate::quant::dequantize`).
+    /// quantized values: `crate::quant::Quantized::dequantize`).
     pub fn round(self, v: f32) -> f32 {
         match self {
             DType::F16 => half::f16::from_f32(v).to_f32(),
@@ -345,8 +368,8 @@ impl Tensor {
     /// each, so that binding it windows the scales as the view windows the integers.
     pub(crate) fn scale_tensor(&self) -> Result<Option<Tensor>> {
         let Some(buffer) = &self.scales else { return Ok(None) };
-        let spr = crate::quant::scales_per_row(self.dtype, self.row_stride, &self.name)?;
-        if self.offset % self.row_stride != 0 {
+        let spr = self.dtype.scales_per_row(self.row_stride, &self.name)?;
+        if !self.offset.is_multiple_of(self.row_stride) {
             return Err(Error::Shape(format!("`{}`: a view of a quantized weight starts inside a row", self.name)));
         }
         Ok(Some(Tensor {

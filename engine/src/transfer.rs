@@ -247,7 +247,7 @@ impl Engine {
         let row_bytes = t.dtype.bytes_for(cols).max(1);
         let rows = data.len() / row_bytes;
         Quantized::check(t.dtype, rows, cols, data, scales, &t.name)?;
-        if t.offset % stride != 0 || row0 + rows > t.rows() {
+        if !t.offset.is_multiple_of(stride) || row0 + rows > t.rows() {
             return Err(Error::Shape(format!("writing {rows} quantized rows as rows {row0}.. of `{}`", t.name)));
         }
         let first = t.offset / stride + row0;

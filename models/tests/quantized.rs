@@ -54,9 +54,9 @@ fn actions(e: &Engine, path: &Path, dtype: DType) -> worldtokens_models::Result<
 
 #[test]
 fn converted_and_load_time_quantization_agree_and_stay_close() {
-    let e = common::engine(common::Setup::Features);
+    let e: &Engine = common::engine(common::Setup::Features);
     let dir = package("quantized-e2e");
-    let plain = actions(&e, &dir, DType::BF16).unwrap();
+    let plain = actions(e, &dir, DType::BF16).unwrap();
     for (format, keep, bound) in [
         (DType::Int8, vec![], 0.05),
         (DType::Int4 { group: 32 }, vec![], 0.3),
@@ -85,10 +85,10 @@ fn converted_and_load_time_quantization_agree_and_stay_close() {
         let qkv = ["q_proj", "k_proj", "v_proj"]
             .map(|p| by_name[format!("model.language_model.layers.0.self_attn.{p}.weight").as_str()].1);
         assert!(qkv.iter().all(|d| *d == qkv[0]), "{qkv:?}");
-        let converted = actions(&e, &file, DType::BF16).unwrap();
+        let converted = actions(e, &file, DType::BF16).unwrap();
         if keep.is_empty() {
             // The same integers and scales, whether written by convert or made while loading.
-            assert_eq!(converted, actions(&e, &dir, format).unwrap(), "{format:?}: converted vs load-time");
+            assert_eq!(converted, actions(e, &dir, format).unwrap(), "{format:?}: converted vs load-time");
         }
         let err = err_over_rms(&converted, &plain.iter().map(|&v| v as f64).collect::<Vec<_>>());
         assert!(err < bound, "{format:?} keep {keep:?}: actions {err:.3e} of the bf16 RMS (bound {bound})");
@@ -99,7 +99,7 @@ fn converted_and_load_time_quantization_agree_and_stay_close() {
 
 #[test]
 fn malformed_quantized_files_are_refused_by_name() {
-    let e = common::engine(common::Setup::Features);
+    let e: &Engine = common::engine(common::Setup::Features);
     let dir = package("quantized-bad");
     let q = Quantization::new(DType::Int8, vec![]).unwrap();
     let good = dir.join("good.wt.safetensors");
@@ -163,7 +163,7 @@ fn malformed_quantized_files_are_refused_by_name() {
         edit(&mut t, &mut m);
         let file = dir.join("bad.wt.safetensors");
         write(&file, &t, &m);
-        let msg = match actions(&e, &file, DType::BF16) {
+        let msg = match actions(e, &file, DType::BF16) {
             Ok(_) => panic!("{name}: the malformed file loaded"),
             Err(err) => err.to_string(),
         };
@@ -174,15 +174,15 @@ fn malformed_quantized_files_are_refused_by_name() {
 
 #[test]
 fn guidance_needs_an_unquantized_action_expert() {
-    let e = common::engine(common::Setup::Features);
+    let e: &Engine = common::engine(common::Setup::Features);
     let dir = package("quantized-guided");
     let (_, sizes) = tiny_a_views();
     for (keep, ok) in [(vec![], false), (vec!["action_model.*".to_string()], true)] {
         let q = Quantization::new(DType::Int8, keep).unwrap();
         let file = dir.join(format!("g{ok}.wt.safetensors"));
         convert(&dir, None, &file, StoreDtype::BF16, Some(&q), &mut |_, _| {}).unwrap();
-        let policy = Policy::load(&e, &file, DType::BF16).unwrap();
-        let r = policy.compile(&e, &CompileOptions { guidance: true, ..CompileOptions::new(&sizes) });
+        let policy = Policy::load(e, &file, DType::BF16).unwrap();
+        let r = policy.compile(e, &CompileOptions { guidance: true, ..CompileOptions::new(&sizes) });
         match (r, ok) {
             (Ok(_), true) => {}
             (Err(err), false) => assert!(err.to_string().contains("--keep"), "{err}"),
