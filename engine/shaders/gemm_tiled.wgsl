@@ -27,8 +27,9 @@
 // * Edges: loads past M, N or K are zero-filled (x past K may hold anything, even NaN, and must
 //   never be multiplied in; W is zero-padded to 8 columns but masked anyway, so a column slice of
 //   a wider weight is also correct), and stores past M or N are skipped. The index of a masked
-//   load is replaced by 0 before the read, so no read leaves the bound window even with
-//   unchecked shader modules.
+//   load is replaced before the read (x: by 0; W: by the batch's first element, whose int4 group
+//   scale is also in bounds), so no read leaves the bound window even with unchecked shader
+//   modules.
 //
 // The matrix step (defines HALF, TILE16, COOP, CM):
 // * HALF = 0: the SIMT path. f32 operands, f32 tiles, FMAs into the register tile, the epilogue
