@@ -163,6 +163,34 @@ fn the_c_example_prints_the_actions_of_the_cli() {
     let out = c.output().unwrap();
     check("act.c --seed 12", &out);
     assert_ne!(c_actions(&out), want, "seeds 11 and 12 gave the same chunk");
+    // A quantized file (int4, groups of 32) opens through the C ABI unchanged and acts as the CLI does.
+    let q = scratch().join("tiny-int4.wt.safetensors");
+    let _ = std::fs::remove_file(&q);
+    let mut c = Command::new(&cli);
+    c.arg("convert").arg(tiny()).arg("--out").arg(&q).args(["--quantize", "int4", "--group", "32"]);
+    check("worldtokens convert --quantize int4", &c.output().unwrap());
+    let quantized_act = |c: &mut Command| {
+        let [v0, v1] = views();
+        c.arg("--model").arg(&q).args(["--seed", "11", "--state", STATE]).arg("--image").arg(v0).arg("--image").arg(v1);
+    };
+    let mut c = Command::new(&cli);
+    c.args(["act", "--json"]).env("WORLDTOKENS_CACHE", scratch().join("cache"));
+    quantized_act(&mut c);
+    let out = c.output().unwrap();
+    check("worldtokens act (int4)", &out);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let cli_int4: Vec<f32> = json["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32))
+        .collect();
+    let mut c = program(&scratch().join("act"));
+    quantized_act(&mut c);
+    let out = c.output().unwrap();
+    check("act.c on the int4 file", &out);
+    assert_eq!(c_actions(&out), cli_int4, "act.c and `worldtokens act` differ on a quantized file");
+    assert_ne!(cli_int4, want, "the int4 file acted exactly as bf16");
 }
 
 #[test]

@@ -69,6 +69,19 @@ def test_infer_follows_openpi(policy):
     assert meta["random_weights"] is True
 
 
+def test_a_quantized_file_acts_like_the_cli(tiny, tmp_path):
+    # convert --quantize int4 writes integers the module opens unchanged; the same as the CLI's
+    # actions on that file, and as quantizing while loading (dtype="int4-g32").
+    q = tmp_path / "tiny-int4.wt.safetensors"
+    subprocess.run([BIN, "convert", str(tiny), "--out", str(q), "--quantize", "int4", "--group", "32"],
+                   check=True, capture_output=True)
+    images = [worldtokens.load_image(str(v)) for v in VIEWS]
+    got = worldtokens.Policy(str(q), software=True).act(images, INSTRUCTION, state=np.array(STATE), seed=3)
+    np.testing.assert_array_equal(got, cli_actions(q, 3))
+    on_load = worldtokens.Policy(str(tiny), software=True, dtype="int4-g32")
+    np.testing.assert_array_equal(got, on_load.act(images, INSTRUCTION, state=np.array(STATE), seed=3))
+
+
 def test_bad_input_raises_with_the_engine_message(policy):
     img = worldtokens.load_image(str(VIEWS[0]))
     with pytest.raises(ValueError, match="2 cameras"):
