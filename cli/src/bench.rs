@@ -17,6 +17,7 @@ use worldtokens_engine::{DeviceOptions, Engine, F16Range, GraphStats, TuningRepo
 use worldtokens_loader::limits;
 use worldtokens_loader::package::read_through;
 use worldtokens_loader::{resize_bicubic, Package, Resampler, Rgb8};
+use worldtokens_models::layers::Quantization;
 use worldtokens_models::policy::{CompileOptions, Observation, Policy, Prefix, Schedule};
 
 #[derive(Args)]
@@ -119,6 +120,8 @@ struct Measured {
     device_type: String,
     driver: String,
     dtype: &'static str,
+    /// The quantized format of the matrices (a quantized file's, or `--dtype int8|int4…`).
+    quantization: Option<&'static str>,
     steps: usize,
     horizon: usize,
     action_dim: usize,
@@ -160,6 +163,10 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
     let mut package = Package::open(&path).map_err(|e| err(&e))?;
     package.notes.iter().for_each(|n| eprintln!("note: {n}"));
     let dtype = Policy::runtime_dtype(&package, a.dtype.as_deref()).map_err(|e| err(&e))?;
+    let quantization = match Quantization::of_checkpoint(&package.vlm_weights).map_err(|e| err(&e))? {
+        Some(q) => Some(q.format.name()),
+        None => dtype.is_quantized().then(|| dtype.name()),
+    };
     let random = package.random_weights();
     // The protocol fixes the views: N cameras, each fed at the benchmark's size.
     if package.policy.cameras.len() != a.views {
@@ -274,6 +281,7 @@ fn measure(opts: &DeviceOptions, a: &BenchArgs) -> Result<Measured, String> {
         device_type: format!("{:?}", info.device_type),
         driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
         dtype: dtype.name(),
+        quantization,
         steps,
         horizon,
         action_dim,
@@ -333,6 +341,7 @@ fn print_json(m: &Measured, a: &BenchArgs) -> Result<(), String> {
         device_type: String,
         driver: String,
         dtype: &'a str,
+        quantization: Option<&'a str>,
         views: usize,
         image_size: [usize; 2],
         steps: usize,
@@ -367,6 +376,7 @@ fn print_json(m: &Measured, a: &BenchArgs) -> Result<(), String> {
         device_type: m.device_type.clone(),
         driver: m.driver.clone(),
         dtype: m.dtype,
+        quantization: m.quantization,
         views: a.views,
         image_size: [a.image_size.0, a.image_size.1],
         steps: m.steps,
@@ -420,7 +430,10 @@ fn print_text(m: &Measured, a: &BenchArgs, detail: bool) {
         a.image_size.1,
         m.batch,
         if m.guided { " guided (real-time chunking)" } else { "" },
-        m.dtype,
+        match m.quantization {
+            Some(q) if q != m.dtype => format!("{q} (the rest {})", m.dtype),
+            _ => m.dtype.to_string(),
+        },
         if a.no_cache_conditioning { "recomputed every step" } else { "cached" }
     );
     println!(

@@ -84,6 +84,7 @@ fn convert_inspect_act_bench_serve_a_quantized_policy() {
     let bench = ok(w(&["bench", "--model", "q.wt.safetensors", "--json", "--iters", "1", "--warmup", "0"]), "bench");
     let bench: serde_json::Value = serde_json::from_str(&bench).unwrap();
     assert!(bench["step_ms"]["median"].as_f64().unwrap() > 0.0, "{bench}");
+    assert_eq!((bench["quantization"].as_str(), bench["dtype"].as_str()), (Some("int4-g32"), Some("bf16")), "{bench}");
 
     // serve: a websocket client gets the same actions as act for the same seed.
     let mut cmd = Command::new(common::bin());
