@@ -73,10 +73,15 @@ def main():
     ap.add_argument("--no-bench", action="store_true")
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--tails", default="plain,outliers", help="which packages: plain, outliers or both")
+    ap.add_argument("--variants", help="comma-separated subset of the formats (bf16 is always run)")
     a = ap.parse_args()
     work = a.work or tempfile.mkdtemp(prefix="wt-quant-")
     os.makedirs(work, exist_ok=True)
     w = a.bin
+    global VARIANTS
+    if a.variants:
+        keep = {"bf16"} | set(a.variants.split(","))
+        VARIANTS = [v for v in VARIANTS if v[0] in keep]
     fidelity, memory, speed = [], [], []
     for tails in a.tails.split(","):
         src = os.path.join(work, f"{a.preset}-{tails}")
