@@ -121,9 +121,29 @@ fn c_actions(out: &Output) -> Vec<f32> {
 }
 
 fn act_args(c: &mut Command, seed: &str) {
+    act_args_for(c, tiny(), seed);
+}
+
+fn act_args_for(c: &mut Command, model: &Path, seed: &str) {
     let [v0, v1] = views();
-    c.arg("--model").arg(tiny()).args(["--seed", seed, "--state", STATE]);
+    c.arg("--model").arg(model).args(["--seed", seed, "--state", STATE]);
     c.arg("--image").arg(v0).arg("--image").arg(v1);
+}
+
+/// The chunk `worldtokens act --json` gives for `model` and `seed` (the CLI the tests compare with).
+fn cli_actions(cli: &Path, model: &Path, seed: &str) -> Vec<f32> {
+    let mut c = Command::new(cli);
+    c.args(["act", "--json"]).env("WORLDTOKENS_CACHE", scratch().join("cache"));
+    act_args_for(&mut c, model, seed);
+    let out = c.output().unwrap();
+    check(&format!("worldtokens act --model {}", model.display()), &out);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    json["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32))
+        .collect()
 }
 
 #[test]
@@ -134,18 +154,7 @@ fn the_c_example_prints_the_actions_of_the_cli() {
         "{} is missing: `cargo test --workspace` builds the CLI this test compares with",
         cli.display()
     );
-    let mut c = Command::new(&cli);
-    c.args(["act", "--json"]).env("WORLDTOKENS_CACHE", scratch().join("cache"));
-    act_args(&mut c, "11");
-    let out = c.output().unwrap();
-    check("worldtokens act", &out);
-    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let want: Vec<f32> = json["actions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32))
-        .collect();
+    let want = cli_actions(&cli, tiny(), "11");
     assert_eq!(want.len(), 8 * 7);
     let source = crate_dir().join("examples/c/act.c");
     for (package, exe) in [("worldtokens", "act"), ("worldtokens-static", "act-static")] {
@@ -169,24 +178,9 @@ fn the_c_example_prints_the_actions_of_the_cli() {
     let mut c = Command::new(&cli);
     c.arg("convert").arg(tiny()).arg("--out").arg(&q).args(["--quantize", "int4", "--group", "32"]);
     check("worldtokens convert --quantize int4", &c.output().unwrap());
-    let quantized_act = |c: &mut Command| {
-        let [v0, v1] = views();
-        c.arg("--model").arg(&q).args(["--seed", "11", "--state", STATE]).arg("--image").arg(v0).arg("--image").arg(v1);
-    };
-    let mut c = Command::new(&cli);
-    c.args(["act", "--json"]).env("WORLDTOKENS_CACHE", scratch().join("cache"));
-    quantized_act(&mut c);
-    let out = c.output().unwrap();
-    check("worldtokens act (int4)", &out);
-    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let cli_int4: Vec<f32> = json["actions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32))
-        .collect();
+    let cli_int4 = cli_actions(&cli, &q, "11");
     let mut c = program(&scratch().join("act"));
-    quantized_act(&mut c);
+    act_args_for(&mut c, &q, "11");
     let out = c.output().unwrap();
     check("act.c on the int4 file", &out);
     assert_eq!(c_actions(&out), cli_int4, "act.c and `worldtokens act` differ on a quantized file");

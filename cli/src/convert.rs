@@ -81,35 +81,29 @@ pub fn run(a: &ConvertArgs) -> Result<(), String> {
         println!("  quantized {} matrices to {} (round to nearest)", report.quantized, q.format.name());
         if !report.unquantized.is_empty() {
             println!("  left {} matrices in {}:", report.unquantized.len(), a.dtype);
-            let mut groups: Vec<(&str, Vec<&str>)> = Vec::new();
-            for (name, why) in &report.unquantized {
-                match groups.iter_mut().find(|(w, _)| w == why) {
-                    Some((_, v)) => v.push(name),
-                    None => groups.push((why, vec![name])),
-                }
-            }
-            print_groups(&groups);
+            print_by_reason(&report.unquantized);
         }
     }
     if report.dropped.is_empty() {
         println!("  dropped nothing");
     } else {
         println!("  dropped {} tensors the engine does not use:", report.dropped.len());
-        let mut groups: Vec<(&str, Vec<&str>)> = Vec::new();
-        for (name, why) in &report.dropped {
-            match groups.iter_mut().find(|(w, _)| w == why) {
-                Some((_, v)) => v.push(name),
-                None => groups.push((why, vec![name])),
-            }
-        }
-        print_groups(&groups);
+        print_by_reason(&report.dropped);
     }
     println!("wrote {}", report.out.display());
     Ok(())
 }
 
-/// Tensor names grouped by reason, four shown per reason.
-fn print_groups(groups: &[(&str, Vec<&str>)]) {
+/// (tensor, reason) pairs grouped by reason, in the order reasons first appear, four names shown
+/// per reason.
+fn print_by_reason(items: &[(String, impl AsRef<str>)]) {
+    let mut groups: Vec<(&str, Vec<&str>)> = Vec::new();
+    for (name, why) in items {
+        match groups.iter_mut().find(|(w, _)| *w == why.as_ref()) {
+            Some((_, v)) => v.push(name),
+            None => groups.push((why.as_ref(), vec![name])),
+        }
+    }
     for (why, names) in groups {
         let shown: Vec<&str> = names.iter().take(4).copied().collect();
         let more = if names.len() > 4 { format!(", … ({} more)", names.len() - 4) } else { String::new() };

@@ -1,9 +1,13 @@
 //! The shell workflow through the real binary on the `tiny` preset: synth → inspect → convert →
 //! inspect → act (source and converted give identical actions for the same noise; --dump) →
 //! bench --json; a starVLA framework checkpoint written by torch.save (.pt) converts to exactly the
-//! tensors of its source-package twin; bad input exits non-zero with a message, never panics and
-//! leaves no partial output behind.
+//! tensors of its source-package twin; a quantized policy (`convert --quantize`) through inspect,
+//! act (as the same quantization applied while loading), bench and serve; bad input exits non-zero
+//! with a message, never panics and leaves no partial output behind.
 
+mod common;
+
+use common::{call, connect, f32s, get, observation, Server};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use worldtokens_test_support::engines::{command, Setup};
@@ -349,5 +353,93 @@ fn tune_caches_the_choices_that_bench_then_reads() {
     let p = json(&plain)["kernel_choices"].clone();
     assert_eq!((p["measured"].as_u64(), p["shapes"].as_array().map(Vec::len)), (Some(0), Some(0)), "{p}");
     fails(worldtokens(&d).args(["--tune", "sometimes", "devices"]).output().unwrap(), "unknown tuning mode");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn convert_inspect_act_bench_serve_a_quantized_policy() {
+    let d = tmp("quantized");
+    let w = |args: &[&str]| worldtokens(&d).current_dir(&d).args(args).output().unwrap();
+    ok(w(&["synth", "--preset", "tiny", "--out", "tiny", "--seed", "2"]), "synth");
+    let out =
+        ok(w(&["convert", "tiny", "--out", "q.wt.safetensors", "--quantize", "int4", "--group", "32"]), "convert");
+    assert!(out.contains("quantized") && out.contains("int4-g32"), "{out}");
+    assert!(out.contains("patch_embed"), "the kept patch embedding is not listed: {out}");
+    ok(w(&["convert", "tiny", "--out", "b.wt.safetensors"]), "convert bf16");
+
+    let info = |f: &str| json(&ok(w(&["inspect", f, "--json"]), "inspect"));
+    let (q, b) = (info("q.wt.safetensors"), info("b.wt.safetensors"));
+    assert_eq!(q["quantization"], "int4-g32");
+    assert_eq!(q["parameters"], b["parameters"], "quantization changed the parameter count");
+    let gpu = |v: &serde_json::Value| {
+        v["parts"].as_object().unwrap().values().map(|p| p["gpu_bytes"].as_u64().unwrap()).sum::<u64>()
+    };
+    assert!(gpu(&q) < gpu(&b), "int4 takes {} GPU bytes, bf16 {}", gpu(&q), gpu(&b));
+    let lm = q["parts"]["language_model"]["matrices"].as_str().unwrap();
+    assert!(lm.starts_with("int4-g32 ×"), "{lm}");
+
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/assets");
+    let (v0, v1) = (assets.join("primary_224x224.png"), assets.join("wrist_300x200.png"));
+    let act = |model: &str, extra: &[&str]| {
+        let mut args = vec!["act", "--json", "--model", model, "--seed", "4", "--state", "0.1,0,0,0,0,0,1"];
+        args.extend(["--image", v0.to_str().unwrap(), "--image", v1.to_str().unwrap()]);
+        args.extend_from_slice(extra);
+        actions(&json(&ok(w(&args), "act")))
+    };
+    let converted = act("q.wt.safetensors", &[]);
+    assert_eq!(converted, act("tiny", &["--dtype", "int4-g32"]), "converted and load-time int4 differ");
+    assert_ne!(converted, act("tiny", &[]), "int4 acted exactly as bf16");
+
+    let bench =
+        json(&ok(w(&["bench", "--model", "q.wt.safetensors", "--json", "--iters", "1", "--warmup", "0"]), "bench"));
+    assert!(bench["step_ms"]["median"].as_f64().unwrap() > 0.0, "{bench}");
+    assert_eq!((bench["quantization"].as_str(), bench["dtype"].as_str()), (Some("int4-g32"), Some("bf16")), "{bench}");
+
+    // serve: a websocket client gets a finite chunk from the quantized file.
+    let mut cmd = worldtokens(&d);
+    cmd.args(["serve", "--port", "0", "--model"]).arg(d.join("q.wt.safetensors"));
+    let server = Server::start(cmd);
+    let mut ws = connect(server.port);
+    let reply = call(&mut ws, &observation());
+    let (got, shape) = f32s(get(&reply, "actions").unwrap());
+    assert_eq!(shape, [8, 7]);
+    assert!(got.iter().all(|v| v.is_finite()));
+    drop(server);
+
+    // Misuse, each refused with what to do.
+    fails(w(&["convert", "tiny", "--out", "x.wt.safetensors", "--quantize", "int4", "--group", "48"]), "32, 64 or 128");
+    fails(w(&["convert", "tiny", "--out", "x.wt.safetensors", "--keep", "action_model.*"]), "add --quantize");
+    fails(w(&["convert", "tiny", "--out", "x.wt.safetensors", "--quantize", "int3"]), "use int8 or int4");
+    fails(w(&["convert", "q.wt.safetensors", "--out", "x.wt.safetensors"]), "already quantized");
+    // One block's K of the adapter's stacked cross-attention K/V: the buffer decides, so say which.
+    let keep_k = [
+        "convert",
+        "tiny",
+        "--out",
+        "x.wt.safetensors",
+        "--quantize",
+        "int8",
+        "--keep",
+        "*.blocks.0.cross_attn.k_proj.*",
+    ];
+    fails(w(&keep_k), "fused buffer `world_adapter.blocks.cross_attn.kv.weight`");
+    // A pattern naming one of q | k | v keeps the block's fused projection.
+    let keep_q = [
+        "convert",
+        "tiny",
+        "--out",
+        "k.wt.safetensors",
+        "--quantize",
+        "int8",
+        "--keep",
+        "model.language_model.layers.0.self_attn.q_proj.weight",
+    ];
+    let out = ok(w(&keep_q), "convert --keep one part");
+    assert!(out.contains("self_attn.k_proj.weight"), "the fused k_proj was not kept with q_proj: {out}");
+    let mut args = vec!["act", "--model", "q.wt.safetensors", "--dtype", "int8", "--state", "0,0,0,0,0,0,1"];
+    args.extend(["--image", v0.to_str().unwrap(), "--image", v1.to_str().unwrap()]);
+    fails(w(&args), "quantized as int4-g32");
+    assert!(!d.join("x.wt.safetensors").exists());
+    assert!(d.join("k.wt.safetensors").exists());
     std::fs::remove_dir_all(&d).unwrap();
 }
