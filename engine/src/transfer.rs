@@ -186,7 +186,7 @@ impl Engine {
         if dtype.is_quantized() {
             // Quantized on the host (round to nearest), then uploaded as a converted file's are.
             let q = quantize(dtype, data, n / cols.max(1), cols, name)?;
-            return self.upload_quantized_counted(name, shape, &q, in_totals);
+            return self.upload_quantized_counted(name, shape, dtype, (&q.data, &q.scales), in_totals);
         }
         let stride = Self::weight_stride(cols);
         let t = self.weight_tensor(name, shape, dtype, stride)?;
@@ -210,23 +210,26 @@ impl Engine {
         data: &[u8],
         scales: &[f32],
     ) -> Result<Tensor> {
-        let t = self.weight_arena(name, shape, dtype)?;
-        let cols = shape.last().copied().unwrap_or(1);
-        Quantized::check(dtype, t.rows(), cols, data, scales, name)?;
-        self.write_quantized_rows(&t, 0, data, scales, true)?;
-        Ok(t)
+        self.upload_quantized_counted(name, shape, dtype, (data, scales), true)
     }
 
-    /// [`Self::upload_quantized`] of a host-quantized matrix; `in_totals` as for
-    /// `upload_weight_counted`.
-    fn upload_quantized_counted(&self, name: &str, shape: &[usize], q: &Quantized, in_totals: bool) -> Result<Tensor> {
-        let t = self.weight_arena(name, shape, q.dtype)?;
-        Quantized::check(q.dtype, t.rows(), t.cols(), &q.data, &q.scales, name)?;
+    /// [`Self::upload_quantized`]; `in_totals` as for `upload_weight_counted`.
+    fn upload_quantized_counted(
+        &self,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        (data, scales): (&[u8], &[f32]),
+        in_totals: bool,
+    ) -> Result<Tensor> {
+        let t = self.weight_arena(name, shape, dtype)?;
+        // The whole matrix (a row write accepts any number of whole rows).
+        Quantized::check(dtype, t.rows(), t.cols(), data, scales, name)?;
         if let Some(r) = t.range.as_ref().filter(|_| !in_totals) {
             // The tuner's weights: counted for its own f16 decision, not in the model's totals.
-            r.count_scales(q.dtype, &q.scales);
+            r.count_scales(dtype, scales);
         }
-        self.write_quantized_rows(&t, 0, &q.data, &q.scales, in_totals)?;
+        self.write_quantized_rows(&t, 0, data, scales, in_totals)?;
         Ok(t)
     }
 
