@@ -15,7 +15,7 @@ use std::fmt::Display;
 use std::rc::Rc;
 use std::sync::Arc;
 use worldtokens_engine::{DType, Engine, Quantized, Tensor, WeightRows};
-use worldtokens_loader::package::SCALE_SUFFIX;
+use worldtokens_loader::package::{QUANT_KEY, SCALE_SUFFIX};
 use worldtokens_loader::{Checkpoint, FileDtype, TensorData};
 
 /// What a model holds for each weight: GPU tensors when loaded, nothing when only declared.
@@ -165,9 +165,6 @@ pub struct Load<'a> {
     dtype: DType,
     /// The quantization plan, or why the file's could not be read (reported at the first load).
     quant: std::result::Result<Option<Arc<Quantization>>, String>,
-    /// Whether the plan is the file's (its quantized matrices must be stored as integers), not a
-    /// quantization applied while loading.
-    file_plan: bool,
     prefix: String,
 }
 
@@ -184,16 +181,21 @@ impl<'a> Load<'a> {
             (Ok(None), true) => Ok(Some(Arc::new(Quantization { format: dtype, keep: Vec::new() }))),
             (Ok(None), false) => Ok(None),
         };
-        let file_plan = ckpt.metadata(worldtokens_loader::package::QUANT_KEY).is_some();
         let dtype = if dtype.is_quantized() { DType::BF16 } else { dtype };
-        Load { engine, ckpt, dtype, quant, file_plan, prefix: String::new() }
+        Load { engine, ckpt, dtype, quant, prefix: String::new() }
+    }
+
+    /// Whether the plan is the file's (its quantized matrices must be stored as integers), not a
+    /// quantization applied while loading.
+    fn file_plan(&self) -> bool {
+        self.ckpt.metadata(QUANT_KEY).is_some()
     }
 
     /// The integers of a matrix the plan quantizes, or floats to quantize here: a quantized
     /// file must hold its integers (floats where its plan has integers: refused, naming them).
     fn quantized_source(&self, key: &str, shape: [usize; 2], format: DType) -> Result<Option<(&[u8], Vec<f32>)>> {
         let stored = self.stored_quantized(key, shape, format)?;
-        if stored.is_none() && self.file_plan {
+        if stored.is_none() && self.file_plan() {
             if let Some(t) = self.ckpt.get(key) {
                 return Err(ModelError::Input(format!(
                     "tensor `{key}` is stored as {:?}, but the file's quantization plan gives it {} (and `{key}{SCALE_SUFFIX}`): \
