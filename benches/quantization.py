@@ -10,7 +10,10 @@ result's RMS (max |d| / RMS, and RMS(d) / RMS). Then the file size and GPU bytes
 
 Standard library only. Usage (from the repository root, after `cargo build --release`):
 
-    python3 benches/quantization.py --preset small [--work DIR] [--no-bench] [--iters 5]
+    python3 benches/quantization.py --preset small [--work DIR] [--no-bench] [--iters 5] [--floor]
+        [--tails plain,outliers] [--variants int8,int4-g128,...]
+
+--floor adds bf16 against f32 weights (that row is relative to the f32 result's RMS).
 
 Prints Markdown tables (docs/BENCHMARKS.md, "Quantized weights").
 """
@@ -40,6 +43,14 @@ OUTPUTS = [("vlm.features", "VLM features"), ("adapter.world_tokens", "world tok
 def run(cmd, **kw):
     print("$", " ".join(cmd), file=sys.stderr)
     return subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True, **kw).stdout
+
+
+def act_command(w, preset, model, dump):
+    """One `act --dump` on the bundled views, a fixed instruction, state and seed (the same noise)."""
+    # `full` (DiT-B as the paper deploys it) has no state encoder; small and tiny a 7-D one.
+    state = [] if preset == "full" else ["--state", "0.1,0.2,0.3,0,0,0,1"]
+    return [w, "act", "--model", model, "--image", VIEWS[0], "--image", VIEWS[1], "--instruction",
+            "put the bowl on the plate", "--seed", "7", "--dump", dump] + state
 
 
 def read_f32(path):
@@ -74,6 +85,9 @@ def main():
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--tails", default="plain,outliers", help="which packages: plain, outliers or both")
     ap.add_argument("--variants", help="comma-separated subset of the formats (bf16 is always run)")
+    ap.add_argument("--floor", action="store_true",
+                    help="also bf16 against f32 weights (a package synthesized in f32, same seed): the error "
+                         "bf16's own rounding causes, for scale")
     a = ap.parse_args()
     work = a.work or tempfile.mkdtemp(prefix="wt-quant-")
     os.makedirs(work, exist_ok=True)
@@ -95,10 +109,7 @@ def main():
                 run([w, "convert", src, "--out", f] + flags)
             dump = f + ".dump.safetensors"
             if not os.path.exists(dump):
-                # `full` (DiT-B as the paper deploys it) has no state encoder; small and tiny a 7-D one.
-                state = [] if a.preset == "full" else ["--state", "0.1,0.2,0.3,0,0,0,1"]
-                run([w, "act", "--model", f, "--image", VIEWS[0], "--image", VIEWS[1], "--instruction",
-                     "put the bowl on the plate", "--seed", "7", "--dump", dump] + state)
+                run(act_command(w, a.preset, f, dump))
             dumps[name] = read_f32(dump)
             if tails == a.tails.split(",")[0]:
                 info = json.loads(run([w, "inspect", f, "--json"]))
@@ -108,6 +119,18 @@ def main():
                     b = json.loads(run([w, "bench", "--model", f, "--iters", str(a.iters), "--json"]))
                     speed.append((name, b))
         ref = dumps["bf16"]
+        if a.floor and tails == "plain":
+            f32_src = os.path.join(work, f"{a.preset}-plain-f32")
+            if not os.path.exists(f32_src):
+                run([w, "synth", "--preset", a.preset, "--out", f32_src, "--dtype", "f32"])
+            floor = {}
+            for dtype in ["f32", "bf16"]:
+                dump = os.path.join(work, f"{a.preset}-plain-f32-as-{dtype}.dump.safetensors")
+                if not os.path.exists(dump):
+                    run(act_command(w, a.preset, f32_src, dump) + ["--dtype", dtype])
+                floor[dtype] = read_f32(dump)
+            fidelity.append([tails, "bf16 vs f32 (the floor)"] +
+                            [errors(floor["bf16"][k], floor["f32"][k]) if k in floor["f32"] else None for k, _ in OUTPUTS])
         for name, _ in VARIANTS[1:]:
             row = [tails, name]
             for key, _ in OUTPUTS:
