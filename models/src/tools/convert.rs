@@ -491,7 +491,7 @@ fn write_tensor(w: &mut Writer, source: &Source, key: &str, planned: &Planned) -
             let (rows, cols) = (data.shape[0], data.shape[1] * if *format == DType::Int8 { 1 } else { 2 });
             let q = quantize(*format, &decode(elem, &bytes)?, rows, cols, key)?;
             w.write_next_bytes(&q.data)?;
-            return Ok(w.write_next_bytes(bytemuck_f32(&q.scales).as_slice())?);
+            return Ok(w.write_next_bytes(&DType::F32.encode(&q.scales))?);
         }
     };
     let same = matches!(
@@ -518,9 +518,4 @@ fn write_tensor(w: &mut Writer, source: &Source, key: &str, planned: &Planned) -
         )));
     }
     Ok(w.write_next(&values)?)
-}
-
-/// f32 values as their little-endian bytes.
-fn bytemuck_f32(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
